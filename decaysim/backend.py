@@ -1,0 +1,96 @@
+"""The one place that loads Dr.Jit/Mitsuba: finds libLLVM, selects the variant, registers plugins.
+
+Dr.Jit's LLVM backend needs a recent libLLVM (Debian 12's LLVM 14/15 crash inside kernels with
+``LLVM ERROR: Cannot select: fminimum``, DESIGN section 1). Before drjit is imported we point
+``DRJIT_LIBLLVM_PATH`` at libLLVM 19 (or 18/17/16) unless the user set it.
+"""
+
+from __future__ import annotations
+
+import glob
+import importlib
+import os
+import sys
+
+DEFAULT_VARIANT = "llvm_ad_rgb"
+SUPPORTED_LLVM_MAJORS = (19, 18, 17, 16)
+LLVM_SEARCH_DIRS = (
+    "/usr/lib/x86_64-linux-gnu",
+    "/usr/lib/aarch64-linux-gnu",
+    "/usr/lib64",
+    "/usr/lib",
+    "/usr/local/lib",
+    "/opt/homebrew/opt/llvm/lib",
+    "/usr/local/opt/llvm/lib",
+)
+# Modules under decaysim.mitsuba_plugins that register Mitsuba plugins on import.
+PLUGIN_MODULES: tuple[str, ...] = ()
+
+
+class LLVMNotFoundError(RuntimeError):
+    """No usable libLLVM for Dr.Jit's LLVM backend was found."""
+
+
+def find_libllvm(search_dirs: tuple[str, ...] = LLVM_SEARCH_DIRS) -> str:
+    """Return the path of the newest supported libLLVM shared library.
+
+    Search order: ``DRJIT_LIBLLVM_PATH`` (returned as is when it exists), then
+    ``libLLVM-<major>.so`` / ``libLLVM.so.<major>*`` and ``/usr/lib/llvm-<major>/lib/libLLVM*.so*``
+    for majors 19, 18, 17, 16. Raises :class:`LLVMNotFoundError` naming the apt package.
+    """
+    configured = os.environ.get("DRJIT_LIBLLVM_PATH")
+    if configured:
+        if os.path.exists(configured):
+            return configured
+        raise LLVMNotFoundError(
+            f"DRJIT_LIBLLVM_PATH={configured!r} does not exist; unset it or point it at "
+            "libLLVM 16-19 (Debian/Ubuntu: apt-get install -y libllvm19)."
+        )
+    for major in SUPPORTED_LLVM_MAJORS:
+        patterns = [os.path.join(d, f"libLLVM-{major}*.so*") for d in search_dirs]
+        patterns += [os.path.join(d, f"libLLVM.so.{major}*") for d in search_dirs]
+        patterns += [f"/usr/lib/llvm-{major}/lib/libLLVM*.so*", os.path.join(
+            f"/opt/homebrew/opt/llvm@{major}/lib", "libLLVM*.dylib")]
+        for pattern in patterns:
+            hits = sorted(glob.glob(pattern), key=len)
+            if hits:
+                return hits[0]
+    raise LLVMNotFoundError(
+        "Dr.Jit's LLVM backend needs libLLVM 16-19 and none was found in "
+        f"{', '.join(search_dirs)}. Install it with `apt-get install -y libllvm19` "
+        "(Debian 12 / Ubuntu) or set DRJIT_LIBLLVM_PATH to the library."
+    )
+
+
+def configure_llvm() -> str:
+    """Set ``DRJIT_LIBLLVM_PATH`` before drjit loads; return the path used."""
+    if "drjit" in sys.modules and "DRJIT_LIBLLVM_PATH" in os.environ:
+        return os.environ["DRJIT_LIBLLVM_PATH"]
+    path = find_libllvm()
+    os.environ["DRJIT_LIBLLVM_PATH"] = path
+    return path
+
+
+def mitsuba(variant: str | None = None):
+    """Return the ``mitsuba`` module with ``variant`` active and the project's plugins registered.
+
+    ``variant`` defaults to ``$DECAYSIM_VARIANT`` or ``llvm_ad_rgb``. Switching variants reloads
+    the plugin modules, since plugin classes bind to the variant they were defined under
+    (DESIGN section 6).
+    """
+    variant = variant or os.environ.get("DECAYSIM_VARIANT", DEFAULT_VARIANT)
+    if variant.startswith("llvm"):
+        configure_llvm()
+    import mitsuba as mi
+
+    if variant not in mi.variants():
+        raise ValueError(f"unknown Mitsuba variant {variant!r}; available: {', '.join(mi.variants())}")
+    if mi.variant() != variant:
+        mi.set_variant(variant)
+        for name in PLUGIN_MODULES:
+            module = sys.modules.get(name)
+            if module is None:
+                importlib.import_module(name)
+            else:
+                importlib.reload(module)
+    return mi
