@@ -1,0 +1,138 @@
+"""Command line: ``decaysim body build|info``, ``decaysim demo``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from . import __version__
+
+
+def _build_body(args) -> "LayeredBody":  # noqa: F821
+    from .body import LayeredBody
+    from .meshing import MeshingParams, tetrahedralize_layers
+    from .surface import load_obj
+
+    if args.skin:
+        skin = load_obj(args.skin)
+        flesh = load_obj(args.flesh) if args.flesh else None
+        bones = [load_obj(p) for p in args.bone]
+        if args.edge_length is None:
+            raise ValueError("--edge-length [m] is required with --skin (e.g. 1/40 of the body size)")
+        params = MeshingParams(args.edge_length, args.envelope or args.edge_length / 20)
+        name = Path(args.skin).stem
+    else:
+        from .assets import build_asset
+
+        asset = build_asset(args.asset, args.preset, seed=args.seed)
+        skin, flesh, bones = asset.skin, asset.flesh, asset.bones
+        params = MeshingParams(args.edge_length or asset.tet_edge_length,
+                               args.envelope or asset.tet_envelope)
+        name = f"{args.asset}-{args.preset}"
+    _log(f"tetrahedralising {name}: {len(skin.faces)} skin triangles, {len(bones)} bones, "
+         f"edge length {params.edge_length * 1e3:.1f} mm")
+    tet = tetrahedralize_layers(skin, bones, params, flesh=flesh)
+    return LayeredBody.from_meshes(skin, tet, name=name)
+
+
+def _log(message: str) -> None:
+    print(f"[decaysim {time.strftime('%H:%M:%S')}] {message}", file=sys.stderr, flush=True)
+
+
+def cmd_body_build(args) -> int:
+    body = _build_body(args)
+    body.save(args.out)
+    _log(f"wrote {args.out}")
+    print(json.dumps(body.summary()))
+    return 0
+
+
+def cmd_body_info(args) -> int:
+    from .body import LayeredBody
+
+    summary = LayeredBody.load(args.body).summary()
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        width = max(map(len, summary))
+        for key, value in summary.items():
+            print(f"{key:<{width}}  {value:.6g}" if isinstance(value, float) else f"{key:<{width}}  {value}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .io import write_body_meshes
+    from .render import body_scene, write_image
+    from .backend import mitsuba
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    args.skin = None
+    body = _build_body(args)
+    body.save(out / "body.npz")
+    paths = write_body_meshes(body, out)
+    _log(f"rendering {args.width}x{args.height} at {args.spp} spp")
+    mi = mitsuba()
+    image = mi.render(body_scene(body, (args.width, args.height), args.spp))
+    paths += [write_image(image, out / "arm.exr"), write_image(image, out / "arm.png")]
+    print(json.dumps(body.summary()))
+    print(f"demo output in {out.resolve()}:")
+    for path in paths:
+        print(f"  {path}")
+    return 0
+
+
+def _add_body_source(parser: argparse.ArgumentParser, with_user_meshes: bool) -> None:
+    parser.add_argument("--asset", default="arm", choices=("arm", "head", "prop"),
+                        help="built-in procedural asset (default: arm)")
+    parser.add_argument("--preset", default="test", choices=("test", "preview", "thesis"),
+                        help="asset resolution preset (default: test)")
+    parser.add_argument("--seed", type=int, default=0, help="asset variation seed")
+    parser.add_argument("--edge-length", type=float, help="tet edge length [m] (default: preset)")
+    parser.add_argument("--envelope", type=float, help="fTetWild envelope [m] (default: preset)")
+    if with_user_meshes:
+        parser.add_argument("--skin", help="skin surface OBJ (closed, outward, with UVs)")
+        parser.add_argument("--flesh", help="optional separate flesh boundary OBJ inside the skin")
+        parser.add_argument("--bone", action="append", default=[], help="bone surface OBJ (repeatable)")
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="decaysim", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"decaysim {__version__}")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    body = commands.add_parser("body", help="build and inspect layered bodies")
+    body_commands = body.add_subparsers(dest="body_command", required=True)
+    build = body_commands.add_parser("build", help="tetrahedralise an asset or user meshes")
+    _add_body_source(build, with_user_meshes=True)
+    build.add_argument("--out", required=True, help="output body file (.npz)")
+    build.set_defaults(func=cmd_body_build)
+    info = body_commands.add_parser("info", help="counts and mesh quality of a body file")
+    info.add_argument("body", help="body file written by `decaysim body build`")
+    info.add_argument("--json", action="store_true", help="print one JSON object")
+    info.set_defaults(func=cmd_body_info)
+
+    demo = commands.add_parser("demo", help="build the arm and render it")
+    _add_body_source(demo, with_user_meshes=False)
+    demo.add_argument("--out", default="decaysim-output/demo", help="output folder")
+    demo.add_argument("--width", type=int, default=800)
+    demo.add_argument("--height", type=int, default=600)
+    demo.add_argument("--spp", type=int, default=64)
+    demo.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = make_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+        print(f"decaysim: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
