@@ -14,15 +14,13 @@ import sys
 
 DEFAULT_VARIANT = "llvm_ad_rgb"
 SUPPORTED_LLVM_MAJORS = (19, 18, 17, 16)
-LLVM_SEARCH_DIRS = (
-    "/usr/lib/x86_64-linux-gnu",
-    "/usr/lib/aarch64-linux-gnu",
-    "/usr/lib64",
-    "/usr/lib",
-    "/usr/local/lib",
-    "/opt/homebrew/opt/llvm/lib",
-    "/usr/local/opt/llvm/lib",
-)
+_LIB_DIRS = ("/usr/lib/x86_64-linux-gnu", "/usr/lib/aarch64-linux-gnu", "/usr/lib64", "/usr/lib",
+             "/usr/local/lib")
+# Glob patterns tried for each major version (``{major}`` is substituted), in order.
+LLVM_SEARCH_PATTERNS = tuple(
+    f"{d}/{name}" for d in _LIB_DIRS for name in ("libLLVM-{major}.so", "libLLVM-{major}*.so*",
+                                                   "libLLVM.so.{major}*")
+) + ("/usr/lib/llvm-{major}/lib/libLLVM*.so*", "/opt/homebrew/opt/llvm@{major}/lib/libLLVM*.dylib")
 # Modules under decaysim.mitsuba_plugins that register Mitsuba plugins on import.
 PLUGIN_MODULES: tuple[str, ...] = ()
 
@@ -31,12 +29,11 @@ class LLVMNotFoundError(RuntimeError):
     """No usable libLLVM for Dr.Jit's LLVM backend was found."""
 
 
-def find_libllvm(search_dirs: tuple[str, ...] = LLVM_SEARCH_DIRS) -> str:
+def find_libllvm(patterns: tuple[str, ...] = LLVM_SEARCH_PATTERNS) -> str:
     """Return the path of the newest supported libLLVM shared library.
 
-    Search order: ``DRJIT_LIBLLVM_PATH`` (returned as is when it exists), then
-    ``libLLVM-<major>.so`` / ``libLLVM.so.<major>*`` and ``/usr/lib/llvm-<major>/lib/libLLVM*.so*``
-    for majors 19, 18, 17, 16. Raises :class:`LLVMNotFoundError` naming the apt package.
+    Search order: ``DRJIT_LIBLLVM_PATH`` (returned as is when it exists), then ``patterns`` for
+    majors 19, 18, 17, 16. Raises :class:`LLVMNotFoundError` naming the apt package.
     """
     configured = os.environ.get("DRJIT_LIBLLVM_PATH")
     if configured:
@@ -44,22 +41,16 @@ def find_libllvm(search_dirs: tuple[str, ...] = LLVM_SEARCH_DIRS) -> str:
             return configured
         raise LLVMNotFoundError(
             f"DRJIT_LIBLLVM_PATH={configured!r} does not exist; unset it or point it at "
-            "libLLVM 16-19 (Debian/Ubuntu: apt-get install -y libllvm19)."
-        )
+            "libLLVM 16-19 (Debian/Ubuntu: apt-get install -y libllvm19).")
     for major in SUPPORTED_LLVM_MAJORS:
-        patterns = [os.path.join(d, f"libLLVM-{major}*.so*") for d in search_dirs]
-        patterns += [os.path.join(d, f"libLLVM.so.{major}*") for d in search_dirs]
-        patterns += [f"/usr/lib/llvm-{major}/lib/libLLVM*.so*", os.path.join(
-            f"/opt/homebrew/opt/llvm@{major}/lib", "libLLVM*.dylib")]
         for pattern in patterns:
-            hits = sorted(glob.glob(pattern), key=len)
+            hits = sorted(glob.glob(pattern.format(major=major)), key=len)
             if hits:
                 return hits[0]
     raise LLVMNotFoundError(
-        "Dr.Jit's LLVM backend needs libLLVM 16-19 and none was found in "
-        f"{', '.join(search_dirs)}. Install it with `apt-get install -y libllvm19` "
-        "(Debian 12 / Ubuntu) or set DRJIT_LIBLLVM_PATH to the library."
-    )
+        "Dr.Jit's LLVM backend needs libLLVM 16-19 and none was found (Debian 12's LLVM 14/15 "
+        "crash inside kernels). Install it with `apt-get install -y libllvm19` (Debian 12 / "
+        "Ubuntu) or set DRJIT_LIBLLVM_PATH to the library.")
 
 
 def configure_llvm() -> str:

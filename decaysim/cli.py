@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from . import __version__
+from .backend import LLVMNotFoundError
 
 
 def _build_body(args) -> "LayeredBody":  # noqa: F821
@@ -129,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     args = make_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+    except (ValueError, FileNotFoundError, LLVMNotFoundError) as exc:
         print(f"decaysim: error: {exc}", file=sys.stderr)
         return 2
 

@@ -10,8 +10,10 @@ parameters, since fTetWild's output varies from run to run (DESIGN section 6).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -299,10 +301,12 @@ def tetrahedralize_layers(skin: SurfaceMesh, bones: list[SurfaceMesh], params: M
     import pytetwild
 
     combined = concatenate([volume, *bones])
-    nodes, tets = pytetwild.tetrahedralize(
-        combined.vertices, combined.faces.astype(np.int32), edge_length_abs=params.edge_length,
-        epsilon=params.envelope / combined.bbox_diagonal(), optimize=params.optimize,
-        vtk_ordering=True, quiet=True)
+    # fTetWild writes a scratch file (__tracked_surface.stl) into the working directory.
+    with tempfile.TemporaryDirectory() as scratch, contextlib.chdir(scratch):
+        nodes, tets = pytetwild.tetrahedralize(
+            combined.vertices, combined.faces.astype(np.int32), edge_length_abs=params.edge_length,
+            epsilon=params.envelope / combined.bbox_diagonal(), optimize=params.optimize,
+            vtk_ordering=True, quiet=True)
     nodes = np.asarray(nodes, dtype=np.float64)
     tets = np.asarray(tets, dtype=np.int64)
     negative = tet_signed_volumes(nodes, tets) < 0

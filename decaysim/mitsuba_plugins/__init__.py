@@ -1,0 +1,1 @@
+"""Mitsuba 3 plugins; they only render (read textures and attributes), never simulate."""

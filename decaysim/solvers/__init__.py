@@ -1,0 +1,1 @@
+"""Solvers: each ``Solver(body, *, params)`` advances a shared ``BodyState`` with ``step(state, dt)``."""

@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Set up decaysim on Debian 12 / Ubuntu as root: libLLVM 19 for Dr.Jit's LLVM backend, Python,
+# and a virtual environment in .venv with the package installed (editable).
+# Usage: scripts/setup.sh            # runtime only
+#        scripts/setup.sh test       # runtime + test extra (pytest, iadpython)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+extra="${1:-}"
+
+need_apt=()
+ls /usr/lib/*/libLLVM-19.so* /usr/lib/llvm-19/lib/libLLVM*.so* >/dev/null 2>&1 || need_apt+=(libllvm19)
+ldconfig -p 2>/dev/null | grep -q libatomic.so.1 || need_apt+=(libatomic1)
+command -v python3 >/dev/null || need_apt+=(python3)
+python3 -c "import ensurepip, venv" >/dev/null 2>&1 || need_apt+=(python3-venv)
+if [ ${#need_apt[@]} -gt 0 ]; then
+  echo "setup: apt-get install ${need_apt[*]}"
+  apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}"
+fi
+
+[ -x .venv/bin/python ] || python3 -m venv .venv
+.venv/bin/python -m pip install -q --upgrade pip
+.venv/bin/python -m pip install -q -e ".${extra:+[$extra]}"
+echo "setup: done (.venv/bin/decaysim)"

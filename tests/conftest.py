@@ -1,0 +1,54 @@
+"""Shared fixtures: bodies are built once per session (tet meshes cached by input hash)."""
+
+import os
+import tempfile
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("DECAYSIM_VARIANT", "llvm_ad_rgb")
+os.environ.setdefault("DECAYSIM_CACHE_DIR", os.path.join(tempfile.gettempdir(), "decaysim-test-cache"))
+
+
+def ellipsoid(radii, centre=(0.0, 0.0, 0.0), resolution=40, name="ellipsoid"):
+    """A closed, outward-facing UV-sphere triangulation of an ellipsoid [m]."""
+    import pyvista as pv
+
+    from decaysim.surface import SurfaceMesh
+
+    sphere = pv.Sphere(radius=1.0, theta_resolution=resolution, phi_resolution=resolution).triangulate().clean()
+    faces = sphere.faces.reshape(-1, 4)[:, 1:].copy()
+    mesh = SurfaceMesh(np.asarray(sphere.points) * radii + centre, faces, name=name)
+    if mesh.enclosed_volume() < 0:
+        mesh = SurfaceMesh(mesh.vertices, faces[:, ::-1].copy(), name=name)
+    return mesh
+
+
+@pytest.fixture(scope="session")
+def blob_body():
+    """An ellipsoidal flesh body (0.1 x 0.1 x 0.3 m) with one ellipsoidal bone, no UVs."""
+    from decaysim.body import LayeredBody
+    from decaysim.meshing import MeshingParams, tetrahedralize_layers
+
+    skin = ellipsoid((0.05, 0.05, 0.15), name="blob_skin")
+    bone = ellipsoid((0.015, 0.015, 0.08), resolution=24, name="blob_bone")
+    tet = tetrahedralize_layers(skin, [bone], MeshingParams(0.012, 0.0005))
+    return LayeredBody.from_meshes(skin, tet, name="blob")
+
+
+@pytest.fixture(scope="session")
+def arm_asset():
+    from decaysim.assets import build_asset
+
+    return build_asset("arm", "test", seed=0)
+
+
+@pytest.fixture(scope="session")
+def arm_body(arm_asset):
+    """The procedural arm at the ``test`` preset (about 3k tet nodes)."""
+    from decaysim.body import LayeredBody
+    from decaysim.meshing import MeshingParams, tetrahedralize_layers
+
+    params = MeshingParams(arm_asset.tet_edge_length, arm_asset.tet_envelope)
+    tet = tetrahedralize_layers(arm_asset.skin, arm_asset.bones, params, flesh=arm_asset.flesh)
+    return LayeredBody.from_meshes(arm_asset.skin, tet, name="arm-test")

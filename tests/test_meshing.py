@@ -1,0 +1,130 @@
+"""Input validation and the labelled tet mesh: invariants, not counts (fTetWild varies run to run)."""
+
+import igl
+import numpy as np
+import pytest
+
+from conftest import ellipsoid
+from decaysim.meshing import (MeshValidationError, MeshingParams, concatenate, validate_layers,
+                              validate_surface)
+from decaysim.surface import SurfaceMesh
+
+
+def tetrahedron_surface(offset=(0, 0, 0), name="tet"):
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float) * 0.01 + offset
+    return SurfaceMesh(v, [[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], name=name)
+
+
+def test_clean_surfaces_pass():
+    validate_surface(ellipsoid((0.05, 0.04, 0.1)))
+    validate_surface(tetrahedron_surface())
+
+
+def test_nan_vertex_is_named():
+    mesh = ellipsoid((0.05, 0.04, 0.1), name="nan.obj")
+    mesh.vertices[7] = np.nan
+    with pytest.raises(MeshValidationError, match=r"nan.obj: vertex 7 has non-finite"):
+        validate_surface(mesh)
+
+
+def test_degenerate_face_is_named():
+    mesh = ellipsoid((0.05, 0.04, 0.1), name="flat.obj")
+    f = mesh.faces[10]
+    mesh.vertices[f[2]] = 0.5 * (mesh.vertices[f[0]] + mesh.vertices[f[1]])
+    with pytest.raises(MeshValidationError, match=r"flat.obj: face \d+ .* is degenerate"):
+        validate_surface(mesh)
+
+
+def test_open_surface_is_not_watertight():
+    mesh = ellipsoid((0.05, 0.04, 0.1), name="open.obj")
+    mesh = SurfaceMesh(mesh.vertices, np.delete(mesh.faces, 5, axis=0), name="open.obj")
+    with pytest.raises(MeshValidationError, match=r"open.obj: edge .* not watertight \(3 open edges\)"):
+        validate_surface(mesh)
+
+
+def test_non_manifold_edge():
+    # Two tetrahedra glued along one edge: that edge borders four faces.
+    a = tetrahedron_surface()
+    b_vertices = np.array([[0, 0, 0], [0.01, 0, 0], [0, -0.01, 0], [0, 0, -0.01]])
+    vertices = np.concatenate([a.vertices, b_vertices[2:]])
+    b_faces = np.array([[0, 1, 4], [0, 5, 1], [0, 4, 5], [1, 5, 4]])
+    mesh = SurfaceMesh(vertices, np.concatenate([a.faces, b_faces]), name="glued.obj")
+    with pytest.raises(MeshValidationError, match=r"glued.obj: edge \[0, 1\] is shared by 4 faces .* non-manifold"):
+        validate_surface(mesh)
+
+
+def test_inconsistent_orientation():
+    mesh = ellipsoid((0.05, 0.04, 0.1), name="mixed.obj")
+    mesh.faces[3] = mesh.faces[3, ::-1]
+    with pytest.raises(MeshValidationError, match=r"mixed.obj: faces .* inconsistent orientation"):
+        validate_surface(mesh)
+
+
+def test_inward_normals():
+    mesh = ellipsoid((0.05, 0.04, 0.1), name="inward.obj")
+    mesh = SurfaceMesh(mesh.vertices, mesh.faces[:, ::-1], name="inward.obj")
+    with pytest.raises(MeshValidationError, match=r"inward.obj: .* faces inward"):
+        validate_surface(mesh)
+
+
+def test_self_intersection():
+    crossing = concatenate([ellipsoid((0.05, 0.05, 0.05)), ellipsoid((0.05, 0.05, 0.05), (0.04, 0, 0))],
+                           name="crossing.obj")
+    with pytest.raises(MeshValidationError, match=r"crossing.obj: faces \d+ and \d+ intersect"):
+        validate_surface(crossing)
+    apart = concatenate([ellipsoid((0.05, 0.05, 0.05)), ellipsoid((0.05, 0.05, 0.05), (0.2, 0, 0))])
+    validate_surface(apart)
+
+
+def test_bone_outside_flesh():
+    skin = ellipsoid((0.05, 0.05, 0.15), name="skin.obj")
+    inside = ellipsoid((0.01, 0.01, 0.05), name="inside_bone.obj")
+    validate_layers(skin, [inside])
+    poking = ellipsoid((0.01, 0.01, 0.05), (0.0, 0.045, 0.0), name="poking_bone.obj")
+    with pytest.raises(MeshValidationError, match=r"poking_bone.obj: vertex \d+ .* lies outside skin.obj"):
+        validate_layers(skin, [poking])
+    overlapping = ellipsoid((0.01, 0.01, 0.05), (0.015, 0.0, 0.0), name="second_bone.obj")
+    with pytest.raises(MeshValidationError, match=r"inside_bone.obj and second_bone.obj intersect"):
+        validate_layers(skin, [inside, overlapping])
+
+
+def test_meshing_params_ranges():
+    with pytest.raises(ValueError, match="edge_length must be > 0"):
+        MeshingParams(-1.0, 0.001)
+    with pytest.raises(ValueError, match="envelope must be in"):
+        MeshingParams(0.01, 0.02)
+
+
+def test_tet_mesh_invariants(blob_body):
+    summary = blob_body.summary()
+    assert summary["inverted_tets"] == 0
+    assert summary["min_dihedral_deg"] > 1.0
+    assert abs(summary["volume_tets"] / summary["volume_skin"] - 1) < 0.01
+    # The boundary of the tet mesh is closed: every boundary edge borders exactly two boundary faces.
+    edges = np.sort(np.stack([blob_body.boundary_faces, np.roll(blob_body.boundary_faces, -1, 1)], 2).reshape(-1, 2), 1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    assert (counts == 2).all()
+    assert np.isclose(blob_body.node_volumes.sum(), blob_body.tet_volumes.sum(), rtol=1e-12)
+
+
+def test_bone_nodes_are_those_inside_the_bone(blob_body):
+    bone = ellipsoid((0.015, 0.015, 0.08), resolution=24)
+    signed, *_ = igl.signed_distance(blob_body.tet_nodes, bone.vertices, bone.faces)
+    margin = 2 * 0.0005  # twice the fTetWild envelope of the fixture
+    assert (signed < -margin).sum() > 0
+    assert blob_body.node_is_bone[signed < -margin].all()
+    assert not blob_body.node_is_bone[signed > margin].any()
+    tet_centroid_inside = igl.winding_number(bone.vertices, bone.faces,
+                                             blob_body.tet_nodes[blob_body.tets].mean(1)) > 0.5
+    assert np.array_equal(tet_centroid_inside, blob_body.tet_is_bone)
+
+
+def test_tet_adjacency_is_symmetric(blob_body):
+    neighbours = blob_body.tet_neighbours
+    tets, faces = np.nonzero(neighbours >= 0)
+    back = neighbours[neighbours[tets, faces]]
+    assert (back == tets[:, None]).any(axis=1).all()
+    assert (neighbours < 0).sum() == len(blob_body.boundary_faces)
+    adjacency = blob_body.node_adjacency
+    assert (adjacency != adjacency.T).nnz == 0
+    assert adjacency.nnz == 2 * len(blob_body.edges)
