@@ -351,7 +351,8 @@ class BodyState:
     Fields are named location-first; ``None`` until the solver that owns the field initialises it.
 
     Attributes:
-        time: simulated time since death [s].
+        time: simulated time since death [s]; advanced by the caller (timeline), not by solvers.
+        body_orientation: (3, 3) rotation from the body (rest) frame to the world frame [1].
         node_position: (n, 3) deformed tet node positions [m].
         node_haemoglobin: (n,) mobile haemoglobin h per node [capacity units, F17 5.1].
         node_fixed_haemoglobin: (n,) fixed haemoglobin f per node [capacity units, F17 5.11].
@@ -363,6 +364,7 @@ class BodyState:
     """
 
     time: float = 0.0
+    body_orientation: np.ndarray | None = None
     node_position: np.ndarray | None = None
     node_haemoglobin: np.ndarray | None = None
     node_fixed_haemoglobin: np.ndarray | None = None
@@ -375,7 +377,7 @@ class BodyState:
     @classmethod
     def at_rest(cls, body: LayeredBody) -> "BodyState":
         """The state at death: undeformed volume and skin, no process fields yet."""
-        return cls(node_position=body.tet_nodes.copy(),
+        return cls(body_orientation=np.eye(3), node_position=body.tet_nodes.copy(),
                    skin_vertex_position=body.skin.vertices.copy(),
                    skin_vertex_velocity=np.zeros_like(body.skin.vertices))
 
@@ -393,10 +395,18 @@ class BodyState:
     @classmethod
     def load(cls, path: str | os.PathLike) -> "BodyState":
         with np.load(path, allow_pickle=False) as data:
-            state = cls(time=float(data["time"]))
-            for key in data.files:
-                if key.startswith("atlas_material/"):
-                    state.atlas_material[key.split("/", 1)[1]] = data[key]
-                elif key != "time":
-                    setattr(state, key, data[key])
+            return cls.from_arrays({key: data[key] for key in data.files})
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "BodyState":
+        """Inverse of ``{"time": ..., **state.arrays()}``; unknown keys are an error."""
+        names = {f.name for f in fields(cls)} - {"time", "atlas_material"}
+        state = cls(time=float(arrays["time"]))
+        for key, value in arrays.items():
+            if key.startswith("atlas_material/"):
+                state.atlas_material[key.split("/", 1)[1]] = value
+            elif key in names:
+                setattr(state, key, value)
+            elif key != "time":
+                raise ValueError(f"unknown BodyState field {key!r}")
         return state

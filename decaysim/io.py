@@ -58,3 +58,60 @@ def write_body_meshes(body, folder: str | os.PathLike) -> list[Path]:
                     "node_volume": body.node_volumes},
         cell_data={"tet_is_bone": body.tet_is_bone.astype(np.uint8)})
     return [skin_path, volume_path]
+
+
+def write_exr(path, channels: dict[str, np.ndarray]) -> None:
+    """Write (R, C) images as float32 channels of one scanline EXR (ZIP compressed)."""
+    import OpenEXR
+
+    data = {name: np.ascontiguousarray(image, dtype=np.float32) for name, image in channels.items()}
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    OpenEXR.File(header, data).write(str(path))
+
+
+def read_exr(path) -> dict[str, np.ndarray]:
+    """Channels of an EXR file written by :func:`write_exr` (name -> (R, C) float32)."""
+    import OpenEXR
+
+    with OpenEXR.File(str(path)) as exr:
+        return {name: np.array(ch.pixels) for name, ch in exr.channels().items()}
+
+
+CHECKPOINT_FORMAT = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is unreadable, incomplete or belongs to another scenario."""
+
+
+def save_checkpoint(path: str | os.PathLike, state, step: int, scenario_hash: str) -> None:
+    """Atomically write ``state`` after global step ``step`` of the scenario ``scenario_hash``."""
+    import json
+
+    meta = {"format": CHECKPOINT_FORMAT, "step": int(step), "scenario_hash": scenario_hash}
+    atomic_savez(path, {"checkpoint_meta": np.array(json.dumps(meta)), "time": np.float64(state.time),
+                        **state.arrays()}, compressed=False)
+
+
+def load_checkpoint(path: str | os.PathLike, scenario_hash: str):
+    """Return ``(state, step)`` from a checkpoint; :class:`CheckpointError` when it cannot be used."""
+    import json
+    import zipfile
+
+    from .body import BodyState
+
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            meta = json.loads(str(data["checkpoint_meta"]))
+            arrays = {k: data[k] for k in data.files if k != "checkpoint_meta"}
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise CheckpointError(f"{path}: corrupted or not a decaysim checkpoint ({exc}); "
+                              "delete it to start over") from None
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: checkpoint format {meta.get('format')}, expected {CHECKPOINT_FORMAT}")
+    if meta.get("scenario_hash") != scenario_hash:
+        raise CheckpointError(
+            f"{path}: written for another scenario (hash {meta.get('scenario_hash')}, this one "
+            f"{scenario_hash}); resume only with the unchanged scenario file, or start a new run")
+    return BodyState.from_arrays(arrays), int(meta["step"])

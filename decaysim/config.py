@@ -1,0 +1,165 @@
+"""Declarative schemas for TOML configuration: types, ranges, defaults, and errors by key path.
+
+A schema is a dict of key -> :class:`Option` or nested schema (a table), or :class:`TableList`
+for arrays of tables (``[[phase]]``). :func:`validate` returns a plain dict with defaults filled in
+and raises :class:`ConfigError` naming the file, the key path (``phase[1].dt_s``), the value and
+what is allowed. Unknown keys are errors, so typos never pass silently.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+REQUIRED = object()
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, unknown, of the wrong type or out of range."""
+
+
+@dataclass(frozen=True)
+class Option:
+    """One configuration value.
+
+    Attributes:
+        kind: ``float``, ``int``, ``str``, ``bool`` or ``list`` (of floats, see ``length``).
+        default: value when absent; ``REQUIRED`` makes the key mandatory.
+        low, high: inclusive numeric range.
+        choices: allowed strings.
+        length: required list length (for vectors).
+        doc: meaning and unit, shown in errors.
+    """
+
+    kind: type
+    default: Any = REQUIRED
+    low: float | None = None
+    high: float | None = None
+    choices: tuple[str, ...] | None = None
+    length: int | None = None
+    doc: str = ""
+
+    def allowed(self) -> str:
+        if self.choices:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        if self.kind is list:
+            return f"a list of {self.length or 'any number of'} numbers"
+        bounds = f" in [{self.low}, {self.high}]" if self.low is not None or self.high is not None else ""
+        return f"{self.kind.__name__}{bounds}"
+
+    def check(self, value: Any, path: str) -> Any:
+        def fail(reason: str):
+            doc = f" ({self.doc})" if self.doc else ""
+            raise ConfigError(f"{path} = {value!r}: {reason}; allowed: {self.allowed()}{doc}")
+
+        if self.kind is float:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                fail("not a number")
+            value = float(value)
+            if not math.isfinite(value):
+                fail("not finite")
+        elif self.kind is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                fail("not an integer")
+        elif self.kind is list:
+            if not isinstance(value, list) or not all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+                fail("not a list of numbers")
+            if self.length is not None and len(value) != self.length:
+                fail(f"has {len(value)} entries")
+            return [float(v) for v in value]
+        elif not isinstance(value, self.kind):
+            fail(f"not a {self.kind.__name__}")
+        if self.choices is not None and value not in self.choices:
+            fail("unknown choice")
+        if self.low is not None and value < self.low or self.high is not None and value > self.high:
+            fail("out of range")
+        return value
+
+
+@dataclass(frozen=True)
+class TableList:
+    """An array of tables (``[[name]]``), each validated by ``schema``; ``min_items`` required."""
+
+    schema: dict
+    min_items: int = 0
+    doc: str = ""
+
+
+@dataclass(frozen=True)
+class FreeTable:
+    """A table whose keys are checked later by the consumer (e.g. solver parameters)."""
+
+    doc: str = ""
+    default: dict = field(default_factory=dict)
+
+
+def validate(data: dict, schema: dict, path: str = "") -> dict:
+    """Validate ``data`` against ``schema``; return it with defaults filled in."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path or 'document'}: expected a table, got {type(data).__name__}")
+    unknown = sorted(set(data) - set(schema))
+    if unknown:
+        where = f"{path}." if path else ""
+        raise ConfigError(f"{where}{unknown[0]}: unknown key; allowed keys here: "
+                          + ", ".join(sorted(schema)))
+    out = {}
+    for key, spec in schema.items():
+        key_path = f"{path}.{key}" if path else key
+        present = key in data
+        if isinstance(spec, Option):
+            if present:
+                out[key] = spec.check(data[key], key_path)
+            elif spec.default is REQUIRED:
+                raise ConfigError(f"{key_path}: missing; required: {spec.allowed()}"
+                                  + (f" ({spec.doc})" if spec.doc else ""))
+            else:
+                out[key] = spec.default
+        elif isinstance(spec, TableList):
+            items = data.get(key, [])
+            if not isinstance(items, list):
+                raise ConfigError(f"{key_path}: expected an array of tables ([[{key}]])")
+            if len(items) < spec.min_items:
+                raise ConfigError(f"{key_path}: needs at least {spec.min_items} [[{key}]] table(s)")
+            out[key] = [validate(item, spec.schema, f"{key_path}[{i}]") for i, item in enumerate(items)]
+        elif isinstance(spec, FreeTable):
+            value = data.get(key, spec.default)
+            if not isinstance(value, dict):
+                raise ConfigError(f"{key_path}: expected a table")
+            out[key] = dict(value)
+        else:
+            out[key] = validate(data.get(key, {}), spec, key_path)
+    return out
+
+
+def load_toml(path: str | Path, schema: dict) -> dict:
+    """Read and validate a TOML file; errors are prefixed with the file name."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    try:
+        return validate(data, schema)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
+def build_params(cls, values: dict, path: str):
+    """Instantiate a parameter dataclass from a table, naming the key path in any error."""
+    import dataclasses
+
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ConfigError(f"{path}.{unknown[0]}: unknown parameter of {cls.__name__}; allowed: "
+                          + ", ".join(sorted(names)))
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{path}: {exc}") from None
