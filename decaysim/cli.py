@@ -86,6 +86,27 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_run(args) -> int:
+    from .scenario import Scenario, run_scenario
+
+    scenario = Scenario.load(args.scene)
+    manifest = run_scenario(scenario, args.out, resume=args.resume, until_h=args.until)
+    _log(f"{manifest['completed_steps']} of {manifest['total_steps']} steps done; outputs in {args.out}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .body import LayeredBody
+
+    body = LayeredBody.load(args.body) if args.body else _build_body(args)
+    if args.what == "livor":
+        from .benchmarks.livor import bench_livor
+
+        result = bench_livor(body)
+    print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
+    return 0
+
+
 def _add_body_source(parser: argparse.ArgumentParser, with_user_meshes: bool) -> None:
     parser.add_argument("--asset", default="arm", choices=("arm", "head", "prop"),
                         help="built-in procedural asset (default: arm)")
@@ -116,6 +137,21 @@ def make_parser() -> argparse.ArgumentParser:
     info.add_argument("--json", action="store_true", help="print one JSON object")
     info.set_defaults(func=cmd_body_info)
 
+    run = commands.add_parser("run", help="run a scenario file (TOML)")
+    run.add_argument("scene", help="scenario file, e.g. scenes/arm_supine.toml")
+    run.add_argument("--out", required=True, help="output folder")
+    run.add_argument("--resume", action="store_true", help="continue from the folder's checkpoint")
+    run.add_argument("--until", type=float, help="stop at this simulated time [h]")
+    run.set_defaults(func=cmd_run)
+
+    bench = commands.add_parser("bench", help="performance benchmarks")
+    bench.add_argument("what", choices=("livor",))
+    _add_body_source(bench, with_user_meshes=False)
+    bench.set_defaults(preset="thesis")
+    bench.add_argument("--body", help="use this body file instead of building the asset")
+    bench.add_argument("--json", action="store_true", help="print one JSON object")
+    bench.set_defaults(func=cmd_bench, skin=None)
+
     demo = commands.add_parser("demo", help="build the arm and render it")
     _add_body_source(demo, with_user_meshes=False)
     demo.add_argument("--out", default="decaysim-output/demo", help="output folder")
@@ -130,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     args = make_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError, LLVMNotFoundError) as exc:
+    except (ValueError, FileNotFoundError, LLVMNotFoundError) as exc:  # ConfigError, MeshValidationError too
         print(f"decaysim: error: {exc}", file=sys.stderr)
         return 2
 

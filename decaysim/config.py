@@ -26,7 +26,7 @@ class Option:
     """One configuration value.
 
     Attributes:
-        kind: ``float``, ``int``, ``str``, ``bool`` or ``list`` (of floats, see ``length``).
+        kind: ``float``, ``int``, ``str``, ``bool`` or ``list`` (of ``item``, see ``length``).
         default: value when absent; ``REQUIRED`` makes the key mandatory.
         low, high: inclusive numeric range.
         choices: allowed strings.
@@ -40,13 +40,15 @@ class Option:
     high: float | None = None
     choices: tuple[str, ...] | None = None
     length: int | None = None
+    item: type = float
     doc: str = ""
 
     def allowed(self) -> str:
         if self.choices:
             return "one of " + ", ".join(repr(c) for c in self.choices)
         if self.kind is list:
-            return f"a list of {self.length or 'any number of'} numbers"
+            what = "numbers" if self.item is float else f"{self.item.__name__} values"
+            return f"a list of {self.length or 'any number of'} {what}"
         bounds = f" in [{self.low}, {self.high}]" if self.low is not None or self.high is not None else ""
         return f"{self.kind.__name__}{bounds}"
 
@@ -65,12 +67,16 @@ class Option:
             if isinstance(value, bool) or not isinstance(value, int):
                 fail("not an integer")
         elif self.kind is list:
+            numeric = self.item is float
             if not isinstance(value, list) or not all(
-                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
-                fail("not a list of numbers")
+                    (isinstance(v, (int, float)) and not isinstance(v, bool)) if numeric
+                    else isinstance(v, self.item) for v in value):
+                fail("not a list of the right kind")
+            if numeric and not all(math.isfinite(v) for v in value):
+                fail("has non-finite entries")
             if self.length is not None and len(value) != self.length:
                 fail(f"has {len(value)} entries")
-            return [float(v) for v in value]
+            return [float(v) for v in value] if numeric else list(value)
         elif not isinstance(value, self.kind):
             fail(f"not a {self.kind.__name__}")
         if self.choices is not None and value not in self.choices:

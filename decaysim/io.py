@@ -115,3 +115,43 @@ def load_checkpoint(path: str | os.PathLike, scenario_hash: str):
             f"{path}: written for another scenario (hash {meta.get('scenario_hash')}, this one "
             f"{scenario_hash}); resume only with the unchanged scenario file, or start a new run")
     return BodyState.from_arrays(arrays), int(meta["step"])
+
+
+def atomic_write_json(path: str | os.PathLike, data: dict) -> None:
+    """Write ``data`` as indented JSON atomically (temp file + rename)."""
+    import json
+
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "w", encoding="utf-8") as fh:
+        json.dump(data, fh, indent=1, default=float)
+    os.replace(tmp, path)
+
+
+def write_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
+              vertex_fields: dict[str, np.ndarray] | None = None) -> Path:
+    """Write a binary little-endian PLY triangle mesh with float32 per-vertex scalar fields."""
+    vertex_fields = vertex_fields or {}
+    n = len(vertices)
+    columns = [("x", vertices[:, 0]), ("y", vertices[:, 1]), ("z", vertices[:, 2])]
+    for name, values in vertex_fields.items():
+        values = np.asarray(values)
+        if values.shape != (n,):
+            raise ValueError(f"PLY field {name!r} has shape {values.shape}, expected ({n},)")
+        columns.append((name, values))
+    vertex = np.empty(n, dtype=[(name, "<f4") for name, _ in columns])
+    for name, values in columns:
+        vertex[name] = values
+    face = np.empty(len(faces), dtype=[("count", "u1"), ("index", "<i4", (3,))])
+    face["count"], face["index"] = 3, faces
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+    header += [f"property float {name}" for name, _ in columns]
+    header += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "wb") as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        fh.write(vertex.tobytes())
+        fh.write(face.tobytes())
+    os.replace(tmp, path)
+    return path

@@ -124,11 +124,21 @@ class Timeline:
         return phase, step - int(self.starts[phase])
 
     def step_time(self, step: int) -> float:
-        """Simulated time [s] at the start of global step ``step``."""
+        """Simulated time [s] at the start of global step ``step`` (``total_steps``: the end)."""
         phase, local = self.locate(min(step, self.total_steps - 1))
-        before = sum(p.steps * p.dt for p in self.phases[:phase])
-        return before + local * self.phases[phase].dt if step < self.total_steps else \
-            sum(p.steps * p.dt for p in self.phases)
+        local += step - min(step, self.total_steps - 1)
+        return self.phase_start_times[phase] + local * self.phases[phase].dt
+
+    @property
+    def phase_start_times(self) -> np.ndarray:
+        """(n_phases + 1,) simulated start time of each phase and the end time [s]."""
+        return np.cumsum([0.0] + [p.steps * p.dt for p in self.phases])
+
+    def steps_until(self, time: float) -> int:
+        """The number of global steps whose end time is at most ``time`` [s] (plus rounding)."""
+        ends = np.concatenate([self.phase_start_times[i] + self.phases[i].dt * np.arange(1, p.steps + 1)
+                               for i, p in enumerate(self.phases)])
+        return int(np.searchsorted(ends, time + 1e-9, side="right"))
 
     def initialise(self, state, phase_index: int) -> None:
         for process in self.phases[phase_index].processes:

@@ -1,0 +1,146 @@
+"""Scenario files: validation errors, shipped scenes, outputs, kill-and-resume equality."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from decaysim.body import BodyState
+from decaysim.config import ConfigError
+from decaysim.io import CheckpointError, load_checkpoint, read_exr, save_checkpoint
+from decaysim.scenario import Scenario, run_scenario
+
+SCENES = Path(__file__).resolve().parent.parent / "scenes"
+
+SHORT = """
+name = "short"
+[body]
+asset = "arm"
+preset = "test"
+[[phase]]
+process = "livor"
+duration_h = 1.0
+dt_s = 20.0
+[[event]]
+at_h = 0.5
+action = "turn"
+axis = [1.0, 0.0, 0.0]
+angle_deg = 180.0
+[output]
+every_steps = 60
+checkpoint_every_steps = 30
+texture_resolution = 64
+"""
+
+
+def write(tmp_path, text, name="scene.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+BAD = {
+    "unknown top-level key": (SHORT + "\ncolour = 3\n", r"colour: unknown key; allowed keys here"),
+    "unknown nested key": (SHORT.replace('preset = "test"', 'preset = "test"\nsize = 2'),
+                           r"body.size: unknown key"),
+    "wrong type": (SHORT.replace("duration_h = 1.0", 'duration_h = "long"'),
+                   r"phase\[0\].duration_h = 'long': not a number"),
+    "out of range": (SHORT.replace("dt_s = 20.0", "dt_s = -5.0"),
+                     r"phase\[0\].dt_s = -5.0: out of range; allowed: float in \[0.001"),
+    "unknown choice": (SHORT.replace('asset = "arm"', 'asset = "leg"'),
+                       r"body.asset = 'leg': unknown choice; allowed: one of 'arm'"),
+    "missing required": (SHORT.replace('process = "livor"\n', ""), r"phase\[0\].process: missing"),
+    "vector length": (SHORT.replace("axis = [1.0, 0.0, 0.0]", "axis = [1.0, 0.0]"),
+                      r"event\[0\].axis = \[1.0, 0.0\]: has 2 entries"),
+    "not TOML": ("name = [unclosed", r"not valid TOML"),
+    "no phase": ('name = "x"\n', r"phase: needs at least 1 \[\[phase\]\]"),
+    "event after end": (SHORT.replace("at_h = 0.5", "at_h = 5.0"), r"event\[0\].at_h = 5.0: after the last phase"),
+    "solver parameter range": (SHORT.replace("dt_s = 20.0", "dt_s = 20.0\n[phase.params]\nhaematocrit = 3.0"),
+                               r"phase\[0\].params: haematocrit = 3.0? is outside the allowed range"),
+    "unknown solver parameter": (SHORT.replace("dt_s = 20.0", "dt_s = 20.0\n[phase.params]\nspeed = 1"),
+                                 r"phase\[0\].params.speed: unknown parameter of LivorParams"),
+    "missing mesh file": (SHORT.replace('asset = "arm"', 'skin = "nowhere.obj"\nedge_length_m = 0.01'),
+                          r"body.skin = 'nowhere.obj': no such file"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_scenarios_are_clear_errors_and_write_nothing(case, tmp_path):
+    text, message = BAD[case]
+    path = write(tmp_path, text)
+    out = tmp_path / "out"
+    with pytest.raises(ConfigError, match=message) as info:
+        run_scenario(Scenario.load(path), out, show_progress=False)
+    assert str(path) in str(info.value)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("scene", sorted(p.name for p in SCENES.glob("*.toml")))
+def test_shipped_scenes_run_and_outputs_open(scene, tmp_path, arm_body):
+    manifest = run_scenario(Scenario.load(SCENES / scene), tmp_path, until_h=0.25, show_progress=False)
+    assert manifest["completed_steps"] > 0
+    last = manifest["outputs"][-1]
+    from plyfile import PlyData
+
+    ply = PlyData.read(tmp_path / last["files"][0])
+    vertex = ply["vertex"].data
+    assert len(vertex) == len(arm_body.skin.vertices) and ply["face"].count == len(arm_body.skin.faces)
+    saturation = vertex["haemoglobin_saturation"]
+    assert np.isfinite(saturation).all() and 0 <= saturation.min() and saturation.max() <= 1
+    assert np.allclose(np.stack([vertex["x"], vertex["y"], vertex["z"]], 1), arm_body.skin.vertices, atol=1e-6)
+    textures = read_exr(tmp_path / last["files"][2])
+    assert {"haemoglobin_saturation", "oxygen_saturation", "fixed_fraction"} <= textures.keys()
+    assert json.loads((tmp_path / "manifest.json").read_text())["scenario_hash"] == manifest["scenario_hash"]
+
+
+def final_state(folder):
+    with np.load(folder / "checkpoint.npz") as data:
+        return {k: data[k] for k in data.files if k != "checkpoint_meta"}
+
+
+def test_kill_and_resume_is_bitwise_identical(tmp_path, arm_body):
+    scene = write(tmp_path, SHORT)
+    reference = tmp_path / "reference"
+    run_scenario(Scenario.load(scene), reference, show_progress=False)
+
+    killed = tmp_path / "killed"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    process = subprocess.Popen([sys.executable, "-m", "decaysim.cli", "run", str(scene), "--out", str(killed)],
+                               env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (killed / "checkpoint.npz").exists() and time.time() < deadline and process.poll() is None:
+        time.sleep(0.01)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    assert (killed / "checkpoint.npz").exists()
+    _, step = load_checkpoint(killed / "checkpoint.npz", Scenario.load(scene).text_hash)
+    manifest = run_scenario(Scenario.load(scene), killed, resume=True, show_progress=False)
+    assert manifest["completed_steps"] == 180
+    a, b = final_state(reference), final_state(killed)
+    assert a.keys() == b.keys()
+    for key in a:
+        assert np.array_equal(a[key], b[key]), key
+    assert step <= 180
+
+
+def test_corrupted_and_foreign_checkpoints_are_refused(tmp_path, blob_body):
+    path = tmp_path / "checkpoint.npz"
+    save_checkpoint(path, BodyState.at_rest(blob_body), 5, "aaaa")
+    with pytest.raises(CheckpointError, match="written for another scenario"):
+        load_checkpoint(path, "bbbb")
+    path.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])
+    with pytest.raises(CheckpointError, match="corrupted or not a decaysim checkpoint"):
+        load_checkpoint(path, "aaaa")
+
+
+def test_existing_run_needs_resume(tmp_path):
+    scene = write(tmp_path, SHORT.replace("duration_h = 1.0", "duration_h = 0.2").replace("at_h = 0.5", "at_h = 0.1"))
+    run_scenario(Scenario.load(scene), tmp_path / "out", show_progress=False)
+    with pytest.raises(ConfigError, match="holds a run already"):
+        run_scenario(Scenario.load(scene), tmp_path / "out", show_progress=False)
