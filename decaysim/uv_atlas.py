@@ -25,6 +25,11 @@ _UV_AXES = np.array([[1, 2], [2, 1], [2, 0], [0, 2], [0, 1], [1, 0]])
 MIN_FACING = 0.25
 
 
+def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """z component of the cross product of 2-D vectors (..., 2)."""
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unit face normals (m, 3) and face areas (m,) [m^2]."""
     a, b, c = (vertices[faces[:, k]] for k in range(3))
@@ -181,7 +186,7 @@ def build_atlas(vertices: np.ndarray, faces: np.ndarray, density_scale: np.ndarr
         corner = vertices[faces]                                        # (m, 3, 3)
         proj = np.stack([np.take_along_axis(corner, axes[:, None, k:k + 1].repeat(3, 1), 2)[..., 0]
                          for k in range(2)], axis=2)                    # (m, 3, 2)
-        proj_area = 0.5 * np.abs(np.cross(proj[:, 1] - proj[:, 0], proj[:, 2] - proj[:, 0]))
+        proj_area = 0.5 * np.abs(_cross2(proj[:, 1] - proj[:, 0], proj[:, 2] - proj[:, 0]))
         world = np.bincount(face_chart, areas, n_charts)
         projected = np.bincount(face_chart, proj_area, n_charts)
         chart_scale = np.bincount(face_chart, scale_face, n_charts) / np.bincount(face_chart, None, n_charts)
@@ -223,6 +228,6 @@ def chart_density(vertices, faces, uvs, uv_faces, face_chart) -> np.ndarray:
     """Texel density per chart, sqrt(UV area / world area) [1/m in UV units]."""
     _, world = face_normals(np.asarray(vertices, float), faces)
     t = uvs[uv_faces]
-    uv_area = 0.5 * np.abs(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]))
+    uv_area = 0.5 * np.abs(_cross2(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]))
     n = int(face_chart.max()) + 1
     return np.sqrt(np.bincount(face_chart, uv_area, n) / np.bincount(face_chart, world, n))

@@ -1,0 +1,154 @@
+"""Procedural assets: topology, geometry on the analytic surfaces, bones, flesh, UV atlas."""
+
+import igl
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from decaysim.assets import ASSET_NAMES, PRESETS, build_asset, triangle_min_angles
+from decaysim.uv_atlas import chart_density, chart_overlaps, face_neighbours
+
+GUTTER = 4.0 / 1024
+
+
+@pytest.fixture(scope="module", params=ASSET_NAMES)
+def asset(request):
+    return build_asset(request.param, "test")
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return build_asset("arm", "test")
+
+
+def _components(n_vertices, faces):
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])
+    g = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
+    labels = connected_components(g, directed=False)[1]
+    return len(np.unique(labels[np.unique(faces)]))
+
+
+def _check_closed_surface(mesh):
+    f = mesh.faces
+    face_neighbours(f)                       # raises unless every half-edge has an opposite twin
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    _, count = np.unique(edges, axis=0, return_counts=True)
+    assert np.all(count == 2), f"{mesh.name}: edges not shared by exactly two faces"
+    assert len(np.unique(f)) == len(mesh.vertices), f"{mesh.name}: unreferenced vertices"
+    assert _components(len(mesh.vertices), f) == 1, f"{mesh.name}: several components"
+    euler = len(mesh.vertices) - len(count) + len(f)
+    assert euler == 2, f"{mesh.name}: Euler characteristic {euler} (not a sphere)"
+    assert mesh.enclosed_volume() > 0, f"{mesh.name}: not outward-facing"
+    assert triangle_min_angles(mesh).min() > 5.0, f"{mesh.name}: sliver triangles"
+    edge = np.linalg.norm(mesh.vertices[f] - mesh.vertices[np.roll(f, 1, axis=1)], axis=2)
+    assert mesh.face_areas().min() > 1e-3 * edge.mean() ** 2, f"{mesh.name}: degenerate faces"
+
+
+def test_invalid_arguments():
+    with pytest.raises(ValueError, match="arm, head, prop"):
+        build_asset("leg")
+    with pytest.raises(ValueError, match="test, preview, thesis"):
+        build_asset("arm", "ultra")
+    assert PRESETS == ("test", "preview", "thesis")
+
+
+def test_deterministic_for_seed():
+    a, b = build_asset("arm", seed=3, resolution=0.02), build_asset("arm", seed=3, resolution=0.02)
+    c = build_asset("arm", seed=4, resolution=0.02)
+    for x, y in [(a.skin.vertices, b.skin.vertices), (a.skin.faces, b.skin.faces),
+                 (a.skin.uvs, b.skin.uvs), (a.skin.uv_faces, b.skin.uv_faces),
+                 (a.bones[5].vertices, b.bones[5].vertices)]:
+        np.testing.assert_array_equal(x, y)
+    assert a.skin.vertices.shape != c.skin.vertices.shape or \
+        not np.array_equal(a.skin.vertices, c.skin.vertices)
+    assert not np.isclose(a.skin.enclosed_volume(), c.skin.enclosed_volume(), rtol=1e-6)
+
+
+def test_resolution_override_changes_skin_size():
+    coarse = build_asset("head", resolution=0.014)
+    assert len(coarse.skin.faces) < 0.6 * len(build_asset("head", resolution=0.009).skin.faces)
+
+
+def test_skin_and_bones_closed_manifold(asset):
+    for mesh in [asset.skin, *asset.bones]:
+        _check_closed_surface(mesh)
+
+
+def test_skin_on_analytic_surface(asset):
+    edge = np.linalg.norm(np.diff(asset.skin.vertices[asset.skin.faces], axis=1), axis=2).mean()
+    assert np.abs(asset.skin_sdf(asset.skin.vertices)).max() < 0.01 * edge
+    if asset.bones:
+        v = np.vstack([b.vertices for b in asset.bones])
+        assert np.abs(asset.bone_sdf(v)).max() < 0.01 * edge
+        assert np.all(asset.skin_sdf(v) < 0)
+
+
+def test_arm_bone_names(arm):
+    names = {b.name for b in arm.bones}
+    expected = {"radius", "ulna", "carpals"} | {f"metacarpal_{i}" for i in range(1, 6)} | \
+        {"phalanx_1_1", "phalanx_1_2"} | {f"phalanx_{i}_{k}" for i in range(2, 6) for k in (1, 2, 3)}
+    assert len(arm.bones) == 22 and names == expected
+
+
+def test_bones_present_except_on_prop(asset):
+    assert (asset.bones == [] and asset.bone_sdf is None) == (asset.name == "prop")
+
+
+def test_flesh_over_bone(asset):
+    skin = asset.skin
+    for bone in asset.bones:
+        sd = igl.signed_distance(bone.vertices, skin.vertices, skin.faces)[0]
+        assert -sd.max() >= 1.5e-3, f"{bone.name}: flesh only {-sd.max() * 1e3:.2f} mm"
+
+
+def test_bones_do_not_touch(asset):
+    for i, bone in enumerate(asset.bones):
+        others = np.vstack([b.vertices for j, b in enumerate(asset.bones) if j != i])
+        sd = igl.signed_distance(others, bone.vertices, bone.faces)[0]
+        assert sd.min() > 5e-4, f"{bone.name} is {sd.min() * 1e3:.2f} mm from another bone"
+
+
+def test_uv_atlas_valid(asset):
+    s = asset.skin
+    assert s.uvs.min() >= 0 and s.uvs.max() <= 1
+    t = s.uvs[s.uv_faces]
+    e1, e2 = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
+    signed = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    assert np.all(signed > 0), "flipped or degenerate UV triangles"
+    n_cross, self_overlapping = chart_overlaps(s.uvs, s.uv_faces, asset.face_chart, 512)
+    assert n_cross == 0 and len(self_overlapping) == 0
+    # chart rectangles are separated by the gutter
+    n = asset.face_chart.max() + 1
+    lo, hi = np.full((n, 2), np.inf), np.full((n, 2), -np.inf)
+    np.minimum.at(lo, asset.face_chart, t.min(axis=1))
+    np.maximum.at(hi, asset.face_chart, t.max(axis=1))
+    gap = np.maximum(lo[:, None] - hi[None], lo[None] - hi[:, None]).max(axis=2)
+    np.fill_diagonal(gap, np.inf)
+    assert gap.min() >= GUTTER * 0.999
+    # UVs are continuous inside a chart: faces sharing an edge in one chart share its UV corners
+    nb = face_neighbours(s.faces)
+    same = asset.face_chart[nb] == asset.face_chart[:, None]
+    edge_uv = np.stack([s.uv_faces, np.roll(s.uv_faces, -1, axis=1)], axis=2)[same]   # (k, 2)
+    twin_uv = s.uv_faces[nb[same]]                                                    # (k, 3)
+    assert np.all((edge_uv[:, :, None] == twin_uv[:, None, :]).any(axis=2))
+
+
+def test_texel_density(asset):
+    s = asset.skin
+    d = chart_density(s.vertices, s.faces, s.uvs, s.uv_faces, asset.face_chart)
+    ratio = d.max() / d.min()
+    if asset.name == "prop":
+        assert ratio >= 4.0
+    else:
+        assert ratio <= 2.0 + 1e-9
+    assert asset.face_chart.max() + 1 >= 20
+
+
+def test_five_separate_fingers(arm):
+    v, f = arm.skin.vertices, arm.skin.faces
+    palm_centre = np.array([0.311, 0.0, 0.0])
+    keep = (np.linalg.norm(v - palm_centre, axis=1) > 0.095) & (v[:, 0] > 0.27)
+    assert _components(len(v), f[keep[f].all(axis=1)]) == 5
+    length = v[:, 0].max() - v[:, 0].min()
+    assert 0.42 < length < 0.48
