@@ -67,7 +67,7 @@ def write_table(path: Path, header: str, names: tuple[str, ...], columns: list[n
 
 
 def zijlstra(src: Path, stem: str) -> tuple[np.ndarray, np.ndarray]:
-    """Join Zijlstra's 450-630 and 600-800 nm files (the latter wins in the overlap) [nm, cm^-1/M]."""
+    """Join Zijlstra's 450-630 and 600-800 nm files (the latter wins the overlap) [nm, cm^-1/M]."""
     low = read_columns(src / f"zijlstra_z_adult_{stem}_450_630.txt")
     high = read_columns(src / f"zijlstra_z_adult_{stem}_600_800.txt")
     low = low[low[:, 0] < high[0, 0]]
@@ -100,7 +100,8 @@ def derive(src: Path, out: Path) -> None:
             ("photochemcad_bilirubin_119.txt", "bilirubin_photochemcad.csv", "Bilirubin",
              "in chloroform", "55,000 cm^-1/M at 450.8 nm (Agati & Fusi 1990)"),
             ("photochemcad_beta_carotene_041.txt", "beta_carotene_photochemcad.csv",
-             "beta-Carotene", "in hexane", "139,500 cm^-1/M at 451 nm (Zechmeister & Polgar 1943)")):
+             "beta-Carotene", "in hexane",
+             "139,500 cm^-1/M at 451 nm (Zechmeister & Polgar 1943)")):
         data = read_columns(src / file)
         grid = grid_within(data[:, 0])
         eps = np.clip(boxcar(data[:, 0], data[:, 1], grid), 0.0, None)
