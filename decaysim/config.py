@@ -156,6 +156,26 @@ def load_toml(path: str | Path, schema: dict) -> dict:
         raise ConfigError(f"{path}: {exc}") from None
 
 
+def check_range(name: str, value: float, low: float, high: float, unit: str,
+                low_inclusive: bool = True) -> None:
+    """Raise ValueError unless ``low <= value <= high`` (``low < value`` if not inclusive)."""
+    ok = math.isfinite(value) and value <= high and (value >= low if low_inclusive else value > low)
+    if not ok:
+        bracket = "[" if low_inclusive else "("
+        raise ValueError(f"{name} = {value!r} is outside the allowed range "
+                         f"{bracket}{low:g}, {high:g}] {unit}")
+
+
+def validate_ranges(params) -> None:
+    """Check every field of a parameter dataclass named in its ``RANGES`` table
+    (name -> (low, high, unit, low_inclusive))."""
+    import dataclasses
+
+    for f in dataclasses.fields(params):
+        if f.name in params.RANGES:
+            check_range(f.name, getattr(params, f.name), *params.RANGES[f.name])
+
+
 def build_params(cls, values: dict, path: str):
     """Instantiate a parameter dataclass from a table, naming the key path in any error."""
     import dataclasses

@@ -26,6 +26,7 @@ from typing import ClassVar
 import numpy as np
 import scipy.sparse as sp
 
+from ..config import check_range, validate_ranges
 from ..io import write_exr
 
 # Kelman (1966) oxygen dissociation coefficients a1..a7 for p in mmHg (DESIGN 3.1).
@@ -109,18 +110,7 @@ class LivorParams:
     }
 
     def __post_init__(self):
-        for f in fields(self):
-            check_range(f.name, getattr(self, f.name), *self.RANGES[f.name])
-
-
-def check_range(name: str, value: float, low: float, high: float, unit: str,
-                low_inclusive: bool = True) -> None:
-    """Raise ValueError unless ``low <= value <= high`` (``low < value`` if not inclusive)."""
-    ok = math.isfinite(value) and value <= high and (value >= low if low_inclusive else value > low)
-    if not ok:
-        bracket = "[" if low_inclusive else "("
-        raise ValueError(f"{name} = {value!r} is outside the allowed range "
-                         f"{bracket}{low:g}, {high:g}] {unit}")
+        validate_ranges(self)
 
 
 # --------------------------------------------------------------------------- vessel texture

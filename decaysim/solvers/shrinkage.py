@@ -1,0 +1,167 @@
+"""Shrinkage of the flesh volume as it loses water (F17 6.5, DESIGN 3.2).
+
+The moisture sets a volumetric shrinkage coefficient ``S_v`` per tet (6.94-6.97, with the
+porosity at 0, :class:`~decaysim.solvers.moisture.TissueWater`) and with it a shrinkage strain
+``eps_ml = (S_v^(1/3) - 1) I`` (6.98, isotropic, ``gamma = 1``). The thesis integrates the
+warped linear elasticity of 6.84-6.101 dynamically with implicit Euler and CG. The process is
+quasi-static over days, so here each step moves to (towards) the equilibrium instead, with
+projective dynamics (Bouaziz et al. 2014) on shrinking rest shapes:
+
+    E(x) = sum_e V_e (|F_e - s_e R_e|^2 + w_v |F_e - P_v(F_e)|^2),   s_e = S_v^(1/3),
+
+where ``R_e`` is the rotation of the deformation gradient ``F_e`` (the stiffness-warping
+rotation of 6.85-6.93, extracted by the warm-started method of Mueller et al. 2016 instead of a
+polar decomposition per step) and ``P_v`` scales ``F_e`` to the target volume
+``det = S_v``, so the volume follows the water loss even where bones restrain the shape. Every
+local-global iteration costs one batched 3x3 update and one solve with the same matrix
+``sum_e V_e G_e^T G_e`` (a Laplacian, shared by x, y, z), factorised once. Nodes of bone tets
+are fixed (the bones stay rigid and in place).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import ClassVar
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import splu
+
+from ..config import check_range, validate_ranges
+from .moisture import TetLaplacianAssembly, TissueWater, averaging_operator
+
+
+@dataclass(frozen=True)
+class ShrinkageParams:
+    """Volume deformation parameters (F17 6.5), validated on creation.
+
+    Attributes:
+        tissue: the fresh-tissue water and shrinkage law, the same as the moisture solver's.
+        volume_weight: w_v, weight of the target-volume term against the shape term [1].
+        iterations: local-global iterations per step (warm-started from the last step).
+    """
+
+    tissue: TissueWater = field(default_factory=TissueWater)
+    volume_weight: float = 100.0
+    iterations: int = 4
+
+    RANGES: ClassVar[dict] = {
+        "volume_weight": (0.0, 1e4, "1", True),
+        "iterations": (1, 100, "iterations", True),
+    }
+
+    def __post_init__(self):
+        for f in fields(self):
+            if f.name in self.RANGES:
+                check_range(f.name, getattr(self, f.name), *self.RANGES[f.name])
+        if int(self.iterations) != self.iterations:
+            raise ValueError(f"iterations = {self.iterations!r} must be an integer")
+
+
+def rotation_update(F: np.ndarray, R: np.ndarray, iterations: int = 1) -> np.ndarray:
+    """Rotations (m, 3, 3) closer to the rotational part of ``F`` (m, 3, 3), from ``R``.
+
+    Mueller et al. (2016), "A robust method to extract the rotational part of deformations":
+    rotate ``R`` about ``omega = sum_k r_k x f_k / |sum_k r_k . f_k|`` (columns ``r_k``,
+    ``f_k``) by ``|omega|``. Warm-started it converges to the polar rotation within a few
+    iterations and, unlike a polar decomposition, never flips for inverted ``F``.
+    """
+    for _ in range(iterations):
+        omega = np.stack([(R[:, 1] * F[:, 2] - R[:, 2] * F[:, 1]).sum(axis=1),
+                          (R[:, 2] * F[:, 0] - R[:, 0] * F[:, 2]).sum(axis=1),
+                          (R[:, 0] * F[:, 1] - R[:, 1] * F[:, 0]).sum(axis=1)], axis=1)
+        omega /= (np.abs((R * F).sum(axis=(1, 2))) + 1e-12)[:, None]
+        angle = np.linalg.norm(omega, axis=1)
+        a = omega / np.maximum(angle, 1e-300)[:, None]
+        c, s = np.cos(angle)[:, None, None], np.sin(angle)[:, None, None]
+        K = np.zeros_like(R)
+        K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -a[:, 2], a[:, 1], -a[:, 0]
+        K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = a[:, 2], -a[:, 1], a[:, 0]
+        Q = c * np.eye(3) + s * K + (1.0 - c) * (a[:, :, None] * a[:, None, :])   # Rodrigues
+        R = Q @ R
+    return R
+
+
+def determinant(F: np.ndarray) -> np.ndarray:
+    """(m,) determinants of (m, 3, 3) matrices (explicit cofactor expansion)."""
+    return (F[:, 0, 0] * (F[:, 1, 1] * F[:, 2, 2] - F[:, 1, 2] * F[:, 2, 1])
+            - F[:, 0, 1] * (F[:, 1, 0] * F[:, 2, 2] - F[:, 1, 2] * F[:, 2, 0])
+            + F[:, 0, 2] * (F[:, 1, 0] * F[:, 2, 1] - F[:, 1, 1] * F[:, 2, 0]))
+
+
+class Shrinkage:
+    """Quasi-static shrinkage of the flesh from its moisture loss (F17 6.5.2-6.5.4, 6.94-6.101).
+
+    Reads ``state.node_moisture`` (n,) [1] and ``state.node_position`` (n, 3) [m] (``None``:
+    the rest positions); writes ``state.node_position``. Does not advance ``state.time``.
+
+    Args:
+        body: the :class:`~decaysim.body.LayeredBody`.
+        params: :class:`ShrinkageParams`.
+    """
+
+    def __init__(self, body, *, params: ShrinkageParams | None = None):
+        self.body = body
+        self.params = params or ShrinkageParams()
+        n = body.n_nodes
+        self.tets = body.tets[~body.tet_is_bone]
+        assembly = TetLaplacianAssembly(body.tet_nodes, self.tets)
+        self.gradients, self.volumes = assembly.gradients, assembly.volumes
+        self.fixed = np.zeros(n, dtype=bool)
+        self.fixed[body.tets[body.tet_is_bone].ravel()] = True
+        self.fixed[np.setdiff1d(np.arange(n), self.tets.ravel())] = True
+        self.free = np.flatnonzero(~self.fixed)
+        L = assembly.assemble(1.0).tocsc()
+        L_ff = L[self.free][:, self.free]
+        if not self.fixed.any():   # no bone: pin the drift with a tiny anchor to the last state
+            self._anchor = 1e-9 * L_ff.diagonal().mean()
+            L_ff = L_ff + self._anchor * sp.identity(len(self.free), format="csc")
+        else:
+            self._anchor = 0.0
+        self._factor = splu(L_ff.tocsc())
+        self._L_fb = L[self.free][:, np.flatnonzero(self.fixed)].tocsr()
+        m = len(self.tets)
+        # B (3m, n): (B x)[3e + b, a] = sum_i x_ia dN_i/dx_b = F_e[a, b]; B^T gives the forces.
+        self._B = sp.csr_matrix((self.gradients.transpose(0, 2, 1).ravel(),
+                                 (np.repeat(np.arange(3 * m), 4), np.repeat(self.tets, 3, axis=0).ravel())),
+                                shape=(3 * m, n))
+        self._BT_free = (self._B.T.tocsr() @ sp.diags(np.repeat(self.volumes, 3)))[self.free].tocsr()
+        self.tet_mean = averaging_operator(self.tets, n)
+        self.rotations = np.broadcast_to(np.eye(3), (m, 3, 3)).copy()
+
+    def deformation_gradients(self, positions: np.ndarray) -> np.ndarray:
+        """(m, 3, 3) deformation gradients F = sum_i x_i grad N_i^T of the flesh tets."""
+        return np.ascontiguousarray((self._B @ positions).reshape(-1, 3, 3).transpose(0, 2, 1))
+
+    def target_volume_ratio(self, state) -> np.ndarray:
+        """(m,) S_v of each flesh tet from the moisture at its nodes (6.95)."""
+        return self.params.tissue.volume_ratio(self.tet_mean @ state.node_moisture)
+
+    def step(self, state, dt: float | None = None) -> None:
+        """Move ``state.node_position`` towards the equilibrium for the current moisture.
+
+        ``dt`` is accepted for the common solver interface; the equilibrium does not depend on it.
+        """
+        if state.node_moisture is None:
+            raise ValueError("state has no moisture: initialise it with MoistureDiffusion first")
+        x = (self.body.tet_nodes if state.node_position is None else state.node_position).copy()
+        ratio = self.target_volume_ratio(state)
+        scale = np.cbrt(ratio)[:, None, None]
+        w_v = self.params.volume_weight
+        fixed = x[self.fixed]
+        for _ in range(int(self.params.iterations)):
+            F = self.deformation_gradients(x)
+            self.rotations = rotation_update(F, self.rotations)
+            shape_target = scale * self.rotations
+            det = determinant(F)
+            volume_target = np.where((det > 0)[:, None, None],
+                                     F * np.cbrt(ratio / np.maximum(det, 1e-300))[:, None, None],
+                                     shape_target)
+            P = (shape_target + w_v * volume_target) / (1.0 + w_v)
+            rhs = self._BT_free @ P.transpose(0, 2, 1).reshape(-1, 3) - self._L_fb @ fixed
+            x[self.free] = self._factor.solve(rhs + self._anchor * x[self.free])
+        state.node_position = x
+
+    def flesh_volume(self, positions: np.ndarray) -> float:
+        """Total deformed volume of the flesh tets [m^3]."""
+        return float(determinant(self.deformation_gradients(positions)) @ self.volumes)
