@@ -22,7 +22,8 @@ LLVM_SEARCH_PATTERNS = tuple(
                                                    "libLLVM.so.{major}*")
 ) + ("/usr/lib/llvm-{major}/lib/libLLVM*.so*", "/opt/homebrew/opt/llvm@{major}/lib/libLLVM*.dylib")
 # Modules under decaysim.mitsuba_plugins that register Mitsuba plugins on import.
-PLUGIN_MODULES: tuple[str, ...] = ("decaysim.mitsuba_plugins.skin_bsdf",)
+PLUGIN_MODULES: tuple[str, ...] = ("decaysim.mitsuba_plugins.skin_bsdf",
+                                   "decaysim.mitsuba_plugins.weathered_bsdf")
 
 
 class LLVMNotFoundError(RuntimeError):

@@ -358,6 +358,9 @@ class BodyState:
         node_fixed_haemoglobin: (n,) fixed haemoglobin f per node [capacity units, F17 5.11].
         node_oxygen_pressure: (n,) oxygen partial pressure [mmHg] (F17 5.6).
         node_moisture: (n,) moisture phi, fraction of saturation [1] (F17 6.4).
+        node_moisture_rate: (n,) d phi/dt over the last step [1/s] (warm start of the solve).
+        tet_rotation: (m, 3, 3) rotation part of each tet's deformation [1] (warm start of the
+            polar decompositions in the shrinkage solve; identity at rest).
         skin_vertex_position: (n_skin, 3) skin positions [m].
         skin_vertex_velocity: (n_skin, 3) skin velocities [m/s].
         atlas_material: channel name -> (R, R) material amount per texel [kg/m^2].
@@ -370,6 +373,8 @@ class BodyState:
     node_fixed_haemoglobin: np.ndarray | None = None
     node_oxygen_pressure: np.ndarray | None = None
     node_moisture: np.ndarray | None = None
+    node_moisture_rate: np.ndarray | None = None
+    tet_rotation: np.ndarray | None = None
     skin_vertex_position: np.ndarray | None = None
     skin_vertex_velocity: np.ndarray | None = None
     atlas_material: dict[str, np.ndarray] = field(default_factory=dict)

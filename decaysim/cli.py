@@ -95,14 +95,49 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_validate(args) -> int:
+    if args.what == "skin-spectra":
+        from .skin_fit import NIST_DEFAULT, fit_file
+
+        path = args.csv or NIST_DEFAULT
+        plot = Path(args.out) / "skin_spectra_fit.png" if args.out else None
+        if plot:
+            plot.parent.mkdir(parents=True, exist_ok=True)
+        result = fit_file(path, plot_path=plot)
+        summary = {k: result[k] for k in ("rms_median", "rms_p90", "rms_max")}
+        summary["subjects"] = len(result["subjects"])
+        if plot:
+            summary["plot"] = str(plot)
+    print(json.dumps(summary) if args.json else "\n".join(f"{k}: {v}" for k, v in summary.items()))
+    return 0
+
+
+def cmd_weather(args) -> int:
+    from .solvers.weathering import weather_mesh
+
+    summary = weather_mesh(args.mesh, args.texture, args.config, args.out)
+    print(json.dumps(summary, default=str))
+    return 0
+
+
 def cmd_bench(args) -> int:
     from .body import LayeredBody
 
+    if args.what == "weathering":
+        from .benchmarks.weathering import bench_weathering
+
+        result = bench_weathering()
+        print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
+        return 0
     body = LayeredBody.load(args.body) if args.body else _build_body(args)
     if args.what == "livor":
         from .benchmarks.livor import bench_livor
 
         result = bench_livor(body)
+    else:
+        from .benchmarks.mummify import bench_mummify
+
+        result = bench_mummify(body)
     print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
     return 0
 
@@ -144,8 +179,23 @@ def make_parser() -> argparse.ArgumentParser:
     run.add_argument("--until", type=float, help="stop at this simulated time [h]")
     run.set_defaults(func=cmd_run)
 
+    weather = commands.add_parser("weather", help="gamma-ton weathering of a UV-mapped OBJ")
+    weather.add_argument("--mesh", required=True, help="surface OBJ with UVs")
+    weather.add_argument("--texture", help="base colour image (PNG) of the surface")
+    weather.add_argument("--config", required=True, help="weathering TOML (sources, channels, rules)")
+    weather.add_argument("--out", default="decaysim-output/weather", help="output folder")
+    weather.set_defaults(func=cmd_weather)
+
+    validate = commands.add_parser("validate", help="compare the models with measured data")
+    validate.add_argument("what", choices=("skin-spectra",))
+    validate.add_argument("csv", nargs="?", help="reflectance CSV (NIST layout); default: the "
+                          "NIST forearm data in ../shared/data")
+    validate.add_argument("--out", help="folder for plots")
+    validate.add_argument("--json", action="store_true", help="print one JSON object")
+    validate.set_defaults(func=cmd_validate)
+
     bench = commands.add_parser("bench", help="performance benchmarks")
-    bench.add_argument("what", choices=("livor",))
+    bench.add_argument("what", choices=("livor", "mummify", "weathering"))
     _add_body_source(bench, with_user_meshes=False)
     bench.set_defaults(preset="thesis")
     bench.add_argument("--body", help="use this body file instead of building the asset")

@@ -15,27 +15,29 @@ import numpy as np
 
 from .backend import mitsuba
 from .body import LayeredBody
+from .surface import SurfaceMesh
 
 # A neutral, light skin tone as linear sRGB reflectance; the spectral skin BSDF replaces it.
 DEFAULT_SKIN_RGB = (0.62, 0.42, 0.33)
 
 
-def skin_mesh(body: LayeredBody, bsdf: dict | None = None, positions: np.ndarray | None = None,
-              name: str = "skin"):
-    """A ``mi.Mesh`` of the skin's render vertices at ``positions`` (default: rest) [m].
+def surface_mesh(surface: SurfaceMesh, bsdf: dict | None = None, positions: np.ndarray | None = None,
+                 name: str = "skin"):
+    """A ``mi.Mesh`` of a surface's render vertices at ``positions`` (default: rest) [m].
 
-    ``bsdf`` is a Mitsuba BSDF dict (default: a principled skin tone).
+    ``positions`` are per simulation vertex; ``bsdf`` is a Mitsuba BSDF dict (default: a
+    principled skin tone).
     """
     mi = mitsuba()
     bsdf = bsdf or {"type": "principled", "roughness": 0.45, "specular": 0.35,
                     "base_color": {"type": "rgb", "value": list(DEFAULT_SKIN_RGB)}}
     props = mi.Properties()
     props["bsdf"] = mi.load_dict(bsdf)
-    layout = body.render_layout
-    sim_positions = body.skin.vertices if positions is None else np.asarray(positions)
-    if sim_positions.shape != body.skin.vertices.shape or not np.isfinite(sim_positions).all():
-        raise ValueError(f"skin positions must be finite with shape {body.skin.vertices.shape}, "
-                         f"got {sim_positions.shape}")
+    layout = surface.render_layout()
+    sim_positions = surface.vertices if positions is None else np.asarray(positions)
+    if sim_positions.shape != surface.vertices.shape or not np.isfinite(sim_positions).all():
+        raise ValueError(f"{surface.name}: positions must be finite with shape "
+                         f"{surface.vertices.shape}, got {sim_positions.shape}")
     mesh = mi.Mesh(name, len(layout.to_sim), len(layout.faces), props=props,
                    has_vertex_normals=True, has_vertex_texcoords=True)
     params = mi.traverse(mesh)
@@ -92,7 +94,7 @@ def body_scene(body: LayeredBody, resolution=(640, 480), spp=64, bsdf: dict | No
     lo, hi = body.skin.vertices.min(0), body.skin.vertices.max(0)
     return mi.load_dict({"type": "scene", "integrator": {"type": "path", "max_depth": 6},
                          "sensor": framing_camera(lo, hi, resolution, spp),
-                         **studio_lights(lo, hi), "skin": skin_mesh(body, bsdf)})
+                         **studio_lights(lo, hi), "skin": surface_mesh(body.skin, bsdf)})
 
 
 def write_image(image, path: str | os.PathLike) -> Path:

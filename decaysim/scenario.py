@@ -26,7 +26,11 @@ VECTOR = dict(kind=list, length=3)
 # Process name -> the solvers it steps, in order: (module, class, params class, params key).
 PROCESSES = {
     "livor": [("decaysim.solvers.livor", "LivorMortis", "LivorParams", None)],
+    "mummification": [("decaysim.solvers.moisture", "MoistureDiffusion", "MoistureParams", "moisture"),
+                      ("decaysim.solvers.shrinkage", "Shrinkage", "ShrinkageParams", "shrinkage")],
 }
+# Parameter tables shared by several solvers of a phase: key -> (module, class).
+SHARED_PARAMS = {"tissue": ("decaysim.solvers.moisture", "TissueWater")}
 
 EVENT_SCHEMA = {
     "at_h": Option(float, REQUIRED, low=0.0, high=1e5, doc="event time after death [h]"),
@@ -104,15 +108,29 @@ class Scenario:
 
     def solver_params(self) -> list[list]:
         """Parameter objects for each phase's solvers (errors name the key path)."""
+        import dataclasses
+
         out = []
         for i, phase in enumerate(self.config["phase"]):
-            entries, params = PROCESSES[phase["process"]], phase["params"]
+            entries, params = PROCESSES[phase["process"]], dict(phase["params"])
+            where = f"{self.path}: phase[{i}].params"
+            keys = {key for *_, key in entries if key}
+            if keys:
+                allowed = keys | set(SHARED_PARAMS)
+                unknown = sorted(set(params) - allowed)
+                if unknown:
+                    raise ConfigError(f"{where}.{unknown[0]}: unknown table; allowed: "
+                                      + ", ".join(sorted(allowed)))
+            shared = {key: build_params(getattr(importlib.import_module(m), c), params.pop(key, {}),
+                                        f"{where}.{key}")
+                      for key, (m, c) in SHARED_PARAMS.items() if keys}
             built = []
             for module, _, params_class, key in entries:
                 cls = getattr(importlib.import_module(module), params_class)
-                values = params.get(key, {}) if key else params
-                built.append(build_params(cls, values, f"{self.path}: phase[{i}].params"
-                                          + (f".{key}" if key else "")))
+                values = dict(params.get(key, {}) if key else params)
+                names = {f.name for f in dataclasses.fields(cls)}
+                values.update({k: v for k, v in shared.items() if k in names})
+                built.append(build_params(cls, values, where + (f".{key}" if key else "")))
             out.append(built)
         return out
 
@@ -168,22 +186,33 @@ def _versions() -> dict:
 
 
 def write_outputs(folder: Path, step: int, state, body, timeline: Timeline, resolution: int) -> dict:
-    """Write one output step: skin PLY with fields, node fields (npz), textures (EXR)."""
+    """Write one output step: skin PLY with fields, node fields (npz), textures (EXR).
+
+    Fields are every scalar node field of the state (``node_haemoglobin``, ``node_moisture``,
+    ...) plus the derived fields of the processes of the current phase (``node_fields``), carried
+    to the skin through the tracking points and rasterised into the UV atlas.
+    """
     from .io import atomic_savez, write_exr, write_ply
 
     phase = timeline.phases[timeline.locate(min(step, timeline.total_steps) - 1)[0]]
-    node_fields, textures = {}, {}
+    node_fields = {name[len("node_"):]: value for name, value in state.arrays().items()
+                   if name.startswith("node_") and np.shape(value) == (body.n_nodes,)}
+    textures = {}
     for process in phase.processes:
         if hasattr(process, "node_fields"):
             node_fields.update(process.node_fields(state))
         if hasattr(process, "textures") and body.skin.has_uv:
             textures.update(process.textures(state, resolution))
-    stem = folder / f"step_{step:06d}"
     skin_fields = {k: body.node_to_skin @ v for k, v in node_fields.items()}
+    if body.skin.has_uv:
+        operator = body.texture_operator(resolution)
+        textures.update({k: operator.apply(v) for k, v in skin_fields.items() if k not in textures})
+    stem = folder / f"step_{step:06d}"
     positions = state.skin_vertex_position if state.skin_vertex_position is not None else body.skin.vertices
     write_ply(stem.with_suffix(".ply"), positions, body.skin.faces, skin_fields)
     atomic_savez(stem.with_name(stem.name + "_nodes.npz"),
-                 {"time": np.float64(state.time), **node_fields, **state.arrays()})
+                 {"time": np.float64(state.time), **{f"derived/{k}": v for k, v in node_fields.items()},
+                  **state.arrays()})
     files = [stem.with_suffix(".ply").name, stem.name + "_nodes.npz"]
     if textures:
         write_exr(stem.with_suffix(".exr"), textures)

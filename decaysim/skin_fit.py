@@ -9,6 +9,7 @@ one batched forward evaluation of all parameter perturbations (:func:`skin_optic
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,11 @@ from scipy.optimize import least_squares
 
 from decaysim.skin_optics import SKIN_PARAMETERS, SkinState, skin_rt
 
+# The measured data stay outside the package (../shared/data beside the repository, or
+# $DECAYSIM_SHARED_DATA): they are reference material, not ours to redistribute.
+SHARED_DATA = Path(os.environ.get("DECAYSIM_SHARED_DATA",
+                                  Path(__file__).resolve().parents[2] / "shared" / "data"))
+NIST_DEFAULT = SHARED_DATA / "skin_reflectance" / "nist_cooksey2017_forearm_odd_subjects.csv"
 FIT_RANGE_NM = (400.0, 700.0)
 # Free parameters with (start, lower, upper); the rest keep SkinState defaults.
 FREE = {

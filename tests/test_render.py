@@ -3,7 +3,7 @@
 import numpy as np
 
 from decaysim.backend import mitsuba
-from decaysim.render import body_scene, skin_mesh, write_image
+from decaysim.render import body_scene, surface_mesh, write_image
 
 
 def test_skin_renders_non_black(arm_body, tmp_path):
@@ -37,7 +37,7 @@ def test_mitsuba_texture_lookup_matches_texture_operator(arm_body):
     image = operator.apply(field).astype(np.float32)
     texture = mi.load_dict({"type": "bitmap", "bitmap": mi.Bitmap(image[..., None]), "raw": True,
                             "filter_type": "bilinear"})
-    scene = mi.load_dict({"type": "scene", "skin": skin_mesh(arm_body)})
+    scene = mi.load_dict({"type": "scene", "skin": surface_mesh(arm_body.skin)})
     # Rays from outside toward random skin vertices.
     rng = np.random.default_rng(4)
     target = arm_body.skin.vertices[rng.choice(len(arm_body.skin.vertices), 500, replace=False)]

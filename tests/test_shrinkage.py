@@ -14,6 +14,7 @@ def arm_run(arm_body):
     moisture, shrinkage = MoistureDiffusion(arm_body), Shrinkage(arm_body)
     state = BodyState.at_rest(arm_body)
     moisture.initialise(state)
+    shrinkage.initialise(state)
     diagonal = np.linalg.norm(np.ptp(arm_body.tet_nodes, axis=0))
     bone = arm_body.node_is_bone
     worst_bone, worst_det = 0.0, np.inf

@@ -263,8 +263,7 @@ def test_drying_and_degradation_brown_the_skin():
 
 
 # ---------------------------------------------------------------- fit to measured spectra
-NIST = Path(__file__).resolve().parents[1].parent / "shared/data/skin_reflectance/" \
-    "nist_cooksey2017_forearm_odd_subjects.csv"
+NIST = skin_fit.NIST_DEFAULT
 
 
 def test_fit_recovers_synthetic_parameters(tmp_path):

@@ -31,6 +31,7 @@ def bench_mummify(body, steps: int = 20, dt: float = DAY / 6, warmup_days: float
     moisture, shrinkage = MoistureDiffusion(body), Shrinkage(body)
     state = BodyState.at_rest(body)
     moisture.initialise(state)
+    shrinkage.initialise(state)
     for _ in range(int(round(warmup_days * DAY / dt))):
         moisture.step(state, dt)
     shrinkage.step(state)

@@ -230,8 +230,9 @@ class TetLaplacianAssembly:
 class MoistureDiffusion:
     """FEM moisture diffusion with evaporation (F17 6.4.2-6.4.3, eqs. 6.41-6.61).
 
-    Reads and writes ``state.node_moisture`` (n,) [1, fraction of saturation; 0 on bone]; the
-    caller advances ``state.time``. After each :meth:`step`, :attr:`last_evaporation` holds the
+    Reads and writes ``state.node_moisture`` (n,) [1, fraction of saturation; 0 on bone] and
+    ``state.node_moisture_rate`` [1/s] (warm start of the next solve); the caller advances
+    ``state.time``. After each :meth:`step`, :attr:`last_evaporation` holds the
     moisture that left through the surface in that step [m^3 of rest volume at saturation] and
     :attr:`last_iterations` the CG iteration count.
 
@@ -265,13 +266,13 @@ class MoistureDiffusion:
         self.face_mean = averaging_operator(self.faces, n)
         self.last_evaporation = 0.0
         self.last_iterations = 0
-        self._last_change, self._last_dt = None, 0.0
 
     def initialise(self, state) -> None:
         """Fresh tissue: phi_0 on flesh nodes, 0 on bone nodes."""
         phi = np.zeros(self.body.n_nodes)
         phi[self.flesh_nodes] = self.params.tissue.initial_moisture
         state.node_moisture = phi
+        state.node_moisture_rate = np.zeros_like(phi)
 
     def moisture_volume(self, state) -> float:
         """Total moisture of the flesh [m^3 of rest volume at saturation]: sum of M phi."""
@@ -296,17 +297,19 @@ class MoistureDiffusion:
         h = self.boundary_coefficient(phi)
         weights = self.assembly.edge_weights(coefficient)
         b = self.capacity * phi + dt * p.equilibrium_moisture * h
-        # Warm start: extrapolate the last step's change (the drying rate varies slowly).
-        guess = phi + self._last_change * (dt / self._last_dt) if self._last_dt else phi
+        # Warm start: extrapolate the last step's rate (the drying rate varies slowly).
+        rate = state.node_moisture_rate
+        guess = phi if rate is None else phi + dt * rate[self.flesh_nodes]
         new = self._solve(weights, h, b, dt, guess)
         low = new
         if not (p.equilibrium_moisture <= new.min() and new.max() <= p.tissue.initial_moisture):
             low = self._solve(np.minimum(weights, 0.0), h, b, dt, new)
             new = self._flux_correct(low, new, weights, dt)
-        self._last_change, self._last_dt = new - phi, dt
         self.last_evaporation = float(dt * (h @ (low - p.equilibrium_moisture)))
         state.node_moisture = state.node_moisture.copy()
         state.node_moisture[self.flesh_nodes] = new
+        state.node_moisture_rate = np.zeros(self.body.n_nodes)
+        state.node_moisture_rate[self.flesh_nodes] = (new - phi) / dt
 
     def _solve(self, weights: np.ndarray, h: np.ndarray, b: np.ndarray, dt: float,
                guess: np.ndarray) -> np.ndarray:

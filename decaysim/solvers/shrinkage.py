@@ -92,8 +92,10 @@ def determinant(F: np.ndarray) -> np.ndarray:
 class Shrinkage:
     """Quasi-static shrinkage of the flesh from its moisture loss (F17 6.5.2-6.5.4, 6.94-6.101).
 
-    Reads ``state.node_moisture`` (n,) [1] and ``state.node_position`` (n, 3) [m] (``None``:
-    the rest positions); writes ``state.node_position``. Does not advance ``state.time``.
+    Reads ``state.node_moisture`` (n,) [1], ``state.node_position`` (n, 3) [m] (``None``: the
+    rest positions) and ``state.tet_rotation`` (m, 3, 3) [1]; writes ``node_position`` and
+    ``tet_rotation`` (the warm start of the next polar decompositions, so a resumed run is
+    identical). Does not advance ``state.time``.
 
     Args:
         body: the :class:`~decaysim.body.LayeredBody`.
@@ -127,7 +129,14 @@ class Shrinkage:
                                 shape=(3 * m, n))
         self._BT_free = (self._B.T.tocsr() @ sp.diags(np.repeat(self.volumes, 3)))[self.free].tocsr()
         self.tet_mean = averaging_operator(self.tets, n)
-        self.rotations = np.broadcast_to(np.eye(3), (m, 3, 3)).copy()
+        self.flesh_tets = np.flatnonzero(~body.tet_is_bone)
+
+    def initialise(self, state) -> None:
+        """Undeformed volume (unless a previous phase moved it) and identity tet rotations."""
+        if state.node_position is None:
+            state.node_position = self.body.tet_nodes.copy()
+        if state.tet_rotation is None:
+            state.tet_rotation = np.broadcast_to(np.eye(3), (len(self.body.tets), 3, 3)).copy()
 
     def deformation_gradients(self, positions: np.ndarray) -> np.ndarray:
         """(m, 3, 3) deformation gradients F = sum_i x_i grad N_i^T of the flesh tets."""
@@ -149,10 +158,13 @@ class Shrinkage:
         scale = np.cbrt(ratio)[:, None, None]
         w_v = self.params.volume_weight
         fixed = x[self.fixed]
+        if state.tet_rotation is None:
+            raise ValueError("state has no tet rotations: call Shrinkage.initialise(state) first")
+        rotations = state.tet_rotation[self.flesh_tets]
         for _ in range(int(self.params.iterations)):
             F = self.deformation_gradients(x)
-            self.rotations = rotation_update(F, self.rotations)
-            shape_target = scale * self.rotations
+            rotations = rotation_update(F, rotations)
+            shape_target = scale * rotations
             det = determinant(F)
             volume_target = np.where((det > 0)[:, None, None],
                                      F * np.cbrt(ratio / np.maximum(det, 1e-300))[:, None, None],
@@ -161,6 +173,8 @@ class Shrinkage:
             rhs = self._BT_free @ P.transpose(0, 2, 1).reshape(-1, 3) - self._L_fb @ fixed
             x[self.free] = self._factor.solve(rhs + self._anchor * x[self.free])
         state.node_position = x
+        state.tet_rotation = state.tet_rotation.copy()
+        state.tet_rotation[self.flesh_tets] = rotations
 
     def flesh_volume(self, positions: np.ndarray) -> float:
         """Total deformed volume of the flesh tets [m^3]."""
