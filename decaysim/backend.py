@@ -63,6 +63,15 @@ def configure_llvm() -> str:
     return path
 
 
+def drjit():
+    """Return the ``drjit`` module with the LLVM backend usable (libLLVM configured first)."""
+    configure_llvm()
+    import drjit as dr
+    import drjit.llvm  # noqa: F401  (registers the LLVM array types)
+
+    return dr
+
+
 def mitsuba(variant: str | None = None):
     """Return the ``mitsuba`` module with ``variant`` active and the project's plugins registered.
 

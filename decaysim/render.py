@@ -69,6 +69,32 @@ def framing_camera(bbox_min, bbox_max, resolution=(640, 480), spp=64,
     }
 
 
+LIGHT_PRESETS = ("studio", "overcast")
+
+
+def overcast_sky(resolution: int = 64) -> dict:
+    """An environment map of the CIE standard overcast sky, ``L(theta) = L_z (1 + 2 cos theta)/3``
+    (Moon & Spencer 1942) over a dark ground, z up; total scale as a bright overcast day."""
+    mi = mitsuba()
+    height, width = resolution, 2 * resolution
+    theta = (np.arange(height) + 0.5) / height * np.pi          # 0 at the zenith
+    cos = np.cos(theta)
+    radiance = np.where(cos > 0, (1 + 2 * cos) / 3, 0.05)[:, None] * np.ones((1, width))
+    image = np.repeat(radiance[..., None], 3, axis=2).astype(np.float32)
+    # Mitsuba's envmap has +y up: turn it so the zenith is +z.
+    return {"type": "envmap", "bitmap": mi.Bitmap(image), "scale": 1.0,
+            "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], 90)}
+
+
+def scene_lights(preset: str, bbox_min, bbox_max) -> dict:
+    """Emitters of a light preset (``studio`` or ``overcast``) for a scene of that size."""
+    if preset == "studio":
+        return studio_lights(bbox_min, bbox_max)
+    if preset == "overcast":
+        return {"sky": overcast_sky()}
+    raise ValueError(f"light preset {preset!r}; allowed: {', '.join(LIGHT_PRESETS)}")
+
+
 def studio_lights(bbox_min, bbox_max) -> dict:
     """Key, fill and ambient light scaled to the scene size."""
     bbox_min, bbox_max = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
@@ -108,3 +134,67 @@ def write_image(image, path: str | os.PathLike) -> Path:
     else:
         bitmap.convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.UInt8, srgb_gamma=True).write(str(path))
     return path
+
+
+AOV_CHANNELS = ("albedo.R", "albedo.G", "albedo.B", "normal.X", "normal.Y", "normal.Z", "depth.Z")
+
+
+class FrameRenderer:
+    """Renders the stored steps of a run with one loaded scene (DESIGN 2: no reload per frame).
+
+    The skin uses the spectral ``skin`` BSDF whose albedo is a bitmap texture; per frame the skin
+    positions and that texture are pushed through ``mi.traverse``. Images carry AOVs (albedo,
+    shading normal, depth) next to the beauty pass.
+
+    Args:
+        body: the run's :class:`LayeredBody`.
+        albedo: callable from a frame's textures (name -> (R, R) image) to an (R, R, 3) linear
+            sRGB albedo (RGB variants) — e.g. :meth:`decaysim.skin_appearance.SkinAppearance.albedo`.
+        texture_resolution: albedo texture size [texels].
+        resolution: (width, height) [pixels]; spp: samples per pixel; lights: a light preset.
+    """
+
+    def __init__(self, body: LayeredBody, albedo, texture_resolution: int, resolution=(800, 600),
+                 spp: int = 64, lights: str = "studio"):
+        mi = mitsuba()
+        self.body, self.albedo = body, albedo
+        blank = np.full((texture_resolution, texture_resolution, 3), 0.5, dtype=np.float32)
+        bsdf = {"type": "skin", "albedo": {"type": "bitmap", "bitmap": mi.Bitmap(blank), "raw": True}}
+        lo, hi = body.skin.vertices.min(0), body.skin.vertices.max(0)
+        pad = 0.15 * (hi - lo)
+        self.scene = mi.load_dict({
+            "type": "scene",
+            "integrator": {"type": "aov", "aovs": "albedo:albedo,normal:sh_normal,depth:depth",
+                           "integrator": {"type": "path", "max_depth": 8}},
+            "sensor": framing_camera(lo - pad, hi + pad, resolution, spp),
+            **scene_lights(lights, lo, hi), "skin": surface_mesh(body.skin, bsdf)})
+        self.params = mi.traverse(self.scene)
+        self.albedo_key = next(k for k in self.params.keys() if k.startswith("skin.bsdf.albedo")
+                               and k.endswith("data"))
+
+    def render(self, textures: dict, skin_positions: np.ndarray | None = None, seed: int = 0):
+        """(H, W, 3 + 7) image: linear sRGB beauty then :data:`AOV_CHANNELS`."""
+        mi = mitsuba()
+        albedo = np.clip(self.albedo(textures), 0.0, 1.0).astype(np.float32)
+        self.params[self.albedo_key] = mi.TensorXf(albedo)
+        if skin_positions is not None:
+            positions = np.asarray(skin_positions)
+            if positions.shape != self.body.skin.vertices.shape or not np.isfinite(positions).all():
+                raise ValueError(f"skin positions must be finite with shape {self.body.skin.vertices.shape}")
+            layout = self.body.render_layout
+            self.params["skin.vertex_positions"] = mi.Float(positions[layout.to_sim].astype(np.float32).ravel())
+        self.params.update()
+        return np.asarray(mi.render(self.scene, seed=seed))
+
+
+def write_frame(image: np.ndarray, stem: str | os.PathLike) -> list[Path]:
+    """Write a :meth:`FrameRenderer.render` image as a multi-layer EXR (beauty + AOVs) and a PNG."""
+    mi = mitsuba()
+    stem = Path(stem)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    exr = stem.with_suffix(".exr")
+    bitmap = mi.Bitmap(np.ascontiguousarray(image, dtype=np.float32),
+                       channel_names=["R", "G", "B", *AOV_CHANNELS])
+    bitmap.write(str(exr))
+    png = write_image(np.ascontiguousarray(image[..., :3]), stem.with_suffix(".png"))
+    return [exr, png]

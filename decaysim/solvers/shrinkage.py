@@ -27,6 +27,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
+from ..backend import drjit
 from ..config import check_range, validate_ranges
 from .moisture import TetLaplacianAssembly, TissueWater, averaging_operator
 
@@ -64,22 +65,34 @@ def rotation_update(F: np.ndarray, R: np.ndarray, iterations: int = 1) -> np.nda
     Mueller et al. (2016), "A robust method to extract the rotational part of deformations":
     rotate ``R`` about ``omega = sum_k r_k x f_k / |sum_k r_k . f_k|`` (columns ``r_k``,
     ``f_k``) by ``|omega|``. Warm-started it converges to the polar rotation within a few
-    iterations and, unlike a polar decomposition, never flips for inverted ``F``.
+    iterations and, unlike a polar decomposition, never flips for inverted ``F``. One fused
+    Dr.Jit LLVM kernel in double precision over all tets (DESIGN 5: compiled batched rotations
+    are ~7x faster than numpy here).
     """
+    dr = drjit()
+    Float = dr.llvm.Float64
+    f = [Float(np.ascontiguousarray(F[:, i, j])) for i in range(3) for j in range(3)]
+    r = [Float(np.ascontiguousarray(R[:, i, j])) for i in range(3) for j in range(3)]
     for _ in range(iterations):
-        omega = np.stack([(R[:, 1] * F[:, 2] - R[:, 2] * F[:, 1]).sum(axis=1),
-                          (R[:, 2] * F[:, 0] - R[:, 0] * F[:, 2]).sum(axis=1),
-                          (R[:, 0] * F[:, 1] - R[:, 1] * F[:, 0]).sum(axis=1)], axis=1)
-        omega /= (np.abs((R * F).sum(axis=(1, 2))) + 1e-12)[:, None]
-        angle = np.linalg.norm(omega, axis=1)
-        a = omega / np.maximum(angle, 1e-300)[:, None]
-        c, s = np.cos(angle)[:, None, None], np.sin(angle)[:, None, None]
-        K = np.zeros_like(R)
-        K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -a[:, 2], a[:, 1], -a[:, 0]
-        K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = a[:, 2], -a[:, 1], a[:, 0]
-        Q = c * np.eye(3) + s * K + (1.0 - c) * (a[:, :, None] * a[:, None, :])   # Rodrigues
-        R = Q @ R
-    return R
+        wx, wy, wz, dot = Float(0.0), Float(0.0), Float(0.0), Float(0.0)
+        for k in range(3):
+            (r0, r1, r2), (f0, f1, f2) = (r[k], r[3 + k], r[6 + k]), (f[k], f[3 + k], f[6 + k])
+            wx, wy, wz = wx + (r1 * f2 - r2 * f1), wy + (r2 * f0 - r0 * f2), wz + (r0 * f1 - r1 * f0)
+            dot = dot + (r0 * f0 + r1 * f1 + r2 * f2)
+        inv = 1.0 / (dr.abs(dot) + 1e-12)
+        wx, wy, wz = wx * inv, wy * inv, wz * inv
+        angle = dr.sqrt(wx * wx + wy * wy + wz * wz)
+        inv_angle = 1.0 / dr.maximum(angle, 1e-300)
+        ax, ay, az = wx * inv_angle, wy * inv_angle, wz * inv_angle
+        c, s = dr.cos(angle), dr.sin(angle)
+        t = 1.0 - c
+        Q = [c + t * ax * ax, t * ax * ay - s * az, t * ax * az + s * ay,        # Rodrigues
+             t * ay * ax + s * az, c + t * ay * ay, t * ay * az - s * ax,
+             t * az * ax - s * ay, t * az * ay + s * ax, c + t * az * az]
+        r = [Q[3 * i] * r[j] + Q[3 * i + 1] * r[3 + j] + Q[3 * i + 2] * r[6 + j]
+             for i in range(3) for j in range(3)]
+        dr.eval(r)  # one cached kernel per iteration
+    return np.stack([np.asarray(x) for x in r], axis=1).reshape(-1, 3, 3)
 
 
 def determinant(F: np.ndarray) -> np.ndarray:
