@@ -112,6 +112,19 @@ def cmd_validate(args) -> int:
     return 0
 
 
+def cmd_compare(args) -> int:
+    from .compare import compare_images
+
+    report = compare_images(args.photo, args.render, args.mask, args.colorchecker, args.out,
+                            args.correction)
+    for note in report["notes"]:
+        _log(note)
+    held_out = (report.get("colorchecker") or {}).get("held_out_dE00")
+    print(json.dumps({"overall": report["overall"], "held_out_dE00": held_out,
+                      "report": str(Path(args.out) / "report.json")}, default=float))
+    return 0
+
+
 def cmd_weather(args) -> int:
     from .solvers.weathering import weather_mesh
 
@@ -178,6 +191,17 @@ def make_parser() -> argparse.ArgumentParser:
     run.add_argument("--resume", action="store_true", help="continue from the folder's checkpoint")
     run.add_argument("--until", type=float, help="stop at this simulated time [h]")
     run.set_defaults(func=cmd_run)
+
+    compare = commands.add_parser("compare", help="CIEDE2000 comparison of a photograph and a render")
+    compare.add_argument("--photo", required=True, help="photograph (sRGB PNG/JPEG/TIFF or linear EXR)")
+    compare.add_argument("--render", required=True, help="render (linear EXR or sRGB PNG)")
+    compare.add_argument("--mask", help="label image: 0 ignored, each label > 0 a region")
+    compare.add_argument("--colorchecker", choices=("auto", "off"), default="auto",
+                         help="detect a ColorChecker in the photo and colour-correct (default auto)")
+    compare.add_argument("--correction", choices=("Cheung 2004", "Finlayson 2015"),
+                         default="Finlayson 2015", help="colour-correction method")
+    compare.add_argument("--out", required=True, help="output folder")
+    compare.set_defaults(func=cmd_compare)
 
     weather = commands.add_parser("weather", help="gamma-ton weathering of a UV-mapped OBJ")
     weather.add_argument("--mesh", required=True, help="surface OBJ with UVs")

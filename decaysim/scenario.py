@@ -27,7 +27,8 @@ VECTOR = dict(kind=list, length=3)
 PROCESSES = {
     "livor": [("decaysim.solvers.livor", "LivorMortis", "LivorParams", None)],
     "mummification": [("decaysim.solvers.moisture", "MoistureDiffusion", "MoistureParams", "moisture"),
-                      ("decaysim.solvers.shrinkage", "Shrinkage", "ShrinkageParams", "shrinkage")],
+                      ("decaysim.solvers.shrinkage", "Shrinkage", "ShrinkageParams", "shrinkage"),
+                      ("decaysim.solvers.skin", "SkinSolver", "SkinParams", "skin")],
 }
 # Parameter tables shared by several solvers of a phase: key -> (module, class).
 SHARED_PARAMS = {"tissue": ("decaysim.solvers.moisture", "TissueWater")}
@@ -236,6 +237,9 @@ def run_scenario(scenario: Scenario, out: str | Path, resume: bool = False,
                           "it or choose another output folder")
     body = scenario.build_body()
     timeline = scenario.build_timeline(body)
+    if not resume or not (out / "body.npz").exists():
+        out.mkdir(parents=True, exist_ok=True)
+        body.save(out / "body.npz")
     stop = timeline.total_steps if until_h is None else timeline.steps_until(until_h * HOUR)
     if resume and checkpoint.exists():
         state, step = load_checkpoint(checkpoint, scenario.text_hash)

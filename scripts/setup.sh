@@ -10,6 +10,9 @@ extra="${1:-}"
 need_apt=()
 ls /usr/lib/*/libLLVM-19.so* /usr/lib/llvm-19/lib/libLLVM*.so* >/dev/null 2>&1 || need_apt+=(libllvm19)
 ldconfig -p 2>/dev/null | grep -q libatomic.so.1 || need_apt+=(libatomic1)
+# OpenCV (ColorChecker detection in `decaysim compare`) links libGL and GLib.
+ldconfig -p 2>/dev/null | grep -q libGL.so.1 || need_apt+=(libgl1)
+ldconfig -p 2>/dev/null | grep -q libglib-2.0.so.0 || need_apt+=(libglib2.0-0)
 command -v python3 >/dev/null || need_apt+=(python3)
 python3 -c "import ensurepip, venv" >/dev/null 2>&1 || need_apt+=(python3-venv)
 if [ ${#need_apt[@]} -gt 0 ]; then

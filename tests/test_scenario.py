@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from decaysim.body import BodyState
+from decaysim.body import BodyState, LayeredBody
 from decaysim.config import ConfigError
 from decaysim.io import CheckpointError, load_checkpoint, read_exr, save_checkpoint
 from decaysim.scenario import Scenario, run_scenario
@@ -83,19 +83,27 @@ def test_bad_scenarios_are_clear_errors_and_write_nothing(case, tmp_path):
 
 @pytest.mark.parametrize("scene", sorted(p.name for p in SCENES.glob("*.toml")))
 def test_shipped_scenes_run_and_outputs_open(scene, tmp_path, arm_body):
-    manifest = run_scenario(Scenario.load(SCENES / scene), tmp_path, until_h=0.25, show_progress=False)
+    scenario = Scenario.load(SCENES / scene)
+    phases = scenario.config["phase"]
+    # Into the last phase: every process of the scene takes two steps.
+    until_h = sum(p["duration_h"] for p in phases[:-1]) + 2 * phases[-1]["dt_s"] / 3600
+    manifest = run_scenario(scenario, tmp_path, until_h=until_h, show_progress=False)
     assert manifest["completed_steps"] > 0
     last = manifest["outputs"][-1]
     from plyfile import PlyData
 
     ply = PlyData.read(tmp_path / last["files"][0])
     vertex = ply["vertex"].data
-    assert len(vertex) == len(arm_body.skin.vertices) and ply["face"].count == len(arm_body.skin.faces)
-    saturation = vertex["haemoglobin_saturation"]
-    assert np.isfinite(saturation).all() and 0 <= saturation.min() and saturation.max() <= 1
-    assert np.allclose(np.stack([vertex["x"], vertex["y"], vertex["z"]], 1), arm_body.skin.vertices, atol=1e-6)
+    body = LayeredBody.load(tmp_path / "body.npz")
+    assert len(vertex) == len(body.skin.vertices) and ply["face"].count == len(body.skin.faces)
+    positions = np.stack([vertex["x"], vertex["y"], vertex["z"]], 1)
+    assert np.isfinite(positions).all()
     textures = read_exr(tmp_path / last["files"][2])
-    assert {"haemoglobin_saturation", "oxygen_saturation", "fixed_fraction"} <= textures.keys()
+    expected = {"livor": {"haemoglobin_saturation", "oxygen_saturation", "fixed_fraction"},
+                "mummification": {"moisture"}}[phases[-1]["process"]]
+    assert expected <= textures.keys() and expected <= set(vertex.dtype.names)
+    for name in expected:
+        assert np.isfinite(textures[name]).all() and 0 <= textures[name].min() and textures[name].max() <= 1
     assert json.loads((tmp_path / "manifest.json").read_text())["scenario_hash"] == manifest["scenario_hash"]
 
 

@@ -1,0 +1,180 @@
+"""Skin PBD (F17 6.6): collision with thickness, wrinkles, slippage, XPBD, damping."""
+
+import igl
+import numpy as np
+import pytest
+
+from decaysim.body import BodyState
+from decaysim.solvers.moisture import DAY, MoistureDiffusion
+from decaysim.solvers.shrinkage import Shrinkage
+from decaysim.solvers.skin import SkinParams, SkinSolver, dihedral_angle, skin_hinges
+
+DAYS, SKIN_STEPS = 12, 3    # 2-day process steps; skin PBD steps per process step
+
+
+def mean_curvature(vertices, faces):
+    """(n,) discrete mean curvature [1/m] from the cotangent Laplacian."""
+    L = igl.cotmatrix(vertices, faces)
+    M = igl.massmatrix(vertices, faces, igl.MASSMATRIX_TYPE_VORONOI)
+    hn = -(L @ vertices) / (2.0 * M.diagonal()[:, None])
+    return np.einsum("ij,ij->i", hn, igl.per_vertex_normals(vertices, faces))
+
+
+def area(vertices, faces):
+    return 0.5 * igl.doublearea(vertices, faces).sum()
+
+
+def penetration(body, state):
+    """Deepest skin vertex inside the deformed volume boundary [m] (positive inside)."""
+    signed, *_ = igl.signed_distance(state.skin_vertex_position, state.node_position, body.boundary_faces)
+    return float(-signed.min())
+
+
+def run(body, params, days=DAYS):
+    moisture, shrinkage, skin = MoistureDiffusion(body), Shrinkage(body), SkinSolver(body, params=params)
+    state = BodyState.at_rest(body)
+    moisture.initialise(state)
+    shrinkage.initialise(state)
+    skin.initialise(state)
+    faces = body.skin.faces
+    history = []
+    for _ in range(days):
+        moisture.step(state, 2 * DAY)
+        state.time += 2 * DAY
+        shrinkage.step(state)
+        for _ in range(SKIN_STEPS):
+            skin.step(state, 2 * DAY / SKIN_STEPS)
+        tracked = body.tracking_points(state.node_position)
+        x = state.skin_vertex_position
+        history.append(dict(
+            penetration=penetration(body, state),
+            area_ratio=area(x, faces) / area(tracked, faces),
+            curvature_variance=mean_curvature(x, faces).var(),
+            strain=np.abs(skin.edge_strain(x)).max(),
+            speed=np.linalg.norm(state.skin_vertex_velocity, axis=1).max(),
+            finite=bool(np.isfinite(x).all() and np.isfinite(state.skin_vertex_velocity).all())))
+    return dict(state=state, skin=skin, history=history)
+
+
+@pytest.fixture(scope="module")
+def wet_run(arm_body):
+    return run(arm_body, SkinParams())
+
+
+@pytest.fixture(scope="module")
+def dry_run(arm_body):
+    # Slippage thresholds above every moisture: the tracking stiffness is zero from the start.
+    return run(arm_body, SkinParams(slip_start=1.0, slip_end=1.0), days=6)
+
+
+def test_skin_never_penetrates_more_than_thickness(wet_run, dry_run):
+    h = SkinParams().thickness
+    for result in (wet_run, dry_run):
+        worst = max(entry["penetration"] for entry in result["history"])
+        assert worst <= h * (1 + 1e-6), worst
+
+
+def test_wrinkles_form_as_the_volume_shrinks(wet_run, arm_body):
+    faces = arm_body.skin.faces
+    rest = arm_body.skin.vertices
+    rest_ratio = area(rest, faces) / area(arm_body.tracking_points(), faces)
+    rest_variance = mean_curvature(rest, faces).var()
+    history = wet_run["history"]
+    ratios = [entry["area_ratio"] for entry in history]
+    assert ratios[0] > rest_ratio and ratios[-1] > ratios[0] and ratios[-1] > rest_ratio + 0.05, ratios
+    assert history[-1]["curvature_variance"] > 1.2 * rest_variance, (rest_variance, history[-1])
+
+
+def test_dry_skin_slips_and_holds_together(dry_run, arm_body):
+    skin, state = dry_run["skin"], dry_run["state"]
+    assert np.all(skin.params.tracking_stiffness_at(skin.skin_moisture(state)) == 0.0)
+    k = skin.params.tracking_stiffness_at(skin.skin_moisture(state))
+    radius = skin.params.max_radius + skin.rest_tracking_distance
+    far = state.skin_vertex_position + 0.01   # far from the tracking points: a live pull would act
+    assert np.abs(skin.pull_acceleration(far, skin.tracking_points(state), radius, k)).max() == 0.0
+    assert max(entry["strain"] for entry in dry_run["history"]) < 0.3
+
+
+def test_no_nans_and_bounded_velocities(wet_run, dry_run):
+    for result in (wet_run, dry_run):
+        assert all(entry["finite"] for entry in result["history"])
+        assert max(entry["speed"] for entry in result["history"]) < 5.0
+
+
+def test_tracking_stiffness_follows_corrected_6_134():
+    p = SkinParams(tracking_stiffness=0.8, slip_start=0.4, slip_end=0.2)
+    k = p.tracking_stiffness_at(np.array([0.1, 0.2, 0.3, 0.4, 0.9]))
+    assert np.allclose(k, [0.0, 0.0, 0.4, 0.8, 0.8])
+
+
+def test_xpbd_stiffness_is_independent_of_iterations(arm_body):
+    """A randomly perturbed skin relaxes to nearly the same strain with 10 and 20 iterations at
+    a compliance that matters against the inertia (XPBD), and a stiffer compliance gives a
+    clearly different strain (the compliance, not the iteration count, sets the stiffness)."""
+    noise = np.random.default_rng(0).normal(scale=5e-4, size=arm_body.skin.vertices.shape)
+
+    def relaxed_strain(iterations, compliance):
+        params = SkinParams(iterations=iterations, stretch_compliance_wet=compliance,
+                            stretch_compliance_dry=compliance, gravity=0.0, tracking_stiffness=0.0)
+        skin = SkinSolver(arm_body, params=params)
+        state = BodyState.at_rest(arm_body)
+        state.node_moisture = np.ones(arm_body.n_nodes)
+        state.skin_vertex_position = arm_body.skin.vertices + noise
+        skin.step(state)
+        return np.abs(skin.edge_strain(state.skin_vertex_position)).mean()
+
+    initial = np.abs(SkinSolver(arm_body).edge_strain(arm_body.skin.vertices + noise)).mean()
+    soft10, soft20 = relaxed_strain(10, 0.3), relaxed_strain(20, 0.3)
+    stiff = relaxed_strain(20, 0.03)
+    assert soft20 < 0.7 * initial                                  # it relaxed
+    assert abs(soft10 - soft20) < 0.08 * soft20, (soft10, soft20)
+    assert stiff < 0.5 * soft20, (stiff, soft20)
+
+
+def test_damping_keeps_rigid_motion_and_never_adds_energy(arm_body):
+    skin = SkinSolver(arm_body)
+    rng = np.random.default_rng(3)
+    x = arm_body.skin.vertices
+    v = rng.normal(size=x.shape)
+    energy = lambda u: 0.5 * skin.mass @ (u * u).sum(axis=1)
+    rigid = SkinSolver(arm_body, params=SkinParams(damping=1.0)).damp_velocities(x, v)
+    assert np.allclose(SkinSolver(arm_body, params=SkinParams(damping=1.0)).damp_velocities(x, rigid), rigid)
+    omega = np.array([0.3, -0.2, 0.5])
+    spin = np.array([1.0, 2.0, 3.0]) + np.cross(omega, x - x.mean(axis=0))
+    assert np.allclose(skin.damp_velocities(x, spin), spin)
+    assert energy(skin.damp_velocities(x, v)) < energy(v)
+
+
+def test_resumed_solver_steps_identically(arm_body):
+    state = BodyState.at_rest(arm_body)
+    state.node_moisture = np.full(arm_body.n_nodes, 0.5)
+    state.node_position = arm_body.tet_nodes * 0.99 + 0.01 * arm_body.tet_nodes.mean(axis=0)
+    first = SkinSolver(arm_body)
+    first.step(state)
+    copy = BodyState.from_arrays({"time": state.time, **{k: v.copy() for k, v in state.arrays().items()}})
+    first.step(state)
+    SkinSolver(arm_body).step(copy)
+    assert np.array_equal(state.skin_vertex_position, copy.skin_vertex_position)
+
+
+def test_dihedral_gradient_matches_finite_differences():
+    faces = np.array([[0, 1, 2], [1, 0, 3]])
+    _, hinges = skin_hinges(faces)
+    p = np.random.default_rng(0).normal(size=(3, 4))
+    _, grad = dihedral_angle(p, hinges, with_gradient=True)
+    fd = np.zeros((4, 3))
+    for vertex in range(4):
+        for axis in range(3):
+            step = np.zeros_like(p)
+            step[axis, vertex] = 1e-6
+            fd[vertex, axis] = (dihedral_angle(p + step, hinges) - dihedral_angle(p - step, hinges))[0] / 2e-6
+    assert np.allclose(grad[:, :, 0], fd[hinges[0]], atol=1e-6)
+
+
+def test_params_are_validated():
+    with pytest.raises(ValueError, match="thickness = -0.001 is outside"):
+        SkinParams(thickness=-1e-3)
+    with pytest.raises(ValueError, match="slip_end"):
+        SkinParams(slip_start=0.1, slip_end=0.2)
+    with pytest.raises(ValueError, match="iterations"):
+        SkinParams(iterations=2.5)
