@@ -29,6 +29,7 @@ PROCESSES = {
     "mummification": [("decaysim.solvers.moisture", "MoistureDiffusion", "MoistureParams", "moisture"),
                       ("decaysim.solvers.shrinkage", "Shrinkage", "ShrinkageParams", "shrinkage"),
                       ("decaysim.solvers.skin", "SkinSolver", "SkinParams", "skin")],
+    "weathering": [("decaysim.solvers.weathering", "WeatheringSolver", "WeatheringParams", None)],
 }
 # Parameter tables shared by several solvers of a phase: key -> (module, class).
 SHARED_PARAMS = {"tissue": ("decaysim.solvers.moisture", "TissueWater")}
@@ -129,6 +130,12 @@ class Scenario:
             for module, _, params_class, key in entries:
                 cls = getattr(importlib.import_module(module), params_class)
                 values = dict(params.get(key, {}) if key else params)
+                if hasattr(cls, "from_dict"):     # nested configurations validate themselves
+                    try:
+                        built.append(cls.from_dict(values))
+                    except ValueError as exc:
+                        raise ConfigError(f"{where}: {exc}") from None
+                    continue
                 names = {f.name for f in dataclasses.fields(cls)}
                 values.update({k: v for k, v in shared.items() if k in names})
                 built.append(build_params(cls, values, where + (f".{key}" if key else "")))
@@ -218,6 +225,10 @@ def write_outputs(folder: Path, step: int, state, body, timeline: Timeline, reso
     if textures:
         write_exr(stem.with_suffix(".exr"), textures)
         files.append(stem.with_suffix(".exr").name)
+    if state.atlas_material:
+        atlas = stem.with_name(stem.name + "_atlas.exr")
+        write_exr(atlas, state.atlas_material)
+        files.append(atlas.name)
     return {"step": step, "time_s": state.time, "phase": phase.name, "files": files}
 
 

@@ -581,10 +581,20 @@ class WeatheringSolver:
                              self.atlas.totals())
 
     # ---------------------------------------------------------------- solver protocol
+    def initialise(self, state) -> None:
+        """Put the initial atlas (``[atlas].initial`` densities) into the state unless it has one."""
+        if not state.atlas_material:
+            state.atlas_material = self.atlas.to_dict()
+
     def step(self, state, dt: float) -> PassStats:
-        """One weathering step: a tracing pass, then the ageing rules over ``dt`` [s]."""
+        """One weathering step: a tracing pass, then the ageing rules over ``dt`` [s].
+
+        The pass's random numbers are seeded by (``seed``, ``state.time``), so a resumed run
+        traces the same gamma-tons as an uninterrupted one.
+        """
         if state.atlas_material:
             self.atlas.load_dict(state.atlas_material)
+        self.rng = np.random.default_rng([self.params.seed, int(round(state.time * 1e3))])
         stats = self.trace_pass()
         self.apply_rules(dt)
         state.atlas_material = self.atlas.to_dict()
