@@ -23,7 +23,8 @@ LLVM_SEARCH_PATTERNS = tuple(
 ) + ("/usr/lib/llvm-{major}/lib/libLLVM*.so*", "/opt/homebrew/opt/llvm@{major}/lib/libLLVM*.dylib")
 # Modules under decaysim.mitsuba_plugins that register Mitsuba plugins on import.
 PLUGIN_MODULES: tuple[str, ...] = ("decaysim.mitsuba_plugins.skin_bsdf",
-                                   "decaysim.mitsuba_plugins.weathered_bsdf")
+                                   "decaysim.mitsuba_plugins.weathered_bsdf",
+                                   "decaysim.mitsuba_plugins.skin_medium")
 
 
 class LLVMNotFoundError(RuntimeError):

@@ -108,6 +108,12 @@ def cmd_validate(args) -> int:
         summary["subjects"] = len(result["subjects"])
         if plot:
             summary["plot"] = str(plot)
+    else:
+        from .colorchecker import validate_colorchecker
+
+        result = validate_colorchecker(spp=args.spp)
+        summary = {"mean_de00": result["mean_de00"], "max_de00": result["max_de00"],
+                   "patches": result["patches"]}
     print(json.dumps(summary) if args.json else "\n".join(f"{k}: {v}" for k, v in summary.items()))
     return 0
 
@@ -136,10 +142,12 @@ def cmd_weather(args) -> int:
 def cmd_bench(args) -> int:
     from .body import LayeredBody
 
-    if args.what == "weathering":
-        from .benchmarks.weathering import bench_weathering
-
-        result = bench_weathering()
+    if args.what in ("weathering", "skin-bsdf"):
+        if args.what == "weathering":
+            from .benchmarks.weathering import bench_weathering as bench
+        else:
+            from .benchmarks.skin_bsdf import bench_skin_bsdf as bench
+        result = bench()
         print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
         return 0
     body = LayeredBody.load(args.body) if args.body else _build_body(args)
@@ -211,15 +219,16 @@ def make_parser() -> argparse.ArgumentParser:
     weather.set_defaults(func=cmd_weather)
 
     validate = commands.add_parser("validate", help="compare the models with measured data")
-    validate.add_argument("what", choices=("skin-spectra",))
+    validate.add_argument("what", choices=("skin-spectra", "colorchecker"))
     validate.add_argument("csv", nargs="?", help="reflectance CSV (NIST layout); default: the "
                           "NIST forearm data in ../shared/data")
     validate.add_argument("--out", help="folder for plots")
+    validate.add_argument("--spp", type=int, default=64, help="samples per pixel (colorchecker)")
     validate.add_argument("--json", action="store_true", help="print one JSON object")
     validate.set_defaults(func=cmd_validate)
 
     bench = commands.add_parser("bench", help="performance benchmarks")
-    bench.add_argument("what", choices=("livor", "mummify", "weathering"))
+    bench.add_argument("what", choices=("livor", "mummify", "weathering", "skin-bsdf"))
     _add_body_source(bench, with_user_meshes=False)
     bench.set_defaults(preset="thesis")
     bench.add_argument("--body", help="use this body file instead of building the asset")

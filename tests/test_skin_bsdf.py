@@ -6,7 +6,9 @@ import colour
 import numpy as np
 import pytest
 
+from decaysim import skin_appearance
 from decaysim.backend import mitsuba
+from decaysim.colorchecker import linear_srgb_to_lab, render_plates
 from decaysim.skin_optics import SkinState, fresnel
 
 mi = mitsuba("llvm_ad_rgb")
@@ -62,9 +64,36 @@ def test_diffuse_part_has_the_analytic_albedo():
     a = 0.4
     with_base = directional_albedo(load({"type": "rgb", "value": [a, a, a]}, alpha=0.5), WI)
     coat_only = directional_albedo(load({"type": "rgb", "value": [0.0, 0.0, 0.0]}, alpha=0.5), WI)
-    mu = WI[2]
-    expected = a * (1 - fresnel(mu, 1.0, 1.4)) / (1 - fresnel(1.0, 1.0, 1.4))
+    expected = a * (1 - fresnel(WI[2], 1.0, 1.4))
     np.testing.assert_allclose(with_base - coat_only, expected, rtol=2e-3)
+
+
+def test_base_albedo_reproduces_the_model_at_normal_incidence():
+    wl = np.array([450.0, 560.0, 650.0])
+    a = skin_appearance.base_albedo(STATE, wl)
+    assert np.all((a > 0) & (a < 1))
+    # Diffuse directional albedo a (1 - F(1)) at mu_i = 1 is the model's subsurface reflectance.
+    np.testing.assert_allclose(a * (1 - fresnel(1.0, 1.0, 1.4)),
+                               skin_appearance.subsurface_albedo(STATE, wl), rtol=1e-12)
+
+
+@pytest.mark.parametrize("alpha", [0.01, 0.1, 0.3, 0.6, 1.0])
+@pytest.mark.parametrize("eta", [1.3, 1.4, 1.55, 1.7])
+def test_white_furnace_energy_at_most_one(alpha, eta):
+    """Albedo 1: the sampled directional albedo (mean sample weight) never exceeds 1."""
+    bsdf = load({"type": "rgb", "value": [1.0, 1.0, 1.0]}, alpha=alpha, eta=eta)
+    mu = np.array([1.0, 0.95, 0.8, 0.6, 0.4, 0.2, 0.05, 0.01])
+    n = 50_000
+    rng = np.random.default_rng(7)
+    wi = np.repeat(np.stack([np.sqrt(1 - mu**2), np.zeros_like(mu), mu]), n, axis=1)
+    _, w = bsdf.sample(mi.BSDFContext(), interaction(wi), mi.Float(rng.random(wi.shape[1])),
+                       mi.Point2f(rng.random(wi.shape[1]), rng.random(wi.shape[1])))
+    w = np.array(w)[0].reshape(mu.size, n)
+    energy, sigma = w.mean(axis=1), w.std(axis=1) / np.sqrt(n)
+    assert np.all(w >= 0)
+    assert np.all(energy <= 1 + 4 * sigma), (energy, sigma)
+    # A lossless coat over a white base reflects almost everything at normal incidence.
+    assert energy[0] > 0.95
 
 
 def test_reciprocity():
@@ -79,6 +108,19 @@ def test_reciprocity():
     f_ab = np.array(bsdf.eval(ctx, interaction(a.T), mi.Vector3f(*b.T))) / b[:, 2]
     f_ba = np.array(bsdf.eval(ctx, interaction(b.T), mi.Vector3f(*a.T))) / a[:, 2]
     np.testing.assert_allclose(f_ab, f_ba, rtol=1e-4)
+
+
+@pytest.mark.parametrize("alpha, theta_deg", [(0.05, 10.0), (0.3, 45.0), (0.7, 75.0)])
+def test_chi2_sampling_matches_pdf(alpha, theta_deg):
+    from mitsuba.chi2 import BSDFAdapter, ChiSquareTest, SphericalDomain
+
+    theta = np.radians(theta_deg)
+    wi = [float(np.sin(theta)), 0.0, float(np.cos(theta))]
+    sample, pdf = BSDFAdapter("skin", {"type": "skin", "alpha": alpha, "eta": 1.45,
+                                       "albedo": skin_bsdf.albedo_texture(STATE)}, wi=wi)
+    chi2 = ChiSquareTest(domain=SphericalDomain(), sample_func=sample, pdf_func=pdf,
+                         sample_dim=3, sample_count=400_000)
+    assert chi2.run(), chi2.messages
 
 
 def test_traverse_updates_roughness():
@@ -101,7 +143,7 @@ def test_rgb_matches_colour_science_for_colorchecker():
     xyz = colour.sd_to_XYZ(sd, cmfs, d65) / 100
     ref = colour.XYZ_to_RGB(xyz, "sRGB", illuminant=colour.CCS_ILLUMINANTS[
         "CIE 1931 2 Degree Standard Observer"]["D65"], chromatic_adaptation_transform=None)
-    np.testing.assert_allclose(skin_bsdf.spectrum_to_rgb(values, wl), ref, atol=3e-3)
+    np.testing.assert_allclose(skin_appearance.spectrum_to_rgb(values, wl), ref, atol=3e-3)
 
 
 @pytest.fixture
@@ -129,8 +171,24 @@ def test_spectral_variant_uses_the_model_spectrum(spectral_variant):
     low, high = flat(0.2), flat(0.8)
     albedo = 0.2 + 0.6 * (full - low) / (high - low)  # eval is affine in the albedo
     grid = np.arange(380.0, 781.0, 5.0)
-    expected = np.interp(wl, grid, module.subsurface_albedo(STATE, grid))
+    expected = np.interp(wl, grid, skin_appearance.base_albedo(STATE, grid))
     np.testing.assert_allclose(albedo.ravel(), expected, rtol=1e-4)
+
+
+def test_rgb_and_spectral_renders_of_a_patch_agree(spectral_variant):
+    """The same skin patch under D65 in llvm_ad_spectral and llvm_ad_rgb: <= 2 dE00 apart."""
+    states = [STATE, SkinState(blood_fraction=0.12, oxygen_saturation=0.2),
+              SkinState(melanosome_fraction=0.3, water_fraction=0.2, methaemoglobin_fraction=0.4)]
+
+    def render(module):
+        return render_plates([{"type": "skin", "alpha": 0.3, "eta": 1.45,
+                               "albedo": module.albedo_texture(s)} for s in states], spp=64)
+
+    spectral = render(spectral_variant)
+    mitsuba("llvm_ad_rgb")
+    rgb = render(importlib.reload(skin_bsdf))
+    de = colour.delta_E(linear_srgb_to_lab(spectral), linear_srgb_to_lab(rgb), method="CIE 2000")
+    assert np.all(de <= 2.0), de
 
 
 def test_renders_a_sphere():

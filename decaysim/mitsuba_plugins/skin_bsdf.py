@@ -3,17 +3,35 @@
 Import after the variant is set (``decaysim.backend.mitsuba``); importing registers the plugin.
 
 Model: specular lobe = GGX microfacet reflection (Walter et al. 2007, visible-normal sampling) with
-dielectric Fresnel of index ``eta``; base = the subsurface reflectance ``A`` of the adding-doubling
-skin model (:func:`decaysim.skin_optics.skin_rt`, total minus the Fresnel specular part, normal
-incidence), redistributed as ``f_d = A (1 - F(mu_i)) (1 - F(mu_o)) / (pi (1 - F(1)) (1 - F_avg))``
-(reciprocal; its directional albedo is ``A (1 - F(mu_i)) / (1 - F(1))``), ``F_avg`` the
-cosine-weighted hemispherical Fresnel average. The coat's roughness does not redistribute the base
-(as Mitsuba's ``roughplastic`` without tables). ``albedo`` is any Mitsuba texture: use
-:func:`albedo_texture` to build it from a :class:`~decaysim.skin_optics.SkinState` — a regular
-spectrum in spectral variants (evaluated at ``si.wavelengths``), linear sRGB in RGB variants
-(the same spectrum integrated against colour-science's CIE 1931 CMFs under D65).
-Parameters (traverse): ``albedo.*``, ``alpha`` [-] (GGX roughness), ``eta`` [-]; the scalars are
-kept opaque so that changing them does not recompile kernels (DESIGN 6).
+dielectric Fresnel of index ``eta``; base lobe ``f_d = a (1 - F(mu_i)) (1 - F(mu_o)) / (pi (1 -
+F_avg))`` with ``F_avg`` the cosine-weighted hemispherical Fresnel average (reciprocal; its
+directional albedo is ``a (1 - F(mu_i))``). ``a`` [-] in [0, 1] is the base albedo below the coat:
+:func:`base_albedo` sets it to the adding-doubling model's subsurface reflectance ``A``
+(:func:`decaysim.skin_optics.skin_rt`, total minus the Fresnel specular part, normal incidence)
+divided by ``1 - F(1)`` at the tissue index, so that with ``eta`` = 1.4 the BSDF's diffuse
+albedo at normal incidence is exactly ``A``. Energy: the GGX lobe reflects at most ``F(mu_i)``
+(Smith shadowing only removes energy), so the directional albedo is ``<= 1`` for every ``a <= 1``
+(white-furnace test). The coat's roughness does not redistribute the base (as Mitsuba's
+``roughplastic`` without tables). ``albedo`` is any Mitsuba texture: :func:`albedo_texture`
+builds it from a :class:`~decaysim.skin_optics.SkinState` — a regular spectrum in spectral
+variants (evaluated at ``si.wavelengths``), linear sRGB in RGB variants (the same spectrum
+integrated against colour-science's CIE 1931 CMFs under D65).
+
+=============  ===========  ========================================================
+Parameter      Unit         Meaning (all exposed by ``traverse``)
+=============  ===========  ========================================================
+albedo         [-], [0, 1]  base albedo texture ``a`` (spectral or RGB), differentiable
+alpha          [-]          GGX roughness of the sebum coat (about 0.2-0.5 for skin)
+eta            [-]          refractive index of the coat (sebum/oil 1.4-1.55)
+basis_count    [-]          optional number K of basis spectra (default 0)
+basis_k        [-]          spectrum k < K (non-negative, as Mitsuba spectra must be); the
+                            albedo becomes ``clip(albedo + sum_k coefficient_k (basis_k -
+                            basis_shift_k), 0, 1)`` (:func:`basis_albedo`)
+basis_shift_k  [-]          scalar offset of ``basis_k`` (default 0)
+coefficient_k  [-]          1-channel texture weighting ``basis_k``
+=============  ===========  ========================================================
+
+The scalars are kept opaque so that changing them does not recompile kernels (DESIGN 6).
 """
 
 from __future__ import annotations
@@ -22,42 +40,39 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from decaysim.skin_optics import TISSUE_INDEX, SkinState, fresnel, reflectance_to_xyz, skin_rt
-
-SPECTRUM_NM = (380.0, 780.0, 5.0)  # grid of the tabulated albedo spectrum [nm]
-
-
-def subsurface_albedo(state: SkinState, wl) -> np.ndarray:
-    """Diffusely re-emitted reflectance [-] (total minus Fresnel specular), normal incidence."""
-    return skin_rt(state, wl).r_collimated - fresnel(1.0, 1.0, TISSUE_INDEX)
-
-
-def spectrum_to_rgb(reflectance, wl) -> np.ndarray:
-    """Linear sRGB [-] of reflectance spectra [-] (..., len(wl)) under D65, ``wl`` [nm].
-
-    CIE 1931 2-degree CMFs and D65 from colour-science (:func:`reflectance_to_xyz`).
-    """
-    import colour
-
-    white = colour.XYZ_to_xy(reflectance_to_xyz(np.ones(np.shape(wl)), wl))
-    return colour.XYZ_to_RGB(reflectance_to_xyz(reflectance, wl), "sRGB", illuminant=white,
-                             chromatic_adaptation_transform=None, apply_cctf_encoding=False)
-
-
-def albedo_rgb(state: SkinState) -> np.ndarray:
-    """Linear sRGB [-] of :func:`subsurface_albedo` (shape ``state.shape + (3,)``)."""
-    wl = np.arange(SPECTRUM_NM[0], SPECTRUM_NM[1] + 1e-9, SPECTRUM_NM[2])
-    return spectrum_to_rgb(subsurface_albedo(state, wl), wl)
-
+from decaysim.skin_appearance import albedo_rgb, base_albedo, spectrum_grid
+from decaysim.skin_optics import TISSUE_INDEX, SkinState, fresnel
 
 def albedo_texture(state: SkinState) -> dict:
     """Mitsuba texture dict of a single state's base albedo for the active variant."""
     if mi.is_spectral:
-        wl = np.arange(SPECTRUM_NM[0], SPECTRUM_NM[1] + 1e-9, SPECTRUM_NM[2])
-        values = subsurface_albedo(state, wl)
-        return {"type": "regular", "wavelength_min": SPECTRUM_NM[0],
-                "wavelength_max": SPECTRUM_NM[1], "values": ", ".join(f"{v:.6f}" for v in values)}
+        return regular_spectrum(base_albedo(state, spectrum_grid()), spectrum_grid())
     return {"type": "rgb", "value": [float(v) for v in np.clip(albedo_rgb(state), 0.0, 1.0)]}
+
+
+def regular_spectrum(values, wavelengths) -> dict:
+    """Mitsuba ``regular`` spectrum dict of ``values`` [-] on a uniform grid ``wavelengths`` [nm]."""
+    return {"type": "regular", "wavelength_min": float(wavelengths[0]),
+            "wavelength_max": float(wavelengths[-1]),
+            "values": ", ".join(f"{v:.7g}" for v in np.asarray(values, float))}
+
+
+def basis_albedo(spectral: dict) -> dict:
+    """``skin`` BSDF arguments for a per-texel albedo spectrum in spectral variants.
+
+    ``spectral`` holds ``wavelengths`` [nm] (uniform), ``mean`` (W,), ``basis`` (K, W) and
+    ``coefficients`` (R, R, K) (:meth:`decaysim.skin_appearance.SkinAppearance.spectral_albedo`);
+    the BSDF evaluates ``mean + sum_k coefficient_k(uv) basis_k`` at ``si.wavelengths``.
+    """
+    wl, basis, coefficients = spectral["wavelengths"], spectral["basis"], spectral["coefficients"]
+    args = {"albedo": regular_spectrum(spectral["mean"], wl), "basis_count": len(basis)}
+    for k, spectrum in enumerate(basis):
+        shift = float(np.ptp(spectrum) - spectrum.min())  # non-negative with positive mass
+        args[f"basis_{k}"] = regular_spectrum(spectrum + shift, wl)
+        args[f"basis_shift_{k}"] = shift
+        image = np.ascontiguousarray(coefficients[..., k:k + 1], dtype=np.float32)
+        args[f"coefficient_{k}"] = {"type": "bitmap", "bitmap": mi.Bitmap(image), "raw": True}
+    return args
 
 
 def fresnel_average(eta: float) -> float:
@@ -72,6 +87,10 @@ class SkinBSDF(mi.BSDF):
     def __init__(self, props):
         super().__init__(props)
         self.albedo = props.get_texture("albedo", 0.5)
+        count = props.get("basis_count", 0)
+        self.basis = [props.get_texture(f"basis_{k}") for k in range(count)]
+        self.coefficients = [props.get_texture(f"coefficient_{k}") for k in range(count)]
+        self.basis_shift = [mi.Float(props.get(f"basis_shift_{k}", 0.0)) for k in range(count)]
         self.alpha = mi.Float(props.get("alpha", 0.3))
         self.eta = mi.Float(props.get("eta", TISSUE_INDEX))
         self.parameters_changed()
@@ -83,13 +102,25 @@ class SkinBSDF(mi.BSDF):
     def parameters_changed(self, keys=None):
         eta = float(dr.slice(self.eta))
         self.f_avg = mi.Float(fresnel_average(eta))
-        self.f_normal = mi.Float(((eta - 1.0) / (eta + 1.0)) ** 2)
-        dr.make_opaque(self.alpha, self.eta, self.f_avg, self.f_normal)
+        dr.make_opaque(self.alpha, self.eta, self.f_avg, *self.basis_shift)
 
     def traverse(self, callback):
         callback.put("albedo", self.albedo, mi.ParamFlags.Differentiable)
+        for k, (basis, coefficient) in enumerate(zip(self.basis, self.coefficients)):
+            callback.put(f"basis_{k}", basis, mi.ParamFlags.Differentiable)
+            callback.put(f"coefficient_{k}", coefficient, mi.ParamFlags.Differentiable)
+            callback.put(f"basis_shift_{k}", self.basis_shift[k], mi.ParamFlags.NonDifferentiable)
         callback.put("alpha", self.alpha, mi.ParamFlags.NonDifferentiable)
         callback.put("eta", self.eta, mi.ParamFlags.NonDifferentiable)
+
+    def _albedo(self, si, active):
+        """Base albedo ``a`` [-] at ``si`` (``albedo`` plus the optional basis expansion)."""
+        if not self.basis:
+            return self.albedo.eval(si, active)
+        value = self.albedo.eval(si, active)
+        for basis, shift, coefficient in zip(self.basis, self.basis_shift, self.coefficients):
+            value += coefficient.eval_1(si, active) * (basis.eval(si, active) - shift)
+        return dr.clip(value, 0.0, 1.0)
 
     def _spec_probability(self, cos_i):
         return dr.clip(mi.fresnel(cos_i, self.eta)[0], 0.2, 0.9)
@@ -103,8 +134,8 @@ class SkinBSDF(mi.BSDF):
         spec = (mi.fresnel(dr.dot(si.wi, m), self.eta)[0] * distr.eval(m)
                 * distr.G(si.wi, wo, m) / (4.0 * cos_i))
         weight = ((1.0 - mi.fresnel(cos_i, self.eta)[0]) * (1.0 - mi.fresnel(cos_o, self.eta)[0])
-                  / (dr.pi * (1.0 - self.f_normal) * (1.0 - self.f_avg)))
-        value = mi.Spectrum(spec) + self.albedo.eval(si, active) * weight * cos_o
+                  / (dr.pi * (1.0 - self.f_avg)))
+        value = mi.Spectrum(spec) + self._albedo(si, active) * weight * cos_o
         p = self._spec_probability(cos_i)
         pdf = (p * distr.pdf(si.wi, m) / (4.0 * dr.abs(dr.dot(wo, m)))
                + (1.0 - p) * cos_o * dr.inv_pi)

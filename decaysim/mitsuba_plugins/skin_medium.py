@@ -1,0 +1,191 @@
+"""Mitsuba medium ``skin_medium``: dermis with chromophore fields on a grid (spectral variants).
+
+Import after the variant is set (``decaysim.backend.mitsuba``); importing registers the plugin.
+For true subsurface renders inside the skin boundary (DESIGN 4: the BSDF is the fast path, the
+medium the film-quality path): attach it as the ``interior`` medium of the skin shape, whose
+BSDF is a ``dielectric`` (``int_ior`` = 1.4) or ``roughdielectric`` coat, and render with
+``volpath``.
+
+Absorption is linear in chromophore weights: ``mu_a(x, lambda) = sum_k w_k(x) eps_k(lambda)``
+[1/cm], with the weights from :func:`chromophore_weights` (the dermal absorption of
+:func:`decaysim.skin_optics.skin_layers` without vessel packaging, split into HbO2, Hb, MetHb,
+SHb, bilirubin, bloodless baseline and water) stored as 1-channel ``gridvolume`` s and the
+spectra ``eps_k`` as Mitsuba ``regular`` spectra evaluated at the path's wavelengths.
+Scattering is homogeneous, ``mu_s(lambda)`` of the dermis (Jacques 2013, ``scattering_scale``,
+``mu_s = mu_s'/(1 - g)``), with a Henyey-Greenstein phase function of the state's anisotropy.
+Mitsuba samples 360-830 nm; the spectra are evaluated at wavelengths clamped to the tables'
+380-780 nm (the CIE weights beyond are below 1e-3 of their peak). Free-flight sampling is delta tracking against the majorant ``sum_k max(w_k) eps_k + mu_s``
+(Woodcock et al. 1965), so the medium is unbiased for any field. Spectral variants only (the
+spectra are evaluated per wavelength).
+
+==============  ======  ===================================================================
+Parameter       Unit    Meaning
+==============  ======  ===================================================================
+count           [-]     number K of chromophores
+weight_k        [-]     gridvolume of chromophore k's weight ``w_k(x)``
+absorption_k    [1/cm]  regular spectrum ``eps_k`` (absorption per unit weight)
+scattering      [1/cm]  regular spectrum ``mu_s``
+unit_cm         [cm]    length of one scene unit (0.1 for a scene in mm), default 1
+phase           -       phase function (``hg`` with the state's ``g``)
+==============  ======  ===================================================================
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from decaysim import spectra
+from decaysim.skin_appearance import spectrum_grid
+from decaysim.skin_optics import REFERENCE_WATER_FRACTION, SkinState
+from decaysim.spectra import TABLE_RANGE_NM
+from decaysim.mitsuba_plugins.skin_bsdf import regular_spectrum
+
+# Chromophore -> absorption spectrum [1/cm] per unit weight, at wavelengths [nm].
+CHROMOPHORES = {
+    "oxyhaemoglobin": spectra.oxyhaemoglobin_blood,
+    "deoxyhaemoglobin": spectra.deoxyhaemoglobin_blood,
+    "methaemoglobin": spectra.methaemoglobin_blood,
+    "sulfhaemoglobin": spectra.sulfhaemoglobin_blood,
+    "bilirubin": lambda wl: spectra.bilirubin(wl, 1.0),  # per umol/L
+    "baseline": spectra.skin_baseline,
+    "water": spectra.water,
+}
+
+
+def chromophore_weights(state: SkinState) -> dict[str, np.ndarray]:
+    """Weights [-] (bilirubin: [umol/L]) of :data:`CHROMOPHORES` in the dermis of ``state``.
+
+    ``sum_k w_k eps_k(lambda)`` equals the dermal mu_a of :func:`skin_layers` for states
+    without vessel packaging (``vessel_radius`` = 0; others raise ``ValueError``).
+    """
+    if np.any(state.vessel_radius > 0):
+        raise ValueError("the medium resolves no vessel packaging: vessel_radius must be 0")
+    conc = (1 - state.water_fraction) / (1 - REFERENCE_WATER_FRACTION)
+    met, sulf, sat = (state.methaemoglobin_fraction, state.sulfhaemoglobin_fraction,
+                      state.oxygen_saturation)
+    blood = conc * state.blood_fraction
+    weights = {"oxyhaemoglobin": blood * (1 - met - sulf) * sat,
+               "deoxyhaemoglobin": blood * (1 - met - sulf) * (1 - sat),
+               "methaemoglobin": blood * met, "sulfhaemoglobin": blood * sulf,
+               "bilirubin": conc * state.bilirubin, "baseline": conc * (1 - state.blood_fraction),
+               "water": state.water_fraction}
+    return {k: np.broadcast_to(v, state.shape).astype(float) for k, v in weights.items()}
+
+
+def sample_node_field(body, values: np.ndarray, shape: tuple[int, int, int],
+                      bounds: tuple | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sample a tet-node field onto a regular grid: (grid (nz, ny, nx), bbox_min, bbox_max) [m].
+
+    ``values`` (n_nodes,) on ``body.tet_nodes``; ``shape`` (nz, ny, nx) voxels; ``bounds`` a
+    (min, max) box [m] (default: the nodes' bounding box). Samples sit at voxel centres (as
+    ``gridvolume`` reads them) and are linear inside the containing tet (barycentric
+    interpolation of the tet's node values). Vectorised: every tet is paired with the voxel
+    centres inside its bounding box, the barycentrics of all pairs are computed at once and the
+    pairs with all four non-negative are kept. Voxel centres outside every tet get 0.
+    """
+    nodes, tets = np.asarray(body.tet_nodes, float), np.asarray(body.tets)
+    lo, hi = (nodes.min(0), nodes.max(0)) if bounds is None else map(np.asarray, bounds)
+    n = np.array(shape[::-1])  # voxels along x, y, z
+    h = (hi - lo) / n
+    corners = nodes[tets]  # (m, 4, 3)
+    first = np.clip(np.ceil((corners.min(1) - lo) / h - 0.5), 0, n).astype(int)
+    last = np.clip(np.floor((corners.max(1) - lo) / h - 0.5), -1, n - 1).astype(int)
+    extent = np.maximum(last - first + 1, 0)  # (m, 3) candidate voxels per axis
+    counts = extent.prod(1)
+    tet = np.repeat(np.arange(len(tets)), counts)
+    local = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    ex = extent[tet]
+    ijk = first[tet] + np.stack([local % ex[:, 0], (local // ex[:, 0]) % ex[:, 1],
+                                 local // (ex[:, 0] * ex[:, 1])], -1)
+    points = lo + (ijk + 0.5) * h
+    v0 = corners[:, 0]
+    inv = np.linalg.inv(np.stack([corners[:, k] - v0 for k in (1, 2, 3)], -1))
+    b = np.einsum("pij,pj->pi", inv[tet], points - v0[tet])
+    bary = np.column_stack([1 - b.sum(1), b])
+    hit = np.all(bary >= -1e-9, axis=1)
+    out = np.zeros(shape)
+    out[ijk[hit, 2], ijk[hit, 1], ijk[hit, 0]] = np.einsum(
+        "pk,pk->p", bary[hit], np.asarray(values, float)[tets[tet[hit]]])
+    return out, lo, hi
+
+
+def medium_dict(weights: dict[str, np.ndarray], bbox_min, bbox_max, state: SkinState,
+                unit_cm: float = 1.0) -> dict:
+    """``skin_medium`` dict from weight grids (nz, ny, nx) over the box [scene units].
+
+    ``state`` (scalar) gives the scattering (``scattering_scale``, ``anisotropy``); ``unit_cm``
+    [cm] is the scene unit. Weight grids are the :func:`chromophore_weights` of per-voxel states.
+    """
+    wl = spectrum_grid()
+    lo, hi = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
+    to_world = mi.ScalarTransform4f().translate(lo.tolist()) @ mi.ScalarTransform4f().scale(
+        (hi - lo).tolist())
+    g = float(state.anisotropy)
+    mus = (float(state.scattering_scale) / (1 - g)
+           * spectra.reduced_scattering(wl, *spectra.DERMIS_SCATTERING))
+    out = {"type": "skin_medium", "count": len(weights), "unit_cm": unit_cm,
+           "scattering": regular_spectrum(mus, wl), "phase": {"type": "hg", "g": g}}
+    for k, (name, grid) in enumerate(weights.items()):
+        data = np.ascontiguousarray(np.asarray(grid, np.float32)[..., None])
+        out[f"weight_{k}"] = {"type": "gridvolume", "grid": mi.VolumeGrid(data),
+                              "to_world": to_world, "filter_type": "trilinear"}
+        out[f"absorption_{k}"] = regular_spectrum(CHROMOPHORES[name](wl), wl)
+    return out
+
+
+class SkinMedium(mi.Medium):
+    """Heterogeneous dermis: absorption from chromophore grids, homogeneous scattering."""
+
+    def __init__(self, props):
+        super().__init__(props)
+        count = props.get("count")
+        self.weights = [props.get(f"weight_{k}") for k in range(count)]
+        self.absorption = [props.get_texture(f"absorption_{k}") for k in range(count)]
+        self.scattering = props.get_texture("scattering")
+        self.unit_cm = mi.Float(props.get("unit_cm", 1.0))
+        self.weight_max = [mi.Float(w.max()) for w in self.weights]
+        dr.make_opaque(self.unit_cm, *self.weight_max)
+        bbox = self.weights[0].bbox()
+        self.bbox_min, self.bbox_max = mi.ScalarPoint3f(bbox.min), mi.ScalarPoint3f(bbox.max)
+        self.m_is_homogeneous = False
+        self.m_has_spectral_extinction = True
+
+    def _spectra(self, mei):
+        """Interaction for the spectra: wavelengths clamped to the tables' 380-780 nm."""
+        si = dr.zeros(mi.SurfaceInteraction3f)
+        si.wavelengths = dr.clip(mei.wavelengths, TABLE_RANGE_NM[0], TABLE_RANGE_NM[1])
+        return si
+
+    def get_majorant(self, mei, active=True):
+        si = self._spectra(mei)
+        value = self.scattering.eval(si, active)
+        for eps, w_max in zip(self.absorption, self.weight_max):
+            value += w_max * eps.eval(si, active)
+        return value * self.unit_cm
+
+    def get_scattering_coefficients(self, mei, active=True):
+        si = self._spectra(mei)
+        it = dr.zeros(mi.Interaction3f)
+        it.p = mei.p
+        sigma_a = mi.UnpolarizedSpectrum(0.0)
+        for weight, eps in zip(self.weights, self.absorption):
+            sigma_a += weight.eval_1(it, active) * eps.eval(si, active)
+        sigma_s = self.scattering.eval(si, active) * self.unit_cm
+        sigma_t = sigma_a * self.unit_cm + sigma_s
+        sigma_n = self.get_majorant(mei, active) - sigma_t
+        return sigma_s, sigma_n, sigma_t
+
+    def intersect_aabb(self, ray):
+        bbox = mi.BoundingBox3f(self.bbox_min, self.bbox_max)
+        return bbox.ray_intersect(ray)
+
+    def traverse(self, callback):
+        callback.put("unit_cm", self.unit_cm, mi.ParamFlags.NonDifferentiable)
+
+    def to_string(self):
+        return f"SkinMedium[chromophores={len(self.weights)}, unit_cm={self.unit_cm}]"
+
+
+mi.register_medium("skin_medium", lambda props: SkinMedium(props))

@@ -1,0 +1,131 @@
+"""Simulation fields -> skin albedo: blood mapping, forensic plausibility, table accuracy."""
+
+import importlib
+
+import colour
+import numpy as np
+import pytest
+
+from decaysim.backend import mitsuba
+from decaysim.skin_appearance import BloodMapping, SkinAppearance
+from decaysim.skin_optics import SkinState, reflectance_to_lab
+
+BASE = SkinState(blood_fraction=0.02, melanosome_fraction=0.05)
+
+
+@pytest.fixture(scope="module")
+def appearance():
+    return SkinAppearance(BASE)
+
+
+def lab_of(appearance, **fields):
+    textures = {k: np.full((1, 1), v, float) for k, v in fields.items()}
+    return reflectance_to_lab(appearance.spectra(textures), appearance.wavelengths)[0, 0]
+
+
+def hue(lab):
+    return np.degrees(np.arctan2(lab[2], lab[1])) % 360.0
+
+
+def test_blood_mapping_anchors():
+    m = BloodMapping(rest_saturation=0.45, full_blood_fraction=0.15)
+    b = m.blood_fraction([0.0, 0.45, 1.0, 1.3], base_fraction=0.02)
+    np.testing.assert_allclose(b, [0.0, 0.02, 0.15, 0.15])
+    with pytest.raises(ValueError, match="full_blood_fraction"):
+        BloodMapping(full_blood_fraction=0.9)
+
+
+def test_pooled_deoxygenated_skin_is_darker_and_more_purple(appearance):
+    baseline = lab_of(appearance, haemoglobin_saturation=0.45, oxygen_saturation=0.75)
+    pooled = lab_of(appearance, haemoglobin_saturation=1.0, oxygen_saturation=0.05)
+    assert pooled[0] < baseline[0] - 5  # darker by several L* units
+    # Hue angle falls from skin's orange-red towards red-purple (through 0 to ~330 degrees).
+    drop = (hue(baseline) - hue(pooled)) % 360.0
+    assert 5.0 < drop < 180.0, (hue(baseline), hue(pooled))
+
+
+def test_blanched_skin_is_paler(appearance):
+    baseline = lab_of(appearance, haemoglobin_saturation=0.45)
+    blanched = lab_of(appearance, haemoglobin_saturation=0.0)
+    assert blanched[0] > baseline[0] + 1
+    assert blanched[1] < baseline[1]  # blood gives skin its a*: blanched skin is less red
+
+
+def test_table_agrees_with_direct_adding_doubling(appearance):
+    from decaysim.skin_appearance import base_albedo
+
+    rng = np.random.default_rng(11)
+    n = 40
+    met = rng.uniform(0, 0.6, n)
+    textures = {"haemoglobin_saturation": rng.uniform(0, 1, (1, n)),
+                "oxygen_saturation": rng.uniform(0, 1, (1, n)),
+                "moisture": rng.uniform(0.05, 1.0, (1, n)),
+                "methaemoglobin_fraction": met[None],
+                "sulfhaemoglobin_fraction": (rng.uniform(0, 1, n) * (1 - met))[None]}
+    states = appearance.states(textures)
+    wl = appearance.wavelengths
+    table = appearance.lookup(states)
+    direct = base_albedo(states, wl)
+    de = colour.delta_E(reflectance_to_lab(table, wl), reflectance_to_lab(direct, wl),
+                        method="CIE 2000")
+    assert de.max() <= 0.5, de.max()
+    assert np.abs(table - direct).max() < 0.005
+
+
+def test_rgb_albedo_is_the_integrated_spectrum(appearance):
+    from decaysim.skin_appearance import albedo_rgb
+
+    textures = {"haemoglobin_saturation": np.array([[0.2, 0.9]]),
+                "oxygen_saturation": np.array([[0.8, 0.1]])}
+    rgb = appearance.albedo(textures)
+    assert rgb.shape == (1, 2, 3)
+    np.testing.assert_allclose(rgb, albedo_rgb(appearance.states(textures)), atol=3e-3)
+
+
+@pytest.fixture
+def spectral_bsdf():
+    from decaysim.mitsuba_plugins import skin_bsdf
+
+    mitsuba("llvm_ad_spectral")
+    yield importlib.reload(skin_bsdf)
+    mitsuba("llvm_ad_rgb")
+    importlib.reload(skin_bsdf)
+
+
+def test_spectral_basis_texture_reproduces_texel_spectra(appearance, spectral_bsdf):
+    mi = mitsuba("llvm_ad_spectral")
+    import drjit as dr
+
+    rng = np.random.default_rng(5)
+    r = 4
+    textures = {"haemoglobin_saturation": rng.uniform(0, 1, (r, r)),
+                "oxygen_saturation": rng.uniform(0, 1, (r, r)),
+                "moisture": rng.uniform(0.1, 1, (r, r)),
+                "methaemoglobin_fraction": rng.uniform(0, 0.5, (r, r))}
+    spectra = appearance.spectra(textures)
+    args = spectral_bsdf.basis_albedo(appearance.spectral_albedo(textures))
+    wl = np.array([[420.0, 500.0, 542.0, 560.0], [576.0, 610.0, 660.0, 700.0]])
+    i, j = np.divmod(np.arange(r * r), r)
+
+    def albedo_at(extra):
+        """(texels, 8) eval at normal incidence/exitance for each texel centre and wavelength."""
+        bsdf = mi.load_dict({"type": "skin", "alpha": 0.5, **extra})
+        si = dr.zeros(mi.SurfaceInteraction3f, r * r)
+        si.uv = mi.Point2f((j + 0.5) / r, (i + 0.5) / r)  # texel centres: bilinear = texel value
+        si.wi = mi.Vector3f(0.0, 0.0, 1.0)
+        out = []
+        for group in wl:
+            si.wavelengths = mi.Spectrum(*map(float, group))
+            out.append(np.array(bsdf.eval(mi.BSDFContext(), si, mi.Vector3f(0.0, 0.0, 1.0))).T)
+        return np.concatenate(out, axis=1)
+
+    full = albedo_at(args)
+    flat = {"albedo": {"type": "regular", "wavelength_min": 380, "wavelength_max": 780,
+                       "values": "0.2, 0.2"}}
+    low = albedo_at(flat)
+    flat["albedo"]["values"] = "0.8, 0.8"
+    high = albedo_at(flat)
+    albedo = 0.2 + 0.6 * (full - low) / (high - low)  # eval is affine in the albedo
+    expected = np.stack([np.interp(wl.ravel(), appearance.wavelengths, spectra[a, b])
+                         for a, b in zip(i, j)])
+    np.testing.assert_allclose(albedo, expected, atol=2e-3)
