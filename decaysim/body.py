@@ -359,6 +359,8 @@ class BodyState:
         node_oxygen_pressure: (n,) oxygen partial pressure [mmHg] (F17 5.6).
         node_moisture: (n,) moisture phi, fraction of saturation [1] (F17 6.4).
         node_moisture_rate: (n,) d phi/dt over the last step [1/s] (warm start of the solve).
+        node_methaemoglobin_fraction: (n,) share of the haemoglobin oxidised to methaemoglobin [1].
+        node_sulfhaemoglobin_fraction: (n,) share turned into sulfhaemoglobin [1].
         tet_rotation: (m, 3, 3) rotation part of each tet's deformation [1] (warm start of the
             polar decompositions in the shrinkage solve; identity at rest).
         skin_vertex_position: (n_skin, 3) skin positions [m].
@@ -374,6 +376,8 @@ class BodyState:
     node_oxygen_pressure: np.ndarray | None = None
     node_moisture: np.ndarray | None = None
     node_moisture_rate: np.ndarray | None = None
+    node_methaemoglobin_fraction: np.ndarray | None = None
+    node_sulfhaemoglobin_fraction: np.ndarray | None = None
     tet_rotation: np.ndarray | None = None
     skin_vertex_position: np.ndarray | None = None
     skin_vertex_velocity: np.ndarray | None = None

@@ -28,7 +28,9 @@ PROCESSES = {
     "livor": [("decaysim.solvers.livor", "LivorMortis", "LivorParams", None)],
     "mummification": [("decaysim.solvers.moisture", "MoistureDiffusion", "MoistureParams", "moisture"),
                       ("decaysim.solvers.shrinkage", "Shrinkage", "ShrinkageParams", "shrinkage"),
-                      ("decaysim.solvers.skin", "SkinSolver", "SkinParams", "skin")],
+                      ("decaysim.solvers.skin", "SkinSolver", "SkinParams", "skin"),
+                      ("decaysim.solvers.degradation", "HaemoglobinDegradation", "DegradationParams",
+                       "degradation")],
     "weathering": [("decaysim.solvers.weathering", "WeatheringSolver", "WeatheringParams", None)],
 }
 # Parameter tables shared by several solvers of a phase: key -> (module, class).
@@ -202,11 +204,13 @@ def write_outputs(folder: Path, step: int, state, body, timeline: Timeline, reso
     """
     from .io import atomic_savez, write_exr, write_ply
 
-    phase = timeline.phases[timeline.locate(min(step, timeline.total_steps) - 1)[0]]
+    phase_index = timeline.locate(min(step, timeline.total_steps) - 1)[0]
+    phase = timeline.phases[phase_index]
     node_fields = {name[len("node_"):]: value for name, value in state.arrays().items()
                    if name.startswith("node_") and np.shape(value) == (body.n_nodes,)}
     textures = {}
-    for process in phase.processes:
+    # Derived fields of every process run so far (livor's saturations stay visible while drying).
+    for process in [p for ph in timeline.phases[:phase_index + 1] for p in ph.processes]:
         if hasattr(process, "node_fields"):
             node_fields.update(process.node_fields(state))
         if hasattr(process, "textures") and body.skin.has_uv:
