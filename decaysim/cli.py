@@ -9,6 +9,8 @@ import time
 from pathlib import Path
 
 from . import __version__
+
+DEMO_SCENE = Path(__file__).resolve().parent.parent / "scenes" / "demo.toml"
 from .backend import LLVMNotFoundError
 
 
@@ -65,24 +67,53 @@ def cmd_body_info(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .io import write_body_meshes
-    from .render import body_scene, write_image
     from .backend import mitsuba
+    from .io import write_body_meshes
+    from .pictures import (contact_sheet, plot_time_series, render_run, select_outputs,
+                           time_lapse, time_series)
+    from .render import body_scene, write_image
+    from .scenario import Scenario, run_scenario
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    args.skin = None
-    body = _build_body(args)
-    body.save(out / "body.npz")
+    scenario = Scenario.load(DEMO_SCENE)
+    _log(f"scenario {DEMO_SCENE.name}: building the arm ({scenario.config['body']['preset']} preset)")
+    body = scenario.build_body()
     paths = write_body_meshes(body, out)
-    _log(f"rendering {args.width}x{args.height} at {args.spp} spp")
     mi = mitsuba()
     image = mi.render(body_scene(body, (args.width, args.height), args.spp))
     paths += [write_image(image, out / "arm.exr"), write_image(image, out / "arm.png")]
+    run_dir = out / "run"
+    manifest = run_scenario(scenario, run_dir, resume=(run_dir / "checkpoint.npz").exists())
+    _log(f"rendering the stages at {args.width}x{args.height}, {args.spp} spp")
+    stages = select_outputs(manifest, times_h=[0.5, 2.0, 6.0, 12.0, 24.0 * 30, 24.0 * 60])
+    # The arm lies palm up (turned 180 degrees about x): in its rest frame the dependent, lower
+    # side faces +z. Look at it from the side and a little from that side to see the lividity.
+    pngs = render_run(run_dir, args.spp, (args.width, args.height), times_h=[
+        o["time_s"] / 3600 for o in stages], out=out / "renders", view=(0.25, -1.0, 0.6))
+    paths += pngs
+    paths.append(contact_sheet(pngs, stages, out / "contact_sheet.png", columns=3))
+    paths.append(time_lapse(pngs, out / "time_lapse.gif"))
+    paths.append(plot_time_series(time_series(run_dir), out / "time_series.png"))
     print(json.dumps(body.summary()))
     print(f"demo output in {out.resolve()}:")
     for path in paths:
         print(f"  {path}")
+    return 0
+
+
+def cmd_render(args) -> int:
+    from .pictures import contact_sheet, load_run, render_run, select_outputs, time_lapse
+
+    width, height = (int(v) for v in args.res.lower().split("x"))
+    pngs = render_run(args.run, args.spp, (width, height), args.lights, frames=args.frames)
+    _, manifest, _ = load_run(args.run)
+    outputs = select_outputs(manifest, args.frames)
+    folder = Path(args.run) / "renders"
+    if len(pngs) > 1:
+        contact_sheet(pngs, outputs, folder / "contact_sheet.png")
+        time_lapse(pngs, folder / "time_lapse.gif")
+    _log(f"{len(pngs)} frames in {folder}")
     return 0
 
 
@@ -128,6 +159,14 @@ def cmd_compare(args) -> int:
     held_out = (report.get("colorchecker") or {}).get("held_out_dE00")
     print(json.dumps({"overall": report["overall"], "held_out_dE00": held_out,
                       "report": str(Path(args.out) / "report.json")}, default=float))
+    return 0
+
+
+def cmd_export(args) -> int:
+    from .export import export_run
+
+    path = export_run(args.run, args.format, args.out, args.steps)
+    _log(f"wrote {path}")
     return 0
 
 
@@ -200,6 +239,15 @@ def make_parser() -> argparse.ArgumentParser:
     run.add_argument("--until", type=float, help="stop at this simulated time [h]")
     run.set_defaults(func=cmd_run)
 
+    from .export import EXPORT_FORMATS
+
+    export = commands.add_parser("export", help="export a run to glTF, USD or Mitsuba XML")
+    export.add_argument("run", help="output folder of `decaysim run`")
+    export.add_argument("--format", required=True, choices=EXPORT_FORMATS)
+    export.add_argument("--out", required=True, help="file (.glb, .usda/.usdc) or folder (mitsuba)")
+    export.add_argument("--steps", type=int, nargs="+", help="output steps (default all; mitsuba: one)")
+    export.set_defaults(func=cmd_export)
+
     compare = commands.add_parser("compare", help="CIEDE2000 comparison of a photograph and a render")
     compare.add_argument("--photo", required=True, help="photograph (sRGB PNG/JPEG/TIFF or linear EXR)")
     compare.add_argument("--render", required=True, help="render (linear EXR or sRGB PNG)")
@@ -235,12 +283,19 @@ def make_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.set_defaults(func=cmd_bench, skin=None)
 
-    demo = commands.add_parser("demo", help="build the arm and render it")
-    _add_body_source(demo, with_user_meshes=False)
+    render = commands.add_parser("render", help="render the stored steps of a run")
+    render.add_argument("run", help="output folder of `decaysim run`")
+    render.add_argument("--spp", type=int, default=64, help="samples per pixel")
+    render.add_argument("--res", default="800x600", help="WIDTHxHEIGHT [pixels]")
+    render.add_argument("--lights", choices=("studio", "overcast"), default="studio")
+    render.add_argument("--frames", type=int, nargs="+", help="output steps to render (default all)")
+    render.set_defaults(func=cmd_render)
+
+    demo = commands.add_parser("demo", help="livor mortis and mummification of the arm, rendered")
     demo.add_argument("--out", default="decaysim-output/demo", help="output folder")
-    demo.add_argument("--width", type=int, default=800)
-    demo.add_argument("--height", type=int, default=600)
-    demo.add_argument("--spp", type=int, default=64)
+    demo.add_argument("--width", type=int, default=640)
+    demo.add_argument("--height", type=int, default=480)
+    demo.add_argument("--spp", type=int, default=32)
     demo.set_defaults(func=cmd_demo)
     return parser
 

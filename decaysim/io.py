@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 from pathlib import Path
@@ -9,24 +10,32 @@ from pathlib import Path
 import numpy as np
 
 
-def atomic_savez(path: str | os.PathLike, arrays: dict, compressed: bool = True) -> None:
-    """Write ``arrays`` to an ``.npz`` so that ``path`` is either absent, the old file or complete.
-
-    The data go to a temporary file in the same folder, are flushed to disk, then renamed over
-    ``path`` (atomic on POSIX).
-    """
+@contextlib.contextmanager
+def atomic_file(path: str | os.PathLike, mode: str = "wb"):
+    """Open a temporary file beside ``path``; on success it is flushed to disk and renamed over
+    ``path`` (atomic on POSIX), so ``path`` is always absent, the old file or complete. The file
+    gets the usual permissions (0666 less the umask), not mkstemp's 0600."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
     try:
-        with os.fdopen(fd, "wb") as fh:
-            (np.savez_compressed if compressed else np.savez)(fh, **arrays)
+        with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as fh:
+            yield fh
             fh.flush()
             os.fsync(fh.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def atomic_savez(path: str | os.PathLike, arrays: dict, compressed: bool = True) -> None:
+    """Write ``arrays`` to an ``.npz`` atomically (:func:`atomic_file`)."""
+    with atomic_file(path) as fh:
+        (np.savez_compressed if compressed else np.savez)(fh, **arrays)
 
 
 def write_tet_mesh(nodes: np.ndarray, tets: np.ndarray, path: str | os.PathLike,
@@ -121,11 +130,8 @@ def atomic_write_json(path: str | os.PathLike, data: dict) -> None:
     """Write ``data`` as indented JSON atomically (temp file + rename)."""
     import json
 
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w", encoding="utf-8") as fh:
+    with atomic_file(path, "w") as fh:
         json.dump(data, fh, indent=1, default=float)
-    os.replace(tmp, path)
 
 
 def write_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
@@ -147,11 +153,8 @@ def write_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
     header += [f"property float {name}" for name, _ in columns]
     header += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "wb") as fh:
+    with atomic_file(path) as fh:
         fh.write(("\n".join(header) + "\n").encode("ascii"))
         fh.write(vertex.tobytes())
         fh.write(face.tobytes())
-    os.replace(tmp, path)
-    return path
+    return Path(path)

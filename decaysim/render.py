@@ -51,18 +51,28 @@ def surface_mesh(surface: SurfaceMesh, bsdf: dict | None = None, positions: np.n
 
 
 def framing_camera(bbox_min, bbox_max, resolution=(640, 480), spp=64,
-                   direction=(0.35, -1.0, 0.55), fov=35.0) -> dict:
-    """A perspective sensor looking at the box centre from ``direction``, the box filling the view."""
+                   direction=(0.35, -1.0, 0.45), fov=30.0, margin=1.08) -> dict:
+    """A perspective sensor looking at the box centre from ``direction`` (z up), placed so that
+    the box's projection fills the frame (``margin`` > 1 leaves a border); ``fov`` [deg] is
+    horizontal."""
     bbox_min, bbox_max = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
     centre = 0.5 * (bbox_min + bbox_max)
-    radius = 0.5 * np.linalg.norm(bbox_max - bbox_min)
-    direction = np.asarray(direction, float) / np.linalg.norm(direction)
-    distance = radius / np.sin(np.radians(fov) / 2) * 1.05
+    back = np.asarray(direction, float) / np.linalg.norm(direction)
+    right = np.cross([0.0, 0.0, 1.0], back)
+    right /= np.linalg.norm(right)
+    up = np.cross(back, right)
+    corners = np.array([[x, y, z] for x in (bbox_min[0], bbox_max[0]) for y in (bbox_min[1], bbox_max[1])
+                        for z in (bbox_min[2], bbox_max[2])]) - centre
+    aspect = resolution[0] / resolution[1]
+    tan_x = np.tan(np.radians(fov) / 2)
+    half_width, half_height = np.abs(corners @ right).max(), np.abs(corners @ up).max()
+    depth = np.abs(corners @ back).max()
+    distance = margin * max(half_width / tan_x, half_height * aspect / tan_x) + depth
     mi = mitsuba()
     return {
-        "type": "perspective", "fov": fov,
+        "type": "perspective", "fov": fov, "fov_axis": "x",
         "to_world": mi.ScalarTransform4f().look_at(
-            origin=(centre + distance * direction).tolist(), target=centre.tolist(), up=[0, 0, 1]),
+            origin=(centre + distance * back).tolist(), target=centre.tolist(), up=[0, 0, 1]),
         "film": {"type": "hdrfilm", "width": int(resolution[0]), "height": int(resolution[1]),
                  "rfilter": {"type": "gaussian"}, "pixel_format": "rgb"},
         "sampler": {"type": "independent", "sample_count": int(spp)},
@@ -110,8 +120,9 @@ def studio_lights(bbox_min, bbox_max) -> dict:
                 ).scale([0.4 * size] * 3),
                 "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [power] * 3}}}
 
-    return {"key": area((1.2, -1.5, 2.0), 6.0), "fill": area((-2.0, -0.8, 0.6), 1.5),
-            "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": [0.08] * 3}}}
+    return {"key": area((0.8, -1.2, 1.6), 14.0), "fill": area((-1.6, -1.0, 0.3), 4.0),
+            "rim": area((-0.5, 1.5, 1.0), 6.0),
+            "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": [0.05] * 3}}}
 
 
 def body_scene(body: LayeredBody, resolution=(640, 480), spp=64, bsdf: dict | None = None):
@@ -151,22 +162,22 @@ class FrameRenderer:
         albedo: callable from a frame's textures (name -> (R, R) image) to an (R, R, 3) linear
             sRGB albedo (RGB variants) — e.g. :meth:`decaysim.skin_appearance.SkinAppearance.albedo`.
         texture_resolution: albedo texture size [texels].
-        resolution: (width, height) [pixels]; spp: samples per pixel; lights: a light preset.
+        resolution: (width, height) [pixels]; spp: samples per pixel; lights: a light preset;
+        view: direction from the body to the camera (world frame, z up).
     """
 
     def __init__(self, body: LayeredBody, albedo, texture_resolution: int, resolution=(800, 600),
-                 spp: int = 64, lights: str = "studio"):
+                 spp: int = 64, lights: str = "studio", view=(0.35, -1.0, 0.45)):
         mi = mitsuba()
         self.body, self.albedo = body, albedo
         blank = np.full((texture_resolution, texture_resolution, 3), 0.5, dtype=np.float32)
         bsdf = {"type": "skin", "albedo": {"type": "bitmap", "bitmap": mi.Bitmap(blank), "raw": True}}
         lo, hi = body.skin.vertices.min(0), body.skin.vertices.max(0)
-        pad = 0.15 * (hi - lo)
         self.scene = mi.load_dict({
             "type": "scene",
             "integrator": {"type": "aov", "aovs": "albedo:albedo,normal:sh_normal,depth:depth",
                            "integrator": {"type": "path", "max_depth": 8}},
-            "sensor": framing_camera(lo - pad, hi + pad, resolution, spp),
+            "sensor": framing_camera(lo, hi, resolution, spp, direction=view),
             **scene_lights(lights, lo, hi), "skin": surface_mesh(body.skin, bsdf)})
         self.params = mi.traverse(self.scene)
         self.albedo_key = next(k for k in self.params.keys() if k.startswith("skin.bsdf.albedo")

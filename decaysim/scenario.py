@@ -281,8 +281,10 @@ def run_scenario(scenario: Scenario, out: str | Path, resume: bool = False,
             atomic_write_json(manifest_path, manifest)
 
     started = time.perf_counter()
+    import sys
+
     with tqdm(total=stop, initial=step, unit="step", disable=not show_progress,
-              desc=scenario.config["name"]) as bar:
+              desc=scenario.config["name"], mininterval=0.2 if sys.stderr.isatty() else 30) as bar:
         step = timeline.run(state, step, stop, on_step=on_step, progress=bar)
     manifest["timings_s"][f"run_to_{step}"] = time.perf_counter() - started
     manifest["completed_steps"] = step

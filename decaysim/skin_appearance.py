@@ -176,6 +176,11 @@ class SkinAppearance:
         for name in ("oxygen_saturation", "methaemoglobin_fraction", "sulfhaemoglobin_fraction"):
             if name in textures:
                 fields[name] = np.clip(np.asarray(textures[name], float), 0.0, 1.0)
+        # Texture filtering and float32 storage can push the sum of the fractions past 1.
+        degraded = fields["methaemoglobin_fraction"] + fields["sulfhaemoglobin_fraction"]
+        excess = np.maximum(degraded, 1.0)
+        fields["methaemoglobin_fraction"] = fields["methaemoglobin_fraction"] / excess
+        fields["sulfhaemoglobin_fraction"] = fields["sulfhaemoglobin_fraction"] / excess
         return SkinState(**fields)
 
     def lookup(self, state: SkinState) -> np.ndarray:

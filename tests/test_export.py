@@ -1,0 +1,284 @@
+"""Exports of a run folder: glTF 2.0 (read back with pygltflib), USD (pxr), Mitsuba XML (mi.load_file)."""
+
+import dataclasses
+import io
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from decaysim.body import LayeredBody
+from decaysim.export import (DAY, DEFAULT_FIELDS, export_gltf, export_mitsuba_xml, export_run, export_usd,
+                             srgb_encode)
+from decaysim.io import read_exr
+from decaysim.scenario import Scenario, run_scenario
+from decaysim.surface import SurfaceMesh
+
+# scenes/arm_mummification.toml shortened: two livor steps, then two 4 h drying steps with the
+# skin solver (so the skin deforms), every step stored.
+MUMMIFY = """
+name = "export-test"
+[body]
+asset = "arm"
+preset = "test"
+[[phase]]
+process = "livor"
+duration_h = 0.01
+dt_s = 18.0
+[[phase]]
+process = "mummification"
+duration_h = 8.0
+dt_s = 14400.0
+[phase.params.moisture]
+equilibrium_moisture = 0.05
+diffusivity = 2e-10
+mass_transfer = 2e-7
+[phase.params.tissue]
+water_mass_fraction = 0.70
+[[event]]
+at_h = 0.0
+action = "lay_on_surface"
+[output]
+every_steps = 1
+checkpoint_every_steps = 100
+texture_resolution = 64
+"""
+STEPS = [1, 2, 3, 4]
+RESOLUTION = 64
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory, arm_body):
+    folder = tmp_path_factory.mktemp("export")
+    scene = folder / "scene.toml"
+    scene.write_text(MUMMIFY)
+    manifest = run_scenario(Scenario.load(scene), folder / "run", show_progress=False)
+    assert [o["step"] for o in manifest["outputs"]] == STEPS
+    return folder / "run"
+
+
+@pytest.fixture(scope="module")
+def body(run):
+    return LayeredBody.load(run / "body.npz")
+
+
+def ply(run, step):
+    """(positions float32 (n, 3), fields) of a step, read with plyfile."""
+    from plyfile import PlyData
+
+    vertex = PlyData.read(run / f"step_{step:06d}.ply")["vertex"].data
+    positions = np.stack([vertex["x"], vertex["y"], vertex["z"]], axis=1)
+    return positions, {n: vertex[n] for n in vertex.dtype.names if n not in "xyz"}
+
+
+def times(run):
+    return {o["step"]: o["time_s"] for o in json.loads((run / "manifest.json").read_text())["outputs"]}
+
+
+# ------------------------------------------------------------------------------ glTF
+def load_glb(path):
+    from pygltflib import GLTF2
+
+    gltf = GLTF2().load_binary(str(path))
+    blob = gltf.binary_blob()
+
+    def array(index):
+        accessor = gltf.accessors[index]
+        view = gltf.bufferViews[accessor.bufferView]
+        dtype = {5126: np.float32, 5125: np.uint32}[accessor.componentType]
+        width = {"SCALAR": 1, "VEC2": 2, "VEC3": 3}[accessor.type]
+        data = np.frombuffer(blob, dtype, accessor.count * width,
+                             view.byteOffset + (accessor.byteOffset or 0))
+        return data.reshape(accessor.count, width) if width > 1 else data
+
+    def image(index):
+        from PIL import Image
+
+        view = gltf.bufferViews[gltf.images[index].bufferView]
+        png = blob[view.byteOffset:view.byteOffset + view.byteLength]
+        return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")), png
+
+    return gltf, array, image
+
+
+def test_gltf_morph_targets_reproduce_the_stored_stages(run, body, tmp_path):
+    path = export_gltf(run, tmp_path / "arm.glb", seconds_per_day=30.0)
+    gltf, array, image = load_glb(path)
+    layout = body.render_layout
+    mesh = gltf.meshes[0]
+    (primitive,) = mesh.primitives
+    rest = array(primitive.attributes.POSITION)
+    assert len(rest) == len(layout.to_sim)
+    assert np.array_equal(rest, body.skin.vertices[layout.to_sim].astype(np.float32))
+    assert np.array_equal(array(primitive.indices).reshape(-1, 3), layout.faces)
+    accessor = gltf.accessors[primitive.attributes.POSITION]
+    assert np.allclose(accessor.min, rest.min(0)) and np.allclose(accessor.max, rest.max(0))
+    normals = array(primitive.attributes.NORMAL)
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1, atol=1e-6)
+    # glTF UVs have their origin at the image's top-left: (u, 1 - v) of the OBJ-style layout.
+    uv = array(primitive.attributes.TEXCOORD_0)
+    assert np.allclose(uv, np.stack([layout.uv[:, 0], 1 - layout.uv[:, 1]], 1), atol=1e-7)
+
+    assert len(primitive.targets) == len(STEPS) == len(mesh.weights)
+    assert mesh.extras["targetNames"] == [f"step_{s:06d}" for s in STEPS]
+    assert mesh.weights == [0.0] * (len(STEPS) - 1) + [1.0]
+    moved = []
+    for step, target in zip(STEPS, primitive.targets):
+        stored, _ = ply(run, step)
+        delta = array(target["POSITION"])
+        tolerance = 4 * np.finfo(np.float32).eps * np.abs(stored).max()
+        np.testing.assert_allclose(rest + delta, stored[layout.to_sim], rtol=0, atol=tolerance)
+        moved.append(np.abs(delta).max())
+        blended = normals + array(target["NORMAL"])
+        assert np.allclose(np.linalg.norm(blended, axis=1), 1, atol=1e-5)
+    assert moved[0] < 1e-6 and moved[-1] > 1e-4     # livor leaves the skin, drying shrinks it
+
+    (animation,) = gltf.animations
+    sampler = animation.samplers[0]
+    assert sampler.interpolation == "LINEAR" and animation.channels[0].target.path == "weights"
+    expected = np.array([times(run)[s] for s in STEPS]) / DAY * 30.0
+    assert np.allclose(array(sampler.input), expected, rtol=1e-6)
+    assert np.array_equal(array(sampler.output).reshape(len(STEPS), len(STEPS)), np.eye(len(STEPS)))
+    # The node turns the body's +z up into glTF's +y up.
+    x, y, z, w = gltf.nodes[0].rotation
+    up = 2 * np.array([x * z + w * y, y * z - w * x, 0.5 - x * x - y * y])
+    assert np.allclose(up, [0, 1, 0])
+
+    # The default texture: the last step's first default field in viridis, EXR min to max.
+    material = gltf.materials[0]
+    assert material.pbrMetallicRoughness.baseColorTexture.index == 0
+    source = material.extras["baseColorTexture"]
+    textures = read_exr(run / f"step_{STEPS[-1]:06d}.exr")
+    assert source["field"] == next(f for f in DEFAULT_FIELDS if f in textures)
+    assert source["step"] == STEPS[-1]
+    decoded, _ = image(gltf.textures[0].source)
+    assert decoded.shape == (RESOLUTION, RESOLUTION, 3)
+    from matplotlib import colormaps
+
+    lo, hi = source["range"]
+    expected = colormaps["viridis"]((textures[source["field"]] - lo) / (hi - lo))[..., :3] * 255
+    assert np.abs(decoded - expected).max() <= 0.51 and decoded.std() > 0
+
+
+def test_gltf_uvs_sample_the_texture_where_the_vertex_is(run, body, tmp_path):
+    """Looking a texture up the glTF way (origin top-left) at a vertex's TEXCOORD_0 gives the
+    vertex's own field value; the un-flipped convention does not."""
+    gltf, array, _ = load_glb(export_gltf(run, tmp_path / "arm.glb", steps=[2]))
+    uv = array(gltf.meshes[0].primitives[0].attributes.TEXCOORD_0).astype(np.float64)
+    texture = read_exr(run / "step_000002.exr")["haemoglobin"]
+    field = ply(run, 2)[1]["haemoglobin"][body.render_layout.to_sim]
+    column = np.clip((uv[:, 0] * RESOLUTION).astype(int), 0, RESOLUTION - 1)
+
+    def error(rows):       # median over the vertices of |nearest texel - vertex value|
+        return np.median(np.abs(texture[np.clip(rows.astype(int), 0, RESOLUTION - 1), column] - field))
+
+    assert error(uv[:, 1] * RESOLUTION) < 0.25 * field.std() < error((1 - uv[:, 1]) * RESOLUTION)
+
+
+def test_gltf_embeds_the_callers_albedo(run, tmp_path):
+    ramp = np.linspace(0, 1, RESOLUTION)
+    albedo = np.stack(np.broadcast_arrays(ramp[:, None], ramp[None, :], 0.25), axis=2)
+    gltf, _, image = load_glb(export_gltf(run, tmp_path / "a.glb", steps=[3, 4], albedo=albedo))
+    assert len(gltf.meshes[0].primitives[0].targets) == 2
+    decoded, png = image(0)
+    assert np.abs(decoded - srgb_encode(albedo) * 255).max() <= 0.51
+    assert decoded[0, 0, 2] == decoded[-1, -1, 2] == round(srgb_encode(0.25) * 255)
+    path = tmp_path / "albedo.png"
+    path.write_bytes(png)
+    gltf, _, image = load_glb(export_gltf(run, tmp_path / "b.glb", albedo=path))
+    assert image(0)[1] == png
+
+
+# ------------------------------------------------------------------------------ USD
+def test_usd_time_samples_points_and_field_primvars(run, body, tmp_path):
+    from pxr import Usd, UsdGeom, UsdShade
+
+    path = export_usd(run, tmp_path / "arm.usdc", time_codes_per_second=48, seconds_per_day=6.0)
+    stage = Usd.Stage.Open(str(path))
+    assert stage.GetTimeCodesPerSecond() == 48 and UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Body/Skin"))
+    assert np.array_equal(np.array(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3), body.skin.faces)
+    assert set(mesh.GetFaceVertexCountsAttr().Get()) == {3}
+    codes = [times(run)[s] / DAY * 6.0 * 48 for s in STEPS]
+    assert np.allclose(mesh.GetPointsAttr().GetTimeSamples(), codes)
+    primvars = UsdGeom.PrimvarsAPI(mesh)
+    st = primvars.GetPrimvar("st")
+    assert st.GetInterpolation() == UsdGeom.Tokens.faceVarying
+    assert np.allclose(np.array(st.ComputeFlattened()), body.skin.uvs[body.skin.uv_faces.ravel()], atol=1e-7)
+    names = {p.GetPrimvarName() for p in primvars.GetAuthoredPrimvars()} - {"st"}
+    present = [set(ply(run, s)[1]) for s in STEPS]
+    assert names == set.union(*present) and len(set.union(*present) - set.intersection(*present)) > 0
+    for step, code in zip(STEPS, codes):
+        stored, fields = ply(run, step)
+        assert np.array_equal(np.array(mesh.GetPointsAttr().Get(code)), stored)
+        for name in names:
+            value = primvars.GetPrimvar(name).Get(code)
+            if name in fields:
+                assert primvars.GetPrimvar(name).GetInterpolation() == UsdGeom.Tokens.vertex
+                assert np.array_equal(np.array(value), fields[name]), (step, name)
+            else:
+                assert value is None, (step, name)       # blocked where the step lacks it
+    material, _ = UsdShade.MaterialBindingAPI(mesh.GetPrim()).ComputeBoundMaterial()
+    assert material.GetPath() == "/Body/Looks/Skin"
+    texture = UsdShade.Shader(stage.GetPrimAtPath("/Body/Looks/Skin/BaseColour"))
+    asset = texture.GetInput("file").Get()
+    assert asset.resolvedPath and (tmp_path / "arm_basecolor.png").exists()
+
+
+# ------------------------------------------------------------------------------ Mitsuba
+@pytest.mark.parametrize("bsdf", ["principled", "skin"])
+def test_mitsuba_scene_loads_and_renders(run, body, tmp_path, bsdf):
+    from decaysim.backend import mitsuba
+
+    mi = mitsuba()
+    path = export_mitsuba_xml(run, tmp_path, bsdf=bsdf, resolution=(32, 24), spp=4)
+    assert path.name == f"step_{STEPS[-1]:06d}.xml"
+    scene = mi.load_file(str(path))
+    (skin,) = [s for s in scene.shapes() if s.id() == "skin"]
+    layout = body.render_layout
+    assert skin.vertex_count() == len(layout.to_sim) and skin.face_count() == len(layout.faces)
+    params = mi.traverse(scene)
+    stored, _ = ply(run, STEPS[-1])
+    assert np.array_equal(np.array(params["skin.vertex_positions"]).reshape(-1, 3), stored[layout.to_sim])
+    texcoords = np.array(params["skin.vertex_texcoords"]).reshape(-1, 2)
+    assert np.allclose(texcoords, np.stack([layout.uv[:, 0], 1 - layout.uv[:, 1]], 1), atol=1e-6)
+    image = np.asarray(mi.render(scene, seed=0))
+    assert image.shape == (24, 32, 3) and np.isfinite(image).all()
+    assert image.mean() > 0.02 and (image.sum(axis=2) > 0.1).mean() > 0.1
+
+
+# ------------------------------------------------------------------------------ errors
+def test_clear_errors(run, tmp_path):
+    with pytest.raises(FileNotFoundError, match="no such run folder"):
+        export_gltf(tmp_path / "nowhere", tmp_path / "a.glb")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match=r"manifest.json: missing"):
+        export_usd(tmp_path / "empty", tmp_path / "a.usda")
+    with pytest.raises(ValueError, match=r"unknown output step 7; the run has 4 output steps: 1, 2, 3, 4"):
+        export_gltf(run, tmp_path / "a.glb", steps=[1, 7])
+    with pytest.raises(ValueError, match="no output steps given"):
+        export_usd(run, tmp_path / "new" / "a.usda", steps=[])
+    with pytest.raises(ValueError, match="has no texture field 'colour'; it has: .*moisture"):
+        export_gltf(run, tmp_path / "a.glb", field="colour")
+    with pytest.raises(ValueError, match=r"must end in \.glb"):
+        export_gltf(run, tmp_path / "a.gltf")
+    with pytest.raises(ValueError, match="exports one step, got 2"):
+        export_run(run, "mitsuba", tmp_path, steps=[1, 2])
+    with pytest.raises(ValueError, match="export format 'fbx'"):
+        export_run(run, "fbx", tmp_path / "a.fbx")
+    assert not list(tmp_path.glob("a.*")) and not (tmp_path / "new").exists()
+
+
+def test_run_without_uvs(run, body, tmp_path):
+    """Geometry exports without UVs; asking for a texture is a clear error."""
+    bare = tmp_path / "bare"
+    shutil.copytree(run, bare)
+    skin = SurfaceMesh(body.skin.vertices, body.skin.faces, name="bare")
+    dataclasses.replace(body, skin=skin).save(bare / "body.npz")
+    with pytest.raises(ValueError, match="skin has no UVs, cannot export a texture"):
+        export_gltf(bare, tmp_path / "a.glb", field="moisture")
+    gltf, array, _ = load_glb(export_run(bare, "gltf", tmp_path / "b.glb", steps=[4]))
+    attributes = gltf.meshes[0].primitives[0].attributes
+    assert attributes.TEXCOORD_0 is None and not gltf.images
+    assert len(array(attributes.POSITION)) == len(body.skin.vertices)
