@@ -106,7 +106,8 @@ def cmd_render(args) -> int:
     from .pictures import contact_sheet, load_run, render_run, select_outputs, time_lapse
 
     width, height = (int(v) for v in args.res.lower().split("x"))
-    pngs = render_run(args.run, args.spp, (width, height), args.lights, frames=args.frames)
+    pngs = render_run(args.run, args.spp, (width, height), args.lights, frames=args.frames,
+                      variant=args.variant)
     _, manifest, _ = load_run(args.run)
     outputs = select_outputs(manifest, args.frames)
     folder = Path(args.run) / "renders"
@@ -289,6 +290,8 @@ def make_parser() -> argparse.ArgumentParser:
     render.add_argument("--res", default="800x600", help="WIDTHxHEIGHT [pixels]")
     render.add_argument("--lights", choices=("studio", "overcast"), default="studio")
     render.add_argument("--frames", type=int, nargs="+", help="output steps to render (default all)")
+    render.add_argument("--variant", default=None,
+                        help="Mitsuba variant, e.g. llvm_ad_spectral (default llvm_ad_rgb)")
     render.set_defaults(func=cmd_render)
 
     demo = commands.add_parser("demo", help="livor mortis and mummification of the arm, rendered")

@@ -54,24 +54,27 @@ def frame_inputs(run_dir: Path, output: dict) -> tuple[dict, np.ndarray | None]:
 def render_run(run_dir: str | Path, spp: int = 64, resolution=(800, 600), lights: str = "studio",
                frames: list[int] | None = None, times_h: list[float] | None = None,
                out: str | Path | None = None, progress: bool = True,
-               view=(0.35, -1.0, 0.45)) -> list[Path]:
+               view=(0.35, -1.0, 0.45), variant: str | None = None) -> list[Path]:
     """Render stored steps of a run with the spectral skin model (scene loaded once).
 
     Writes ``renders/step_NNNNNN.exr`` (beauty + albedo/normal/depth AOVs) and ``.png``; returns
     the PNG paths. ``view`` is the direction from the body to the camera in the body's rest
-    frame (the renders show the body as meshed; z up).
+    frame (the renders show the body as meshed; z up); ``variant`` a Mitsuba variant (default:
+    the session's, ``llvm_ad_rgb``; spectral variants render the skin spectrally).
     """
     from tqdm import tqdm
 
+    from .backend import mitsuba
     from .render import FrameRenderer, write_frame
     from .skin_appearance import SkinAppearance
 
+    mitsuba(variant)
     run_dir, manifest, body = load_run(run_dir)
     chosen = select_outputs(manifest, frames, times_h)
     out = Path(out) if out else run_dir / "renders"
     first, _ = frame_inputs(run_dir, chosen[0])
     size = next(iter(first.values())).shape[0] if first else 256
-    renderer = FrameRenderer(body, SkinAppearance().albedo, size, resolution, spp, lights, view)
+    renderer = FrameRenderer(body, SkinAppearance(), size, resolution, spp, lights, view)
     pngs = []
     import sys
 

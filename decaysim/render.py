@@ -153,25 +153,38 @@ AOV_CHANNELS = ("albedo.R", "albedo.G", "albedo.B", "normal.X", "normal.Y", "nor
 class FrameRenderer:
     """Renders the stored steps of a run with one loaded scene (DESIGN 2: no reload per frame).
 
-    The skin uses the spectral ``skin`` BSDF whose albedo is a bitmap texture; per frame the skin
-    positions and that texture are pushed through ``mi.traverse``. Images carry AOVs (albedo,
+    The skin uses the spectral ``skin`` BSDF. In RGB variants its albedo is one linear-sRGB
+    bitmap; in spectral variants it is a fixed spectral basis
+    (:meth:`~decaysim.skin_appearance.SkinAppearance.state_space_basis`) with one coefficient
+    bitmap per basis spectrum, evaluated at the path's wavelengths. Per frame only the skin
+    positions and those bitmaps are pushed through ``mi.traverse``. Images carry AOVs (albedo,
     shading normal, depth) next to the beauty pass.
 
     Args:
         body: the run's :class:`LayeredBody`.
-        albedo: callable from a frame's textures (name -> (R, R) image) to an (R, R, 3) linear
-            sRGB albedo (RGB variants) — e.g. :meth:`decaysim.skin_appearance.SkinAppearance.albedo`.
+        appearance: a :class:`~decaysim.skin_appearance.SkinAppearance` (field textures ->
+            albedo).
         texture_resolution: albedo texture size [texels].
         resolution: (width, height) [pixels]; spp: samples per pixel; lights: a light preset;
         view: direction from the body to the camera (world frame, z up).
     """
 
-    def __init__(self, body: LayeredBody, albedo, texture_resolution: int, resolution=(800, 600),
+    def __init__(self, body: LayeredBody, appearance, texture_resolution: int, resolution=(800, 600),
                  spp: int = 64, lights: str = "studio", view=(0.35, -1.0, 0.45)):
         mi = mitsuba()
-        self.body, self.albedo = body, albedo
-        blank = np.full((texture_resolution, texture_resolution, 3), 0.5, dtype=np.float32)
-        bsdf = {"type": "skin", "albedo": {"type": "bitmap", "bitmap": mi.Bitmap(blank), "raw": True}}
+        self.body, self.appearance = body, appearance
+        self.spectral = bool(mi.is_spectral)
+        R = texture_resolution
+        if self.spectral:
+            from .mitsuba_plugins.skin_bsdf import basis_albedo
+
+            self.basis = appearance.state_space_basis()
+            blank = {"wavelengths": appearance.wavelengths, "mean": self.basis["mean"],
+                     "basis": self.basis["basis"], "coefficients": np.zeros((R, R, len(self.basis["basis"])))}
+            bsdf = {"type": "skin", **basis_albedo(blank)}
+        else:
+            blank = np.full((R, R, 3), 0.5, dtype=np.float32)
+            bsdf = {"type": "skin", "albedo": {"type": "bitmap", "bitmap": mi.Bitmap(blank), "raw": True}}
         lo, hi = body.skin.vertices.min(0), body.skin.vertices.max(0)
         self.scene = mi.load_dict({
             "type": "scene",
@@ -180,14 +193,22 @@ class FrameRenderer:
             "sensor": framing_camera(lo, hi, resolution, spp, direction=view),
             **scene_lights(lights, lo, hi), "skin": surface_mesh(body.skin, bsdf)})
         self.params = mi.traverse(self.scene)
-        self.albedo_key = next(k for k in self.params.keys() if k.startswith("skin.bsdf.albedo")
-                               and k.endswith("data"))
+
+    def _set_albedo(self, textures: dict) -> None:
+        mi = mitsuba()
+        if self.spectral:
+            coefficients = self.appearance.spectral_albedo(textures, self.basis)["coefficients"]
+            for k in range(coefficients.shape[-1]):
+                image = np.ascontiguousarray(coefficients[..., k:k + 1], dtype=np.float32)
+                self.params[f"skin.bsdf.coefficient_{k}.data"] = mi.TensorXf(image)
+        else:
+            albedo = np.clip(self.appearance.albedo(textures), 0.0, 1.0).astype(np.float32)
+            self.params["skin.bsdf.albedo.data"] = mi.TensorXf(albedo)
 
     def render(self, textures: dict, skin_positions: np.ndarray | None = None, seed: int = 0):
         """(H, W, 3 + 7) image: linear sRGB beauty then :data:`AOV_CHANNELS`."""
         mi = mitsuba()
-        albedo = np.clip(self.albedo(textures), 0.0, 1.0).astype(np.float32)
-        self.params[self.albedo_key] = mi.TensorXf(albedo)
+        self._set_albedo(textures)
         if skin_positions is not None:
             positions = np.asarray(skin_positions)
             if positions.shape != self.body.skin.vertices.shape or not np.isfinite(positions).all():

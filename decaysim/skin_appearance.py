@@ -37,6 +37,7 @@ from decaysim.skin_optics import (SKIN_PARAMETERS, TISSUE_INDEX, Layer, SkinStat
 TABLE_MU_A = (1e-2, 1e4)  # range of the dermal absorption table [1/cm]
 TABLE_POINTS = 121  # table nodes, log-spaced (20 per decade) [-]
 BASIS_SIZE = 6  # principal-component spectra of the spectral-variant albedo [-]
+STATE_BASIS_SIZE = 10  # fixed-basis size: <= 0.01 reflectance error over the state grid [-]
 CHUNK_TEXELS = 16384  # texels per vectorised evaluation (memory bound) [-]
 LIVOR_REST_SATURATION = 0.45  # (h + f)/c at death: LivorParams.haematocrit default [-]
 
@@ -214,19 +215,42 @@ class SkinAppearance:
         """(R, R, 3) linear-sRGB base albedo [-] of field textures (RGB variants)."""
         return spectrum_to_rgb(self.spectra(textures), self.wavelengths)
 
-    def spectral_albedo(self, textures: dict) -> dict:
+    def spectral_albedo(self, textures: dict, basis: dict | None = None) -> dict:
         """BSDF albedo arguments for spectral variants: mean + principal-component spectra.
 
         Returns ``mean`` (W,), ``basis`` (K, W) orthonormal spectra and ``coefficients``
-        (R, R, K) with ``spectra ~= mean + coefficients @ basis`` (K = :data:`BASIS_SIZE`,
-        truncated SVD of this texture's spectra), and ``wavelengths`` [nm]. Pass them to
+        (R, R, K) with ``spectra ~= mean + coefficients @ basis``, and ``wavelengths`` [nm]. By
+        default the basis is the truncated SVD of this texture's spectra (K =
+        :data:`BASIS_SIZE`); pass ``basis`` (e.g. :meth:`state_space_basis`) to project onto a
+        fixed one, so that a renderer can keep the BSDF's spectra and update only the
+        coefficient textures between frames. Pass the result to
         :func:`decaysim.mitsuba_plugins.skin_bsdf.basis_albedo`.
         """
         spectra = self.spectra(textures)
         flat = spectra.reshape(-1, self.wavelengths.size)
+        if basis is None:
+            mean = flat.mean(axis=0)
+            vectors = np.linalg.svd(flat - mean, full_matrices=False)[2][:BASIS_SIZE]
+        else:
+            mean, vectors = basis["mean"], basis["basis"]
+        coefficients = (flat - mean) @ vectors.T
+        return {"wavelengths": self.wavelengths, "mean": mean, "basis": vectors,
+                "coefficients": coefficients.reshape(spectra.shape[:-1] + (vectors.shape[0],))}
+
+    def state_space_basis(self, size: int = STATE_BASIS_SIZE) -> dict:
+        """A fixed spectral basis for every state the simulations produce: the mean and leading
+        principal components of the albedo spectra over a grid of the per-texel fields
+        (blanched to fully pooled blood, no to full oxygen, dry to fresh, intact to fully
+        degraded haemoglobin). Returns ``mean`` (W,), ``basis`` (size, W), ``residual`` [-]
+        (largest reconstruction error over the grid)."""
+        s, o, m, met, sulf = np.meshgrid(np.linspace(0, 1, 6), np.linspace(0, 1, 5),
+                                         np.linspace(0.1, 1, 4), np.linspace(0, 1, 5),
+                                         np.linspace(0, 0.4, 3), indexing="ij")
+        keep = met + sulf <= 1.0
+        grid = {"haemoglobin_saturation": s[keep], "oxygen_saturation": o[keep], "moisture": m[keep],
+                "methaemoglobin_fraction": met[keep], "sulfhaemoglobin_fraction": sulf[keep]}
+        flat = self.spectra(grid)
         mean = flat.mean(axis=0)
-        _, _, vt = np.linalg.svd(flat - mean, full_matrices=False)
-        basis = vt[:BASIS_SIZE]
-        coefficients = (flat - mean) @ basis.T
-        return {"wavelengths": self.wavelengths, "mean": mean, "basis": basis,
-                "coefficients": coefficients.reshape(spectra.shape[:-1] + (basis.shape[0],))}
+        vectors = np.linalg.svd(flat - mean, full_matrices=False)[2][:size]
+        residual = np.abs((flat - mean) - (flat - mean) @ vectors.T @ vectors).max()
+        return {"mean": mean, "basis": vectors, "residual": float(residual)}

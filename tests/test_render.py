@@ -58,3 +58,43 @@ def test_mitsuba_texture_lookup_matches_texture_operator(arm_body):
     assert valid.sum() > 300
     assert np.median(error) < 2 * np.linalg.norm(slope) * texel_world
     assert np.quantile(error, 0.9) < 8 * np.linalg.norm(slope) * texel_world
+
+
+def test_frames_agree_between_rgb_and_spectral_variants(arm_body):
+    """The same simulated textures render to the same skin colour in both variants."""
+    from decaysim.compare import delta_e00, rgb_to_lab
+    from decaysim.render import FrameRenderer
+    from decaysim.skin_appearance import SkinAppearance
+
+    appearance = SkinAppearance()
+    R = 64
+    ramp = np.linspace(0.0, 1.0, R)[None, :].repeat(R, 0)
+    textures = {"haemoglobin_saturation": ramp, "oxygen_saturation": 1.0 - ramp,
+                "moisture": np.full((R, R), 0.8), "methaemoglobin_fraction": 0.3 * ramp}
+    means = []
+    try:
+        for variant in ("llvm_ad_rgb", "llvm_ad_spectral"):
+            mitsuba(variant)
+            image = FrameRenderer(arm_body, appearance, R, (64, 48), 64).render(textures, seed=1)
+            hit = image[..., -1] > 0          # depth AOV: pixels that see the skin
+            means.append(image[hit][:, :3].mean(0))
+    finally:
+        mitsuba("llvm_ad_rgb")
+    assert hit.sum() > 200
+    assert float(delta_e00(rgb_to_lab(means[0]), rgb_to_lab(means[1]))) <= 2.0
+
+
+def test_state_space_basis_reconstructs_simulated_spectra():
+    from decaysim.skin_appearance import SkinAppearance
+
+    appearance = SkinAppearance()
+    basis = appearance.state_space_basis()
+    assert basis["residual"] <= 0.01
+    rng = np.random.default_rng(5)
+    met = rng.uniform(0, 0.8, (8, 8))
+    textures = {"haemoglobin_saturation": rng.uniform(0, 1, (8, 8)), "oxygen_saturation": rng.uniform(0, 1, (8, 8)),
+                "moisture": rng.uniform(0.1, 1, (8, 8)), "methaemoglobin_fraction": met,
+                "sulfhaemoglobin_fraction": rng.uniform(0, 0.2, (8, 8))}
+    projected = appearance.spectral_albedo(textures, basis)
+    rebuilt = projected["mean"] + projected["coefficients"] @ projected["basis"]
+    assert np.abs(rebuilt - appearance.spectra(textures)).max() <= 0.015
