@@ -1,6 +1,5 @@
 """Simulation fields -> skin albedo: blood mapping, forensic plausibility, table accuracy."""
 
-import importlib
 
 import colour
 import numpy as np
@@ -84,12 +83,11 @@ def test_rgb_albedo_is_the_integrated_spectrum(appearance):
 
 @pytest.fixture
 def spectral_bsdf():
+    mitsuba("llvm_ad_spectral")  # (re)registers the plugins for the spectral variant
     from decaysim.mitsuba_plugins import skin_bsdf
 
-    mitsuba("llvm_ad_spectral")
-    yield importlib.reload(skin_bsdf)
+    yield skin_bsdf
     mitsuba("llvm_ad_rgb")
-    importlib.reload(skin_bsdf)
 
 
 def test_spectral_basis_texture_reproduces_texel_spectra(appearance, spectral_bsdf):
