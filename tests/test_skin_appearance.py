@@ -1,6 +1,5 @@
 """Simulation fields -> skin albedo: blood mapping, forensic plausibility, table accuracy."""
 
-
 import colour
 import numpy as np
 import pytest
