@@ -20,6 +20,7 @@ from scipy import ndimage
 
 from .io import atomic_savez
 from .meshing import TetMesh, tet_signed_volumes
+from .raster import texels_in_boxes
 from .surface import SurfaceMesh
 
 BODY_FORMAT_VERSION = 1
@@ -279,15 +280,7 @@ def rasterize_uv(uv: np.ndarray, faces: np.ndarray, resolution: int):
     # Texel space: x = u * R - 1/2, y = (1 - v) * R - 1/2, so texel (i, j) has centre (j, i).
     pts = np.stack([uv[:, 0] * resolution - 0.5, (1.0 - uv[:, 1]) * resolution - 0.5], axis=1)
     tri = pts[faces]
-    lo = np.clip(np.ceil(tri.min(axis=1) - 1e-9), 0, resolution - 1).astype(np.int64)
-    hi = np.clip(np.floor(tri.max(axis=1) + 1e-9), 0, resolution - 1).astype(np.int64)
-    size = np.maximum(hi - lo + 1, 0)
-    counts = size[:, 0] * size[:, 1]
-    face = np.repeat(np.arange(len(faces)), counts)
-    local = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    width = size[face, 0]
-    x = lo[face, 0] + local % width
-    y = lo[face, 1] + local // width
+    face, x, y = texels_in_boxes(tri.min(axis=1), tri.max(axis=1), resolution)
     bary = barycentric_2d(np.stack([x, y], axis=1).astype(np.float64), tri[face])
     inside = (bary >= -1e-9).all(axis=1)
     texel = y[inside] * resolution + x[inside]

@@ -16,6 +16,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
+from .raster import texels_in_boxes
+
 # Direction k is axis k // 2 with sign +1 for even k, -1 for odd k. (u, v) axes with u x v = d,
 # so a face facing d projects counter-clockwise.
 _DIRECTIONS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
@@ -83,14 +85,7 @@ def rasterize(uvs: np.ndarray, uv_faces: np.ndarray, resolution: int) -> tuple[n
     Returns (pixel, face): flat pixel indices (row-major, v rows) and the face covering each.
     """
     tri = uvs[uv_faces] * resolution - 0.5                 # pixel-centre coordinates
-    lo = np.clip(np.ceil(tri.min(axis=1)), 0, resolution - 1).astype(np.int64)
-    hi = np.clip(np.floor(tri.max(axis=1)), 0, resolution - 1).astype(np.int64)
-    size = np.maximum(hi - lo + 1, 0)
-    count = size[:, 0] * size[:, 1]
-    face = np.repeat(np.arange(len(uv_faces)), count)
-    local = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
-    px = lo[face, 0] + local % np.maximum(size[face, 0], 1)
-    py = lo[face, 1] + local // np.maximum(size[face, 0], 1)
+    face, px, py = texels_in_boxes(tri.min(axis=1), tri.max(axis=1), resolution)
     p = np.stack([px, py], axis=1).astype(float)
     a, b, c = tri[face, 0], tri[face, 1], tri[face, 2]
 

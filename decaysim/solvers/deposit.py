@@ -30,6 +30,7 @@ import numpy as np
 
 from ..atlas import MaterialAtlas
 from ..body import barycentric, barycentric_2d
+from ..raster import texels_in_boxes
 from ..surface import SurfaceMesh
 
 SPLAT_SIZE = 64
@@ -315,14 +316,8 @@ class Depositor:
         valid = np.arange(_MAX_POLY)[None] < poly.count[:, None]
         px = np.where(valid, poly.uv[..., 0] * R - 0.5, np.nan)
         py = np.where(valid, (1.0 - poly.uv[..., 1]) * R - 0.5, np.nan)
-        lo = np.clip(np.ceil(np.stack([np.nanmin(px, 1), np.nanmin(py, 1)], 1) - 1e-9), 0, R - 1).astype(np.int64)
-        hi = np.clip(np.floor(np.stack([np.nanmax(px, 1), np.nanmax(py, 1)], 1) + 1e-9), 0, R - 1).astype(np.int64)
-        extent = np.maximum(hi - lo + 1, 0)
-        count = extent[:, 0] * extent[:, 1]
-        pid = np.repeat(np.arange(len(count)), count)
-        local = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
-        col = lo[pid, 0] + local % np.maximum(extent[pid, 0], 1)
-        row = lo[pid, 1] + local // np.maximum(extent[pid, 0], 1)
+        pid, col, row = texels_in_boxes(np.stack([np.nanmin(px, 1), np.nanmin(py, 1)], 1),
+                                        np.stack([np.nanmax(px, 1), np.nanmax(py, 1)], 1), R)
         texel = row * R + col
         own = atlas.texel_face.ravel()[texel] == poly.face[pid]
         pid, texel, row, col = pid[own], texel[own], row[own], col[own]
