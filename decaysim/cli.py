@@ -140,6 +140,13 @@ def cmd_validate(args) -> int:
         summary["subjects"] = len(result["subjects"])
         if plot:
             summary["plot"] = str(plot)
+    elif args.what == "all":
+        from .validation import run_all
+
+        result = run_all(args.out or "decaysim-output/validation")
+        summary = {"passed": result["passed"], "failed": result["failed"],
+                   "forensic_table": result["forensic_table"],
+                   "report": str(Path(args.out or "decaysim-output/validation") / "report.md")}
     else:
         from .colorchecker import validate_colorchecker
 
@@ -268,10 +275,10 @@ def make_parser() -> argparse.ArgumentParser:
     weather.set_defaults(func=cmd_weather)
 
     validate = commands.add_parser("validate", help="compare the models with measured data")
-    validate.add_argument("what", choices=("skin-spectra", "colorchecker"))
+    validate.add_argument("what", choices=("skin-spectra", "colorchecker", "all"))
     validate.add_argument("csv", nargs="?", help="reflectance CSV (NIST layout); default: the "
                           "NIST forearm data in ../shared/data")
-    validate.add_argument("--out", help="folder for plots")
+    validate.add_argument("--out", help="folder for the report and plots")
     validate.add_argument("--spp", type=int, default=64, help="samples per pixel (colorchecker)")
     validate.add_argument("--json", action="store_true", help="print one JSON object")
     validate.set_defaults(func=cmd_validate)

@@ -15,6 +15,10 @@ GRAVITY = (-1.0, 0.0, 0.0)          # the blob lies on its side: blood pools at 
 DT = LivorParams().time_step
 TURN = Rotation.from_euler("z", 180, degrees=True).as_matrix()   # about the blob's long axis
 SNAPSHOTS = {"2h": 2 * HOUR, "8h": 8 * HOUR, "12.5h": 12.5 * HOUR}
+# F17 Table 5.1's lambda_h (0.08/min): blood pools within the first hour, as in the thesis'
+# figures, so the turning and pressure tests see developed livor at the thesis' times (Fig. 34).
+# The package default is slower, calibrated to the forensic onset (visible after 20 min).
+THESIS = LivorParams(transport_rate=0.08 / MINUTE)
 
 
 def total(state):
@@ -32,8 +36,8 @@ def boundary_saturation(solver, state):
 
 @pytest.fixture(scope="module")
 def blob_run(blob_body):
-    """A full default run to 12.5 h, checking the invariants at every step."""
-    solver = LivorMortis(blob_body, gravity=GRAVITY)
+    """A full run with the thesis' parameters to 12.5 h, checking the invariants at every step."""
+    solver = LivorMortis(blob_body, params=THESIS, gravity=GRAVITY)
     state = BodyState.at_rest(blob_body)
     solver.initialise(state)
     initial = copy.deepcopy(state)
@@ -179,7 +183,7 @@ def test_pressure_blanches_before_fixation_only(blob_body, blob_run):
 
 
 def test_support_plane_blanches_contact(blob_body):
-    solver = LivorMortis(blob_body, gravity=GRAVITY)
+    solver = LivorMortis(blob_body, params=THESIS, gravity=GRAVITY)
     state = BodyState.at_rest(blob_body)
     solver.initialise(state)
     solver.add_pressure(SupportPlane(normal=(1.0, 0.0, 0.0), falloff=0.01, contact=0.004))

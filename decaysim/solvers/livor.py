@@ -25,6 +25,7 @@ from typing import ClassVar
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse._sparsetools import csr_matvec as _csr_matvec
 
 from ..config import check_range, validate_ranges
 from ..io import write_exr
@@ -70,7 +71,12 @@ class LivorParams:
         time_step: default step for :meth:`LivorMortis.advance` [s]; Table 5.1 [1e-4, 1] min,
             1/3 min.
         transport_rate: lambda_h, share of a node's capacity that may leave it per time
-            [1/s]; Table 5.1 [1e-6, 0.99] per min, 0.08 per min (F17 prints "m/min"; it is a rate).
+            [1/s]; Table 5.1 [1e-6, 0.99] per min (F17 prints "m/min"; it is a rate). F17 uses
+            0.08 per min, which makes livor visible (dE00 > 3 on the dependent skin) 2 min after
+            death on the ``test`` arm; the default 0.0025 per min is calibrated to the forensic
+            onset (visible after 20 min - 2 h, shifting until about 6 h; Madea 2016), see
+            ``validation/livor_forensic.toml``. Pooling is per edge hop, so it also depends on
+            the tet spacing.
         oxygen_decline_rate: lambda_o, decline of the oxygen tension rho [mmHg/s]; Table 5.1
             [1e-10, 1e-3] with value 1e-6. F17 prints the unit mmHg/min, but then rho would fall
             by 7e-4 mmHg in the 11 h in which F17 reports complete deoxygenation; read per
@@ -90,7 +96,7 @@ class LivorParams:
 
     total_blood: float = 5000.0
     time_step: float = MINUTE / 3.0
-    transport_rate: float = 0.08 / MINUTE
+    transport_rate: float = 0.0025 / MINUTE
     oxygen_decline_rate: float = 1e-3
     initial_oxygen_tension: float = 40.0
     haematocrit: float = 0.45
@@ -308,6 +314,13 @@ def _transfer(W: sp.csr_matrix, WT: sp.csr_matrix, out: np.ndarray, preference: 
     return inflow * scale, share * (W @ (preference * scale))
 
 
+def _matvec(A: sp.csr_matrix, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``y = A @ x`` into ``y`` (scipy's own CSR kernel, so bitwise equal to ``A @ x``)."""
+    y.fill(0.0)
+    _csr_matvec(A.shape[0], A.shape[1], A.indptr, A.indices, A.data, x, y)
+    return y
+
+
 def _pair_matrix(rows, cols, weights, n) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     """(W, W^T) CSR for directed edge weights."""
     W = sp.csr_matrix((weights, (rows, cols)), shape=(n, n))
@@ -511,29 +524,77 @@ class LivorMortis:
         c = self.capacity
         h = np.array(state.node_haemoglobin, dtype=np.float64)
         f = np.array(state.node_fixed_haemoglobin, dtype=np.float64)
+        limit = self.mobile_limit(f)      # f changes only in _fix, after its last use
+        work = self._work_buffers()
 
-        h = self._press_out(h, f)
+        h = self._press_out(h, f, limit)
         # 5.3-5.5 with 5.9. Erratum: F17 5.9 reads delta = a - h + min(0, a - c - f), which is
         # negative for any a < c without fixed haemoglobin; fixed haemoglobin may fill the
         # pressed-out capacity c - a, so the mobile space is min(a, c - f) - h.
-        space = np.maximum(self.mobile_limit(f) - h, 0.0)
+        space = np.maximum(np.subtract(limit, h, out=work[0]), 0.0, out=work[0])
         # Rate-limited form of 5.4 (F17 writes dt min(lambda c, h), mixing a rate and an amount).
-        out = np.minimum(dt * p.transport_rate * c, h)
-        inflow, outflow = _transfer(self._grav_W, self._grav_WT, out, space, space)
-        h = np.maximum(h + inflow - outflow, 0.0)
+        out = np.minimum(self._rate_times_capacity("transport", dt * p.transport_rate), h, out=work[1])
+        inflow, outflow = self._flow(self._grav_W, self._grav_WT, out, space, space, 0.0, work[2:])
+        h += inflow
+        h -= outflow
+        np.maximum(h, 0.0, out=h)
 
         leak_time = min(dt, state.time + dt - p.fixation_onset)
         if leak_time > 0:
-            h, f = self._fix(h, f, leak_time)
+            f = self._fix(h, f, leak_time, limit, work)   # updates h in place
 
         # 5.6-5.8: rho falls linearly; the tension follows the fill (5.7) but can only fall:
         # 5.7 alone raises the saturation of pooling nodes, i.e. it creates oxygen post mortem.
         rho = max(p.initial_oxygen_tension - p.oxygen_decline_rate * (state.time + dt), 0.0)
-        tension = rho * (h + f) / self._capacity_safe
-        state.node_oxygen_pressure = np.minimum(state.node_oxygen_pressure, tension)
+        tension = np.add(h, f)
+        tension *= rho
+        tension /= self._capacity_safe
+        state.node_oxygen_pressure = np.minimum(state.node_oxygen_pressure, tension, out=tension)
         state.node_haemoglobin, state.node_fixed_haemoglobin = h, f
 
-    def _press_out(self, h: np.ndarray, f: np.ndarray) -> np.ndarray:
+    # ----------------------------------------------------------------- step kernels
+    def _work_buffers(self) -> list[np.ndarray]:
+        """Reused per-node scratch arrays of a step (no per-step allocations, no page faults)."""
+        n = self.body.n_nodes
+        if getattr(self, "_work", None) is None or len(self._work[0]) != n:
+            self._work = [np.empty(n) for _ in range(8)]
+            self._excess_floor = EXCESS_TOLERANCE * self.capacity
+        return self._work
+
+    def _rate_times_capacity(self, name: str, rate: float) -> np.ndarray:
+        """``rate * capacity`` (cached per rate: the same dt every step)."""
+        cache = self.__dict__.setdefault("_rate_cache", {})
+        hit = cache.get(name)
+        if hit is None or hit[0] != rate:
+            hit = cache[name] = (rate, rate * self.capacity)
+        return hit[1]
+
+    @staticmethod
+    def _flow(W, WT, out, preference, space, self_weight, work):
+        """:func:`_transfer` with scratch arrays ``work`` (>= 5): the same arithmetic, in place.
+
+        Returns (inflow, outflow), views of ``work``, valid until the next call.
+        """
+        edge_total, share, inflow, outflow, mask = work[0], work[1], work[2], work[3], work[4]
+        _matvec(W, preference, edge_total)
+        if self_weight > 0.0:            # weights and preferences >= 0: total > 0 everywhere
+            np.add(edge_total, self_weight, out=share)
+            np.divide(out, share, out=share)
+        else:
+            share.fill(0.0)
+            np.divide(out, edge_total, out=share, where=np.greater(edge_total, 0.0, out=mask.view(bool)[:len(out)]))
+        _matvec(WT, share, inflow)
+        inflow *= preference
+        overflow = np.greater(inflow, space, out=mask.view(bool)[:len(out)])
+        if not overflow.any():
+            return inflow, np.multiply(share, edge_total, out=outflow)
+        scale = np.divide(space, inflow, out=np.ones_like(space), where=overflow)
+        inflow *= scale
+        _matvec(W, preference * scale, outflow)
+        outflow *= share
+        return inflow, outflow
+
+    def _press_out(self, h: np.ndarray, f: np.ndarray, limit: np.ndarray | None = None) -> np.ndarray:
         """Push haemoglobin above the available capacity out of pressed nodes (F17 5.9-5.10).
 
         The excess moves along edges leaving the node in its push direction q, in proportion to
@@ -544,7 +605,11 @@ class LivorMortis:
         space stays in its node and is pushed again next step.
         """
         n, c = self.body.n_nodes, self.capacity
-        limit = self.mobile_limit(f)
+        limit = self.mobile_limit(f) if limit is None else limit
+        # Quick exit (the common case): max(h - limit, 0) <= tol c everywhere, as below.
+        self._work_buffers()
+        if not (h - limit > self._excess_floor).any():
+            return h
         excess = np.maximum(h - limit, 0.0)
         excess[excess <= EXCESS_TOLERANCE * c] = 0.0
         if not excess.any():
@@ -571,7 +636,8 @@ class LivorMortis:
         moved = deposit.sum() / excess.sum()
         return np.maximum(h - excess * moved + deposit, 0.0)
 
-    def _fix(self, h: np.ndarray, f: np.ndarray, dt: float):
+    def _fix(self, h: np.ndarray, f: np.ndarray, dt: float, limit: np.ndarray | None = None,
+             work: list[np.ndarray] | None = None):
         """Fixation of hypostasis (F17 5.11-5.14) over ``dt`` [s].
 
         A node loses L = min(dt lambda_f c, h) of mobile haemoglobin (5.12 erratum: all of it
@@ -579,13 +645,25 @@ class LivorMortis:
         v_ij = (delta_j / c_j)(1 - |p_j - p_i| / L_i) (5.14; F17 weighs the absolute space
         delta_j against v_ii = 1, which depends on the mesh resolution, so the relative space
         is used). Leak that does not fit into j is fixed at i.
+
+        With ``work`` (scratch arrays, from :meth:`step`) ``h`` is updated in place and the new
+        ``f`` returned; without, returns the new ``(h, f)``.
         """
-        leak = np.minimum(dt * self.params.fixation_rate * self.capacity, h)
+        in_place = work is not None
+        work = work if in_place else [np.empty_like(h) for _ in range(8)]
+        limit = self.mobile_limit(f) if limit is None else limit
+        leak = np.minimum(self._rate_times_capacity("fixation", dt * self.params.fixation_rate), h, out=work[0])
         # Space before the leak leaves: the share fixed at i stays in i's capacity.
-        space = np.maximum(self.mobile_limit(f) - h, 0.0)
-        inflow, outflow = _transfer(self._leak_W, self._leak_WT, leak,
-                                    space / self._capacity_safe, space, self_weight=1.0)
-        return h - leak, f + leak - outflow + inflow
+        space = np.maximum(np.subtract(limit, h, out=work[1]), 0.0, out=work[1])
+        preference = np.divide(space, self._capacity_safe, out=work[7])
+        inflow, outflow = self._flow(self._leak_W, self._leak_WT, leak, preference, space, 1.0, work[2:7])
+        f = f + leak
+        f -= outflow
+        f += inflow
+        if in_place:
+            h -= leak
+            return f
+        return h - leak, f
 
     def advance(self, state, duration: float, dt: float | None = None) -> None:
         """Step ``state`` forward by ``duration`` [s] in steps of ``dt`` (default params.time_step)."""

@@ -1,0 +1,107 @@
+"""Validation suite (issue 8): every thesis claim and the forensic timings, on the test presets.
+
+The whole suite runs once (module fixture, ``run_all``); each claim is one test that checks
+the threshold fixed in advance (from the thesis' wording or the forensic literature, stated
+here and in the report) and that the simulation meets it.
+"""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from decaysim.validation import run_all
+from decaysim.validation.common import claim
+from decaysim.validation.forensic import first_time_above, time_from_which_below
+
+# claim name -> threshold, as the report states it.
+THRESHOLDS = {
+    # livor mortis, F17 5.5 (Figs. 29-35)
+    "livor.dependent_side": "> 0",                     # pink below, pale above the value at death
+    "livor.sinks_along_gravity": ">= 0.9",             # centroid moves along gravity (cosine)
+    "livor.patchy_then_confluent": ">= 2",             # variance 30 min / 6 h, dependent skin
+    "livor.turn_before_fixation": ">= 0.8",            # "all haemoglobin moved"
+    "livor.turn_during_fixation": "in (0.05, 0.5)",    # "only a slight reallocation"
+    "livor.turn_after_fixation": "< 1",                # dE00: no visible change
+    "livor.press_before_fixation": "> 3",              # dE00: clearly visible blanching
+    "livor.press_after_fixation": "< 1",               # dE00: no blanching
+    "livor.oxygen_never_rises": "<= 0",                # mmHg per step
+    "livor.deoxygenated_when_fixed": "<= 0.01",        # saturation at 12 h
+    # forensic timings and the Lab trajectory of livor
+    "forensic.livor_visible": "in [20, 120]",          # min (Madea 2016; Saukko & Knight 2016)
+    "forensic.livor_fixed": "in [8, 12]",              # h (same sources)
+    "forensic.trajectory_a_rises": "> 0",
+    "forensic.trajectory_L_falls": "< 0",
+    "forensic.trajectory_hue_to_purple": "in (0, 180)",
+    # mummification, F17 6.8 (Figs. 46-52, 55-60)
+    "mummification.fingers_dry_first": ">= 0.2",       # moisture forearm - fingers at 70 % water
+    "mummification.volume_follows_moisture": "<= 0.05",
+    "mummification.skin_wrinkles": ">= 0.05",          # skin / volume surface area ratio rise
+    "mummification.bones_fixed": "< 1e-09",
+    "shading.darkens": "<= -3",                        # L* of blood-deprived skin
+    "shading.browns": "in [30, 90]",                   # hue angle of the brown sector [deg]
+    "shading.fingers_first": "> 1",
+    "shading.pooled_darker": ">= 1",                   # L*
+    # weathering, F17 4.5 (Figs. 15-19)
+    "weathering.uniform_deposit_size": "<= 0.05",      # CoV of the world area per deposit
+    "weathering.rust_below_top": "< 0.5",              # rust centroid height / prop height
+}
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("validation")
+    return out, run_all(out)
+
+
+@pytest.fixture(scope="module")
+def claims(report):
+    return {c["name"]: c for c in report[1]["claims"]}
+
+
+@pytest.mark.parametrize("name", sorted(THRESHOLDS))
+def test_claim_meets_its_threshold(claims, name):
+    c = claims[name]
+    assert c["threshold"] == THRESHOLDS[name]
+    assert c["passed"], (name, c["value"], c["threshold"], c["units"], c["details"])
+
+
+def test_blanching_during_fixation_is_partial(claims):
+    """Fig. 35c: more than a JND, less than before fixation (the upper limit is that value)."""
+    during, before = claims["livor.press_during_fixation"], claims["livor.press_before_fixation"]
+    assert during["threshold"] == f"in (1, {before['value']:g})"
+    assert during["passed"], during
+
+
+def test_forensic_timings_of_the_default_parameters(report):
+    """The default livor parameters give forensic timings (visible 20 min-2 h, fixed 8-12 h)."""
+    rows = report[1]["forensic_table"]
+    assert [row["range_h"] for row in rows] == [[1 / 3, 2.0], [8.0, 12.0]]
+    assert all(row["inside"] for row in rows), rows
+
+
+def test_report_files(report):
+    out, result = report
+    assert set(THRESHOLDS) | {"livor.press_during_fixation"} == {c["name"] for c in result["claims"]}
+    text = (out / "report.md").read_text()
+    for c in result["claims"]:
+        assert f"`{c['name']}`" in text
+        if c["picture"]:
+            assert (out / c["picture"]).stat().st_size > 0 and f"]({c['picture']})" in text
+    back = json.loads((out / "report.json").read_text())
+    assert back["passed"] + back["failed"] == len(result["claims"])
+    assert result["seconds"] < 300
+
+
+def test_claim_records_and_timing_helpers():
+    ok = claim("x", "c", 2.0, (">", 1.0), "1")
+    assert ok["passed"] and ok["threshold"] == "> 1"
+    assert not claim("x", "c", math.nan, ("<", 1.0), "1")["passed"]
+    assert claim("x", "c", 0.5, ("between", (0.0, 1.0)), "1")["threshold"] == "in (0, 1)"
+    t = np.arange(5.0)
+    assert first_time_above(t, [0, 1, 4, 2, 5], 3) == 2.0
+    assert math.isnan(first_time_above(t, [0, 1, 2, 2, 1], 3))
+    assert time_from_which_below(t, [5, 0.5, 2, 0.5, 0.1], 1) == 3.0
+    assert time_from_which_below(t, [0, 0, 0, 0, 0], 1) == 0.0
+    assert math.isnan(time_from_which_below(t, [0, 0, 0, 0, 2], 1))
