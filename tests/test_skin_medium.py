@@ -1,6 +1,7 @@
 """Chromophore medium: weights reproduce the model's dermal absorption; grid sampling of tet fields."""
 
 import numpy as np
+import pytest
 
 from decaysim.backend import mitsuba
 from decaysim.skin_optics import SkinState, skin_layers
@@ -36,3 +37,73 @@ def test_node_field_sampling_is_exact_for_linear_fields(blob_body):
     np.testing.assert_allclose(grid[inside], expected[inside], rtol=1e-9)
     outside = ((xx / 0.05) ** 2 + (yy / 0.05) ** 2 + (zz / 0.15) ** 2) > 1.2
     assert np.all(grid[outside] == 0.0)
+
+
+# Acceptance: a thick, wide slab of the medium under uniform light reflects what the
+# adding-doubling model predicts for the same dermis. Rendered per narrow band (specfilm, 2 nm):
+# Mitsuba's volpath has no spectral MIS, so in an RGB render each path carries 4 wavelengths
+# spread over 360-830 nm with the hero's free flights; with mu_s differing 2x between blue and
+# red the other wavelengths' weights are heavy-tailed products over hundreds of events (an
+# unbiased estimate whose typical value is far too low: the earlier RGB test's dark red). Its
+# Russian roulette caps the survival probability at 0.99: at single-scattering albedo near 1
+# the survivors' weights grow like (albedo/0.99)^n, heavy-tailed too (red ~0.01-0.1 low). So
+# roulette is off and max_depth is where the path weight albedo^depth < 1e-4 (truncation bias
+# below that). Blood 0.2 keeps the albedo (0.82, 0.83, 0.987 in the bands) and so the runtime
+# moderate; red still has the long transport (about 1 mm).
+# (Checked off-test with roulette disabled, max_depth 2900, blood 0.1 at 650 nm, albedo 0.995:
+# 0.4577 +- 0.0014 vs the model's 0.4580.) The camera is orthographic and looks along the normal,
+# so by reciprocity a pixel is the total (specular + diffuse) reflectance for collimated normal
+# incidence, ``r_collimated``; 40 mm of dermis is semi-infinite (identical for n_below 1 or 1.4)
+# and the 1 m wide slab has no lateral leakage.
+SLAB_BANDS_NM = (450.0, 550.0, 620.0)
+SLAB_SPP = {450.0: 64, 550.0: 64, 620.0: 64}
+
+
+def _slab_reflectance(mi, state, band_nm, spp, depth, width=1000.0, thickness=40.0, res=16):
+    """Mean and standard error [-] of the slab's pixels in a 2 nm band (scene in mm)."""
+    weights = {k: np.full((2, 2, 2), float(v)) for k, v in skin_medium.chromophore_weights(state).items()}
+    lo, hi = [-width / 2, -width / 2, -thickness], [width / 2, width / 2, 0.0]
+    band = {"type": "regular", "wavelength_min": band_nm - 1.0, "wavelength_max": band_nm + 1.0,
+            "values": "1, 1"}
+    T = mi.ScalarTransform4f
+    scene = mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": "volpath", "max_depth": depth, "rr_depth": depth},
+        "sensor": {"type": "orthographic",
+                   "to_world": T().look_at(origin=[0, 0, 10], target=[0, 0, 0], up=[0, 1, 0])
+                   @ T().scale([10.0, 10.0, 1.0]),  # 20 mm x 20 mm at the slab's centre
+                   "film": {"type": "specfilm", "width": res, "height": res, "band": band,
+                            "rfilter": {"type": "box"}},
+                   "sampler": {"type": "independent", "sample_count": spp}},
+        "light": {"type": "constant", "radiance": {"type": "uniform", "value": 1.0}},
+        "slab": {"type": "cube", "bsdf": {"type": "dielectric", "int_ior": 1.4, "ext_ior": 1.0},
+                 "to_world": T().translate([0, 0, -thickness / 2])
+                 @ T().scale([width / 2, width / 2, thickness / 2]),
+                 "interior": skin_medium.medium_dict(weights, lo, hi, state, unit_cm=0.1)},
+    })
+    pixels = np.asarray(mi.render(scene, seed=int(band_nm))).ravel() / 2.0  # band integral: 2 nm
+    return pixels.mean(), pixels.std(ddof=1) / np.sqrt(pixels.size)
+
+
+@pytest.fixture
+def spectral_mi():
+    mi = mitsuba("llvm_ad_spectral")
+    yield mi
+    mitsuba("llvm_ad_rgb")
+
+
+def test_thick_slab_matches_adding_doubling(spectral_mi):
+    from decaysim.skin_optics import Layer, layered_rt
+
+    state = SkinState(blood_fraction=0.2)
+    for band in SLAB_BANDS_NM:
+        wl = np.linspace(band - 1.0, band + 1.0, 5)
+        dermis = skin_layers(state, wl)[1]
+        albedo = np.max(dermis.mu_s / (dermis.mu_s + dermis.mu_a))
+        depth = int(np.ceil(np.log(1e-4) / np.log(albedo)))  # roulette off; weight albedo^depth < 1e-4
+        mean, se = _slab_reflectance(spectral_mi, state, band, SLAB_SPP[band], depth)
+        model = layered_rt([dermis._replace(thickness=np.full(wl.shape, 40.0))],
+                           n_below=1.0).r_collimated.mean()
+        print(f"{band:.0f} nm: medium {mean:.4f} +- {3 * se:.4f} (3 sigma), model {model:.4f}")
+        assert 3 * se < 0.012, (band, se)
+        assert abs(mean - model) <= 0.02, (band, mean, model, se)

@@ -4,7 +4,12 @@ Import after the variant is set (``decaysim.backend.mitsuba``); importing regist
 For true subsurface renders inside the skin boundary (DESIGN 4: the BSDF is the fast path, the
 medium the film-quality path): attach it as the ``interior`` medium of the skin shape, whose
 BSDF is a ``dielectric`` (``int_ior`` = 1.4) or ``roughdielectric`` coat, and render with
-``volpath``.
+``volpath``. Its estimates are unbiased but heavy-tailed here (typical values too dark, most in
+the red): it has no spectral MIS (the 4 wavelengths of a path, spread over 360-830 nm, share the
+hero's free flights while mu_s differs 2x blue to red) and its Russian roulette caps survival at
+0.99 (weights grow like (albedo/0.99)^n at dermal red albedo ~0.99-0.998). For reference values
+render narrow bands (``specfilm``) with ``rr_depth`` = ``max_depth`` = log(1e-4)/log(albedo), as
+``tests/test_skin_medium.py`` does.
 
 Absorption is linear in chromophore weights: ``mu_a(x, lambda) = sum_k w_k(x) eps_k(lambda)``
 [1/cm], with the weights from :func:`chromophore_weights` (the dermal absorption of
@@ -148,7 +153,8 @@ class SkinMedium(mi.Medium):
         self.weight_max = [mi.Float(w.max()) for w in self.weights]
         dr.make_opaque(self.unit_cm, *self.weight_max)
         bbox = self.weights[0].bbox()
-        self.bbox_min, self.bbox_max = mi.ScalarPoint3f(bbox.min), mi.ScalarPoint3f(bbox.max)
+        self.bbox_min = [float(v) for v in bbox.min]
+        self.bbox_max = [float(v) for v in bbox.max]
         self.m_is_homogeneous = False
         self.m_has_spectral_extinction = True
 
@@ -174,12 +180,20 @@ class SkinMedium(mi.Medium):
             sigma_a += weight.eval_1(it, active) * eps.eval(si, active)
         sigma_s = self.scattering.eval(si, active) * self.unit_cm
         sigma_t = sigma_a * self.unit_cm + sigma_s
-        sigma_n = self.get_majorant(mei, active) - sigma_t
+        # Null density >= 0: the majorant and sigma_t round differently (float32), and a
+        # negative sigma_n turns the null-collision weights of volpath(mis) into NaN/garbage.
+        sigma_n = dr.maximum(self.get_majorant(mei, active) - sigma_t, 0.0)
         return sigma_s, sigma_n, sigma_t
 
     def intersect_aabb(self, ray):
-        bbox = mi.BoundingBox3f(self.bbox_min, self.bbox_max)
-        return bbox.ray_intersect(ray)
+        # Slab test in plain arithmetic (as BoundingBox3f.ray_intersect): once backend.mitsuba has
+        # switched variants, ``mi.BoundingBox3f`` can be another variant's class and rejects the ray.
+        mint, maxt = -dr.inf, dr.inf
+        for a in range(3):
+            inv = dr.rcp(ray.d[a])
+            t1, t2 = (self.bbox_min[a] - ray.o[a]) * inv, (self.bbox_max[a] - ray.o[a]) * inv
+            mint, maxt = dr.maximum(mint, dr.minimum(t1, t2)), dr.minimum(maxt, dr.maximum(t1, t2))
+        return (maxt >= mint) & (maxt >= 0), mint, maxt
 
     def traverse(self, callback):
         callback.put("unit_cm", self.unit_cm, mi.ParamFlags.NonDifferentiable)
