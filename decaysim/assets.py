@@ -22,7 +22,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from decaysim.surface import SurfaceMesh
+from decaysim.surface import SurfaceMesh, vertex_normals
 from decaysim.uv_atlas import build_atlas
 
 PRESETS = ("test", "preview", "thesis")
@@ -200,14 +200,6 @@ def sdf_value_and_gradient(sdf: Sdf, p: np.ndarray, step: float) -> tuple[np.nda
 # ---------------------------------------------------------------------------------------------
 # meshing
 
-def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], cross)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-
-
 def project_to_zero_set(sdf: Sdf, v: np.ndarray, step: float, iterations: int = 3) -> np.ndarray:
     """Newton steps x -= f grad f / |grad f|^2 onto the zero set of ``sdf``."""
     for _ in range(iterations):
@@ -274,7 +266,7 @@ def mesh_sdf(sdf: Sdf, lo, hi, spacing: float, name: str, relax_passes: int = 8,
     v = project_to_zero_set(sdf, v, step)
     for _ in range(relax_passes):
         lap = adj @ v / degree[:, None] - v
-        nrm = _vertex_normals(v, f)
+        nrm = vertex_normals(v, f)
         lap -= np.einsum("ij,ij->i", lap, nrm)[:, None] * nrm
         v = project_to_zero_set(sdf, v + 0.6 * lap, step, iterations=2)
     mesh.vertices = v

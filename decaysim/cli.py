@@ -106,15 +106,31 @@ def cmd_render(args) -> int:
     from .pictures import contact_sheet, load_run, render_run, select_outputs, time_lapse
 
     width, height = (int(v) for v in args.res.lower().split("x"))
-    pngs = render_run(args.run, args.spp, (width, height), args.lights, frames=args.frames,
-                      variant=args.variant)
+    folder = Path(args.run) / "renders"
+    if args.executor == "dask":
+        from .distributed import render_distributed
+
+        manifest = render_distributed(args.run, args.frames, args.spp, (width, height), args.lights,
+                                      args.variant or "llvm_ad_rgb", args.scheduler, args.workers)
+        pngs = [Path(args.run) / f["png"] for f in manifest["frames"]]
+    else:
+        pngs = render_run(args.run, args.spp, (width, height), args.lights, frames=args.frames,
+                          variant=args.variant)
     _, manifest, _ = load_run(args.run)
     outputs = select_outputs(manifest, args.frames)
-    folder = Path(args.run) / "renders"
     if len(pngs) > 1:
         contact_sheet(pngs, outputs, folder / "contact_sheet.png")
         time_lapse(pngs, folder / "time_lapse.gif")
     _log(f"{len(pngs)} frames in {folder}")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    from .distributed import parse_param, sweep
+
+    params = dict(parse_param(p) for p in args.param)
+    sweep(args.scene, params, args.out, args.scheduler, args.workers, args.until)
+    _log(f"sweep done: {Path(args.out) / 'sweep.json'}")
     return 0
 
 
@@ -283,6 +299,16 @@ def make_parser() -> argparse.ArgumentParser:
     validate.add_argument("--json", action="store_true", help="print one JSON object")
     validate.set_defaults(func=cmd_validate)
 
+    sweep = commands.add_parser("sweep", help="run parameter variants of a scenario (dask)")
+    sweep.add_argument("scene", help="scenario file")
+    sweep.add_argument("--param", action="append", required=True,
+                       help="KEY=V1,V2,... with a dotted key path, e.g. phase.0.params.transport_rate=1e-5,2e-5")
+    sweep.add_argument("--out", required=True, help="output folder (one run folder per variant)")
+    sweep.add_argument("--until", type=float, help="stop each run at this simulated time [h]")
+    sweep.add_argument("--scheduler", help="dask scheduler address (default: a local cluster)")
+    sweep.add_argument("--workers", type=int, default=2, help="local cluster worker processes")
+    sweep.set_defaults(func=cmd_sweep)
+
     bench = commands.add_parser("bench", help="performance benchmarks")
     bench.add_argument("what", choices=("livor", "mummify", "weathering", "skin-bsdf"))
     _add_body_source(bench, with_user_meshes=False)
@@ -299,6 +325,10 @@ def make_parser() -> argparse.ArgumentParser:
     render.add_argument("--frames", type=int, nargs="+", help="output steps to render (default all)")
     render.add_argument("--variant", default=None,
                         help="Mitsuba variant, e.g. llvm_ad_spectral (default llvm_ad_rgb)")
+    render.add_argument("--executor", choices=("local", "dask"), default="local",
+                        help="render frames here, or as dask.distributed tasks")
+    render.add_argument("--scheduler", help="dask scheduler address (default: a local cluster)")
+    render.add_argument("--workers", type=int, default=2, help="local cluster worker processes")
     render.set_defaults(func=cmd_render)
 
     demo = commands.add_parser("demo", help="livor mortis and mummification of the arm, rendered")

@@ -49,6 +49,7 @@ import numpy as np
 
 from .body import LayeredBody
 from .render import DEFAULT_SKIN_RGB
+from .surface import vertex_normals
 
 DAY = 86400.0
 # Fields baked as false colour when the caller names none: the first one the last step's EXR has.
@@ -158,16 +159,6 @@ class RunFolder:
 def _summarise(steps: list[int]) -> str:
     return ", ".join(map(str, steps)) if len(steps) <= 8 else \
         f"{', '.join(map(str, steps[:4]))}, ..., {', '.join(map(str, steps[-3:]))}"
-
-
-def vertex_normals(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n, 3) unit vertex normals: sums of the incident faces' area-weighted normals."""
-    p = np.asarray(positions, dtype=np.float64)
-    face_normal = np.cross(p[faces[:, 1]] - p[faces[:, 0]], p[faces[:, 2]] - p[faces[:, 0]])
-    normals = np.zeros_like(p)
-    for k in range(3):
-        np.add.at(normals, faces[:, k], face_normal)
-    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
 
 
 def playback_time(time_s, seconds_per_day: float) -> np.ndarray:
@@ -482,7 +473,7 @@ def export_usd(run_dir, out_path, steps=None, time_codes_per_second: float = 24.
 
 # ------------------------------------------------------------------------------ Mitsuba XML
 # Mitsuba plugin -> XML element of its object class (the plugins this module writes).
-MITSUBA_TAGS = {"perspective": "sensor", "hdrfilm": "film", "gaussian": "rfilter",
+MITSUBA_TAGS = {"perspective": "sensor", "hdrfilm": "film", "box": "rfilter", "gaussian": "rfilter",
                 "independent": "sampler", "area": "emitter", "constant": "emitter",
                 "rectangle": "shape", "ply": "shape", "principled": "bsdf", "skin": "bsdf",
                 "bitmap": "texture", "path": "integrator"}

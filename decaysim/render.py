@@ -15,7 +15,7 @@ import numpy as np
 
 from .backend import mitsuba
 from .body import LayeredBody
-from .surface import SurfaceMesh
+from .surface import SurfaceMesh, vertex_normals
 
 # A neutral, light skin tone as linear sRGB reflectance; the spectral skin BSDF replaces it.
 DEFAULT_SKIN_RGB = (0.62, 0.42, 0.33)
@@ -45,16 +45,23 @@ def surface_mesh(surface: SurfaceMesh, bsdf: dict | None = None, positions: np.n
     params["faces"] = mi.UInt32(layout.faces.astype(np.uint32).ravel())
     texcoords = np.stack([layout.uv[:, 0], 1.0 - layout.uv[:, 1]], axis=1)
     params["vertex_texcoords"] = mi.Float(texcoords.astype(np.float32).ravel())
+    params["vertex_normals"] = _render_normals(surface.faces, layout.to_sim, sim_positions)
     params.update()
-    mesh.recompute_vertex_normals()
     return mesh
+
+
+def _render_normals(faces: np.ndarray, to_sim: np.ndarray, positions: np.ndarray):
+    """Flat Mitsuba array of welded, deterministic vertex normals for the render vertices."""
+    mi = mitsuba()
+    return mi.Float(vertex_normals(positions, faces)[to_sim].astype(np.float32).ravel())
 
 
 def framing_camera(bbox_min, bbox_max, resolution=(640, 480), spp=64,
                    direction=(0.35, -1.0, 0.45), fov=30.0, margin=1.08) -> dict:
     """A perspective sensor looking at the box centre from ``direction`` (z up), placed so that
     the box's projection fills the frame (``margin`` > 1 leaves a border); ``fov`` [deg] is
-    horizontal."""
+    horizontal. The box pixel filter puts each sample into exactly one pixel, so a render is
+    bitwise reproducible for a given seed (a wider filter splats with parallel atomics)."""
     bbox_min, bbox_max = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
     centre = 0.5 * (bbox_min + bbox_max)
     back = np.asarray(direction, float) / np.linalg.norm(direction)
@@ -74,7 +81,7 @@ def framing_camera(bbox_min, bbox_max, resolution=(640, 480), spp=64,
         "to_world": mi.ScalarTransform4f().look_at(
             origin=(centre + distance * back).tolist(), target=centre.tolist(), up=[0, 0, 1]),
         "film": {"type": "hdrfilm", "width": int(resolution[0]), "height": int(resolution[1]),
-                 "rfilter": {"type": "gaussian"}, "pixel_format": "rgb"},
+                 "rfilter": {"type": "box"}, "pixel_format": "rgb"},
         "sampler": {"type": "independent", "sample_count": int(spp)},
     }
 
@@ -215,6 +222,7 @@ class FrameRenderer:
                 raise ValueError(f"skin positions must be finite with shape {self.body.skin.vertices.shape}")
             layout = self.body.render_layout
             self.params["skin.vertex_positions"] = mi.Float(positions[layout.to_sim].astype(np.float32).ravel())
+            self.params["skin.vertex_normals"] = _render_normals(self.body.skin.faces, layout.to_sim, positions)
         self.params.update()
         return np.asarray(mi.render(self.scene, seed=seed))
 

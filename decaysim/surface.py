@@ -86,6 +86,20 @@ class SurfaceMesh:
         return float(np.linalg.norm(self.vertices.max(0) - self.vertices.min(0)))
 
 
+def vertex_normals(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(n, 3) unit vertex normals: sums of the incident faces' area-weighted normals.
+
+    Summed in a fixed order (``np.add.at``), so the result is bitwise reproducible, unlike a
+    parallel scatter-add; computed on welded (simulation) vertices, so UV seams shade smoothly.
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    face_normal = np.cross(p[faces[:, 1]] - p[faces[:, 0]], p[faces[:, 2]] - p[faces[:, 0]])
+    normals = np.zeros_like(p)
+    for k in range(3):
+        np.add.at(normals, faces[:, k], face_normal)
+    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+
+
 def load_obj(path: str | os.PathLike, name: str | None = None) -> SurfaceMesh:
     """Read a triangle/polygon OBJ file keeping positions and UVs separately indexed.
 

@@ -521,7 +521,6 @@ class LivorMortis:
         if state.node_haemoglobin is None:
             raise ValueError("state has no haemoglobin: call LivorMortis.initialise(state) first")
         self._update(self.orientation(state))
-        c = self.capacity
         h = np.array(state.node_haemoglobin, dtype=np.float64)
         f = np.array(state.node_fixed_haemoglobin, dtype=np.float64)
         limit = self.mobile_limit(f)      # f changes only in _fix, after its last use

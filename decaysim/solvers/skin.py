@@ -15,7 +15,10 @@ stretch constraints, then the bending constraints, are each projected as one Jac
 ``relaxation / c_j``, ``c_j`` the largest number of constraints of its kind at one of its
 vertices, so positions and multipliers stay consistent (``x = p + W grad C^T lambda``) and the
 sweep converges. The collisions (one per vertex, no conflicts) are projected last in each
-iteration, so the final positions satisfy them exactly.
+iteration, so the final positions satisfy them exactly. The sweeps run as Dr.Jit LLVM kernels
+in double precision (:class:`_Kernels`): positions stay Dr.Jit arrays through the iterations,
+and per-vertex sums gather over fixed CSR lists (no atomics), so a step is bitwise reproducible.
+The closest boundary points come from one kernel per query (:class:`_BoundaryQuery`).
 
 Deviations from F17, each for a stated reason:
 
@@ -47,10 +50,10 @@ Deviations from F17, each for a stated reason:
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from functools import cached_property
 from typing import ClassVar
 
 import numpy as np
-import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from ..config import check_range, validate_ranges
@@ -209,14 +212,369 @@ def face_normals(p: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
 
-def _scatter(rows: np.ndarray, n: int) -> sp.csr_matrix:
-    """(n, len(rows)) 0/1 matrix summing per-entry vectors into their vertices."""
-    return sp.csr_matrix((np.ones(len(rows)), (rows, np.arange(len(rows)))), shape=(n, len(rows)))
+def _csr(rows: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Entries of ``rows`` grouped by row: (order, offsets), entry order stable within a row."""
+    order = np.argsort(rows, kind="stable")
+    offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))])
+    return order, offsets
 
 
-def _apply(matrix: sp.csr_matrix, components: np.ndarray) -> np.ndarray:
-    """``matrix`` applied to each row of (3, k) ``components`` (faster than one 3-column product)."""
-    return np.stack([matrix @ c for c in components])
+def _morton_order(points: np.ndarray) -> np.ndarray:
+    """Permutation sorting ``points`` (k, 3) along a 3D Morton (Z-order) curve (10 bits per axis)."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    cells = ((points - lo) / np.maximum(hi - lo, 1e-300) * 1023.0).astype(np.uint64)
+    code = np.zeros(len(points), dtype=np.uint64)
+    for bit in range(10):
+        for axis in range(3):
+            code |= ((cells[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
+    return np.argsort(code, kind="stable")
+
+
+class _Kernels:
+    """Dr.Jit LLVM kernels of the skin solve (double precision, deterministic).
+
+    Every per-vertex sum is a gather over a precomputed CSR list of the vertex's constraints in
+    a fixed order (a symbolic loop per vertex), never a floating-point scatter-add, so results
+    are bitwise reproducible. Positions stay Dr.Jit arrays through the iterations: one kernel
+    per constraint sweep and one per vertex update (``dr.eval``). Internally the vertices are
+    renumbered along a Morton curve of the rest skin and the constraints sorted by vertex
+    (memory locality, and coherent SIMD lanes in the boundary queries); :meth:`to_dr` and
+    :meth:`to_numpy` convert between that order and the mesh order.
+    """
+
+    def __init__(self, solver):
+        from ..backend import drjit
+
+        dr = self.dr = drjit()
+        F, U = self.Float, self.UInt = dr.llvm.Float64, dr.llvm.UInt32
+        n = len(solver.mass)
+        self.n = n
+        self.perm = _morton_order(solver.body.skin.vertices)      # internal i <- mesh perm[i]
+        self.inverse = np.empty_like(self.perm)
+        self.inverse[self.perm] = np.arange(n)
+        edges, hinges = self.inverse[solver.edges], self.inverse[solver.hinges]
+        self.edge_order = np.lexsort((edges.max(axis=1), edges.min(axis=1)))
+        self.hinge_order = np.lexsort((hinges[:, 2:].max(axis=1), hinges[:, 2:].min(axis=1)))
+        edges, hinges = edges[self.edge_order], hinges[self.hinge_order]
+        u32 = lambda a: U(np.ascontiguousarray(a, dtype=np.uint32))
+        f64 = lambda a: F(np.ascontiguousarray(a, dtype=np.float64))
+        self.n_edges, self.n_hinges = len(edges), len(hinges)
+        self.e = [u32(edges[:, k]) for k in range(2)]
+        self.h = [u32(hinges[:, k]) for k in range(4)]
+        self.rest_length = f64(solver.rest_length[self.edge_order])
+        self.rest_angle = f64(solver.rest_angle[self.hinge_order])
+        self.edge_scale = f64(solver._edge_scale[self.edge_order])
+        self.hinge_scale = f64(solver._hinge_scale[self.hinge_order])
+        self.edge_mass = f64(solver._edge_mass[self.edge_order])
+        self.hinge_mass = [f64(solver._hinge_mass[k][self.hinge_order]) for k in range(4)]
+        self.inv_mass = f64(solver.inv_mass[self.perm])
+        # Per vertex and role: CSR of the constraints with the vertex in that role.
+        self.edge_csr = [self._csr(edges[:, k]) for k in range(2)]
+        self.hinge_csr = [self._csr(hinges[:, k]) for k in range(4)]
+
+    def _csr(self, rows: np.ndarray):
+        order, offsets = _csr(rows, self.n)
+        U = self.UInt
+        return (U(order.astype(np.uint32)), U(offsets[:-1].astype(np.uint32)), U(offsets[1:].astype(np.uint32)))
+
+    def edge_values(self, a: np.ndarray):
+        """Per-edge numpy values (mesh edge order) -> Dr.Jit (internal order)."""
+        return self.Float(np.ascontiguousarray(a[self.edge_order], dtype=np.float64))
+
+    def hinge_values(self, a: np.ndarray):
+        """Per-hinge numpy values (mesh hinge order) -> Dr.Jit (internal order)."""
+        return self.Float(np.ascontiguousarray(a[self.hinge_order], dtype=np.float64))
+
+    def to_dr(self, a: np.ndarray):
+        """(n, 3) numpy in mesh order -> three Dr.Jit component arrays in internal order."""
+        a = np.asarray(a, dtype=np.float64)[self.perm]
+        return [self.Float(np.ascontiguousarray(a[:, k])) for k in range(3)]
+
+    def to_numpy(self, c) -> np.ndarray:
+        """Three Dr.Jit component arrays in internal order -> (n, 3) numpy in mesh order."""
+        return np.stack([np.array(x, dtype=np.float64) for x in c], axis=1)[self.inverse]
+
+    def _vertex_sum(self, csr, sources, sign: float = 1.0, acc=None):
+        """Per vertex: ``acc + sign * sum(sources[:, entry])`` over its CSR range (fixed order)."""
+        dr, F = self.dr, self.Float
+        entry, start, end = csr
+        if acc is None:
+            acc = [dr.zeros(F, self.n) for _ in range(3)]
+
+        def body(i, ax, ay, az):
+            j = dr.gather(self.UInt, entry, i)
+            gx, gy, gz = (dr.gather(F, c, j) for c in sources)
+            if sign > 0:
+                return i + 1, ax + gx, ay + gy, az + gz
+            return i + 1, ax - gx, ay - gy, az - gz
+
+        _, ax, ay, az = dr.while_loop((self.UInt(start), *acc), lambda i, ax, ay, az: i < end, body)
+        return [ax, ay, az]
+
+    def stretch(self, q, lam, alpha):
+        """One Jacobi XPBD sweep of the edge-length constraints (6.115): (q, lambda) updated."""
+        dr, F = self.dr, self.Float
+        d = [dr.gather(F, c, self.e[0]) - dr.gather(F, c, self.e[1]) for c in q]
+        length = dr.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        d_lam = self.edge_scale * (-(length - self.rest_length) - alpha * lam) / (self.edge_mass + alpha)
+        s = d_lam / dr.maximum(length, 1e-300)
+        impulse = [c * s for c in d]
+        lam = lam + d_lam
+        dr.eval(impulse, lam)
+        total = self._vertex_sum(self.edge_csr[0], impulse)
+        total = self._vertex_sum(self.edge_csr[1], impulse, -1.0, total)
+        q = [c + self.inv_mass * t for c, t in zip(q, total)]
+        dr.eval(q)
+        return q, lam
+
+    def bending(self, q, lam, alpha, contact=None, normal=None, thickness=0.0):
+        """One Jacobi XPBD sweep of the dihedral-angle constraints (6.119), then (with ``contact``)
+        the collision projection (6.127-6.129) fused into the vertex update: (q, lambda) updated."""
+        dr, F = self.dr, self.Float
+        x1, x2, x3, x4 = ([dr.gather(F, c, idx) for c in q] for idx in self.h)
+        sub = lambda a, b: [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+        dot = lambda a, b: a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+        cross = lambda a, b: [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+        e = sub(x4, x3)
+        a13, a14, a23, a24 = sub(x1, x3), sub(x1, x4), sub(x2, x3), sub(x2, x4)
+        n1, n2 = cross(a13, a14), cross(a24, a23)
+        len_e = dr.sqrt(dot(e, e))
+        inv_e = 1.0 / dr.maximum(len_e, 1e-300)
+        theta = dr.atan2(dot(cross(n1, n2), e) * inv_e, dot(n1, n2))
+        s1 = 1.0 / dr.maximum(dot(n1, n1), 1e-300)
+        s2 = 1.0 / dr.maximum(dot(n2, n2), 1e-300)
+        m1, m2 = [c * s1 for c in n1], [c * s2 for c in n2]
+        f3a, f3b = dot(a14, e) * inv_e, dot(a24, e) * inv_e
+        f4a, f4b = dot(a13, e) * inv_e, dot(a23, e) * inv_e
+        grad = [[-len_e * c for c in m1], [-len_e * c for c in m2],
+                [-(f3a * a + f3b * b) for a, b in zip(m1, m2)],
+                [f4a * a + f4b * b for a, b in zip(m1, m2)]]
+        t = theta - self.rest_angle + np.pi
+        c = t - (2.0 * np.pi) * dr.floor(t * (0.5 / np.pi)) - np.pi
+        denominator = alpha
+        for k in range(4):
+            denominator = denominator + self.hinge_mass[k] * dot(grad[k], grad[k])
+        d_lam = self.hinge_scale * (-c - alpha * lam) / dr.maximum(denominator, 1e-300)
+        impulse = [[g * d_lam for g in grad[k]] for k in range(4)]
+        lam = lam + d_lam
+        dr.eval(impulse, lam)
+        total = None
+        for k in range(4):
+            total = self._vertex_sum(self.hinge_csr[k], impulse[k], 1.0, total)
+        q = [c + self.inv_mass * t for c, t in zip(q, total)]
+        if contact is not None:
+            q = self.collide(q, contact, normal, thickness, evaluate=False)
+        dr.eval(q)
+        return q, lam
+
+    def collide(self, q, contact, normal, thickness, evaluate=True):
+        """Push vertices deeper than ``thickness`` below their contact plane back to it (6.127)."""
+        dr = self.dr
+        depth = sum((a - b) * m for a, b, m in zip(q, contact, normal)) + thickness
+        push = dr.minimum(depth, 0.0)
+        q = [a - push * m for a, m in zip(q, normal)]
+        if evaluate:
+            dr.eval(q)
+        return q
+
+
+class _BoundaryQuery:
+    """Closest points on the deformed volume boundary, one Dr.Jit kernel per query.
+
+    Local search first: each skin vertex tests the faces around its tracking face (those sharing
+    a vertex with it, precomputed). Its best point is accepted when it lies inside that patch
+    (not on its outer rim, so it is a local minimum of the distance over the whole surface) and
+    closer than half the rest separation ``sep`` of the tracking point from the rest of the
+    boundary outside its 3-ring (so no other sheet of the surface can be closer). All other
+    vertices run the exact search: the boundary faces are sorted along a Morton curve of their
+    rest centroids and grouped into clusters of ``CLUSTER`` faces and groups of ``GROUP``
+    clusters whose bounding boxes (and each face's) are recomputed per step; a group, cluster or
+    face is only examined where its box is closer than the best distance so far (closest point
+    on a triangle: Ericson 2005).
+    """
+
+    CLUSTER, GROUP = 8, 16
+
+    def __init__(self, kernels: _Kernels, body):
+        self.k = kernels
+        U = kernels.UInt
+        faces = body.boundary_faces
+        self.nodes = np.unique(faces)
+        remap = np.full(body.n_nodes, -1, dtype=np.int64)
+        remap[self.nodes] = np.arange(len(self.nodes))
+        local = remap[faces]
+        order = _morton_order(body.tet_nodes[faces].mean(axis=1))
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))
+        self.faces = local[order]
+        self.n_faces = len(order)
+        self.n_clusters = -(-self.n_faces // self.CLUSTER)
+        self.n_groups = -(-self.n_clusters // self.GROUP)
+        self.face_index = [U(self.faces[:, k].astype(np.uint32)) for k in range(3)]
+        self.cluster_starts = np.arange(0, self.n_faces, self.CLUSTER)
+        self.group_starts = np.arange(0, self.n_clusters, self.GROUP)
+        # First candidates of each skin vertex (internal order): the faces around its tracking face.
+        v_order, v_offsets = _csr(self.faces.ravel(), len(self.nodes))
+        ring_faces = v_order // 3                                       # vertex -> incident faces
+        corners = self.faces[rank[body.skin_tracking_face[kernels.perm]]]   # (n, 3) local vertices
+        counts = (v_offsets[1:] - v_offsets[:-1])[corners]             # (n, 3)
+        owner = np.repeat(np.repeat(np.arange(len(corners)), 3), counts.ravel())
+        first = v_offsets[:-1][corners].ravel()
+        within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts.ravel()) - counts.ravel(), counts.ravel())
+        key = np.unique(owner * self.n_faces + ring_faces[np.repeat(first, counts.ravel()) + within])
+        cand_owner, cand = key // self.n_faces, key % self.n_faces
+        offsets = np.concatenate([[0], np.cumsum(np.bincount(cand_owner, minlength=len(corners)))])
+        self.candidates = U(cand.astype(np.uint32))
+        self.cand_start, self.cand_end = U(offsets[:-1].astype(np.uint32)), U(offsets[1:].astype(np.uint32))
+        # Which corners of each candidate are tracking-face corners (the patch's inner vertices).
+        inner = (self.faces[cand][:, :, None] == corners[cand_owner][:, None, :]).any(axis=2)
+        self.cand_inner = [kernels.Float(inner[:, i].astype(np.float64)) for i in range(3)]
+        self.separation = kernels.Float(self._separation(body, corners, rank))
+
+    def _separation(self, body, corners: np.ndarray, rank: np.ndarray) -> np.ndarray:
+        """(n_skin,) lower bound [m] on the rest distance of each tracking point (internal order)
+        to the boundary faces outside the 3-ring of its tracking face."""
+        import scipy.sparse as sp
+        from scipy.spatial import cKDTree
+
+        n_faces, n_nodes, n = self.n_faces, len(self.nodes), len(corners)
+        incidence = sp.csr_matrix((np.ones(3 * n_faces), (np.repeat(np.arange(n_faces), 3), self.faces.ravel())),
+                                  shape=(n_faces, n_nodes))
+        adjacency = (incidence.T @ incidence).astype(bool).astype(np.float64)
+        seeds = sp.csr_matrix((np.ones(3 * n), (np.repeat(np.arange(n), 3), corners.ravel())), shape=(n, n_nodes))
+        ring = ((seeds @ adjacency).astype(bool).astype(np.float64) @ adjacency).astype(bool).astype(np.float64)
+        near = (ring @ incidence.T).tocsr()
+        near.sort_indices()
+        rest = body.tet_nodes[self.nodes][self.faces]
+        centroid = rest.mean(axis=1)
+        reach = np.linalg.norm(rest - centroid[:, None], axis=2).max()
+        tracking = body.tracking_points()[self.k.perm]
+        k = min(128, n_faces)
+        distance, neighbour = cKDTree(centroid).query(tracking, k=k)
+        distance, neighbour = distance.reshape(n, k), neighbour.reshape(n, k)
+        keys = np.repeat(np.arange(n), np.diff(near.indptr)) * n_faces + near.indices
+        member = np.isin(np.arange(n)[:, None] * n_faces + neighbour, keys)
+        bound = np.where(member, np.inf, distance).min(axis=1)
+        return np.maximum(np.minimum(bound, distance[:, -1]) - reach, 0.0)
+
+    def prepare(self, nodes: np.ndarray):
+        """Per-step data of the deformed boundary (node positions (n, 3) [m])."""
+        v = np.ascontiguousarray(nodes[self.nodes], dtype=np.float64)
+        corners = v[self.faces]
+        lo, hi = corners.min(axis=1), corners.max(axis=1)
+        clo, chi = np.minimum.reduceat(lo, self.cluster_starts), np.maximum.reduceat(hi, self.cluster_starts)
+        glo, ghi = np.minimum.reduceat(clo, self.group_starts), np.maximum.reduceat(chi, self.group_starts)
+        F = self.k.Float
+        comps = lambda a: [F(np.ascontiguousarray(a[:, axis])) for axis in range(3)]
+        return [comps(a) for a in (v, lo, hi, clo, chi, glo, ghi)]
+
+    def query(self, p, prepared):
+        """Closest boundary points and contact normals (see :meth:`SkinSolver.closest_boundary`)
+        of the points ``p`` (three Dr.Jit component arrays, internal order), evaluated."""
+        k = self.k
+        dr, F, U = k.dr, k.Float, k.UInt
+        vertex, flo, fhi, clo, chi, glo, ghi = prepared
+        n_faces, cluster, group, n_clusters = self.n_faces, self.CLUSTER, self.GROUP, self.n_clusters
+
+        def corners(f):
+            return [[dr.gather(F, c, dr.gather(U, idx, f)) for c in vertex] for idx in self.face_index]
+
+        def closest(f):
+            a, b, c = corners(f)
+            ab = [b[i] - a[i] for i in range(3)]
+            ac = [c[i] - a[i] for i in range(3)]
+            ap, bp, cp = ([p[i] - x[i] for i in range(3)] for x in (a, b, c))
+            dot = lambda u, w: u[0] * w[0] + u[1] * w[1] + u[2] * w[2]
+            d1, d2, d3, d4, d5, d6 = dot(ab, ap), dot(ac, ap), dot(ab, bp), dot(ac, bp), dot(ab, cp), dot(ac, cp)
+            va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+            safe = lambda x: dr.select(x != 0.0, x, 1.0)
+            inv = 1.0 / safe(va + vb + vc)
+            v, w = vb * inv, vc * inv                                              # interior
+            t = (d4 - d3) / safe((d4 - d3) + (d5 - d6))
+            m = (va <= 0.0) & (d4 - d3 >= 0.0) & (d5 - d6 >= 0.0)                  # edge BC
+            v, w = dr.select(m, 1.0 - t, v), dr.select(m, t, w)
+            m = (vb <= 0.0) & (d2 >= 0.0) & (d6 <= 0.0)                            # edge AC
+            v, w = dr.select(m, 0.0, v), dr.select(m, d2 / safe(d2 - d6), w)
+            m = (d6 >= 0.0) & (d5 <= d6)                                           # vertex C
+            v, w = dr.select(m, 0.0, v), dr.select(m, 1.0, w)
+            m = (vc <= 0.0) & (d1 >= 0.0) & (d3 <= 0.0)                            # edge AB
+            v, w = dr.select(m, d1 / safe(d1 - d3), v), dr.select(m, 0.0, w)
+            m = (d3 >= 0.0) & (d4 <= d3)                                           # vertex B
+            v, w = dr.select(m, 1.0, v), dr.select(m, 0.0, w)
+            m = (d1 <= 0.0) & (d2 <= 0.0)                                          # vertex A
+            v, w = dr.select(m, 0.0, v), dr.select(m, 0.0, w)
+            x = [a[i] + v * ab[i] + w * ac[i] for i in range(3)]
+            o = [p[i] - x[i] for i in range(3)]
+            return dot(o, o), x, (1.0 - v - w, v, w)
+
+        def box2(lo_, hi_, index):
+            total = F(0.0)
+            for axis in range(3):
+                g = dr.maximum(dr.maximum(dr.gather(F, lo_[axis], index) - p[axis],
+                                          p[axis] - dr.gather(F, hi_[axis], index)), 0.0)
+                total = total + g * g
+            return total
+
+        def test(f, best, x0, x1, x2, face):
+            d2, x, _ = closest(f)
+            better = d2 < best
+            return (dr.select(better, d2, best), dr.select(better, x[0], x0), dr.select(better, x[1], x1),
+                    dr.select(better, x[2], x2), dr.select(better, f, face))
+
+        def candidates(i, best, x0, x1, x2, face, rim):
+            f = dr.gather(U, self.candidates, i)
+            d2, x, bary = closest(f)
+            inner = sum(dr.gather(F, m, i) * b for m, b in zip(self.cand_inner, bary))
+            better = d2 < best
+            return (i + 1, dr.select(better, d2, best), dr.select(better, x[0], x0), dr.select(better, x[1], x1),
+                    dr.select(better, x[2], x2), dr.select(better, f, face), dr.select(better, inner <= 1e-9, rim))
+
+        width = dr.width(p[0])
+        state = (dr.full(F, np.inf, width), dr.zeros(F, width), dr.zeros(F, width), dr.zeros(F, width),
+                 dr.zeros(U, width), dr.full(dr.llvm.Bool, True, width))
+        state = dr.while_loop((U(self.cand_start), *state), lambda i, *_: i < self.cand_end, candidates)[1:]
+        local = ~state[5] & (state[0] <= dr.square(0.5 * self.separation))
+        state = state[:5]
+
+        def faces(j, end, *state):
+            def body(j, *state):
+                hit = box2(flo, fhi, j) < state[0]
+                state = dr.if_stmt((j, *state), hit, lambda j, *s: test(j, *s), lambda j, *s: s)
+                return (j + 1, *state)
+            return dr.while_loop((j, *state), lambda j, *_: j < end, body)[1:]
+
+        def clusters(c, end, *state):
+            def body(c, *state):
+                start = c * cluster
+                stop = dr.minimum(start + cluster, n_faces)
+                j = dr.select(box2(clo, chi, c) < state[0], start, stop)
+                return (c + 1, *faces(j, stop, *state))
+            return dr.while_loop((c, *state), lambda c, *_: c < end, body)[1:]
+
+        def groups(g, *state):
+            start = g * group
+            stop = dr.minimum(start + group, n_clusters)
+            c = dr.select(box2(glo, ghi, g) < state[0], start, stop)
+            return (g + 1, *clusters(c, stop, *state))
+
+        start = dr.select(local, self.n_groups, 0)       # the local answer stands: no exact search
+        best, x0, x1, x2, face = dr.while_loop((U(start), *state),
+                                               lambda g, *_: g < self.n_groups, groups)[1:]
+        a, b, c = corners(face)
+        ab = [b[i] - a[i] for i in range(3)]
+        ac = [c[i] - a[i] for i in range(3)]
+        nrm = [ab[1] * ac[2] - ab[2] * ac[1], ab[2] * ac[0] - ab[0] * ac[2], ab[0] * ac[1] - ab[1] * ac[0]]
+        inv = 1.0 / dr.maximum(dr.sqrt(nrm[0] * nrm[0] + nrm[1] * nrm[1] + nrm[2] * nrm[2]), 1e-300)
+        nrm = [u * inv for u in nrm]
+        x = [x0, x1, x2]
+        offset = [p[i] - x[i] for i in range(3)]
+        distance = dr.sqrt(best)
+        side = dr.select(offset[0] * nrm[0] + offset[1] * nrm[1] + offset[2] * nrm[2] < 0.0, -1.0, 1.0)
+        away = distance > 1e-12
+        scale = side / dr.select(away, distance, 1.0)
+        nrm = [dr.select(away, o * scale, u) for o, u in zip(offset, nrm)]
+        dr.eval(x, nrm)
+        return x, nrm
 
 
 class SkinSolver:
@@ -251,11 +609,19 @@ class SkinSolver:
         omega = self.params.relaxation
         self._edge_scale = omega / np.bincount(self.edges.ravel(), minlength=n)[self.edges].max(axis=1)
         self._hinge_scale = omega / np.bincount(self.hinges.ravel(), minlength=n)[self.hinges].max(axis=1)
-        self._edge_sum = _scatter(self.edges[:, 0], n) - _scatter(self.edges[:, 1], n)
-        self._hinge_sum = _scatter(self.hinges.T.ravel(), n)   # rows: vertex k of all hinges, k = 0..3
         self._hinge_mass = self.inv_mass[self.hinges.T]
         self._edge_mass = self.inv_mass[self.edges].sum(axis=1)
         self._boundary = body.boundary_faces
+
+    @cached_property
+    def _kernels(self) -> _Kernels:
+        """Dr.Jit constraint data (built on first use)."""
+        return _Kernels(self)
+
+    @cached_property
+    def _boundary_query(self) -> _BoundaryQuery:
+        """Closest-point structure of the volume boundary (built on first use)."""
+        return _BoundaryQuery(self._kernels, self.body)
 
     # ----------------------------------------------------------------- state
     def initialise(self, state) -> None:
@@ -274,23 +640,19 @@ class SkinSolver:
         return self.body.tracking_points(state.node_position)
 
     def closest_boundary(self, points: np.ndarray, nodes: np.ndarray):
-        """Closest points (k, 3) [m] on the deformed volume boundary and contact normals (k, 3).
+        """Closest points (k, 3) [m] on the deformed volume boundary and contact normals (k, 3)
+        of the skin vertices at ``points`` (n_skin, 3) (each searched from its tracking face).
 
         The normal is ``n'`` of 6.128 (erratum: a unit vector): the direction from the closest
         point to the point, flipped to the outside by the closest face's normal, so the signed
         distance along it is the true distance also where the closest point lies on an edge;
-        the face normal where the point is on the surface.
+        the face normal where the point is on the surface. The closest point is exact (a
+        bounding-box hierarchy over the boundary faces, see :class:`_BoundaryQuery`).
         """
-        import igl
-
-        _, face, closest = igl.point_mesh_squared_distance(points, nodes, self._boundary)
-        normal = face_normals(nodes, self._boundary[face])
-        offset = points - closest
-        distance = np.linalg.norm(offset, axis=1)
-        side = np.where(np.einsum("ij,ij->i", offset, normal) < 0.0, -1.0, 1.0)
-        away = distance > 1e-12
-        normal[away] = offset[away] * (side[away] / distance[away])[:, None]
-        return closest, normal
+        k = self._kernels
+        query = self._boundary_query
+        closest, normal = query.query(k.to_dr(np.asarray(points, dtype=np.float64)), query.prepare(nodes))
+        return k.to_numpy(closest), k.to_numpy(normal)
 
     # ----------------------------------------------------------------- step
     def step(self, state, dt: float | None = None) -> None:
@@ -315,30 +677,38 @@ class SkinSolver:
         bend_alpha = p.compliance_at(hinge_moisture, p.bend_compliance_wet, p.bend_compliance_dry) / h ** 2
         orientation = np.eye(3) if state.body_orientation is None else state.body_orientation
         gravity = orientation.T @ np.array([0.0, 0.0, -p.gravity])
+        k, query = self._kernels, self._boundary_query
+        dr = k.dr
+        stretch_alpha, bend_alpha = k.edge_values(stretch_alpha), k.hinge_values(bend_alpha)
+        boundary = query.prepare(nodes)
         x = state.skin_vertex_position.copy()
         v = state.skin_vertex_velocity.copy()
         for _ in range(int(p.substeps)):
             v += h * (gravity + self.pull_acceleration(x, target, radius, k_track))   # lines 6-7
             v = self.damp_velocities(x, v)                                              # line 8
             predicted = x + h * v                                                       # line 11
-            contact, normal = self.closest_boundary(predicted, nodes)                   # line 14
+            q = k.to_dr(predicted)
+            contact, normal = query.query(q, boundary)                                  # line 14
             pairs = self.self_contacts(predicted)
-            q, contact, normal = predicted.T.copy(), contact.T.copy(), normal.T.copy()  # (3, n)
-            lam_s, lam_b = np.zeros(len(self.edges)), np.zeros(len(self.hinges))
+            lam_s, lam_b = dr.zeros(k.Float, len(self.edges)), dr.zeros(k.Float, len(self.hinges))
             for _ in range(int(p.iterations)):                                          # line 16
-                lam_s += self._project_stretch(q, lam_s, stretch_alpha)
-                lam_b += self._project_bending(q, lam_b, bend_alpha)
-                self._project_self(q, pairs)
-                self._project_collision(q, contact, normal)
+                q, lam_s = k.stretch(q, lam_s, stretch_alpha)
+                if len(pairs) == 0:   # bending and collision in one vertex update
+                    q, lam_b = k.bending(q, lam_b, bend_alpha, contact, normal, p.thickness)
+                else:
+                    q, lam_b = k.bending(q, lam_b, bend_alpha)
+                    qn = k.to_numpy(q).T.copy()
+                    self._project_self(qn, pairs)
+                    q = k.collide(k.to_dr(qn.T), contact, normal, p.thickness)
             # The contact planes of the prediction go stale where the solve moved a vertex:
             # project once more against the closest boundary points of the solved positions.
-            contact, normal = (a.T.copy() for a in self.closest_boundary(q.T, nodes))
-            self._project_collision(q, contact, normal)
-            q = q.T
+            contact, normal = query.query(q, boundary)
+            q = k.collide(q, contact, normal, p.thickness)
+            q, contact, normal = k.to_numpy(q), k.to_numpy(contact), k.to_numpy(normal)
             v = (q - x) / h                                                             # line 20
-            inward = _dot(v.T, normal)
-            touching = _dot(q.T - contact, normal) <= -p.thickness * (1.0 - 1e-9)
-            v -= (np.where(touching & (inward < 0.0), inward, 0.0) * normal).T          # line 23
+            inward = np.einsum("ij,ij->i", v, normal)
+            touching = np.einsum("ij,ij->i", q - contact, normal) <= -p.thickness * (1.0 - 1e-9)
+            v -= np.where(touching & (inward < 0.0), inward, 0.0)[:, None] * normal      # line 23
             x = q
         state.skin_vertex_position = np.ascontiguousarray(x)
         state.skin_vertex_velocity = np.ascontiguousarray(v)
@@ -365,32 +735,7 @@ class SkinSolver:
         return v + self.params.damping * (v_cm + np.cross(omega, r) - v)
 
     # ----------------------------------------------------------------- constraints
-    # The projections work on component arrays q (3, n_skin) [m], updated in place.
-    def _project_stretch(self, q: np.ndarray, lam: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-        """One Jacobi XPBD sweep of the edge-length constraints (6.115); returns d lambda."""
-        d = q[:, self.edges[:, 0]] - q[:, self.edges[:, 1]]
-        length = np.sqrt(_dot(d, d))
-        c = length - self.rest_length
-        d_lam = self._edge_scale * (-c - alpha * lam) / (self._edge_mass + alpha)
-        impulse = d * (d_lam / np.maximum(length, 1e-300))
-        q += self.inv_mass * _apply(self._edge_sum, impulse)
-        return d_lam
-
-    def _project_bending(self, q: np.ndarray, lam: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-        """One Jacobi XPBD sweep of the dihedral-angle constraints (6.119); returns d lambda."""
-        theta, grad = dihedral_angle(q, self.hinges, with_gradient=True)
-        c = np.mod(theta - self.rest_angle + np.pi, 2.0 * np.pi) - np.pi
-        denominator = (self._hinge_mass * (grad * grad).sum(axis=1)).sum(axis=0) + alpha
-        d_lam = self._hinge_scale * (-c - alpha * lam) / np.maximum(denominator, 1e-300)
-        impulse = (grad * d_lam).transpose(1, 0, 2).reshape(3, -1)
-        q += self.inv_mass * _apply(self._hinge_sum, impulse)
-        return d_lam
-
-    def _project_collision(self, q: np.ndarray, contact: np.ndarray, normal: np.ndarray) -> None:
-        """Push vertices deeper than ``h`` below their contact plane back to ``-h`` (6.127-6.129)."""
-        depth = _dot(q - contact, normal) + self.params.thickness
-        q -= np.minimum(depth, 0.0) * normal
-
+    # ----------------------------------------------------------------- self-collision
     def self_contacts(self, points: np.ndarray) -> np.ndarray:
         """(k, 2) vertex pairs of ``points`` (n_skin, 3) closer than ``self_distance`` that are
         farther apart at rest."""

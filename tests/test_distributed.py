@@ -1,0 +1,168 @@
+"""Frames and parameter sweeps as dask.distributed tasks: same images as the local path, sweeps
+that run every variant, clear errors for bad sweep keys and values, no leaked processes."""
+
+import json
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+from decaysim.config import ConfigError  # noqa: E402
+from decaysim.distributed import parse_param, render_distributed, sweep, toml_text  # noqa: E402
+from decaysim.io import read_exr  # noqa: E402
+from decaysim.scenario import Scenario, run_scenario  # noqa: E402
+
+SCENES = Path(__file__).resolve().parent.parent / "scenes"
+# The arm at the test preset, livor 1 h with a turn at 0.5 h: outputs at steps 60, 120, 180.
+SHORT = """
+name = "short"
+[body]
+asset = "arm"
+preset = "test"
+[[phase]]
+process = "livor"
+duration_h = 1.0
+dt_s = 20.0
+[[event]]
+at_h = 0.5
+action = "turn"
+axis = [1.0, 0.0, 0.0]
+angle_deg = 180.0
+[output]
+every_steps = 60
+checkpoint_every_steps = 30
+texture_resolution = 64
+"""
+RATE = "phase.0.params.transport_rate"
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    path = tmp_path_factory.mktemp("scene") / "short.toml"
+    path.write_text(SHORT)
+    return path
+
+
+@pytest.fixture(scope="module")
+def run_dir(scene, arm_body):
+    folder = scene.parent / "run"
+    run_scenario(Scenario.load(scene), folder, show_progress=False)
+    return folder
+
+
+def assert_no_child_processes():
+    """The cluster's processes are gone (multiprocessing's resource tracker, one per parent
+    process for its lifetime, is not the cluster's)."""
+    import psutil
+
+    def children():
+        return [p for p in psutil.Process().children(recursive=True)
+                if "multiprocessing.resource_tracker" not in " ".join(p.cmdline())]
+
+    deadline = time.time() + 10
+    while children() and time.time() < deadline:
+        time.sleep(0.1)
+    assert children() == []
+
+
+def test_dask_frames_are_identical_to_local_frames(run_dir, tmp_path, monkeypatch):
+    from PIL import Image
+
+    from decaysim.pictures import render_run
+
+    local = tmp_path / "local"
+    render_run(run_dir, 4, (48, 36), frames=[60, 180], out=local, progress=False)
+    cache_root = tmp_path / "drjit"     # inherited by the workers: their caches go below it
+    monkeypatch.setenv("DRJIT_CACHE_DIR", str(cache_root))
+    manifest = render_distributed(run_dir, frames=[60, 120, 180], spp=4, resolution=(48, 36), workers=2)
+    assert_no_child_processes()
+
+    assert manifest == json.loads((run_dir / "renders" / "manifest.json").read_text())
+    frames = manifest["frames"]
+    assert [(f["frame"], f["step"]) for f in frames] == [(0, 60), (1, 120), (2, 180)]
+    assert [f["time_h"] for f in frames] == pytest.approx([1 / 3, 2 / 3, 1.0])
+    # Same inputs, seed (the output step) and settings as render_run: identical images.
+    for step in (60, 180):
+        frame = next(f for f in frames if f["step"] == step)
+        ours, theirs = read_exr(run_dir / frame["exr"]), read_exr(local / f"step_{step:06d}.exr")
+        assert ours.keys() == theirs.keys() and len(ours) > 1     # beauty and AOVs
+        assert all(np.array_equal(ours[k], theirs[k]) for k in ours)
+        png = [np.asarray(Image.open(p)) for p in (run_dir / frame["png"], local / f"step_{step:06d}.png")]
+        assert np.array_equal(*png)
+    # Each worker loaded the scene once and compiled its kernels into its own cache folder.
+    workers = {f["worker"] for f in frames}
+    assert sum(f["scene_loaded"] for f in frames) == len(workers)
+    compiled = [d for d in cache_root.glob("worker-*") if any(d.glob("*.bin"))]
+    assert len(compiled) == len(workers) and not any(cache_root.glob("*.bin"))
+
+
+def haemoglobin_centroid_drop(folder: Path, step: int) -> float:
+    """How far the haemoglobin-weighted centroid of the tet nodes has sunk along gravity [m]
+    (the body is not turned before 0.5 h, so gravity is -z of the body frame)."""
+    from decaysim.body import BodyState, LayeredBody
+
+    body = LayeredBody.load(folder / "body.npz")
+    rest = BodyState.at_rest(body).node_haemoglobin
+    with np.load(folder / f"step_{step:06d}_nodes.npz") as data:
+        now = data["node_haemoglobin"]
+    z = body.tet_nodes[:, 2]
+    return float(np.average(z, weights=rest) - np.average(z, weights=now))
+
+
+def test_sweep_runs_every_variant_on_a_cluster_by_address(scene, run_dir, tmp_path, monkeypatch):
+    from distributed import Client, LocalCluster
+
+    monkeypatch.setenv("DRJIT_CACHE_DIR", str(tmp_path / "drjit"))
+    out = tmp_path / "sweep"
+    key, values = parse_param(f"{RATE}=2e-4,2e-3")
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        summary = sweep(scene, {key: values}, out, scheduler=cluster.scheduler_address, until_h=0.4)
+        with Client(cluster) as client:
+            caches = client.run(lambda: __import__("os").environ["DRJIT_CACHE_DIR"])
+    assert_no_child_processes()
+    assert sorted(caches.values()) == [str(tmp_path / "drjit" / "worker-0"), str(tmp_path / "drjit" / "worker-1")]
+
+    assert summary == json.loads((out / "sweep.json").read_text())
+    variants = summary["variants"]
+    assert [(v["variant"], v["folder"], v["params"]) for v in variants] == [
+        (0, "variant_000", {RATE: 2e-4}), (1, "variant_001", {RATE: 2e-3})]
+    for v in variants:
+        assert v["completed_steps"] == 72 and v["total_steps"] == 180 and v["outputs"] == 2
+        written = tomllib.loads((out / v["folder"] / "scenario.toml").read_text())
+        assert written["phase"][0]["params"]["transport_rate"] == v["params"][RATE]
+        assert json.loads((out / v["folder"] / "manifest.json").read_text())["completed_steps"] == 72
+    slow, fast = (haemoglobin_centroid_drop(out / v["folder"], 60) for v in variants)
+    assert 0 < slow < fast      # faster transport pools more blood low down in the same 20 min
+
+
+@pytest.mark.parametrize("param, message", [
+    (f"{RATE}=1e-3,5.0", rf"variant 1 \({RATE}=5.0\): phase\[0\].params: transport_rate = 5.0 is outside"),
+    ("phase.0.params.speed=1", r"phase\[0\].params.speed: unknown parameter of LivorParams"),
+    ("body.colour=red", r"body.colour: unknown key"),
+    ("phase.2.dt_s=10", r"--param phase.2.dt_s: phase is an array of 1; '2' must be an index in 0..0"),
+    ("output.every_steps.3=1", r"--param output.every_steps.3: output.every_steps = 60 is a value"),
+    ("phase..dt_s=1", r"--param phase..dt_s: empty name"),
+    ("output.every_steps=", r"expected KEY=V1,V2"),
+])
+def test_bad_sweep_keys_and_values_are_clear_errors_before_anything_runs(scene, tmp_path, param, message):
+    out = tmp_path / "sweep"
+    with pytest.raises(ConfigError, match=message):
+        sweep(scene, dict([parse_param(param)]), out)
+    assert not out.exists()
+
+
+def test_param_values_and_toml_round_trip():
+    assert parse_param(f"{RATE}=1e-3, 2e-3") == (RATE, [1e-3, 2e-3])
+    assert parse_param("body.asset=arm,head") == ("body.asset", ["arm", "head"])
+    assert parse_param("event.0.axis=[1, 0, 0],[0,1,0]") == ("event.0.axis", [[1, 0, 0], [0, 1, 0]])
+    assert parse_param('name="a,b",c') == ("name", ["a,b", "c"])
+    tricky = {"name": 'say "hi"\n\tok', "weird key": {"x.y": [1.5e-5, -2, True]}, "flag": False,
+              "phase": [{"process": "livor", "params": {"inner": {"rate": 1e16}}, "list": [{"a": 1}, [2, 3]]},
+                        {"process": "mummification", "params": {}}]}
+    assert tomllib.loads(toml_text(tricky)) == tricky
+    for path in SCENES.glob("*.toml"):
+        data = tomllib.loads(path.read_text())
+        assert tomllib.loads(toml_text(data)) == data, path.name
