@@ -10,6 +10,29 @@ os.environ.setdefault("DECAYSIM_VARIANT", "llvm_ad_rgb")
 os.environ.setdefault("DECAYSIM_CACHE_DIR", os.path.join(tempfile.gettempdir(), "decaysim-test-cache"))
 
 
+# A short scenario: the arm at the test preset, livor 1 h with a turn at 0.5 h; outputs at
+# steps 60, 120, 180, checkpoints every 30 steps.
+SHORT_SCENARIO = """
+name = "short"
+[body]
+asset = "arm"
+preset = "test"
+[[phase]]
+process = "livor"
+duration_h = 1.0
+dt_s = 20.0
+[[event]]
+at_h = 0.5
+action = "turn"
+axis = [1.0, 0.0, 0.0]
+angle_deg = 180.0
+[output]
+every_steps = 60
+checkpoint_every_steps = 30
+texture_resolution = 64
+"""
+
+
 def ellipsoid(radii, centre=(0.0, 0.0, 0.0), resolution=40, name="ellipsoid"):
     """A closed, outward-facing UV-sphere triangulation of an ellipsoid [m]."""
     import pyvista as pv

@@ -13,29 +13,10 @@ import pytest
 from decaysim.config import ConfigError  # noqa: E402
 from decaysim.distributed import parse_param, render_distributed, sweep, toml_text  # noqa: E402
 from decaysim.io import read_exr  # noqa: E402
+from conftest import SHORT_SCENARIO as SHORT
 from decaysim.scenario import Scenario, run_scenario  # noqa: E402
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
-# The arm at the test preset, livor 1 h with a turn at 0.5 h: outputs at steps 60, 120, 180.
-SHORT = """
-name = "short"
-[body]
-asset = "arm"
-preset = "test"
-[[phase]]
-process = "livor"
-duration_h = 1.0
-dt_s = 20.0
-[[event]]
-at_h = 0.5
-action = "turn"
-axis = [1.0, 0.0, 0.0]
-angle_deg = 180.0
-[output]
-every_steps = 60
-checkpoint_every_steps = 30
-texture_resolution = 64
-"""
 RATE = "phase.0.params.transport_rate"
 
 

@@ -14,29 +14,11 @@ import pytest
 from decaysim.body import BodyState, LayeredBody
 from decaysim.config import ConfigError
 from decaysim.io import CheckpointError, load_checkpoint, read_exr, save_checkpoint
+from conftest import SHORT_SCENARIO as SHORT
 from decaysim.scenario import Scenario, run_scenario
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
-SHORT = """
-name = "short"
-[body]
-asset = "arm"
-preset = "test"
-[[phase]]
-process = "livor"
-duration_h = 1.0
-dt_s = 20.0
-[[event]]
-at_h = 0.5
-action = "turn"
-axis = [1.0, 0.0, 0.0]
-angle_deg = 180.0
-[output]
-every_steps = 60
-checkpoint_every_steps = 30
-texture_resolution = 64
-"""
 
 
 def write(tmp_path, text, name="scene.toml"):
