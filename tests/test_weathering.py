@@ -222,3 +222,39 @@ def test_solver_step_reads_and_writes_state_atlas():
     added = solver.ledger.deposited[0] - deposited
     assert added > 0
     assert solver.atlas.totals()[0] == pytest.approx(added, rel=1e-9)
+
+
+def test_deposit_relief_tilts_the_shading_normal():
+    """A flat relief leaves the weathered surface's shading unchanged; a sloped one changes it."""
+    from decaysim.backend import mitsuba
+
+    mi = mitsuba()  # the plugin modules bind to the variant: set it before importing them
+    from decaysim.mitsuba_plugins.weathered_bsdf import weathered_bsdf
+    from decaysim.render import surface_mesh
+
+    R = 32
+    surface = plane(tilt_deg=0.0)
+    flat = np.zeros((R, R, 3))
+    flat[..., 2] = 1.0
+    sloped = np.zeros((R, R, 3))
+    sloped[..., 0], sloped[..., 2] = np.sin(0.6), np.cos(0.6)
+    maps = {"albedo": np.full((R, R, 3), 0.5), "deposit": np.full((R, R, 3), 0.4),
+            "coverage": np.full((R, R), 0.7), "wetness": np.zeros((R, R))}
+
+    def render(bsdf):
+        scene = mi.load_dict({
+            "type": "scene", "integrator": {"type": "direct"},
+            "sensor": {"type": "perspective", "fov": 30,
+                       "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 1.2], target=[0, 0, 0], up=[0, 1, 0]),
+                       "film": {"type": "hdrfilm", "width": 24, "height": 24, "rfilter": {"type": "box"}},
+                       "sampler": {"type": "independent", "sample_count": 16}},
+            "light": {"type": "directional", "direction": [0.6, 0.0, -0.8], "irradiance": {"type": "rgb", "value": 3.0}},
+            "surface": surface_mesh(surface, bsdf, name="surface")})
+        return np.asarray(mi.render(scene, seed=0))
+
+    with_flat = weathered_bsdf({**maps, "normal": flat}, base="dielectric")
+    plain = render(with_flat["bsdf"])
+    assert with_flat["type"] == "normalmap"
+    assert np.allclose(render(with_flat), plain, rtol=1e-3, atol=1e-4)
+    tilted = render(weathered_bsdf({**maps, "normal": sloped}, base="dielectric"))
+    assert abs(tilted.mean() - plain.mean()) > 0.05 * plain.mean()

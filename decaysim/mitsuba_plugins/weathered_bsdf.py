@@ -97,6 +97,9 @@ def weathered_bsdf(maps: dict[str, np.ndarray], base: str = "metal", base_colour
 
     ``base`` is "metal" (rough iron conductor) or "dielectric" (rough coat over ``base_colour``:
     an (R, R, 3) map or an RGB triple, default the weathered albedo where nothing deposited).
+    The deposits' relief (F17 4.15, the ``normal`` map) perturbs the shading normal through
+    Mitsuba's ``normalmap`` BSDF (tangent frame: +u and down the rows, which is Mitsuba's
+    +v for our (u, 1 - v) texture coordinates).
     """
     from ..backend import mitsuba
 
@@ -108,10 +111,11 @@ def weathered_bsdf(maps: dict[str, np.ndarray], base: str = "metal", base_colour
     colour = (_texture(mi, base_colour) if np.ndim(base_colour) == 3
               else {"type": "rgb", "value": [float(c) for c in base_colour]})
     wet_colour = maps["albedo"] * (1.0 - (1.0 - WET_DARKENING) * maps["wetness"][..., None])
-    return {"type": "weathered", "base": base, "alpha": float(roughness),
-            "base_colour": colour, "deposit": _texture(mi, maps["deposit"]),
-            "wet_colour": _texture(mi, wet_colour), "coverage": _texture(mi, maps["coverage"]),
-            "wetness": _texture(mi, maps["wetness"])}
+    surface = {"type": "weathered", "base": base, "alpha": float(roughness),
+               "base_colour": colour, "deposit": _texture(mi, maps["deposit"]),
+               "wet_colour": _texture(mi, wet_colour), "coverage": _texture(mi, maps["coverage"]),
+               "wetness": _texture(mi, maps["wetness"])}
+    return {"type": "normalmap", "normalmap": _texture(mi, 0.5 * maps["normal"] + 0.5), "bsdf": surface}
 
 
 def _register():
