@@ -133,7 +133,9 @@ class Shrinkage:
             L_ff = L_ff + self._anchor * sp.identity(len(self.free), format="csc")
         else:
             self._anchor = 0.0
-        self._factor = splu(L_ff.tocsc())
+        # Symmetric positive definite: a symmetric ordering halves SuperLU's fill (and solve time).
+        self._factor = splu(L_ff.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                            options={"SymmetricMode": True})
         self._L_fb = L[self.free][:, np.flatnonzero(self.fixed)].tocsr()
         m = len(self.tets)
         # B (3m, n): (B x)[3e + b, a] = sum_i x_ia dN_i/dx_b = F_e[a, b]; B^T gives the forces.
@@ -170,7 +172,7 @@ class Shrinkage:
         ratio = self.target_volume_ratio(state)
         scale = np.cbrt(ratio)[:, None, None]
         w_v = self.params.volume_weight
-        fixed = x[self.fixed]
+        fixed_load = self._L_fb @ x[self.fixed]
         if state.tet_rotation is None:
             raise ValueError("state has no tet rotations: call Shrinkage.initialise(state) first")
         rotations = state.tet_rotation[self.flesh_tets]
@@ -183,7 +185,7 @@ class Shrinkage:
                                      F * np.cbrt(ratio / np.maximum(det, 1e-300))[:, None, None],
                                      shape_target)
             P = (shape_target + w_v * volume_target) / (1.0 + w_v)
-            rhs = self._BT_free @ P.transpose(0, 2, 1).reshape(-1, 3) - self._L_fb @ fixed
+            rhs = self._BT_free @ P.transpose(0, 2, 1).reshape(-1, 3) - fixed_load
             x[self.free] = self._factor.solve(rhs + self._anchor * x[self.free])
         state.node_position = x
         state.tet_rotation = state.tet_rotation.copy()
