@@ -50,12 +50,18 @@ def assert_no_child_processes():
 
 
 def test_dask_frames_are_identical_to_local_frames(run_dir, tmp_path, monkeypatch):
+    import shutil
+    import subprocess
+    import sys
+
     from PIL import Image
 
-    from decaysim.pictures import render_run
-
-    local = tmp_path / "local"
-    render_run(run_dir, 4, (48, 36), frames=[60, 180], out=local, progress=False)
+    # The local path as a user runs it: `decaysim render` in its own process, on a copy of the run.
+    local_run = tmp_path / "local_run"
+    shutil.copytree(run_dir, local_run)
+    subprocess.run([sys.executable, "-m", "decaysim.cli", "render", str(local_run), "--spp", "4",
+                    "--res", "48x36", "--frames", "60", "180"], check=True, capture_output=True)
+    local = local_run / "renders"
     cache_root = tmp_path / "drjit"     # inherited by the workers: their caches go below it
     monkeypatch.setenv("DRJIT_CACHE_DIR", str(cache_root))
     manifest = render_distributed(run_dir, frames=[60, 120, 180], spp=4, resolution=(48, 36), workers=2)

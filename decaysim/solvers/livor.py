@@ -659,6 +659,7 @@ class LivorMortis:
         f = f + leak
         f -= outflow
         f += inflow
+        np.maximum(f, 0.0, out=f)   # rounding can leave -1e-323 where all of f leaked on
         if in_place:
             h -= leak
             return f

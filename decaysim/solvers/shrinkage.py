@@ -32,6 +32,10 @@ from ..config import check_range, validate_ranges
 from .moisture import TetLaplacianAssembly, TissueWater, averaging_operator
 
 
+UNTANGLE_ITERATIONS = 32
+"""Extra local-global iterations a step may take while some tet is inverted [1]."""
+
+
 @dataclass(frozen=True)
 class ShrinkageParams:
     """Volume deformation parameters (F17 6.5), validated on creation.
@@ -176,7 +180,9 @@ class Shrinkage:
         if state.tet_rotation is None:
             raise ValueError("state has no tet rotations: call Shrinkage.initialise(state) first")
         rotations = state.tet_rotation[self.flesh_tets]
-        for _ in range(int(self.params.iterations)):
+        iteration, limit = 0, int(self.params.iterations)
+        while iteration < limit:
+            iteration += 1
             F = self.deformation_gradients(x)
             rotations = rotation_update(F, rotations)
             shape_target = scale * rotations
@@ -187,6 +193,9 @@ class Shrinkage:
             P = (shape_target + w_v * volume_target) / (1.0 + w_v)
             rhs = self._BT_free @ P.transpose(0, 2, 1).reshape(-1, 3) - fixed_load
             x[self.free] = self._factor.solve(rhs + self._anchor * x[self.free])
+            if iteration == limit and limit < self.params.iterations + UNTANGLE_ITERATIONS \
+                    and (determinant(self.deformation_gradients(x)) <= 0).any():
+                limit += 1   # an inverted tet: iterate on (its target is its rotated rest shape)
         state.node_position = x
         state.tet_rotation = state.tet_rotation.copy()
         state.tet_rotation[self.flesh_tets] = rotations
