@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import least_squares
 
-from decaysim.skin_optics import SKIN_PARAMETERS, SkinState, skin_rt
+from decaysim.skin_optics import SkinState, skin_rt
 
 # The measured data stay outside the package (../shared/data beside the repository, or
 # $DECAYSIM_SHARED_DATA): they are reference material, not ours to redistribute.

@@ -93,7 +93,7 @@ def spectral_mi():
 
 
 def test_thick_slab_matches_adding_doubling(spectral_mi):
-    from decaysim.skin_optics import Layer, layered_rt
+    from decaysim.skin_optics import layered_rt
 
     state = SkinState(blood_fraction=0.2)
     for band in SLAB_BANDS_NM:

@@ -1,7 +1,5 @@
 """Skin optics: adding-doubling vs analytic limits, iadpython, a Monte Carlo, colour, the fit."""
 
-from pathlib import Path
-
 import colour
 import iadpython
 import numpy as np

@@ -46,7 +46,7 @@ def weathering_maps(atlas: MaterialAtlas, render: dict | None = None,
     ``coverage`` (1 - w_base), ``wetness`` in [0, 1] and ``normal`` (tangent-space unit normals).
     """
     render = dict(render or {})
-    R, C = atlas.resolution, len(atlas.channels)
+    R = atlas.resolution
     m = np.maximum(atlas.data, 0.0)
     base_channel = render.get("base_channel")
     wet_channel = render.get("wet_channel", "water" if "water" in atlas.channels else None)

@@ -19,8 +19,7 @@ several senders overfill a node), and a per-texel pressure mask (F17 7.2.1 futur
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np

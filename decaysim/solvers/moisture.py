@@ -34,7 +34,7 @@ Deviations from F17, each for a stated reason:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np

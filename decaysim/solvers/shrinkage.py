@@ -20,7 +20,7 @@ are fixed (the bones stay rigid and in place).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
@@ -28,7 +28,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
 from ..backend import drjit
-from ..config import check_range, validate_ranges
+from ..config import validate_ranges
 from .moisture import TetLaplacianAssembly, TissueWater, averaging_operator
 
 
@@ -56,9 +56,7 @@ class ShrinkageParams:
     }
 
     def __post_init__(self):
-        for f in fields(self):
-            if f.name in self.RANGES:
-                check_range(f.name, getattr(self, f.name), *self.RANGES[f.name])
+        validate_ranges(self)
         if int(self.iterations) != self.iterations:
             raise ValueError(f"iterations = {self.iterations!r} must be an integer")
 
