@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -14,15 +13,12 @@ DAY = 86400.0
 
 
 def load_run(run_dir: str | Path) -> tuple[Path, dict, LayeredBody]:
-    """(folder, manifest, body) of a ``decaysim run`` output folder, with clear errors."""
-    run_dir = Path(run_dir)
-    manifest_path = run_dir / "manifest.json"
-    if not manifest_path.exists() or not (run_dir / "body.npz").exists():
-        raise ValueError(f"{run_dir}: not a decaysim run folder (needs manifest.json and body.npz)")
-    manifest = json.loads(manifest_path.read_text())
-    if not manifest.get("outputs"):
-        raise ValueError(f"{run_dir}: the run has no output steps yet")
-    return run_dir, manifest, LayeredBody.load(run_dir / "body.npz")
+    """(folder, manifest, body) of a ``decaysim run`` output folder, checked by
+    :class:`decaysim.export.RunFolder` (clear errors naming the missing piece)."""
+    from .export import RunFolder
+
+    run = RunFolder(run_dir)
+    return run.path, run.manifest, run.body
 
 
 def select_outputs(manifest: dict, frames: list[int] | None = None,
