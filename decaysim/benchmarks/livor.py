@@ -20,12 +20,19 @@ THESIS_STEP_MS = 59.0  # F17 Table 5.3, arm model (29k nodes), i7 3.4 GHz + GTX 
 
 
 def _median_ms(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times) * 1e3)
+    return _interleaved_median_ms([fn], repeats)[0]
+
+
+def _interleaved_median_ms(fns, repeats: int) -> list[float]:
+    """Median time [ms] of each of ``fns``, run in turn ``repeats`` times: a load change on a
+    shared machine hits all of them alike, so their ratios stay stable."""
+    times = np.empty((repeats, len(fns)))
+    for r in range(repeats):
+        for k, fn in enumerate(fns):
+            start = time.perf_counter()
+            fn()
+            times[r, k] = time.perf_counter() - start
+    return [float(v) for v in np.median(times, axis=0) * 1e3]
 
 
 def bench_livor(body, steps: int = 60, params: LivorParams | None = None) -> dict:
@@ -50,14 +57,14 @@ def bench_livor(body, steps: int = 60, params: LivorParams | None = None) -> dic
     solver.step(state, dt)                                    # builds the gravity matrices
     before = _median_ms(step, steps)
     state.time = max(state.time, params.fixation_onset + dt)
-    during = _median_ms(step, steps)
 
     edges = body.edges
     src, dst = edges[:, 0].copy(), edges[:, 1].copy()
     weight = np.linalg.norm(body.tet_nodes[dst] - body.tet_nodes[src], axis=1)
     field = np.array(state.node_haemoglobin)
     n = body.n_nodes
-    floor = _median_ms(lambda: np.bincount(dst, field[src] * weight, n), steps)
+    during, floor = _interleaved_median_ms(
+        [step, lambda: np.bincount(dst, field[src] * weight, n)], steps)
     return {
         "nodes": int(n), "tets": int(len(body.tets)), "edges": int(len(edges)),
         "step_ms": during, "step_ms_before_fixation": before, "floor_ms": floor,

@@ -52,6 +52,9 @@ def kelman_saturation(pressure) -> np.ndarray:
 MINUTE = 60.0
 # Excess over the available capacity below this share of c is rounding, not pressure [1].
 EXCESS_TOLERANCE = 1e-12
+# Self weight of a transfer that keeps nothing at the sender: it only changes the share of a
+# node whose receivers have (almost) no space, so that such a node sends nothing [1].
+NO_SELF_WEIGHT = 1e-300
 # Edges pressed-out blood may travel through full nodes within one step.
 PRESS_HOPS = 32
 HOUR = 3600.0
@@ -294,23 +297,44 @@ def texel_positions(body, resolution: int) -> np.ndarray:
 # --------------------------------------------------------------------------- transfer kernel
 
 def _transfer(W: sp.csr_matrix, WT: sp.csr_matrix, out: np.ndarray, preference: np.ndarray,
-              space: np.ndarray, self_weight: float = 0.0):
+              space: np.ndarray, self_weight: float, work: list[np.ndarray]):
     """Move up to ``out[i]`` from each node i to nodes j along the edges of ``W``.
 
-    Node i sends to j in proportion to ``W[i, j] * preference[j]`` (a self weight keeps a share
-    at i); node j takes at most ``space[j]`` in total, incoming flows are scaled down to fit.
-    Returns (inflow, outflow) per node; their totals agree to rounding. Two sparse products,
-    a third only when some receiver overflows.
+    Node i sends to j in proportion to ``W[i, j] * preference[j]``; a self weight (> 0) keeps
+    a share at i (:data:`NO_SELF_WEIGHT`: none, except all of ``out[i]`` when no receiver of i
+    has space). Node j takes at most ``space[j]`` in total. Two sparse products; receivers that
+    would overflow take exactly their space and refuse the rest, which their senders keep
+    (computed on the few edges into those receivers only). ``work``: >= 5 scratch arrays. Returns
+    (inflow, outflow) per node, views of ``work`` valid until the next call; their totals agree
+    to rounding.
     """
-    edge_total = W @ preference
-    total = edge_total + self_weight
-    share = np.divide(out, total, out=np.zeros_like(out), where=total > 0)
-    inflow = preference * (WT @ share)
-    overflow = inflow > space
-    if not overflow.any():
-        return inflow, share * edge_total
-    scale = np.divide(space, inflow, out=np.ones_like(space), where=overflow)
-    return inflow * scale, share * (W @ (preference * scale))
+    edge_total, share, inflow, outflow, flag = work[0], work[1], work[2], work[3], work[4]
+    flag = flag.view(bool)[:len(out)]
+    _matvec(W, preference, edge_total)
+    np.add(edge_total, self_weight, out=share)      # weights, preferences >= 0: share finite
+    np.divide(out, share, out=share)
+    _matvec(WT, share, inflow)
+    inflow *= preference
+    np.multiply(share, edge_total, out=outflow)
+    if not np.greater(inflow, space, out=flag).any():
+        return inflow, outflow
+    receivers = np.flatnonzero(flag)
+    # Receiver j takes space_j of inflow_j: each sender i keeps W_ij share_i refused_j.
+    refused = preference[receivers] * (1.0 - space[receivers] / inflow[receivers])
+    entries, owner = _row_entries(WT.indptr, receivers)
+    senders = WT.indices[entries]
+    kept = np.bincount(senders, WT.data[entries] * refused[owner], minlength=len(out))
+    outflow -= np.multiply(share, kept, out=kept)
+    inflow[receivers] = space[receivers]
+    return inflow, outflow
+
+
+def _row_entries(indptr: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the CSR entries of ``rows`` and, per entry, its position in ``rows``."""
+    count = indptr[rows + 1] - indptr[rows]
+    owner = np.repeat(np.arange(len(rows)), count)
+    first = np.repeat(indptr[rows] - np.cumsum(count) + count, count)
+    return first + np.arange(len(owner)), owner
 
 
 def _matvec(A: sp.csr_matrix, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -321,8 +345,10 @@ def _matvec(A: sp.csr_matrix, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 def _pair_matrix(rows, cols, weights, n) -> tuple[sp.csr_matrix, sp.csr_matrix]:
-    """(W, W^T) CSR for directed edge weights."""
-    W = sp.csr_matrix((weights, (rows, cols)), shape=(n, n))
+    """(W, W^T) CSR for directed edge weights; zero weights (e.g. a node's longest edge in
+    5.14) are left out, so the products skip them."""
+    keep = weights != 0
+    W = sp.csr_matrix((weights[keep], (rows[keep], cols[keep])), shape=(n, n))
     return W, W.T.tocsr()
 
 
@@ -380,9 +406,9 @@ class LivorMortis:
         closeness = 1.0 - np.concatenate([length, length]) / longest[src]        # 5.14
         self._leak_W, self._leak_WT = _pair_matrix(src, dst, closeness, n)
         order = np.argsort(src, kind="stable")
-        self._out_src, self._out_dst = src[order], dst[order]
+        self._out_dst = dst[order]        # out-edges grouped by sender, CSR-style
         self._out_unit = np.concatenate([self._edge_unit, -self._edge_unit])[order]
-        self._out_start = np.searchsorted(self._out_src, np.arange(n + 1))
+        self._out_start = np.searchsorted(src[order], np.arange(n + 1))
 
         self.gravity = unit(gravity)
         self._pressure_objects: list[PressureObject] = []
@@ -509,9 +535,10 @@ class LivorMortis:
         self._cache_key = key
 
     # ----------------------------------------------------------------- stepping
-    def mobile_limit(self, f: np.ndarray) -> np.ndarray:
+    def mobile_limit(self, f: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Most mobile haemoglobin each node may hold: min(a, c - f) (F17 5.9, see erratum)."""
-        return np.minimum(self.available, self.capacity - f)
+        limit = np.subtract(self.capacity, f, out=out)
+        return np.minimum(self.available, limit, out=limit)
 
     def step(self, state, dt: float) -> None:
         """Advance ``state`` by ``dt`` [s] (F17 Table 5.1 range: 1e-4 to 1 min)."""
@@ -520,26 +547,29 @@ class LivorMortis:
         if state.node_haemoglobin is None:
             raise ValueError("state has no haemoglobin: call LivorMortis.initialise(state) first")
         self._update(self.orientation(state))
-        h = np.array(state.node_haemoglobin, dtype=np.float64)
-        f = np.array(state.node_fixed_haemoglobin, dtype=np.float64)
-        limit = self.mobile_limit(f)      # f changes only in _fix, after its last use
-        work = self._work_buffers()
-
-        h = self._press_out(h, f, limit)
+        limit, space, out, preference, *flow = self._work_buffers()
+        # Both read only: the new h and f are new arrays (the caller may keep the old ones).
+        h = np.asarray(state.node_haemoglobin, dtype=np.float64)
+        f = np.asarray(state.node_fixed_haemoglobin, dtype=np.float64)
+        self.mobile_limit(f, out=limit)   # f changes only in _fix, after its last use
         # 5.3-5.5 with 5.9. Erratum: F17 5.9 reads delta = a - h + min(0, a - c - f), which is
         # negative for any a < c without fixed haemoglobin; fixed haemoglobin may fill the
         # pressed-out capacity c - a, so the mobile space is min(a, c - f) - h.
-        space = np.maximum(np.subtract(limit, h, out=work[0]), 0.0, out=work[0])
+        np.subtract(limit, h, out=space)
+        if (space < self._press_threshold).any():      # some node holds more than it may
+            h = self._press_out(h, limit)
+            np.subtract(limit, h, out=space)
+        np.maximum(space, 0.0, out=space)
         # Rate-limited form of 5.4 (F17 writes dt min(lambda c, h), mixing a rate and an amount).
-        out = np.minimum(self._rate_times_capacity("transport", dt * p.transport_rate), h, out=work[1])
-        inflow, outflow = self._flow(self._grav_W, self._grav_WT, out, space, space, 0.0, work[2:])
-        h += inflow
+        np.minimum(self._rate_times_capacity("transport", dt * p.transport_rate), h, out=out)
+        inflow, outflow = _transfer(self._grav_W, self._grav_WT, out, space, space, NO_SELF_WEIGHT, flow)
+        h = np.add(h, inflow)
         h -= outflow
         np.maximum(h, 0.0, out=h)
 
         leak_time = min(dt, state.time + dt - p.fixation_onset)
         if leak_time > 0:
-            f = self._fix(h, f, leak_time, limit, work)   # updates h in place
+            f = self._fix(h, f, leak_time, limit, [out, space, preference, *flow])   # h in place
 
         # 5.6-5.8: rho falls linearly; the tension follows the fill (5.7) but can only fall:
         # 5.7 alone raises the saturation of pooling nodes, i.e. it creates oxygen post mortem.
@@ -555,8 +585,8 @@ class LivorMortis:
         """Reused per-node scratch arrays of a step (no per-step allocations, no page faults)."""
         n = self.body.n_nodes
         if getattr(self, "_work", None) is None or len(self._work[0]) != n:
-            self._work = [np.empty(n) for _ in range(8)]
-            self._excess_floor = EXCESS_TOLERANCE * self.capacity
+            self._work = [np.empty(n) for _ in range(9)]
+            self._press_threshold = -EXCESS_TOLERANCE * self.capacity
         return self._work
 
     def _rate_times_capacity(self, name: str, rate: float) -> np.ndarray:
@@ -567,32 +597,7 @@ class LivorMortis:
             hit = cache[name] = (rate, rate * self.capacity)
         return hit[1]
 
-    @staticmethod
-    def _flow(W, WT, out, preference, space, self_weight, work):
-        """:func:`_transfer` with scratch arrays ``work`` (>= 5): the same arithmetic, in place.
-
-        Returns (inflow, outflow), views of ``work``, valid until the next call.
-        """
-        edge_total, share, inflow, outflow, mask = work[0], work[1], work[2], work[3], work[4]
-        _matvec(W, preference, edge_total)
-        if self_weight > 0.0:            # weights and preferences >= 0: total > 0 everywhere
-            np.add(edge_total, self_weight, out=share)
-            np.divide(out, share, out=share)
-        else:
-            share.fill(0.0)
-            np.divide(out, edge_total, out=share, where=np.greater(edge_total, 0.0, out=mask.view(bool)[:len(out)]))
-        _matvec(WT, share, inflow)
-        inflow *= preference
-        overflow = np.greater(inflow, space, out=mask.view(bool)[:len(out)])
-        if not overflow.any():
-            return inflow, np.multiply(share, edge_total, out=outflow)
-        scale = np.divide(space, inflow, out=np.ones_like(space), where=overflow)
-        inflow *= scale
-        _matvec(W, preference * scale, outflow)
-        outflow *= share
-        return inflow, outflow
-
-    def _press_out(self, h: np.ndarray, f: np.ndarray, limit: np.ndarray | None = None) -> np.ndarray:
+    def _press_out(self, h: np.ndarray, limit: np.ndarray) -> np.ndarray:
         """Push haemoglobin above the available capacity out of pressed nodes (F17 5.9-5.10).
 
         The excess moves along edges leaving the node in its push direction q, in proportion to
@@ -603,24 +608,16 @@ class LivorMortis:
         space stays in its node and is pushed again next step.
         """
         n, c = self.body.n_nodes, self.capacity
-        limit = self.mobile_limit(f) if limit is None else limit
-        # Quick exit (the common case): max(h - limit, 0) <= tol c everywhere, as below.
-        self._work_buffers()
-        if not (h - limit > self._excess_floor).any():
-            return h
         excess = np.maximum(h - limit, 0.0)
         excess[excess <= EXCESS_TOLERANCE * c] = 0.0
-        if not excess.any():
-            return h
         space = np.maximum(limit - h, 0.0)
         carried, direction, deposit = excess.copy(), self._push.copy(), np.zeros(n)
         for _ in range(PRESS_HOPS):
             senders = np.flatnonzero(carried > EXCESS_TOLERANCE * c)
             if senders.size == 0:
                 break
-            start, count = self._out_start[senders], np.diff(self._out_start)[senders]
-            edge = np.repeat(start - np.cumsum(count) + count, count) + np.arange(count.sum())
-            src, dst = self._out_src[edge], self._out_dst[edge]
+            edge, owner = _row_entries(self._out_start, senders)
+            src, dst = senders[owner], self._out_dst[edge]
             along = np.maximum(np.einsum("ij,ij->i", self._out_unit[edge], direction[src]), 0.0)
             weight = np.where((np.bincount(src, along, n) > 0)[src], along, 1.0)
             flow = carried[src] * weight / np.bincount(src, weight, n)[src]
@@ -634,8 +631,8 @@ class LivorMortis:
         moved = deposit.sum() / excess.sum()
         return np.maximum(h - excess * moved + deposit, 0.0)
 
-    def _fix(self, h: np.ndarray, f: np.ndarray, dt: float, limit: np.ndarray | None = None,
-             work: list[np.ndarray] | None = None):
+    def _fix(self, h: np.ndarray, f: np.ndarray, dt: float, limit: np.ndarray,
+             work: list[np.ndarray]) -> np.ndarray:
         """Fixation of hypostasis (F17 5.11-5.14) over ``dt`` [s].
 
         A node loses L = min(dt lambda_f c, h) of mobile haemoglobin (5.12 erratum: all of it
@@ -644,25 +641,21 @@ class LivorMortis:
         delta_j against v_ii = 1, which depends on the mesh resolution, so the relative space
         is used). Leak that does not fit into j is fixed at i.
 
-        With ``work`` (scratch arrays, from :meth:`step`) ``h`` is updated in place and the new
-        ``f`` returned; without, returns the new ``(h, f)``.
+        ``h`` is updated in place (``work``: the scratch arrays of :meth:`step`); returns the
+        new ``f``.
         """
-        in_place = work is not None
-        work = work if in_place else [np.empty_like(h) for _ in range(8)]
-        limit = self.mobile_limit(f) if limit is None else limit
-        leak = np.minimum(self._rate_times_capacity("fixation", dt * self.params.fixation_rate), h, out=work[0])
+        leak, space, preference, *flow = work
+        np.minimum(self._rate_times_capacity("fixation", dt * self.params.fixation_rate), h, out=leak)
         # Space before the leak leaves: the share fixed at i stays in i's capacity.
-        space = np.maximum(np.subtract(limit, h, out=work[1]), 0.0, out=work[1])
-        preference = np.divide(space, self._capacity_safe, out=work[7])
-        inflow, outflow = self._flow(self._leak_W, self._leak_WT, leak, preference, space, 1.0, work[2:7])
+        np.maximum(np.subtract(limit, h, out=space), 0.0, out=space)
+        np.divide(space, self._capacity_safe, out=preference)
+        inflow, outflow = _transfer(self._leak_W, self._leak_WT, leak, preference, space, 1.0, flow)
         f = f + leak
         f -= outflow
         f += inflow
         np.maximum(f, 0.0, out=f)   # rounding can leave -1e-323 where all of f leaked on
-        if in_place:
-            h -= leak
-            return f
-        return h - leak, f
+        h -= leak
+        return f
 
     def advance(self, state, duration: float, dt: float | None = None) -> None:
         """Step ``state`` forward by ``duration`` [s] in steps of ``dt`` (default params.time_step)."""
