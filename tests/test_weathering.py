@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from decaysim.solvers.weathering import (DEAD, AgeingRule, ConfigError, WeatheringParams, WeatheringSolver,
-                                         render_weathered, run_schedule, update_probabilities,
-                                         weather_mesh)
+from decaysim.solvers.gammatons import update_probabilities
+from decaysim.solvers.weathering import (DEAD, FLOW, AgeingRule, ConfigError, WeatheringParams, WeatheringSolver,
+                                         render_weathered, run_schedule, weather_mesh)
 from decaysim.surface import SurfaceMesh, save_obj
 
 
@@ -258,3 +258,35 @@ def test_deposit_relief_tilts_the_shading_normal():
     assert np.allclose(render(with_flat), plain, rtol=1e-3, atol=1e-4)
     tilted = render(weathered_bsdf({**maps, "normal": sloped}, base="dielectric"))
     assert abs(tilted.mean() - plain.mean()) > 0.05 * plain.mean()
+
+
+def test_tracing_follows_the_deformed_skin():
+    """Moving the skin (``state.skin_vertex_position``) moves contacts and deposits with it."""
+    from decaysim.body import BodyState
+
+    offset = np.array([0.053, 0.0, -0.05])                      # [m], off the grid lines
+    cfg = {"atlas": {"channels": ["water"], "resolution": 128},
+           "transport": {"deposit": {"water": 0.02}},
+           "surface": {"delta": [0.0, 0.4, 0.001]},
+           "tracing": {"segment_length": 0.004, "max_steps": 200},
+           "source": [{"type": "point", "position": [0.0, 0.05, 0.3], "count": 200, "velocity": "fixed",
+                       "direction": [0, 0, -1], "speed": 0.5, "motion": [0.0, 0.0, 1.0],
+                       "carry": {"water": 1e-6}, "size": 0.008}]}
+    surface = plane()
+    centroids, contacts = [], []
+    for shift in (np.zeros(3), offset):
+        solver = WeatheringSolver(surface, params=WeatheringParams.from_dict(cfg))
+        scene = solver.tracer.scene
+        state = BodyState(skin_vertex_position=surface.vertices + shift)
+        solver.step(state, 0.0)
+        assert solver.tracer.scene is scene                      # vertices moved, scene kept
+        centroids.append(solver.atlas.centroid("water"))         # rest-skin (material) coordinates
+        flowing = []
+        solver.trace_pass(on_step=lambda s, g: flowing.append(g.p[g.state == FLOW]))
+        contacts.append(np.concatenate(flowing))
+    # the particles land where the moved plane is: x - dx on the rest skin
+    assert centroids[1][0] == pytest.approx(centroids[0][0] - offset[0], abs=0.01)
+    # flowing particles lie on the moved plane z = y tan(30 deg) + dz
+    for shift, p in zip((np.zeros(3), offset), contacts):
+        assert len(p) > 100
+        assert np.abs(p[:, 2] - (p[:, 1] - shift[1]) * np.tan(np.radians(30.0)) - shift[2]).max() < 1e-3

@@ -3,9 +3,13 @@
 ``gammaton_segments_per_s`` is the whole first pass without material recording (emission,
 segments, surface reactions, probability updates, transport bookkeeping) divided into the
 segments it traced. ``raw_ray_intersections_per_s`` casts the same number of rays, in the same
-wavefront sizes, with a plain ``scene.ray_intersect`` on the same scene in the same run; ``ratio``
-is their quotient. ``deposits_per_s`` times depositing squares (footprint + atlas update) on the
-contacts of a second, recording pass. The thesis gives no timing for this chapter.
+wavefront sizes (the particles alive at each step of that pass), with a plain
+``scene.ray_intersect`` on the same scene in the same run; ``ratio`` is their quotient. Both are
+the best of ``repeats`` alternating runs after a warm-up (compiled kernels), so load from other
+processes on the machine hits them alike. ``deposits_per_s`` times depositing squares
+(footprint + atlas update) on the contacts of a second, recording pass. The numbers are given
+for the procedural prop and for the prop subdivided to over 100k triangles (``fine_mesh``). The
+thesis gives no timing for this chapter.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import time
 import numpy as np
 
 from ..solvers.weathering import WeatheringParams, WeatheringSolver
+from ..surface import SurfaceMesh
 
 
 def _rain(count: int, resolution: int, deposit: bool) -> WeatheringParams:
@@ -29,52 +34,67 @@ def _rain(count: int, resolution: int, deposit: bool) -> WeatheringParams:
                     "carry": {"water": 1e-5 if deposit else 0.0}, "size": 0.01, "splat": "blurred"}]})
 
 
-def bench_weathering(surface=None, particles: int = 200_000, deposit_particles: int = 20_000,
-                     resolution: int = 512) -> dict:
-    """Throughput numbers on ``surface`` (default: the procedural prop, ``test`` preset)."""
+def _split(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One midpoint subdivision: every triangle into four; shared edges get one new point."""
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    unique, inverse = np.unique(edges, axis=0, return_inverse=True)
+    ab, bc, ca = (len(points) + inverse.reshape(-1, 3)).T
+    a, b, c = faces.T
+    points = np.concatenate([points, 0.5 * (points[unique[:, 0]] + points[unique[:, 1]])])
+    return points, np.concatenate([np.stack(t, 1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
+
+
+def subdivide(surface: SurfaceMesh, levels: int = 1) -> SurfaceMesh:
+    """``surface`` with every triangle split into 4^levels (same shape and UV layout)."""
+    v, f, uv, uf = surface.vertices, surface.faces, surface.uvs, surface.uv_faces
+    for _ in range(levels):
+        v, f = _split(v, f)
+        uv, uf = _split(uv, uf)
+    return SurfaceMesh(v, f, uv, uf, name=surface.name)
+
+
+def _raw_rays(scene, sizes: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+    """Seconds for plain ``scene.ray_intersect`` on random rays in wavefronts of ``sizes``."""
     from ..backend import mitsuba
 
-    if surface is None:
-        from ..assets import build_asset
-
-        surface = build_asset("prop", "test").skin
     mi = mitsuba()
     import drjit as dr
 
-    solver = WeatheringSolver(surface, params=_rain(particles, resolution, deposit=False))
-    solver.trace_pass()                                   # warm-up: kernels compiled and cached
-    sizes = []
-    original = solver.scene
-
-    class Recorder:                                       # remembers the wavefront sizes
-        def ray_intersect_preliminary(self, ray):
-            sizes.append(dr.width(ray.o))
-            return original.ray_intersect_preliminary(ray)
-
-    solver.scene = Recorder()
-    stats = solver.trace_pass()
-    solver.scene = original
-    # plain ray casting: same scene, same number of rays per call
     rng = np.random.default_rng(1)
-    lo, hi = surface.vertices.min(0), surface.vertices.max(0)
-    o = rng.uniform(lo, hi, (max(sizes), 3)).astype(np.float32)
-    d = rng.normal(size=(max(sizes), 3)).astype(np.float32)
+    o = rng.uniform(lo, hi, (int(max(sizes)), 3)).astype(np.float32)
+    d = rng.normal(size=(int(max(sizes)), 3)).astype(np.float32)
     start = time.perf_counter()
     for n in sizes:
         ray = mi.Ray3f(mi.Point3f(o[:n, 0], o[:n, 1], o[:n, 2]), mi.Vector3f(d[:n, 0], d[:n, 1], d[:n, 2]))
-        si = original.ray_intersect(ray)
+        si = scene.ray_intersect(ray)
         dr.eval(si)
         si.t.numpy()
-    raw_s = time.perf_counter() - start
-    raw = sum(sizes) / raw_s
-    segments = stats.segments / stats.seconds_total
+    return time.perf_counter() - start
+
+
+def _throughput(surface: SurfaceMesh, particles: int, deposit_particles: int, resolution: int,
+                repeats: int) -> dict:
+    """The benchmark numbers on one surface."""
+    solver = WeatheringSolver(surface, params=_rain(particles, resolution, deposit=False))
+    lo, hi = surface.vertices.min(0), surface.vertices.max(0)
+    stats = solver.trace_pass()                            # warm-up: kernels compiled and cached
+    _raw_rays(solver.tracer.scene, stats.live_per_step[:2], lo, hi)
+    trace_s, raw_s = [], []
+    for _ in range(repeats):
+        stats = solver.trace_pass()
+        trace_s.append(stats.seconds_total)
+        raw_s.append(_raw_rays(solver.tracer.scene, stats.live_per_step, lo, hi))
+    segments = stats.segments / min(trace_s)
+    raw = stats.live_per_step.sum() / min(raw_s)
     recording = WeatheringSolver(surface, params=_rain(deposit_particles, resolution, deposit=True))
+    recording.trace_pass()                                 # warm-up
     rec = recording.trace_pass()
     return {
         "triangles": int(len(surface.faces)),
         "particles": int(particles),
         "segments": int(stats.segments),
         "steps": int(stats.steps),
+        "launches": int(stats.launches),
         "gammaton_segments_per_s": float(segments),
         "raw_ray_intersections_per_s": float(raw),
         "ratio": float(segments / raw),
@@ -82,3 +102,18 @@ def bench_weathering(surface=None, particles: int = 200_000, deposit_particles: 
         "deposits_per_s": float(rec.deposits / max(rec.seconds_deposit, 1e-12)),
         "recording_pass_s": float(rec.seconds_total),
     }
+
+
+def bench_weathering(surface=None, particles: int = 200_000, deposit_particles: int = 20_000,
+                     resolution: int = 512, repeats: int = 3, fine_levels: int = 2) -> dict:
+    """Throughput on ``surface`` (default: the procedural prop, ``test`` preset), and on it
+    subdivided ``fine_levels`` times under ``fine_mesh`` (the prop: 118k triangles)."""
+    if surface is None:
+        from ..assets import build_asset
+
+        surface = build_asset("prop", "test").skin
+    result = _throughput(surface, particles, deposit_particles, resolution, repeats)
+    if fine_levels > 0:
+        result["fine_mesh"] = _throughput(subdivide(surface, fine_levels), particles, deposit_particles,
+                                          resolution, repeats)
+    return result

@@ -12,9 +12,11 @@ depositing squares or the one-texel baseline (:mod:`decaysim.solvers.deposit`, F
 Second pass (:meth:`WeatheringSolver.apply_rules`): user-defined ageing rules over the atlas
 channels (eqs. 4.5, 4.6, 4.16-4.18), integrated with classical RK4.
 
-The whole wavefront of live particles is advanced together: one vectorised
-``scene.ray_intersect_preliminary`` call per step (Embree on the CPU through Mitsuba/Dr.Jit),
-everything else in numpy over arrays of particles.
+The whole wavefront is traced on the Dr.Jit device (:mod:`decaysim.solvers.gammatons`): segments,
+reflectance lookups, roulette and reactions run in one symbolic loop per kernel launch around
+``scene.ray_intersect_preliminary`` (Embree on the CPU through Mitsuba/Dr.Jit); only contacts that
+move material come back to numpy, for the depositing squares. The traced surface is the current
+(deformed) skin.
 
 Deviations from F17, and why:
 
@@ -48,11 +50,11 @@ import numpy as np
 from ..atlas import MaterialAtlas
 from ..surface import SurfaceMesh
 from .deposit import BUILTIN_SPLATS, DEPOSIT_MODES, Depositor
+from .gammatons import (COMPACT_BELOW, CURVED, DEAD, FLOW, STRAIGHT, Gammatons, GammatonTracer, Wavefront,
+                        launch_steps)
 
 SOURCE_KINDS = ("point", "sphere", "disk", "quad", "environment")
 VELOCITY_MODES = ("random", "fixed", "normal")
-STRAIGHT, CURVED, FLOW, DEAD = 0, 1, 2, 3
-REFLECT, BOUNCE, FLOWING, SETTLE = 0, 1, 2, 3
 RENDER_KEYS = ("base", "base_channel", "base_amount", "colours", "wet_channel", "wet_density",
                "height", "width", "height_px", "spp", "roughness")
 
@@ -354,45 +356,6 @@ class WeatheringParams:
 # ============================================================================================
 # particles
 
-@dataclass
-class Gammatons:
-    """A wavefront of gamma-tons (F17 Table 4.1), struct of arrays over n particles.
-
-    Attributes:
-        p: (n, 3) position [m]; on the surface for flowing particles.
-        v: (n, 3) velocity [m/s].
-        k: (n, 3) motion probabilities k_s, k_p, k_f.
-        s: (n, C) carried material [kg].
-        size: (n,) depositing square edge [m].
-        splat: (n,) splat index.
-        state: (n,) STRAIGHT | CURVED | FLOW | DEAD (settled or escaped, carries nothing).
-        normal: (n, 3) surface normal of the last contact (flowing particles).
-        face: (n,) face of the last contact, -1 before the first.
-        bary: (n, 3) barycentrics of ``p`` on ``face``.
-    """
-
-    p: np.ndarray
-    v: np.ndarray
-    k: np.ndarray
-    s: np.ndarray
-    size: np.ndarray
-    splat: np.ndarray
-    state: np.ndarray
-    normal: np.ndarray
-    face: np.ndarray
-    bary: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.p)
-
-    def take(self, idx) -> "Gammatons":
-        return Gammatons(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))
-
-    @classmethod
-    def concat(cls, parts: list["Gammatons"]) -> "Gammatons":
-        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in cls.__dataclass_fields__))
-
-
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
 
@@ -461,57 +424,8 @@ def _air_state(k: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.where(rng.random(len(k)) * (ks + kp) < ks, STRAIGHT, CURVED)
 
 
-def update_probabilities(k: np.ndarray, delta: np.ndarray) -> np.ndarray:
-    """Motion probabilities after a surface contact (eqs. 4.2-4.4, 4.4 capped so the sum <= 1).
-
-    ``k`` and ``delta`` are (n, 3): (k_s, k_p, k_f) and (Delta_s, Delta_p, Delta_f) in [0, 1].
-    """
-    ks = np.maximum(k[:, 0] - delta[:, 0], 0.0)
-    kp = np.maximum(k[:, 1] - delta[:, 1], 0.0)
-    kf = np.clip(k[:, 2] + kp - delta[:, 2], 0.0, 1.0 - ks - kp)
-    return np.stack([ks, kp, kf], axis=1)
-
-
-def roulette(k: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """Reaction by Russian roulette (eq. 4.1): REFLECT, BOUNCE, FLOWING or SETTLE for r in [0, 1)."""
-    c = np.cumsum(k, axis=1)
-    return np.where(r < c[:, 0], REFLECT, np.where(r < c[:, 1], BOUNCE,
-                                                   np.where(r < c[:, 2], FLOWING, SETTLE)))
-
-
 # ============================================================================================
 # the solver
-
-def tracing_scene(surface: SurfaceMesh):
-    """A Mitsuba scene holding ``surface`` (simulation vertices, one shape) for ray queries."""
-    from ..backend import mitsuba
-
-    mi = mitsuba()
-    mesh = mi.Mesh(surface.name, len(surface.vertices), len(surface.faces), props=mi.Properties())
-    params = mi.traverse(mesh)
-    params["vertex_positions"] = mi.Float(surface.vertices.astype(np.float32).ravel())
-    params["faces"] = mi.UInt32(surface.faces.astype(np.uint32).ravel())
-    params.update()
-    return mi.load_dict({"type": "scene", "surface": mesh})
-
-
-def intersect(scene, o: np.ndarray, d: np.ndarray, maxt: np.ndarray):
-    """One vectorised ray query for a wavefront: returns (hit, t [m], face, b1, b2) as numpy arrays."""
-    from ..backend import mitsuba
-
-    mi = mitsuba()
-    import drjit as dr
-
-    o32, d32 = o.astype(np.float32), d.astype(np.float32)
-    ray = mi.Ray3f(mi.Point3f(o32[:, 0], o32[:, 1], o32[:, 2]), mi.Vector3f(d32[:, 0], d32[:, 1], d32[:, 2]))
-    ray.maxt = mi.Float(maxt.astype(np.float32))
-    pi = scene.ray_intersect_preliminary(ray)
-    dr.eval(pi.t, pi.prim_uv, pi.prim_index)     # one kernel; reading fields one by one re-traces
-    t = pi.t.numpy().astype(np.float64)
-    hit = np.isfinite(t)
-    uv = np.where(hit, pi.prim_uv.numpy(), 0.0)          # undefined (may be NaN) for misses
-    return hit, t, np.where(hit, pi.prim_index.numpy(), 0).astype(np.int64), uv[0], uv[1]
-
 
 @dataclass
 class Ledger:
@@ -536,24 +450,41 @@ class PassStats:
     """Counts and timing of one tracing pass."""
 
     particles: int = 0
-    steps: int = 0
+    steps: int = 0             # wavefront steps (the most segments any particle cast)
     segments: int = 0          # ray segments cast (one per live particle per step)
     contacts: int = 0          # surface interactions
     deposits: int = 0          # deposit events (contacts with material to move, and settling)
-    seconds_trace: float = 0.0  # ray queries [s]
+    launches: int = 0          # tracing kernel launches
+    seconds_trace: float = 0.0  # tracing kernels [s]
     seconds_deposit: float = 0.0  # footprints and atlas updates [s]
     seconds_total: float = 0.0
+    #: (steps,) particles advanced at each wavefront step (sums to ``segments``)
+    live_per_step: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    def retire(self, done: Wavefront) -> None:
+        """Count the segments and contacts of particles that are done."""
+        steps = done.steps.numpy().astype(np.int64)
+        contacts = done.contacts.numpy().astype(np.int64)
+        per_step = np.bincount(steps, minlength=len(self.live_per_step) + 1)[::-1].cumsum()[::-1][1:]
+        self.live_per_step = np.pad(self.live_per_step, (0, len(per_step) - len(self.live_per_step)))
+        self.live_per_step += per_step
+        self.steps = len(self.live_per_step)
+        self.segments += int(steps.sum())
+        self.contacts += int(contacts.sum())
 
 
 class WeatheringSolver:
     """Gamma-ton weathering on a UV-mapped surface (F17 4.2-4.3).
 
     ``WeatheringSolver(surface, params=...)`` where ``surface`` is a :class:`SurfaceMesh` with UVs or
-    a ``LayeredBody`` (its skin is used). Reads and writes ``state.atlas_material`` (channel ->
-    (R, R) density [kg/m^2], :class:`decaysim.atlas.MaterialAtlas`).
+    a ``LayeredBody`` (its skin is used). Reads ``state.skin_vertex_position`` (the deformed skin
+    is traced, :meth:`set_positions`) and reads and writes ``state.atlas_material`` (channel ->
+    (R, R) density [kg/m^2], :class:`decaysim.atlas.MaterialAtlas`). Atlas densities stay per
+    rest-skin area: a deposit's footprint is laid out on the deformed surface, its amount is
+    conserved in the atlas.
     """
 
-    reads = ("atlas_material",)
+    reads = ("atlas_material", "skin_vertex_position")
     writes = ("atlas_material",)
 
     def __init__(self, surface, *, params: WeatheringParams):
@@ -568,17 +499,35 @@ class WeatheringSolver:
         self._splat_index = {name: i for i, name in enumerate(splats)}
         max_size = max(float(s.size[1]) for s in params.sources) if params.sources else 0.01
         self.depositor = Depositor(surface, self.atlas, params.deposit_mode, splats, max_size)
-        self.scene = tracing_scene(surface)
+        self.tracer = GammatonTracer(surface.faces, self.depositor.uv_tri, self.atlas.nearest_covered, params)
+        self.positions = None
+        self.set_positions(surface.vertices)
         R = params.resolution
         #: (R^2, 3) surface reflectance texture (Delta_s, Delta_p, Delta_f), F17 4.2.1
         self.reflectance = np.repeat(params.delta[None], R * R, axis=0)
         self.rng = np.random.default_rng(params.seed)
-        lo, hi = surface.vertices.min(0), surface.vertices.max(0)
-        self.centre = 0.5 * (lo + hi)
-        self.radius = 0.5 * float(np.linalg.norm(hi - lo))
         zeros = np.zeros(C)
         self.ledger = Ledger(zeros.copy(), zeros.copy(), zeros.copy(), zeros.copy(), zeros.copy(),
                              self.atlas.totals())
+
+    def set_positions(self, vertices: np.ndarray) -> None:
+        """Trace and deposit on the surface with ``vertices`` (n, 3) [m] (same faces and UVs).
+
+        Moves the vertices of the Mitsuba mesh in place (no scene rebuild) and the depositor's
+        triangles; nothing happens when the positions did not change.
+        """
+        vertices = np.asarray(vertices, dtype=np.float64)
+        if self.positions is not None and np.array_equal(vertices, self.positions):
+            return
+        if vertices.shape != self.surface.vertices.shape or not np.isfinite(vertices).all():
+            raise ValueError(f"skin positions must be finite, shape {self.surface.vertices.shape}; "
+                             f"got shape {vertices.shape}")
+        self.positions = vertices.copy()
+        self.depositor.set_vertices(vertices)
+        lo, hi = vertices.min(0), vertices.max(0)
+        self.centre = 0.5 * (lo + hi)
+        self.radius = 0.5 * float(np.linalg.norm(hi - lo))
+        self.tracer.set_geometry(vertices, self.depositor.normal, self.centre, self.radius)
 
     # ---------------------------------------------------------------- solver protocol
     def initialise(self, state) -> None:
@@ -587,13 +536,15 @@ class WeatheringSolver:
             state.atlas_material = self.atlas.to_dict()
 
     def step(self, state, dt: float) -> PassStats:
-        """One weathering step: a tracing pass, then the ageing rules over ``dt`` [s].
+        """One weathering step on the current skin: a tracing pass, then the ageing rules over ``dt`` [s].
 
         The pass's random numbers are seeded by (``seed``, ``state.time``), so a resumed run
         traces the same gamma-tons as an uninterrupted one.
         """
         if state.atlas_material:
             self.atlas.load_dict(state.atlas_material)
+        if state.skin_vertex_position is not None:
+            self.set_positions(state.skin_vertex_position)
         self.rng = np.random.default_rng([self.params.seed, int(round(state.time * 1e3))])
         stats = self.trace_pass()
         self.apply_rules(dt)
@@ -612,140 +563,109 @@ class WeatheringSolver:
     def trace_pass(self, particles: Gammatons | None = None, on_step=None) -> PassStats:
         """Trace one pass of gamma-tons (default: a fresh emission from every source) to the end.
 
-        ``on_step(solver, particles)`` is called after every wavefront step (``particles`` may
-        still hold finished ones, with state DEAD and nothing carried).
+        Each kernel launch advances every particle by up to :func:`launch_steps` segments, until
+        it is finished, out of steps, or has material to exchange; then the exchanges are done,
+        finished particles dropped, and the rest launched again. With ``on_step(solver,
+        particles)`` every launch advances one segment instead and the callback gets a numpy
+        :class:`Gammatons` snapshot after every wavefront step (finished particles have state
+        DEAD and carry nothing).
         """
+        import drjit as dr
+
         t0 = time.perf_counter()
         stats = PassStats()
         g = self.emit() if particles is None else particles
         stats.particles = len(g)
-        for _ in range(self.params.max_steps):
-            live = g.state != DEAD
-            if not live.any():
-                break
-            if live.mean() < 0.75:            # compact lazily; dead rays cost little meanwhile
-                g = g.take(live)
-            self._advance(g, stats)
-            stats.steps += 1
+        self.tracer.set_reflectance(self._reflectance())
+        wf = Wavefront.from_numpy(g, int(self.rng.integers(2**63)))
+        while True:
+            t1 = time.perf_counter()
+            wf = self.tracer.run(wf, 1 if on_step is not None else launch_steps(stats.launches))
+            stats.seconds_trace += time.perf_counter() - t1
+            stats.launches += 1
+            escaped = self.tracer.take_escaped()
+            self.ledger.escaped += escaped
+            self.ledger.carried -= escaped
+            self._exchange_pending(wf, stats)
             if on_step is not None:
-                on_step(self, g)
-        g = g.take(g.state != DEAD)             # out of steps: flowing ones settle, others escape
+                on_step(self, wf.numpy())
+            going = wf.live() & (wf.steps < self.params.max_steps)
+            count = dr.count(going)[0]
+            if count == 0:
+                break
+            if count < COMPACT_BELOW * len(wf):
+                wf = self._retire(wf, going, stats)
+        wf = self._retire(wf, wf.live(), stats)      # out of steps: flowing ones settle, others escape
+        g = wf.numpy()
         on_surface = g.state == FLOW
-        self._settle(g.take(on_surface), stats)
+        settled = g.take(on_surface)
+        self._deposit(settled, settled.s, np.zeros_like(settled.s))
+        stats.deposits += len(settled)
         self._escape(g.s[~on_surface])
+        stats.retire(wf)
         stats.seconds_total = time.perf_counter() - t0
         return stats
 
-    def _advance(self, g: Gammatons, stats: PassStats) -> None:
-        """One wavefront step in place: one segment per live particle, then contacts."""
-        p = self.params
-        h, eps = p.segment_length, p.flow_offset
-        gravity = p.gravity
-        gdir = _unit(gravity)
-        v_floor = math.sqrt(np.linalg.norm(gravity) * h)
-        state = g.state
-        speed = np.sqrt(np.einsum("ij,ij->i", g.v, g.v))
-        dt = h / np.maximum(speed, v_floor)
-        d = g.v / np.maximum(speed, 1e-30)[:, None]
-        still = np.flatnonzero(speed == 0)
-        d[still] = gdir
-        maxt = np.where(state == STRAIGHT, np.inf, np.where(state == DEAD, 0.0, h))
-        o = g.p
-        fi = np.flatnonzero(state == FLOW)
-        if len(fi):
-            # flowing: velocity plus gravity projected into the tangent plane (F17 4.2.1, Guenther)
-            n = g.normal[fi]
-            vf = g.v[fi] + dt[fi, None] * gravity
-            vt = vf - np.einsum("ij,ij->i", vf, n)[:, None] * n
-            g.v[fi] = vt
-            w = h * _unit(vt) - 2 * eps * n
-            o = g.p.copy()
-            o[fi] = g.p[fi] + eps * n
-            d[fi] = _unit(w)
-            maxt[fi] = 2 * np.linalg.norm(w, axis=1)
+    def _retire(self, wf: Wavefront, keep, stats: PassStats) -> Wavefront:
+        """Count the particles outside ``keep`` (``mi.Bool``) as done; return the others."""
+        import drjit as dr
+
+        stats.retire(wf.take(dr.compress(~keep)))
+        return wf.take(dr.compress(keep))
+
+    def _exchange_pending(self, wf: Wavefront, stats: PassStats) -> None:
+        """Material transport at the contacts the kernel left pending (F17 4.2.2), in place.
+
+        Deposit ``c_i s_i`` (everything when settling: those are DEAD already) and pick up
+        ``c_i m_i``; the particles' loads are updated on the device.
+        """
+        from ..backend import mitsuba
+
+        mi = mitsuba()
+        import drjit as dr
+
+        index = dr.compress(wf.pending)
+        if dr.width(index) == 0:
+            return
         t0 = time.perf_counter()
-        _, t, face, b1, b2 = intersect(self.scene, o, d, maxt)
-        stats.seconds_trace += time.perf_counter() - t0
-        stats.segments += int((state != DEAD).sum())
-        hit = t < maxt
-        # misses: parabolic ones move on (full-array update), straight ones leave the scene,
-        # flowing ones fall off the surface along gravity
-        curved = (state == CURVED) & ~hit
-        g.p += (curved * h)[:, None] * d
-        g.v += (curved * dt)[:, None] * gravity
-        off = fi[~hit[fi]]
-        if len(off):
-            g.p[off] = o[off]
-            g.v[off] = gdir * np.maximum(np.linalg.norm(g.v[off], axis=1), v_floor)[:, None]
-            state[off] = CURVED
-        # outside the bounding sphere, moving out, on its downhill side and falling: never returns
-        cand = np.flatnonzero(curved & (g.v @ gravity >= 0))
-        rel = g.p[cand] - self.centre
-        away = cand[(rel @ gravity >= 0) & (np.einsum("ij,ij->i", rel, g.v[cand]) > 0)
-                    & (np.einsum("ij,ij->i", rel, rel) > self.radius ** 2)]
-        gone = np.concatenate([np.flatnonzero((state == STRAIGHT) & ~hit), away])
-        self._escape(g.s[gone])
-        state[gone] = DEAD
-        g.s[gone] = 0.0
-        # contacts
-        idx = np.flatnonzero(hit)
-        if len(idx) == 0:
-            return
-        stats.contacts += len(idx)
-        x = o[idx] + t[idx, None] * d[idx]
-        bary = np.stack([1.0 - b1[idx] - b2[idx], b1[idx], b2[idx]], axis=1)
-        fn = self.depositor.normal[face[idx]]
-        fn = np.where((np.einsum("ij,ij->i", fn, d[idx]) > 0)[:, None], -fn, fn)
-        settled = self._contact(g, idx, x, face[idx], bary, fn, stats)
-        state[idx[settled]] = DEAD
-
-    def _contact(self, g, idx, x, face, bary, n, stats) -> np.ndarray:
-        """Surface interaction of particles ``idx`` at ``x`` (F17 4.2.1-4.2.2); returns settled mask."""
-        p, atlas = self.params, self.atlas
-        uv = np.einsum("kc,kcd->kd", bary, self.depositor.uv_tri[face])
-        texel = atlas.texel_at(uv)
-        delta = np.clip(self.reflectance[texel] + atlas.flat[:, texel].T @ p.delta_gain, 0.0, 1.0)
-        k = update_probabilities(g.k[idx], delta)
-        reaction = roulette(k, self.rng.random(len(idx)))
-        settle = reaction == SETTLE
-        # material transport: deposit c_i s_i (all of it when settling), pick up c_i m_i
-        s = g.s[idx]
-        give = np.where(settle[:, None], s, s * p.deposit_factor)
-        take = np.where(settle[:, None], 0.0, p.pickup_factor)
-        moving = (give > 0).any(1) | (take > 0).any(1)
-        if moving.any():
-            t0 = time.perf_counter()
-            m = np.flatnonzero(moving)
-            fp = self.depositor.footprint(x[m], face[m], bary[m], g.size[idx[m]], g.splat[idx[m]])
-            picked = self.depositor.exchange(fp, give[m], take[m])
-            s[m] += picked - give[m]
-            self.ledger.deposited += give[m].sum(0) - picked.sum(0)
-            self.ledger.carried += picked.sum(0) - give[m].sum(0)
-            stats.deposits += len(m)
-            stats.seconds_deposit += time.perf_counter() - t0
-        g.s[idx] = s
-        g.k[idx] = k
-        # new motion state and velocity
-        v = g.v[idx]
-        vn = np.einsum("ij,ij->i", v, n)[:, None]
-        vt = v - vn * n
-        r = reaction[:, None]
-        g.v[idx] = np.where(r == REFLECT, v - 2 * vn * n,
-                            np.where(r == BOUNCE, vt - p.restitution * vn * n, vt))
-        g.state[idx] = np.where(reaction == REFLECT, STRAIGHT, np.where(reaction == BOUNCE, CURVED, FLOW))
-        g.p[idx] = np.where(r == FLOWING, x, x + p.flow_offset * n)
-        g.normal[idx], g.face[idx], g.bary[idx] = n, face, bary
-        return settle
-
-    def _settle(self, g: Gammatons, stats: PassStats) -> None:
-        """Flowing particles that ran out of steps settle where they are (deposit everything)."""
-        if len(g) == 0:
-            return
-        fp = self.depositor.footprint(g.p, g.face, g.bary, g.size, g.splat)
-        self.depositor.exchange(fp, g.s, np.zeros_like(g.s))
-        self.ledger.deposited += g.s.sum(0)
-        self.ledger.carried -= g.s.sum(0)
+        g = wf.take(index).numpy()
+        p = self.params
+        settle = (g.state == DEAD)[:, None]
+        give = np.where(settle, g.s, g.s * p.deposit_factor)
+        take = np.where(settle, 0.0, p.pickup_factor)
+        s = g.s + self._deposit(g, give, take) - give
+        for c in range(s.shape[1]):
+            dr.scatter(wf.s[c], mi.Float64(s[:, c]), index)
+        dr.scatter(wf.pending, False, index)
         stats.deposits += len(g)
+        stats.seconds_deposit += time.perf_counter() - t0
+
+    def _deposit(self, g: Gammatons, give: np.ndarray, take: np.ndarray) -> np.ndarray:
+        """Deposit ``give`` (k, C) [kg] and pick up fractions ``take`` (k, C) at the contacts of ``g``.
+
+        Books the ledger, refreshes the reflectance texture where the atlas changed, and
+        returns the picked-up amounts (k, C) [kg].
+        """
+        if len(g) == 0:
+            return np.zeros_like(give)
+        x = np.einsum("kc,kcd->kd", g.bary, self.depositor.tri[g.face])
+        fp = self.depositor.footprint(x, g.face, g.bary, g.size, g.splat)
+        picked = self.depositor.exchange(fp, give, take)
+        net = give.sum(0) - picked.sum(0)
+        self.ledger.deposited += net
+        self.ledger.carried -= net
+        if self.params.delta_gain.any():
+            texels = np.unique(fp.texel)
+            self.tracer.set_reflectance(self._reflectance(texels), texels)
+        return picked
+
+    def _reflectance(self, texels: np.ndarray | None = None) -> np.ndarray:
+        """(k, 3) Delta = clip(Delta_0 + sum_c gain_c m_c, 0, 1) at ``texels`` (default: all) [1]."""
+        texels = slice(None) if texels is None else texels
+        delta = self.reflectance[texels]
+        if self.params.delta_gain.any():
+            delta = delta + (self.params.delta_gain.T @ self.atlas.flat[:, texels]).T
+        return np.clip(delta, 0.0, 1.0)
 
     def _escape(self, carried: np.ndarray) -> None:
         """Book the material (n, C) [kg] of particles that left the scene."""
