@@ -23,6 +23,7 @@ LLVM_SEARCH_PATTERNS = tuple(
 ) + ("/usr/lib/llvm-{major}/lib/libLLVM*.so*", "/opt/homebrew/opt/llvm@{major}/lib/libLLVM*.dylib")
 # Modules under decaysim.mitsuba_plugins that register Mitsuba plugins on import.
 PLUGIN_MODULES: tuple[str, ...] = ("decaysim.mitsuba_plugins.skin_bsdf",
+                                   "decaysim.mitsuba_plugins.epidermis",
                                    "decaysim.mitsuba_plugins.weathered_bsdf",
                                    "decaysim.mitsuba_plugins.skin_medium")
 
@@ -76,10 +77,13 @@ def drjit():
 def mitsuba(variant: str | None = None):
     """Return the ``mitsuba`` module with ``variant`` active and the project's plugins registered.
 
-    ``variant`` defaults to ``$DECAYSIM_VARIANT`` or ``llvm_ad_rgb``. Switching variants reloads
-    the plugin modules, since plugin classes bind to the variant they were defined under
-    (DESIGN section 6).
+    ``variant`` defaults to the active variant, else ``$DECAYSIM_VARIANT`` or ``llvm_ad_rgb``
+    (so library code asking for "the" Mitsuba keeps the variant the caller chose). Switching
+    variants reloads the plugin modules, since plugin classes bind to the variant they were
+    defined under (DESIGN section 6).
     """
+    if variant is None and "mitsuba" in sys.modules:
+        variant = sys.modules["mitsuba"].variant()
     variant = variant or os.environ.get("DECAYSIM_VARIANT", DEFAULT_VARIANT)
     if variant.startswith("llvm"):
         configure_llvm()

@@ -104,18 +104,22 @@ def cmd_demo(args) -> int:
 
 def cmd_render(args) -> int:
     from .pictures import contact_sheet, load_run, render_run, select_outputs, time_lapse
+    from .render import Volumetric
 
     width, height = (int(v) for v in args.res.lower().split("x"))
     folder = Path(args.run) / "renders"
+    variant = args.variant or ("llvm_ad_spectral" if args.volumetric else "llvm_ad_rgb")
+    volumetric = Volumetric(args.medium_voxels, args.max_depth) if args.volumetric else None
     if args.executor == "dask":
         from .distributed import render_distributed
 
         manifest = render_distributed(args.run, args.frames, args.spp, (width, height), args.lights,
-                                      args.variant or "llvm_ad_rgb", args.scheduler, args.workers)
+                                      variant, args.scheduler, args.workers,
+                                      volumetric=volumetric)
         pngs = [Path(args.run) / f["png"] for f in manifest["frames"]]
     else:
         pngs = render_run(args.run, args.spp, (width, height), args.lights, frames=args.frames,
-                          variant=args.variant)
+                          variant=variant, volumetric=volumetric)
     _, manifest, _ = load_run(args.run)
     outputs = select_outputs(manifest, args.frames)
     if len(pngs) > 1:
@@ -324,7 +328,15 @@ def make_parser() -> argparse.ArgumentParser:
     render.add_argument("--lights", choices=("studio", "overcast"), default="studio")
     render.add_argument("--frames", type=int, nargs="+", help="output steps to render (default all)")
     render.add_argument("--variant", default=None,
-                        help="Mitsuba variant, e.g. llvm_ad_spectral (default llvm_ad_rgb)")
+                        help="Mitsuba variant, e.g. llvm_ad_spectral (default llvm_ad_rgb; "
+                             "llvm_ad_spectral with --volumetric)")
+    render.add_argument("--volumetric", action="store_true",
+                        help="render the dermis as a chromophore medium (true subsurface "
+                             "scattering, spectral variants; much slower than the skin BSDF)")
+    render.add_argument("--medium-voxels", type=int, default=96,
+                        help="--volumetric: voxels along the body's longest side")
+    render.add_argument("--max-depth", type=int, default=1024,
+                        help="--volumetric: scattering events per path (no roulette)")
     render.add_argument("--executor", choices=("local", "dask"), default="local",
                         help="render frames here, or as dask.distributed tasks")
     render.add_argument("--scheduler", help="dask scheduler address (default: a local cluster)")

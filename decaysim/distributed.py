@@ -23,6 +23,7 @@ import copy
 import itertools
 import json
 import logging
+import dataclasses
 import os
 import re
 import sys
@@ -102,7 +103,7 @@ def _renderer(run_dir: str, settings: dict):
     """The worker's loaded FrameRenderer for this run and these settings, and whether it was
     just loaded (one per process: consecutive frames of the same run reuse the scene)."""
     from .pictures import load_run
-    from .render import FrameRenderer
+    from .render import FrameRenderer, Volumetric
     from .skin_appearance import SkinAppearance
 
     key = (run_dir, os.stat(Path(run_dir) / "body.npz").st_mtime_ns, json.dumps(settings, sort_keys=True))
@@ -112,7 +113,8 @@ def _renderer(run_dir: str, settings: dict):
     _, _, body = load_run(run_dir)
     renderer = FrameRenderer(body, SkinAppearance(), settings["texture_size"],
                              tuple(settings["resolution"]), settings["spp"], settings["lights"],
-                             tuple(settings["view"]))
+                             tuple(settings["view"]),
+                             Volumetric(**settings["volumetric"]) if settings["volumetric"] else None)
     _RENDERER.update(key=key, renderer=renderer)
     return renderer, True
 
@@ -123,14 +125,12 @@ def _render_chunk(run_dir: str, outputs: list[dict], settings: dict) -> list[dic
     from .pictures import frame_inputs
     from .render import write_frame
 
-    os.environ["DECAYSIM_VARIANT"] = settings["variant"]    # FrameRenderer activates $DECAYSIM_VARIANT
     mitsuba(settings["variant"])
     records = []
     for output in outputs:
         started = time.perf_counter()
         renderer, loaded = _renderer(run_dir, settings)
-        textures, positions = frame_inputs(Path(run_dir), output)
-        image = renderer.render(textures, positions, seed=output["step"])
+        image = renderer.render(frame_inputs(Path(run_dir), output), seed=output["step"])
         exr, png = write_frame(image, Path(run_dir) / "renders" / f"step_{output['step']:06d}")
         records.append({"step": output["step"], "time_s": float(output["time_s"]),
                         "time_h": float(output["time_s"]) / 3600.0,
@@ -143,7 +143,7 @@ def _render_chunk(run_dir: str, outputs: list[dict], settings: dict) -> list[dic
 def render_distributed(run_dir: str | Path, frames: list[int] | None = None, spp: int = 64,
                        resolution=(800, 600), lights: str = "studio", variant: str = "llvm_ad_rgb",
                        scheduler: str | None = None, workers: int = 2, retries: int = 2,
-                       chunk_size: int = 1, view=(0.35, -1.0, 0.45)) -> dict:
+                       chunk_size: int = 1, view=(0.35, -1.0, 0.45), volumetric=None) -> dict:
     """Render stored output steps of a run as dask tasks, as :func:`render_run` renders them.
 
     Args:
@@ -152,7 +152,8 @@ def render_distributed(run_dir: str | Path, frames: list[int] | None = None, spp
         frames: output steps to render (default: all stored steps).
         spp: samples per pixel; resolution: (width, height) [pixels]; lights: ``studio`` or
             ``overcast``; variant: Mitsuba variant each worker selects; view: direction from the
-            body to the camera (as in :func:`decaysim.pictures.render_run`).
+            body to the camera, volumetric: :class:`~decaysim.render.Volumetric` settings or
+            None (as in :func:`decaysim.pictures.render_run`).
         scheduler: ``tcp://host:port`` of a running cluster; None: a LocalCluster of
             ``workers`` single-threaded processes for this call.
         retries: how often a failed task (exception) is re-run, each independently of the
@@ -170,16 +171,15 @@ def render_distributed(run_dir: str | Path, frames: list[int] | None = None, spp
     render-and-write time [s] (the scene load included where it loaded it).
     """
     from .io import atomic_write_json
-    from .pictures import frame_inputs, load_run, select_outputs
+    from .pictures import frame_inputs, load_run, select_outputs, texture_size
 
     run_dir, manifest, _ = load_run(Path(run_dir).resolve())
     chosen = select_outputs(manifest, frames)
     if chunk_size < 1:
         raise ValueError(f"chunk_size = {chunk_size}: need at least 1 frame per task")
-    first, _ = frame_inputs(run_dir, chosen[0])     # texture size as render_run picks it
     settings = {"spp": int(spp), "resolution": [int(v) for v in resolution], "lights": lights,
-                "variant": variant, "view": [float(v) for v in view],
-                "texture_size": next(iter(first.values())).shape[0] if first else 256}
+                "variant": variant, "view": [float(v) for v in view], "volumetric": dataclasses.asdict(volumetric) if volumetric else None,
+                "texture_size": texture_size(frame_inputs(run_dir, chosen[0]))}
     chunks = [chosen[i:i + chunk_size] for i in range(0, len(chosen), chunk_size)]
     started = time.perf_counter()
     with dask_client(scheduler, workers) as client:

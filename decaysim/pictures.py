@@ -38,25 +38,40 @@ def select_outputs(manifest: dict, frames: list[int] | None = None,
     return outputs
 
 
-def frame_inputs(run_dir: Path, output: dict) -> tuple[dict, np.ndarray | None]:
-    """(field textures, skin positions or None) of one stored output step."""
+def frame_inputs(run_dir: Path, output: dict):
+    """The :class:`~decaysim.render.Frame` of one stored output step (textures, skin positions,
+    node fields and positions)."""
+    from .medium_fields import NODE_FIELD_KEYS
+    from .render import Frame
+
     files = output["files"]
     textures = next((read_exr(run_dir / f) for f in files if f.endswith(".exr") and "_atlas" not in f), {})
     with np.load(run_dir / next(f for f in files if f.endswith("_nodes.npz"))) as data:
-        positions = data["skin_vertex_position"] if "skin_vertex_position" in data.files else None
-    return textures, positions
+        stored = set(data.files)
+        return Frame(textures=textures,
+                     skin_positions=data["skin_vertex_position"] if "skin_vertex_position" in stored else None,
+                     node_fields={name: data[key] for name, key in NODE_FIELD_KEYS.items() if key in stored},
+                     node_positions=data["node_position"] if "node_position" in stored else None)
+
+
+def texture_size(frame) -> int:
+    """Albedo texture size [texels] for a run: its field textures', 256 without any."""
+    return next(iter(frame.textures.values())).shape[0] if frame.textures else 256
 
 
 def render_run(run_dir: str | Path, spp: int = 64, resolution=(800, 600), lights: str = "studio",
                frames: list[int] | None = None, times_h: list[float] | None = None,
                out: str | Path | None = None, progress: bool = True,
-               view=(0.35, -1.0, 0.45), variant: str | None = None) -> list[Path]:
+               view=(0.35, -1.0, 0.45), variant: str | None = None,
+               volumetric=None) -> list[Path]:
     """Render stored steps of a run with the spectral skin model (scene loaded once).
 
     Writes ``renders/step_NNNNNN.exr`` (beauty + albedo/normal/depth AOVs) and ``.png``; returns
     the PNG paths. ``view`` is the direction from the body to the camera in the body's rest
     frame (the renders show the body as meshed; z up); ``variant`` a Mitsuba variant (default:
-    the session's, ``llvm_ad_rgb``; spectral variants render the skin spectrally).
+    the session's, ``llvm_ad_rgb``; spectral variants render the skin spectrally);
+    ``volumetric`` (:class:`~decaysim.render.Volumetric`) renders the dermis as a chromophore
+    medium (spectral variants).
     """
     from tqdm import tqdm
 
@@ -68,16 +83,14 @@ def render_run(run_dir: str | Path, spp: int = 64, resolution=(800, 600), lights
     run_dir, manifest, body = load_run(run_dir)
     chosen = select_outputs(manifest, frames, times_h)
     out = Path(out) if out else run_dir / "renders"
-    first, _ = frame_inputs(run_dir, chosen[0])
-    size = next(iter(first.values())).shape[0] if first else 256
-    renderer = FrameRenderer(body, SkinAppearance(), size, resolution, spp, lights, view)
+    size = texture_size(frame_inputs(run_dir, chosen[0]))
+    renderer = FrameRenderer(body, SkinAppearance(), size, resolution, spp, lights, view, volumetric)
     pngs = []
     import sys
 
     for output in tqdm(chosen, desc="render", unit="frame", disable=not progress,
                        mininterval=0.2 if sys.stderr.isatty() else 30):
-        textures, positions = frame_inputs(run_dir, output)
-        image = renderer.render(textures, positions, seed=output["step"])
+        image = renderer.render(frame_inputs(run_dir, output), seed=output["step"])
         pngs.append(write_frame(image, out / f"step_{output['step']:06d}")[1])
     return pngs
 

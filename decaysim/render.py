@@ -9,6 +9,7 @@ top of the texture, matching :class:`decaysim.body.TextureOperator` and OBJ file
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -22,17 +23,19 @@ DEFAULT_SKIN_RGB = (0.62, 0.42, 0.33)
 
 
 def surface_mesh(surface: SurfaceMesh, bsdf: dict | None = None, positions: np.ndarray | None = None,
-                 name: str = "skin"):
+                 name: str = "skin", interior: dict | None = None):
     """A ``mi.Mesh`` of a surface's render vertices at ``positions`` (default: rest) [m].
 
     ``positions`` are per simulation vertex; ``bsdf`` is a Mitsuba BSDF dict (default: a
-    principled skin tone).
+    principled skin tone); ``interior`` an optional Mitsuba medium dict inside the surface.
     """
     mi = mitsuba()
     bsdf = bsdf or {"type": "principled", "roughness": 0.45, "specular": 0.35,
                     "base_color": {"type": "rgb", "value": list(DEFAULT_SKIN_RGB)}}
     props = mi.Properties()
     props["bsdf"] = mi.load_dict(bsdf)
+    if interior is not None:
+        props["interior"] = mi.load_dict(interior)
     layout = surface.render_layout()
     sim_positions = surface.vertices if positions is None else np.asarray(positions)
     if sim_positions.shape != surface.vertices.shape or not np.isfinite(sim_positions).all():
@@ -157,14 +160,54 @@ def write_image(image, path: str | os.PathLike) -> Path:
 AOV_CHANNELS = ("albedo.R", "albedo.G", "albedo.B", "normal.X", "normal.Y", "normal.Z", "depth.Z")
 
 
+@dataclass(frozen=True)
+class Volumetric:
+    """Settings of a volumetric skin render (:class:`FrameRenderer`).
+
+    ``voxels``: voxels along the longest side of the medium's grid, [8, 1024];
+    ``max_depth``: scattering events per path, [16, 100000]. Russian roulette is off
+    (volpathmis caps survival at 0.99, which at dermal albedos of 0.99-0.998 makes the weights
+    heavy-tailed), so paths end at ``max_depth``: red light needs hundreds of events to leave
+    the dermis, fewer events render it too dark.
+    """
+
+    voxels: int = 96
+    max_depth: int = 1024
+
+    def __post_init__(self):
+        from .config import check_range
+
+        check_range("volumetric voxels", self.voxels, 8, 1024, "voxels")
+        check_range("volumetric max_depth", self.max_depth, 16, 100000, "events")
+
+
+@dataclass
+class Frame:
+    """What one stored output step gives the renderer.
+
+    ``textures``: field textures (R, R) [-] by name (:data:`decaysim.skin_appearance.FIELDS`);
+    ``skin_positions``: (n_skin, 3) [m] or None (rest); ``node_fields``: (n_nodes,) [-] by the
+    same names (for the volumetric medium); ``node_positions``: (n_nodes, 3) [m] or None (rest).
+    """
+
+    textures: dict
+    skin_positions: np.ndarray | None = None
+    node_fields: dict = field(default_factory=dict)
+    node_positions: np.ndarray | None = None
+
+
 class FrameRenderer:
     """Renders the stored steps of a run with one loaded scene (DESIGN 2: no reload per frame).
 
     The skin uses the spectral ``skin`` BSDF. In RGB variants its albedo is one linear-sRGB
     bitmap; in spectral variants it is a fixed spectral basis
     (:meth:`~decaysim.skin_appearance.SkinAppearance.state_space_basis`) with one coefficient
-    bitmap per basis spectrum, evaluated at the path's wavelengths. Per frame only the skin
-    positions and those bitmaps are pushed through ``mi.traverse``. Images carry AOVs (albedo,
+    bitmap per basis spectrum, evaluated at the path's wavelengths. ``volumetric`` (spectral
+    variants) renders true subsurface transport instead: an ``epidermis`` film on a rough
+    dielectric surface over the dermis as a ``skin_medium`` whose chromophore grids come from the
+    tet-node fields (:class:`~decaysim.medium_fields.MediumGrid`), with ``volpathmis`` (spectral
+    MIS: the 4 wavelengths of a path see mu_s differ 2x). Per frame only the skin positions and
+    those bitmaps (or grids) are pushed through ``mi.traverse``. Images carry AOVs (albedo,
     shading normal, depth) next to the beauty pass.
 
     Args:
@@ -174,32 +217,67 @@ class FrameRenderer:
         texture_resolution: albedo texture size [texels].
         resolution: (width, height) [pixels]; spp: samples per pixel; lights: a light preset;
         view: direction from the body to the camera (world frame, z up).
+        volumetric: :class:`Volumetric` settings to render the chromophore medium (spectral
+            variants only), None for the skin BSDF.
     """
 
     def __init__(self, body: LayeredBody, appearance, texture_resolution: int, resolution=(800, 600),
-                 spp: int = 64, lights: str = "studio", view=(0.35, -1.0, 0.45)):
+                 spp: int = 64, lights: str = "studio", view=(0.35, -1.0, 0.45),
+                 volumetric: Volumetric | None = None):
         mi = mitsuba()
         self.body, self.appearance = body, appearance
         self.spectral = bool(mi.is_spectral)
-        R = texture_resolution
-        if self.spectral:
-            from .mitsuba_plugins.skin_bsdf import basis_albedo
-
-            self.basis = appearance.state_space_basis()
-            blank = {"wavelengths": appearance.wavelengths, "mean": self.basis["mean"],
-                     "basis": self.basis["basis"], "coefficients": np.zeros((R, R, len(self.basis["basis"])))}
-            bsdf = {"type": "skin", **basis_albedo(blank)}
+        self.volumetric = volumetric
+        if volumetric is not None:
+            if not self.spectral:
+                raise ValueError(f"volumetric renders need a spectral variant (e.g. llvm_ad_spectral), "
+                                 f"not {mi.variant()}: the medium evaluates its spectra per wavelength")
+            skin = self._volumetric_skin(volumetric.voxels)
+            depth = int(volumetric.max_depth)
+            integrator = {"type": "volpathmis", "max_depth": depth, "rr_depth": depth}
         else:
-            blank = np.full((R, R, 3), 0.5, dtype=np.float32)
-            bsdf = {"type": "skin", "albedo": {"type": "bitmap", "bitmap": mi.Bitmap(blank), "raw": True}}
+            skin = surface_mesh(body.skin, self._skin_bsdf(texture_resolution))
+            integrator = {"type": "path", "max_depth": 8}
         lo, hi = body.skin.vertices.min(0), body.skin.vertices.max(0)
         self.scene = mi.load_dict({
             "type": "scene",
             "integrator": {"type": "aov", "aovs": "albedo:albedo,normal:sh_normal,depth:depth",
-                           "integrator": {"type": "path", "max_depth": 8}},
+                           "integrator": integrator},
             "sensor": framing_camera(lo, hi, resolution, spp, direction=view),
-            **scene_lights(lights, lo, hi), "skin": surface_mesh(body.skin, bsdf)})
+            **scene_lights(lights, lo, hi), "skin": skin})
         self.params = mi.traverse(self.scene)
+
+    def _skin_bsdf(self, R: int) -> dict:
+        """The ``skin`` BSDF dict with a blank albedo of R x R texels."""
+        mi = mitsuba()
+        if self.spectral:
+            from .mitsuba_plugins.skin_bsdf import basis_albedo
+
+            self.basis = self.appearance.state_space_basis()
+            blank = {"wavelengths": self.appearance.wavelengths, "mean": self.basis["mean"],
+                     "basis": self.basis["basis"], "coefficients": np.zeros((R, R, len(self.basis["basis"])))}
+            return {"type": "skin", **basis_albedo(blank)}
+        blank = np.full((R, R, 3), 0.5, dtype=np.float32)
+        return {"type": "skin", "albedo": {"type": "bitmap", "bitmap": mi.Bitmap(blank), "raw": True}}
+
+    def _volumetric_skin(self, voxels: int):
+        """The skin mesh with its epidermis interface and the dermis medium (base skin)."""
+        from .medium_fields import MediumGrid
+        from .mitsuba_plugins.epidermis import optical_depth_spectrum
+        from .mitsuba_plugins.skin_bsdf import regular_spectrum
+        from .mitsuba_plugins.skin_medium import medium_dict
+        from .skin_optics import TISSUE_INDEX
+
+        self.medium = MediumGrid(self.body, voxels)
+        base = self.appearance.base
+        wl = self.appearance.wavelengths
+        weights = self.medium.weights(self.appearance, {})
+        interior = medium_dict(weights, self.medium.bbox_min, self.medium.bbox_max, base, unit_cm=100.0)
+        bsdf = {"type": "epidermis",
+                "bsdf": {"type": "roughdielectric", "int_ior": TISSUE_INDEX, "ext_ior": 1.0,
+                         "alpha": 0.3, "distribution": "ggx"},
+                "optical_depth": regular_spectrum(optical_depth_spectrum(base, wl), wl)}
+        return surface_mesh(self.body.skin, bsdf, interior=interior)
 
     def _set_albedo(self, textures: dict) -> None:
         mi = mitsuba()
@@ -212,12 +290,22 @@ class FrameRenderer:
             albedo = np.clip(self.appearance.albedo(textures), 0.0, 1.0).astype(np.float32)
             self.params["skin.bsdf.albedo.data"] = mi.TensorXf(albedo)
 
-    def render(self, textures: dict, skin_positions: np.ndarray | None = None, seed: int = 0):
+    def _set_medium(self, frame: Frame) -> None:
+        mi = mitsuba()
+        weights = self.medium.weights(self.appearance, frame.node_fields, frame.node_positions)
+        for k, grid in enumerate(weights.values()):
+            data = np.ascontiguousarray(np.asarray(grid, np.float32)[..., None])
+            self.params[f"skin.interior_medium.weight_{k}.data"] = mi.TensorXf(data)
+
+    def render(self, frame: Frame, seed: int = 0):
         """(H, W, 3 + 7) image: linear sRGB beauty then :data:`AOV_CHANNELS`."""
         mi = mitsuba()
-        self._set_albedo(textures)
-        if skin_positions is not None:
-            positions = np.asarray(skin_positions)
+        if self.volumetric is not None:
+            self._set_medium(frame)
+        else:
+            self._set_albedo(frame.textures)
+        if frame.skin_positions is not None:
+            positions = np.asarray(frame.skin_positions)
             if positions.shape != self.body.skin.vertices.shape or not np.isfinite(positions).all():
                 raise ValueError(f"skin positions must be finite with shape {self.body.skin.vertices.shape}")
             layout = self.body.render_layout

@@ -63,7 +63,7 @@ def test_mitsuba_texture_lookup_matches_texture_operator(arm_body):
 def test_frames_agree_between_rgb_and_spectral_variants(arm_body):
     """The same simulated textures render to the same skin colour in both variants."""
     from decaysim.compare import delta_e00, rgb_to_lab
-    from decaysim.render import FrameRenderer
+    from decaysim.render import Frame, FrameRenderer
     from decaysim.skin_appearance import SkinAppearance
 
     appearance = SkinAppearance()
@@ -75,7 +75,7 @@ def test_frames_agree_between_rgb_and_spectral_variants(arm_body):
     try:
         for variant in ("llvm_ad_rgb", "llvm_ad_spectral"):
             mitsuba(variant)
-            image = FrameRenderer(arm_body, appearance, R, (64, 48), 64).render(textures, seed=1)
+            image = FrameRenderer(arm_body, appearance, R, (64, 48), 64).render(Frame(textures), seed=1)
             hit = image[..., -1] > 0          # depth AOV: pixels that see the skin
             means.append(image[hit][:, :3].mean(0))
     finally:

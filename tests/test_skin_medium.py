@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from decaysim.backend import mitsuba
+from decaysim.medium_fields import CHROMOPHORES, chromophore_weights, sample_node_field
 from decaysim.skin_optics import SkinState, skin_layers
 
 mi = mitsuba("llvm_ad_rgb")  # the module's helpers need a variant; the medium itself is spectral
@@ -18,15 +19,15 @@ def test_chromophore_weights_reproduce_dermal_absorption():
                       methaemoglobin_fraction=met, sulfhaemoglobin_fraction=rng.uniform(0, 0.5, n),
                       water_fraction=rng.uniform(0.05, 0.9, n), bilirubin=rng.uniform(0, 200, n))
     wl = np.linspace(380.0, 780.0, 41)
-    weights = skin_medium.chromophore_weights(state)
-    mu_a = sum(w[:, None] * skin_medium.CHROMOPHORES[k](wl) for k, w in weights.items())
+    weights = chromophore_weights(state)
+    mu_a = sum(w[:, None] * CHROMOPHORES[k](wl) for k, w in weights.items())
     np.testing.assert_allclose(mu_a, skin_layers(state, wl)[1].mu_a, rtol=1e-12)
 
 
 def test_node_field_sampling_is_exact_for_linear_fields(blob_body):
     nodes = blob_body.tet_nodes
     field = 2.0 + nodes @ np.array([30.0, -10.0, 5.0])  # linear: barycentric interpolation is exact
-    grid, lo, hi = skin_medium.sample_node_field(blob_body, field, (12, 8, 8))
+    grid, inside_tets, lo, hi = sample_node_field(blob_body.tet_nodes, blob_body.tets, field, (12, 8, 8))
     nz, ny, nx = grid.shape
     centres = [lo[a] + (np.arange(n) + 0.5) * (hi[a] - lo[a]) / n
                for a, n in zip((2, 1, 0), (nz, ny, nx))]
@@ -36,7 +37,8 @@ def test_node_field_sampling_is_exact_for_linear_fields(blob_body):
     assert inside.sum() > 50
     np.testing.assert_allclose(grid[inside], expected[inside], rtol=1e-9)
     outside = ((xx / 0.05) ** 2 + (yy / 0.05) ** 2 + (zz / 0.15) ** 2) > 1.2
-    assert np.all(grid[outside] == 0.0)
+    assert np.all(grid[outside] == 0.0) and not inside_tets[outside].any()
+    assert inside_tets[inside].all()
 
 
 # Acceptance: a thick, wide slab of the medium under uniform light reflects what the
@@ -61,7 +63,7 @@ SLAB_SPP = {450.0: 64, 550.0: 64, 620.0: 64}
 
 def _slab_reflectance(mi, state, band_nm, spp, depth, width=1000.0, thickness=40.0, res=16):
     """Mean and standard error [-] of the slab's pixels in a 2 nm band (scene in mm)."""
-    weights = {k: np.full((2, 2, 2), float(v)) for k, v in skin_medium.chromophore_weights(state).items()}
+    weights = {k: np.full((2, 2, 2), float(v)) for k, v in chromophore_weights(state).items()}
     lo, hi = [-width / 2, -width / 2, -thickness], [width / 2, width / 2, 0.0]
     band = {"type": "regular", "wavelength_min": band_nm - 1.0, "wavelength_max": band_nm + 1.0,
             "values": "1, 1"}

@@ -3,8 +3,10 @@
 Import after the variant is set (``decaysim.backend.mitsuba``); importing registers the plugin.
 For true subsurface renders inside the skin boundary (DESIGN 4: the BSDF is the fast path, the
 medium the film-quality path): attach it as the ``interior`` medium of the skin shape, whose
-BSDF is a ``dielectric`` (``int_ior`` = 1.4) or ``roughdielectric`` coat, and render with
-``volpath``. Its estimates are unbiased but heavy-tailed here (typical values too dark, most in
+BSDF is a ``dielectric`` (``int_ior`` = 1.4) or ``roughdielectric`` coat (``decaysim render
+--volumetric``: an ``epidermis`` film on it, grids from :mod:`decaysim.medium_fields`, rendered
+with ``volpathmis``, whose spectral MIS tames the chromatic weights below). With ``volpath`` its
+estimates are unbiased but heavy-tailed here (typical values too dark, most in
 the red): it has no spectral MIS (the 4 wavelengths of a path, spread over 360-830 nm, share the
 hero's free flights while mu_s differs 2x blue to red) and its Russian roulette caps survival at
 0.99 (weights grow like (albedo/0.99)^n at dermal red albedo ~0.99-0.998). For reference values
@@ -12,7 +14,7 @@ render narrow bands (``specfilm``) with ``rr_depth`` = ``max_depth`` = log(1e-4)
 ``tests/test_skin_medium.py`` does.
 
 Absorption is linear in chromophore weights: ``mu_a(x, lambda) = sum_k w_k(x) eps_k(lambda)``
-[1/cm], with the weights from :func:`chromophore_weights` (the dermal absorption of
+[1/cm], with the weights from :func:`decaysim.medium_fields.chromophore_weights` (the dermal absorption of
 :func:`decaysim.skin_optics.skin_layers` without vessel packaging, split into HbO2, Hb, MetHb,
 SHb, bilirubin, bloodless baseline and water) stored as 1-channel ``gridvolume`` s and the
 spectra ``eps_k`` as Mitsuba ``regular`` spectra evaluated at the path's wavelengths.
@@ -42,86 +44,18 @@ import mitsuba as mi
 import numpy as np
 
 from decaysim import spectra
+from decaysim.medium_fields import CHROMOPHORES
 from decaysim.skin_appearance import spectrum_grid
-from decaysim.skin_optics import REFERENCE_WATER_FRACTION, SkinState
+from decaysim.skin_optics import SkinState
 from decaysim.spectra import TABLE_RANGE_NM
 from decaysim.mitsuba_plugins.skin_bsdf import regular_spectrum
-
-# Chromophore -> absorption spectrum [1/cm] per unit weight, at wavelengths [nm].
-CHROMOPHORES = {
-    "oxyhaemoglobin": spectra.oxyhaemoglobin_blood,
-    "deoxyhaemoglobin": spectra.deoxyhaemoglobin_blood,
-    "methaemoglobin": spectra.methaemoglobin_blood,
-    "sulfhaemoglobin": spectra.sulfhaemoglobin_blood,
-    "bilirubin": lambda wl: spectra.bilirubin(wl, 1.0),  # per umol/L
-    "baseline": spectra.skin_baseline,
-    "water": spectra.water,
-}
-
-
-def chromophore_weights(state: SkinState) -> dict[str, np.ndarray]:
-    """Weights [-] (bilirubin: [umol/L]) of :data:`CHROMOPHORES` in the dermis of ``state``.
-
-    ``sum_k w_k eps_k(lambda)`` equals the dermal mu_a of :func:`skin_layers` for states
-    without vessel packaging (``vessel_radius`` = 0; others raise ``ValueError``).
-    """
-    if np.any(state.vessel_radius > 0):
-        raise ValueError("the medium resolves no vessel packaging: vessel_radius must be 0")
-    conc = (1 - state.water_fraction) / (1 - REFERENCE_WATER_FRACTION)
-    met, sulf, sat = (state.methaemoglobin_fraction, state.sulfhaemoglobin_fraction,
-                      state.oxygen_saturation)
-    blood = conc * state.blood_fraction
-    weights = {"oxyhaemoglobin": blood * (1 - met - sulf) * sat,
-               "deoxyhaemoglobin": blood * (1 - met - sulf) * (1 - sat),
-               "methaemoglobin": blood * met, "sulfhaemoglobin": blood * sulf,
-               "bilirubin": conc * state.bilirubin, "baseline": conc * (1 - state.blood_fraction),
-               "water": state.water_fraction}
-    return {k: np.broadcast_to(v, state.shape).astype(float) for k, v in weights.items()}
-
-
-def sample_node_field(body, values: np.ndarray, shape: tuple[int, int, int],
-                      bounds: tuple | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Sample a tet-node field onto a regular grid: (grid (nz, ny, nx), bbox_min, bbox_max) [m].
-
-    ``values`` (n_nodes,) on ``body.tet_nodes``; ``shape`` (nz, ny, nx) voxels; ``bounds`` a
-    (min, max) box [m] (default: the nodes' bounding box). Samples sit at voxel centres (as
-    ``gridvolume`` reads them) and are linear inside the containing tet (barycentric
-    interpolation of the tet's node values). Vectorised: every tet is paired with the voxel
-    centres inside its bounding box, the barycentrics of all pairs are computed at once and the
-    pairs with all four non-negative are kept. Voxel centres outside every tet get 0.
-    """
-    nodes, tets = np.asarray(body.tet_nodes, float), np.asarray(body.tets)
-    lo, hi = (nodes.min(0), nodes.max(0)) if bounds is None else map(np.asarray, bounds)
-    n = np.array(shape[::-1])  # voxels along x, y, z
-    h = (hi - lo) / n
-    corners = nodes[tets]  # (m, 4, 3)
-    first = np.clip(np.ceil((corners.min(1) - lo) / h - 0.5), 0, n).astype(int)
-    last = np.clip(np.floor((corners.max(1) - lo) / h - 0.5), -1, n - 1).astype(int)
-    extent = np.maximum(last - first + 1, 0)  # (m, 3) candidate voxels per axis
-    counts = extent.prod(1)
-    tet = np.repeat(np.arange(len(tets)), counts)
-    local = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    ex = extent[tet]
-    ijk = first[tet] + np.stack([local % ex[:, 0], (local // ex[:, 0]) % ex[:, 1],
-                                 local // (ex[:, 0] * ex[:, 1])], -1)
-    points = lo + (ijk + 0.5) * h
-    v0 = corners[:, 0]
-    inv = np.linalg.inv(np.stack([corners[:, k] - v0 for k in (1, 2, 3)], -1))
-    b = np.einsum("pij,pj->pi", inv[tet], points - v0[tet])
-    bary = np.column_stack([1 - b.sum(1), b])
-    hit = np.all(bary >= -1e-9, axis=1)
-    out = np.zeros(shape)
-    out[ijk[hit, 2], ijk[hit, 1], ijk[hit, 0]] = np.einsum(
-        "pk,pk->p", bary[hit], np.asarray(values, float)[tets[tet[hit]]])
-    return out, lo, hi
-
 
 def medium_dict(weights: dict[str, np.ndarray], bbox_min, bbox_max, state: SkinState,
                 unit_cm: float = 1.0) -> dict:
     """``skin_medium`` dict from weight grids (nz, ny, nx) over the box [scene units].
 
     ``state`` (scalar) gives the scattering (``scattering_scale``, ``anisotropy``); ``unit_cm``
-    [cm] is the scene unit. Weight grids are the :func:`chromophore_weights` of per-voxel states.
+    [cm] is the scene unit. Weight grids are the :func:`~decaysim.medium_fields.chromophore_weights` of per-voxel states.
     """
     wl = spectrum_grid()
     lo, hi = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
@@ -150,8 +84,7 @@ class SkinMedium(mi.Medium):
         self.absorption = [props.get_texture(f"absorption_{k}") for k in range(count)]
         self.scattering = props.get_texture("scattering")
         self.unit_cm = mi.Float(props.get("unit_cm", 1.0))
-        self.weight_max = [mi.Float(w.max()) for w in self.weights]
-        dr.make_opaque(self.unit_cm, *self.weight_max)
+        self.parameters_changed()
         bbox = self.weights[0].bbox()
         self.bbox_min = [float(v) for v in bbox.min]
         self.bbox_max = [float(v) for v in bbox.max]
@@ -195,8 +128,15 @@ class SkinMedium(mi.Medium):
             mint, maxt = dr.maximum(mint, dr.minimum(t1, t2)), dr.minimum(maxt, dr.maximum(t1, t2))
         return (maxt >= mint) & (maxt >= 0), mint, maxt
 
+    def parameters_changed(self, keys=None):
+        """New weight grids (``weight_k.data`` through ``mi.traverse``): a new majorant."""
+        self.weight_max = [mi.Float(w.max()) for w in self.weights]
+        dr.make_opaque(self.unit_cm, *self.weight_max)
+
     def traverse(self, callback):
         callback.put("unit_cm", self.unit_cm, mi.ParamFlags.NonDifferentiable)
+        for k, weight in enumerate(self.weights):
+            callback.put(f"weight_{k}", weight, mi.ParamFlags.NonDifferentiable)
 
     def to_string(self):
         return f"SkinMedium[chromophores={len(self.weights)}, unit_cm={self.unit_cm}]"
