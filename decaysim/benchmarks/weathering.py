@@ -6,7 +6,10 @@ segments it traced. ``raw_ray_intersections_per_s`` casts the same number of ray
 wavefront sizes (the particles alive at each step of that pass), with a plain
 ``scene.ray_intersect`` on the same scene in the same run; ``ratio`` is their quotient. Both are
 the best of ``repeats`` alternating runs after a warm-up (compiled kernels), so load from other
-processes on the machine hits them alike. ``deposits_per_s`` times depositing squares
+processes on the machine hits them alike. Those rays are unbounded and ask for full surface
+interactions, while most gamma-ton segments are short preliminary queries, so the ratio can
+exceed 1; ``raw_segment_casts_per_s`` is the stricter floor (the same rays cut to the segment
+length, ``ray_intersect_preliminary``) and ``segment_ratio`` the quotient against it. ``deposits_per_s`` times depositing squares
 (footprint + atlas update) on the contacts of a second, recording pass. The numbers are given
 for the procedural prop and for the prop subdivided to over 100k triangles (``fine_mesh``). The
 thesis gives no timing for this chapter.
@@ -53,8 +56,10 @@ def subdivide(surface: SurfaceMesh, levels: int = 1) -> SurfaceMesh:
     return SurfaceMesh(v, f, uv, uf, name=surface.name)
 
 
-def _raw_rays(scene, sizes: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
-    """Seconds for plain ``scene.ray_intersect`` on random rays in wavefronts of ``sizes``."""
+def _raw_rays(scene, sizes: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+              segment_length: float | None = None) -> float:
+    """Seconds for plain ``scene.ray_intersect`` on random rays in wavefronts of ``sizes``
+    (``segment_length`` [m]: ``ray_intersect_preliminary`` on rays of that length instead)."""
     from ..backend import mitsuba
 
     mi = mitsuba()
@@ -64,9 +69,14 @@ def _raw_rays(scene, sizes: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float
     o = rng.uniform(lo, hi, (int(max(sizes)), 3)).astype(np.float32)
     d = rng.normal(size=(int(max(sizes)), 3)).astype(np.float32)
     start = time.perf_counter()
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
     for n in sizes:
         ray = mi.Ray3f(mi.Point3f(o[:n, 0], o[:n, 1], o[:n, 2]), mi.Vector3f(d[:n, 0], d[:n, 1], d[:n, 2]))
-        si = scene.ray_intersect(ray)
+        if segment_length is None:
+            si = scene.ray_intersect(ray)
+        else:
+            ray.maxt = mi.Float(segment_length)
+            si = scene.ray_intersect_preliminary(ray)
         dr.eval(si)
         si.t.numpy()
     return time.perf_counter() - start
@@ -78,14 +88,18 @@ def _throughput(surface: SurfaceMesh, particles: int, deposit_particles: int, re
     solver = WeatheringSolver(surface, params=_rain(particles, resolution, deposit=False))
     lo, hi = surface.vertices.min(0), surface.vertices.max(0)
     stats = solver.trace_pass()                            # warm-up: kernels compiled and cached
+    length = solver.params.segment_length
     _raw_rays(solver.tracer.scene, stats.live_per_step[:2], lo, hi)
-    trace_s, raw_s = [], []
+    _raw_rays(solver.tracer.scene, stats.live_per_step[:2], lo, hi, length)
+    trace_s, raw_s, short_s = [], [], []
     for _ in range(repeats):
         stats = solver.trace_pass()
         trace_s.append(stats.seconds_total)
         raw_s.append(_raw_rays(solver.tracer.scene, stats.live_per_step, lo, hi))
+        short_s.append(_raw_rays(solver.tracer.scene, stats.live_per_step, lo, hi, length))
     segments = stats.segments / min(trace_s)
     raw = stats.live_per_step.sum() / min(raw_s)
+    short = stats.live_per_step.sum() / min(short_s)
     recording = WeatheringSolver(surface, params=_rain(deposit_particles, resolution, deposit=True))
     recording.trace_pass()                                 # warm-up
     rec = recording.trace_pass()
@@ -98,6 +112,8 @@ def _throughput(surface: SurfaceMesh, particles: int, deposit_particles: int, re
         "gammaton_segments_per_s": float(segments),
         "raw_ray_intersections_per_s": float(raw),
         "ratio": float(segments / raw),
+        "raw_segment_casts_per_s": float(short),
+        "segment_ratio": float(segments / short),
         "deposits": int(rec.deposits),
         "deposits_per_s": float(rec.deposits / max(rec.seconds_deposit, 1e-12)),
         "recording_pass_s": float(rec.seconds_total),
