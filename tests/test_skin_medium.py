@@ -61,29 +61,40 @@ SLAB_BANDS_NM = (450.0, 550.0, 620.0)
 SLAB_SPP = {450.0: 64, 550.0: 64, 620.0: 64}
 
 
-def _slab_reflectance(mi, state, band_nm, spp, depth, width=1000.0, thickness=40.0, res=16):
-    """Mean and standard error [-] of the slab's pixels in a 2 nm band (scene in mm)."""
+def _slab_reflectance(mi, state, band_nm, spp, depth, width=1000.0, thickness=40.0, res=16,
+                      integrator="volpath"):
+    """Mean and standard error [-] of the slab's pixels in a 2 nm band (scene in mm); with
+    ``band_nm`` None, of its linear sRGB pixels (3,) under D65 (white = 1)."""
     weights = {k: np.full((2, 2, 2), float(v)) for k, v in chromophore_weights(state).items()}
     lo, hi = [-width / 2, -width / 2, -thickness], [width / 2, width / 2, 0.0]
-    band = {"type": "regular", "wavelength_min": band_nm - 1.0, "wavelength_max": band_nm + 1.0,
-            "values": "1, 1"}
+    if band_nm is None:
+        film = {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"},
+                "pixel_format": "rgb"}
+        light = {"type": "d65"}
+    else:
+        band = {"type": "regular", "wavelength_min": band_nm - 1.0, "wavelength_max": band_nm + 1.0,
+                "values": "1, 1"}
+        film = {"type": "specfilm", "width": res, "height": res, "band": band, "rfilter": {"type": "box"}}
+        light = {"type": "uniform", "value": 1.0}
     T = mi.ScalarTransform4f
     scene = mi.load_dict({
         "type": "scene",
-        "integrator": {"type": "volpath", "max_depth": depth, "rr_depth": depth},
+        "integrator": {"type": integrator, "max_depth": depth, "rr_depth": depth},
         "sensor": {"type": "orthographic",
                    "to_world": T().look_at(origin=[0, 0, 10], target=[0, 0, 0], up=[0, 1, 0])
                    @ T().scale([10.0, 10.0, 1.0]),  # 20 mm x 20 mm at the slab's centre
-                   "film": {"type": "specfilm", "width": res, "height": res, "band": band,
-                            "rfilter": {"type": "box"}},
-                   "sampler": {"type": "independent", "sample_count": spp}},
-        "light": {"type": "constant", "radiance": {"type": "uniform", "value": 1.0}},
+                   "film": film, "sampler": {"type": "independent", "sample_count": spp}},
+        "light": {"type": "constant", "radiance": light},
         "slab": {"type": "cube", "bsdf": {"type": "dielectric", "int_ior": 1.4, "ext_ior": 1.0},
                  "to_world": T().translate([0, 0, -thickness / 2])
                  @ T().scale([width / 2, width / 2, thickness / 2]),
                  "interior": skin_medium.medium_dict(weights, lo, hi, state, unit_cm=0.1)},
     })
-    pixels = np.asarray(mi.render(scene, seed=int(band_nm))).ravel() / 2.0  # band integral: 2 nm
+    image = np.asarray(mi.render(scene, seed=int(band_nm or 0)))
+    if band_nm is None:
+        pixels = image.reshape(-1, 3)
+        return pixels.mean(0), pixels.std(0, ddof=1) / np.sqrt(len(pixels))
+    pixels = image.ravel() / 2.0  # band integral: 2 nm
     return pixels.mean(), pixels.std(ddof=1) / np.sqrt(pixels.size)
 
 
@@ -109,3 +120,22 @@ def test_thick_slab_matches_adding_doubling(spectral_mi):
         print(f"{band:.0f} nm: medium {mean:.4f} +- {3 * se:.4f} (3 sigma), model {model:.4f}")
         assert 3 * se < 0.012, (band, se)
         assert abs(mean - model) <= 0.02, (band, mean, model, se)
+
+
+def test_rgb_slab_with_spectral_mis_matches_adding_doubling(spectral_mi):
+    """The volumetric renderer's integrator: volpathmis with all wavelengths of a path at once
+    (no narrow bands) reproduces the model's colour. (Off-test, 16x16 px at 16 spp: sRGB
+    0.4148/0.1583/0.1262 against the model's 0.4146/0.1554/0.1263, where volpath at 256 spp gives
+    0.31 in red: the heavy tails of the module docstring.)"""
+    from decaysim.skin_appearance import spectrum_grid, spectrum_to_rgb
+    from decaysim.skin_optics import layered_rt
+
+    state = SkinState(blood_fraction=0.05)
+    mean, se = _slab_reflectance(spectral_mi, state, None, 32, 400, res=8, integrator="volpathmis")
+    wl = spectrum_grid()
+    dermis = skin_layers(state, wl)[1]
+    model = np.asarray(spectrum_to_rgb(layered_rt([dermis._replace(thickness=np.full(wl.shape, 40.0))],
+                                                  n_below=1.0).r_collimated, wl))
+    print(f"sRGB medium {mean.round(4)} +- {(3 * se).round(4)} (3 sigma), model {model.round(4)}")
+    assert np.all(3 * se < 0.06), se
+    np.testing.assert_array_less(np.abs(mean - model), np.maximum(3 * se, 0.02))
