@@ -16,6 +16,11 @@ polar decomposition per step) and ``P_v`` scales ``F_e`` to the target volume
 local-global iteration costs one batched 3x3 update and one solve with the same matrix
 ``sum_e V_e G_e^T G_e`` (a Laplacian, shared by x, y, z), factorised once. Nodes of bone tets
 are fixed (the bones stay rigid and in place).
+
+The local step (F, R, the targets and their corner forces) is one Dr.Jit LLVM kernel over the
+tets, the right-hand side one kernel over the free nodes that sums their tets' corner forces in
+a fixed order (no atomics, so a step is bitwise reproducible); rotations and positions stay
+Dr.Jit arrays within a step (:class:`_FleshKernels`).
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from scipy.sparse.linalg import splu
 
 from ..backend import drjit
 from ..config import validate_ranges
+from .jit_arrays import floats, uints
 from .moisture import TetLaplacianAssembly, TissueWater, averaging_operator
 
 
@@ -61,47 +67,142 @@ class ShrinkageParams:
             raise ValueError(f"iterations = {self.iterations!r} must be an integer")
 
 
-def rotation_update(F: np.ndarray, R: np.ndarray, iterations: int = 1) -> np.ndarray:
-    """Rotations (m, 3, 3) closer to the rotational part of ``F`` (m, 3, 3), from ``R``.
+def _columns(a: np.ndarray) -> list:
+    """The columns of a (k, c) numpy array as c Dr.Jit LLVM double arrays."""
+    return [floats(a[:, j]) for j in range(a.shape[1])]
 
-    Mueller et al. (2016), "A robust method to extract the rotational part of deformations":
-    rotate ``R`` about ``omega = sum_k r_k x f_k / |sum_k r_k . f_k|`` (columns ``r_k``,
-    ``f_k``) by ``|omega|``. Warm-started it converges to the polar rotation within a few
-    iterations and, unlike a polar decomposition, never flips for inverted ``F``. One fused
-    Dr.Jit LLVM kernel in double precision over all tets (DESIGN 5: compiled batched rotations
-    are ~7x faster than numpy here).
-    """
-    dr = drjit()
-    Float = dr.llvm.Float64
-    f = [Float(np.ascontiguousarray(F[:, i, j])) for i in range(3) for j in range(3)]
-    r = [Float(np.ascontiguousarray(R[:, i, j])) for i in range(3) for j in range(3)]
-    for _ in range(iterations):
-        wx, wy, wz, dot = Float(0.0), Float(0.0), Float(0.0), Float(0.0)
-        for k in range(3):
-            (r0, r1, r2), (f0, f1, f2) = (r[k], r[3 + k], r[6 + k]), (f[k], f[3 + k], f[6 + k])
-            wx, wy, wz = wx + (r1 * f2 - r2 * f1), wy + (r2 * f0 - r0 * f2), wz + (r0 * f1 - r1 * f0)
-            dot = dot + (r0 * f0 + r1 * f1 + r2 * f2)
-        inv = 1.0 / (dr.abs(dot) + 1e-12)
-        wx, wy, wz = wx * inv, wy * inv, wz * inv
-        angle = dr.sqrt(wx * wx + wy * wy + wz * wz)
-        inv_angle = 1.0 / dr.maximum(angle, 1e-300)
-        ax, ay, az = wx * inv_angle, wy * inv_angle, wz * inv_angle
-        c, s = dr.cos(angle), dr.sin(angle)
-        t = 1.0 - c
-        Q = [c + t * ax * ax, t * ax * ay - s * az, t * ax * az + s * ay,        # Rodrigues
-             t * ay * ax + s * az, c + t * ay * ay, t * ay * az - s * ax,
-             t * az * ax - s * ay, t * az * ay + s * ax, c + t * az * az]
-        r = [Q[3 * i] * r[j] + Q[3 * i + 1] * r[3 + j] + Q[3 * i + 2] * r[6 + j]
-             for i in range(3) for j in range(3)]
-        dr.eval(r)  # one cached kernel per iteration
-    return np.stack([np.asarray(x) for x in r], axis=1).reshape(-1, 3, 3)
+
+def _stack(columns) -> np.ndarray:
+    """(k, c) numpy array of c evaluated Dr.Jit arrays (the inverse of :func:`_columns`)."""
+    return np.stack([np.asarray(c) for c in columns], axis=1)
+
+
+def _det(f):
+    """Determinants of 3x3 matrices given as their 9 row-major components (numpy or Dr.Jit)."""
+    return (f[0] * (f[4] * f[8] - f[5] * f[7]) - f[1] * (f[3] * f[8] - f[5] * f[6])
+            + f[2] * (f[3] * f[7] - f[4] * f[6]))
 
 
 def determinant(F: np.ndarray) -> np.ndarray:
     """(m,) determinants of (m, 3, 3) matrices (explicit cofactor expansion)."""
-    return (F[:, 0, 0] * (F[:, 1, 1] * F[:, 2, 2] - F[:, 1, 2] * F[:, 2, 1])
-            - F[:, 0, 1] * (F[:, 1, 0] * F[:, 2, 2] - F[:, 1, 2] * F[:, 2, 0])
-            + F[:, 0, 2] * (F[:, 1, 0] * F[:, 2, 1] - F[:, 1, 1] * F[:, 2, 0]))
+    return _det(F.reshape(-1, 9).T)
+
+
+def _rotate(f: list, r: list) -> list:
+    """One rotation-extraction step on 9 row-major Dr.Jit components of ``F`` and ``R`` (lazy).
+
+    Mueller et al. (2016), "A robust method to extract the rotational part of deformations":
+    rotate ``R`` about ``omega = sum_k r_k x f_k / |sum_k r_k . f_k|`` (columns ``r_k``,
+    ``f_k``) by ``|omega|`` (Rodrigues' formula).
+    """
+    dr = drjit()
+    wx = wy = wz = dot = 0.0
+    for k in range(3):
+        (r0, r1, r2), (f0, f1, f2) = (r[k], r[3 + k], r[6 + k]), (f[k], f[3 + k], f[6 + k])
+        wx, wy, wz = wx + (r1 * f2 - r2 * f1), wy + (r2 * f0 - r0 * f2), wz + (r0 * f1 - r1 * f0)
+        dot = dot + (r0 * f0 + r1 * f1 + r2 * f2)
+    inv = 1.0 / (dr.abs(dot) + 1e-12)
+    wx, wy, wz = wx * inv, wy * inv, wz * inv
+    angle = dr.sqrt(wx * wx + wy * wy + wz * wz)
+    inv_angle = 1.0 / dr.maximum(angle, 1e-300)
+    ax, ay, az = wx * inv_angle, wy * inv_angle, wz * inv_angle
+    s, c = dr.sincos(angle)
+    t = 1.0 - c
+    Q = [c + t * ax * ax, t * ax * ay - s * az, t * ax * az + s * ay,
+         t * ay * ax + s * az, c + t * ay * ay, t * ay * az - s * ax,
+         t * az * ax - s * ay, t * az * ay + s * ax, c + t * az * az]
+    return [Q[3 * i] * r[j] + Q[3 * i + 1] * r[3 + j] + Q[3 * i + 2] * r[6 + j]
+            for i in range(3) for j in range(3)]
+
+
+def rotation_update(F: np.ndarray, R: np.ndarray, iterations: int = 1) -> np.ndarray:
+    """Rotations (m, 3, 3) closer to the rotational part of ``F`` (m, 3, 3), from ``R``.
+
+    ``iterations`` steps of :func:`_rotate` (Mueller et al. 2016). Warm-started it converges to
+    the polar rotation within a few iterations and, unlike a polar decomposition, never flips
+    for inverted ``F``. One fused Dr.Jit LLVM kernel per iteration, in double precision.
+    """
+    dr = drjit()
+    f, r = _columns(F.reshape(-1, 9)), _columns(R.reshape(-1, 9))
+    for _ in range(iterations):
+        r = _rotate(f, r)
+        dr.eval(r)
+    return _stack(r).reshape(-1, 3, 3)
+
+
+class _FleshKernels:
+    """Per-tet and per-node Dr.Jit LLVM kernels of the local-global iteration (double precision).
+
+    Holds the flesh tets' corners, shape-function gradients ``grad N_k`` and volume-weighted
+    gradients ``V_e grad N_k``, and per corner k a CSR list of the tets of each free node in
+    which it is corner k, so the right-hand side ``B^T V P`` is a fixed-order gather per node.
+
+    Args:
+        tets: (m, 4) flesh tets.
+        gradients: (m, 4, 3) shape-function gradients [1/m].
+        volumes: (m,) rest volumes [m^3].
+        free: indices of the free nodes.
+        n: number of nodes.
+    """
+
+    def __init__(self, tets: np.ndarray, gradients: np.ndarray, volumes: np.ndarray,
+                 free: np.ndarray, n: int):
+        dr = self.dr = drjit()
+        self.Float, self.UInt = dr.llvm.Float64, dr.llvm.UInt32
+        self.corners = [uints(tets[:, k]) for k in range(4)]
+        self.gradients = [_columns(gradients[:, k]) for k in range(4)]
+        self.weights = [_columns(gradients[:, k] * volumes[:, None]) for k in range(4)]
+        row = np.full(n, -1)
+        row[free] = np.arange(len(free))
+        self.incidences = [self._incidences(row[tets[:, k]], len(free)) for k in range(4)]
+
+    def _incidences(self, rows: np.ndarray, n_rows: int):
+        """CSR (tets, start, end) of the tets by free row ``rows`` (m,) of one corner (-1: fixed)."""
+        tets = np.flatnonzero(rows >= 0)
+        order = tets[np.argsort(rows[tets], kind="stable")]
+        offsets = np.concatenate([[0], np.cumsum(np.bincount(rows[tets], minlength=n_rows))])
+        return uints(order), uints(offsets[:-1]), uints(offsets[1:])
+
+    def gradient(self, x: list) -> list:
+        """9 row-major components of the deformation gradients ``F = sum_k x_k grad N_k^T`` [1]
+        of the flesh tets, from three node position components ``x`` [m] (lazy)."""
+        dr = self.dr
+        p = [[dr.gather(self.Float, c, corner) for c in x] for corner in self.corners]
+        g = self.gradients
+        return [p[0][a] * g[0][b] + p[1][a] * g[1][b] + p[2][a] * g[2][b] + p[3][a] * g[3][b]
+                for a in range(3) for b in range(3)]
+
+    def inverted(self, x: list) -> bool:
+        """Whether some flesh tet has ``det F <= 0`` at the node positions ``x`` [m]."""
+        return bool(self.dr.any(_det(self.gradient(x)) <= 0.0)[0])
+
+    def corner_forces(self, P: list) -> list:
+        """``V_e P_e grad N_k`` [m^2] (4 corners x 3 components, lazy) of the per-tet targets ``P``
+        (9 row-major components)."""
+        return [[P[3 * a] * w[0] + P[3 * a + 1] * w[1] + P[3 * a + 2] * w[2] for a in range(3)]
+                for w in self.weights]
+
+    def forces(self, corner: list) -> np.ndarray:
+        """(n_free, 3) right-hand side ``B^T V P`` [m^2]: per free node, the sum of the evaluated
+        :meth:`corner_forces` ``corner`` of its tets, in a fixed order."""
+        dr = self.dr
+        total = [dr.zeros(self.Float, dr.width(self.incidences[0][1])) for _ in range(3)]
+        for incidence, force in zip(self.incidences, corner):
+            total = self._add_corner(total, incidence, force)
+        dr.eval(total)
+        return _stack(total)
+
+    def _add_corner(self, total: list, incidence, force: list) -> list:
+        """``total`` plus, per free node, the ``force`` (3 components over the tets) of the tets in
+        which it is the corner of ``incidence`` (lazy)."""
+        dr, F, U = self.dr, self.Float, self.UInt
+        tets, start, end = incidence
+
+        def body(j, *acc):
+            e = dr.gather(U, tets, j)
+            return (j + 1, *(a + dr.gather(F, c, e) for a, c in zip(acc, force)))
+
+        return list(dr.while_loop((U(start), *total), lambda j, *_: j < end, body)[1:])
 
 
 class Shrinkage:
@@ -139,12 +240,7 @@ class Shrinkage:
         self._factor = splu(L_ff.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                             options={"SymmetricMode": True})
         self._L_fb = L[self.free][:, np.flatnonzero(self.fixed)].tocsr()
-        m = len(self.tets)
-        # B (3m, n): (B x)[3e + b, a] = sum_i x_ia dN_i/dx_b = F_e[a, b]; B^T gives the forces.
-        self._B = sp.csr_matrix((self.gradients.transpose(0, 2, 1).ravel(),
-                                 (np.repeat(np.arange(3 * m), 4), np.repeat(self.tets, 3, axis=0).ravel())),
-                                shape=(3 * m, n))
-        self._BT_free = (self._B.T.tocsr() @ sp.diags(np.repeat(self.volumes, 3)))[self.free].tocsr()
+        self._kernels = _FleshKernels(self.tets, self.gradients, self.volumes, self.free, n)
         self.tet_mean = averaging_operator(self.tets, n)
         self.flesh_tets = np.flatnonzero(~body.tet_is_bone)
 
@@ -157,46 +253,62 @@ class Shrinkage:
 
     def deformation_gradients(self, positions: np.ndarray) -> np.ndarray:
         """(m, 3, 3) deformation gradients F = sum_i x_i grad N_i^T of the flesh tets."""
-        return np.ascontiguousarray((self._B @ positions).reshape(-1, 3, 3).transpose(0, 2, 1))
+        F = self._kernels.gradient(_columns(positions))
+        drjit().eval(F)
+        return _stack(F).reshape(-1, 3, 3)
 
     def target_volume_ratio(self, state) -> np.ndarray:
         """(m,) S_v of each flesh tet from the moisture at its nodes (6.95)."""
         return self.params.tissue.volume_ratio(self.tet_mean @ state.node_moisture)
 
+    def targets(self, F: list, R: list, ratio, scale) -> list:
+        """Per-tet projection targets ``P = (s R + w_v P_v(F)) / (1 + w_v)`` [1] (lazy, 9 row-major
+        Dr.Jit components) for deformation gradients ``F``, rotations ``R``, target volume
+        ratios ``ratio`` = S_v and ``scale`` = s = S_v^(1/3); an inverted tet's volume target is
+        its rotated rest shape too."""
+        dr = drjit()
+        w_v = self.params.volume_weight
+        det = _det(F)
+        upright = det > 0.0
+        shrink = dr.cbrt(ratio / dr.maximum(det, 1e-300))
+        shape = [scale * r for r in R]
+        volume = [dr.select(upright, f * shrink, s) for f, s in zip(F, shape)]
+        return [(s + w_v * v) / (1.0 + w_v) for s, v in zip(shape, volume)]
+
     def step(self, state, dt: float | None = None) -> None:
         """Move ``state.node_position`` towards the equilibrium for the current moisture.
 
+        Each local-global iteration is one Dr.Jit kernel over the tets (F, its rotation and
+        the targets), one per node (the right-hand side) and one SuperLU solve.
         ``dt`` is accepted for the common solver interface; the equilibrium does not depend on it.
         """
         if state.node_moisture is None:
             raise ValueError("state has no moisture: initialise it with MoistureDiffusion first")
-        x = (self.body.tet_nodes if state.node_position is None else state.node_position).copy()
-        ratio = self.target_volume_ratio(state)
-        scale = np.cbrt(ratio)[:, None, None]
-        w_v = self.params.volume_weight
-        fixed_load = self._L_fb @ x[self.fixed]
         if state.tet_rotation is None:
             raise ValueError("state has no tet rotations: call Shrinkage.initialise(state) first")
-        rotations = state.tet_rotation[self.flesh_tets]
+        dr, k = drjit(), self._kernels
+        x = (self.body.tet_nodes if state.node_position is None else state.node_position).copy()
+        ratio = self.target_volume_ratio(state)
+        ratio, scale = floats(ratio), floats(np.cbrt(ratio))
+        fixed_load = self._L_fb @ x[self.fixed]
+        rotations = _columns(state.tet_rotation[self.flesh_tets].reshape(-1, 9))
+        positions = _columns(x)
         iteration, limit = 0, int(self.params.iterations)
         while iteration < limit:
             iteration += 1
-            F = self.deformation_gradients(x)
-            rotations = rotation_update(F, rotations)
-            shape_target = scale * rotations
-            det = determinant(F)
-            volume_target = np.where((det > 0)[:, None, None],
-                                     F * np.cbrt(ratio / np.maximum(det, 1e-300))[:, None, None],
-                                     shape_target)
-            P = (shape_target + w_v * volume_target) / (1.0 + w_v)
-            rhs = self._BT_free @ P.transpose(0, 2, 1).reshape(-1, 3) - fixed_load
+            F = k.gradient(positions)
+            rotations = _rotate(F, rotations)
+            corner = k.corner_forces(self.targets(F, rotations, ratio, scale))
+            dr.eval(rotations, corner)
+            rhs = k.forces(corner) - fixed_load
             x[self.free] = self._factor.solve(rhs + self._anchor * x[self.free])
+            positions = _columns(x)
             if iteration == limit and limit < self.params.iterations + UNTANGLE_ITERATIONS \
-                    and (determinant(self.deformation_gradients(x)) <= 0).any():
+                    and k.inverted(positions):
                 limit += 1   # an inverted tet: iterate on (its target is its rotated rest shape)
         state.node_position = x
         state.tet_rotation = state.tet_rotation.copy()
-        state.tet_rotation[self.flesh_tets] = rotations
+        state.tet_rotation[self.flesh_tets] = _stack(rotations).reshape(-1, 3, 3)
 
     def flesh_volume(self, positions: np.ndarray) -> float:
         """Total deformed volume of the flesh tets [m^3]."""

@@ -17,8 +17,9 @@ vertices, so positions and multipliers stay consistent (``x = p + W grad C^T lam
 sweep converges. The collisions (one per vertex, no conflicts) are projected last in each
 iteration, so the final positions satisfy them exactly. The sweeps run as Dr.Jit LLVM kernels
 in double precision (:class:`_Kernels`): positions stay Dr.Jit arrays through the iterations,
-and per-vertex sums gather over fixed CSR lists (no atomics), so a step is bitwise reproducible.
-The closest boundary points come from one kernel per query (:class:`_BoundaryQuery`).
+and per-vertex sums gather over fixed slot lists (no atomics), so a step is bitwise reproducible.
+The closest boundary points come from a local kernel per query, and an exact search only for
+the few points whose local answer may be wrong (:class:`_BoundaryQuery`).
 
 Deviations from F17, each for a stated reason:
 
@@ -57,6 +58,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..config import check_range, validate_ranges
+from .jit_arrays import floats, uints
 
 
 @dataclass(frozen=True)
@@ -233,10 +235,11 @@ def _morton_order(points: np.ndarray) -> np.ndarray:
 class _Kernels:
     """Dr.Jit LLVM kernels of the skin solve (double precision, deterministic).
 
-    Every per-vertex sum is a gather over a precomputed CSR list of the vertex's constraints in
-    a fixed order (a symbolic loop per vertex), never a floating-point scatter-add, so results
-    are bitwise reproducible. Positions stay Dr.Jit arrays through the iterations: one kernel
-    per constraint sweep and one per vertex update (``dr.eval``). Internally the vertices are
+    Each constraint writes its impulse on each of its vertices to a slot of its own (a
+    permutation scatter); the slots are grouped by vertex, so every per-vertex sum is a loop over
+    the vertex's slots in a fixed order, never a floating-point scatter-add, and results are
+    bitwise reproducible. Positions stay Dr.Jit arrays through the iterations: one kernel per
+    constraint sweep and one per vertex update (``dr.eval``). Internally the vertices are
     renumbered along a Morton curve of the rest skin and the constraints sorted by vertex
     (memory locality, and coherent SIMD lanes in the boundary queries); :meth:`to_dr` and
     :meth:`to_numpy` convert between that order and the mesh order.
@@ -246,7 +249,7 @@ class _Kernels:
         from ..backend import drjit
 
         dr = self.dr = drjit()
-        F, U = self.Float, self.UInt = dr.llvm.Float64, dr.llvm.UInt32
+        self.Float, self.UInt = dr.llvm.Float64, dr.llvm.UInt32
         n = len(solver.mass)
         self.n = n
         self.perm = _morton_order(solver.body.skin.vertices)      # internal i <- mesh perm[i]
@@ -256,60 +259,73 @@ class _Kernels:
         self.edge_order = np.lexsort((edges.max(axis=1), edges.min(axis=1)))
         self.hinge_order = np.lexsort((hinges[:, 2:].max(axis=1), hinges[:, 2:].min(axis=1)))
         edges, hinges = edges[self.edge_order], hinges[self.hinge_order]
-        u32 = lambda a: U(np.ascontiguousarray(a, dtype=np.uint32))
-        f64 = lambda a: F(np.ascontiguousarray(a, dtype=np.float64))
         self.n_edges, self.n_hinges = len(edges), len(hinges)
-        self.e = [u32(edges[:, k]) for k in range(2)]
-        self.h = [u32(hinges[:, k]) for k in range(4)]
-        self.rest_length = f64(solver.rest_length[self.edge_order])
-        self.rest_angle = f64(solver.rest_angle[self.hinge_order])
-        self.edge_scale = f64(solver._edge_scale[self.edge_order])
-        self.hinge_scale = f64(solver._hinge_scale[self.hinge_order])
-        self.edge_mass = f64(solver._edge_mass[self.edge_order])
-        self.hinge_mass = [f64(solver._hinge_mass[k][self.hinge_order]) for k in range(4)]
-        self.inv_mass = f64(solver.inv_mass[self.perm])
-        # Per vertex and role: CSR of the constraints with the vertex in that role.
-        self.edge_csr = [self._csr(edges[:, k]) for k in range(2)]
-        self.hinge_csr = [self._csr(hinges[:, k]) for k in range(4)]
+        self.e = [uints(edges[:, k]) for k in range(2)]
+        self.h = [uints(hinges[:, k]) for k in range(4)]
+        self.rest_length = floats(solver.rest_length[self.edge_order])
+        self.rest_angle = floats(solver.rest_angle[self.hinge_order])
+        self.edge_scale = floats(solver._edge_scale[self.edge_order])
+        self.hinge_scale = floats(solver._hinge_scale[self.hinge_order])
+        self.edge_mass = floats(solver._edge_mass[self.edge_order])
+        self.hinge_mass = [floats(solver._hinge_mass[k][self.hinge_order]) for k in range(4)]
+        self.inv_mass = floats(solver.inv_mass[self.perm])
+        # Per (constraint, role) incidence a slot; slots grouped by vertex.
+        self.edge_incidences = self._incidences(edges)
+        self.hinge_incidences = self._incidences(hinges)
 
-    def _csr(self, rows: np.ndarray):
-        order, offsets = _csr(rows, self.n)
-        U = self.UInt
-        return (U(order.astype(np.uint32)), U(offsets[:-1].astype(np.uint32)), U(offsets[1:].astype(np.uint32)))
+    def _incidences(self, constraints: np.ndarray):
+        """Slots of the (constraint, role) incidences of ``constraints`` (c, r), grouped by vertex.
+
+        Returns ``(slots, start, end)``: ``slots[r]`` (c,) is where constraint j stores its
+        impulse on its role-r vertex, and ``start``/``end`` (n,) delimit each vertex's slots.
+        """
+        order, offsets = _csr(constraints.T.ravel(), self.n)          # role-major entries
+        slot = np.empty_like(order)
+        slot[order] = np.arange(len(order))
+        slots = [uints(row) for row in slot.reshape(constraints.shape[1], -1)]
+        return slots, uints(offsets[:-1]), uints(offsets[1:])
 
     def edge_values(self, a: np.ndarray):
         """Per-edge numpy values (mesh edge order) -> Dr.Jit (internal order)."""
-        return self.Float(np.ascontiguousarray(a[self.edge_order], dtype=np.float64))
+        return floats(a[self.edge_order])
 
     def hinge_values(self, a: np.ndarray):
         """Per-hinge numpy values (mesh hinge order) -> Dr.Jit (internal order)."""
-        return self.Float(np.ascontiguousarray(a[self.hinge_order], dtype=np.float64))
+        return floats(a[self.hinge_order])
 
     def to_dr(self, a: np.ndarray):
         """(n, 3) numpy in mesh order -> three Dr.Jit component arrays in internal order."""
         a = np.asarray(a, dtype=np.float64)[self.perm]
-        return [self.Float(np.ascontiguousarray(a[:, k])) for k in range(3)]
+        return [floats(a[:, k]) for k in range(3)]
 
     def to_numpy(self, c) -> np.ndarray:
         """Three Dr.Jit component arrays in internal order -> (n, 3) numpy in mesh order."""
         return np.stack([np.array(x, dtype=np.float64) for x in c], axis=1)[self.inverse]
 
-    def _vertex_sum(self, csr, sources, sign: float = 1.0, acc=None):
-        """Per vertex: ``acc + sign * sum(sources[:, entry])`` over its CSR range (fixed order)."""
+    def _store(self, incidences, impulses) -> list:
+        """Three slot buffers holding each role's impulses ``impulses[r]`` (three components over
+        the constraints) at that role's slots; the scatters are pending, so they run in the
+        constraint kernel (permutation scatters: unique targets, deterministic)."""
         dr, F = self.dr, self.Float
-        entry, start, end = csr
-        if acc is None:
-            acc = [dr.zeros(F, self.n) for _ in range(3)]
+        slots = incidences[0]
+        buffers = [dr.empty(F, len(slots) * dr.width(slots[0])) for _ in range(3)]
+        for slot, impulse in zip(slots, impulses):
+            for buffer, value in zip(buffers, impulse):
+                dr.scatter(buffer, value, slot, mode=dr.ReduceMode.Permute)
+        return buffers
 
-        def body(i, ax, ay, az):
-            j = dr.gather(self.UInt, entry, i)
-            gx, gy, gz = (dr.gather(F, c, j) for c in sources)
-            if sign > 0:
-                return i + 1, ax + gx, ay + gy, az + gz
-            return i + 1, ax - gx, ay - gy, az - gz
+    def _apply(self, q, incidences, buffers) -> list:
+        """``q + W sum(impulses)`` per vertex (lazy): each vertex sums its slots of the evaluated
+        ``buffers`` in a fixed order."""
+        dr, F = self.dr, self.Float
+        _, start, end = incidences
 
-        _, ax, ay, az = dr.while_loop((self.UInt(start), *acc), lambda i, ax, ay, az: i < end, body)
-        return [ax, ay, az]
+        def body(j, *acc):
+            return (j + 1, *(a + dr.gather(F, b, j) for a, b in zip(acc, buffers)))
+
+        zeros = [dr.zeros(F, self.n) for _ in range(3)]
+        _, *total = dr.while_loop((self.UInt(start), *zeros), lambda j, *_: j < end, body)
+        return [c + self.inv_mass * t for c, t in zip(q, total)]
 
     def stretch(self, q, lam, alpha):
         """One Jacobi XPBD sweep of the edge-length constraints (6.115): (q, lambda) updated."""
@@ -320,10 +336,9 @@ class _Kernels:
         s = d_lam / dr.maximum(length, 1e-300)
         impulse = [c * s for c in d]
         lam = lam + d_lam
-        dr.eval(impulse, lam)
-        total = self._vertex_sum(self.edge_csr[0], impulse)
-        total = self._vertex_sum(self.edge_csr[1], impulse, -1.0, total)
-        q = [c + self.inv_mass * t for c, t in zip(q, total)]
+        buffers = self._store(self.edge_incidences, (impulse, [-c for c in impulse]))
+        dr.eval(buffers, lam)
+        q = self._apply(q, self.edge_incidences, buffers)
         dr.eval(q)
         return q, lam
 
@@ -357,11 +372,9 @@ class _Kernels:
         d_lam = self.hinge_scale * (-c - alpha * lam) / dr.maximum(denominator, 1e-300)
         impulse = [[g * d_lam for g in grad[k]] for k in range(4)]
         lam = lam + d_lam
-        dr.eval(impulse, lam)
-        total = None
-        for k in range(4):
-            total = self._vertex_sum(self.hinge_csr[k], impulse[k], 1.0, total)
-        q = [c + self.inv_mass * t for c, t in zip(q, total)]
+        buffers = self._store(self.hinge_incidences, impulse)
+        dr.eval(buffers, lam)
+        q = self._apply(q, self.hinge_incidences, buffers)
         if contact is not None:
             q = self.collide(q, contact, normal, thickness, evaluate=False)
         dr.eval(q)
@@ -397,7 +410,6 @@ class _BoundaryQuery:
 
     def __init__(self, kernels: _Kernels, body):
         self.k = kernels
-        U = kernels.UInt
         faces = body.boundary_faces
         self.nodes = np.unique(faces)
         remap = np.full(body.n_nodes, -1, dtype=np.int64)
@@ -410,7 +422,7 @@ class _BoundaryQuery:
         self.n_faces = len(order)
         self.n_clusters = -(-self.n_faces // self.CLUSTER)
         self.n_groups = -(-self.n_clusters // self.GROUP)
-        self.face_index = [U(self.faces[:, k].astype(np.uint32)) for k in range(3)]
+        self.face_index = [uints(self.faces[:, k]) for k in range(3)]
         self.cluster_starts = np.arange(0, self.n_faces, self.CLUSTER)
         self.group_starts = np.arange(0, self.n_clusters, self.GROUP)
         # First candidates of each skin vertex (internal order): the faces around its tracking face.
@@ -424,12 +436,12 @@ class _BoundaryQuery:
         key = np.unique(owner * self.n_faces + ring_faces[np.repeat(first, counts.ravel()) + within])
         cand_owner, cand = key // self.n_faces, key % self.n_faces
         offsets = np.concatenate([[0], np.cumsum(np.bincount(cand_owner, minlength=len(corners)))])
-        self.candidates = U(cand.astype(np.uint32))
-        self.cand_start, self.cand_end = U(offsets[:-1].astype(np.uint32)), U(offsets[1:].astype(np.uint32))
+        self.candidates = uints(cand)
+        self.cand_start, self.cand_end = uints(offsets[:-1]), uints(offsets[1:])
         # Which corners of each candidate are tracking-face corners (the patch's inner vertices).
         inner = (self.faces[cand][:, :, None] == corners[cand_owner][:, None, :]).any(axis=2)
-        self.cand_inner = [kernels.Float(inner[:, i].astype(np.float64)) for i in range(3)]
-        self.separation = kernels.Float(self._separation(body, corners, rank))
+        self.cand_inner = [floats(inner[:, i]) for i in range(3)]
+        self.separation = floats(self._separation(body, corners, rank))
 
     def _separation(self, body, corners: np.ndarray, rank: np.ndarray) -> np.ndarray:
         """(n_skin,) lower bound [m] on the rest distance of each tracking point (internal order)
@@ -460,70 +472,56 @@ class _BoundaryQuery:
     def prepare(self, nodes: np.ndarray):
         """Per-step data of the deformed boundary (node positions (n, 3) [m])."""
         v = np.ascontiguousarray(nodes[self.nodes], dtype=np.float64)
-        corners = v[self.faces]
-        lo, hi = corners.min(axis=1), corners.max(axis=1)
+        a, b, c = (v[self.faces[:, k]] for k in range(3))
+        lo, hi = np.minimum(np.minimum(a, b), c), np.maximum(np.maximum(a, b), c)
         clo, chi = np.minimum.reduceat(lo, self.cluster_starts), np.maximum.reduceat(hi, self.cluster_starts)
         glo, ghi = np.minimum.reduceat(clo, self.group_starts), np.maximum.reduceat(chi, self.group_starts)
-        F = self.k.Float
-        comps = lambda a: [F(np.ascontiguousarray(a[:, axis])) for axis in range(3)]
-        return [comps(a) for a in (v, lo, hi, clo, chi, glo, ghi)]
+        return [[floats(a[:, axis]) for axis in range(3)] for a in (v, lo, hi, clo, chi, glo, ghi)]
 
-    def query(self, p, prepared):
-        """Closest boundary points and contact normals (see :meth:`SkinSolver.closest_boundary`)
-        of the points ``p`` (three Dr.Jit component arrays, internal order), evaluated."""
-        k = self.k
-        dr, F, U = k.dr, k.Float, k.UInt
-        vertex, flo, fhi, clo, chi, glo, ghi = prepared
-        n_faces, cluster, group, n_clusters = self.n_faces, self.CLUSTER, self.GROUP, self.n_clusters
+    def _corners(self, vertex, f):
+        """Corner positions (3 corners x 3 components) of the boundary faces ``f`` (lazy)."""
+        dr, F, U = self.k.dr, self.k.Float, self.k.UInt
+        return [[dr.gather(F, c, dr.gather(U, idx, f)) for c in vertex] for idx in self.face_index]
 
-        def corners(f):
-            return [[dr.gather(F, c, dr.gather(U, idx, f)) for c in vertex] for idx in self.face_index]
+    def _closest(self, p, vertex, f):
+        """Squared distance, closest point and its barycentrics on face ``f`` of the points ``p``
+        (Ericson 2005, 5.1.5)."""
+        dr = self.k.dr
+        a, b, c = self._corners(vertex, f)
+        ab = [b[i] - a[i] for i in range(3)]
+        ac = [c[i] - a[i] for i in range(3)]
+        ap, bp, cp = ([p[i] - x[i] for i in range(3)] for x in (a, b, c))
+        dot = lambda u, w: u[0] * w[0] + u[1] * w[1] + u[2] * w[2]
+        d1, d2, d3, d4, d5, d6 = dot(ab, ap), dot(ac, ap), dot(ab, bp), dot(ac, bp), dot(ab, cp), dot(ac, cp)
+        va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+        safe = lambda x: dr.select(x != 0.0, x, 1.0)
+        inv = 1.0 / safe(va + vb + vc)
+        v, w = vb * inv, vc * inv                                              # interior
+        t = (d4 - d3) / safe((d4 - d3) + (d5 - d6))
+        m = (va <= 0.0) & (d4 - d3 >= 0.0) & (d5 - d6 >= 0.0)                  # edge BC
+        v, w = dr.select(m, 1.0 - t, v), dr.select(m, t, w)
+        m = (vb <= 0.0) & (d2 >= 0.0) & (d6 <= 0.0)                            # edge AC
+        v, w = dr.select(m, 0.0, v), dr.select(m, d2 / safe(d2 - d6), w)
+        m = (d6 >= 0.0) & (d5 <= d6)                                           # vertex C
+        v, w = dr.select(m, 0.0, v), dr.select(m, 1.0, w)
+        m = (vc <= 0.0) & (d1 >= 0.0) & (d3 <= 0.0)                            # edge AB
+        v, w = dr.select(m, d1 / safe(d1 - d3), v), dr.select(m, 0.0, w)
+        m = (d3 >= 0.0) & (d4 <= d3)                                           # vertex B
+        v, w = dr.select(m, 1.0, v), dr.select(m, 0.0, w)
+        m = (d1 <= 0.0) & (d2 <= 0.0)                                          # vertex A
+        v, w = dr.select(m, 0.0, v), dr.select(m, 0.0, w)
+        x = [a[i] + v * ab[i] + w * ac[i] for i in range(3)]
+        o = [p[i] - x[i] for i in range(3)]
+        return dot(o, o), x, (1.0 - v - w, v, w)
 
-        def closest(f):
-            a, b, c = corners(f)
-            ab = [b[i] - a[i] for i in range(3)]
-            ac = [c[i] - a[i] for i in range(3)]
-            ap, bp, cp = ([p[i] - x[i] for i in range(3)] for x in (a, b, c))
-            dot = lambda u, w: u[0] * w[0] + u[1] * w[1] + u[2] * w[2]
-            d1, d2, d3, d4, d5, d6 = dot(ab, ap), dot(ac, ap), dot(ab, bp), dot(ac, bp), dot(ab, cp), dot(ac, cp)
-            va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
-            safe = lambda x: dr.select(x != 0.0, x, 1.0)
-            inv = 1.0 / safe(va + vb + vc)
-            v, w = vb * inv, vc * inv                                              # interior
-            t = (d4 - d3) / safe((d4 - d3) + (d5 - d6))
-            m = (va <= 0.0) & (d4 - d3 >= 0.0) & (d5 - d6 >= 0.0)                  # edge BC
-            v, w = dr.select(m, 1.0 - t, v), dr.select(m, t, w)
-            m = (vb <= 0.0) & (d2 >= 0.0) & (d6 <= 0.0)                            # edge AC
-            v, w = dr.select(m, 0.0, v), dr.select(m, d2 / safe(d2 - d6), w)
-            m = (d6 >= 0.0) & (d5 <= d6)                                           # vertex C
-            v, w = dr.select(m, 0.0, v), dr.select(m, 1.0, w)
-            m = (vc <= 0.0) & (d1 >= 0.0) & (d3 <= 0.0)                            # edge AB
-            v, w = dr.select(m, d1 / safe(d1 - d3), v), dr.select(m, 0.0, w)
-            m = (d3 >= 0.0) & (d4 <= d3)                                           # vertex B
-            v, w = dr.select(m, 1.0, v), dr.select(m, 0.0, w)
-            m = (d1 <= 0.0) & (d2 <= 0.0)                                          # vertex A
-            v, w = dr.select(m, 0.0, v), dr.select(m, 0.0, w)
-            x = [a[i] + v * ab[i] + w * ac[i] for i in range(3)]
-            o = [p[i] - x[i] for i in range(3)]
-            return dot(o, o), x, (1.0 - v - w, v, w)
+    def _local(self, p, vertex):
+        """Best point among each vertex's candidate faces: (d2, x0, x1, x2, face) and whether it
+        stands (inside the patch and closer than half the separation), evaluated."""
+        dr, F, U = self.k.dr, self.k.Float, self.k.UInt
 
-        def box2(lo_, hi_, index):
-            total = F(0.0)
-            for axis in range(3):
-                g = dr.maximum(dr.maximum(dr.gather(F, lo_[axis], index) - p[axis],
-                                          p[axis] - dr.gather(F, hi_[axis], index)), 0.0)
-                total = total + g * g
-            return total
-
-        def test(f, best, x0, x1, x2, face):
-            d2, x, _ = closest(f)
-            better = d2 < best
-            return (dr.select(better, d2, best), dr.select(better, x[0], x0), dr.select(better, x[1], x1),
-                    dr.select(better, x[2], x2), dr.select(better, f, face))
-
-        def candidates(i, best, x0, x1, x2, face, rim):
+        def body(i, best, x0, x1, x2, face, rim):
             f = dr.gather(U, self.candidates, i)
-            d2, x, bary = closest(f)
+            d2, x, bary = self._closest(p, vertex, f)
             inner = sum(dr.gather(F, m, i) * b for m, b in zip(self.cand_inner, bary))
             better = d2 < best
             return (i + 1, dr.select(better, d2, best), dr.select(better, x[0], x0), dr.select(better, x[1], x1),
@@ -532,9 +530,31 @@ class _BoundaryQuery:
         width = dr.width(p[0])
         state = (dr.full(F, np.inf, width), dr.zeros(F, width), dr.zeros(F, width), dr.zeros(F, width),
                  dr.zeros(U, width), dr.full(dr.llvm.Bool, True, width))
-        state = dr.while_loop((U(self.cand_start), *state), lambda i, *_: i < self.cand_end, candidates)[1:]
-        local = ~state[5] & (state[0] <= dr.square(0.5 * self.separation))
-        state = state[:5]
+        *state, rim = dr.while_loop((U(self.cand_start), *state), lambda i, *_: i < self.cand_end, body)[1:]
+        local = ~rim & (state[0] <= dr.square(0.5 * self.separation))
+        dr.eval(state, local)
+        return state, local
+
+    def _exact(self, p, prepared, state):
+        """Improve ``state`` (d2, x0, x1, x2, face) of the points ``p`` by the exact search over
+        the group, cluster and face boxes (lazy)."""
+        dr, F, U = self.k.dr, self.k.Float, self.k.UInt
+        vertex, flo, fhi, clo, chi, glo, ghi = prepared
+        n_faces, cluster, group, n_clusters = self.n_faces, self.CLUSTER, self.GROUP, self.n_clusters
+
+        def box2(lo, hi, index):
+            total = F(0.0)
+            for axis in range(3):
+                g = dr.maximum(dr.maximum(dr.gather(F, lo[axis], index) - p[axis],
+                                          p[axis] - dr.gather(F, hi[axis], index)), 0.0)
+                total = total + g * g
+            return total
+
+        def test(f, best, x0, x1, x2, face):
+            d2, x, _ = self._closest(p, vertex, f)
+            better = d2 < best
+            return (dr.select(better, d2, best), dr.select(better, x[0], x0), dr.select(better, x[1], x1),
+                    dr.select(better, x[2], x2), dr.select(better, f, face))
 
         def faces(j, end, *state):
             def body(j, *state):
@@ -557,10 +577,25 @@ class _BoundaryQuery:
             c = dr.select(box2(glo, ghi, g) < state[0], start, stop)
             return (g + 1, *clusters(c, stop, *state))
 
-        start = dr.select(local, self.n_groups, 0)       # the local answer stands: no exact search
-        best, x0, x1, x2, face = dr.while_loop((U(start), *state),
-                                               lambda g, *_: g < self.n_groups, groups)[1:]
-        a, b, c = corners(face)
+        return dr.while_loop((U(0), *state), lambda g, *_: g < self.n_groups, groups)[1:]
+
+    def query(self, p, prepared):
+        """Closest boundary points and contact normals (see :meth:`SkinSolver.closest_boundary`)
+        of the points ``p`` (three Dr.Jit component arrays, internal order), evaluated.
+
+        The exact search runs only on the points whose local answer does not stand, compacted
+        (so they share SIMD packets instead of each holding up its own)."""
+        dr, F = self.k.dr, self.k.Float
+        vertex = prepared[0]
+        state, local = self._local(p, vertex)
+        far = dr.compress(~local)
+        if dr.width(far) > 0:
+            exact = self._exact([dr.gather(F, c, far) for c in p], prepared,
+                                [dr.gather(type(s), s, far) for s in state])
+            for target, value in zip(state, exact):
+                dr.scatter(target, value, far)
+        best, x0, x1, x2, face = state
+        a, b, c = self._corners(vertex, face)
         ab = [b[i] - a[i] for i in range(3)]
         ac = [c[i] - a[i] for i in range(3)]
         nrm = [ab[1] * ac[2] - ab[2] * ac[1], ab[2] * ac[0] - ab[0] * ac[2], ab[0] * ac[1] - ab[1] * ac[0]]
@@ -671,8 +706,8 @@ class SkinSolver:
         k_track = p.tracking_stiffness_at(moisture)
         radius = (1.0 - k_track) * p.max_radius + self.rest_tracking_distance
         target = self.tracking_points(state)
-        edge_moisture = moisture[self.edges].mean(axis=1)
-        hinge_moisture = moisture[self.hinges[:, 2:]].mean(axis=1)
+        edge_moisture = 0.5 * (moisture[self.edges[:, 0]] + moisture[self.edges[:, 1]])
+        hinge_moisture = 0.5 * (moisture[self.hinges[:, 2]] + moisture[self.hinges[:, 3]])
         stretch_alpha = p.compliance_at(edge_moisture, p.stretch_compliance_wet, p.stretch_compliance_dry) / h ** 2
         bend_alpha = p.compliance_at(hinge_moisture, p.bend_compliance_wet, p.bend_compliance_dry) / h ** 2
         orientation = np.eye(3) if state.body_orientation is None else state.body_orientation
@@ -729,10 +764,15 @@ class SkinSolver:
         x_cm = m @ x / total
         v_cm = m @ v / total
         r = x - x_cm
-        angular = np.cross(r, v * m[:, None]).sum(axis=0)
-        inertia = (m @ np.einsum("ij,ij->i", r, r)) * np.eye(3) - (r * m[:, None]).T @ r
-        omega = np.linalg.lstsq(inertia, angular, rcond=None)[0]
-        return v + self.params.damping * (v_cm + np.cross(omega, r) - v)
+        mr = r * m[:, None]
+        moment = mr.T @ v                                 # sum_i m_i r_i v_i^T
+        angular = np.array([moment[1, 2] - moment[2, 1], moment[2, 0] - moment[0, 2],
+                            moment[0, 1] - moment[1, 0]])  # sum_i m_i r_i x v_i
+        second = mr.T @ r                                 # sum_i m_i r_i r_i^T
+        inertia = np.trace(second) * np.eye(3) - second
+        wx, wy, wz = np.linalg.lstsq(inertia, angular, rcond=None)[0]
+        spin = np.array([[0.0, wz, -wy], [-wz, 0.0, wx], [wy, -wx, 0.0]])   # r @ spin = omega x r
+        return v + self.params.damping * (v_cm + r @ spin - v)
 
     # ----------------------------------------------------------------- constraints
     # ----------------------------------------------------------------- self-collision
