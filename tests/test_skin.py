@@ -4,10 +4,12 @@ import igl
 import numpy as np
 import pytest
 
-from decaysim.body import BodyState
+from decaysim.body import BodyState, LayeredBody, boundary_faces
+from decaysim.meshing import TetMesh, tet_signed_volumes
 from decaysim.solvers.moisture import DAY, MoistureDiffusion
 from decaysim.solvers.shrinkage import Shrinkage
 from decaysim.solvers.skin import SkinParams, SkinSolver, dihedral_angle, skin_hinges
+from decaysim.surface import SurfaceMesh
 
 DAYS, SKIN_STEPS = 12, 3    # 2-day process steps; skin PBD steps per process step
 
@@ -92,11 +94,40 @@ def test_dry_skin_slips_and_holds_together(dry_run, arm_body):
     radius = skin.params.max_radius + skin.rest_tracking_distance
     far = state.skin_vertex_position + 0.01   # far from the tracking points: a live pull would act
     assert np.abs(skin.pull_acceleration(far, skin.tracking_points(state), radius, k)).max() == 0.0
+    # Until it comes down on the shrinking volume (no vertex inside the boundary) nothing acts on
+    # it but gravity: it falls rigidly, unstretched (a contact on the wrong side of the boundary
+    # stretched it by 0.1 here before the contact side came from pseudonormals).
+    free = [entry for entry in dry_run["history"] if entry["penetration"] < 0.0]
+    assert free and max(entry["strain"].max() for entry in free) < 1e-9, [e["strain"].max() for e in free]
     # It holds together: 99 % of the edges stay within 10 % of their rest length. (The largest
-    # strains, 0.2-0.5 depending on the tet mesh, sit in the finger webs, where the skin spans
-    # two shrinking fingers: a known weakness of the Jacobi XPBD sweeps, see the issue notes.)
+    # strains, 0.15-0.25 depending on the tet mesh once the skin lies on the volume, are where it
+    # hangs at the hand: the Jacobi XPBD sweeps do not converge in 10 iterations under its
+    # weight, 40 iterations halve them.)
     for entry in dry_run["history"]:
         assert np.quantile(entry["strain"], 0.99) < 0.1
+
+
+def test_contact_side_is_exact_at_sharp_edges():
+    """The collision's inside/outside side (F17 6.6.2, 6.127-6.128) of points around a single
+    tet, whose edges and corners are sharp (the normals of adjacent faces point apart, so a
+    closest face's normal misjudges points beside them): the signed distance along the contact
+    normal is the exact one."""
+    nodes = 0.05 * np.array([[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]])
+    tets = np.array([[0, 1, 2, 3]])
+    if tet_signed_volumes(nodes, tets)[0] < 0:
+        tets = tets[:, [0, 2, 1, 3]]
+    faces = boundary_faces(tets)
+    vertices, skin_faces = igl.upsample(nodes, faces, 3)   # skin on the tet surface, edges included
+    body = LayeredBody.from_meshes(SurfaceMesh(vertices, skin_faces, name="tet"),
+                                   TetMesh(nodes, tets, np.zeros(1, dtype=bool)), name="tet")
+    skin = SkinSolver(body)
+    rng = np.random.default_rng(1)
+    for scale in (2e-3, 5e-3, 1e-2):
+        points = vertices + rng.normal(scale=scale, size=vertices.shape)
+        closest, normal = skin.closest_boundary(points, nodes)
+        signed = np.einsum("ij,ij->i", points - closest, normal)
+        exact, *_ = igl.signed_distance(points, nodes, faces, sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)
+        assert np.allclose(signed, exact, rtol=0.0, atol=1e-12), np.abs(signed - exact).max()
 
 
 def test_no_nans_and_bounded_velocities(wet_run, dry_run):

@@ -33,7 +33,13 @@ Deviations from F17, each for a stated reason:
   constraint: a skin vertex may sink at most ``h`` into the volume, ``(p - c) . n >= -h`` with
   ``c`` the closest boundary point of the predicted position and ``n`` that face's unit
   normal. Contacts are generated once per PBD step (Alg. 3 line 14) by a closest-point query
-  instead of F17's spatial-hash ray casts, which miss vertices that start inside.
+  instead of F17's spatial-hash ray casts, which miss vertices that start inside. F17's ray
+  cast knows the side from the crossing; here the side (inside or outside) comes from the
+  angle-weighted pseudonormal of the closest point's face, edge or vertex (Baerentzen and
+  Aanaes 2005), exact for the closed boundary: the closest face's own normal misjudges points
+  beside sharp edges and corners of the shrunken volume as inside, and the collision then
+  pulled skin vertices that were clear of the volume down onto those edges (stretching dry,
+  freely falling skin by up to 0.1).
 * The tracking radius adds the rest distance ``l_i`` of vertex and tracking point (F17 stores
   it, 6.6.3, but 6.130 omits it): ``r_j = (1 - k_j) r_max + l_i``, so the rest skin feels no pull.
 * The pull force of 6.133 is a length; here it is an acceleration
@@ -423,6 +429,22 @@ class _BoundaryQuery:
         self.n_clusters = -(-self.n_faces // self.CLUSTER)
         self.n_groups = -(-self.n_clusters // self.GROUP)
         self.face_index = [uints(self.faces[:, k]) for k in range(3)]
+        # Pseudonormal features: the boundary vertices, then the boundary edges (the side of each
+        # face opposite its corner k), each with its incident faces and its corner in each face
+        # (0-2; 3 for an edge), then an empty feature (a closest point inside a face).
+        sides = np.sort(np.stack([self.faces[:, [1, 2]], self.faces[:, [2, 0]], self.faces[:, [0, 1]]], axis=1),
+                        axis=2)
+        _, face_edges = np.unique(sides.reshape(-1, 2), axis=0, return_inverse=True)
+        face_edges = face_edges.reshape(-1, 3)
+        self.n_vertices = len(self.nodes)
+        self.no_feature = self.n_vertices + int(face_edges.max()) + 1
+        self.face_edge = [uints(self.n_vertices + face_edges[:, k]) for k in range(3)]
+        incidence = np.arange(3 * self.n_faces)
+        f_order, f_offsets = _csr(np.concatenate([self.faces.ravel(), self.n_vertices + face_edges.ravel()]),
+                                  self.no_feature + 1)
+        self.feature_face = uints(np.concatenate([incidence // 3, incidence // 3])[f_order])
+        self.feature_corner = uints(np.concatenate([incidence % 3, np.full(3 * self.n_faces, 3)])[f_order])
+        self.feature_start, self.feature_end = uints(f_offsets[:-1]), uints(f_offsets[1:])
         self.cluster_starts = np.arange(0, self.n_faces, self.CLUSTER)
         self.group_starts = np.arange(0, self.n_clusters, self.GROUP)
         # First candidates of each skin vertex (internal order): the faces around its tracking face.
@@ -579,6 +601,43 @@ class _BoundaryQuery:
 
         return dr.while_loop((U(0), *state), lambda g, *_: g < self.n_groups, groups)[1:]
 
+    def _pseudonormal(self, p, vertex, face, face_normal):
+        """Angle-weighted pseudonormal (Baerentzen and Aanaes 2005) [1] (not unit) at the closest
+        point of the points ``p`` on their closest faces ``face`` (lazy): ``face_normal`` inside
+        the face, the sum of the incident face normals on an edge, and their sum weighted by the
+        corner angles [rad] at a vertex. Its sign against the offset from the closest point is
+        the exact inside/outside test of a closed surface; a single face's normal misjudges
+        points near sharp edges and corners (where the adjacent normals point apart)."""
+        dr, F, U = self.k.dr, self.k.Float, self.k.UInt
+        *_, bary = self._closest(p, vertex, face)
+        zero = [w <= 1e-12 for w in bary]
+        feature = dr.full(U, self.no_feature, dr.width(face))
+        for k in range(3):
+            i, j = (k + 1) % 3, (k + 2) % 3
+            feature = dr.select(zero[k] & ~zero[i] & ~zero[j], dr.gather(U, self.face_edge[k], face), feature)
+            feature = dr.select(zero[i] & zero[j], dr.gather(U, self.face_index[k], face), feature)
+
+        def body(m, *acc):
+            f, corner = dr.gather(U, self.feature_face, m), dr.gather(U, self.feature_corner, m)
+            a, b, c = self._corners(vertex, f)
+            pick = lambda x1, x2, x0: [dr.select(corner == 1, u, dr.select(corner == 2, w, z))
+                                       for u, w, z in zip(x1, x2, x0)]
+            at, after, before = pick(b, c, a), pick(c, a, b), pick(a, b, c)
+            ab = [b[i] - a[i] for i in range(3)]
+            ac = [c[i] - a[i] for i in range(3)]
+            n = [ab[1] * ac[2] - ab[2] * ac[1], ab[2] * ac[0] - ab[0] * ac[2], ab[0] * ac[1] - ab[1] * ac[0]]
+            twice_area = dr.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+            cosine = sum((u - x) * (w - x) for u, w, x in zip(after, before, at))
+            weight = dr.select(corner == 3, 1.0, dr.atan2(twice_area, cosine))
+            scale = weight / dr.maximum(twice_area, 1e-300)
+            return (m + 1, *(s + u * scale for s, u in zip(acc, n)))
+
+        start, end = dr.gather(U, self.feature_start, feature), dr.gather(U, self.feature_end, feature)
+        _, *pseudo = dr.while_loop((start, *(dr.zeros(F, dr.width(face)) for _ in range(3))),
+                                   lambda m, *_: m < end, body)
+        in_face = feature == self.no_feature
+        return [dr.select(in_face, u, s) for u, s in zip(face_normal, pseudo)]
+
     def query(self, p, prepared):
         """Closest boundary points and contact normals (see :meth:`SkinSolver.closest_boundary`)
         of the points ``p`` (three Dr.Jit component arrays, internal order), evaluated.
@@ -604,7 +663,8 @@ class _BoundaryQuery:
         x = [x0, x1, x2]
         offset = [p[i] - x[i] for i in range(3)]
         distance = dr.sqrt(best)
-        side = dr.select(offset[0] * nrm[0] + offset[1] * nrm[1] + offset[2] * nrm[2] < 0.0, -1.0, 1.0)
+        pseudo = self._pseudonormal(p, vertex, face, nrm)
+        side = dr.select(offset[0] * pseudo[0] + offset[1] * pseudo[1] + offset[2] * pseudo[2] < 0.0, -1.0, 1.0)
         away = distance > 1e-12
         scale = side / dr.select(away, distance, 1.0)
         nrm = [dr.select(away, o * scale, u) for o, u in zip(offset, nrm)]
@@ -679,10 +739,12 @@ class SkinSolver:
         of the skin vertices at ``points`` (n_skin, 3) (each searched from its tracking face).
 
         The normal is ``n'`` of 6.128 (erratum: a unit vector): the direction from the closest
-        point to the point, flipped to the outside by the closest face's normal, so the signed
-        distance along it is the true distance also where the closest point lies on an edge;
-        the face normal where the point is on the surface. The closest point is exact (a
-        bounding-box hierarchy over the boundary faces, see :class:`_BoundaryQuery`).
+        point to the point, flipped to the outside by the pseudonormal of the closest point's
+        face, edge or vertex (F17 6.6.2 collision constraints; Baerentzen and Aanaes 2005), so
+        the signed distance along it [m] is the exact signed distance also where the closest
+        point lies on an edge or vertex; the face normal where the point is on the surface. The
+        closest point is exact (a bounding-box hierarchy over the boundary faces, see
+        :class:`_BoundaryQuery`).
         """
         k = self._kernels
         query = self._boundary_query
