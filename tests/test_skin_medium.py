@@ -131,11 +131,11 @@ def test_rgb_slab_with_spectral_mis_matches_adding_doubling(spectral_mi):
     from decaysim.skin_optics import layered_rt
 
     state = SkinState(blood_fraction=0.05)
-    mean, se = _slab_reflectance(spectral_mi, state, None, 32, 400, res=8, integrator="volpathmis")
+    mean, se = _slab_reflectance(spectral_mi, state, None, 64, 400, res=16, integrator="volpathmis")
     wl = spectrum_grid()
     dermis = skin_layers(state, wl)[1]
     model = np.asarray(spectrum_to_rgb(layered_rt([dermis._replace(thickness=np.full(wl.shape, 40.0))],
                                                   n_below=1.0).r_collimated, wl))
     print(f"sRGB medium {mean.round(4)} +- {(3 * se).round(4)} (3 sigma), model {model.round(4)}")
-    assert np.all(3 * se < 0.06), se
-    np.testing.assert_array_less(np.abs(mean - model), np.maximum(3 * se, 0.02))
+    assert np.all(3 * se < 0.02), se
+    np.testing.assert_array_less(np.abs(mean - model), np.maximum(3 * se, 0.01))

@@ -109,13 +109,19 @@ class SkinMedium(mi.Medium):
         it = dr.zeros(mi.Interaction3f)
         it.p = mei.p
         sigma_a = mi.UnpolarizedSpectrum(0.0)
-        for weight, eps in zip(self.weights, self.absorption):
-            sigma_a += weight.eval_1(it, active) * eps.eval(si, active)
+        sigma_n = mi.UnpolarizedSpectrum(0.0)
+        for weight, eps, w_max in zip(self.weights, self.absorption, self.weight_max):
+            w, spectrum = weight.eval_1(it, active), eps.eval(si, active)
+            sigma_a += w * spectrum
+            sigma_n += dr.maximum(w_max - w, 0.0) * spectrum
         sigma_s = self.scattering.eval(si, active) * self.unit_cm
         sigma_t = sigma_a * self.unit_cm + sigma_s
-        # Null density >= 0: the majorant and sigma_t round differently (float32), and a
-        # negative sigma_n turns the null-collision weights of volpath(mis) into NaN/garbage.
-        sigma_n = dr.maximum(self.get_majorant(mei, active) - sigma_t, 0.0)
+        # The null density term by term, sum_k (max w_k - w_k) eps_k: >= 0, and exactly 0 where
+        # the weights reach their maxima. As majorant - sigma_t it is float32 rounding noise
+        # there (or negative: NaN weights in volpath(mis)), and a tiny positive null density
+        # makes every shadow ray's ratio tracking walk the whole body with weights that never
+        # reach zero (300x slower on a homogeneous slab).
+        sigma_n *= self.unit_cm
         return sigma_s, sigma_n, sigma_t
 
     def intersect_aabb(self, ray):
