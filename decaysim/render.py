@@ -64,7 +64,8 @@ def framing_camera(bbox_min, bbox_max, resolution=(640, 480), spp=64,
     """A perspective sensor looking at the box centre from ``direction`` (z up), placed so that
     the box's projection fills the frame (``margin`` > 1 leaves a border); ``fov`` [deg] is
     horizontal. The box pixel filter puts each sample into exactly one pixel, so a render is
-    bitwise reproducible for a given seed (a wider filter splats with parallel atomics)."""
+    bitwise reproducible for a given seed (a wider filter splats with parallel atomics). Scenes
+    are loaded through :func:`load_scene` for the same reason."""
     bbox_min, bbox_max = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
     centre = 0.5 * (bbox_min + bbox_max)
     back = np.asarray(direction, float) / np.linalg.norm(direction)
@@ -135,13 +136,23 @@ def studio_lights(bbox_min, bbox_max) -> dict:
             "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": [0.05] * 3}}}
 
 
+def load_scene(description: dict):
+    """``mi.load_dict`` with the objects in the order of ``description`` in every process.
+
+    With its default ``optimize`` (merging identical objects) the order of the loaded objects
+    varied from process to process (2 of 14 runs, PYTHONHASHSEED 0-13, swapped the rim and fill
+    lights): emitter sampling then draws other lights for the same random numbers, and two
+    processes render the same frame and seed with different noise (the dask-vs-local test).
+    """
+    return mitsuba().load_dict(description, parallel=False, optimize=False)
+
+
 def body_scene(body: LayeredBody, resolution=(640, 480), spp=64, bsdf: dict | None = None):
     """A loaded Mitsuba scene with the body's skin (shape id ``skin``) under studio lights."""
-    mi = mitsuba()
     lo, hi = body.skin.vertices.min(0), body.skin.vertices.max(0)
-    return mi.load_dict({"type": "scene", "integrator": {"type": "path", "max_depth": 6},
-                         "sensor": framing_camera(lo, hi, resolution, spp),
-                         **studio_lights(lo, hi), "skin": surface_mesh(body.skin, bsdf)})
+    return load_scene({"type": "scene", "integrator": {"type": "path", "max_depth": 6},
+                       "sensor": framing_camera(lo, hi, resolution, spp),
+                       **studio_lights(lo, hi), "skin": surface_mesh(body.skin, bsdf)})
 
 
 def write_image(image, path: str | os.PathLike) -> Path:
@@ -239,7 +250,7 @@ class FrameRenderer:
             skin = surface_mesh(body.skin, self._skin_bsdf(texture_resolution))
             integrator = {"type": "path", "max_depth": 8}
         lo, hi = body.skin.vertices.min(0), body.skin.vertices.max(0)
-        self.scene = mi.load_dict({
+        self.scene = load_scene({
             "type": "scene",
             "integrator": {"type": "aov", "aovs": "albedo:albedo,normal:sh_normal,depth:depth",
                            "integrator": integrator},

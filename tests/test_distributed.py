@@ -71,19 +71,16 @@ def test_dask_frames_are_identical_to_local_frames(run_dir, tmp_path, monkeypatc
     frames = manifest["frames"]
     assert [(f["frame"], f["step"]) for f in frames] == [(0, 60), (1, 120), (2, 180)]
     assert [f["time_h"] for f in frames] == pytest.approx([1 / 3, 2 / 3, 1.0])
-    # Same inputs, seed (the output step) and settings as the local path: the same images. On a
-    # quiet machine they are bitwise equal; Embree builds its BVH in parallel, and under load a
-    # ray grazing a shared edge may report the neighbouring triangle, so a rare path can diverge.
-    # A wrong frame, seed or setting changes nearly every pixel at 4 spp.
+    # Same inputs, seed (the output step) and settings as the local path: bitwise the same
+    # images, beauty and AOVs (a wrong frame, seed or setting changes nearly every skin pixel).
     for step in (60, 180):
         frame = next(f for f in frames if f["step"] == step)
         ours, theirs = read_exr(run_dir / frame["exr"]), read_exr(local / f"step_{step:06d}.exr")
         assert ours.keys() == theirs.keys() and len(ours) > 1     # beauty and AOVs
-        geometry = {k: float(np.abs(ours[k] - theirs[k]).max()) for k in ours if k != "RGB"}
-        assert max(geometry.values()) <= 1e-5, (step, geometry)
+        differing = {k: float(np.abs(ours[k] - theirs[k]).max()) for k in ours}
+        assert max(differing.values()) == 0.0, (step, differing)
         png = [np.asarray(Image.open(p)) for p in (run_dir / frame["png"], local / f"step_{step:06d}.png")]
-        same = (png[0] == png[1]).all(axis=-1).mean()
-        assert same >= 0.98, (step, same)
+        assert np.array_equal(png[0], png[1]), step
     # Each worker loaded the scene once and compiled its kernels into its own cache folder.
     workers = {f["worker"] for f in frames}
     assert sum(f["scene_loaded"] for f in frames) == len(workers)

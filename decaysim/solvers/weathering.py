@@ -762,7 +762,7 @@ def render_weathered(surface: SurfaceMesh, atlas: MaterialAtlas, render: dict, o
     from ..backend import mitsuba
 
     from ..mitsuba_plugins.weathered_bsdf import weathered_bsdf, weathering_maps
-    from ..render import framing_camera, studio_lights, surface_mesh, write_image
+    from ..render import framing_camera, load_scene, studio_lights, surface_mesh, write_image
 
     mi = mitsuba()
     maps = weathering_maps(atlas, render, colour)
@@ -775,9 +775,9 @@ def render_weathered(surface: SurfaceMesh, atlas: MaterialAtlas, render: dict, o
     size = (int(render.get("width", 160)), int(render.get("height_px", 160)))
     bsdf = weathered_bsdf(maps, base, colour, float(render.get("roughness", 0.3)))
     shape = surface_mesh(surface, bsdf, name="surface")
-    scene = mi.load_dict({"type": "scene", "integrator": {"type": "path", "max_depth": 4},
-                          "sensor": framing_camera(lo, hi, size, int(render.get("spp", 16))),
-                          **studio_lights(lo, hi), "surface": shape})
+    scene = load_scene({"type": "scene", "integrator": {"type": "path", "max_depth": 4},
+                        "sensor": framing_camera(lo, hi, size, int(render.get("spp", 16))),
+                        **studio_lights(lo, hi), "surface": shape})
     image = mi.render(scene)
     paths["render"] = str(write_image(image, os.path.join(out, "render.png")))
     return paths, np.asarray(image)
