@@ -64,9 +64,10 @@ def chromophore_weights(state: SkinState) -> dict[str, np.ndarray]:
 
 def sample_node_field(nodes: np.ndarray, tets: np.ndarray, values: np.ndarray,
                       shape: tuple[int, int, int], bounds: tuple | None = None):
-    """Sample a tet-node field onto a regular grid: (grid (nz, ny, nx), inside, bbox_min, bbox_max).
+    """Sample tet-node fields onto a regular grid: (grid (nz, ny, nx[, k]), inside, bbox_min, bbox_max).
 
-    ``values`` (n_nodes,) on ``nodes`` (n, 3) [m]; ``shape`` (nz, ny, nx) voxels; ``bounds`` a
+    ``values`` (n_nodes,) or (n_nodes, k) on ``nodes`` (n, 3) [m] (k fields share one pairing
+    of tets and voxels); ``shape`` (nz, ny, nx) voxels; ``bounds`` a
     (min, max) box [m] (default: the nodes' bounding box). Samples sit at voxel centres (as
     ``gridvolume`` reads them) and are linear inside the containing tet (barycentric
     interpolation of the tet's node values); ``inside`` marks the voxels whose centre lies in a
@@ -94,9 +95,10 @@ def sample_node_field(nodes: np.ndarray, tets: np.ndarray, values: np.ndarray,
     b = np.einsum("pij,pj->pi", inv[tet], points - v0[tet])
     bary = np.column_stack([1 - b.sum(1), b])
     hit = np.all(bary >= -1e-9, axis=1)
-    grid, inside = np.zeros(shape), np.zeros(shape, bool)
+    values = np.asarray(values, float)
+    grid, inside = np.zeros(tuple(shape) + values.shape[1:]), np.zeros(shape, bool)
     k, j, i = ijk[hit, 2], ijk[hit, 1], ijk[hit, 0]
-    grid[k, j, i] = np.einsum("pk,pk->p", bary[hit], np.asarray(values, float)[tets[tet[hit]]])
+    grid[k, j, i] = np.einsum("pc,pc...->p...", bary[hit], values[tets[tet[hit]]])
     inside[k, j, i] = True
     return grid, inside, lo, hi
 
@@ -128,19 +130,17 @@ class MediumGrid:
         if nodes.shape != self.body.tet_nodes.shape or not np.isfinite(nodes).all():
             raise ValueError(f"node positions must be finite with shape {self.body.tet_nodes.shape}, "
                              f"got {nodes.shape}")
-        grids, nearest = {}, None
-        for name, values in node_fields.items():
-            if name not in FIELDS:
-                continue
-            grid, inside, _, _ = sample_node_field(nodes, self.body.tets, values, self.shape,
-                                                   (self.bbox_min, self.bbox_max))
-            if nearest is None:
-                if not inside.any():
-                    raise ValueError("no voxel centre lies inside a tet: raise the medium voxels")
-                nearest = ndimage.distance_transform_edt(~inside, return_distances=False,
-                                                         return_indices=True)
-            grids[name] = grid[tuple(nearest)]
-        return grids
+        names = [name for name in node_fields if name in FIELDS]
+        if not names:
+            return {}
+        grid, inside, _, _ = sample_node_field(nodes, self.body.tets,
+                                               np.stack([node_fields[n] for n in names], axis=1),
+                                               self.shape, (self.bbox_min, self.bbox_max))
+        if not inside.any():
+            raise ValueError("no voxel centre lies inside a tet: raise the medium voxels")
+        nearest = ndimage.distance_transform_edt(~inside, return_distances=False, return_indices=True)
+        filled = grid[tuple(nearest)]
+        return {name: filled[..., c] for c, name in enumerate(names)}
 
     def weights(self, appearance, node_fields: dict, node_positions: np.ndarray | None = None) -> dict:
         """``skin_medium`` chromophore weight grids (nz, ny, nx) of node fields through
