@@ -20,10 +20,10 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import itertools
 import json
 import logging
-import dataclasses
 import os
 import re
 import sys
@@ -178,7 +178,8 @@ def render_distributed(run_dir: str | Path, frames: list[int] | None = None, spp
     if chunk_size < 1:
         raise ValueError(f"chunk_size = {chunk_size}: need at least 1 frame per task")
     settings = {"spp": int(spp), "resolution": [int(v) for v in resolution], "lights": lights,
-                "variant": variant, "view": [float(v) for v in view], "volumetric": dataclasses.asdict(volumetric) if volumetric else None,
+                "variant": variant, "view": [float(v) for v in view],
+                "volumetric": dataclasses.asdict(volumetric) if volumetric else None,
                 "texture_size": texture_size(frame_inputs(run_dir, chosen[0]))}
     chunks = [chosen[i:i + chunk_size] for i in range(0, len(chosen), chunk_size)]
     started = time.perf_counter()
