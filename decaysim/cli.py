@@ -8,16 +8,14 @@ import sys
 import time
 from pathlib import Path
 
-from . import __version__
-
-DEMO_SCENE = Path(__file__).resolve().parent.parent / "scenes" / "demo.toml"
-from .backend import LLVMNotFoundError
+from decaysim import __version__
+from decaysim.render.backend import LLVMNotFoundError
 
 
 def _build_body(args) -> "LayeredBody":  # noqa: F821
-    from .body import LayeredBody
-    from .meshing import MeshingParams, tetrahedralize_layers
-    from .surface import load_obj
+    from decaysim.core.body import LayeredBody
+    from decaysim.geometry.meshing import MeshingParams, tetrahedralize_layers
+    from decaysim.geometry.surface import load_obj
 
     if args.skin:
         skin = load_obj(args.skin)
@@ -28,7 +26,7 @@ def _build_body(args) -> "LayeredBody":  # noqa: F821
         params = MeshingParams(args.edge_length, args.envelope or args.edge_length / 20)
         name = Path(args.skin).stem
     else:
-        from .assets import build_asset
+        from decaysim.assets.build import build_asset
 
         asset = build_asset(args.asset, args.preset, seed=args.seed)
         skin, flesh, bones = asset.skin, asset.flesh, asset.bones
@@ -54,7 +52,7 @@ def cmd_body_build(args) -> int:
 
 
 def cmd_body_info(args) -> int:
-    from .body import LayeredBody
+    from decaysim.core.body import LayeredBody
 
     summary = LayeredBody.load(args.body).summary()
     if args.json:
@@ -67,17 +65,25 @@ def cmd_body_info(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .backend import mitsuba
-    from .io import write_body_meshes
-    from .pictures import (contact_sheet, plot_time_series, render_run, select_outputs,
-                           time_lapse, time_series)
-    from .render import body_scene, write_image
-    from .scenario import Scenario, run_scenario
+    from decaysim.io.files import write_body_meshes
+    from decaysim.io.package_data import scene_path
+    from decaysim.pipeline.scenario import Scenario, run_scenario
+    from decaysim.render.backend import mitsuba
+    from decaysim.render.pictures import (
+        contact_sheet,
+        plot_time_series,
+        render_run,
+        select_outputs,
+        time_lapse,
+        time_series,
+    )
+    from decaysim.render.scene import body_scene, write_image
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    scenario = Scenario.load(DEMO_SCENE)
-    _log(f"scenario {DEMO_SCENE.name}: building the arm ({scenario.config['body']['preset']} preset)")
+    scene = scene_path("demo")
+    scenario = Scenario.load(scene)
+    _log(f"scenario {scene.name}: building the arm ({scenario.config['body']['preset']} preset)")
     body = scenario.build_body()
     paths = write_body_meshes(body, out)
     mi = mitsuba()
@@ -103,15 +109,21 @@ def cmd_demo(args) -> int:
 
 
 def cmd_render(args) -> int:
-    from .pictures import contact_sheet, load_run, render_run, select_outputs, time_lapse
-    from .render import Volumetric
+    from decaysim.render.pictures import (
+        contact_sheet,
+        load_run,
+        render_run,
+        select_outputs,
+        time_lapse,
+    )
+    from decaysim.render.scene import Volumetric
 
     width, height = (int(v) for v in args.res.lower().split("x"))
     folder = Path(args.run) / "renders"
     variant = args.variant or ("llvm_ad_spectral" if args.volumetric else "llvm_ad_rgb")
     volumetric = Volumetric(args.medium_voxels, args.max_depth) if args.volumetric else None
     if args.executor == "dask":
-        from .distributed import render_distributed
+        from decaysim.pipeline.distributed import render_distributed
 
         manifest = render_distributed(args.run, args.frames, args.spp, (width, height), args.lights,
                                       variant, args.scheduler, args.workers,
@@ -130,7 +142,7 @@ def cmd_render(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from .distributed import parse_param, sweep
+    from decaysim.pipeline.distributed import parse_param, sweep
 
     params = dict(parse_param(p) for p in args.param)
     sweep(args.scene, params, args.out, args.scheduler, args.workers, args.until)
@@ -139,7 +151,7 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from .scenario import Scenario, run_scenario
+    from decaysim.pipeline.scenario import Scenario, run_scenario
 
     scenario = Scenario.load(args.scene)
     manifest = run_scenario(scenario, args.out, resume=args.resume, until_h=args.until)
@@ -149,9 +161,9 @@ def cmd_run(args) -> int:
 
 def cmd_validate(args) -> int:
     if args.what == "skin-spectra":
-        from .skin_fit import NIST_DEFAULT, fit_file
+        from decaysim.optics.skin_fit import fit_file, nist_default
 
-        path = args.csv or NIST_DEFAULT
+        path = args.csv or nist_default()
         plot = Path(args.out) / "skin_spectra_fit.png" if args.out else None
         if plot:
             plot.parent.mkdir(parents=True, exist_ok=True)
@@ -161,14 +173,14 @@ def cmd_validate(args) -> int:
         if plot:
             summary["plot"] = str(plot)
     elif args.what == "all":
-        from .validation import run_all
+        from decaysim.analysis.validation import run_all
 
         result = run_all(args.out or "decaysim-output/validation")
         summary = {"passed": result["passed"], "failed": result["failed"],
                    "forensic_table": result["forensic_table"],
                    "report": str(Path(args.out or "decaysim-output/validation") / "report.md")}
     else:
-        from .colorchecker import validate_colorchecker
+        from decaysim.analysis.colorchecker import validate_colorchecker
 
         result = validate_colorchecker(spp=args.spp)
         summary = {"mean_de00": result["mean_de00"], "max_de00": result["max_de00"],
@@ -178,7 +190,7 @@ def cmd_validate(args) -> int:
 
 
 def cmd_compare(args) -> int:
-    from .compare import compare_images
+    from decaysim.analysis.compare import compare_images
 
     report = compare_images(args.photo, args.render, args.mask, args.colorchecker, args.out,
                             args.correction)
@@ -191,7 +203,7 @@ def cmd_compare(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from .export import export_run
+    from decaysim.io.export import export_run
 
     path = export_run(args.run, args.format, args.out, args.steps)
     _log(f"wrote {path}")
@@ -199,7 +211,7 @@ def cmd_export(args) -> int:
 
 
 def cmd_weather(args) -> int:
-    from .solvers.weathering import weather_mesh
+    from decaysim.solvers.weathering.solver import weather_mesh
 
     summary = weather_mesh(args.mesh, args.texture, args.config, args.out)
     print(json.dumps(summary, default=str))
@@ -207,23 +219,23 @@ def cmd_weather(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .body import LayeredBody
+    from decaysim.core.body import LayeredBody
 
     if args.what in ("weathering", "skin-bsdf"):
         if args.what == "weathering":
-            from .benchmarks.weathering import bench_weathering as bench
+            from decaysim.analysis.benchmarks.weathering import bench_weathering as bench
         else:
-            from .benchmarks.skin_bsdf import bench_skin_bsdf as bench
+            from decaysim.analysis.benchmarks.skin_bsdf import bench_skin_bsdf as bench
         result = bench()
         print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
         return 0
     body = LayeredBody.load(args.body) if args.body else _build_body(args)
     if args.what == "livor":
-        from .benchmarks.livor import bench_livor
+        from decaysim.analysis.benchmarks.livor import bench_livor
 
         result = bench_livor(body)
     else:
-        from .benchmarks.mummify import bench_mummify
+        from decaysim.analysis.benchmarks.mummify import bench_mummify
 
         result = bench_mummify(body)
     print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
@@ -267,7 +279,7 @@ def make_parser() -> argparse.ArgumentParser:
     run.add_argument("--until", type=float, help="stop at this simulated time [h]")
     run.set_defaults(func=cmd_run)
 
-    from .export import EXPORT_FORMATS
+    from decaysim.io.export import EXPORT_FORMATS
 
     export = commands.add_parser("export", help="export a run to glTF, USD or Mitsuba XML")
     export.add_argument("run", help="output folder of `decaysim run`")
@@ -297,7 +309,7 @@ def make_parser() -> argparse.ArgumentParser:
     validate = commands.add_parser("validate", help="compare the models with measured data")
     validate.add_argument("what", choices=("skin-spectra", "colorchecker", "all"))
     validate.add_argument("csv", nargs="?", help="reflectance CSV (NIST layout); default: the "
-                          "NIST forearm data in ../shared/data")
+                          "NIST forearm data under $DECAYSIM_SHARED_DATA")
     validate.add_argument("--out", help="folder for the report and plots")
     validate.add_argument("--spp", type=int, default=64, help="samples per pixel (colorchecker)")
     validate.add_argument("--json", action="store_true", help="print one JSON object")

@@ -37,7 +37,7 @@ def ellipsoid(radii, centre=(0.0, 0.0, 0.0), resolution=40, name="ellipsoid"):
     """A closed, outward-facing UV-sphere triangulation of an ellipsoid [m]."""
     import pyvista as pv
 
-    from decaysim.surface import SurfaceMesh
+    from decaysim.geometry.surface import SurfaceMesh
 
     sphere = pv.Sphere(radius=1.0, theta_resolution=resolution, phi_resolution=resolution).triangulate().clean()
     faces = sphere.faces.reshape(-1, 4)[:, 1:].copy()
@@ -50,8 +50,8 @@ def ellipsoid(radii, centre=(0.0, 0.0, 0.0), resolution=40, name="ellipsoid"):
 @pytest.fixture(scope="session")
 def blob_body():
     """An ellipsoidal flesh body (0.1 x 0.1 x 0.3 m) with one ellipsoidal bone, no UVs."""
-    from decaysim.body import LayeredBody
-    from decaysim.meshing import MeshingParams, tetrahedralize_layers
+    from decaysim.core.body import LayeredBody
+    from decaysim.geometry.meshing import MeshingParams, tetrahedralize_layers
 
     skin = ellipsoid((0.05, 0.05, 0.15), name="blob_skin")
     bone = ellipsoid((0.015, 0.015, 0.08), resolution=24, name="blob_bone")
@@ -61,7 +61,7 @@ def blob_body():
 
 @pytest.fixture(scope="session")
 def arm_asset():
-    from decaysim.assets import build_asset
+    from decaysim.assets.build import build_asset
 
     return build_asset("arm", "test", seed=0)
 
@@ -69,8 +69,8 @@ def arm_asset():
 @pytest.fixture(scope="session")
 def arm_body(arm_asset):
     """The procedural arm at the ``test`` preset (about 3k tet nodes)."""
-    from decaysim.body import LayeredBody
-    from decaysim.meshing import MeshingParams, tetrahedralize_layers
+    from decaysim.core.body import LayeredBody
+    from decaysim.geometry.meshing import MeshingParams, tetrahedralize_layers
 
     params = MeshingParams(arm_asset.tet_edge_length, arm_asset.tet_envelope)
     tet = tetrahedralize_layers(arm_asset.skin, arm_asset.bones, params, flesh=arm_asset.flesh)

@@ -2,7 +2,7 @@
 
 import pytest
 
-from decaysim import backend
+from decaysim.render import backend
 
 
 def test_environment_variable_wins(monkeypatch, tmp_path):

@@ -5,10 +5,10 @@ import subprocess
 import sys
 
 import numpy as np
-
 from conftest import ellipsoid
+
 from decaysim.cli import main
-from decaysim.surface import SurfaceMesh, load_obj, save_obj
+from decaysim.geometry.surface import SurfaceMesh, load_obj, save_obj
 
 INFO_KEYS = {"skin_vertices", "skin_triangles", "tet_nodes", "tets", "edges", "flesh_nodes",
              "bone_nodes", "boundary_faces", "inverted_tets", "min_dihedral_deg", "volume_tets",

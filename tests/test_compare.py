@@ -13,9 +13,13 @@ import pytest
 
 pytest.importorskip("colour_checker_detection")
 
-from decaysim.compare import (HELD_OUT, compare_images, read_linear_rgb,  # noqa: E402
-                              reference_colorchecker)
-from decaysim.io import write_exr  # noqa: E402
+from decaysim.analysis.compare import (  # noqa: E402
+    HELD_OUT,
+    compare_images,
+    read_linear_rgb,
+    reference_colorchecker,
+)
+from decaysim.io.files import write_exr  # noqa: E402
 
 HEIGHT, WIDTH = 720, 960
 CHART_CENTRE = (480.0, 360.0)  # x, y [px]

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from decaysim.body import BodyState
+from decaysim.core.body import BodyState
 from decaysim.solvers.degradation import DAY, DegradationParams, HaemoglobinDegradation
 
 

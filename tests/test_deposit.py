@@ -4,10 +4,16 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from decaysim.atlas import MaterialAtlas
-from decaysim.solvers.deposit import (BUILTIN_SPLATS, Depositor, builtin_splat, clip_polygons,
-                                      load_splat, polygon_area)
-from decaysim.uv_atlas import chart_density
+from decaysim.core.atlas import MaterialAtlas
+from decaysim.geometry.uv_atlas import chart_density
+from decaysim.solvers.weathering.deposit import (
+    BUILTIN_SPLATS,
+    Depositor,
+    builtin_splat,
+    clip_polygons,
+    load_splat,
+    polygon_area,
+)
 
 SIZE = 0.02          # depositing square edge [m]
 RESOLUTION = 1024
@@ -15,7 +21,7 @@ RESOLUTION = 1024
 
 @pytest.fixture(scope="module")
 def prop():
-    from decaysim.assets import build_asset
+    from decaysim.assets.build import build_asset
 
     return build_asset("prop", "test")
 
@@ -71,7 +77,7 @@ def _seam_point(prop):
     """Midpoint of an edge between two charts lying in a flat region, and a face on each side."""
     mesh = prop.skin
     centroid, normal = _face_normals(mesh)
-    from decaysim.uv_atlas import face_neighbours
+    from decaysim.geometry.uv_atlas import face_neighbours
 
     nb = face_neighbours(mesh.faces)
     tree = cKDTree(centroid)
@@ -132,7 +138,7 @@ def test_splats_builtin_and_from_image(tmp_path):
     for name in BUILTIN_SPLATS:
         s = builtin_splat(name)
         assert s.shape == (64, 64) and s.min() >= 0 and s.max() <= 1 and s.sum() > 0
-    from decaysim.backend import mitsuba
+    from decaysim.render.backend import mitsuba
 
     mi = mitsuba()
     image = np.zeros((32, 32, 1), np.float32)

@@ -8,13 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-
-from decaysim.config import ConfigError  # noqa: E402
-from decaysim.distributed import parse_param, render_distributed, sweep, toml_text  # noqa: E402
-from decaysim.io import read_exr  # noqa: E402
 from conftest import SHORT_SCENARIO as SHORT
-from decaysim.scenario import Scenario, run_scenario  # noqa: E402
+
+from decaysim.io.files import read_exr  # noqa: E402
+from decaysim.pipeline.config import ConfigError  # noqa: E402
+from decaysim.pipeline.distributed import parse_param, render_distributed, sweep, toml_text  # noqa: E402
+from decaysim.pipeline.scenario import Scenario, run_scenario  # noqa: E402
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 RATE = "phase.0.params.transport_rate"
@@ -91,7 +90,7 @@ def test_dask_frames_are_identical_to_local_frames(run_dir, tmp_path, monkeypatc
 def haemoglobin_centroid_drop(folder: Path, step: int) -> float:
     """How far the haemoglobin-weighted centroid of the tet nodes has sunk along gravity [m]
     (the body is not turned before 0.5 h, so gravity is -z of the body frame)."""
-    from decaysim.body import BodyState, LayeredBody
+    from decaysim.core.body import BodyState, LayeredBody
 
     body = LayeredBody.load(folder / "body.npz")
     rest = BodyState.at_rest(body).node_haemoglobin

@@ -8,12 +8,19 @@ import shutil
 import numpy as np
 import pytest
 
-from decaysim.body import LayeredBody
-from decaysim.export import (DAY, DEFAULT_FIELDS, export_gltf, export_mitsuba_xml, export_run, export_usd,
-                             srgb_encode)
-from decaysim.io import read_exr
-from decaysim.scenario import Scenario, run_scenario
-from decaysim.surface import SurfaceMesh
+from decaysim.core.body import LayeredBody
+from decaysim.geometry.surface import SurfaceMesh
+from decaysim.io.export import (
+    DAY,
+    DEFAULT_FIELDS,
+    export_gltf,
+    export_mitsuba_xml,
+    export_run,
+    export_usd,
+    srgb_encode,
+)
+from decaysim.io.files import read_exr
+from decaysim.pipeline.scenario import Scenario, run_scenario
 
 # scenes/arm_mummification.toml shortened: two livor steps, then two 4 h drying steps with the
 # skin solver (so the skin deforms), every step stored.
@@ -229,7 +236,7 @@ def test_usd_time_samples_points_and_field_primvars(run, body, tmp_path):
 # ------------------------------------------------------------------------------ Mitsuba
 @pytest.mark.parametrize("bsdf", ["principled", "skin"])
 def test_mitsuba_scene_loads_and_renders(run, body, tmp_path, bsdf):
-    from decaysim.backend import mitsuba
+    from decaysim.render.backend import mitsuba
 
     mi = mitsuba()
     path = export_mitsuba_xml(run, tmp_path, bsdf=bsdf, resolution=(32, 24), spp=4)

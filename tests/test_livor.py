@@ -6,10 +6,19 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from decaysim.body import BodyState
-from decaysim.solvers.livor import (HOUR, MINUTE, LivorMortis, LivorParams, PressureSphere,
-                                    SupportPlane, VesselTexture, kelman_saturation, texel_positions)
-from decaysim.io import read_exr
+from decaysim.core.body import BodyState
+from decaysim.io.files import read_exr
+from decaysim.solvers.livor.solver import (
+    HOUR,
+    MINUTE,
+    LivorMortis,
+    LivorParams,
+    PressureSphere,
+    SupportPlane,
+    VesselTexture,
+    kelman_saturation,
+    texel_positions,
+)
 
 GRAVITY = (-1.0, 0.0, 0.0)          # the blob lies on its side: blood pools at x < 0
 DT = LivorParams().time_step

@@ -3,11 +3,16 @@
 import igl
 import numpy as np
 import pytest
-
 from conftest import ellipsoid
-from decaysim.meshing import (MeshValidationError, MeshingParams, concatenate, validate_layers,
-                              validate_surface)
-from decaysim.surface import SurfaceMesh
+
+from decaysim.geometry.meshing import (
+    MeshingParams,
+    MeshValidationError,
+    concatenate,
+    validate_layers,
+    validate_surface,
+)
+from decaysim.geometry.surface import SurfaceMesh
 
 
 def tetrahedron_surface(offset=(0, 0, 0), name="tet"):

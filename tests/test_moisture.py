@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
+from conftest import ellipsoid
 from scipy.optimize import brentq
 
-from conftest import ellipsoid
-from decaysim.body import BodyState, LayeredBody
-from decaysim.meshing import MeshingParams, tetrahedralize_layers
+from decaysim.core.body import BodyState, LayeredBody
+from decaysim.geometry.meshing import MeshingParams, tetrahedralize_layers
 from decaysim.solvers.moisture import DAY, MoistureDiffusion, MoistureParams, TissueWater
 
 PHI_E = 0.05

@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from decaysim.backend import mitsuba
-from decaysim.render import body_scene, surface_mesh, write_image
+from decaysim.render.backend import mitsuba
+from decaysim.render.scene import body_scene, surface_mesh, write_image
 
 
 def test_skin_renders_non_black(arm_body, tmp_path):
@@ -62,9 +62,9 @@ def test_mitsuba_texture_lookup_matches_texture_operator(arm_body):
 
 def test_frames_agree_between_rgb_and_spectral_variants(arm_body):
     """The same simulated textures render to the same skin colour in both variants."""
-    from decaysim.compare import delta_e00, rgb_to_lab
-    from decaysim.render import Frame, FrameRenderer
-    from decaysim.skin_appearance import SkinAppearance
+    from decaysim.analysis.compare import delta_e00, rgb_to_lab
+    from decaysim.optics.appearance import SkinAppearance
+    from decaysim.render.scene import Frame, FrameRenderer
 
     appearance = SkinAppearance()
     R = 64
@@ -85,7 +85,7 @@ def test_frames_agree_between_rgb_and_spectral_variants(arm_body):
 
 
 def test_state_space_basis_reconstructs_simulated_spectra():
-    from decaysim.skin_appearance import SkinAppearance
+    from decaysim.optics.appearance import SkinAppearance
 
     appearance = SkinAppearance()
     basis = appearance.state_space_basis()

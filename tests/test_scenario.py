@@ -10,12 +10,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from decaysim.body import BodyState, LayeredBody
-from decaysim.config import ConfigError
-from decaysim.io import CheckpointError, load_checkpoint, read_exr, save_checkpoint
 from conftest import SHORT_SCENARIO as SHORT
-from decaysim.scenario import Scenario, run_scenario
+
+from decaysim.core.body import BodyState, LayeredBody
+from decaysim.io.files import CheckpointError, load_checkpoint, read_exr, save_checkpoint
+from decaysim.pipeline.config import ConfigError
+from decaysim.pipeline.scenario import Scenario, run_scenario
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from decaysim.body import BodyState
-from decaysim.meshing import tet_signed_volumes
+from decaysim.core.body import BodyState
+from decaysim.geometry.meshing import tet_signed_volumes
 from decaysim.solvers.moisture import DAY, MoistureDiffusion
 from decaysim.solvers.shrinkage import Shrinkage, ShrinkageParams, determinant, rotation_update
 

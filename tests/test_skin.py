@@ -4,12 +4,12 @@ import igl
 import numpy as np
 import pytest
 
-from decaysim.body import BodyState, LayeredBody, boundary_faces
-from decaysim.meshing import TetMesh, tet_signed_volumes
+from decaysim.core.body import BodyState, LayeredBody, boundary_faces
+from decaysim.geometry.meshing import TetMesh, tet_signed_volumes
+from decaysim.geometry.surface import SurfaceMesh
 from decaysim.solvers.moisture import DAY, MoistureDiffusion
 from decaysim.solvers.shrinkage import Shrinkage
-from decaysim.solvers.skin import SkinParams, SkinSolver, dihedral_angle, skin_hinges
-from decaysim.surface import SurfaceMesh
+from decaysim.solvers.skin.solver import SkinParams, SkinSolver, dihedral_angle, skin_hinges
 
 DAYS, SKIN_STEPS = 12, 3    # 2-day process steps; skin PBD steps per process step
 

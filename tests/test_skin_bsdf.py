@@ -6,10 +6,10 @@ import colour
 import numpy as np
 import pytest
 
-from decaysim import skin_appearance
-from decaysim.backend import mitsuba
-from decaysim.colorchecker import linear_srgb_to_lab, render_plates
-from decaysim.skin_optics import SkinState, fresnel
+from decaysim.analysis.colorchecker import linear_srgb_to_lab, render_plates
+from decaysim.optics import appearance as skin_appearance
+from decaysim.optics.skin_optics import SkinState, fresnel
+from decaysim.render.backend import mitsuba
 
 mi = mitsuba("llvm_ad_rgb")
 import drjit as dr  # noqa: E402  (after the backend configured libLLVM)

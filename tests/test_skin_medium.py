@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from decaysim.backend import mitsuba
-from decaysim.medium_fields import CHROMOPHORES, chromophore_weights, sample_node_field
-from decaysim.skin_optics import SkinState, skin_layers
+from decaysim.optics.medium_fields import CHROMOPHORES, chromophore_weights, sample_node_field
+from decaysim.optics.skin_optics import SkinState, skin_layers
+from decaysim.render.backend import mitsuba
 
 mi = mitsuba("llvm_ad_rgb")  # the module's helpers need a variant; the medium itself is spectral
 from decaysim.mitsuba_plugins import skin_medium  # noqa: E402
@@ -106,7 +106,7 @@ def spectral_mi():
 
 
 def test_thick_slab_matches_adding_doubling(spectral_mi):
-    from decaysim.skin_optics import layered_rt
+    from decaysim.optics.skin_optics import layered_rt
 
     state = SkinState(blood_fraction=0.2)
     for band in SLAB_BANDS_NM:
@@ -127,8 +127,8 @@ def test_rgb_slab_with_spectral_mis_matches_adding_doubling(spectral_mi):
     (no narrow bands) reproduces the model's colour. (Off-test, 16x16 px at 16 spp: sRGB
     0.4148/0.1583/0.1262 against the model's 0.4146/0.1554/0.1263, where volpath at 256 spp gives
     0.31 in red: the heavy tails of the module docstring.)"""
-    from decaysim.skin_appearance import spectrum_grid, spectrum_to_rgb
-    from decaysim.skin_optics import layered_rt
+    from decaysim.optics.appearance import spectrum_grid, spectrum_to_rgb
+    from decaysim.optics.skin_optics import layered_rt
 
     state = SkinState(blood_fraction=0.05)
     mean, se = _slab_reflectance(spectral_mi, state, None, 64, 400, res=16, integrator="volpathmis")

@@ -1,13 +1,24 @@
 """Skin optics: adding-doubling vs analytic limits, iadpython, a Monte Carlo, colour, the fit."""
 
+from pathlib import Path
+
 import colour
 import iadpython
 import numpy as np
 import pytest
 
-from decaysim import skin_fit
-from decaysim.skin_optics import (SKIN_PARAMETERS, Layer, SkinState, fresnel, layered_rt,
-                                  quadrature, reflectance_to_lab, skin_layers, skin_rt)
+from decaysim.optics import skin_fit
+from decaysim.optics.skin_optics import (
+    SKIN_PARAMETERS,
+    Layer,
+    SkinState,
+    fresnel,
+    layered_rt,
+    quadrature,
+    reflectance_to_lab,
+    skin_layers,
+    skin_rt,
+)
 
 WL = np.arange(400.0, 701.0, 10.0)
 
@@ -261,7 +272,8 @@ def test_drying_and_degradation_brown_the_skin():
 
 
 # ---------------------------------------------------------------- fit to measured spectra
-NIST = skin_fit.NIST_DEFAULT
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+NIST = SHARED_DATA / skin_fit.NIST_RELATIVE
 
 
 def test_fit_recovers_synthetic_parameters(tmp_path):

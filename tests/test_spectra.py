@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from decaysim import spectra
+from decaysim.optics import spectra
 
 WL = np.arange(380.0, 781.0, 1.0)
 

@@ -11,9 +11,9 @@ import math
 import numpy as np
 import pytest
 
-from decaysim.validation import run_all
-from decaysim.validation.common import claim
-from decaysim.validation.forensic import first_time_above, time_from_which_below
+from decaysim.analysis.validation import run_all
+from decaysim.analysis.validation.common import claim
+from decaysim.analysis.validation.forensic import first_time_above, time_from_which_below
 
 # claim name -> threshold, as the report states it.
 THRESHOLDS = {

@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from decaysim.backend import mitsuba
-from decaysim.skin_appearance import SkinAppearance
+from decaysim.optics.appearance import SkinAppearance
+from decaysim.render.backend import mitsuba
 
 
 def test_medium_weights_follow_the_node_fields(blob_body):
-    from decaysim.medium_fields import MediumGrid, chromophore_weights
+    from decaysim.optics.medium_fields import MediumGrid, chromophore_weights
 
     appearance = SkinAppearance()
     grid = MediumGrid(blob_body, voxels=24)
@@ -61,7 +61,7 @@ def test_epidermis_film_attenuates_transmission_only():
 
 
 def test_volumetric_render_darkens_green_with_pooled_blood(blob_body):
-    from decaysim.render import Frame, FrameRenderer, Volumetric
+    from decaysim.render.scene import Frame, FrameRenderer, Volumetric
 
     try:
         mitsuba("llvm_ad_spectral")
@@ -87,7 +87,7 @@ def test_volumetric_render_darkens_green_with_pooled_blood(blob_body):
 
 
 def test_volumetric_needs_a_spectral_variant(blob_body):
-    from decaysim.render import FrameRenderer, Volumetric
+    from decaysim.render.scene import FrameRenderer, Volumetric
 
     mitsuba("llvm_ad_rgb")
     with pytest.raises(ValueError, match="spectral variant"):
@@ -100,8 +100,8 @@ def test_render_cli_volumetric_writes_frames(tmp_path, arm_body, capsys):
     from conftest import SHORT_SCENARIO
 
     from decaysim.cli import main
-    from decaysim.io import read_exr
-    from decaysim.scenario import Scenario, run_scenario
+    from decaysim.io.files import read_exr
+    from decaysim.pipeline.scenario import Scenario, run_scenario
 
     scene = tmp_path / "short.toml"
     scene.write_text(SHORT_SCENARIO)

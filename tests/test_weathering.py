@@ -3,15 +3,24 @@
 import numpy as np
 import pytest
 
-from decaysim.solvers.gammatons import update_probabilities
-from decaysim.solvers.weathering import (DEAD, FLOW, AgeingRule, ConfigError, WeatheringParams, WeatheringSolver,
-                                         render_weathered, run_schedule, weather_mesh)
-from decaysim.surface import SurfaceMesh, save_obj
+from decaysim.geometry.surface import SurfaceMesh, save_obj
+from decaysim.solvers.weathering.gammatons import update_probabilities
+from decaysim.solvers.weathering.solver import (
+    DEAD,
+    FLOW,
+    AgeingRule,
+    ConfigError,
+    WeatheringParams,
+    WeatheringSolver,
+    render_weathered,
+    run_schedule,
+    weather_mesh,
+)
 
 
 @pytest.fixture(scope="module")
 def prop():
-    from decaysim.assets import build_asset
+    from decaysim.assets.build import build_asset
 
     return build_asset("prop", "test")
 
@@ -204,7 +213,7 @@ height_px = 32
 
 
 def test_solver_step_reads_and_writes_state_atlas():
-    from decaysim.body import BodyState
+    from decaysim.core.body import BodyState
 
     cfg = {"atlas": {"channels": ["water", "moss"], "resolution": 32},
            "transport": {"deposit": {"water": 0.5}},
@@ -226,11 +235,11 @@ def test_solver_step_reads_and_writes_state_atlas():
 
 def test_deposit_relief_tilts_the_shading_normal():
     """A flat relief leaves the weathered surface's shading unchanged; a sloped one changes it."""
-    from decaysim.backend import mitsuba
+    from decaysim.render.backend import mitsuba
 
     mi = mitsuba()  # the plugin modules bind to the variant: set it before importing them
     from decaysim.mitsuba_plugins.weathered_bsdf import weathered_bsdf
-    from decaysim.render import surface_mesh
+    from decaysim.render.scene import surface_mesh
 
     R = 32
     surface = plane(tilt_deg=0.0)
@@ -262,7 +271,7 @@ def test_deposit_relief_tilts_the_shading_normal():
 
 def test_tracing_follows_the_deformed_skin():
     """Moving the skin (``state.skin_vertex_position``) moves contacts and deposits with it."""
-    from decaysim.body import BodyState
+    from decaysim.core.body import BodyState
 
     offset = np.array([0.053, 0.0, -0.05])                      # [m], off the grid lines
     cfg = {"atlas": {"channels": ["water"], "resolution": 128},

@@ -25,8 +25,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from decaysim.skin_optics import SkinState, skin_layers
-from decaysim.spectra import TABLE_RANGE_NM
+from decaysim.optics.skin_optics import SkinState, skin_layers
+from decaysim.optics.spectra import TABLE_RANGE_NM
 
 # Shallowest refracted ray the film is crossed along [1]: bounds 1/|cos| at grazing angles.
 MIN_COSINE = 0.05

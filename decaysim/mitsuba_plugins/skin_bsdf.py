@@ -40,8 +40,9 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from decaysim.skin_appearance import albedo_rgb, base_albedo, spectrum_grid
-from decaysim.skin_optics import TISSUE_INDEX, SkinState, fresnel
+from decaysim.optics.appearance import albedo_rgb, base_albedo, spectrum_grid
+from decaysim.optics.skin_optics import TISSUE_INDEX, SkinState, fresnel
+
 
 def albedo_texture(state: SkinState) -> dict:
     """Mitsuba texture dict of a single state's base albedo for the active variant."""

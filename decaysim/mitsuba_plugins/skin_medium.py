@@ -43,12 +43,13 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from decaysim import spectra
-from decaysim.medium_fields import CHROMOPHORES
-from decaysim.skin_appearance import spectrum_grid
-from decaysim.skin_optics import SkinState
-from decaysim.spectra import TABLE_RANGE_NM
 from decaysim.mitsuba_plugins.skin_bsdf import regular_spectrum
+from decaysim.optics import spectra
+from decaysim.optics.appearance import spectrum_grid
+from decaysim.optics.medium_fields import CHROMOPHORES
+from decaysim.optics.skin_optics import SkinState
+from decaysim.optics.spectra import TABLE_RANGE_NM
+
 
 def medium_dict(weights: dict[str, np.ndarray], bbox_min, bbox_max, state: SkinState,
                 unit_cm: float = 1.0) -> dict:

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..atlas import MaterialAtlas
+from decaysim.core.atlas import MaterialAtlas
 
 # linear sRGB reflectances of deposits (rust: Fe2O3 brown; moss: dark green; dirt: soil brown)
 DEFAULT_COLOURS = {"rust": (0.30, 0.09, 0.03), "moss": (0.07, 0.16, 0.03), "dirt": (0.20, 0.15, 0.10),
@@ -101,7 +101,7 @@ def weathered_bsdf(maps: dict[str, np.ndarray], base: str = "metal", base_colour
     Mitsuba's ``normalmap`` BSDF (tangent frame: +u and down the rows, which is Mitsuba's
     +v for our (u, 1 - v) texture coordinates).
     """
-    from ..backend import mitsuba
+    from decaysim.render.backend import mitsuba
 
     mi = mitsuba()
     if base not in BASE_TYPES:

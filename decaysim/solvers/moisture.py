@@ -40,8 +40,8 @@ from typing import ClassVar
 import numpy as np
 import scipy.sparse as sp
 
-from ..body import TET_EDGES, TET_FACES
-from ..config import check_range, validate_ranges
+from decaysim.core.body import TET_EDGES, TET_FACES
+from decaysim.pipeline.config import check_range, validate_ranges
 
 DAY = 86400.0
 

@@ -32,11 +32,10 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
-from ..backend import drjit
-from ..config import validate_ranges
-from .jit_arrays import floats, uints
-from .moisture import TetLaplacianAssembly, TissueWater, averaging_operator
-
+from decaysim.pipeline.config import validate_ranges
+from decaysim.render.backend import drjit
+from decaysim.solvers.jit_arrays import floats, uints
+from decaysim.solvers.moisture import TetLaplacianAssembly, TissueWater, averaging_operator
 
 UNTANGLE_ITERATIONS = 32
 """Extra local-global iterations a step may take while some tet is inverted [1]."""

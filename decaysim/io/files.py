@@ -1,0 +1,160 @@
+"""File output that never leaves a half-written file behind."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | os.PathLike, mode: str = "wb"):
+    """Open a temporary file beside ``path``; on success it is flushed to disk and renamed over
+    ``path`` (atomic on POSIX), so ``path`` is always absent, the old file or complete. The file
+    gets the usual permissions (0666 less the umask), not mkstemp's 0600."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def atomic_savez(path: str | os.PathLike, arrays: dict, compressed: bool = True) -> None:
+    """Write ``arrays`` to an ``.npz`` atomically (:func:`atomic_file`)."""
+    with atomic_file(path) as fh:
+        (np.savez_compressed if compressed else np.savez)(fh, **arrays)
+
+
+def write_tet_mesh(nodes: np.ndarray, tets: np.ndarray, path: str | os.PathLike,
+                   point_data: dict | None = None, cell_data: dict | None = None) -> Path:
+    """Write a tet mesh as VTK ``.vtu`` (ParaView, pyvista) with named point and cell fields."""
+    import pyvista as pv
+
+    cells = np.hstack([np.full((len(tets), 1), 4), tets]).ravel()
+    grid = pv.UnstructuredGrid(cells, np.full(len(tets), pv.CellType.TETRA, dtype=np.uint8), nodes)
+    for key, value in (point_data or {}).items():
+        grid.point_data[key] = value
+    for key, value in (cell_data or {}).items():
+        grid.cell_data[key] = value
+    grid.save(str(path))
+    return Path(path)
+
+
+def write_body_meshes(body, folder: str | os.PathLike) -> list[Path]:
+    """Write the skin (OBJ with UVs) and the labelled tet volume (VTU) of a ``LayeredBody``."""
+    from decaysim.geometry.surface import save_obj
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    skin_path = folder / "skin.obj"
+    save_obj(body.skin, skin_path)
+    volume_path = write_tet_mesh(
+        body.tet_nodes, body.tets, folder / "volume.vtu",
+        point_data={"node_is_bone": body.node_is_bone.astype(np.uint8),
+                    "node_volume": body.node_volumes},
+        cell_data={"tet_is_bone": body.tet_is_bone.astype(np.uint8)})
+    return [skin_path, volume_path]
+
+
+def write_exr(path, channels: dict[str, np.ndarray]) -> None:
+    """Write (R, C) images as float32 channels of one scanline EXR (ZIP compressed)."""
+    import OpenEXR
+
+    data = {name: np.ascontiguousarray(image, dtype=np.float32) for name, image in channels.items()}
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    OpenEXR.File(header, data).write(str(path))
+
+
+def read_exr(path) -> dict[str, np.ndarray]:
+    """Channels of an EXR file written by :func:`write_exr` (name -> (R, C) float32)."""
+    import OpenEXR
+
+    with OpenEXR.File(str(path)) as exr:
+        return {name: np.array(ch.pixels) for name, ch in exr.channels().items()}
+
+
+CHECKPOINT_FORMAT = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is unreadable, incomplete or belongs to another scenario."""
+
+
+def save_checkpoint(path: str | os.PathLike, state, step: int, scenario_hash: str) -> None:
+    """Atomically write ``state`` after global step ``step`` of the scenario ``scenario_hash``."""
+    import json
+
+    meta = {"format": CHECKPOINT_FORMAT, "step": int(step), "scenario_hash": scenario_hash}
+    atomic_savez(path, {"checkpoint_meta": np.array(json.dumps(meta)), "time": np.float64(state.time),
+                        **state.arrays()}, compressed=False)
+
+
+def load_checkpoint(path: str | os.PathLike, scenario_hash: str):
+    """Return ``(state, step)`` from a checkpoint; :class:`CheckpointError` when it cannot be used."""
+    import json
+    import zipfile
+
+    from decaysim.core.body import BodyState
+
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            meta = json.loads(str(data["checkpoint_meta"]))
+            arrays = {k: data[k] for k in data.files if k != "checkpoint_meta"}
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise CheckpointError(f"{path}: corrupted or not a decaysim checkpoint ({exc}); "
+                              "delete it to start over") from None
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: checkpoint format {meta.get('format')}, expected {CHECKPOINT_FORMAT}")
+    if meta.get("scenario_hash") != scenario_hash:
+        raise CheckpointError(
+            f"{path}: written for another scenario (hash {meta.get('scenario_hash')}, this one "
+            f"{scenario_hash}); resume only with the unchanged scenario file, or start a new run")
+    return BodyState.from_arrays(arrays), int(meta["step"])
+
+
+def atomic_write_json(path: str | os.PathLike, data: dict) -> None:
+    """Write ``data`` as indented JSON atomically (temp file + rename)."""
+    import json
+
+    with atomic_file(path, "w") as fh:
+        json.dump(data, fh, indent=1, default=float)
+
+
+def write_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
+              vertex_fields: dict[str, np.ndarray] | None = None) -> Path:
+    """Write a binary little-endian PLY triangle mesh with float32 per-vertex scalar fields."""
+    vertex_fields = vertex_fields or {}
+    n = len(vertices)
+    columns = [("x", vertices[:, 0]), ("y", vertices[:, 1]), ("z", vertices[:, 2])]
+    for name, values in vertex_fields.items():
+        values = np.asarray(values)
+        if values.shape != (n,):
+            raise ValueError(f"PLY field {name!r} has shape {values.shape}, expected ({n},)")
+        columns.append((name, values))
+    vertex = np.empty(n, dtype=[(name, "<f4") for name, _ in columns])
+    for name, values in columns:
+        vertex[name] = values
+    face = np.empty(len(faces), dtype=[("count", "u1"), ("index", "<i4", (3,))])
+    face["count"], face["index"] = 3, faces
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+    header += [f"property float {name}" for name, _ in columns]
+    header += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    with atomic_file(path) as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        fh.write(vertex.tobytes())
+        fh.write(face.tobytes())
+    return Path(path)

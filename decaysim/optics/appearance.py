@@ -1,0 +1,265 @@
+"""Simulation fields -> skin BSDF albedo textures (the renderer-side bridge, issue 4, DESIGN 4).
+
+Per texel the livor and mummification outputs change only dermal chromophores: blood volume
+fraction (from livor's haemoglobin saturation), oxygen saturation, water fraction (moisture) and
+the degraded haemoglobin (methaemoglobin, sulfhaemoglobin). Scattering, the epidermis and the
+thicknesses are those of one base :class:`~decaysim.skin_optics.SkinState`. The dermal fields
+enter the transport only through the dermal absorption coefficient ``mu_a,d(lambda)``
+(:func:`~decaysim.skin_optics.skin_layers`), so the table is, per wavelength, the subsurface
+reflectance of the base skin as a function of that one number: adding-doubling
+(:func:`~decaysim.skin_optics.layered_rt`) on :data:`TABLE_POINTS` log-spaced values of
+``mu_a,d`` in :data:`TABLE_MU_A` [1/cm], built once per base state, vectorised over the grid.
+Per texel, ``mu_a,d(lambda)`` is evaluated analytically from the chromophore spectra and the
+table is interpolated linearly in ``log mu_a,d``; this equals a multilinear table over the
+fields but with one interpolated dimension instead of five.
+
+Outputs: :meth:`SkinAppearance.albedo` gives the (R, R, 3) linear-sRGB base albedo for RGB
+variants (the spectra integrated under D65 with colour-science's CIE 1931 CMFs, as
+:func:`albedo_rgb`); :meth:`SkinAppearance.spectral_albedo`
+gives a per-texel spectrum for spectral variants as a mean spectrum plus :data:`BASIS_SIZE`
+principal-component spectra with one coefficient bitmap each, which the ``skin`` BSDF sums at
+``si.wavelengths`` (:func:`~decaysim.mitsuba_plugins.skin_bsdf.basis_albedo`).
+
+Livor's saturation ``s = (h + f)/c`` [-] maps to the dermal blood volume fraction by
+:class:`BloodMapping` (piecewise linear: 0 when blanched, the base state's fraction at the
+resting saturation, ``full_blood_fraction`` at full capacity).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from decaysim.optics.skin_optics import (
+    SKIN_PARAMETERS,
+    TISSUE_INDEX,
+    Layer,
+    SkinState,
+    fresnel,
+    layered_rt,
+    reflectance_to_xyz,
+    skin_layers,
+    skin_rt,
+)
+
+TABLE_MU_A = (1e-2, 1e4)  # range of the dermal absorption table [1/cm]
+TABLE_POINTS = 121  # table nodes, log-spaced (20 per decade) [-]
+BASIS_SIZE = 6  # principal-component spectra of the spectral-variant albedo [-]
+STATE_BASIS_SIZE = 10  # fixed-basis size: <= 0.01 reflectance error over the state grid [-]
+CHUNK_TEXELS = 16384  # texels per vectorised evaluation (memory bound) [-]
+LIVOR_REST_SATURATION = 0.45  # (h + f)/c at death: LivorParams.haematocrit default [-]
+
+
+SPECTRUM_NM = (380.0, 780.0, 5.0)  # grid of the tabulated albedo spectrum [nm]
+
+
+def subsurface_albedo(state: SkinState, wl) -> np.ndarray:
+    """Diffusely re-emitted reflectance [-] (total minus Fresnel specular), normal incidence."""
+    return skin_rt(state, wl).r_collimated - fresnel(1.0, 1.0, TISSUE_INDEX)
+
+
+def base_from_total(r_collimated) -> np.ndarray:
+    """BSDF base albedo ``a`` [-] from total normal-incidence reflectance [-]: (R - F(1))/(1 - F(1))."""
+    specular = fresnel(1.0, 1.0, TISSUE_INDEX)
+    return (np.asarray(r_collimated, float) - specular) / (1.0 - specular)
+
+
+def base_albedo(state: SkinState, wl) -> np.ndarray:
+    """Base albedo ``a`` [-] of the ``skin`` BSDF, in [0, 1]: :func:`subsurface_albedo` / (1 - F(1)).
+
+    With the coat at the tissue index this makes the BSDF's diffuse albedo at normal incidence
+    equal to the model's subsurface reflectance (see :mod:`decaysim.mitsuba_plugins.skin_bsdf`).
+    """
+    return base_from_total(skin_rt(state, wl).r_collimated)
+
+
+def spectrum_to_rgb(reflectance, wl) -> np.ndarray:
+    """Linear sRGB [-] of reflectance spectra [-] (..., len(wl)) under D65, ``wl`` [nm].
+
+    CIE 1931 2-degree CMFs and D65 from colour-science (:func:`reflectance_to_xyz`).
+    """
+    import colour
+
+    white = colour.XYZ_to_xy(reflectance_to_xyz(np.ones(np.shape(wl)), wl))
+    return colour.XYZ_to_RGB(reflectance_to_xyz(reflectance, wl), "sRGB", illuminant=white,
+                             chromatic_adaptation_transform=None, apply_cctf_encoding=False)
+
+
+def spectrum_grid() -> np.ndarray:
+    """Wavelengths [nm] of the tabulated albedo spectrum (:data:`SPECTRUM_NM`)."""
+    return np.arange(SPECTRUM_NM[0], SPECTRUM_NM[1] + 1e-9, SPECTRUM_NM[2])
+
+
+def albedo_rgb(state: SkinState) -> np.ndarray:
+    """Linear sRGB [-] of :func:`base_albedo` (shape ``state.shape + (3,)``)."""
+    wl = spectrum_grid()
+    return spectrum_to_rgb(base_albedo(state, wl), wl)
+
+
+@dataclasses.dataclass(frozen=True)
+class BloodMapping:
+    """Livor haemoglobin saturation ``s = (h + f)/c`` [-] -> dermal blood volume fraction [-].
+
+    ``b(s) = b_0 s / s_0`` for ``s <= s_0`` and ``b_0 + (b_full - b_0)(s - s_0)/(1 - s_0)`` above,
+    with ``b_0`` the base state's ``blood_fraction``. Parameters:
+
+    * ``rest_saturation`` s_0 [-], (0, 1): livor's saturation at death, where the dermis holds
+      ``b_0``; livor starts at ``h = haematocrit c`` (F17 5.2), default 0.45.
+    * ``full_blood_fraction`` b_full [-], [0.05, 0.5]: dermal blood volume at full vessel
+      capacity (``s = 1``, a fully pooled livor patch). Living dermis holds about 0.2-7 %
+      (Jacques 2013); engorged livor patches are several times that. Default 0.15.
+    """
+
+    rest_saturation: float = LIVOR_REST_SATURATION
+    full_blood_fraction: float = 0.15
+
+    def __post_init__(self):
+        if not 0.0 < self.rest_saturation < 1.0:
+            raise ValueError(f"rest_saturation={self.rest_saturation!r} [-] outside (0, 1)")
+        if not 0.05 <= self.full_blood_fraction <= 0.5:
+            raise ValueError(f"full_blood_fraction={self.full_blood_fraction!r} [-] outside "
+                             "[0.05, 0.5]")
+
+    def blood_fraction(self, saturation, base_fraction: float) -> np.ndarray:
+        """Dermal blood volume fraction [-] at livor saturation ``saturation`` [-] (clipped to [0, 1])."""
+        if base_fraction > self.full_blood_fraction:
+            raise ValueError(f"base blood_fraction={base_fraction!r} exceeds full_blood_fraction="
+                             f"{self.full_blood_fraction!r}")
+        s = np.clip(np.asarray(saturation, float), 0.0, 1.0)
+        s0 = self.rest_saturation
+        return np.where(s <= s0, base_fraction * s / s0,
+                        base_fraction + (self.full_blood_fraction - base_fraction)
+                        * (s - s0) / (1.0 - s0))
+
+
+# Texture name -> SkinState field it sets (livor: haemoglobin_saturation, oxygen_saturation;
+# mummification: moisture phi/phi_0 [-] and the degraded haemoglobin fractions).
+FIELDS = ("haemoglobin_saturation", "oxygen_saturation", "moisture", "methaemoglobin_fraction",
+          "sulfhaemoglobin_fraction")
+
+
+class SkinAppearance:
+    """Base-albedo textures of a skin whose dermal chromophores vary per texel (module docstring).
+
+    Args:
+        base: the skin everywhere else (scalar fields); its ``blood_fraction`` is the resting
+            blood volume, its ``water_fraction`` the fresh hydration.
+        mapping: livor saturation -> blood volume fraction.
+        wavelengths: spectral grid [nm] of the table (default: the BSDF's 380-780 nm, 5 nm).
+    """
+
+    def __init__(self, base: SkinState = SkinState(), mapping: BloodMapping = BloodMapping(),
+                 wavelengths=None):
+        if base.shape != ():
+            raise ValueError(f"base state must be scalar, got shape {base.shape}")
+        self.base, self.mapping = base, mapping
+        self.wavelengths = spectrum_grid() if wavelengths is None else np.asarray(wavelengths, float)
+        mapping.blood_fraction(0.0, float(base.blood_fraction))  # validates b_0 <= b_full
+        self.log_mu = np.linspace(*np.log(TABLE_MU_A), TABLE_POINTS)
+        epidermis, dermis = skin_layers(base, self.wavelengths)
+        shape = (TABLE_POINTS, self.wavelengths.size)  # (table node, wavelength)
+        mu_a = np.broadcast_to(np.exp(self.log_mu)[:, None], shape)
+        layers = [Layer(*(np.broadcast_to(v, shape) for v in epidermis)),
+                  Layer(mu_a, *(np.broadcast_to(v, shape) for v in dermis[1:]))]
+        self.table = base_from_total(layered_rt(layers, n_tissue=TISSUE_INDEX).r_collimated).T
+        # self.table: (W, T) base albedo [-] per wavelength and table node
+
+    def states(self, textures: dict) -> SkinState:
+        """Per-texel :class:`SkinState` (shape of the textures) from field textures [-].
+
+        ``textures`` maps names in :data:`FIELDS` to equal-shape arrays; missing fields keep the
+        base value. ``moisture`` is phi/phi_0 [-] and scales the base ``water_fraction``
+        (clipped to its valid range); other names are ignored (e.g. livor's ``fixed_fraction``).
+        """
+        shapes = {np.shape(textures[k]) for k in FIELDS if k in textures}
+        if len(shapes) > 1:
+            raise ValueError(f"field textures differ in shape: {sorted(shapes)}")
+        fields = {name: getattr(self.base, name) for name in SKIN_PARAMETERS}
+        if "haemoglobin_saturation" in textures:
+            fields["blood_fraction"] = self.mapping.blood_fraction(
+                textures["haemoglobin_saturation"], float(self.base.blood_fraction))
+        if "moisture" in textures:
+            _, low, high, _ = SKIN_PARAMETERS["water_fraction"]
+            fields["water_fraction"] = np.clip(self.base.water_fraction
+                                               * np.asarray(textures["moisture"], float), low, high)
+        for name in ("oxygen_saturation", "methaemoglobin_fraction", "sulfhaemoglobin_fraction"):
+            if name in textures:
+                fields[name] = np.clip(np.asarray(textures[name], float), 0.0, 1.0)
+        # Texture filtering and float32 storage can push the sum of the fractions past 1.
+        degraded = fields["methaemoglobin_fraction"] + fields["sulfhaemoglobin_fraction"]
+        excess = np.maximum(degraded, 1.0)
+        fields["methaemoglobin_fraction"] = fields["methaemoglobin_fraction"] / excess
+        fields["sulfhaemoglobin_fraction"] = fields["sulfhaemoglobin_fraction"] / excess
+        return SkinState(**fields)
+
+    def lookup(self, state: SkinState) -> np.ndarray:
+        """Base albedo spectra [-] (state.shape + (W,)) of ``state`` from the table.
+
+        Only the dermal fields of ``state`` may differ from the base state (not checked per field:
+        the dermal mu_a carries every difference into the table).
+        """
+        flat = SkinState(**{n: np.broadcast_to(getattr(state, n), state.shape).ravel()
+                            for n in SKIN_PARAMETERS})
+        out = np.empty((flat.shape[0], self.wavelengths.size))
+        step = self.log_mu[1] - self.log_mu[0]
+        rows = np.arange(self.wavelengths.size)
+        for start in range(0, flat.shape[0], CHUNK_TEXELS):
+            chunk = SkinState(**{n: getattr(flat, n)[start:start + CHUNK_TEXELS]
+                                 for n in SKIN_PARAMETERS})
+            mu_a = skin_layers(chunk, self.wavelengths)[1].mu_a
+            x = np.clip((np.log(np.maximum(mu_a, TABLE_MU_A[0])) - self.log_mu[0]) / step,
+                        0.0, TABLE_POINTS - 1.0)
+            i = np.minimum(x.astype(int), TABLE_POINTS - 2)
+            f = x - i
+            out[start:start + CHUNK_TEXELS] = ((1.0 - f) * self.table[rows, i]
+                                               + f * self.table[rows, i + 1])
+        return out.reshape(state.shape + (self.wavelengths.size,))
+
+    def spectra(self, textures: dict) -> np.ndarray:
+        """Base albedo spectra [-] (R, R, W) of field textures (see :meth:`states`)."""
+        return self.lookup(self.states(textures))
+
+    def albedo(self, textures: dict) -> np.ndarray:
+        """(R, R, 3) linear-sRGB base albedo [-] of field textures (RGB variants)."""
+        return spectrum_to_rgb(self.spectra(textures), self.wavelengths)
+
+    def spectral_albedo(self, textures: dict, basis: dict | None = None) -> dict:
+        """BSDF albedo arguments for spectral variants: mean + principal-component spectra.
+
+        Returns ``mean`` (W,), ``basis`` (K, W) orthonormal spectra and ``coefficients``
+        (R, R, K) with ``spectra ~= mean + coefficients @ basis``, and ``wavelengths`` [nm]. By
+        default the basis is the truncated SVD of this texture's spectra (K =
+        :data:`BASIS_SIZE`); pass ``basis`` (e.g. :meth:`state_space_basis`) to project onto a
+        fixed one, so that a renderer can keep the BSDF's spectra and update only the
+        coefficient textures between frames. Pass the result to
+        :func:`decaysim.mitsuba_plugins.skin_bsdf.basis_albedo`.
+        """
+        spectra = self.spectra(textures)
+        flat = spectra.reshape(-1, self.wavelengths.size)
+        if basis is None:
+            mean = flat.mean(axis=0)
+            vectors = np.linalg.svd(flat - mean, full_matrices=False)[2][:BASIS_SIZE]
+        else:
+            mean, vectors = basis["mean"], basis["basis"]
+        coefficients = (flat - mean) @ vectors.T
+        return {"wavelengths": self.wavelengths, "mean": mean, "basis": vectors,
+                "coefficients": coefficients.reshape(spectra.shape[:-1] + (vectors.shape[0],))}
+
+    def state_space_basis(self, size: int = STATE_BASIS_SIZE) -> dict:
+        """A fixed spectral basis for every state the simulations produce: the mean and leading
+        principal components of the albedo spectra over a grid of the per-texel fields
+        (blanched to fully pooled blood, no to full oxygen, dry to fresh, intact to fully
+        degraded haemoglobin). Returns ``mean`` (W,), ``basis`` (size, W), ``residual`` [-]
+        (largest reconstruction error over the grid)."""
+        s, o, m, met, sulf = np.meshgrid(np.linspace(0, 1, 6), np.linspace(0, 1, 5),
+                                         np.linspace(0.1, 1, 4), np.linspace(0, 1, 5),
+                                         np.linspace(0, 0.4, 3), indexing="ij")
+        keep = met + sulf <= 1.0
+        grid = {"haemoglobin_saturation": s[keep], "oxygen_saturation": o[keep], "moisture": m[keep],
+                "methaemoglobin_fraction": met[keep], "sulfhaemoglobin_fraction": sulf[keep]}
+        flat = self.spectra(grid)
+        mean = flat.mean(axis=0)
+        vectors = np.linalg.svd(flat - mean, full_matrices=False)[2][:size]
+        residual = np.abs((flat - mean) - (flat - mean) @ vectors.T @ vectors).max()
+        return {"mean": mean, "basis": vectors, "residual": float(residual)}

@@ -1,0 +1,151 @@
+"""The dermis of a body as a chromophore medium, from its tet-node fields (DESIGN 4).
+
+The film-quality alternative to the skin BSDF: ``decaysim render --volumetric`` puts a
+``skin_medium`` inside the skin mesh (an ``epidermis`` film on a rough dielectric surface) and
+renders true subsurface transport with ``volpathmis``. The medium's chromophore weights come from
+the same tet-node fields the textures do (livor's haemoglobin and oxygen saturation, moisture,
+degraded haemoglobin), sampled onto a fixed voxel grid (barycentric inside each tet) and mapped to
+per-voxel :class:`~decaysim.skin_optics.SkinState` s by the same
+:class:`~decaysim.skin_appearance.SkinAppearance` the BSDF path uses. Voxels outside every tet
+take the value of the nearest voxel inside, so the skin surface (which lies up to the meshing
+envelope outside the tets) sees the boundary values rather than an empty dermis.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy import ndimage
+
+from decaysim.optics import spectra
+from decaysim.optics.appearance import FIELDS
+from decaysim.optics.skin_optics import REFERENCE_WATER_FRACTION, SkinState
+
+# Field of SkinAppearance -> key in an output step's ``_nodes.npz`` (decaysim.scenario.write_outputs).
+NODE_FIELD_KEYS = {"haemoglobin_saturation": "derived/haemoglobin_saturation",
+                   "oxygen_saturation": "derived/oxygen_saturation",
+                   "moisture": "node_moisture",
+                   "methaemoglobin_fraction": "node_methaemoglobin_fraction",
+                   "sulfhaemoglobin_fraction": "node_sulfhaemoglobin_fraction"}
+
+
+# Chromophore -> absorption spectrum [1/cm] per unit weight, at wavelengths [nm].
+CHROMOPHORES = {
+    "oxyhaemoglobin": spectra.oxyhaemoglobin_blood,
+    "deoxyhaemoglobin": spectra.deoxyhaemoglobin_blood,
+    "methaemoglobin": spectra.methaemoglobin_blood,
+    "sulfhaemoglobin": spectra.sulfhaemoglobin_blood,
+    "bilirubin": lambda wl: spectra.bilirubin(wl, 1.0),  # per umol/L
+    "baseline": spectra.skin_baseline,
+    "water": spectra.water,
+}
+
+
+def chromophore_weights(state: SkinState) -> dict[str, np.ndarray]:
+    """Weights [-] (bilirubin: [umol/L]) of :data:`CHROMOPHORES` in the dermis of ``state``.
+
+    ``sum_k w_k eps_k(lambda)`` equals the dermal mu_a of :func:`skin_layers` for states
+    without vessel packaging (``vessel_radius`` = 0; others raise ``ValueError``).
+    """
+    if np.any(state.vessel_radius > 0):
+        raise ValueError("the medium resolves no vessel packaging: vessel_radius must be 0")
+    conc = (1 - state.water_fraction) / (1 - REFERENCE_WATER_FRACTION)
+    met, sulf, sat = (state.methaemoglobin_fraction, state.sulfhaemoglobin_fraction,
+                      state.oxygen_saturation)
+    blood = conc * state.blood_fraction
+    weights = {"oxyhaemoglobin": blood * (1 - met - sulf) * sat,
+               "deoxyhaemoglobin": blood * (1 - met - sulf) * (1 - sat),
+               "methaemoglobin": blood * met, "sulfhaemoglobin": blood * sulf,
+               "bilirubin": conc * state.bilirubin, "baseline": conc * (1 - state.blood_fraction),
+               "water": state.water_fraction}
+    return {k: np.broadcast_to(v, state.shape).astype(float) for k, v in weights.items()}
+
+
+def sample_node_field(nodes: np.ndarray, tets: np.ndarray, values: np.ndarray,
+                      shape: tuple[int, int, int], bounds: tuple | None = None):
+    """Sample tet-node fields onto a regular grid: (grid (nz, ny, nx[, k]), inside, bbox_min, bbox_max).
+
+    ``values`` (n_nodes,) or (n_nodes, k) on ``nodes`` (n, 3) [m] (k fields share one pairing
+    of tets and voxels); ``shape`` (nz, ny, nx) voxels; ``bounds`` a
+    (min, max) box [m] (default: the nodes' bounding box). Samples sit at voxel centres (as
+    ``gridvolume`` reads them) and are linear inside the containing tet (barycentric
+    interpolation of the tet's node values); ``inside`` marks the voxels whose centre lies in a
+    tet, the others get 0. Vectorised: every tet is paired with the voxel centres inside its
+    bounding box, the barycentrics of all pairs are computed at once and the pairs with all four
+    non-negative are kept.
+    """
+    nodes, tets = np.asarray(nodes, float), np.asarray(tets)
+    lo, hi = (nodes.min(0), nodes.max(0)) if bounds is None else map(np.asarray, bounds)
+    n = np.array(shape[::-1])  # voxels along x, y, z
+    h = (hi - lo) / n
+    corners = nodes[tets]  # (m, 4, 3)
+    first = np.clip(np.ceil((corners.min(1) - lo) / h - 0.5), 0, n).astype(int)
+    last = np.clip(np.floor((corners.max(1) - lo) / h - 0.5), -1, n - 1).astype(int)
+    extent = np.maximum(last - first + 1, 0)  # (m, 3) candidate voxels per axis
+    counts = extent.prod(1)
+    tet = np.repeat(np.arange(len(tets)), counts)
+    local = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    ex = extent[tet]
+    ijk = first[tet] + np.stack([local % ex[:, 0], (local // ex[:, 0]) % ex[:, 1],
+                                 local // (ex[:, 0] * ex[:, 1])], -1)
+    points = lo + (ijk + 0.5) * h
+    v0 = corners[:, 0]
+    inv = np.linalg.inv(np.stack([corners[:, k] - v0 for k in (1, 2, 3)], -1))
+    b = np.einsum("pij,pj->pi", inv[tet], points - v0[tet])
+    bary = np.column_stack([1 - b.sum(1), b])
+    hit = np.all(bary >= -1e-9, axis=1)
+    values = np.asarray(values, float)
+    grid, inside = np.zeros(tuple(shape) + values.shape[1:]), np.zeros(shape, bool)
+    k, j, i = ijk[hit, 2], ijk[hit, 1], ijk[hit, 0]
+    grid[k, j, i] = np.einsum("pc,pc...->p...", bary[hit], values[tets[tet[hit]]])
+    inside[k, j, i] = True
+    return grid, inside, lo, hi
+
+
+class MediumGrid:
+    """A fixed voxel box around a body and the chromophore weights of its node fields.
+
+    Args:
+        body: the :class:`~decaysim.body.LayeredBody`.
+        voxels: voxels along the longest side of the box (others in proportion, >= 2), as
+            validated by :class:`decaysim.render.Volumetric`.
+        padding: the box is the rest bounding box of the tet nodes and the skin grown by this
+            share of its diagonal on every side [1] (room for the deforming body).
+    """
+
+    def __init__(self, body, voxels: int = 96, padding: float = 0.03):
+        points = np.vstack([body.tet_nodes, body.skin.vertices])
+        lo, hi = points.min(0), points.max(0)
+        grow = padding * np.linalg.norm(hi - lo)
+        self.bbox_min, self.bbox_max = lo - grow, hi + grow
+        size = self.bbox_max - self.bbox_min
+        counts = np.maximum(np.round(voxels * size / size.max()), 2).astype(int)   # x, y, z
+        self.shape = tuple(int(v) for v in counts[::-1])                            # (nz, ny, nx)
+        self.body = body
+
+    def fields(self, node_fields: dict, node_positions: np.ndarray | None = None) -> dict:
+        """Per-voxel field grids (nz, ny, nx) [-] of node fields (names of :data:`FIELDS`)."""
+        nodes = self.body.tet_nodes if node_positions is None else np.asarray(node_positions)
+        if nodes.shape != self.body.tet_nodes.shape or not np.isfinite(nodes).all():
+            raise ValueError(f"node positions must be finite with shape {self.body.tet_nodes.shape}, "
+                             f"got {nodes.shape}")
+        names = [name for name in node_fields if name in FIELDS]
+        if not names:
+            return {}
+        grid, inside, _, _ = sample_node_field(nodes, self.body.tets,
+                                               np.stack([node_fields[n] for n in names], axis=1),
+                                               self.shape, (self.bbox_min, self.bbox_max))
+        if not inside.any():
+            raise ValueError("no voxel centre lies inside a tet: raise the medium voxels")
+        nearest = ndimage.distance_transform_edt(~inside, return_distances=False, return_indices=True)
+        filled = grid[tuple(nearest)]
+        return {name: filled[..., c] for c, name in enumerate(names)}
+
+    def weights(self, appearance, node_fields: dict, node_positions: np.ndarray | None = None) -> dict:
+        """``skin_medium`` chromophore weight grids (nz, ny, nx) of node fields through
+        ``appearance`` (fields it does not get keep the base skin's values; the medium resolves
+        no vessel packaging, so ``vessel_radius`` is 0)."""
+        states = appearance.states(self.fields(node_fields, node_positions))
+        weights = chromophore_weights(dataclasses.replace(states, vessel_radius=0.0))
+        return {name: np.broadcast_to(w, self.shape) for name, w in weights.items()}

@@ -1,0 +1,300 @@
+"""Scenario files (TOML) -> body, timeline and a resumable run with per-step outputs.
+
+A scenario names the body (built-in asset or user meshes), the environment, the process phases
+with their parameters, the events, and the output cadence. ``run_scenario`` writes, per output
+step, the skin as PLY with per-vertex fields, the tet fields (npz) and the textures (EXR), plus a
+JSON manifest; it checkpoints atomically and ``resume=True`` continues bitwise identically.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import json
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from decaysim.pipeline.config import (
+    REQUIRED,
+    ConfigError,
+    FreeTable,
+    Option,
+    TableList,
+    build_params,
+    load_toml,
+)
+from decaysim.pipeline.timeline import HOUR, Conditions, Event, Phase, Timeline, rotation_matrix
+
+VECTOR = dict(kind=list, length=3)
+
+# Process name -> the solvers it steps, in order: (module, class, params class, params key).
+PROCESSES = {
+    "livor": [("decaysim.solvers.livor.solver", "LivorMortis", "LivorParams", None)],
+    "mummification": [("decaysim.solvers.moisture", "MoistureDiffusion", "MoistureParams", "moisture"),
+                      ("decaysim.solvers.shrinkage", "Shrinkage", "ShrinkageParams", "shrinkage"),
+                      ("decaysim.solvers.skin.solver", "SkinSolver", "SkinParams", "skin"),
+                      ("decaysim.solvers.degradation", "HaemoglobinDegradation", "DegradationParams",
+                       "degradation")],
+    "weathering": [("decaysim.solvers.weathering.solver", "WeatheringSolver", "WeatheringParams", None)],
+}
+# Parameter tables shared by several solvers of a phase: key -> (module, class).
+SHARED_PARAMS = {"tissue": ("decaysim.solvers.moisture", "TissueWater")}
+
+EVENT_SCHEMA = {
+    "at_h": Option(float, REQUIRED, low=0.0, high=1e5, doc="event time after death [h]"),
+    "action": Option(str, REQUIRED, choices=("turn", "press", "release", "lay_on_surface", "lift")),
+    "axis": Option(default=[1.0, 0.0, 0.0], doc="turn axis, world frame", **VECTOR),
+    "angle_deg": Option(float, 180.0, low=-360.0, high=360.0, doc="turn angle [deg]"),
+    "position": Option(default=[0.0, 0.0, 0.0], doc="press point, body frame [m]", **VECTOR),
+    "direction": Option(default=[0.0, 0.0, -1.0], doc="press direction, body frame", **VECTOR),
+    "radius_m": Option(float, 0.008, low=1e-4, high=0.5, doc="pressing sphere radius [m]"),
+    "depth_m": Option(float, 0.005, low=0.0, high=0.1, doc="press depth [m]"),
+    "height_m": Option(float, -1e9, low=-1e9, high=1e3,
+                       doc="support plane height [m]; default: the body's lowest point"),
+}
+
+SCENARIO_SCHEMA = {
+    "name": Option(str, "scenario", doc="label for outputs"),
+    "body": {
+        "asset": Option(str, "arm", choices=("arm", "head", "prop"), doc="built-in asset"),
+        "preset": Option(str, "test", choices=("test", "preview", "thesis")),
+        "seed": Option(int, 0, low=0, high=2**31 - 1, doc="asset variation seed"),
+        "skin": Option(str, "", doc="user skin OBJ (instead of the asset)"),
+        "flesh": Option(str, "", doc="optional separate flesh boundary OBJ"),
+        "bones": Option(list, [], item=str, doc="user bone OBJs"),
+        "edge_length_m": Option(float, 0.0, low=0.0, high=1.0, doc="tet edge length [m], 0: preset"),
+        "orientation_axis": Option(default=[1.0, 0.0, 0.0], doc="initial rotation axis", **VECTOR),
+        "orientation_deg": Option(float, 0.0, low=-360.0, high=360.0, doc="initial rotation [deg]"),
+    },
+    "environment": {
+        "gravity": Option(default=[0.0, 0.0, -9.81], doc="gravity, world frame [m/s^2]", **VECTOR),
+    },
+    "phase": TableList({
+        "process": Option(str, REQUIRED, choices=tuple(PROCESSES)),
+        "duration_h": Option(float, REQUIRED, low=1e-6, high=1e5, doc="phase length [h]"),
+        "dt_s": Option(float, REQUIRED, low=1e-3, high=1e7, doc="time step [s]"),
+        "params": FreeTable(doc="parameters of the phase's solvers"),
+    }, min_items=1),
+    "event": TableList(EVENT_SCHEMA),
+    "output": {
+        "every_steps": Option(int, 30, low=1, high=10**9, doc="steps between outputs"),
+        "checkpoint_every_steps": Option(int, 100, low=1, high=10**9),
+        "texture_resolution": Option(int, 256, low=16, high=8192, doc="texture size [texels]"),
+    },
+}
+
+
+@dataclass
+class Scenario:
+    """A validated scenario file."""
+
+    path: Path
+    config: dict
+    text_hash: str
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Scenario":
+        path = Path(path)
+        config = load_toml(path, SCENARIO_SCHEMA)
+        body = config["body"]
+        for key in ("skin", "flesh", *[f"bones[{i}]" for i in range(len(body["bones"]))]):
+            value = body["bones"][int(key[6:-1])] if key.startswith("bones") else body[key]
+            if value and not (path.parent / value).exists():
+                raise ConfigError(f"{path}: body.{key} = {value!r}: no such file")
+        if body["bones"] and not body["skin"]:
+            raise ConfigError(f"{path}: body.bones needs body.skin")
+        if body["skin"] and body["edge_length_m"] <= 0:
+            raise ConfigError(f"{path}: body.edge_length_m: required (> 0 [m]) with body.skin")
+        total_h = sum(p["duration_h"] for p in config["phase"])
+        for i, event in enumerate(config["event"]):
+            if event["at_h"] > total_h:
+                raise ConfigError(f"{path}: event[{i}].at_h = {event['at_h']}: after the last "
+                                  f"phase ends; allowed: [0, {total_h}] h")
+        scenario = cls(path, config, hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16])
+        scenario.solver_params()  # validate the phase parameters now, before anything is written
+        return scenario
+
+    def solver_params(self) -> list[list]:
+        """Parameter objects for each phase's solvers (errors name the key path)."""
+        import dataclasses
+
+        out = []
+        for i, phase in enumerate(self.config["phase"]):
+            entries, params = PROCESSES[phase["process"]], dict(phase["params"])
+            where = f"{self.path}: phase[{i}].params"
+            keys = {key for *_, key in entries if key}
+            if keys:
+                allowed = keys | set(SHARED_PARAMS)
+                unknown = sorted(set(params) - allowed)
+                if unknown:
+                    raise ConfigError(f"{where}.{unknown[0]}: unknown table; allowed: "
+                                      + ", ".join(sorted(allowed)))
+            shared = {key: build_params(getattr(importlib.import_module(m), c), params.pop(key, {}),
+                                        f"{where}.{key}")
+                      for key, (m, c) in SHARED_PARAMS.items() if keys}
+            built = []
+            for module, _, params_class, key in entries:
+                cls = getattr(importlib.import_module(module), params_class)
+                values = dict(params.get(key, {}) if key else params)
+                if hasattr(cls, "from_dict"):     # nested configurations validate themselves
+                    try:
+                        built.append(cls.from_dict(values))
+                    except ValueError as exc:
+                        raise ConfigError(f"{where}: {exc}") from None
+                    continue
+                names = {f.name for f in dataclasses.fields(cls)}
+                values.update({k: v for k, v in shared.items() if k in names})
+                built.append(build_params(cls, values, where + (f".{key}" if key else "")))
+            out.append(built)
+        return out
+
+    def build_body(self):
+        """The LayeredBody (tet mesh from the cache when the inputs are unchanged)."""
+        from decaysim.core.body import LayeredBody
+        from decaysim.geometry.meshing import MeshingParams, tetrahedralize_layers
+        from decaysim.geometry.surface import load_obj
+
+        b = self.config["body"]
+        if b["skin"]:
+            root = self.path.parent
+            skin = load_obj(root / b["skin"])
+            flesh = load_obj(root / b["flesh"]) if b["flesh"] else None
+            bones = [load_obj(root / p) for p in b["bones"]]
+            params = MeshingParams(b["edge_length_m"], b["edge_length_m"] / 20)
+        else:
+            from decaysim.assets.build import build_asset
+
+            asset = build_asset(b["asset"], b["preset"], seed=b["seed"])
+            skin, flesh, bones = asset.skin, asset.flesh, asset.bones
+            params = MeshingParams(b["edge_length_m"] or asset.tet_edge_length, asset.tet_envelope)
+        tet = tetrahedralize_layers(skin, bones, params, flesh=flesh)
+        return LayeredBody.from_meshes(skin, tet, name=self.config["name"])
+
+    def build_timeline(self, body) -> Timeline:
+        b = self.config["body"]
+        phases = []
+        for phase, params in zip(self.config["phase"], self.solver_params()):
+            solvers = [getattr(importlib.import_module(module), cls)(body, params=p)
+                       for (module, cls, _, _), p in zip(PROCESSES[phase["process"]], params)]
+            phases.append(Phase(phase["process"], solvers, phase["duration_h"] * HOUR, phase["dt_s"]))
+        events = []
+        for e in self.config["event"]:
+            params = {k: v for k, v in e.items() if k not in ("at_h", "action")}
+            if params["height_m"] <= -1e9:
+                params["height_m"] = None
+            events.append(Event(e["at_h"] * HOUR, e["action"], params))
+        initial = Conditions(rotation_matrix(b["orientation_axis"], b["orientation_deg"]),
+                             np.asarray(self.config["environment"]["gravity"], float))
+        return Timeline(phases, events, initial)
+
+
+def _versions() -> dict:
+    import drjit
+    import mitsuba
+    import scipy
+
+    from decaysim import __version__
+
+    return {"decaysim": __version__, "python": platform.python_version(), "numpy": np.__version__,
+            "scipy": scipy.__version__, "mitsuba": mitsuba.__version__, "drjit": drjit.__version__}
+
+
+def write_outputs(folder: Path, step: int, state, body, timeline: Timeline, resolution: int) -> dict:
+    """Write one output step: skin PLY with fields, node fields (npz), textures (EXR).
+
+    Fields are every scalar node field of the state (``node_haemoglobin``, ``node_moisture``,
+    ...) plus the derived fields of the processes of the current phase (``node_fields``), carried
+    to the skin through the tracking points and rasterised into the UV atlas.
+    """
+    from decaysim.io.files import atomic_savez, write_exr, write_ply
+
+    phase_index = timeline.locate(min(step, timeline.total_steps) - 1)[0]
+    phase = timeline.phases[phase_index]
+    node_fields = {name[len("node_"):]: value for name, value in state.arrays().items()
+                   if name.startswith("node_") and np.shape(value) == (body.n_nodes,)}
+    textures = {}
+    # Derived fields of every process run so far (livor's saturations stay visible while drying).
+    for process in [p for ph in timeline.phases[:phase_index + 1] for p in ph.processes]:
+        if hasattr(process, "node_fields"):
+            node_fields.update(process.node_fields(state))
+        if hasattr(process, "textures") and body.skin.has_uv:
+            textures.update(process.textures(state, resolution))
+    skin_fields = {k: body.node_to_skin @ v for k, v in node_fields.items()}
+    if body.skin.has_uv:
+        operator = body.texture_operator(resolution)
+        textures.update({k: operator.apply(v) for k, v in skin_fields.items() if k not in textures})
+    stem = folder / f"step_{step:06d}"
+    positions = state.skin_vertex_position if state.skin_vertex_position is not None else body.skin.vertices
+    write_ply(stem.with_suffix(".ply"), positions, body.skin.faces, skin_fields)
+    atomic_savez(stem.with_name(stem.name + "_nodes.npz"),
+                 {"time": np.float64(state.time), **{f"derived/{k}": v for k, v in node_fields.items()},
+                  **state.arrays()})
+    files = [stem.with_suffix(".ply").name, stem.name + "_nodes.npz"]
+    if textures:
+        write_exr(stem.with_suffix(".exr"), textures)
+        files.append(stem.with_suffix(".exr").name)
+    if state.atlas_material:
+        atlas = stem.with_name(stem.name + "_atlas.exr")
+        write_exr(atlas, state.atlas_material)
+        files.append(atlas.name)
+    return {"step": step, "time_s": state.time, "phase": phase.name, "files": files}
+
+
+def run_scenario(scenario: Scenario, out: str | Path, resume: bool = False,
+                 until_h: float | None = None, show_progress: bool = True) -> dict:
+    """Run (or resume) ``scenario`` into ``out``; returns the manifest."""
+    from tqdm import tqdm
+
+    from decaysim.core.body import BodyState
+    from decaysim.io.files import atomic_write_json, load_checkpoint, save_checkpoint
+
+    out = Path(out)
+    checkpoint = out / "checkpoint.npz"
+    manifest_path = out / "manifest.json"
+    if not resume and checkpoint.exists():
+        raise ConfigError(f"{out}: holds a run already (checkpoint.npz); pass --resume to continue "
+                          "it or choose another output folder")
+    body = scenario.build_body()
+    timeline = scenario.build_timeline(body)
+    if not resume or not (out / "body.npz").exists():
+        out.mkdir(parents=True, exist_ok=True)
+        body.save(out / "body.npz")
+    stop = timeline.total_steps if until_h is None else timeline.steps_until(until_h * HOUR)
+    if resume and checkpoint.exists():
+        state, step = load_checkpoint(checkpoint, scenario.text_hash)
+        manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        state, step = BodyState.at_rest(body), 0
+        manifest = {}
+    manifest.update({"scenario": str(scenario.path), "scenario_hash": scenario.text_hash,
+                     "name": scenario.config["name"], "versions": _versions(),
+                     "body": body.summary(), "total_steps": timeline.total_steps})
+    manifest.setdefault("outputs", [])
+    manifest.setdefault("timings_s", {})
+    every = scenario.config["output"]["every_steps"]
+    ckpt_every = scenario.config["output"]["checkpoint_every_steps"]
+    resolution = scenario.config["output"]["texture_resolution"]
+
+    def on_step(k, s):
+        if k % every == 0 or k == stop:
+            manifest["outputs"] = [o for o in manifest["outputs"] if o["step"] != k]
+            manifest["outputs"].append(write_outputs(out, k, s, body, timeline, resolution))
+        if k % ckpt_every == 0 or k == stop:
+            save_checkpoint(checkpoint, s, k, scenario.text_hash)
+            atomic_write_json(manifest_path, manifest)
+
+    started = time.perf_counter()
+    import sys
+
+    with tqdm(total=stop, initial=step, unit="step", disable=not show_progress,
+              desc=scenario.config["name"], mininterval=0.2 if sys.stderr.isatty() else 30) as bar:
+        step = timeline.run(state, step, stop, on_step=on_step, progress=bar)
+    manifest["timings_s"][f"run_to_{step}"] = time.perf_counter() - started
+    manifest["completed_steps"] = step
+    atomic_write_json(manifest_path, manifest)
+    return manifest

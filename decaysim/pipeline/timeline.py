@@ -1,0 +1,174 @@
+"""Scenario timeline: ordered process phases with fixed time steps, events, outputs, checkpoints.
+
+A run is a flat sequence of global steps. Phase ``p`` contributes ``round(duration / dt)``
+steps of ``dt``. Events (turning the body, pressing, laying it on a surface) change the
+:class:`Conditions` under which the processes step; conditions are a pure function of the
+simulated time, so a resumed run sees exactly what an uninterrupted one saw, and checkpoints
+need to hold only the :class:`~decaysim.body.BodyState` and the step index.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+HOUR = 3600.0
+
+
+def rotation_matrix(axis, angle_deg: float) -> np.ndarray:
+    """(3, 3) rotation by ``angle_deg`` [deg] about ``axis`` (right-handed, Rodrigues)."""
+    axis = np.asarray(axis, dtype=np.float64)
+    axis = axis / np.linalg.norm(axis)
+    a = np.radians(angle_deg)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * (k @ k)
+
+
+@dataclass(frozen=True)
+class Conditions:
+    """How the body lies at one time.
+
+    Attributes:
+        rotation: (3, 3) body-to-world rotation.
+        gravity_world: (3,) gravitational acceleration in the world frame [m/s^2].
+        pressures: objects pressing on the body now (:mod:`decaysim.solvers.livor` pressure
+            spheres in the body frame, support planes in the world frame).
+    """
+
+    rotation: np.ndarray
+    gravity_world: np.ndarray
+    pressures: tuple = ()
+
+    @property
+    def gravity_body(self) -> np.ndarray:
+        """(3,) gravity expressed in the body (rest) frame [m/s^2]."""
+        return self.rotation.T @ self.gravity_world
+
+
+@dataclass(frozen=True)
+class Event:
+    """A change of handling at ``time`` [s]: ``turn`` (axis, angle_deg: world frame, about the
+    origin), ``press`` (position, direction [body frame], radius_m, depth_m: a finger or sphere),
+    ``release`` (all pressing spheres), ``lay_on_surface`` (height_m: a support plane z = h;
+    absent = resting on the lowest point), ``lift`` (no support)."""
+
+    time: float
+    action: str
+    params: dict = field(default_factory=dict)
+
+
+def conditions_at(time: float, events: list[Event], initial: Conditions) -> Conditions:
+    """The conditions after every event with ``event.time <= time``, in order."""
+    from decaysim.solvers.livor.solver import PressureSphere, SupportPlane
+
+    rotation, pressures = initial.rotation, list(initial.pressures)
+    for event in sorted(events, key=lambda e: e.time):
+        if event.time > time:
+            break
+        p = event.params
+        if event.action == "turn":
+            rotation = rotation_matrix(p["axis"], p["angle_deg"]) @ rotation
+        elif event.action == "press":
+            pressures.append(PressureSphere.finger(p["position"], p["direction"],
+                                                   depth=p["depth_m"], radius=p["radius_m"]))
+        elif event.action == "release":
+            pressures = [o for o in pressures if not isinstance(o, PressureSphere)]
+        elif event.action == "lay_on_surface":
+            pressures.append(SupportPlane(offset=p.get("height_m")))
+        elif event.action == "lift":
+            pressures = [o for o in pressures if not isinstance(o, SupportPlane)]
+        else:
+            raise ValueError(f"unknown event action {event.action!r}")
+    return Conditions(rotation, initial.gravity_world, tuple(pressures))
+
+
+@dataclass
+class Phase:
+    """Processes stepped together with one time step.
+
+    Attributes:
+        name: e.g. ``livor`` or ``mummification``.
+        processes: solvers with ``initialise(state)``, ``step(state, dt)`` and optionally
+            ``set_conditions(conditions)``, stepped in order each step.
+        duration: phase length [s].
+        dt: time step [s].
+    """
+
+    name: str
+    processes: list
+    duration: float
+    dt: float
+
+    @property
+    def steps(self) -> int:
+        return max(1, int(round(self.duration / self.dt)))
+
+
+class Timeline:
+    """Runs phases in order from any global step; outputs and checkpoints through callbacks."""
+
+    def __init__(self, phases: list[Phase], events: list[Event], initial: Conditions):
+        if not phases:
+            raise ValueError("a timeline needs at least one phase")
+        self.phases, self.events, self.initial = phases, events, initial
+        self.starts = np.cumsum([0] + [p.steps for p in phases])
+
+    @property
+    def total_steps(self) -> int:
+        return int(self.starts[-1])
+
+    def locate(self, step: int) -> tuple[int, int]:
+        """(phase index, step within the phase) of global step ``step``."""
+        phase = int(np.searchsorted(self.starts, step, side="right") - 1)
+        return phase, step - int(self.starts[phase])
+
+    def step_time(self, step: int) -> float:
+        """Simulated time [s] at the start of global step ``step`` (``total_steps``: the end)."""
+        phase, local = self.locate(min(step, self.total_steps - 1))
+        local += step - min(step, self.total_steps - 1)
+        return self.phase_start_times[phase] + local * self.phases[phase].dt
+
+    @property
+    def phase_start_times(self) -> np.ndarray:
+        """(n_phases + 1,) simulated start time of each phase and the end time [s]."""
+        return np.cumsum([0.0] + [p.steps * p.dt for p in self.phases])
+
+    def steps_until(self, time: float) -> int:
+        """The number of global steps whose end time is at most ``time`` [s] (plus rounding)."""
+        ends = np.concatenate([self.phase_start_times[i] + self.phases[i].dt * np.arange(1, p.steps + 1)
+                               for i, p in enumerate(self.phases)])
+        return int(np.searchsorted(ends, time + 1e-9, side="right"))
+
+    def initialise(self, state, phase_index: int) -> None:
+        for process in self.phases[phase_index].processes:
+            process.initialise(state)
+
+    def run(self, state, start_step: int = 0, stop_step: int | None = None, on_step=None,
+            progress=None) -> int:
+        """Advance ``state`` from ``start_step`` to ``stop_step`` (default: the end).
+
+        Each process is initialised at the first step of its phase (``initialise`` must leave
+        fields that earlier phases set untouched where it reads them). ``on_step(step, state)``
+        is called after every completed global step. Returns the step reached.
+        """
+        stop = self.total_steps if stop_step is None else min(stop_step, self.total_steps)
+        step = start_step
+        while step < stop:
+            phase_index, local = self.locate(step)
+            phase = self.phases[phase_index]
+            if local == 0:
+                self.initialise(state, phase_index)
+            conditions = conditions_at(state.time, self.events, self.initial)
+            state.body_orientation = conditions.rotation
+            for process in phase.processes:
+                if hasattr(process, "set_conditions"):
+                    process.set_conditions(conditions)
+                process.step(state, phase.dt)
+            step += 1
+            state.time = self.step_time(step)
+            if progress is not None:
+                progress.update(1)
+            if on_step is not None:
+                on_step(step, state)
+        return step

@@ -1,0 +1,339 @@
+"""Body -> Mitsuba scene: skin mesh with UVs, camera framing, light presets, image output.
+
+The skin goes to Mitsuba as render vertices (split at UV seams, ``LayeredBody.render_layout``);
+per-frame changes are pushed through ``mi.traverse`` rather than reloading the scene
+(DESIGN section 2). Texture coordinates are passed as ``(u, 1 - v)`` so that image row 0 is the
+top of the texture, matching :class:`decaysim.body.TextureOperator` and OBJ files.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from decaysim.core.body import LayeredBody
+from decaysim.geometry.surface import SurfaceMesh, vertex_normals
+from decaysim.render.backend import mitsuba
+
+# A neutral, light skin tone as linear sRGB reflectance; the spectral skin BSDF replaces it.
+DEFAULT_SKIN_RGB = (0.62, 0.42, 0.33)
+
+
+def surface_mesh(surface: SurfaceMesh, bsdf: dict | None = None, positions: np.ndarray | None = None,
+                 name: str = "skin", interior: dict | None = None):
+    """A ``mi.Mesh`` of a surface's render vertices at ``positions`` (default: rest) [m].
+
+    ``positions`` are per simulation vertex; ``bsdf`` is a Mitsuba BSDF dict (default: a
+    principled skin tone); ``interior`` an optional Mitsuba medium dict inside the surface.
+    """
+    mi = mitsuba()
+    bsdf = bsdf or {"type": "principled", "roughness": 0.45, "specular": 0.35,
+                    "base_color": {"type": "rgb", "value": list(DEFAULT_SKIN_RGB)}}
+    props = mi.Properties()
+    props["bsdf"] = mi.load_dict(bsdf)
+    if interior is not None:
+        props["interior"] = mi.load_dict(interior)
+    layout = surface.render_layout()
+    sim_positions = surface.vertices if positions is None else np.asarray(positions)
+    if sim_positions.shape != surface.vertices.shape or not np.isfinite(sim_positions).all():
+        raise ValueError(f"{surface.name}: positions must be finite with shape "
+                         f"{surface.vertices.shape}, got {sim_positions.shape}")
+    mesh = mi.Mesh(name, len(layout.to_sim), len(layout.faces), props=props,
+                   has_vertex_normals=True, has_vertex_texcoords=True)
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(sim_positions[layout.to_sim].astype(np.float32).ravel())
+    params["faces"] = mi.UInt32(layout.faces.astype(np.uint32).ravel())
+    texcoords = np.stack([layout.uv[:, 0], 1.0 - layout.uv[:, 1]], axis=1)
+    params["vertex_texcoords"] = mi.Float(texcoords.astype(np.float32).ravel())
+    params["vertex_normals"] = _render_normals(surface.faces, layout.to_sim, sim_positions)
+    params.update()
+    return mesh
+
+
+def _render_normals(faces: np.ndarray, to_sim: np.ndarray, positions: np.ndarray):
+    """Flat Mitsuba array of welded, deterministic vertex normals for the render vertices."""
+    mi = mitsuba()
+    return mi.Float(vertex_normals(positions, faces)[to_sim].astype(np.float32).ravel())
+
+
+def framing_camera(bbox_min, bbox_max, resolution=(640, 480), spp=64,
+                   direction=(0.35, -1.0, 0.45), fov=30.0, margin=1.08) -> dict:
+    """A perspective sensor looking at the box centre from ``direction`` (z up), placed so that
+    the box's projection fills the frame (``margin`` > 1 leaves a border); ``fov`` [deg] is
+    horizontal. The box pixel filter puts each sample into exactly one pixel, so a render is
+    bitwise reproducible for a given seed (a wider filter splats with parallel atomics). Scenes
+    are loaded through :func:`load_scene` for the same reason."""
+    bbox_min, bbox_max = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
+    centre = 0.5 * (bbox_min + bbox_max)
+    back = np.asarray(direction, float) / np.linalg.norm(direction)
+    right = np.cross([0.0, 0.0, 1.0], back)
+    right /= np.linalg.norm(right)
+    up = np.cross(back, right)
+    corners = np.array([[x, y, z] for x in (bbox_min[0], bbox_max[0]) for y in (bbox_min[1], bbox_max[1])
+                        for z in (bbox_min[2], bbox_max[2])]) - centre
+    aspect = resolution[0] / resolution[1]
+    tan_x = np.tan(np.radians(fov) / 2)
+    half_width, half_height = np.abs(corners @ right).max(), np.abs(corners @ up).max()
+    depth = np.abs(corners @ back).max()
+    distance = margin * max(half_width / tan_x, half_height * aspect / tan_x) + depth
+    mi = mitsuba()
+    return {
+        "type": "perspective", "fov": fov, "fov_axis": "x",
+        "to_world": mi.ScalarTransform4f().look_at(
+            origin=(centre + distance * back).tolist(), target=centre.tolist(), up=[0, 0, 1]),
+        "film": {"type": "hdrfilm", "width": int(resolution[0]), "height": int(resolution[1]),
+                 "rfilter": {"type": "box"}, "pixel_format": "rgb"},
+        "sampler": {"type": "independent", "sample_count": int(spp)},
+    }
+
+
+LIGHT_PRESETS = ("studio", "overcast")
+
+
+def overcast_sky(resolution: int = 64) -> dict:
+    """An environment map of the CIE standard overcast sky, ``L(theta) = L_z (1 + 2 cos theta)/3``
+    (Moon & Spencer 1942) over a dark ground, z up; total scale as a bright overcast day."""
+    mi = mitsuba()
+    height, width = resolution, 2 * resolution
+    theta = (np.arange(height) + 0.5) / height * np.pi          # 0 at the zenith
+    cos = np.cos(theta)
+    radiance = np.where(cos > 0, (1 + 2 * cos) / 3, 0.05)[:, None] * np.ones((1, width))
+    image = np.repeat(radiance[..., None], 3, axis=2).astype(np.float32)
+    # Mitsuba's envmap has +y up: turn it so the zenith is +z.
+    return {"type": "envmap", "bitmap": mi.Bitmap(image), "scale": 1.0,
+            "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], 90)}
+
+
+def scene_lights(preset: str, bbox_min, bbox_max) -> dict:
+    """Emitters of a light preset (``studio`` or ``overcast``) for a scene of that size."""
+    if preset == "studio":
+        return studio_lights(bbox_min, bbox_max)
+    if preset == "overcast":
+        return {"sky": overcast_sky()}
+    raise ValueError(f"light preset {preset!r}; allowed: {', '.join(LIGHT_PRESETS)}")
+
+
+def studio_lights(bbox_min, bbox_max) -> dict:
+    """Key, fill and ambient light scaled to the scene size."""
+    bbox_min, bbox_max = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
+    centre = 0.5 * (bbox_min + bbox_max)
+    size = float(np.linalg.norm(bbox_max - bbox_min))
+    mi = mitsuba()
+
+    def area(offset, power):
+        position = centre + size * np.asarray(offset)
+        return {"type": "rectangle",
+                "to_world": mi.ScalarTransform4f().look_at(
+                    origin=position.tolist(), target=centre.tolist(), up=[0, 0, 1]
+                ).scale([0.4 * size] * 3),
+                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [power] * 3}}}
+
+    return {"key": area((0.8, -1.2, 1.6), 14.0), "fill": area((-1.6, -1.0, 0.3), 4.0),
+            "rim": area((-0.5, 1.5, 1.0), 6.0),
+            "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": [0.05] * 3}}}
+
+
+def load_scene(description: dict):
+    """``mi.load_dict`` with the objects in the order of ``description`` in every process.
+
+    With its default ``optimize`` (merging identical objects) the order of the loaded objects
+    varied from process to process (2 of 14 runs, PYTHONHASHSEED 0-13, swapped the rim and fill
+    lights): emitter sampling then draws other lights for the same random numbers, and two
+    processes render the same frame and seed with different noise (the dask-vs-local test).
+    """
+    return mitsuba().load_dict(description, parallel=False, optimize=False)
+
+
+def body_scene(body: LayeredBody, resolution=(640, 480), spp=64, bsdf: dict | None = None):
+    """A loaded Mitsuba scene with the body's skin (shape id ``skin``) under studio lights."""
+    lo, hi = body.skin.vertices.min(0), body.skin.vertices.max(0)
+    return load_scene({"type": "scene", "integrator": {"type": "path", "max_depth": 6},
+                       "sensor": framing_camera(lo, hi, resolution, spp),
+                       **studio_lights(lo, hi), "skin": surface_mesh(body.skin, bsdf)})
+
+
+def write_image(image, path: str | os.PathLike) -> Path:
+    """Write a rendered image as EXR (linear, float) or PNG (sRGB, 8 bit), synchronously."""
+    mi = mitsuba()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    bitmap = mi.Bitmap(image)
+    if path.suffix.lower() == ".exr":
+        bitmap.write(str(path))
+    else:
+        bitmap.convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.UInt8, srgb_gamma=True).write(str(path))
+    return path
+
+
+AOV_CHANNELS = ("albedo.R", "albedo.G", "albedo.B", "normal.X", "normal.Y", "normal.Z", "depth.Z")
+
+
+@dataclass(frozen=True)
+class Volumetric:
+    """Settings of a volumetric skin render (:class:`FrameRenderer`).
+
+    ``voxels``: voxels along the longest side of the medium's grid, [8, 1024];
+    ``max_depth``: scattering events per path, [16, 100000]. Russian roulette is off
+    (volpathmis caps survival at 0.99, which at dermal albedos of 0.99-0.998 makes the weights
+    heavy-tailed), so paths end at ``max_depth``: red light needs hundreds of events to leave
+    the dermis, fewer events render it too dark.
+    """
+
+    voxels: int = 96
+    max_depth: int = 1024
+
+    def __post_init__(self):
+        from decaysim.pipeline.config import check_range
+
+        check_range("volumetric voxels", self.voxels, 8, 1024, "voxels")
+        check_range("volumetric max_depth", self.max_depth, 16, 100000, "events")
+
+
+@dataclass
+class Frame:
+    """What one stored output step gives the renderer.
+
+    ``textures``: field textures (R, R) [-] by name (:data:`decaysim.skin_appearance.FIELDS`);
+    ``skin_positions``: (n_skin, 3) [m] or None (rest); ``node_fields``: (n_nodes,) [-] by the
+    same names (for the volumetric medium); ``node_positions``: (n_nodes, 3) [m] or None (rest).
+    """
+
+    textures: dict
+    skin_positions: np.ndarray | None = None
+    node_fields: dict = field(default_factory=dict)
+    node_positions: np.ndarray | None = None
+
+
+class FrameRenderer:
+    """Renders the stored steps of a run with one loaded scene (DESIGN 2: no reload per frame).
+
+    The skin uses the spectral ``skin`` BSDF. In RGB variants its albedo is one linear-sRGB
+    bitmap; in spectral variants it is a fixed spectral basis
+    (:meth:`~decaysim.skin_appearance.SkinAppearance.state_space_basis`) with one coefficient
+    bitmap per basis spectrum, evaluated at the path's wavelengths. ``volumetric`` (spectral
+    variants) renders true subsurface transport instead: an ``epidermis`` film on a rough
+    dielectric surface over the dermis as a ``skin_medium`` whose chromophore grids come from the
+    tet-node fields (:class:`~decaysim.medium_fields.MediumGrid`), with ``volpathmis`` (spectral
+    MIS: the 4 wavelengths of a path see mu_s differ 2x). Per frame only the skin positions and
+    those bitmaps (or grids) are pushed through ``mi.traverse``. Images carry AOVs (albedo,
+    shading normal, depth) next to the beauty pass.
+
+    Args:
+        body: the run's :class:`LayeredBody`.
+        appearance: a :class:`~decaysim.skin_appearance.SkinAppearance` (field textures ->
+            albedo).
+        texture_resolution: albedo texture size [texels].
+        resolution: (width, height) [pixels]; spp: samples per pixel; lights: a light preset;
+        view: direction from the body to the camera (world frame, z up).
+        volumetric: :class:`Volumetric` settings to render the chromophore medium (spectral
+            variants only), None for the skin BSDF.
+    """
+
+    def __init__(self, body: LayeredBody, appearance, texture_resolution: int, resolution=(800, 600),
+                 spp: int = 64, lights: str = "studio", view=(0.35, -1.0, 0.45),
+                 volumetric: Volumetric | None = None):
+        mi = mitsuba()
+        self.body, self.appearance = body, appearance
+        self.spectral = bool(mi.is_spectral)
+        self.volumetric = volumetric
+        if volumetric is not None:
+            if not self.spectral:
+                raise ValueError(f"volumetric renders need a spectral variant (e.g. llvm_ad_spectral), "
+                                 f"not {mi.variant()}: the medium evaluates its spectra per wavelength")
+            skin = self._volumetric_skin(volumetric.voxels)
+            depth = int(volumetric.max_depth)
+            integrator = {"type": "volpathmis", "max_depth": depth, "rr_depth": depth}
+        else:
+            skin = surface_mesh(body.skin, self._skin_bsdf(texture_resolution))
+            integrator = {"type": "path", "max_depth": 8}
+        lo, hi = body.skin.vertices.min(0), body.skin.vertices.max(0)
+        self.scene = load_scene({
+            "type": "scene",
+            "integrator": {"type": "aov", "aovs": "albedo:albedo,normal:sh_normal,depth:depth",
+                           "integrator": integrator},
+            "sensor": framing_camera(lo, hi, resolution, spp, direction=view),
+            **scene_lights(lights, lo, hi), "skin": skin})
+        self.params = mi.traverse(self.scene)
+
+    def _skin_bsdf(self, R: int) -> dict:
+        """The ``skin`` BSDF dict with a blank albedo of R x R texels."""
+        mi = mitsuba()
+        if self.spectral:
+            from decaysim.mitsuba_plugins.skin_bsdf import basis_albedo
+
+            self.basis = self.appearance.state_space_basis()
+            blank = {"wavelengths": self.appearance.wavelengths, "mean": self.basis["mean"],
+                     "basis": self.basis["basis"], "coefficients": np.zeros((R, R, len(self.basis["basis"])))}
+            return {"type": "skin", **basis_albedo(blank)}
+        blank = np.full((R, R, 3), 0.5, dtype=np.float32)
+        return {"type": "skin", "albedo": {"type": "bitmap", "bitmap": mi.Bitmap(blank), "raw": True}}
+
+    def _volumetric_skin(self, voxels: int):
+        """The skin mesh with its epidermis interface and the dermis medium (base skin)."""
+        from decaysim.mitsuba_plugins.epidermis import optical_depth_spectrum
+        from decaysim.mitsuba_plugins.skin_bsdf import regular_spectrum
+        from decaysim.mitsuba_plugins.skin_medium import medium_dict
+        from decaysim.optics.medium_fields import MediumGrid
+        from decaysim.optics.skin_optics import TISSUE_INDEX
+
+        self.medium = MediumGrid(self.body, voxels)
+        base = self.appearance.base
+        wl = self.appearance.wavelengths
+        weights = self.medium.weights(self.appearance, {})
+        interior = medium_dict(weights, self.medium.bbox_min, self.medium.bbox_max, base, unit_cm=100.0)
+        bsdf = {"type": "epidermis",
+                "bsdf": {"type": "roughdielectric", "int_ior": TISSUE_INDEX, "ext_ior": 1.0,
+                         "alpha": 0.3, "distribution": "ggx"},
+                "optical_depth": regular_spectrum(optical_depth_spectrum(base, wl), wl)}
+        return surface_mesh(self.body.skin, bsdf, interior=interior)
+
+    def _set_albedo(self, textures: dict) -> None:
+        mi = mitsuba()
+        if self.spectral:
+            coefficients = self.appearance.spectral_albedo(textures, self.basis)["coefficients"]
+            for k in range(coefficients.shape[-1]):
+                image = np.ascontiguousarray(coefficients[..., k:k + 1], dtype=np.float32)
+                self.params[f"skin.bsdf.coefficient_{k}.data"] = mi.TensorXf(image)
+        else:
+            albedo = np.clip(self.appearance.albedo(textures), 0.0, 1.0).astype(np.float32)
+            self.params["skin.bsdf.albedo.data"] = mi.TensorXf(albedo)
+
+    def _set_medium(self, frame: Frame) -> None:
+        mi = mitsuba()
+        weights = self.medium.weights(self.appearance, frame.node_fields, frame.node_positions)
+        for k, grid in enumerate(weights.values()):
+            data = np.ascontiguousarray(np.asarray(grid, np.float32)[..., None])
+            self.params[f"skin.interior_medium.weight_{k}.data"] = mi.TensorXf(data)
+
+    def render(self, frame: Frame, seed: int = 0):
+        """(H, W, 3 + 7) image: linear sRGB beauty then :data:`AOV_CHANNELS`."""
+        mi = mitsuba()
+        if self.volumetric is not None:
+            self._set_medium(frame)
+        else:
+            self._set_albedo(frame.textures)
+        if frame.skin_positions is not None:
+            positions = np.asarray(frame.skin_positions)
+            if positions.shape != self.body.skin.vertices.shape or not np.isfinite(positions).all():
+                raise ValueError(f"skin positions must be finite with shape {self.body.skin.vertices.shape}")
+            layout = self.body.render_layout
+            self.params["skin.vertex_positions"] = mi.Float(positions[layout.to_sim].astype(np.float32).ravel())
+            self.params["skin.vertex_normals"] = _render_normals(self.body.skin.faces, layout.to_sim, positions)
+        self.params.update()
+        return np.asarray(mi.render(self.scene, seed=seed))
+
+
+def write_frame(image: np.ndarray, stem: str | os.PathLike) -> list[Path]:
+    """Write a :meth:`FrameRenderer.render` image as a multi-layer EXR (beauty + AOVs) and a PNG."""
+    mi = mitsuba()
+    stem = Path(stem)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    exr = stem.with_suffix(".exr")
+    bitmap = mi.Bitmap(np.ascontiguousarray(image, dtype=np.float32),
+                       channel_names=["R", "G", "B", *AOV_CHANNELS])
+    bitmap.write(str(exr))
+    png = write_image(np.ascontiguousarray(image[..., :3]), stem.with_suffix(".png"))
+    return [exr, png]

@@ -1,0 +1,395 @@
+"""Gamma-ton particles and their tracing kernel on Dr.Jit/Mitsuba (F17 4.2.1, Table 4.1).
+
+A wavefront of gamma-tons lives on the Dr.Jit device as a :class:`Wavefront` (struct of arrays)
+for a whole pass. :meth:`GammatonTracer.run` advances it in one symbolic ``dr.while_loop``: each
+iteration casts one segment per particle (``scene.ray_intersect_preliminary``, Embree on the CPU)
+and applies the surface reaction in the same kernel: reflectance lookup (eqs. 4.2-4.4), Russian
+roulette (eq. 4.1, per-particle PCG32 streams), new velocity and motion state, and the booking of
+escaped material (``dr.scatter_reduce``). A particle leaves the loop when it is finished, runs
+out of steps, or has material to exchange with the surface (``pending``): that exchange is done
+on the host by :class:`decaysim.solvers.deposit.Depositor`, for the pending particles only, and
+the loop is launched again. Passes with nothing to deposit run as a single kernel.
+
+:class:`Gammatons` is the same state as numpy arrays: emission builds it, ``on_step`` callbacks
+and tests read it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from decaysim.render.backend import mitsuba
+
+STRAIGHT, CURVED, FLOW, DEAD = 0, 1, 2, 3
+REFLECT, BOUNCE, FLOWING, SETTLE = 0, 1, 2, 3
+COMPACT_BELOW = 0.9
+"""Between launches, finished particles are dropped once fewer than this share is still going."""
+
+
+def launch_steps(launch: int) -> int:
+    """Segments per particle in kernel launch ``launch`` (0, 1, ...) of a pass: 2, 4, ... 32.
+
+    A launch lasts as long as the longest path in each SIMD packet, and most gamma-tons finish
+    within a few segments: short first launches, each followed by compaction, keep the packets
+    full (measured on the prop: 1.5x the throughput of one launch per pass).
+    """
+    return min(2 << launch, 32)
+
+
+def _modules():
+    """(mitsuba, drjit) with the project's variant active."""
+    mi = mitsuba()
+    import drjit as dr
+
+    return mi, dr
+
+
+# ============================================================================================
+# particle state
+
+@dataclass
+class Gammatons:
+    """A wavefront of gamma-tons (F17 Table 4.1) as numpy arrays over n particles.
+
+    Attributes:
+        p: (n, 3) position [m]; on the surface for flowing particles.
+        v: (n, 3) velocity [m/s].
+        k: (n, 3) motion probabilities k_s, k_p, k_f.
+        s: (n, C) carried material [kg].
+        size: (n,) depositing square edge [m].
+        splat: (n,) splat index.
+        state: (n,) STRAIGHT | CURVED | FLOW | DEAD (settled or escaped, carries nothing).
+        normal: (n, 3) surface normal of the last contact (flowing particles).
+        face: (n,) face of the last contact, -1 before the first.
+        bary: (n, 3) barycentrics of ``p`` on ``face``.
+    """
+
+    p: np.ndarray
+    v: np.ndarray
+    k: np.ndarray
+    s: np.ndarray
+    size: np.ndarray
+    splat: np.ndarray
+    state: np.ndarray
+    normal: np.ndarray
+    face: np.ndarray
+    bary: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.p)
+
+    def take(self, index) -> "Gammatons":
+        return Gammatons(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
+
+    @classmethod
+    def concat(cls, parts: list["Gammatons"]) -> "Gammatons":
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in cls.__dataclass_fields__))
+
+
+@dataclass
+class Wavefront:
+    """The gamma-tons of :class:`Gammatons` as Dr.Jit arrays, plus the loop bookkeeping.
+
+    Attributes:
+        p, v, normal: ``mi.Vector3f`` position [m], velocity [m/s], last contact normal.
+        k: ``mi.Vector3d`` motion probabilities.
+        s: list of C ``mi.Float64`` carried material [kg].
+        size: ``mi.Float64`` depositing square edge [m].
+        splat, state, face: ``mi.UInt32``.
+        bary: ``mi.Vector2f`` barycentrics (b1, b2) of the last contact.
+        steps: ``mi.UInt32`` segments cast so far; contacts: ``mi.UInt32`` surface hits so far.
+        rng: ``mi.PCG32`` one random stream per particle.
+        pending: ``mi.Bool`` a contact with material to exchange waits for the host.
+    """
+
+    p: object
+    v: object
+    k: object
+    s: list
+    size: object
+    splat: object
+    state: object
+    normal: object
+    face: object
+    bary: object
+    steps: object
+    contacts: object
+    rng: object
+    pending: object
+
+    @classmethod
+    def from_numpy(cls, g: Gammatons, seed: int) -> "Wavefront":
+        """Upload ``g``; particle i draws from PCG32 stream i of the pass seed ``seed``."""
+        mi, dr = _modules()
+        n = len(g)
+
+        def vec(a, kind):
+            return kind(*(np.ascontiguousarray(a[:, j]) for j in range(a.shape[1])))
+
+        return cls(p=vec(g.p.astype(np.float32), mi.Vector3f), v=vec(g.v.astype(np.float32), mi.Vector3f),
+                   k=vec(g.k.astype(np.float64), mi.Vector3d),
+                   s=[mi.Float64(np.ascontiguousarray(g.s[:, c], dtype=np.float64)) for c in range(g.s.shape[1])],
+                   size=mi.Float64(g.size.astype(np.float64)), splat=mi.UInt32(g.splat.astype(np.uint32)),
+                   state=mi.UInt32(g.state.astype(np.uint32)),
+                   normal=vec(g.normal.astype(np.float32), mi.Vector3f),
+                   face=mi.UInt32(np.maximum(g.face, 0).astype(np.uint32)),
+                   bary=vec(g.bary[:, 1:].astype(np.float32), mi.Vector2f),
+                   steps=dr.zeros(mi.UInt32, n), contacts=dr.zeros(mi.UInt32, n),
+                   rng=mi.PCG32(n, mi.UInt64(seed), dr.arange(mi.UInt64, n)),
+                   pending=dr.zeros(mi.Bool, n))
+
+    def __len__(self) -> int:
+        import drjit as dr
+
+        return dr.width(self.state)
+
+    def numpy(self) -> Gammatons:
+        """A numpy snapshot (faces of particles that never touched the surface read 0)."""
+        n = len(self)
+
+        def rows(a, m=3):
+            return np.asarray(a.numpy(), dtype=np.float64).reshape(m, n).T
+
+        b = rows(self.bary, 2)
+        return Gammatons(p=rows(self.p), v=rows(self.v), k=rows(self.k),
+                         s=np.asarray([c.numpy() for c in self.s], dtype=np.float64).reshape(len(self.s), n).T,
+                         size=self.size.numpy(), splat=self.splat.numpy().astype(np.int64),
+                         state=self.state.numpy().astype(np.int64), normal=rows(self.normal),
+                         face=self.face.numpy().astype(np.int64),
+                         bary=np.concatenate([1.0 - b.sum(1, keepdims=True), b], axis=1))
+
+    def take(self, index) -> "Wavefront":
+        """The particles at ``index`` (``mi.UInt32``), evaluated."""
+        _, dr = _modules()
+        out = dr.gather(Wavefront, self, index)
+        dr.eval(out)
+        return out
+
+    def live(self):
+        """``mi.Bool``: not finished (settled or escaped)."""
+        return self.state != DEAD
+
+
+# ============================================================================================
+# surface reactions (eqs. 4.1-4.4), shared by the kernel and the numpy entry point
+
+def updated_probabilities(k, delta):
+    """Motion probabilities after a contact (eqs. 4.2-4.4, 4.4 capped so the sum <= 1).
+
+    ``k`` and ``delta`` are ``mi.Vector3d``: (k_s, k_p, k_f) and (Delta_s, Delta_p, Delta_f) in
+    [0, 1]. Returns ``mi.Vector3d``.
+    """
+    _, dr = _modules()
+    ks = dr.maximum(k.x - delta.x, 0.0)
+    kp = dr.maximum(k.y - delta.y, 0.0)
+    kf = dr.minimum(dr.maximum(k.z + kp - delta.z, 0.0), 1.0 - ks - kp)
+    return type(k)(ks, kp, kf)
+
+
+def update_probabilities(k: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """numpy entry to :func:`updated_probabilities`: ``k``, ``delta`` (n, 3) -> (n, 3)."""
+    mi, _ = _modules()
+
+    def vec(a):
+        return mi.Vector3d(*(np.ascontiguousarray(a[:, j], dtype=np.float64) for j in range(3)))
+
+    return np.asarray(updated_probabilities(vec(k), vec(delta)).numpy()).T.reshape(-1, 3)
+
+
+def reaction(k, r):
+    """REFLECT, BOUNCE, FLOWING or SETTLE by Russian roulette (eq. 4.1) for ``r`` in [0, 1)."""
+    mi, dr = _modules()
+    c1 = k.x + k.y
+    return dr.select(r < k.x, mi.UInt32(REFLECT), dr.select(
+        r < c1, mi.UInt32(BOUNCE), dr.select(r < c1 + k.z, mi.UInt32(FLOWING), mi.UInt32(SETTLE))))
+
+
+def _unit(x):
+    """``x`` / |x|, and 0 for x = 0 (Dr.Jit 3-vectors)."""
+    _, dr = _modules()
+    return x * dr.rcp(dr.maximum(dr.norm(x), 1e-30))
+
+
+# ============================================================================================
+# the tracer
+
+def tracing_scene(vertices: np.ndarray, faces: np.ndarray, name: str = "surface"):
+    """A Mitsuba scene holding one mesh ``vertices`` (n, 3) [m], ``faces`` (m, 3) for ray queries."""
+    mi, _ = _modules()
+    mesh = mi.Mesh(name, len(vertices), len(faces), props=mi.Properties())
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(vertices.astype(np.float32).ravel())
+    params["faces"] = mi.UInt32(faces.astype(np.uint32).ravel())
+    params.update()
+    return mi.load_dict({"type": "scene", "surface": mesh})
+
+
+class GammatonTracer:
+    """Traces wavefronts of gamma-tons over one UV-mapped mesh (F17 4.2.1).
+
+    Args:
+        faces: (m, 3) triangle vertex indices.
+        uv_tri: (m, 3, 2) texture coordinates of each triangle's corners.
+        nearest_covered: (R^2,) chart texel nearest to each atlas texel
+            (:attr:`decaysim.atlas.MaterialAtlas.nearest_covered`).
+        params: the :class:`decaysim.solvers.weathering.WeatheringParams`.
+
+    Geometry is set by :meth:`set_geometry` (the rest or the deformed skin), the reflectance
+    texture by :meth:`set_reflectance`. ``escaped`` (C,) [kg] accumulates the material of
+    particles that left the scene.
+    """
+
+    def __init__(self, faces: np.ndarray, uv_tri: np.ndarray, nearest_covered: np.ndarray, params):
+        mi, dr = _modules()
+        self.params = params
+        self.faces = faces
+        self.resolution = int(round(np.sqrt(len(nearest_covered))))
+        self.uv = mi.Vector2f(*(np.ascontiguousarray(uv_tri.reshape(-1, 2)[:, j], dtype=np.float32)
+                                for j in range(2)))
+        self.nearest_covered = mi.UInt32(nearest_covered.astype(np.uint32))
+        self.scene = None
+        self.escaped = dr.zeros(mi.Float64, len(params.channels))
+        gravity = np.asarray(params.gravity, float)
+        self.v_floor = float(np.sqrt(np.linalg.norm(gravity) * params.segment_length))  # [m/s]
+
+    # ---------------------------------------------------------------- inputs
+    def set_geometry(self, vertices: np.ndarray, face_normal: np.ndarray, centre: np.ndarray,
+                     radius: float) -> None:
+        """Trace against ``vertices`` (n, 3) [m] from now on; ``face_normal`` (m, 3) unit.
+
+        The first call builds the scene; later ones move its vertices in place
+        (``mi.traverse`` + ``update``: Embree refits, no scene rebuild). (centre, radius) [m] is
+        the bounding sphere used for the escape test.
+        """
+        mi, dr = _modules()
+        if self.scene is None:
+            self.scene = tracing_scene(vertices, self.faces)
+            self._scene_params = mi.traverse(self.scene)
+        else:
+            self._scene_params["surface.vertex_positions"] = mi.Float(vertices.astype(np.float32).ravel())
+            self._scene_params.update()
+        self.face_normal = mi.Vector3f(*(np.ascontiguousarray(face_normal[:, j], dtype=np.float32)
+                                         for j in range(3)))
+        self.centre = mi.Vector3f(*(dr.opaque(mi.Float, float(c)) for c in centre))
+        self.radius2 = dr.opaque(mi.Float, float(radius) ** 2)
+
+    def set_reflectance(self, delta: np.ndarray, texels: np.ndarray | None = None) -> None:
+        """Surface reflectance (Delta_s, Delta_p, Delta_f) in [0, 1]: (R^2, 3), or (k, 3) at ``texels``."""
+        mi, dr = _modules()
+        values = mi.Vector3d(*(np.ascontiguousarray(delta[:, j], dtype=np.float64) for j in range(3)))
+        if texels is None:
+            self.delta = values
+        else:
+            dr.scatter(self.delta, values, mi.UInt32(texels.astype(np.uint32)))
+        dr.eval(self.delta)
+
+    def take_escaped(self) -> np.ndarray:
+        """(C,) material [kg] that escaped since the last call; resets the accumulator."""
+        mi, dr = _modules()
+        out = self.escaped.numpy().astype(np.float64)
+        self.escaped = dr.zeros(mi.Float64, len(out))
+        return out
+
+    # ---------------------------------------------------------------- tracing
+    def run(self, wf: Wavefront, per_launch: int) -> Wavefront:
+        """Advance every live, non-pending particle by up to ``per_launch`` segments (one kernel)."""
+        mi, dr = _modules()
+        limit = dr.minimum(wf.steps + dr.opaque(mi.UInt32, per_launch), self.params.max_steps)
+
+        def cond(w, limit):
+            return w.live() & ~w.pending & (w.steps < limit)
+
+        wf, _ = dr.while_loop((wf, limit), cond, lambda w, limit: (self._segment(w), limit))
+        dr.eval(wf, self.escaped)
+        return wf
+
+    def _segment(self, w: Wavefront) -> Wavefront:
+        """One segment and its contact for every particle of ``w`` (F17 4.2.1)."""
+        mi, dr = _modules()
+        p = self.params
+        h, eps = p.segment_length, p.flow_offset
+        gravity = mi.Vector3f(*(float(x) for x in p.gravity))
+        gdir = _unit(gravity)
+        speed = dr.norm(w.v)
+        dt = h / dr.maximum(speed, self.v_floor)
+        d = dr.select(speed > 0, w.v / speed, gdir)
+        # flowing: velocity plus gravity projected into the tangent plane, the ray along
+        # h t - 2 eps n from x + eps n (see the module notes of decaysim.solvers.weathering)
+        flow = w.state == FLOW
+        vf = w.v + dt * gravity
+        vt = vf - dr.dot(vf, w.normal) * w.normal
+        v = dr.select(flow, vt, w.v)
+        ray_w = h * _unit(vt) - 2 * eps * w.normal
+        o = dr.select(flow, w.p + eps * w.normal, w.p)
+        d = dr.select(flow, _unit(ray_w), d)
+        ray = mi.Ray3f(mi.Point3f(o), d)
+        ray.maxt = dr.select(w.state == STRAIGHT, dr.inf, dr.select(flow, 2 * dr.norm(ray_w), h))
+        pi = self.scene.ray_intersect_preliminary(ray)
+        hit = pi.is_valid()
+        # misses: parabolic ones move on, flowing ones fall off along gravity, straight ones leave
+        curved = (w.state == CURVED) & ~hit
+        pos = dr.select(curved, w.p + h * d, w.p)
+        v = dr.select(curved, v + dt * gravity, v)
+        off = flow & ~hit
+        pos = dr.select(off, o, pos)
+        v = dr.select(off, gdir * dr.maximum(dr.norm(v), self.v_floor), v)
+        state = dr.select(off, mi.UInt32(CURVED), w.state)
+        gone = ((w.state == STRAIGHT) & ~hit) | (curved & self._never_returns(pos, v, gravity))
+        for c, load in enumerate(w.s):
+            dr.scatter_reduce(dr.ReduceOp.Add, self.escaped, load, c, gone)
+        s = [dr.select(gone, 0.0, load) for load in w.s]
+        state = dr.select(gone, mi.UInt32(DEAD), state)
+        # contacts
+        x = o + pi.t * d
+        n = dr.gather(mi.Vector3f, self.face_normal, pi.prim_index, hit)
+        n = dr.select(dr.dot(n, d) > 0, -n, n)
+        delta = dr.gather(mi.Vector3d, self.delta, self._texel(pi, hit), hit)
+        k = updated_probabilities(w.k, delta)
+        react = reaction(k, w.rng.next_float64(hit))
+        vn = dr.dot(v, n)
+        v_tan = v - vn * n
+        v_new = dr.select(react == REFLECT, v - 2 * vn * n,
+                          dr.select(react == BOUNCE, v_tan - p.restitution * vn * n, v_tan))
+        state_new = dr.select(react == REFLECT, mi.UInt32(STRAIGHT), dr.select(
+            react == BOUNCE, mi.UInt32(CURVED), dr.select(react == FLOWING, mi.UInt32(FLOW), mi.UInt32(DEAD))))
+        return Wavefront(p=dr.select(hit, dr.select(react == FLOWING, x, x + eps * n), pos),
+                         v=dr.select(hit, v_new, v), k=dr.select(hit, k, w.k), s=s, size=w.size,
+                         splat=w.splat, state=dr.select(hit, state_new, state),
+                         normal=dr.select(hit, n, w.normal), face=dr.select(hit, pi.prim_index, w.face),
+                         bary=dr.select(hit, mi.Vector2f(pi.prim_uv), w.bary), steps=w.steps + 1,
+                         contacts=w.contacts + dr.select(hit, mi.UInt32(1), mi.UInt32(0)), rng=w.rng,
+                         pending=hit & self._moves(s, react == SETTLE))
+
+    def _never_returns(self, pos, v, gravity):
+        """Outside the bounding sphere, moving out, on its downhill side and falling."""
+        _, dr = _modules()
+        rel = pos - self.centre
+        return ((dr.dot(v, gravity) >= 0) & (dr.dot(rel, gravity) >= 0) & (dr.dot(rel, v) > 0)
+                & (dr.squared_norm(rel) > self.radius2))
+
+    def _texel(self, pi, active):
+        """Flat chart texel holding the contact (the atlas' ``texel_at`` on the device)."""
+        mi, dr = _modules()
+        b1, b2 = pi.prim_uv.x, pi.prim_uv.y
+        corner = pi.prim_index * 3
+        uv = ((1.0 - b1 - b2) * dr.gather(mi.Vector2f, self.uv, corner, active)
+              + b1 * dr.gather(mi.Vector2f, self.uv, corner + 1, active)
+              + b2 * dr.gather(mi.Vector2f, self.uv, corner + 2, active))
+        R = self.resolution
+        col = mi.UInt32(dr.clip(dr.floor(uv.x * R), 0, R - 1))
+        row = mi.UInt32(dr.clip(dr.floor((1.0 - uv.y) * R), 0, R - 1))
+        return dr.gather(mi.UInt32, self.nearest_covered, row * R + col, active)
+
+    def _moves(self, s, settle):
+        """Whether a contact exchanges material: settling with any load, else deposit or pick-up."""
+        mi, dr = _modules()
+        p = self.params
+        loaded = mi.Bool(False)
+        deposits = mi.Bool(bool((np.asarray(p.pickup_factor) > 0).any()))
+        for c, s_c in enumerate(s):
+            loaded |= s_c > 0
+            if p.deposit_factor[c] > 0:
+                deposits |= s_c > 0
+        return dr.select(settle, loaded, deposits)
