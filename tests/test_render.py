@@ -63,7 +63,7 @@ def test_mitsuba_texture_lookup_matches_texture_operator(arm_body):
 def test_frames_agree_between_rgb_and_spectral_variants(arm_body):
     """The same simulated textures render to the same skin colour in both variants."""
     from decaysim.analysis.compare import delta_e00, rgb_to_lab
-    from decaysim.optics.appearance import SkinAppearance
+    from decaysim.optics.appearance.skin import SkinAppearance
     from decaysim.render.scene import Frame, FrameRenderer
 
     appearance = SkinAppearance()
@@ -85,7 +85,7 @@ def test_frames_agree_between_rgb_and_spectral_variants(arm_body):
 
 
 def test_state_space_basis_reconstructs_simulated_spectra():
-    from decaysim.optics.appearance import SkinAppearance
+    from decaysim.optics.appearance.skin import SkinAppearance
 
     appearance = SkinAppearance()
     basis = appearance.state_space_basis()

@@ -4,7 +4,7 @@ import colour
 import numpy as np
 import pytest
 
-from decaysim.optics.appearance import BloodMapping, SkinAppearance
+from decaysim.optics.appearance.skin import BloodMapping, SkinAppearance
 from decaysim.optics.skin_optics import SkinState, reflectance_to_lab
 from decaysim.render.backend import mitsuba
 
@@ -50,7 +50,7 @@ def test_blanched_skin_is_paler(appearance):
 
 
 def test_table_agrees_with_direct_adding_doubling(appearance):
-    from decaysim.optics.appearance import base_albedo
+    from decaysim.optics.appearance.skin import base_albedo
 
     rng = np.random.default_rng(11)
     n = 40
@@ -71,7 +71,7 @@ def test_table_agrees_with_direct_adding_doubling(appearance):
 
 
 def test_rgb_albedo_is_the_integrated_spectrum(appearance):
-    from decaysim.optics.appearance import albedo_rgb
+    from decaysim.optics.appearance.skin import albedo_rgb
 
     textures = {"haemoglobin_saturation": np.array([[0.2, 0.9]]),
                 "oxygen_saturation": np.array([[0.8, 0.1]])}

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from decaysim.analysis.colorchecker import linear_srgb_to_lab, render_plates
-from decaysim.optics import appearance as skin_appearance
+from decaysim.optics.appearance import skin as skin_appearance
 from decaysim.optics.skin_optics import SkinState, fresnel
 from decaysim.render.backend import mitsuba
 

@@ -127,7 +127,7 @@ def test_rgb_slab_with_spectral_mis_matches_adding_doubling(spectral_mi):
     (no narrow bands) reproduces the model's colour. (Off-test, 16x16 px at 16 spp: sRGB
     0.4148/0.1583/0.1262 against the model's 0.4146/0.1554/0.1263, where volpath at 256 spp gives
     0.31 in red: the heavy tails of the module docstring.)"""
-    from decaysim.optics.appearance import spectrum_grid, spectrum_to_rgb
+    from decaysim.optics.appearance.skin import spectrum_grid, spectrum_to_rgb
     from decaysim.optics.skin_optics import layered_rt
 
     state = SkinState(blood_fraction=0.05)

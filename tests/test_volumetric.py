@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from decaysim.optics.appearance import SkinAppearance
+from decaysim.optics.appearance.skin import SkinAppearance
 from decaysim.render.backend import mitsuba
 
 

@@ -40,7 +40,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from decaysim.optics.appearance import albedo_rgb, base_albedo, spectrum_grid
+from decaysim.optics.appearance.skin import albedo_rgb, base_albedo, spectrum_grid
 from decaysim.optics.skin_optics import TISSUE_INDEX, SkinState, fresnel
 
 

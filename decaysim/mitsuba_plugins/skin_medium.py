@@ -45,7 +45,7 @@ import numpy as np
 
 from decaysim.mitsuba_plugins.skin_bsdf import regular_spectrum
 from decaysim.optics import spectra
-from decaysim.optics.appearance import spectrum_grid
+from decaysim.optics.appearance.skin import spectrum_grid
 from decaysim.optics.medium_fields import CHROMOPHORES
 from decaysim.optics.skin_optics import SkinState
 from decaysim.optics.spectra import TABLE_RANGE_NM

@@ -19,7 +19,7 @@ import numpy as np
 from scipy import ndimage
 
 from decaysim.optics import spectra
-from decaysim.optics.appearance import FIELDS
+from decaysim.optics.appearance.skin import FIELDS
 from decaysim.optics.skin_optics import REFERENCE_WATER_FRACTION, SkinState
 
 # Field of SkinAppearance -> key in an output step's ``_nodes.npz`` (decaysim.scenario.write_outputs).

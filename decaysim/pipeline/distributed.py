@@ -34,7 +34,7 @@ from pathlib import Path
 
 from distributed import Client, LocalCluster, WorkerPlugin, get_worker
 
-from decaysim.pipeline.config import ConfigError
+from decaysim.core.config import ConfigError
 
 logger = logging.getLogger(__name__)
 
@@ -102,7 +102,7 @@ _RENDERER: dict = {}    # worker process: (key, FrameRenderer) of the latest run
 def _renderer(run_dir: str, settings: dict):
     """The worker's loaded FrameRenderer for this run and these settings, and whether it was
     just loaded (one per process: consecutive frames of the same run reuse the scene)."""
-    from decaysim.optics.appearance import SkinAppearance
+    from decaysim.optics.appearance.skin import SkinAppearance
     from decaysim.render.pictures import load_run
     from decaysim.render.scene import FrameRenderer, Volumetric
 

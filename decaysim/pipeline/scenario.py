@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from decaysim.pipeline.config import (
+from decaysim.core.config import (
     REQUIRED,
     ConfigError,
     FreeTable,

@@ -75,7 +75,7 @@ def render_run(run_dir: str | Path, spp: int = 64, resolution=(800, 600), lights
     """
     from tqdm import tqdm
 
-    from decaysim.optics.appearance import SkinAppearance
+    from decaysim.optics.appearance.skin import SkinAppearance
     from decaysim.render.backend import mitsuba
     from decaysim.render.scene import FrameRenderer, write_frame
 

@@ -186,7 +186,7 @@ class Volumetric:
     max_depth: int = 1024
 
     def __post_init__(self):
-        from decaysim.pipeline.config import check_range
+        from decaysim.core.config import check_range
 
         check_range("volumetric voxels", self.voxels, 8, 1024, "voxels")
         check_range("volumetric max_depth", self.max_depth, 16, 100000, "events")

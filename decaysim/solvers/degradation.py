@@ -21,7 +21,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from decaysim.pipeline.config import check_range, validate_ranges
+from decaysim.core.config import check_range, validate_ranges
 
 DAY = 86400.0
 

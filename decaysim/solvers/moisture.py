@@ -41,7 +41,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from decaysim.core.body import TET_EDGES, TET_FACES
-from decaysim.pipeline.config import check_range, validate_ranges
+from decaysim.core.config import check_range, validate_ranges
 
 DAY = 86400.0
 

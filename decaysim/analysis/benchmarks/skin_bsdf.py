@@ -40,7 +40,7 @@ def bench_skin_bsdf(resolution: int = 256, spp: int = 64, repeats: int = 5,
     """
     import drjit as dr
 
-    from decaysim.optics.appearance import albedo_rgb
+    from decaysim.optics.appearance.skin import albedo_rgb
     from decaysim.optics.skin_optics import TISSUE_INDEX, SkinState
 
     mi = mitsuba(variant)

@@ -86,7 +86,7 @@ def shared_body(scenario):
 @functools.lru_cache(maxsize=1)
 def appearance():
     """The default :class:`~decaysim.skin_appearance.SkinAppearance` (table built once)."""
-    from decaysim.optics.appearance import SkinAppearance
+    from decaysim.optics.appearance.skin import SkinAppearance
 
     return SkinAppearance()
 

@@ -27,7 +27,7 @@ import scipy.sparse as sp
 from scipy.sparse._sparsetools import csr_matvec as _csr_matvec
 
 from decaysim.io.files import write_exr
-from decaysim.pipeline.config import check_range, validate_ranges
+from decaysim.core.config import check_range, validate_ranges
 
 # Kelman (1966) oxygen dissociation coefficients a1..a7 for p in mmHg (DESIGN 3.1).
 KELMAN_COEFFICIENTS = (-8.5322289e3, 2.1214010e3, -6.7073989e1, 9.3596087e5, -3.1346258e4,

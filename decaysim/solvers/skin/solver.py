@@ -63,7 +63,8 @@ from typing import ClassVar
 import numpy as np
 from scipy.spatial import cKDTree
 
-from decaysim.pipeline.config import check_range, validate_ranges
+from decaysim.core.config import check_range, validate_ranges
+from decaysim.solvers.base import Solver
 from decaysim.solvers.jit_arrays import floats, uints
 
 
@@ -91,7 +92,6 @@ class SkinParams:
         damping: k_damping of Mueller et al. (2007), F17 Alg. 4 [1]: 0 none, 1 rigid motion only.
         slip_start: tau_d, moisture below which the tracking stiffness falls [1] (6.134).
         slip_end: tau_n, moisture below which it is zero (the skin slips) [1] (6.134).
-        gravity: magnitude of gravity along the world -z axis [m/s^2] (Alg. 3 line 6).
         self_distance: skin self-collision: vertices closer than this that are farther apart
             at rest are pushed apart [m]; 0 switches self-collision off.
         relaxation: Jacobi over-relaxation factor omega [1] (see the module notes).
@@ -112,7 +112,6 @@ class SkinParams:
     damping: float = 0.1
     slip_start: float = 0.04
     slip_end: float = 0.02
-    gravity: float = 9.81
     self_distance: float = 0.0
     relaxation: float = 1.5
 
@@ -132,7 +131,6 @@ class SkinParams:
         "damping": (0.0, 1.0, "1", True),
         "slip_start": (0.0, 1.0, "1", True),
         "slip_end": (0.0, 1.0, "1", True),
-        "gravity": (0.0, 100.0, "m/s^2", True),
         "self_distance": (0.0, 0.01, "m", True),
         "relaxation": (0.0, 2.0, "1", False),
     }
@@ -212,12 +210,6 @@ def dihedral_angle(p: np.ndarray, hinges: np.ndarray, with_gradient: bool = Fals
     u3 = _dot(x1 - x4, e) * inv_e * m1 + _dot(x2 - x4, e) * inv_e * m2
     u4 = -_dot(x1 - x3, e) * inv_e * m1 - _dot(x2 - x3, e) * inv_e * m2
     return theta, np.stack([-len_e * m1, -len_e * m2, -u3, -u4])
-
-
-def face_normals(p: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(F, 3) unit normals of ``faces`` at positions ``p``."""
-    n = np.cross(p[faces[:, 1]] - p[faces[:, 0]], p[faces[:, 2]] - p[faces[:, 0]])
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
 
 def _csr(rows: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -672,20 +664,23 @@ class _BoundaryQuery:
         return x, nrm
 
 
-class SkinSolver:
+class SkinSolver(Solver):
     """XPBD skin over the deforming volume (F17 6.6, Alg. 3-4; Macklin et al. 2016).
 
     Reads ``state.node_position`` (n, 3) [m], ``state.node_moisture`` (n,) [1],
-    ``state.skin_vertex_position`` (n_skin, 3) [m], ``state.skin_vertex_velocity``
-    (n_skin, 3) [m/s] and ``state.body_orientation`` (gravity direction); writes the skin
-    position and velocity. Does not advance ``state.time``. All constraint data (edges, hinges,
-    rest lengths and angles, masses) are computed here from the rest skin, so a resumed run
-    steps exactly like an uninterrupted one.
+    ``state.skin_vertex_position`` (n_skin, 3) [m] and ``state.skin_vertex_velocity``
+    (n_skin, 3) [m/s]; writes the skin position and velocity. Gravity comes from the
+    conditions (:attr:`Conditions.gravity_body`, Alg. 3 line 6). All constraint data (edges,
+    hinges, rest lengths and angles, masses) are computed here from the rest skin, so a resumed
+    run steps exactly like an uninterrupted one.
 
     Args:
         body: the :class:`~decaysim.body.LayeredBody`.
         params: :class:`SkinParams`.
     """
+
+    reads = ("node_position", "node_moisture", "skin_vertex_position", "skin_vertex_velocity")
+    writes = ("skin_vertex_position", "skin_vertex_velocity")
 
     def __init__(self, body, *, params: SkinParams | None = None):
         self.body = body
@@ -752,15 +747,13 @@ class SkinSolver:
         return k.to_numpy(closest), k.to_numpy(normal)
 
     # ----------------------------------------------------------------- step
-    def step(self, state, dt: float | None = None) -> None:
+    def step(self, state, dt: float) -> None:
         """Run ``substeps`` PBD steps (F17 Alg. 3) toward the current volume shape.
 
-        ``dt`` (the process step [s]) is accepted for the common solver interface; the skin is
-        quasi-static over it and advances in its own pseudo time (``params.time_step``).
+        The skin is quasi-static over the process step ``dt`` [s] and advances in its own
+        pseudo time (``params.time_step``).
         """
-        for name in ("node_position", "node_moisture", "skin_vertex_position", "skin_vertex_velocity"):
-            if getattr(state, name) is None:
-                raise ValueError(f"state has no {name}: initialise the volume, moisture and skin first")
+        self.require(state, *self.reads)
         p = self.params
         h = p.time_step
         nodes = state.node_position
@@ -772,8 +765,7 @@ class SkinSolver:
         hinge_moisture = 0.5 * (moisture[self.hinges[:, 2]] + moisture[self.hinges[:, 3]])
         stretch_alpha = p.compliance_at(edge_moisture, p.stretch_compliance_wet, p.stretch_compliance_dry) / h ** 2
         bend_alpha = p.compliance_at(hinge_moisture, p.bend_compliance_wet, p.bend_compliance_dry) / h ** 2
-        orientation = np.eye(3) if state.body_orientation is None else state.body_orientation
-        gravity = orientation.T @ np.array([0.0, 0.0, -p.gravity])
+        gravity = self.conditions.gravity_body
         k, query = self._kernels, self._boundary_query
         dr = k.dr
         stretch_alpha, bend_alpha = k.edge_values(stretch_alpha), k.hinge_values(bend_alpha)
