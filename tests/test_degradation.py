@@ -4,11 +4,12 @@ import numpy as np
 import pytest
 
 from decaysim.core.body import BodyState
-from decaysim.solvers.degradation import DAY, DegradationParams, HaemoglobinDegradation
+from decaysim.core.units import DAY
+from decaysim.solvers.degradation import DegradationParams, DegradationSolver
 
 
 def run(body, moisture, days, dt=DAY / 6, params=None):
-    solver = HaemoglobinDegradation(body, params=params)
+    solver = DegradationSolver(body, params=params)
     state = BodyState.at_rest(body)
     state.node_moisture = np.full(body.n_nodes, moisture)
     solver.initialise(state)

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from conftest import SHORT_SCENARIO as SHORT
 
-from decaysim.io.files import read_exr  # noqa: E402
 from decaysim.core.config import ConfigError  # noqa: E402
+from decaysim.io.files import read_exr  # noqa: E402
 from decaysim.pipeline.distributed import parse_param, render_distributed, sweep, toml_text  # noqa: E402
 from decaysim.pipeline.scenario import Scenario, run_scenario  # noqa: E402
 

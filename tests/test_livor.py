@@ -1,24 +1,19 @@
 """Livor mortis (F17 5.3): conservation, pooling, turning, blanching, fixation, oxygen, outputs."""
 
 import copy
+import dataclasses
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from decaysim.core.body import BodyState
-from decaysim.io.files import read_exr
-from decaysim.solvers.livor.solver import (
-    HOUR,
-    MINUTE,
-    LivorMortis,
-    LivorParams,
-    PressureSphere,
-    SupportPlane,
-    VesselTexture,
-    kelman_saturation,
-    texel_positions,
-)
+from decaysim.core.conditions import Conditions, PressureSphere, SupportPlane
+from decaysim.core.units import HOUR, MINUTE
+from decaysim.io.files import read_exr, write_exr
+from decaysim.optics.appearance.livor import livor_textures, texel_positions
+from decaysim.pipeline.timeline import advance
+from decaysim.solvers.livor import LivorParams, LivorSolver, VesselTexture, kelman_saturation
 
 GRAVITY = (-1.0, 0.0, 0.0)          # the blob lies on its side: blood pools at x < 0
 DT = LivorParams().time_step
@@ -28,6 +23,22 @@ SNAPSHOTS = {"2h": 2 * HOUR, "8h": 8 * HOUR, "12.5h": 12.5 * HOUR}
 # figures, so the turning and pressure tests see developed livor at the thesis' times (Fig. 34).
 # The package default is slower, calibrated to the forensic onset (visible after 20 min).
 THESIS = LivorParams(transport_rate=0.08 / MINUTE)
+
+
+def livor(body, gravity=GRAVITY, **options) -> LivorSolver:
+    """A livor solver under gravity ``gravity`` (world = body frame)."""
+    solver = LivorSolver(body, **options)
+    solver.set_conditions(Conditions(gravity_world=gravity))
+    return solver
+
+
+def run(solver, state, duration, **options):
+    advance([solver], state, duration, DT, **options)
+
+
+def with_changes(solver, **changes) -> Conditions:
+    """The solver's conditions with ``changes`` (e.g. pressures, rotation)."""
+    return dataclasses.replace(solver.conditions, **changes)
 
 
 def total(state):
@@ -40,13 +51,13 @@ def centroid(body, state):
 
 
 def boundary_saturation(solver, state):
-    return solver.node_fields(state)["haemoglobin_saturation"][solver.is_boundary]
+    return solver.diagnostics(state)["haemoglobin_saturation"][solver.is_boundary]
 
 
 @pytest.fixture(scope="module")
 def blob_run(blob_body):
     """A full run with the thesis' parameters to 12.5 h, checking the invariants at every step."""
-    solver = LivorMortis(blob_body, params=THESIS, gravity=GRAVITY)
+    solver = livor(blob_body, params=THESIS)
     state = BodyState.at_rest(blob_body)
     solver.initialise(state)
     initial = copy.deepcopy(state)
@@ -54,7 +65,7 @@ def blob_run(blob_body):
     worst = {"step_drift": 0.0, "min_h": 0.0, "overfill": 0.0, "bone": 0.0, "pressure_rise": 0.0,
              "mean_oxygen_rise": -np.inf}
     snaps, bone = {}, blob_body.node_is_bone
-    previous_oxygen = np.average(solver.node_fields(state)["oxygen_saturation"],
+    previous_oxygen = np.average(solver.diagnostics(state)["oxygen_saturation"],
                                  weights=state.node_haemoglobin + state.node_fixed_haemoglobin)
     while state.time < SNAPSHOTS["12.5h"] - 1e-6:
         before, pressure = total(state), state.node_oxygen_pressure.copy()
@@ -66,7 +77,7 @@ def blob_run(blob_body):
         worst["overfill"] = max(worst["overfill"], ((h + f - solver.capacity) / solver.capacity.max()).max())
         worst["bone"] = max(worst["bone"], np.abs(h[bone]).max(), np.abs(f[bone]).max())
         worst["pressure_rise"] = max(worst["pressure_rise"], (state.node_oxygen_pressure - pressure).max())
-        oxygen = np.average(solver.node_fields(state)["oxygen_saturation"], weights=h + f)
+        oxygen = np.average(solver.diagnostics(state)["oxygen_saturation"], weights=h + f)
         worst["mean_oxygen_rise"] = max(worst["mean_oxygen_rise"], oxygen - previous_oxygen)
         previous_oxygen = oxygen
         for name, t in SNAPSHOTS.items():
@@ -78,7 +89,7 @@ def blob_run(blob_body):
 
 def test_capacity_initialisation(blob_body):
     params = LivorParams()
-    solver = LivorMortis(blob_body, params=params)
+    solver = LivorSolver(blob_body, params=params)
     state = BodyState.at_rest(blob_body)
     solver.initialise(state)
     assert solver.capacity.sum() == pytest.approx(params.total_blood, rel=1e-12)        # 5.1
@@ -110,24 +121,23 @@ def test_early_livor_is_patchy(blob_body):
     The blob's 12 mm tets are three times coarser than the thesis' arm, and transport is per edge
     hop, so a transport rate of 0.01/min (within Table 5.1) gives the arm's pooling time.
     """
-    solver = LivorMortis(blob_body, params=LivorParams(transport_rate=0.01 / MINUTE),
-                         gravity=GRAVITY)
+    solver = livor(blob_body, params=LivorParams(transport_rate=0.01 / MINUTE))
     state = BodyState.at_rest(blob_body)
     solver.initialise(state)
     x = blob_body.tet_nodes[solver.is_boundary, 0]
     lower = x <= np.quantile(x, 1 / 3)
-    solver.advance(state, 30 * MINUTE)
+    run(solver, state, 30 * MINUTE)
     early = boundary_saturation(solver, state)[lower]
-    solver.advance(state, 5.5 * HOUR)
+    run(solver, state, 5.5 * HOUR)
     late = boundary_saturation(solver, state)[lower]
     assert early.var() > 4 * late.var()
     assert late.mean() > early.mean()
 
 
 def turned(solver, state, hours=3.0):
-    state = copy.deepcopy(state)
-    solver.rotate_body(state, TURN)
-    solver.advance(state, hours * HOUR)
+    state, still = copy.deepcopy(state), solver.conditions
+    run(solver, state, hours * HOUR, conditions=with_changes(solver, rotation=TURN))
+    solver.set_conditions(still)
     return state
 
 
@@ -152,13 +162,12 @@ def test_turning_before_during_and_after_fixation(blob_body, blob_run):
 
 
 def pressed_region(solver, state, finger):
-    solver.clear_pressure()
+    free = with_changes(solver, pressures=())
     baseline = copy.deepcopy(state)
-    solver.advance(baseline, 10 * MINUTE)
+    run(solver, baseline, 10 * MINUTE, conditions=free)
     pressed = copy.deepcopy(state)
-    solver.add_pressure(finger)
-    solver.advance(pressed, 10 * MINUTE)
-    solver.clear_pressure()
+    run(solver, pressed, 10 * MINUTE, conditions=with_changes(solver, pressures=(finger,)))
+    solver.set_conditions(free)
     return baseline, pressed
 
 
@@ -174,7 +183,7 @@ def test_pressure_blanches_before_fixation_only(blob_body, blob_run):
     inside = finger.distance(blob_body.tet_nodes) <= 0
     region = inside & solver.is_boundary
     assert region.sum() >= 3
-    saturation = lambda s: solver.node_fields(s)["haemoglobin_saturation"]     # noqa: E731
+    saturation = lambda s: solver.diagnostics(s)["haemoglobin_saturation"]     # noqa: E731
 
     baseline, pressed = pressed_region(solver, snaps["2h"], finger)
     assert saturation(pressed)[region].mean() < 0.5 * saturation(baseline)[region].mean()
@@ -193,13 +202,13 @@ def test_pressure_blanches_before_fixation_only(blob_body, blob_run):
 
 
 def test_support_plane_blanches_contact(blob_body):
-    solver = LivorMortis(blob_body, params=THESIS, gravity=GRAVITY)
+    solver = livor(blob_body, params=THESIS)
     state = BodyState.at_rest(blob_body)
     solver.initialise(state)
-    solver.add_pressure(SupportPlane(normal=(1.0, 0.0, 0.0), falloff=0.01, contact=0.004))
-    solver.advance(state, 2 * HOUR)
+    plane = SupportPlane(normal=(1.0, 0.0, 0.0), falloff=0.01, contact=0.004)
+    run(solver, state, 2 * HOUR, conditions=with_changes(solver, pressures=(plane,)))
     x = blob_body.tet_nodes[:, 0]
-    s = solver.node_fields(state)["haemoglobin_saturation"]
+    s = solver.diagnostics(state)["haemoglobin_saturation"]
     contact = solver.is_boundary & (x - x.min() <= 0.004)
     flank = solver.is_boundary & (x - x.min() > 0.015) & (x - x.min() < 0.03)
     assert contact.sum() >= 3
@@ -212,12 +221,12 @@ def test_oxygen_saturation_falls(blob_run):
     # The haemoglobin-weighted mean can only rise by blood moving between nodes of different
     # tension (the tension is per node, not carried with the blood): at most slightly.
     assert worst["mean_oxygen_rise"] < 2e-3
-    mean = [np.average(solver.node_fields(s)["oxygen_saturation"],
+    mean = [np.average(solver.diagnostics(s)["oxygen_saturation"],
                        weights=s.node_haemoglobin + s.node_fixed_haemoglobin)
             for s in (snaps["2h"], snaps["8h"])]
     assert mean[1] < 0.5 * mean[0]
-    o0 = solver.node_fields(initial)["oxygen_saturation"]
-    o12 = solver.node_fields(snaps["12.5h"])["oxygen_saturation"]
+    o0 = solver.diagnostics(initial)["oxygen_saturation"]
+    o12 = solver.diagnostics(snaps["12.5h"])["oxygen_saturation"]
     assert o0.max() > 0.2 and o12.max() == 0.0        # fully deoxygenated after 11.1 h
 
 
@@ -242,7 +251,7 @@ def test_parameter_validation(field, value):
 
 
 def test_event_validation(blob_body):
-    solver = LivorMortis(blob_body)
+    solver = LivorSolver(blob_body)
     state = BodyState.at_rest(blob_body)
     with pytest.raises(ValueError, match="initialise"):
         solver.step(state, DT)
@@ -250,11 +259,11 @@ def test_event_validation(blob_body):
     with pytest.raises(ValueError, match="dt = 600"):
         solver.step(state, 600.0)
     with pytest.raises(ValueError, match="rotation"):
-        solver.rotate_body(state, np.diag([1.0, 1.0, -1.0]))
+        Conditions(rotation=np.diag([1.0, 1.0, -1.0]))
     with pytest.raises(ValueError, match="no length"):
-        solver.set_gravity((0, 0, 0))
+        solver.set_conditions(Conditions(gravity_world=(0, 0, 0)))
     with pytest.raises(ValueError, match="pressure mask"):
-        solver.set_pressure_mask(np.full((8, 8), 2.0))
+        Conditions(pressure_mask=np.full((8, 8), 2.0))
     with pytest.raises(ValueError, match="feature_size"):
         VesselTexture(feature_size=0.0)
 
@@ -266,11 +275,11 @@ def test_vessel_texture_scales_with_world_size(blob_body):
     values = small(points)
     assert values.min() >= 0.4 and values.max() <= 1.0 and values.std() > 0.05
     # Modulated boundary capacity still conserves haemoglobin and respects the bounds.
-    solver = LivorMortis(blob_body, vessel_texture=small, gravity=GRAVITY)
+    solver = livor(blob_body, vessel_texture=small)
     state = BodyState.at_rest(blob_body)
     solver.initialise(state)
     start = total(state)
-    solver.advance(state, HOUR)
+    run(solver, state, HOUR)
     assert abs(total(state) - start) < 1e-9 * start
     assert np.all(state.node_haemoglobin <= solver.available * (1 + 1e-9) + 1e-15)
 
@@ -293,12 +302,12 @@ def arm_belt(arm_body):
     mask = ((edge_distance <= 0) & op.padded).astype(float)
     results = []
     for belt in (None, mask):
-        solver = LivorMortis(arm_body, gravity=down)
+        solver = LivorSolver(arm_body)
+        solver.set_conditions(Conditions(gravity_world=down, pressure_mask=belt))
         state = BodyState.at_rest(arm_body)
         solver.initialise(state)
-        solver.set_pressure_mask(belt)
-        solver.advance(state, 2 * HOUR)
-        results.append((solver, state, solver.textures(state, resolution)))
+        run(solver, state, 2 * HOUR)
+        results.append((solver, state, livor_textures(solver, state, resolution)))
     return results, edge_distance, op
 
 
@@ -329,14 +338,12 @@ def test_belt_mask_edge_is_sharper_than_tets(arm_body, arm_belt):
 
 def test_textures_and_exr_round_trip(arm_body, arm_belt, tmp_path):
     (solver, state, _), _ = arm_belt[0]
-    textures = solver.textures(state, 128)
+    textures = livor_textures(solver, state, 128)
     assert set(textures) == {"haemoglobin_saturation", "oxygen_saturation", "fixed_fraction"}
     for image in textures.values():
         assert image.shape == (128, 128) and image.min() >= 0 and image.max() <= 1
-    skin = solver.skin_fields(state)["haemoglobin_saturation"]
-    assert skin.shape == (len(arm_body.skin.vertices),)
     path = tmp_path / "livor.exr"
-    solver.write_textures(state, path, 128)
+    write_exr(path, textures)
     back = read_exr(path)
     assert set(back) == set(textures)
     for name, image in textures.items():

@@ -6,8 +6,9 @@ from conftest import ellipsoid
 from scipy.optimize import brentq
 
 from decaysim.core.body import BodyState, LayeredBody
+from decaysim.core.units import DAY
 from decaysim.geometry.meshing import MeshingParams, tetrahedralize_layers
-from decaysim.solvers.moisture import DAY, MoistureDiffusion, MoistureParams, TissueWater
+from decaysim.solvers.moisture import MoistureParams, MoistureSolver, TissueWater
 
 PHI_E = 0.05
 BIOT = 2.0
@@ -31,7 +32,7 @@ def sphere_run():
     radius = (3.0 * body.tet_volumes.sum() / (4.0 * np.pi)) ** (1.0 / 3.0)  # volume-equivalent
     params = MoistureParams(tissue=TissueWater(water_mass_fraction=0.0), equilibrium_moisture=PHI_E,
                             diffusivity=D, moisture_exponent=0.0, mass_transfer=BIOT * D / radius)
-    solver = MoistureDiffusion(body, params=params)
+    solver = MoistureSolver(body, params=params)
     state = BodyState.at_rest(body)
     solver.initialise(state)
     tau = radius ** 2 / D
@@ -40,7 +41,7 @@ def sphere_run():
         while state.time < fourier * tau * (1 - 1e-9):
             solver.step(state, 0.002 * tau)
             state.time += 0.002 * tau
-            evaporated += solver.last_evaporation
+            evaporated += solver.last_stats["evaporation"]
             assert PHI_E - 1e-12 <= state.node_moisture.min() <= state.node_moisture.max() <= 1 + 1e-12
         snapshots.append((state.time / tau, state.node_moisture.copy()))
     r = np.linalg.norm(body.tet_nodes - body.tet_nodes.mean(axis=0), axis=1) / radius
@@ -64,7 +65,7 @@ def test_moisture_lost_equals_boundary_flux(sphere_run):
 
 def test_bounds_and_bones_with_moisture_dependent_diffusion(blob_body):
     params = MoistureParams()
-    solver = MoistureDiffusion(blob_body, params=params)
+    solver = MoistureSolver(blob_body, params=params)
     state = BodyState.at_rest(blob_body)
     solver.initialise(state)
     bone = blob_body.node_is_bone
@@ -79,7 +80,7 @@ def test_bounds_and_bones_with_moisture_dependent_diffusion(blob_body):
 
 
 def test_fingers_dry_first(arm_body):
-    solver = MoistureDiffusion(arm_body)
+    solver = MoistureSolver(arm_body)
     state = BodyState.at_rest(arm_body)
     solver.initialise(state)
     x = arm_body.tet_nodes[:, 0]

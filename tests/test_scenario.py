@@ -13,8 +13,8 @@ import pytest
 from conftest import SHORT_SCENARIO as SHORT
 
 from decaysim.core.body import BodyState, LayeredBody
-from decaysim.io.files import CheckpointError, load_checkpoint, read_exr, save_checkpoint
 from decaysim.core.config import ConfigError
+from decaysim.io.files import CheckpointError, load_checkpoint, read_exr, save_checkpoint
 from decaysim.pipeline.scenario import Scenario, run_scenario
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"

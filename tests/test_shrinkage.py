@@ -4,14 +4,20 @@ import numpy as np
 import pytest
 
 from decaysim.core.body import BodyState
-from decaysim.geometry.meshing import tet_signed_volumes
-from decaysim.solvers.moisture import DAY, MoistureDiffusion
-from decaysim.solvers.shrinkage import Shrinkage, ShrinkageParams, determinant, rotation_update
+from decaysim.core.units import DAY
+from decaysim.geometry.tets import tet_signed_volumes
+from decaysim.solvers.moisture import MoistureSolver
+from decaysim.solvers.shrinkage import (
+    ShrinkageParams,
+    ShrinkageSolver,
+    determinant,
+    rotation_update,
+)
 
 
 @pytest.fixture(scope="module")
 def arm_run(arm_body):
-    moisture, shrinkage = MoistureDiffusion(arm_body), Shrinkage(arm_body)
+    moisture, shrinkage = MoistureSolver(arm_body), ShrinkageSolver(arm_body)
     state = BodyState.at_rest(arm_body)
     moisture.initialise(state)
     shrinkage.initialise(state)

@@ -4,12 +4,15 @@ import igl
 import numpy as np
 import pytest
 
-from decaysim.core.body import BodyState, LayeredBody, boundary_faces
-from decaysim.geometry.meshing import TetMesh, tet_signed_volumes
+from decaysim.core.body import BodyState, LayeredBody
+from decaysim.core.units import DAY
+from decaysim.geometry.meshing import TetMesh
 from decaysim.geometry.surface import SurfaceMesh
-from decaysim.solvers.moisture import DAY, MoistureDiffusion
-from decaysim.solvers.shrinkage import Shrinkage
-from decaysim.solvers.skin.solver import SkinParams, SkinSolver, dihedral_angle, skin_hinges
+from decaysim.geometry.tets import boundary_faces, tet_signed_volumes
+from decaysim.solvers.moisture import MoistureSolver
+from decaysim.solvers.shrinkage import ShrinkageSolver
+from decaysim.solvers.skin import SkinParams, SkinSolver
+from decaysim.solvers.skin.constraints import dihedral_angle, skin_hinges
 
 DAYS, SKIN_STEPS = 12, 3    # 2-day process steps; skin PBD steps per process step
 
@@ -33,7 +36,7 @@ def penetration(body, state):
 
 
 def run(body, params, days=DAYS):
-    moisture, shrinkage, skin = MoistureDiffusion(body), Shrinkage(body), SkinSolver(body, params=params)
+    moisture, shrinkage, skin = MoistureSolver(body), ShrinkageSolver(body), SkinSolver(body, params=params)
     state = BodyState.at_rest(body)
     moisture.initialise(state)
     shrinkage.initialise(state)

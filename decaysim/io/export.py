@@ -48,10 +48,10 @@ from pathlib import Path
 import numpy as np
 
 from decaysim.core.body import LayeredBody
+from decaysim.core.units import DAY
 from decaysim.geometry.surface import vertex_normals
 from decaysim.render.scene import DEFAULT_SKIN_RGB
 
-DAY = 86400.0
 # Fields baked as false colour when the caller names none: the first one the last step's EXR has.
 DEFAULT_FIELDS = ("haemoglobin_saturation", "moisture")
 # Matplotlib colour map of false-colour bakes (perceptually uniform, sRGB encoded): dark blue

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from decaysim.core.conditions import Conditions, rotation_matrix
 from decaysim.core.config import (
     REQUIRED,
     ConfigError,
@@ -27,17 +28,18 @@ from decaysim.core.config import (
     build_params,
     load_toml,
 )
-from decaysim.pipeline.timeline import HOUR, Conditions, Event, Phase, Timeline, rotation_matrix
+from decaysim.core.units import HOUR
+from decaysim.pipeline.timeline import Event, Phase, Timeline
 
 VECTOR = dict(kind=list, length=3)
 
 # Process name -> the solvers it steps, in order: (module, class, params class, params key).
 PROCESSES = {
-    "livor": [("decaysim.solvers.livor.solver", "LivorMortis", "LivorParams", None)],
-    "mummification": [("decaysim.solvers.moisture", "MoistureDiffusion", "MoistureParams", "moisture"),
-                      ("decaysim.solvers.shrinkage", "Shrinkage", "ShrinkageParams", "shrinkage"),
-                      ("decaysim.solvers.skin.solver", "SkinSolver", "SkinParams", "skin"),
-                      ("decaysim.solvers.degradation", "HaemoglobinDegradation", "DegradationParams",
+    "livor": [("decaysim.solvers.livor", "LivorSolver", "LivorParams", None)],
+    "mummification": [("decaysim.solvers.moisture", "MoistureSolver", "MoistureParams", "moisture"),
+                      ("decaysim.solvers.shrinkage", "ShrinkageSolver", "ShrinkageParams", "shrinkage"),
+                      ("decaysim.solvers.skin", "SkinSolver", "SkinParams", "skin"),
+                      ("decaysim.solvers.degradation", "DegradationSolver", "DegradationParams",
                        "degradation")],
     "weathering": [("decaysim.solvers.weathering.solver", "WeatheringSolver", "WeatheringParams", None)],
 }
@@ -211,6 +213,7 @@ def write_outputs(folder: Path, step: int, state, body, timeline: Timeline, reso
     to the skin through the tracking points and rasterised into the UV atlas.
     """
     from decaysim.io.files import atomic_savez, write_exr, write_ply
+    from decaysim.optics.appearance.livor import solver_textures
 
     phase_index = timeline.locate(min(step, timeline.total_steps) - 1)[0]
     phase = timeline.phases[phase_index]
@@ -219,10 +222,9 @@ def write_outputs(folder: Path, step: int, state, body, timeline: Timeline, reso
     textures = {}
     # Derived fields of every process run so far (livor's saturations stay visible while drying).
     for process in [p for ph in timeline.phases[:phase_index + 1] for p in ph.processes]:
-        if hasattr(process, "node_fields"):
-            node_fields.update(process.node_fields(state))
-        if hasattr(process, "textures") and body.skin.has_uv:
-            textures.update(process.textures(state, resolution))
+        node_fields.update(process.diagnostics(state))
+        if body.skin.has_uv:
+            textures.update(solver_textures(process, state, resolution))
     skin_fields = {k: body.node_to_skin @ v for k, v in node_fields.items()}
     if body.skin.has_uv:
         operator = body.texture_operator(resolution)

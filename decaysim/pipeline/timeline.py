@@ -9,41 +9,13 @@ need to hold only the :class:`~decaysim.body.BodyState` and the step index.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 
-HOUR = 3600.0
-
-
-def rotation_matrix(axis, angle_deg: float) -> np.ndarray:
-    """(3, 3) rotation by ``angle_deg`` [deg] about ``axis`` (right-handed, Rodrigues)."""
-    axis = np.asarray(axis, dtype=np.float64)
-    axis = axis / np.linalg.norm(axis)
-    a = np.radians(angle_deg)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * (k @ k)
-
-
-@dataclass(frozen=True)
-class Conditions:
-    """How the body lies at one time.
-
-    Attributes:
-        rotation: (3, 3) body-to-world rotation.
-        gravity_world: (3,) gravitational acceleration in the world frame [m/s^2].
-        pressures: objects pressing on the body now (:mod:`decaysim.solvers.livor` pressure
-            spheres in the body frame, support planes in the world frame).
-    """
-
-    rotation: np.ndarray
-    gravity_world: np.ndarray
-    pressures: tuple = ()
-
-    @property
-    def gravity_body(self) -> np.ndarray:
-        """(3,) gravity expressed in the body (rest) frame [m/s^2]."""
-        return self.rotation.T @ self.gravity_world
+from decaysim.core.conditions import Conditions, PressureSphere, SupportPlane, rotation_matrix
+from decaysim.solvers.base import Solver
 
 
 @dataclass(frozen=True)
@@ -60,8 +32,6 @@ class Event:
 
 def conditions_at(time: float, events: list[Event], initial: Conditions) -> Conditions:
     """The conditions after every event with ``event.time <= time``, in order."""
-    from decaysim.solvers.livor.solver import PressureSphere, SupportPlane
-
     rotation, pressures = initial.rotation, list(initial.pressures)
     for event in sorted(events, key=lambda e: e.time):
         if event.time > time:
@@ -80,7 +50,7 @@ def conditions_at(time: float, events: list[Event], initial: Conditions) -> Cond
             pressures = [o for o in pressures if not isinstance(o, SupportPlane)]
         else:
             raise ValueError(f"unknown event action {event.action!r}")
-    return Conditions(rotation, initial.gravity_world, tuple(pressures))
+    return dataclasses.replace(initial, rotation=rotation, pressures=tuple(pressures))
 
 
 @dataclass
@@ -89,8 +59,7 @@ class Phase:
 
     Attributes:
         name: e.g. ``livor`` or ``mummification``.
-        processes: solvers with ``initialise(state)``, ``step(state, dt)`` and optionally
-            ``set_conditions(conditions)``, stepped in order each step.
+        processes: :class:`~decaysim.solvers.base.Solver` instances, stepped in order.
         duration: phase length [s].
         dt: time step [s].
     """
@@ -99,6 +68,12 @@ class Phase:
     processes: list
     duration: float
     dt: float
+
+    def __post_init__(self):
+        for process in self.processes:
+            if not isinstance(process, Solver):
+                raise TypeError(f"phase {self.name!r}: {type(process).__name__} does not "
+                                "implement the Solver protocol (decaysim.solvers.base)")
 
     @property
     def steps(self) -> int:
@@ -148,9 +123,10 @@ class Timeline:
             progress=None) -> int:
         """Advance ``state`` from ``start_step`` to ``stop_step`` (default: the end).
 
-        Each process is initialised at the first step of its phase (``initialise`` must leave
-        fields that earlier phases set untouched where it reads them). ``on_step(step, state)``
-        is called after every completed global step. Returns the step reached.
+        Each process is initialised at the first step of its phase (``initialise`` fills only
+        missing fields, so earlier phases' fields carry over) and receives the conditions of
+        the current time before each step. ``on_step(step, state)`` is called after every
+        completed global step. Returns the step reached.
         """
         stop = self.total_steps if stop_step is None else min(stop_step, self.total_steps)
         step = start_step
@@ -162,8 +138,7 @@ class Timeline:
             conditions = conditions_at(state.time, self.events, self.initial)
             state.body_orientation = conditions.rotation
             for process in phase.processes:
-                if hasattr(process, "set_conditions"):
-                    process.set_conditions(conditions)
+                process.set_conditions(conditions)
                 process.step(state, phase.dt)
             step += 1
             state.time = self.step_time(step)
@@ -172,3 +147,21 @@ class Timeline:
             if on_step is not None:
                 on_step(step, state)
         return step
+
+
+def advance(solvers, state, duration: float, dt: float, *, conditions: Conditions | None = None,
+            on_step=None) -> None:
+    """Step ``solvers`` (in order) for ``round(duration / dt)`` steps of ``dt`` [s] under fixed
+    ``conditions`` (default: each solver keeps its own), advancing ``state.time``.
+
+    The timeline's inner loop without phases or events, for experiments and benchmarks;
+    ``on_step(state)`` is called after every step.
+    """
+    for _ in range(int(round(duration / dt))):
+        for solver in solvers:
+            if conditions is not None:
+                solver.set_conditions(conditions)
+            solver.step(state, dt)
+        state.time += dt
+        if on_step is not None:
+            on_step(state)

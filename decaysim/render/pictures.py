@@ -7,9 +7,8 @@ from pathlib import Path
 import numpy as np
 
 from decaysim.core.body import LayeredBody
+from decaysim.core.units import DAY
 from decaysim.io.files import read_exr
-
-DAY = 86400.0
 
 
 def load_run(run_dir: str | Path) -> tuple[Path, dict, LayeredBody]:
@@ -136,7 +135,7 @@ def time_series(run_dir: str | Path) -> dict[str, np.ndarray]:
     left [1], flesh volume ratio [1] and methaemoglobin fraction [1]; NaN where a quantity is
     not simulated at that step."""
     run_dir, manifest, body = load_run(run_dir)
-    from decaysim.geometry.meshing import tet_signed_volumes
+    from decaysim.geometry.tets import tet_signed_volumes
 
     flesh = ~body.tet_is_bone
     rest_volume = body.tet_volumes[flesh].sum()

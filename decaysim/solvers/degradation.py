@@ -22,8 +22,8 @@ from typing import ClassVar
 import numpy as np
 
 from decaysim.core.config import check_range, validate_ranges
-
-DAY = 86400.0
+from decaysim.core.units import DAY
+from decaysim.solvers.base import Solver
 
 
 @dataclass(frozen=True)
@@ -55,13 +55,16 @@ class DegradationParams:
         validate_ranges(self)
 
 
-class HaemoglobinDegradation:
+class DegradationSolver(Solver):
     """Methaemoglobin and sulfhaemoglobin fractions of the blood per node (see module docstring).
 
     Reads ``state.node_moisture`` [1] (treated as phi_0 when absent); reads and writes
     ``state.node_methaemoglobin_fraction`` and ``state.node_sulfhaemoglobin_fraction`` (n,)
-    [1, fractions of the haemoglobin]; bone nodes carry none. Does not advance ``state.time``.
+    [1, fractions of the haemoglobin]; bone nodes carry none.
     """
+
+    reads = ("node_moisture", "node_methaemoglobin_fraction", "node_sulfhaemoglobin_fraction")
+    writes = ("node_methaemoglobin_fraction", "node_sulfhaemoglobin_fraction")
 
     def __init__(self, body, *, params: DegradationParams | None = None):
         self.body = body
@@ -86,8 +89,7 @@ class HaemoglobinDegradation:
     def step(self, state, dt: float) -> None:
         """Advance the fractions by ``dt`` [s] (exact for the step's rates)."""
         check_range("dt", dt, 0.0, 365 * DAY, "s", low_inclusive=False)
-        if state.node_methaemoglobin_fraction is None:
-            raise ValueError("state has no degradation fields: call initialise(state) first")
+        self.require(state, "node_methaemoglobin_fraction", "node_sulfhaemoglobin_fraction")
         moisture = (state.node_moisture if state.node_moisture is not None
                     else np.full(self.body.n_nodes, self.params.initial_moisture))
         k_m, k_s = self.rates(moisture)

@@ -40,10 +40,10 @@ from typing import ClassVar
 import numpy as np
 import scipy.sparse as sp
 
-from decaysim.core.body import TET_EDGES, TET_FACES
 from decaysim.core.config import check_range, validate_ranges
-
-DAY = 86400.0
+from decaysim.core.units import DAY
+from decaysim.geometry.tets import TET_EDGES, TET_FACES
+from decaysim.solvers.base import Solver
 
 
 @dataclass(frozen=True)
@@ -227,19 +227,21 @@ class TetLaplacianAssembly:
         return self.matrix(self.data(self.edge_weights(coefficient)))
 
 
-class MoistureDiffusion:
+class MoistureSolver(Solver):
     """FEM moisture diffusion with evaporation (F17 6.4.2-6.4.3, eqs. 6.41-6.61).
 
-    Reads and writes ``state.node_moisture`` (n,) [1, fraction of saturation; 0 on bone] and
-    ``state.node_moisture_rate`` [1/s] (warm start of the next solve); the caller advances
-    ``state.time``. After each :meth:`step`, :attr:`last_evaporation` holds the
-    moisture that left through the surface in that step [m^3 of rest volume at saturation] and
-    :attr:`last_iterations` the CG iteration count.
+    Reads and writes ``state.node_moisture`` [1, fraction of saturation; 0 on bone], shape (n,),
+    and ``state.node_moisture_rate`` [1/s], shape (n,) (warm start of the next solve). After
+    each :meth:`step`, :attr:`last_stats` holds ``evaporation``, the moisture that left through
+    the surface in that step [m^3 of rest volume at saturation], and ``cg_iterations``.
 
     Args:
         body: the :class:`~decaysim.body.LayeredBody`.
         params: :class:`MoistureParams`.
     """
+
+    reads = ("node_moisture", "node_moisture_rate")
+    writes = ("node_moisture", "node_moisture_rate")
 
     def __init__(self, body, *, params: MoistureParams | None = None):
         self.body = body
@@ -264,15 +266,16 @@ class MoistureDiffusion:
             shape=(n, len(self.faces)))
         self.tet_mean = averaging_operator(self.tets, n)
         self.face_mean = averaging_operator(self.faces, n)
-        self.last_evaporation = 0.0
-        self.last_iterations = 0
+        self._iterations = 0
 
     def initialise(self, state) -> None:
-        """Fresh tissue: phi_0 on flesh nodes, 0 on bone nodes."""
-        phi = np.zeros(self.body.n_nodes)
-        phi[self.flesh_nodes] = self.params.tissue.initial_moisture
-        state.node_moisture = phi
-        state.node_moisture_rate = np.zeros_like(phi)
+        """Fresh tissue where missing: phi_0 on flesh nodes, 0 on bone nodes; rate 0."""
+        if state.node_moisture is None:
+            phi = np.zeros(self.body.n_nodes)
+            phi[self.flesh_nodes] = self.params.tissue.initial_moisture
+            state.node_moisture = phi
+        if state.node_moisture_rate is None:
+            state.node_moisture_rate = np.zeros(self.body.n_nodes)
 
     def moisture_volume(self, state) -> float:
         """Total moisture of the flesh [m^3 of rest volume at saturation]: sum of M phi."""
@@ -287,11 +290,10 @@ class MoistureDiffusion:
     def step(self, state, dt: float) -> None:
         """Advance the moisture by one implicit Euler step of ``dt`` [s] (6.58)."""
         check_range("dt", dt, 0.0, 30 * DAY, "s", low_inclusive=False)
-        if state.node_moisture is None:
-            raise ValueError("state has no moisture: call MoistureDiffusion.initialise(state) first")
+        self.require(state, "node_moisture")
         p = self.params
         phi = state.node_moisture[self.flesh_nodes]
-        self.last_iterations = 0
+        self._iterations = 0
         phi_tet = self.tet_mean @ phi
         coefficient = p.diffusion(phi_tet) * p.tissue.volume_ratio(phi_tet) ** (1.0 / 3.0)
         h = self.boundary_coefficient(phi)
@@ -305,7 +307,9 @@ class MoistureDiffusion:
         if not (p.equilibrium_moisture <= new.min() and new.max() <= p.tissue.initial_moisture):
             low = self._solve(np.minimum(weights, 0.0), h, b, dt, new)
             new = self._flux_correct(low, new, weights, dt)
-        self.last_evaporation = float(dt * (h @ (low - p.equilibrium_moisture)))
+        self.__dict__["_last_stats"] = {
+            "evaporation": float(dt * (h @ (low - p.equilibrium_moisture))),
+            "cg_iterations": self._iterations}
         state.node_moisture = state.node_moisture.copy()
         state.node_moisture[self.flesh_nodes] = new
         state.node_moisture_rate = np.zeros(self.body.n_nodes)
@@ -318,7 +322,7 @@ class MoistureDiffusion:
         data[self.assembly.diagonal] += self.capacity + dt * h
         phi, iterations = conjugate_gradient(self.assembly.matrix(data), b, guess,
                                              1.0 / data[self.assembly.diagonal], self.params.tolerance)
-        self.last_iterations += iterations
+        self._iterations += iterations
         return phi
 
     def _flux_correct(self, low: np.ndarray, high: np.ndarray, weights: np.ndarray,

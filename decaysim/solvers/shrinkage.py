@@ -1,4 +1,4 @@
-"""Shrinkage of the flesh volume as it loses water (F17 6.5, DESIGN 3.2).
+"""ShrinkageSolver of the flesh volume as it loses water (F17 6.5, DESIGN 3.2).
 
 The moisture sets a volumetric shrinkage coefficient ``S_v`` per tet (6.94-6.97, with the
 porosity at 0, :class:`~decaysim.solvers.moisture.TissueWater`) and with it a shrinkage strain
@@ -34,6 +34,7 @@ from scipy.sparse.linalg import splu
 
 from decaysim.core.config import validate_ranges
 from decaysim.render.backend import drjit
+from decaysim.solvers.base import Solver
 from decaysim.solvers.jit_arrays import floats, uints
 from decaysim.solvers.moisture import TetLaplacianAssembly, TissueWater, averaging_operator
 
@@ -204,18 +205,21 @@ class _FleshKernels:
         return list(dr.while_loop((U(start), *total), lambda j, *_: j < end, body)[1:])
 
 
-class Shrinkage:
+class ShrinkageSolver(Solver):
     """Quasi-static shrinkage of the flesh from its moisture loss (F17 6.5.2-6.5.4, 6.94-6.101).
 
-    Reads ``state.node_moisture`` (n,) [1], ``state.node_position`` (n, 3) [m] (``None``: the
-    rest positions) and ``state.tet_rotation`` (m, 3, 3) [1]; writes ``node_position`` and
-    ``tet_rotation`` (the warm start of the next polar decompositions, so a resumed run is
-    identical). Does not advance ``state.time``.
+    Reads ``state.node_moisture`` [1], shape (n,), ``state.node_position`` [m], shape (n, 3)
+    (``None``: the rest positions) and ``state.tet_rotation`` [1], shape (m, 3, 3); writes
+    ``node_position`` and ``tet_rotation`` (the warm start of the next polar decompositions, so
+    a resumed run is identical).
 
     Args:
         body: the :class:`~decaysim.body.LayeredBody`.
         params: :class:`ShrinkageParams`.
     """
+
+    reads = ("node_moisture", "node_position", "tet_rotation")
+    writes = ("node_position", "tet_rotation")
 
     def __init__(self, body, *, params: ShrinkageParams | None = None):
         self.body = body
@@ -274,17 +278,14 @@ class Shrinkage:
         volume = [dr.select(upright, f * shrink, s) for f, s in zip(F, shape)]
         return [(s + w_v * v) / (1.0 + w_v) for s, v in zip(shape, volume)]
 
-    def step(self, state, dt: float | None = None) -> None:
+    def step(self, state, dt: float) -> None:
         """Move ``state.node_position`` towards the equilibrium for the current moisture.
 
         Each local-global iteration is one Dr.Jit kernel over the tets (F, its rotation and
         the targets), one per node (the right-hand side) and one SuperLU solve.
-        ``dt`` is accepted for the common solver interface; the equilibrium does not depend on it.
+        The equilibrium does not depend on the process step ``dt`` [s].
         """
-        if state.node_moisture is None:
-            raise ValueError("state has no moisture: initialise it with MoistureDiffusion first")
-        if state.tet_rotation is None:
-            raise ValueError("state has no tet rotations: call Shrinkage.initialise(state) first")
+        self.require(state, "node_moisture", "tet_rotation")
         dr, k = drjit(), self._kernels
         x = (self.body.tet_nodes if state.node_position is None else state.node_position).copy()
         ratio = self.target_volume_ratio(state)

@@ -14,7 +14,8 @@ import time
 import numpy as np
 
 from decaysim.core.body import BodyState
-from decaysim.solvers.livor.solver import LivorMortis, LivorParams
+from decaysim.core.conditions import Conditions
+from decaysim.solvers.livor import LivorParams, LivorSolver
 
 THESIS_STEP_MS = 59.0  # F17 Table 5.3, arm model (29k nodes), i7 3.4 GHz + GTX 760
 
@@ -36,7 +37,7 @@ def _interleaved_median_ms(fns, repeats: int) -> list[float]:
 
 
 def bench_livor(body, steps: int = 60, params: LivorParams | None = None) -> dict:
-    """Median step time [ms] of :class:`LivorMortis` on ``body`` and of the streaming floor.
+    """Median step time [ms] of :class:`LivorSolver` on ``body`` and of the streaming floor.
 
     The step is timed during fixation (gravity transport, press-out check, leak and oxygen all
     active: the most expensive phase); ``step_ms_before_fixation`` times the pooling phase.
@@ -46,7 +47,8 @@ def bench_livor(body, steps: int = 60, params: LivorParams | None = None) -> dic
     if steps < 50:
         raise ValueError(f"steps must be >= 50 for a stable median, got {steps}")
     params = params if params is not None else LivorParams()
-    solver = LivorMortis(body, params=params, gravity=(-1.0, 0.0, 0.0))
+    solver = LivorSolver(body, params=params)
+    solver.set_conditions(Conditions(gravity_world=(-1.0, 0.0, 0.0)))
     state = BodyState.at_rest(body)
     solver.initialise(state)
     dt = params.time_step

@@ -7,8 +7,9 @@ import time
 import numpy as np
 
 from decaysim.core.body import BodyState
-from decaysim.solvers.moisture import DAY, MoistureDiffusion
-from decaysim.solvers.shrinkage import Shrinkage
+from decaysim.core.units import DAY
+from decaysim.solvers.moisture import MoistureSolver
+from decaysim.solvers.shrinkage import ShrinkageSolver
 from decaysim.solvers.skin.solver import SkinSolver
 
 THESIS_MS = {"moisture": 372.0, "volume": 2563.0, "skin": 173.0}
@@ -29,7 +30,7 @@ def bench_mummify(body, steps: int = 20, dt: float = DAY / 6, warmup_days: float
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
-    moisture, shrinkage, skin = MoistureDiffusion(body), Shrinkage(body), SkinSolver(body)
+    moisture, shrinkage, skin = MoistureSolver(body), ShrinkageSolver(body), SkinSolver(body)
     state = BodyState.at_rest(body)
     moisture.initialise(state)
     shrinkage.initialise(state)
@@ -48,7 +49,7 @@ def bench_mummify(body, steps: int = 20, dt: float = DAY / 6, warmup_days: float
         "skin_triangles": int(len(body.skin.faces)),
         "steps": int(steps),
         "moisture_step_ms": float(np.median(timings[:, 0])),
-        "moisture_cg_iterations": int(moisture.last_iterations),
+        "moisture_cg_iterations": int(moisture.last_stats["cg_iterations"]),
         "volume_step_ms": float(np.median(timings[:, 1])),
         "volume_iterations": int(shrinkage.params.iterations),
         "skin_step_ms": float(np.median(timings[:, 2])),

@@ -33,7 +33,7 @@ from decaysim.analysis.validation.common import (
     hue_angle,
     save_figure,
 )
-from decaysim.solvers.livor.solver import HOUR, MINUTE
+from decaysim.core.units import HOUR, MINUTE
 
 VISIBLE_RANGE_S = (20 * MINUTE, 2 * HOUR)
 """Forensic onset of visible livor [s] (Madea 2016; Saukko & Knight 2016)."""

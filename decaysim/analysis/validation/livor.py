@@ -14,6 +14,7 @@ quarter.
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import numpy as np
 
@@ -29,8 +30,10 @@ from decaysim.analysis.validation.common import (
     shared_body,
     skin_lab,
 )
-from decaysim.pipeline.timeline import rotation_matrix
-from decaysim.solvers.livor.solver import HOUR, MINUTE, LivorMortis, PressureSphere, unit
+from decaysim.core.conditions import Conditions, PressureSphere, rotation_matrix
+from decaysim.core.units import HOUR, MINUTE, unit
+from decaysim.pipeline.timeline import advance
+from decaysim.solvers.livor import LivorSolver
 
 REGION_QUANTILE = 0.25
 """Share of the skin's height range along gravity that makes the dependent (upper) region [1]."""
@@ -61,7 +64,7 @@ class LivorExperiment:
         scenario: a :class:`~decaysim.scenario.Scenario` whose first phase is ``livor``.
 
     Attributes:
-        body, solver: the body and its :class:`LivorMortis` (scenario parameters and gravity).
+        body, solver: the body and its :class:`LivorSolver` (scenario parameters and gravity).
         dt: time step [s]; duration: simulated time [s]; record_every: steps between snapshots.
         regions: (n_skin,) masks ``dependent`` and ``upper``.
         finger: the :class:`PressureSphere` of the press probes; ``pressed``: skin under it.
@@ -76,7 +79,10 @@ class LivorExperiment:
         b = scenario.config["body"]
         self.orientation = rotation_matrix(b["orientation_axis"], b["orientation_deg"])
         self.gravity = unit(scenario.config["environment"]["gravity"])
-        self.solver = LivorMortis(self.body, params=params, gravity=self.gravity)
+        self.conditions = Conditions(rotation=self.orientation,
+                                     gravity_world=scenario.config["environment"]["gravity"])
+        self.solver = LivorSolver(self.body, params=params)
+        self.solver.set_conditions(self.conditions)
         self.dt, self.duration = phase["dt_s"], phase["duration_h"] * HOUR
         self.record_every = scenario.config["output"]["every_steps"]
         g_body = self.orientation.T @ self.gravity
@@ -106,6 +112,7 @@ class LivorExperiment:
         rise, steps = -np.inf, int(round(self.duration / self.dt))
         for k in range(1, steps + 1):
             before = state.node_oxygen_pressure.copy()
+            self.solver.set_conditions(self.conditions)
             self.solver.step(state, self.dt)
             state.time += self.dt
             rise = max(rise, float((state.node_oxygen_pressure - before).max()))
@@ -147,8 +154,10 @@ class LivorExperiment:
 
     # ----------------------------------------------------------------- colours and probes
     def skin_fields(self, states) -> dict:
-        """Per-vertex livor fields (k, n_skin) of a list of states."""
-        per_state = [self.solver.skin_fields(s) for s in states]
+        """Per-vertex livor fields [1], shape (k, n_skin), of a list of states."""
+        to_skin = self.body.node_to_skin
+        per_state = [{name: to_skin @ value for name, value in self.solver.diagnostics(s).items()}
+                     for s in states]
         return {k: np.stack([f[k] for f in per_state]) for k in ("haemoglobin_saturation",
                                                                  "oxygen_saturation")}
 
@@ -163,12 +172,9 @@ class LivorExperiment:
         after the same time, and their CIEDE2000 ``dE00``.
         """
         free, pressed = self.at(hours), self.at(hours)
-        self.solver.advance(free, PRESS_DURATION, self.dt)
-        self.solver.add_pressure(self.finger)
-        try:
-            self.solver.advance(pressed, PRESS_DURATION, self.dt)
-        finally:
-            self.solver.clear_pressure()
+        finger = dataclasses.replace(self.conditions, pressures=(self.finger,))
+        advance([self.solver], free, PRESS_DURATION, self.dt, conditions=self.conditions)
+        advance([self.solver], pressed, PRESS_DURATION, self.dt, conditions=finger)
         lab = self.region_lab([free, pressed], {"pressed": self.pressed})["pressed"]
         return {"free": lab[0], "pressed": lab[1], "dE00": float(delta_e00(lab[0], lab[1]))}
 
@@ -181,9 +187,10 @@ class LivorExperiment:
         """
         turned, still = self.at(hours), self.at(hours)
         R = rotation_matrix(self.orientation @ self.long_axis, 180.0)
-        self.solver.rotate_body(turned, R)
-        self.solver.advance(turned, TURN_AFTER, self.dt)
-        self.solver.advance(still, TURN_AFTER, self.dt)
+        turned.body_orientation = R @ turned.body_orientation
+        after = dataclasses.replace(self.conditions, rotation=turned.body_orientation)
+        advance([self.solver], turned, TURN_AFTER, self.dt, conditions=after)
+        advance([self.solver], still, TURN_AFTER, self.dt, conditions=self.conditions)
         g_new = (R @ self.orientation).T @ self.gravity
         x, c = self.body.tet_nodes, self.solver.capacity
         centre = c @ x / c.sum()
@@ -204,7 +211,7 @@ def experiment(scenario_dir=None, name: str = "livor_lying") -> LivorExperiment:
 # --------------------------------------------------------------------------- metrics
 
 def _saturation(exp: LivorExperiment, hours: float, region: str) -> np.ndarray:
-    fields = exp.solver.skin_fields(exp.at(hours))["haemoglobin_saturation"]
+    fields = exp.skin_fields([exp.at(hours)])["haemoglobin_saturation"][0]
     return fields[exp.regions[region]]
 
 
@@ -221,7 +228,7 @@ def dependent_side(exp: LivorExperiment, out_dir=None) -> dict:
     skin = exp.body.skin.vertices @ exp.orientation.T
     along = skin @ (exp.orientation @ exp.long_axis)
     for ax, hours in zip(axes[0], (0.5, 6.0)):
-        s = exp.solver.skin_fields(exp.at(hours))["haemoglobin_saturation"]
+        s = exp.skin_fields([exp.at(hours)])["haemoglobin_saturation"][0]
         im = ax.scatter(along, skin @ -exp.gravity, c=s, s=3, cmap="magma", vmin=0, vmax=1)
         ax.set_title(f"skin (h+f)/c at {hours:g} h")
         ax.set_xlabel("along the arm [m]")
@@ -340,7 +347,7 @@ def blanching(exp: LivorExperiment, out_dir=None) -> list[dict]:
 def oxygen_falls(exp: LivorExperiment, out_dir=None) -> list[dict]:
     """No node regains oxygen; the blood is fully deoxygenated once fixed (F17 5.5.2)."""
     exp.run()
-    final = exp.solver.node_fields(exp.at(12.0))["oxygen_saturation"]
+    final = exp.solver.diagnostics(exp.at(12.0))["oxygen_saturation"]
     return [
         claim("livor.oxygen_never_rises",
               "oxygen saturation decreases over time: \"the gradual discolouration of blood filled "

@@ -30,7 +30,7 @@ from decaysim.analysis.validation.common import (
 )
 from decaysim.analysis.validation.livor import LivorExperiment
 from decaysim.core.body import BodyState
-from decaysim.solvers.moisture import DAY
+from decaysim.core.units import DAY
 
 FINGERS_X = 0.375
 """Fingers: rest x beyond this [m] (past the knuckles of the arm asset)."""
