@@ -6,7 +6,8 @@ import pytest
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from decaysim.assets.build import ASSET_NAMES, PRESETS, build_asset, triangle_min_angles
+from decaysim.assets.build import ASSET_NAMES, PRESETS, build_asset
+from decaysim.geometry.sdf import triangle_min_angles
 from decaysim.geometry.uv_atlas import chart_density, chart_overlaps, face_neighbours
 
 GUTTER = 4.0 / 1024

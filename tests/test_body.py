@@ -4,7 +4,8 @@ import igl
 import numpy as np
 import pytest
 
-from decaysim.core.body import BodyState, LayeredBody, barycentric_2d
+from decaysim.core.body import BodyState, LayeredBody
+from decaysim.geometry.raster import barycentric_2d
 
 
 def test_tracking_points_lie_on_the_boundary(blob_body):

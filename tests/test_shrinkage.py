@@ -26,7 +26,7 @@ def arm_run(arm_body):
     worst_bone, worst_det = 0.0, np.inf
     for _ in range(30):
         moisture.step(state, 2 * DAY)
-        shrinkage.step(state)
+        shrinkage.step(state, 2 * DAY)
         worst_bone = max(worst_bone, np.abs(state.node_position[bone] - arm_body.tet_nodes[bone]).max())
         worst_det = min(worst_det, determinant(shrinkage.deformation_gradients(state.node_position)).min())
     return dict(state=state, shrinkage=shrinkage, worst_bone=worst_bone / diagonal, worst_det=worst_det)

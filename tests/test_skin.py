@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from decaysim.core.body import BodyState, LayeredBody
+from decaysim.core.conditions import Conditions
 from decaysim.core.units import DAY
 from decaysim.geometry.meshing import TetMesh
 from decaysim.geometry.surface import SurfaceMesh
@@ -46,7 +47,7 @@ def run(body, params, days=DAYS):
     for _ in range(days):
         moisture.step(state, 2 * DAY)
         state.time += 2 * DAY
-        shrinkage.step(state)
+        shrinkage.step(state, 2 * DAY)
         for _ in range(SKIN_STEPS):
             skin.step(state, 2 * DAY / SKIN_STEPS)
         tracked = body.tracking_points(state.node_position)
@@ -153,12 +154,13 @@ def test_xpbd_stiffness_is_independent_of_iterations(arm_body):
 
     def relaxed_strain(iterations, compliance):
         params = SkinParams(iterations=iterations, stretch_compliance_wet=compliance,
-                            stretch_compliance_dry=compliance, gravity=0.0, tracking_stiffness=0.0)
+                            stretch_compliance_dry=compliance, tracking_stiffness=0.0)
         skin = SkinSolver(arm_body, params=params)
+        skin.set_conditions(Conditions(gravity_world=np.zeros(3)))
         state = BodyState.at_rest(arm_body)
         state.node_moisture = np.ones(arm_body.n_nodes)
         state.skin_vertex_position = arm_body.skin.vertices + noise
-        skin.step(state)
+        skin.step(state, 1.0)
         return np.abs(skin.edge_strain(state.skin_vertex_position)).mean()
 
     initial = np.abs(SkinSolver(arm_body).edge_strain(arm_body.skin.vertices + noise)).mean()
@@ -188,10 +190,10 @@ def test_resumed_solver_steps_identically(arm_body):
     state.node_moisture = np.full(arm_body.n_nodes, 0.5)
     state.node_position = arm_body.tet_nodes * 0.99 + 0.01 * arm_body.tet_nodes.mean(axis=0)
     first = SkinSolver(arm_body)
-    first.step(state)
+    first.step(state, 1.0)
     copy = BodyState.from_arrays({"time": state.time, **{k: v.copy() for k, v in state.arrays().items()}})
-    first.step(state)
-    SkinSolver(arm_body).step(copy)
+    first.step(state, 1.0)
+    SkinSolver(arm_body).step(copy, 1.0)
     assert np.array_equal(state.skin_vertex_position, copy.skin_vertex_position)
 
 

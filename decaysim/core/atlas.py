@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from decaysim.core.body import rasterize_uv
+from decaysim.geometry.raster import rasterize_uv
 from decaysim.geometry.surface import SurfaceMesh
 
 

@@ -18,15 +18,20 @@ import numpy as np
 import scipy.sparse as sp
 from scipy import ndimage
 
-from decaysim.geometry.meshing import TetMesh, tet_signed_volumes
-from decaysim.geometry.raster import texels_in_boxes
+from decaysim.geometry.meshing import TetMesh
+from decaysim.geometry.raster import rasterize_uv
 from decaysim.geometry.surface import SurfaceMesh
+from decaysim.geometry.tets import (
+    TET_EDGES,
+    TET_FACES,
+    barycentric,
+    boundary_faces,
+    dihedral_angles,
+    tet_signed_volumes,
+)
 from decaysim.io.files import atomic_savez
 
 BODY_FORMAT_VERSION = 1
-# Outward faces of a positively oriented tet (a, b, c, d).
-TET_FACES = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
-TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
 
 
 @dataclass(frozen=True, eq=False)
@@ -180,13 +185,6 @@ class LayeredBody:
         """Render vertices of the skin (split at UV seams), see :class:`surface.RenderLayout`."""
         return self.skin.render_layout()
 
-    @cached_property
-    def skin_to_render(self) -> sp.csr_matrix:
-        """(n_render, n_skin) copy of simulation-vertex fields onto render vertices."""
-        to_sim = self.render_layout.to_sim
-        return sp.csr_matrix((np.ones(len(to_sim)), (np.arange(len(to_sim)), to_sim)),
-                             shape=(len(to_sim), len(self.skin.vertices)))
-
     def texture_operator(self, resolution: int, padding: int = 4) -> "TextureOperator":
         """Rasterise skin-vertex fields into a ``resolution`` x ``resolution`` UV texture."""
         key = (resolution, padding)
@@ -269,72 +267,6 @@ class TextureOperator:
         image = np.asarray(image, dtype=np.float64)
         image[~self.padded.ravel()] = background
         return image.reshape((self.resolution, self.resolution) + np.shape(skin_field)[1:])
-
-
-def rasterize_uv(uv: np.ndarray, faces: np.ndarray, resolution: int):
-    """Texels whose centre lies in a UV triangle (each texel once).
-
-    Returns (texel index row-major with row 0 at v = 1, face index, (k, 3) barycentrics).
-    Vectorised: every (face, texel in its bounding box) candidate is tested at once.
-    """
-    # Texel space: x = u * R - 1/2, y = (1 - v) * R - 1/2, so texel (i, j) has centre (j, i).
-    pts = np.stack([uv[:, 0] * resolution - 0.5, (1.0 - uv[:, 1]) * resolution - 0.5], axis=1)
-    tri = pts[faces]
-    face, x, y = texels_in_boxes(tri.min(axis=1), tri.max(axis=1), resolution)
-    bary = barycentric_2d(np.stack([x, y], axis=1).astype(np.float64), tri[face])
-    inside = (bary >= -1e-9).all(axis=1)
-    texel = y[inside] * resolution + x[inside]
-    texel, first = np.unique(texel, return_index=True)
-    return texel, face[inside][first], np.clip(bary[inside][first], 0.0, 1.0)
-
-
-def barycentric_2d(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """(k, 3) barycentric coordinates of 2-D points ``p`` (k, 2) in triangles ``tri`` (k, 3, 2)."""
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    v0, v1, v2 = b - a, c - a, p - a
-    den = v0[:, 0] * v1[:, 1] - v1[:, 0] * v0[:, 1]
-    den = np.where(np.abs(den) > 1e-300, den, np.inf)
-    w1 = (v2[:, 0] * v1[:, 1] - v1[:, 0] * v2[:, 1]) / den
-    w2 = (v0[:, 0] * v2[:, 1] - v2[:, 0] * v0[:, 1]) / den
-    return np.stack([1.0 - w1 - w2, w1, w2], axis=1)
-
-
-def barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """(k, 3) barycentric coordinates of 3-D points ``p`` projected into triangles (a, b, c)."""
-    v0, v1, v2 = b - a, c - a, p - a
-    d00, d01, d11 = (np.einsum("ij,ij->i", x, y) for x, y in ((v0, v0), (v0, v1), (v1, v1)))
-    d20, d21 = np.einsum("ij,ij->i", v2, v0), np.einsum("ij,ij->i", v2, v1)
-    den = d00 * d11 - d01 * d01
-    w1 = (d11 * d20 - d01 * d21) / den
-    w2 = (d00 * d21 - d01 * d20) / den
-    return np.stack([1.0 - w1 - w2, w1, w2], axis=1)
-
-
-def boundary_faces(tets: np.ndarray) -> np.ndarray:
-    """(k, 3) faces that belong to exactly one tet, oriented outward (tets positively oriented)."""
-    faces = tets[:, TET_FACES].reshape(-1, 3)
-    _, inverse, counts = np.unique(np.sort(faces, axis=1), axis=0, return_inverse=True,
-                                   return_counts=True)
-    return faces[counts[inverse.ravel()] == 1]
-
-
-def dihedral_angles(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """(m, 6) interior dihedral angles [rad] of each tet at its six edges."""
-    p = nodes[tets]
-    # Outward normals of the four faces (face k is opposite to vertex 3 - k in TET_FACES order).
-    normals = []
-    for f in TET_FACES:
-        a, b, c = p[:, f[0]], p[:, f[1]], p[:, f[2]]
-        n = np.cross(b - a, c - a)
-        normals.append(n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300))
-    normals = np.stack(normals, axis=1)
-    face_sets = [set(f) for f in TET_FACES]
-    angles = []
-    for e in TET_EDGES:
-        f1, f2 = [k for k, s in enumerate(face_sets) if set(e) <= s]
-        cos = -np.einsum("ij,ij->i", normals[:, f1], normals[:, f2])
-        angles.append(np.arccos(np.clip(cos, -1.0, 1.0)))
-    return np.stack(angles, axis=1)
 
 
 @dataclass

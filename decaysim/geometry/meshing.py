@@ -23,6 +23,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from decaysim.geometry.surface import SurfaceMesh
+from decaysim.geometry.tets import tet_signed_volumes
 from decaysim.io.files import atomic_savez
 
 MESHING_CACHE_VERSION = 1
@@ -275,12 +276,6 @@ def _input_hash(volume: SurfaceMesh, bones: list[SurfaceMesh], params: MeshingPa
         h.update(np.ascontiguousarray(mesh.vertices).tobytes())
         h.update(np.ascontiguousarray(mesh.faces).tobytes())
     return h.hexdigest()[:24]
-
-
-def tet_signed_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """(m,) signed tet volumes [m^3], positive for positive orientation."""
-    a, b, c, d = (nodes[tets[:, k]] for k in range(4))
-    return np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6.0
 
 
 def tetrahedralize_layers(skin: SurfaceMesh, bones: list[SurfaceMesh], params: MeshingParams,

@@ -16,7 +16,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from decaysim.geometry.raster import texels_in_boxes
+from decaysim.geometry.raster import rasterize_uv
 
 # Direction k is axis k // 2 with sign +1 for even k, -1 for odd k. (u, v) axes with u x v = d,
 # so a face facing d projects counter-clockwise.
@@ -79,31 +79,15 @@ def _smoothed_directions(normals: np.ndarray, neighbours: np.ndarray, rounds: in
     return label
 
 
-def rasterize(uvs: np.ndarray, uv_faces: np.ndarray, resolution: int) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel centres of a ``resolution``^2 grid over [0, 1]^2 strictly inside each UV triangle.
-
-    Returns (pixel, face): flat pixel indices (row-major, v rows) and the face covering each.
-    """
-    tri = uvs[uv_faces] * resolution - 0.5                 # pixel-centre coordinates
-    face, px, py = texels_in_boxes(tri.min(axis=1), tri.max(axis=1), resolution)
-    p = np.stack([px, py], axis=1).astype(float)
-    a, b, c = tri[face, 0], tri[face, 1], tri[face, 2]
-
-    def edge(s, t):
-        return (t[:, 0] - s[:, 0]) * (p[:, 1] - s[:, 1]) - (t[:, 1] - s[:, 1]) * (p[:, 0] - s[:, 0])
-
-    e0, e1, e2 = edge(a, b), edge(b, c), edge(c, a)
-    inside = ((e0 > 0) & (e1 > 0) & (e2 > 0)) | ((e0 < 0) & (e1 < 0) & (e2 < 0))
-    return (py * resolution + px)[inside], face[inside]
-
-
 def chart_overlaps(uvs, uv_faces, face_chart, resolution: int = 512) -> tuple[int, np.ndarray]:
     """Overlap diagnostics at the centres of a ``resolution``^2 pixel grid.
 
+    Pixels are covered strictly (:func:`~decaysim.geometry.raster.rasterize_uv` with
+    ``strict=True``), so a pixel centre on an edge two faces of a chart share is no overlap.
     Returns (n_cross, self_overlapping): the number of pixels covered by two or more different
     charts, and the ids of charts that cover some pixel twice themselves.
     """
-    pixel, face = rasterize(uvs, uv_faces, resolution)
+    pixel, face, _ = rasterize_uv(uvs, uv_faces, resolution, strict=True, every=True)
     n_charts = int(face_chart.max()) + 1
     key, count = np.unique(pixel * n_charts + face_chart[face], return_counts=True)
     n_cross = int((np.bincount(key // n_charts) > 1).sum())
