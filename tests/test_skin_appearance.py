@@ -7,6 +7,7 @@ import pytest
 from decaysim.optics.appearance.skin import BloodMapping, SkinAppearance
 from decaysim.optics.skin_optics import SkinState, reflectance_to_lab
 from decaysim.render.backend import mitsuba
+from decaysim.render.scene import basis_albedo
 
 BASE = SkinState(blood_fraction=0.02, melanosome_fraction=0.05)
 
@@ -83,9 +84,7 @@ def test_rgb_albedo_is_the_integrated_spectrum(appearance):
 @pytest.fixture
 def spectral_bsdf():
     mitsuba("llvm_ad_spectral")  # (re)registers the plugins for the spectral variant
-    from decaysim.mitsuba_plugins import skin_bsdf
-
-    yield skin_bsdf
+    yield
     mitsuba("llvm_ad_rgb")
 
 
@@ -100,7 +99,7 @@ def test_spectral_basis_texture_reproduces_texel_spectra(appearance, spectral_bs
                 "moisture": rng.uniform(0.1, 1, (r, r)),
                 "methaemoglobin_fraction": rng.uniform(0, 0.5, (r, r))}
     spectra = appearance.spectra(textures)
-    args = spectral_bsdf.basis_albedo(appearance.spectral_albedo(textures))
+    args = basis_albedo(appearance.spectral_albedo(textures))
     wl = np.array([[420.0, 500.0, 542.0, 560.0], [576.0, 610.0, 660.0, 700.0]])
     i, j = np.divmod(np.arange(r * r), r)
 

@@ -10,6 +10,7 @@ from decaysim.analysis.colorchecker import linear_srgb_to_lab, render_plates
 from decaysim.optics.appearance import skin as skin_appearance
 from decaysim.optics.skin_optics import SkinState, fresnel
 from decaysim.render.backend import mitsuba
+from decaysim.render.scene import albedo_texture
 
 mi = mitsuba("llvm_ad_rgb")
 import drjit as dr  # noqa: E402  (after the backend configured libLLVM)
@@ -50,7 +51,7 @@ WI = (0.0, 0.6, 0.8)
 
 
 def test_sampling_weights_match_integrated_eval():
-    bsdf = load(skin_bsdf.albedo_texture(STATE), alpha=0.4)
+    bsdf = load(albedo_texture(STATE), alpha=0.4)
     rng = np.random.default_rng(0)
     n = 400_000
     _, w = bsdf.sample(mi.BSDFContext(), interaction(WI), mi.Float(rng.random(n)),
@@ -97,7 +98,7 @@ def test_white_furnace_energy_at_most_one(alpha, eta):
 
 
 def test_reciprocity():
-    bsdf = load(skin_bsdf.albedo_texture(STATE), alpha=0.35)
+    bsdf = load(albedo_texture(STATE), alpha=0.35)
     rng = np.random.default_rng(3)
     a = rng.normal(size=(64, 3))
     b = rng.normal(size=(64, 3))
@@ -117,14 +118,14 @@ def test_chi2_sampling_matches_pdf(alpha, theta_deg):
     theta = np.radians(theta_deg)
     wi = [float(np.sin(theta)), 0.0, float(np.cos(theta))]
     sample, pdf = BSDFAdapter("skin", {"type": "skin", "alpha": alpha, "eta": 1.45,
-                                       "albedo": skin_bsdf.albedo_texture(STATE)}, wi=wi)
+                                       "albedo": albedo_texture(STATE)}, wi=wi)
     chi2 = ChiSquareTest(domain=SphericalDomain(), sample_func=sample, pdf_func=pdf,
                          sample_dim=3, sample_count=400_000)
     assert chi2.run(), chi2.messages
 
 
 def test_traverse_updates_roughness():
-    bsdf = load(skin_bsdf.albedo_texture(STATE), alpha=0.1)
+    bsdf = load(albedo_texture(STATE), alpha=0.1)
     wo = mi.Vector3f(0.0, -0.6, 0.8)  # mirror direction: the specular peak
     before = np.array(bsdf.eval(mi.BSDFContext(), interaction(WI), wo))
     params = mi.traverse(bsdf)
@@ -157,12 +158,11 @@ def spectral_variant():
 
 
 def test_spectral_variant_uses_the_model_spectrum(spectral_variant):
-    module = spectral_variant
     wl = np.array([452.5, 541.0, 577.0, 650.0])
     si = interaction((0.0, 0.0, 1.0))
     si.wavelengths = mi.Spectrum(*map(float, wl))
     wo = mi.Vector3f(0.3, 0.0, float(np.sqrt(1 - 0.09)))
-    full = np.array(load(module.albedo_texture(STATE), alpha=0.5).eval(mi.BSDFContext(), si, wo))
+    full = np.array(load(albedo_texture(STATE), alpha=0.5).eval(mi.BSDFContext(), si, wo))
     def flat(value):  # regular spectra must carry some mass: use two constant albedos
         texture = {"type": "regular", "wavelength_min": 380, "wavelength_max": 780,
                    "values": f"{value}, {value}"}
@@ -180,13 +180,13 @@ def test_rgb_and_spectral_renders_of_a_patch_agree(spectral_variant):
     states = [STATE, SkinState(blood_fraction=0.12, oxygen_saturation=0.2),
               SkinState(melanosome_fraction=0.3, water_fraction=0.2, methaemoglobin_fraction=0.4)]
 
-    def render(module):
+    def render():
         return render_plates([{"type": "skin", "alpha": 0.3, "eta": 1.45,
-                               "albedo": module.albedo_texture(s)} for s in states], spp=64)
+                               "albedo": albedo_texture(s)} for s in states], spp=64)
 
-    spectral = render(spectral_variant)
+    spectral = render()
     mitsuba("llvm_ad_rgb")
-    rgb = render(importlib.reload(skin_bsdf))
+    rgb = render()
     de = colour.delta_E(linear_srgb_to_lab(spectral), linear_srgb_to_lab(rgb), method="CIE 2000")
     assert np.all(de <= 2.0), de
 
@@ -200,7 +200,7 @@ def test_renders_a_sphere():
                    "film": {"type": "hdrfilm", "width": 24, "height": 24},
                    "sampler": {"type": "independent", "sample_count": 8}},
         "sphere": {"type": "sphere",
-                   "bsdf": {"type": "skin", "albedo": skin_bsdf.albedo_texture(STATE)}},
+                   "bsdf": {"type": "skin", "albedo": albedo_texture(STATE)}},
         "light": {"type": "constant"},
     })
     image = np.array(mi.render(scene))

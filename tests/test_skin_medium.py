@@ -6,9 +6,9 @@ import pytest
 from decaysim.optics.medium_fields import CHROMOPHORES, chromophore_weights, sample_node_field
 from decaysim.optics.skin_optics import SkinState, skin_layers
 from decaysim.render.backend import mitsuba
+from decaysim.render.scene import medium_dict
 
 mi = mitsuba("llvm_ad_rgb")  # the module's helpers need a variant; the medium itself is spectral
-from decaysim.mitsuba_plugins import skin_medium  # noqa: E402
 
 
 def test_chromophore_weights_reproduce_dermal_absorption():
@@ -88,7 +88,7 @@ def _slab_reflectance(mi, state, band_nm, spp, depth, width=1000.0, thickness=40
         "slab": {"type": "cube", "bsdf": {"type": "dielectric", "int_ior": 1.4, "ext_ior": 1.0},
                  "to_world": T().translate([0, 0, -thickness / 2])
                  @ T().scale([width / 2, width / 2, thickness / 2]),
-                 "interior": skin_medium.medium_dict(weights, lo, hi, state, unit_cm=0.1)},
+                 "interior": medium_dict(weights, lo, hi, state, unit_cm=0.1)},
     })
     image = np.asarray(mi.render(scene, seed=int(band_nm or 0)))
     if band_nm is None:

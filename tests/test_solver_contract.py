@@ -166,3 +166,4 @@ def test_a_second_livor_phase_keeps_the_blood_of_the_first(tmp_path):
         for name in ("node_haemoglobin", "node_fixed_haemoglobin", "node_oxygen_pressure"):
             assert np.array_equal(one[name], two[name]), name
         assert not np.array_equal(half["node_haemoglobin"], two["node_haemoglobin"])
+

@@ -3,19 +3,11 @@
 import numpy as np
 import pytest
 
+from decaysim.core.config import ConfigError
 from decaysim.geometry.surface import SurfaceMesh, save_obj
-from decaysim.solvers.weathering.gammatons import update_probabilities
-from decaysim.solvers.weathering.solver import (
-    DEAD,
-    FLOW,
-    AgeingRule,
-    ConfigError,
-    WeatheringParams,
-    WeatheringSolver,
-    render_weathered,
-    run_schedule,
-    weather_mesh,
-)
+from decaysim.pipeline.weather import load_config, render_weathered, weather_mesh
+from decaysim.solvers.weathering import AgeingRule, WeatheringParams, WeatheringSolver, run_schedule
+from decaysim.solvers.weathering.gammatons import DEAD, FLOW, update_probabilities
 
 
 @pytest.fixture(scope="module")
@@ -139,18 +131,23 @@ def test_water_flows_down_an_incline_and_settles_below_release():
 
 
 def test_config_errors_name_key_and_range(tmp_path):
-    with pytest.raises(ConfigError, match=r"source\[0\]\.motion: k_s \+ k_p \+ k_f = 1\.2 must be <= 1"):
+    with pytest.raises(ConfigError, match=r"source\[0\]\.motion = \[0\.4, 0\.4, 0\.4\]: "
+                                          r"k_s \+ k_p \+ k_f = 1\.2 must be <= 1"):
         WeatheringParams.from_dict({**RAIN, "source": [{**RAIN["source"][0], "motion": [0.4, 0.4, 0.4]}]})
-    with pytest.raises(ConfigError, match=r"tracing\.segment_length = -1 is out of range; allowed \(0, 10\]"):
+    with pytest.raises(ConfigError, match=r"tracing\.segment_length = -1\.0: out of range; "
+                                          r"allowed: float in \(0, 10\]"):
         WeatheringParams.from_dict({**RAIN, "tracing": {"segment_length": -1}})
-    with pytest.raises(ConfigError, match=r"transport\.deposit\.mud: unknown channel"):
+    with pytest.raises(ConfigError, match=r"transport\.deposit\.mud: unknown key; "
+                                          r"allowed keys here: metal, rust, water"):
         WeatheringParams.from_dict({**RAIN, "transport": {"deposit": {"mud": 0.1}}})
-    with pytest.raises(ConfigError, match=r"rule\[0\]\.product = 'iron'; allowed: metal, rust, water"):
+    with pytest.raises(ConfigError, match=r"rule\[0\]\.product = 'iron': unknown choice; "
+                                          r"allowed: one of 'metal', 'rust', 'water'"):
         WeatheringParams.from_dict({**RAIN, "rule": [{"product": "iron", "rate": 1.0}]})
     bad = tmp_path / "bad.toml"
     bad.write_text("[atlas]\nchannels = ['water']\nresolution = 4\n[[source]]\ntype = 'point'\ncount = 1\n")
-    with pytest.raises(ConfigError, match=r"bad\.toml: atlas\.resolution = 4 is out of range; allowed \[16, 8192\]"):
-        WeatheringParams.from_toml(bad)
+    with pytest.raises(ConfigError, match=r"bad\.toml: atlas\.resolution = 4: out of range; "
+                                          r"allowed: int in \[16, 8192\]"):
+        load_config(bad)
 
 
 def test_rain_and_rust_on_the_prop_renders_with_rust_below_centre(prop, tmp_path):
@@ -238,8 +235,7 @@ def test_deposit_relief_tilts_the_shading_normal():
     from decaysim.render.backend import mitsuba
 
     mi = mitsuba()  # the plugin modules bind to the variant: set it before importing them
-    from decaysim.mitsuba_plugins.weathered_bsdf import weathered_bsdf
-    from decaysim.render.scene import surface_mesh
+    from decaysim.render.scene import surface_mesh, weathered_bsdf
 
     R = 32
     surface = plane(tilt_deg=0.0)

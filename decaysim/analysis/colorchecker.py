@@ -18,13 +18,13 @@ import numpy as np
 from decaysim.render.backend import mitsuba
 
 CHECKER = "ColorChecker N Ohta"
-GRID = (6, 4)  # patches per row, rows [-]
+GRID = (6, 4)  # patches per row, rows [1]
 PATCH_PIXELS = 16  # film pixels per patch edge [px]
 MARGIN_PIXELS = 3  # pixels left out at each patch edge when averaging [px]
 
 
 def linear_srgb_to_lab(rgb) -> np.ndarray:
-    """CIE L*a*b* [-] of linear sRGB colours [-] (..., 3), D65 reference white (Y = 1)."""
+    """CIE L*a*b* [1] of linear sRGB colours [1] (..., 3), D65 reference white (Y = 1)."""
     import colour
 
     white = colour.CCS_ILLUMINANTS["CIE 1931 2 Degree Standard Observer"]["D65"]
@@ -35,9 +35,9 @@ def linear_srgb_to_lab(rgb) -> np.ndarray:
 
 def render_plates(bsdfs: list[dict], spp: int = 64, patch_pixels: int = PATCH_PIXELS,
                   seed: int = 0) -> np.ndarray:
-    """Mean linear sRGB [-] (N, 3) of N <= 24 flat plates with BSDF dicts ``bsdfs`` under D65.
+    """Mean linear sRGB [1] (N, 3) of N <= 24 flat plates with BSDF dicts ``bsdfs`` under D65.
 
-    Uses the active Mitsuba variant (set it with :func:`decaysim.backend.mitsuba` first). Plates
+    Uses the active Mitsuba variant (set it with :func:`decaysim.render.backend.mitsuba` first). Plates
     are unit squares [scene units] facing the camera in a 6 x 4 grid, lit by a uniform
     environment of unit D65 radiance (a white Lambertian plate renders as ``(1, 1, 1)``).
     ``spp`` [samples/pixel]; pixels within :data:`MARGIN_PIXELS` of a patch edge are skipped.
@@ -73,7 +73,7 @@ def render_plates(bsdfs: list[dict], spp: int = 64, patch_pixels: int = PATCH_PI
 
 
 def reference_lab() -> tuple[list[str], np.ndarray]:
-    """Patch names and reference L*a*b* [-] (24, 3) of the Ohta spectra under D65 (colour-science)."""
+    """Patch names and reference L*a*b* [1] (24, 3) of the Ohta spectra under D65 (colour-science)."""
     import colour
 
     sds = colour.SDS_COLOURCHECKERS[CHECKER]

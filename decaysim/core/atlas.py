@@ -2,7 +2,7 @@
 
 Each texel of a ``resolution`` x ``resolution`` texture over the surface's UV layout holds, per
 channel, an amount of material per unit world area [kg/m^2] (any consistent mass unit works).
-Image row 0 is the top of the texture (``v = 1``), as in :class:`decaysim.body.TextureOperator`.
+Image row 0 is the top of the texture (``v = 1``), as in :class:`decaysim.core.body.TextureOperator`.
 A texel belongs to the single UV triangle that contains its centre (``texel_face``); texels in the
 gutters between charts belong to no face and never hold material, so the world-space integral
 ``sum(m * texel_area)`` of a channel is exactly the amount on the surface.

@@ -28,9 +28,11 @@ class Option:
     Attributes:
         kind: ``float``, ``int``, ``str``, ``bool`` or ``list`` (of ``item``, see ``length``).
         default: value when absent; ``REQUIRED`` makes the key mandatory.
-        low, high: inclusive numeric range.
-        choices: allowed strings.
+        low, high: numeric range, inclusive (``low`` exclusive with ``low_open``); for lists,
+            the range of each entry.
+        choices: allowed strings (for lists: of each entry).
         length: required list length (for vectors).
+        broadcast: a single number stands for a list of ``length`` equal entries (vectors).
         doc: meaning and unit, shown in errors.
     """
 
@@ -42,15 +44,28 @@ class Option:
     length: int | None = None
     item: type = float
     doc: str = ""
+    low_open: bool = False
+    broadcast: bool = False
+
+    def _bounds(self) -> str:
+        if self.low is None and self.high is None:
+            return ""
+        return f" in {'(' if self.low_open else '['}{self.low}, {self.high}]"
 
     def allowed(self) -> str:
-        if self.choices:
-            return "one of " + ", ".join(repr(c) for c in self.choices)
         if self.kind is list:
             what = "numbers" if self.item is float else f"{self.item.__name__} values"
-            return f"a list of {self.length or 'any number of'} {what}"
-        bounds = f" in [{self.low}, {self.high}]" if self.low is not None or self.high is not None else ""
-        return f"{self.kind.__name__}{bounds}"
+            each = (" from " + ", ".join(repr(c) for c in self.choices)) if self.choices else ""
+            single = "a number or " if self.broadcast else ""
+            count = self.length or "any number of"
+            return f"{single}a list of {count} {what}{each}{self._bounds()}"
+        if self.choices:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        return f"{self.kind.__name__}{self._bounds()}"
+
+    def _outside(self, value) -> bool:
+        below = self.low is not None and (value <= self.low if self.low_open else value < self.low)
+        return below or self.high is not None and value > self.high
 
     def check(self, value: Any, path: str) -> Any:
         def fail(reason: str):
@@ -68,20 +83,28 @@ class Option:
                 fail("not an integer")
         elif self.kind is list:
             numeric = self.item is float
-            if not isinstance(value, list) or not all(
+            entries = value
+            if (self.broadcast and numeric and isinstance(value, (int, float))
+                    and not isinstance(value, bool)):
+                entries = [value] * self.length
+            if not isinstance(entries, list) or not all(
                     (isinstance(v, (int, float)) and not isinstance(v, bool)) if numeric
-                    else isinstance(v, self.item) for v in value):
+                    else isinstance(v, self.item) for v in entries):
                 fail("not a list of the right kind")
-            if numeric and not all(math.isfinite(v) for v in value):
+            if numeric and not all(math.isfinite(v) for v in entries):
                 fail("has non-finite entries")
-            if self.length is not None and len(value) != self.length:
-                fail(f"has {len(value)} entries")
-            return [float(v) for v in value] if numeric else list(value)
+            if self.length is not None and len(entries) != self.length:
+                fail(f"has {len(entries)} entries")
+            if self.choices is not None and any(v not in self.choices for v in entries):
+                fail("unknown choice")
+            if numeric and any(self._outside(v) for v in entries):
+                fail("out of range")
+            return [float(v) for v in entries] if numeric else list(entries)
         elif not isinstance(value, self.kind):
             fail(f"not a {self.kind.__name__}")
         if self.choices is not None and value not in self.choices:
             fail("unknown choice")
-        if self.low is not None and value < self.low or self.high is not None and value > self.high:
+        if self._outside(value):
             fail("out of range")
         return value
 
@@ -97,21 +120,29 @@ class TableList:
 
 @dataclass(frozen=True)
 class FreeTable:
-    """A table whose keys are checked later by the consumer (e.g. solver parameters)."""
+    """A table whose values are checked later by the consumer (e.g. solver parameters).
+
+    ``keys``: the allowed keys (None: any key).
+    """
 
     doc: str = ""
     default: dict = field(default_factory=dict)
+    keys: tuple[str, ...] | None = None
+
+
+def _check_keys(data: dict, allowed, path: str) -> None:
+    unknown = sorted(set(data) - set(allowed))
+    if unknown:
+        where = f"{path}." if path else ""
+        raise ConfigError(f"{where}{unknown[0]}: unknown key; allowed keys here: "
+                          + ", ".join(sorted(allowed)))
 
 
 def validate(data: dict, schema: dict, path: str = "") -> dict:
     """Validate ``data`` against ``schema``; return it with defaults filled in."""
     if not isinstance(data, dict):
         raise ConfigError(f"{path or 'document'}: expected a table, got {type(data).__name__}")
-    unknown = sorted(set(data) - set(schema))
-    if unknown:
-        where = f"{path}." if path else ""
-        raise ConfigError(f"{where}{unknown[0]}: unknown key; allowed keys here: "
-                          + ", ".join(sorted(schema)))
+    _check_keys(data, schema, path)
     out = {}
     for key, spec in schema.items():
         key_path = f"{path}.{key}" if path else key
@@ -135,21 +166,28 @@ def validate(data: dict, schema: dict, path: str = "") -> dict:
             value = data.get(key, spec.default)
             if not isinstance(value, dict):
                 raise ConfigError(f"{key_path}: expected a table")
+            if spec.keys is not None:
+                _check_keys(value, spec.keys, key_path)
             out[key] = dict(value)
         else:
             out[key] = validate(data.get(key, {}), spec, key_path)
     return out
 
 
-def load_toml(path: str | Path, schema: dict) -> dict:
-    """Read and validate a TOML file; errors are prefixed with the file name."""
+def read_toml(path: str | Path) -> dict:
+    """The tables of a TOML file, unvalidated; ConfigError naming the file if unreadable."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+
+
+def load_toml(path: str | Path, schema: dict) -> dict:
+    """Read and validate a TOML file; errors are prefixed with the file name."""
+    data = read_toml(path)
     try:
         return validate(data, schema)
     except ConfigError as exc:

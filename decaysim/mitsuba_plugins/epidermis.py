@@ -1,12 +1,12 @@
 """Mitsuba BSDF ``epidermis``: a thin absorbing epidermis film on a dielectric skin surface.
 
-Import after the variant is set (``decaysim.backend.mitsuba``); importing registers the plugin.
-The interface of the volumetric skin (:mod:`decaysim.medium_fields`: the dermis as a
+Import after the variant is set (``decaysim.render.backend.mitsuba``); importing registers the plugin.
+The interface of the volumetric skin (:mod:`decaysim.optics.medium_fields`: the dermis as a
 ``skin_medium`` inside the skin mesh): the nested BSDF (a ``roughdielectric`` with the tissue
 index) refracts, and light crossing the surface passes the epidermis once, with Beer-Lambert
 transmittance ``exp(-tau(lambda) / |cos theta_t|)`` along the refracted direction inside
 (``tau = mu_a,epi d_epi``, the optical depth at normal incidence; the epidermis of
-:func:`decaysim.skin_optics.skin_layers`). Reflected light is not attenuated (the sebum/stratum
+:func:`decaysim.optics.skin_optics.skin_layers`). Reflected light is not attenuated (the sebum/stratum
 corneum surface reflects). The film's scattering (reduced optical depth ~0.05 at 0.08 mm) is left
 to the dermis below. Spectral variants evaluate ``tau`` at the path's wavelengths (clamped to the
 tables' 380-780 nm); RGB variants get an RGB ``tau``.
@@ -25,17 +25,11 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from decaysim.optics.skin_optics import SkinState, skin_layers
 from decaysim.optics.spectra import TABLE_RANGE_NM
 
 # Shallowest refracted ray the film is crossed along [1]: bounds 1/|cos| at grazing angles.
 MIN_COSINE = 0.05
 
-
-def optical_depth_spectrum(state: SkinState, wavelengths) -> np.ndarray:
-    """Epidermal optical depth ``mu_a d`` [-] at normal incidence of a scalar ``state``."""
-    epidermis = skin_layers(state, np.asarray(wavelengths, float))[0]
-    return np.asarray(epidermis.mu_a * epidermis.thickness / 10.0, float)   # [1/cm] * [mm -> cm]
 
 
 class EpidermisBSDF(mi.BSDF):

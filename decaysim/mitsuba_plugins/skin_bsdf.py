@@ -1,21 +1,22 @@
 """Mitsuba BSDF ``skin``: rough dielectric (sebum) coat over the two-layer spectral skin base.
 
-Import after the variant is set (``decaysim.backend.mitsuba``); importing registers the plugin.
+Import after the variant is set (``decaysim.render.backend.mitsuba``); importing registers the plugin.
 
 Model: specular lobe = GGX microfacet reflection (Walter et al. 2007, visible-normal sampling) with
 dielectric Fresnel of index ``eta``; base lobe ``f_d = a (1 - F(mu_i)) (1 - F(mu_o)) / (pi (1 -
 F_avg))`` with ``F_avg`` the cosine-weighted hemispherical Fresnel average (reciprocal; its
 directional albedo is ``a (1 - F(mu_i))``). ``a`` [-] in [0, 1] is the base albedo below the coat:
-:func:`base_albedo` sets it to the adding-doubling model's subsurface reflectance ``A``
-(:func:`decaysim.skin_optics.skin_rt`, total minus the Fresnel specular part, normal incidence)
-divided by ``1 - F(1)`` at the tissue index, so that with ``eta`` = 1.4 the BSDF's diffuse
-albedo at normal incidence is exactly ``A``. Energy: the GGX lobe reflects at most ``F(mu_i)``
-(Smith shadowing only removes energy), so the directional albedo is ``<= 1`` for every ``a <= 1``
-(white-furnace test). The coat's roughness does not redistribute the base (as Mitsuba's
-``roughplastic`` without tables). ``albedo`` is any Mitsuba texture: :func:`albedo_texture`
-builds it from a :class:`~decaysim.skin_optics.SkinState` — a regular spectrum in spectral
-variants (evaluated at ``si.wavelengths``), linear sRGB in RGB variants (the same spectrum
-integrated against colour-science's CIE 1931 CMFs under D65).
+:func:`~decaysim.optics.appearance.skin.base_albedo` sets it to the adding-doubling model's
+subsurface reflectance ``A`` (:func:`decaysim.optics.skin_optics.skin_rt`, total minus the Fresnel
+specular part, normal incidence) divided by ``1 - F(1)`` at the tissue index, so that with
+``eta`` = 1.4 the BSDF's diffuse albedo at normal incidence is exactly ``A``. Energy: the GGX
+lobe reflects at most ``F(mu_i)`` (Smith shadowing only removes energy), so the directional
+albedo is ``<= 1`` for every ``a <= 1`` (white-furnace test). The coat's roughness does not
+redistribute the base (as Mitsuba's ``roughplastic`` without tables). ``albedo`` is any Mitsuba
+texture: :func:`decaysim.render.scene.albedo_texture` builds it from a
+:class:`~decaysim.optics.skin_optics.SkinState` — a regular spectrum in spectral variants
+(evaluated at ``si.wavelengths``), linear sRGB in RGB variants (the same spectrum integrated
+against colour-science's CIE 1931 CMFs under D65).
 
 =============  ===========  ========================================================
 Parameter      Unit         Meaning (all exposed by ``traverse``)
@@ -26,7 +27,8 @@ eta            [-]          refractive index of the coat (sebum/oil 1.4-1.55)
 basis_count    [-]          optional number K of basis spectra (default 0)
 basis_k        [-]          spectrum k < K (non-negative, as Mitsuba spectra must be); the
                             albedo becomes ``clip(albedo + sum_k coefficient_k (basis_k -
-                            basis_shift_k), 0, 1)`` (:func:`basis_albedo`)
+                            basis_shift_k), 0, 1)``
+                            (:func:`~decaysim.render.scene.basis_albedo`)
 basis_shift_k  [-]          scalar offset of ``basis_k`` (default 0)
 coefficient_k  [-]          1-channel texture weighting ``basis_k``
 =============  ===========  ========================================================
@@ -40,46 +42,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from decaysim.optics.appearance.skin import albedo_rgb, base_albedo, spectrum_grid
-from decaysim.optics.skin_optics import TISSUE_INDEX, SkinState, fresnel
+from decaysim.optics.skin_optics import TISSUE_INDEX, fresnel_average
 
-
-def albedo_texture(state: SkinState) -> dict:
-    """Mitsuba texture dict of a single state's base albedo for the active variant."""
-    if mi.is_spectral:
-        return regular_spectrum(base_albedo(state, spectrum_grid()), spectrum_grid())
-    return {"type": "rgb", "value": [float(v) for v in np.clip(albedo_rgb(state), 0.0, 1.0)]}
-
-
-def regular_spectrum(values, wavelengths) -> dict:
-    """Mitsuba ``regular`` spectrum dict of ``values`` [-] on a uniform grid ``wavelengths`` [nm]."""
-    return {"type": "regular", "wavelength_min": float(wavelengths[0]),
-            "wavelength_max": float(wavelengths[-1]),
-            "values": ", ".join(f"{v:.7g}" for v in np.asarray(values, float))}
-
-
-def basis_albedo(spectral: dict) -> dict:
-    """``skin`` BSDF arguments for a per-texel albedo spectrum in spectral variants.
-
-    ``spectral`` holds ``wavelengths`` [nm] (uniform), ``mean`` (W,), ``basis`` (K, W) and
-    ``coefficients`` (R, R, K) (:meth:`decaysim.skin_appearance.SkinAppearance.spectral_albedo`);
-    the BSDF evaluates ``mean + sum_k coefficient_k(uv) basis_k`` at ``si.wavelengths``.
-    """
-    wl, basis, coefficients = spectral["wavelengths"], spectral["basis"], spectral["coefficients"]
-    args = {"albedo": regular_spectrum(spectral["mean"], wl), "basis_count": len(basis)}
-    for k, spectrum in enumerate(basis):
-        shift = float(np.ptp(spectrum) - spectrum.min())  # non-negative with positive mass
-        args[f"basis_{k}"] = regular_spectrum(spectrum + shift, wl)
-        args[f"basis_shift_{k}"] = shift
-        image = np.ascontiguousarray(coefficients[..., k:k + 1], dtype=np.float32)
-        args[f"coefficient_{k}"] = {"type": "bitmap", "bitmap": mi.Bitmap(image), "raw": True}
-    return args
-
-
-def fresnel_average(eta: float) -> float:
-    """Cosine-weighted hemispherical mean [-] of the external Fresnel reflectance, index ``eta``."""
-    mu = (np.arange(4096) + 0.5) / 4096
-    return float(np.sum(2.0 * mu * fresnel(mu, 1.0, eta)) / 4096)
 
 
 class SkinBSDF(mi.BSDF):

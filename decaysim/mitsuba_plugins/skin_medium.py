@@ -1,10 +1,10 @@
 """Mitsuba medium ``skin_medium``: dermis with chromophore fields on a grid (spectral variants).
 
-Import after the variant is set (``decaysim.backend.mitsuba``); importing registers the plugin.
+Import after the variant is set (``decaysim.render.backend.mitsuba``); importing registers the plugin.
 For true subsurface renders inside the skin boundary (DESIGN 4: the BSDF is the fast path, the
 medium the film-quality path): attach it as the ``interior`` medium of the skin shape, whose
 BSDF is a ``dielectric`` (``int_ior`` = 1.4) or ``roughdielectric`` coat (``decaysim render
---volumetric``: an ``epidermis`` film on it, grids from :mod:`decaysim.medium_fields`, rendered
+--volumetric``: an ``epidermis`` film on it, grids from :mod:`decaysim.optics.medium_fields`, rendered
 with ``volpathmis``, whose spectral MIS tames the chromatic weights below). With ``volpath`` its
 estimates are unbiased but heavy-tailed here (typical values too dark, most in
 the red): it has no spectral MIS (the 4 wavelengths of a path, spread over 360-830 nm, share the
@@ -14,8 +14,8 @@ render narrow bands (``specfilm``) with ``rr_depth`` = ``max_depth`` = log(1e-4)
 ``tests/test_skin_medium.py`` does.
 
 Absorption is linear in chromophore weights: ``mu_a(x, lambda) = sum_k w_k(x) eps_k(lambda)``
-[1/cm], with the weights from :func:`decaysim.medium_fields.chromophore_weights` (the dermal absorption of
-:func:`decaysim.skin_optics.skin_layers` without vessel packaging, split into HbO2, Hb, MetHb,
+[1/cm], with the weights from :func:`decaysim.optics.medium_fields.chromophore_weights` (the dermal absorption of
+:func:`decaysim.optics.skin_optics.skin_layers` without vessel packaging, split into HbO2, Hb, MetHb,
 SHb, bilirubin, bloodless baseline and water) stored as 1-channel ``gridvolume`` s and the
 spectra ``eps_k`` as Mitsuba ``regular`` spectra evaluated at the path's wavelengths.
 Scattering is homogeneous, ``mu_s(lambda)`` of the dermis (Jacques 2013, ``scattering_scale``,
@@ -23,7 +23,7 @@ Scattering is homogeneous, ``mu_s(lambda)`` of the dermis (Jacques 2013, ``scatt
 Mitsuba samples 360-830 nm; the spectra are evaluated at wavelengths clamped to the tables'
 380-780 nm (the CIE weights beyond are below 1e-3 of their peak). Free-flight sampling is delta tracking against the majorant ``sum_k max(w_k) eps_k + mu_s``
 (Woodcock et al. 1965), so the medium is unbiased for any field. Spectral variants only (the
-spectra are evaluated per wavelength).
+spectra are evaluated per wavelength). :func:`decaysim.render.scene.medium_dict` builds the dict.
 
 ==============  ======  ===================================================================
 Parameter       Unit    Meaning
@@ -41,38 +41,8 @@ from __future__ import annotations
 
 import drjit as dr
 import mitsuba as mi
-import numpy as np
 
-from decaysim.mitsuba_plugins.skin_bsdf import regular_spectrum
-from decaysim.optics import spectra
-from decaysim.optics.appearance.skin import spectrum_grid
-from decaysim.optics.medium_fields import CHROMOPHORES
-from decaysim.optics.skin_optics import SkinState
 from decaysim.optics.spectra import TABLE_RANGE_NM
-
-
-def medium_dict(weights: dict[str, np.ndarray], bbox_min, bbox_max, state: SkinState,
-                unit_cm: float = 1.0) -> dict:
-    """``skin_medium`` dict from weight grids (nz, ny, nx) over the box [scene units].
-
-    ``state`` (scalar) gives the scattering (``scattering_scale``, ``anisotropy``); ``unit_cm``
-    [cm] is the scene unit. Weight grids are the :func:`~decaysim.medium_fields.chromophore_weights` of per-voxel states.
-    """
-    wl = spectrum_grid()
-    lo, hi = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
-    to_world = mi.ScalarTransform4f().translate(lo.tolist()) @ mi.ScalarTransform4f().scale(
-        (hi - lo).tolist())
-    g = float(state.anisotropy)
-    mus = (float(state.scattering_scale) / (1 - g)
-           * spectra.reduced_scattering(wl, *spectra.DERMIS_SCATTERING))
-    out = {"type": "skin_medium", "count": len(weights), "unit_cm": unit_cm,
-           "scattering": regular_spectrum(mus, wl), "phase": {"type": "hg", "g": g}}
-    for k, (name, grid) in enumerate(weights.items()):
-        data = np.ascontiguousarray(np.asarray(grid, np.float32)[..., None])
-        out[f"weight_{k}"] = {"type": "gridvolume", "grid": mi.VolumeGrid(data),
-                              "to_world": to_world, "filter_type": "trilinear"}
-        out[f"absorption_{k}"] = regular_spectrum(CHROMOPHORES[name](wl), wl)
-    return out
 
 
 class SkinMedium(mi.Medium):

@@ -5,8 +5,8 @@ The film-quality alternative to the skin BSDF: ``decaysim render --volumetric`` 
 renders true subsurface transport with ``volpathmis``. The medium's chromophore weights come from
 the same tet-node fields the textures do (livor's haemoglobin and oxygen saturation, moisture,
 degraded haemoglobin), sampled onto a fixed voxel grid (barycentric inside each tet) and mapped to
-per-voxel :class:`~decaysim.skin_optics.SkinState` s by the same
-:class:`~decaysim.skin_appearance.SkinAppearance` the BSDF path uses. Voxels outside every tet
+per-voxel :class:`~decaysim.optics.skin_optics.SkinState` s by the same
+:class:`~decaysim.optics.appearance.skin.SkinAppearance` the BSDF path uses. Voxels outside every tet
 take the value of the nearest voxel inside, so the skin surface (which lies up to the meshing
 envelope outside the tets) sees the boundary values rather than an empty dermis.
 """
@@ -22,7 +22,7 @@ from decaysim.optics import spectra
 from decaysim.optics.appearance.skin import FIELDS
 from decaysim.optics.skin_optics import REFERENCE_WATER_FRACTION, SkinState
 
-# Field of SkinAppearance -> key in an output step's ``_nodes.npz`` (decaysim.scenario.write_outputs).
+# Field of SkinAppearance -> key in an output step's ``_nodes.npz`` (decaysim.pipeline.scenario.write_outputs).
 NODE_FIELD_KEYS = {"haemoglobin_saturation": "derived/haemoglobin_saturation",
                    "oxygen_saturation": "derived/oxygen_saturation",
                    "moisture": "node_moisture",
@@ -43,7 +43,7 @@ CHROMOPHORES = {
 
 
 def chromophore_weights(state: SkinState) -> dict[str, np.ndarray]:
-    """Weights [-] (bilirubin: [umol/L]) of :data:`CHROMOPHORES` in the dermis of ``state``.
+    """Weights [1] (bilirubin: [umol/L]) of :data:`CHROMOPHORES` in the dermis of ``state``.
 
     ``sum_k w_k eps_k(lambda)`` equals the dermal mu_a of :func:`skin_layers` for states
     without vessel packaging (``vessel_radius`` = 0; others raise ``ValueError``).
@@ -107,7 +107,7 @@ class MediumGrid:
     """A fixed voxel box around a body and the chromophore weights of its node fields.
 
     Args:
-        body: the :class:`~decaysim.body.LayeredBody`.
+        body: the :class:`~decaysim.core.body.LayeredBody`.
         voxels: voxels along the longest side of the box (others in proportion, >= 2), as
             validated by :class:`decaysim.render.Volumetric`.
         padding: the box is the rest bounding box of the tet nodes and the skin grown by this
@@ -125,7 +125,7 @@ class MediumGrid:
         self.body = body
 
     def fields(self, node_fields: dict, node_positions: np.ndarray | None = None) -> dict:
-        """Per-voxel field grids (nz, ny, nx) [-] of node fields (names of :data:`FIELDS`)."""
+        """Per-voxel field grids (nz, ny, nx) [1] of node fields (names of :data:`FIELDS`)."""
         nodes = self.body.tet_nodes if node_positions is None else np.asarray(node_positions)
         if nodes.shape != self.body.tet_nodes.shape or not np.isfinite(nodes).all():
             raise ValueError(f"node positions must be finite with shape {self.body.tet_nodes.shape}, "

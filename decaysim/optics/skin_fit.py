@@ -2,9 +2,9 @@
 
 Data: Cooksey, Allen, Tsai, 'Reference data set of human skin reflectance', J. Res. NIST 122:26
 (2017), doi:10.18434/M38597: CSV with ``#`` comment lines, a header ``wavelength_nm,<subject>...``
-and one reflectance-factor column [-] per subject. Each subject is fitted independently by bounded
+and one reflectance-factor column [1] per subject. Each subject is fitted independently by bounded
 least squares (scipy ``least_squares``, trust-region reflective) on 400-700 nm; the Jacobian is
-one batched forward evaluation of all parameter perturbations (:func:`skin_optics.skin_rt`).
+one batched forward evaluation of all parameter perturbations (:func:`~decaysim.optics.skin_optics.skin_rt`).
 """
 
 from __future__ import annotations
@@ -42,11 +42,11 @@ FREE = {
     "scattering_scale": (1.0, 0.2, 5.0),
     "dermis_thickness": (1.5, 0.1, 5.0),
 }
-FIT_QUAD_POINTS = 8  # angular points for the fit's forward model [-]
+FIT_QUAD_POINTS = 8  # angular points for the fit's forward model [1]
 
 
 def load_spectra(path) -> tuple[np.ndarray, list[str], np.ndarray]:
-    """(wavelengths [nm] (W,), subject names, reflectance [-] (S, W)) from a NIST-layout CSV."""
+    """(wavelengths [nm] (W,), subject names, reflectance [1] (S, W)) from a NIST-layout CSV."""
     text = Path(path).read_text().splitlines()
     lines = [ln for ln in text if ln.strip() and not ln.startswith("#")]
     names = lines[0].split(",")[1:]
@@ -57,7 +57,7 @@ def load_spectra(path) -> tuple[np.ndarray, list[str], np.ndarray]:
 
 
 def model(params: np.ndarray, wl: np.ndarray) -> np.ndarray:
-    """Model reflectance [-] (..., W) for free-parameter vectors ``params`` (..., len(FREE)).
+    """Model reflectance [1] (..., W) for free-parameter vectors ``params`` (..., len(FREE)).
 
     Total (specular-included) reflectance for normal collimated incidence.
     """
@@ -66,7 +66,7 @@ def model(params: np.ndarray, wl: np.ndarray) -> np.ndarray:
 
 
 def fit_subject(wl: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Best free-parameter vector and model spectrum [-] for one measured spectrum [-]."""
+    """Best free-parameter vector and model spectrum [1] for one measured spectrum [1]."""
     start, lower, upper = (np.array(v, float) for v in zip(*FREE.values()))
     steps = 1e-4 * (upper - lower)
 
@@ -83,9 +83,9 @@ def fit_subject(wl: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.nd
 def fit_file(path, plot_path=None) -> dict:
     """Fit every subject of a NIST-layout CSV; return fit statistics and per-subject results.
 
-    Returns ``subjects`` (name -> dict of fitted parameters and ``rms`` [-]), ``rms_median``,
-    ``rms_p90``, ``rms_max`` (RMS reflectance error [-] over 400-700 nm), ``wavelengths`` [nm],
-    ``measured`` and ``fitted`` [-] (S, W). Writes a PNG of all fits when ``plot_path`` is given.
+    Returns ``subjects`` (name -> dict of fitted parameters and ``rms`` [1]), ``rms_median``,
+    ``rms_p90``, ``rms_max`` (RMS reflectance error [1] over 400-700 nm), ``wavelengths`` [nm],
+    ``measured`` and ``fitted`` [1] (S, W). Writes a PNG of all fits when ``plot_path`` is given.
     """
     wl, names, refl = load_spectra(path)
     keep = (wl >= FIT_RANGE_NM[0]) & (wl <= FIT_RANGE_NM[1])
@@ -105,7 +105,7 @@ def fit_file(path, plot_path=None) -> dict:
 
 
 def plot_fits(result: dict, path) -> None:
-    """Write a PNG grid of measured (dots) and fitted (lines) spectra [-] vs wavelength [nm]."""
+    """Write a PNG grid of measured (dots) and fitted (lines) spectra [1] vs wavelength [nm]."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -23,12 +23,12 @@ from scipy.special import roots_jacobi, roots_legendre
 
 from decaysim.optics import spectra
 
-TISSUE_INDEX = 1.4  # refractive index of skin [-]
-QUAD_POINTS = 16  # quadrature directions per hemisphere [-]
+TISSUE_INDEX = 1.4  # refractive index of skin [1]
+QUAD_POINTS = 16  # quadrature directions per hemisphere [1]
 
 
 class RT(NamedTuple):
-    """Total reflectance and transmittance [-] for collimated (normal) and diffuse incidence."""
+    """Total reflectance and transmittance [1] for collimated (normal) and diffuse incidence."""
 
     r_collimated: np.ndarray
     t_collimated: np.ndarray
@@ -37,7 +37,7 @@ class RT(NamedTuple):
 
 
 class Layer(NamedTuple):
-    """Homogeneous slab: ``mu_a``, ``mu_s`` [1/cm], HG anisotropy ``g`` [-], ``thickness`` [mm].
+    """Homogeneous slab: ``mu_a``, ``mu_s`` [1/cm], HG anisotropy ``g`` [1], ``thickness`` [mm].
 
     Fields are arrays broadcastable to one common batch shape.
     """
@@ -49,7 +49,7 @@ class Layer(NamedTuple):
 
 
 def quadrature(n_points: int, n_tissue: float, n_outside: float) -> tuple[np.ndarray, np.ndarray]:
-    """Directions ``mu`` [-] (ascending, last = 1) and weights [-] on [0, 1] inside the tissue.
+    """Directions ``mu`` [1] (ascending, last = 1) and weights [1] on [0, 1] inside the tissue.
 
     Gauss on [0, mu_c] and Radau on [mu_c, 1] with ``n_points/2`` each when ``n_tissue >
     n_outside`` (mu_c: cosine of the critical angle), else Radau on [0, 1].
@@ -76,7 +76,7 @@ def quadrature(n_points: int, n_tissue: float, n_outside: float) -> tuple[np.nda
 
 
 def fresnel(mu_i, n_i: float, n_t: float) -> np.ndarray:
-    """Unpolarised Fresnel reflectance [-] for direction cosine ``mu_i`` in medium ``n_i``."""
+    """Unpolarised Fresnel reflectance [1] for direction cosine ``mu_i`` in medium ``n_i``."""
     mu_i = np.asarray(mu_i, dtype=float)
     sin_t2 = (n_i / n_t) ** 2 * (1.0 - mu_i**2)
     mu_t = np.sqrt(np.clip(1.0 - sin_t2, 0.0, None))
@@ -84,6 +84,12 @@ def fresnel(mu_i, n_i: float, n_t: float) -> np.ndarray:
     rp = (n_i * mu_t - n_t * mu_i) / (n_i * mu_t + n_t * mu_i)
     return np.where(sin_t2 >= 1.0, 1.0, 0.5 * (rs**2 + rp**2))
 
+
+
+def fresnel_average(eta: float) -> float:
+    """Cosine-weighted hemispherical mean [1] of the external Fresnel reflectance, index ``eta``."""
+    mu = (np.arange(4096) + 0.5) / 4096
+    return float(np.sum(2.0 * mu * fresnel(mu, 1.0, eta)) / 4096)
 
 def _phase(g: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Delta-M truncated azimuth-averaged HG redistribution h(mu_i, +-mu_j), shape (..., n, n)."""
@@ -141,10 +147,10 @@ def _add(top: tuple, bottom: tuple) -> tuple:
 
 def layered_rt(layers: list[Layer], n_tissue: float = TISSUE_INDEX, n_above: float = 1.0,
                n_below: float = TISSUE_INDEX, n_points: int = QUAD_POINTS) -> RT:
-    """Total R and T [-] of stacked index-matched layers (top first) between two media.
+    """Total R and T [1] of stacked index-matched layers (top first) between two media.
 
     ``n_tissue`` is the index of all layers, ``n_above``/``n_below`` those of the media above and
-    below [-]. Collimated incidence is normal; diffuse incidence is Lambertian from above. The
+    below [1]. Collimated incidence is normal; diffuse incidence is Lambertian from above. The
     reflectances include the specular (Fresnel) part. Results have the layers' batch shape.
     Requires ``n_tissue >= n_above``.
     """
@@ -179,7 +185,7 @@ def layered_rt(layers: list[Layer], n_tissue: float = TISSUE_INDEX, n_above: flo
     return RT(r_normal + up[..., 0], down[..., 0], spec_diffuse + up[..., 1], down[..., 1])
 
 
-REFERENCE_WATER_FRACTION = 0.65  # hydration at which blood/scatterer densities are defined [-]
+REFERENCE_WATER_FRACTION = 0.65  # hydration at which blood/scatterer densities are defined [1]
 
 # name: (default, low, high, unit). Ranges bound physiology and post-mortem change.
 SKIN_PARAMETERS = {
@@ -205,15 +211,15 @@ class SkinState:
     """Chromophore and structure parameters of a two-layer skin; each field an array or scalar.
 
     Fields broadcast to one batch shape (:attr:`shape`), so one instance describes many states.
-    Epidermis (Donner & Jensen 2006): ``melanosome_fraction`` [-] of volume,
-    ``pheomelanin_fraction`` [-] of the melanin, ``carotene`` [umol/L]. Dermis: ``blood_fraction``
-    [-] of volume at reference hydration, ``oxygen_saturation`` [-] of functional haemoglobin,
-    ``methaemoglobin_fraction`` and ``sulfhaemoglobin_fraction`` [-] of all haemoglobin (sum <= 1),
-    ``bilirubin`` [umol/L], ``water_fraction`` [-] (drying concentrates the dermal chromophores
+    Epidermis (Donner & Jensen 2006): ``melanosome_fraction`` [1] of volume,
+    ``pheomelanin_fraction`` [1] of the melanin, ``carotene`` [umol/L]. Dermis: ``blood_fraction``
+    [1] of volume at reference hydration, ``oxygen_saturation`` [1] of functional haemoglobin,
+    ``methaemoglobin_fraction`` and ``sulfhaemoglobin_fraction`` [1] of all haemoglobin (sum <= 1),
+    ``bilirubin`` [umol/L], ``water_fraction`` [1] (drying concentrates the dermal chromophores
     by (1 - W)/(1 - 0.65), F17 6.7; scattering is left to ``scattering_scale``),
-    ``vessel_radius`` [mm] (pigment packaging, 0 = homogeneous blood), ``scattering_scale`` [-]
+    ``vessel_radius`` [mm] (pigment packaging, 0 = homogeneous blood), ``scattering_scale`` [1]
     on Jacques' (2013) mu_s'. ``epidermis_thickness`` and ``dermis_thickness`` [mm];
-    ``anisotropy`` g [-] of both layers. Out-of-range values raise ``ValueError`` naming the
+    ``anisotropy`` g [1] of both layers. Out-of-range values raise ``ValueError`` naming the
     parameter, the value and the range.
     """
 
@@ -253,7 +259,7 @@ class SkinState:
 
 
 def packaging_factor(mu_a_blood, vessel_radius_mm) -> np.ndarray:
-    """Pigment-packaging factor [-] for blood confined to vessels of radius ``vessel_radius_mm``.
+    """Pigment-packaging factor [1] for blood confined to vessels of radius ``vessel_radius_mm``.
 
     ``C = (1 - exp(-2 mu_a R)) / (2 mu_a R)`` (Verkruysse, Lucassen, de Boer, Smithies, Nelson,
     van Gemert, Phys. Med. Biol. 42:51 (1997); Svaasand et al., Lasers Med. Sci. 10:55 (1995));
@@ -297,7 +303,7 @@ def skin_layers(state: SkinState, wl) -> tuple[Layer, Layer]:
 
 def skin_rt(state: SkinState, wl, n_below: float = TISSUE_INDEX,
             n_points: int = QUAD_POINTS) -> RT:
-    """Total R and T [-] of epidermis over dermis, shape ``state.shape + wl.shape``, ``wl`` [nm].
+    """Total R and T [1] of epidermis over dermis, shape ``state.shape + wl.shape``, ``wl`` [nm].
 
     Air above, skin index 1.4; below the dermis a medium of index ``n_below`` (default: matched
     subcutis, light passing the dermis is lost). See :func:`layered_rt`.
@@ -308,7 +314,7 @@ def skin_rt(state: SkinState, wl, n_below: float = TISSUE_INDEX,
 
 
 def reflectance_to_xyz(reflectance, wl) -> np.ndarray:
-    """CIE XYZ [-] (Y = 1 for a perfect white) of spectra ``reflectance`` [-] (..., len(wl)).
+    """CIE XYZ [1] (Y = 1 for a perfect white) of spectra ``reflectance`` [1] (..., len(wl)).
 
     CIE 1931 2-degree colour-matching functions and illuminant D65 from colour-science,
     trapezoidal integration over ``wl`` [nm].
@@ -325,7 +331,7 @@ def reflectance_to_xyz(reflectance, wl) -> np.ndarray:
 
 
 def reflectance_to_lab(reflectance, wl) -> np.ndarray:
-    """CIE L*a*b* [-] under D65 (2-degree observer) of ``reflectance`` [-] (..., W), ``wl`` [nm].
+    """CIE L*a*b* [1] under D65 (2-degree observer) of ``reflectance`` [1] (..., W), ``wl`` [nm].
 
     The reference white is the perfect reflector integrated on the same grid.
     """

@@ -163,6 +163,6 @@ def reduced_scattering(wl, a_per_cm: float, f_rayleigh: float, b_mie: float) -> 
     return a_per_cm * (f_rayleigh * x**-4.0 + (1.0 - f_rayleigh) * x**-b_mie)
 
 
-# Jacques (2013) table 2 fits: (a [1/cm], f_Ray [-], b_Mie [-]).
+# Jacques (2013) table 2 fits: (a [1/cm], f_Ray [1], b_Mie [1]).
 EPIDERMIS_SCATTERING = (66.7, 0.29, 0.689)
 DERMIS_SCATTERING = (43.6, 0.41, 0.562)

@@ -4,7 +4,7 @@ A run is a flat sequence of global steps. Phase ``p`` contributes ``round(durati
 steps of ``dt``. Events (turning the body, pressing, laying it on a surface) change the
 :class:`Conditions` under which the processes step; conditions are a pure function of the
 simulated time, so a resumed run sees exactly what an uninterrupted one saw, and checkpoints
-need to hold only the :class:`~decaysim.body.BodyState` and the step index.
+need to hold only the :class:`~decaysim.core.body.BodyState` and the step index.
 """
 
 from __future__ import annotations

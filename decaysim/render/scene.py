@@ -1,9 +1,13 @@
 """Body -> Mitsuba scene: skin mesh with UVs, camera framing, light presets, image output.
 
+The dicts of the project's plugins are built here too (:func:`albedo_texture`,
+:func:`basis_albedo` for ``skin``, :func:`medium_dict` for ``skin_medium``,
+:func:`weathered_bsdf` for ``weathered``); the plugins themselves only render.
+
 The skin goes to Mitsuba as render vertices (split at UV seams, ``LayeredBody.render_layout``);
 per-frame changes are pushed through ``mi.traverse`` rather than reloading the scene
 (DESIGN section 2). Texture coordinates are passed as ``(u, 1 - v)`` so that image row 0 is the
-top of the texture, matching :class:`decaysim.body.TextureOperator` and OBJ files.
+top of the texture, matching :class:`decaysim.core.body.TextureOperator` and OBJ files.
 """
 
 from __future__ import annotations
@@ -16,6 +20,11 @@ import numpy as np
 
 from decaysim.core.body import LayeredBody
 from decaysim.geometry.surface import SurfaceMesh, vertex_normals
+from decaysim.optics import spectra
+from decaysim.optics.appearance.skin import albedo_rgb, base_albedo, spectrum_grid
+from decaysim.optics.appearance.weathering import WET_DARKENING
+from decaysim.optics.medium_fields import CHROMOPHORES
+from decaysim.optics.skin_optics import SkinState
 from decaysim.render.backend import mitsuba
 
 # A neutral, light skin tone as linear sRGB reflectance; the spectral skin BSDF replaces it.
@@ -168,6 +177,106 @@ def write_image(image, path: str | os.PathLike) -> Path:
     return path
 
 
+# --------------------------------------------------------------------------- plugin dicts
+
+def regular_spectrum(values, wavelengths) -> dict:
+    """Mitsuba ``regular`` spectrum of ``values`` [1] on a uniform grid ``wavelengths`` [nm]."""
+    return {"type": "regular", "wavelength_min": float(wavelengths[0]),
+            "wavelength_max": float(wavelengths[-1]),
+            "values": ", ".join(f"{v:.7g}" for v in np.asarray(values, float))}
+
+
+def albedo_texture(state: SkinState) -> dict:
+    """Mitsuba texture dict of a single state's base albedo for the active variant."""
+    if mitsuba().is_spectral:
+        return regular_spectrum(base_albedo(state, spectrum_grid()), spectrum_grid())
+    return {"type": "rgb", "value": [float(v) for v in np.clip(albedo_rgb(state), 0.0, 1.0)]}
+
+
+def basis_albedo(spectral: dict) -> dict:
+    """``skin`` BSDF arguments for a per-texel albedo spectrum in spectral variants.
+
+    ``spectral`` holds ``wavelengths`` [nm] (uniform), shape (W,), ``mean`` [1], shape (W,),
+    ``basis`` [1], shape (K, W), and ``coefficients`` [1], shape (R, R, K)
+    (:meth:`decaysim.optics.appearance.skin.SkinAppearance.spectral_albedo`);
+    the BSDF evaluates ``mean + sum_k coefficient_k(uv) basis_k`` at ``si.wavelengths``.
+    """
+    mi = mitsuba()
+    wl, basis, coefficients = spectral["wavelengths"], spectral["basis"], spectral["coefficients"]
+    args = {"albedo": regular_spectrum(spectral["mean"], wl), "basis_count": len(basis)}
+    for k, spectrum in enumerate(basis):
+        shift = float(np.ptp(spectrum) - spectrum.min())  # non-negative with positive mass
+        args[f"basis_{k}"] = regular_spectrum(spectrum + shift, wl)
+        args[f"basis_shift_{k}"] = shift
+        image = np.ascontiguousarray(coefficients[..., k:k + 1], dtype=np.float32)
+        args[f"coefficient_{k}"] = {"type": "bitmap", "bitmap": mi.Bitmap(image), "raw": True}
+    return args
+
+
+def medium_dict(weights: dict[str, np.ndarray], bbox_min, bbox_max, state: SkinState,
+                unit_cm: float = 1.0) -> dict:
+    """``skin_medium`` dict from weight grids (nz, ny, nx) over the box [scene units].
+
+    ``state`` (scalar) gives the scattering (``scattering_scale``, ``anisotropy``); ``unit_cm``
+    [cm] is the scene unit. Weight grids are the
+    :func:`~decaysim.optics.medium_fields.chromophore_weights` of per-voxel states.
+    """
+    mi = mitsuba()
+    wl = spectrum_grid()
+    lo, hi = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
+    to_world = mi.ScalarTransform4f().translate(lo.tolist()) @ mi.ScalarTransform4f().scale(
+        (hi - lo).tolist())
+    g = float(state.anisotropy)
+    mus = (float(state.scattering_scale) / (1 - g)
+           * spectra.reduced_scattering(wl, *spectra.DERMIS_SCATTERING))
+    out = {"type": "skin_medium", "count": len(weights), "unit_cm": unit_cm,
+           "scattering": regular_spectrum(mus, wl), "phase": {"type": "hg", "g": g}}
+    for k, (name, grid) in enumerate(weights.items()):
+        data = np.ascontiguousarray(np.asarray(grid, np.float32)[..., None])
+        out[f"weight_{k}"] = {"type": "gridvolume", "grid": mi.VolumeGrid(data),
+                              "to_world": to_world, "filter_type": "trilinear"}
+        out[f"absorption_{k}"] = regular_spectrum(CHROMOPHORES[name](wl), wl)
+    return out
+
+
+BASE_TYPES = ("metal", "dielectric")
+"""Base materials of the ``weathered`` BSDF."""
+
+
+def _texture(mi, image: np.ndarray) -> dict:
+    image = np.ascontiguousarray(np.atleast_3d(image), dtype=np.float32)
+    return {"type": "bitmap", "bitmap": mi.Bitmap(image), "raw": True, "filter_type": "bilinear"}
+
+
+def weathered_bsdf(maps: dict[str, np.ndarray], base: str = "metal", base_colour=None,
+                   roughness: float = 0.3) -> dict:
+    """A Mitsuba dict for the ``weathered`` BSDF over
+    :func:`~decaysim.optics.appearance.weathering.weathering_maps` output.
+
+    ``base`` is "metal" (rough iron conductor) or "dielectric" (rough coat over ``base_colour``:
+    an (R, R, 3) map or an RGB triple, default the weathered albedo where nothing deposited).
+    The deposits' relief (F17 4.15, the ``normal`` map) perturbs the shading normal through
+    Mitsuba's ``normalmap`` BSDF (tangent frame: +u and down the rows, which is Mitsuba's
+    +v for our (u, 1 - v) texture coordinates).
+    """
+    mi = mitsuba()
+    if base not in BASE_TYPES:
+        raise ValueError(f"base = {base!r}; allowed: {', '.join(BASE_TYPES)}")
+    if base_colour is None:
+        base_colour = maps["albedo"]
+    colour = (_texture(mi, base_colour) if np.ndim(base_colour) == 3
+              else {"type": "rgb", "value": [float(c) for c in base_colour]})
+    wet_colour = maps["albedo"] * (1.0 - (1.0 - WET_DARKENING) * maps["wetness"][..., None])
+    surface = {"type": "weathered", "base": base, "alpha": float(roughness),
+               "base_colour": colour, "deposit": _texture(mi, maps["deposit"]),
+               "wet_colour": _texture(mi, wet_colour), "coverage": _texture(mi, maps["coverage"]),
+               "wetness": _texture(mi, maps["wetness"])}
+    return {"type": "normalmap", "normalmap": _texture(mi, 0.5 * maps["normal"] + 0.5),
+            "bsdf": surface}
+
+
+# --------------------------------------------------------------------------- frames
+
 AOV_CHANNELS = ("albedo.R", "albedo.G", "albedo.B", "normal.X", "normal.Y", "normal.Z", "depth.Z")
 
 
@@ -196,7 +305,7 @@ class Volumetric:
 class Frame:
     """What one stored output step gives the renderer.
 
-    ``textures``: field textures (R, R) [-] by name (:data:`decaysim.skin_appearance.FIELDS`);
+    ``textures``: field textures (R, R) [-] by name (:data:`decaysim.optics.appearance.skin.FIELDS`);
     ``skin_positions``: (n_skin, 3) [m] or None (rest); ``node_fields``: (n_nodes,) [-] by the
     same names (for the volumetric medium); ``node_positions``: (n_nodes, 3) [m] or None (rest).
     """
@@ -212,18 +321,18 @@ class FrameRenderer:
 
     The skin uses the spectral ``skin`` BSDF. In RGB variants its albedo is one linear-sRGB
     bitmap; in spectral variants it is a fixed spectral basis
-    (:meth:`~decaysim.skin_appearance.SkinAppearance.state_space_basis`) with one coefficient
+    (:meth:`~decaysim.optics.appearance.skin.SkinAppearance.state_space_basis`) with one coefficient
     bitmap per basis spectrum, evaluated at the path's wavelengths. ``volumetric`` (spectral
     variants) renders true subsurface transport instead: an ``epidermis`` film on a rough
     dielectric surface over the dermis as a ``skin_medium`` whose chromophore grids come from the
-    tet-node fields (:class:`~decaysim.medium_fields.MediumGrid`), with ``volpathmis`` (spectral
+    tet-node fields (:class:`~decaysim.optics.medium_fields.MediumGrid`), with ``volpathmis`` (spectral
     MIS: the 4 wavelengths of a path see mu_s differ 2x). Per frame only the skin positions and
     those bitmaps (or grids) are pushed through ``mi.traverse``. Images carry AOVs (albedo,
     shading normal, depth) next to the beauty pass.
 
     Args:
         body: the run's :class:`LayeredBody`.
-        appearance: a :class:`~decaysim.skin_appearance.SkinAppearance` (field textures ->
+        appearance: a :class:`~decaysim.optics.appearance.skin.SkinAppearance` (field textures ->
             albedo).
         texture_resolution: albedo texture size [texels].
         resolution: (width, height) [pixels]; spp: samples per pixel; lights: a light preset;
@@ -262,8 +371,6 @@ class FrameRenderer:
         """The ``skin`` BSDF dict with a blank albedo of R x R texels."""
         mi = mitsuba()
         if self.spectral:
-            from decaysim.mitsuba_plugins.skin_bsdf import basis_albedo
-
             self.basis = self.appearance.state_space_basis()
             blank = {"wavelengths": self.appearance.wavelengths, "mean": self.basis["mean"],
                      "basis": self.basis["basis"], "coefficients": np.zeros((R, R, len(self.basis["basis"])))}
@@ -273,9 +380,7 @@ class FrameRenderer:
 
     def _volumetric_skin(self, voxels: int):
         """The skin mesh with its epidermis interface and the dermis medium (base skin)."""
-        from decaysim.mitsuba_plugins.epidermis import optical_depth_spectrum
-        from decaysim.mitsuba_plugins.skin_bsdf import regular_spectrum
-        from decaysim.mitsuba_plugins.skin_medium import medium_dict
+        from decaysim.optics.appearance.skin import optical_depth_spectrum
         from decaysim.optics.medium_fields import MediumGrid
         from decaysim.optics.skin_optics import TISSUE_INDEX
 

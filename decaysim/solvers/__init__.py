@@ -17,8 +17,8 @@ _EXPORTS = {
     "SkinSolver": "decaysim.solvers.skin", "SkinParams": "decaysim.solvers.skin",
     "DegradationSolver": "decaysim.solvers.degradation",
     "DegradationParams": "decaysim.solvers.degradation",
-    "WeatheringSolver": "decaysim.solvers.weathering.solver",
-    "WeatheringParams": "decaysim.solvers.weathering.solver",
+    "WeatheringSolver": "decaysim.solvers.weathering",
+    "WeatheringParams": "decaysim.solvers.weathering",
 }
 __all__ = sorted(_EXPORTS)
 

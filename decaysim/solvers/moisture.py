@@ -236,7 +236,7 @@ class MoistureSolver(Solver):
     the surface in that step [m^3 of rest volume at saturation], and ``cg_iterations``.
 
     Args:
-        body: the :class:`~decaysim.body.LayeredBody`.
+        body: the :class:`~decaysim.core.body.LayeredBody`.
         params: :class:`MoistureParams`.
     """
 

@@ -214,7 +214,7 @@ class ShrinkageSolver(Solver):
     a resumed run is identical).
 
     Args:
-        body: the :class:`~decaysim.body.LayeredBody`.
+        body: the :class:`~decaysim.core.body.LayeredBody`.
         params: :class:`ShrinkageParams`.
     """
 

@@ -2,7 +2,7 @@
 
 One scene (a sphere in a uniform environment plus a point light, path tracer, depth 6) is
 rendered with the same film, spp and sampler seed once with the ``skin`` BSDF (albedo from the
-default :class:`~decaysim.skin_optics.SkinState`) and once with ``principled`` (same RGB base
+default :class:`~decaysim.optics.skin_optics.SkinState`) and once with ``principled`` (same RGB base
 colour, roughness and index). Both scenes are first rendered once to exclude kernel compilation;
 then each is rendered ``repeats`` times, alternating, and the median wall time is reported.
 """
@@ -44,7 +44,7 @@ def bench_skin_bsdf(resolution: int = 256, spp: int = 64, repeats: int = 5,
     from decaysim.optics.skin_optics import TISSUE_INDEX, SkinState
 
     mi = mitsuba(variant)
-    from decaysim.mitsuba_plugins.skin_bsdf import albedo_texture
+    from decaysim.render.scene import albedo_texture
 
     alpha, state = 0.3, SkinState()
     colour = [float(v) for v in np.clip(albedo_rgb(state), 0.0, 1.0)]

@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 from decaysim.geometry.surface import SurfaceMesh
-from decaysim.solvers.weathering.solver import WeatheringParams, WeatheringSolver
+from decaysim.solvers.weathering import WeatheringParams, WeatheringSolver
 
 
 def _rain(count: int, resolution: int, deposit: bool) -> WeatheringParams:

@@ -85,7 +85,7 @@ def shared_body(scenario):
 
 @functools.lru_cache(maxsize=1)
 def appearance():
-    """The default :class:`~decaysim.skin_appearance.SkinAppearance` (table built once)."""
+    """The default :class:`~decaysim.optics.appearance.skin.SkinAppearance` (table built once)."""
     from decaysim.optics.appearance.skin import SkinAppearance
 
     return SkinAppearance()
@@ -94,11 +94,11 @@ def appearance():
 def skin_lab(fields: dict, regions: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Mean CIE Lab (D65) of skin regions for per-vertex field arrays.
 
-    ``fields`` maps :data:`~decaysim.skin_appearance.FIELDS` names to (..., n_skin) arrays [1];
+    ``fields`` maps :data:`~decaysim.optics.appearance.skin.FIELDS` names to (..., n_skin) arrays [1];
     ``regions`` maps names to (n_skin,) boolean masks. The colour of each vertex is the
     linear-sRGB base albedo of :meth:`SkinAppearance.albedo`; a region's colour is the mean
     linear sRGB of its vertices (what a camera integrating over the region sees) converted to
-    Lab by :func:`decaysim.compare.rgb_to_lab`. Returns (..., 3) Lab per region.
+    Lab by :func:`decaysim.analysis.compare.rgb_to_lab`. Returns (..., 3) Lab per region.
     """
     from decaysim.analysis.compare import rgb_to_lab
 

@@ -1,14 +1,14 @@
 """Forensic timing table of the default livor parameters and the livor colour trajectory.
 
-Measured on the :class:`~decaysim.validation.livor.LivorExperiment` (default
+Measured on the :class:`~decaysim.analysis.validation.livor.LivorExperiment` (default
 :class:`~decaysim.solvers.livor.LivorParams`, ``test`` arm lying palm down). Colours are the
-mean linear-sRGB base albedo of :class:`~decaysim.skin_appearance.SkinAppearance` over a skin
+mean linear-sRGB base albedo of :class:`~decaysim.optics.appearance.skin.SkinAppearance` over a skin
 region, converted to CIE Lab (D65) and compared with CIEDE2000 (Sharma et al. 2005).
 
 * Livor visible: the first snapshot time at which the dependent skin differs from its colour at
-  death by more than 3 dE00 (:data:`~decaysim.validation.common.VISIBLE_DE00`).
+  death by more than 3 dE00 (:data:`~decaysim.analysis.validation.common.VISIBLE_DE00`).
 * Fixed against pressure: a fingertip press of
-  :data:`~decaysim.validation.livor.PRESS_DURATION` is applied at each of
+  :data:`~decaysim.analysis.validation.livor.PRESS_DURATION` is applied at each of
   :data:`PRESS_EVERY_H`-spaced times; the time after which every press leaves the pressed skin
   within 1 dE00 (a just noticeable difference) of the unpressed skin.
 
@@ -80,7 +80,7 @@ def timing_table(exp, out_dir=None) -> tuple[list[dict], list[dict]]:
 
     Each table row has the quantity, the simulated time [h], the forensic range [h], the
     source and whether the simulation falls inside it. The claims are the same comparisons as
-    records of :func:`~decaysim.validation.common.claim` plus the trajectory claims.
+    records of :func:`~decaysim.analysis.validation.common.claim` plus the trajectory claims.
     """
     colours, presses = colour_series(exp), press_series(exp)
     visible = first_time_above(colours["time_s"], colours["dE00"], VISIBLE_DE00)

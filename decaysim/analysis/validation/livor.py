@@ -4,7 +4,7 @@ One :class:`LivorExperiment` (scenario ``validation/livor_lying.toml``: the ``te
 palm down, gravity only, default :class:`~decaysim.solvers.livor.LivorParams`) is run once and
 probed: snapshots every output interval, copies turned by 180 degrees (Fig. 34) and copies
 pressed by a fingertip for a short time (Fig. 35). The same experiment feeds the forensic timing
-table (:mod:`decaysim.validation.forensic`).
+table (:mod:`decaysim.analysis.validation.forensic`).
 
 Regions (rest skin, world frame of the scenario's initial orientation): the *dependent* skin is
 the lowest quarter of the skin's height range along gravity, the *upper* skin the highest
@@ -61,7 +61,7 @@ class LivorExperiment:
     """The default livor run of a validation scenario, with snapshots and probes.
 
     Args:
-        scenario: a :class:`~decaysim.scenario.Scenario` whose first phase is ``livor``.
+        scenario: a :class:`~decaysim.pipeline.scenario.Scenario` whose first phase is ``livor``.
 
     Attributes:
         body, solver: the body and its :class:`LivorSolver` (scenario parameters and gravity).

@@ -1,15 +1,15 @@
 """Mummification claims of F17 6.8: moisture and deformation (Figs. 46-52), shading (58-60).
 
 One :class:`MummificationExperiment` runs the scenario ``validation/mummification.toml`` through
-the ordinary :class:`~decaysim.timeline.Timeline` (12 h of livor mortis, then 60 days of drying
+the ordinary :class:`~decaysim.pipeline.timeline.Timeline` (12 h of livor mortis, then 60 days of drying
 in 2-day steps: moisture, shrinkage, skin PBD, haemoglobin degradation, default parameters) and
 records every drying step. Skin colours come from
-:class:`~decaysim.skin_appearance.SkinAppearance` on the simulated per-vertex fields (livor
+:class:`~decaysim.optics.appearance.skin.SkinAppearance` on the simulated per-vertex fields (livor
 saturation and oxygen, moisture, methaemoglobin and sulfhaemoglobin).
 
 Regions on the ``arm`` asset (x along the arm, :func:`decaysim.assets` landmarks: wrist at
 x = 0.262 m, knuckles at x ~ 0.356 m): fingers beyond :data:`FINGERS_X`, forearm before
-:data:`FOREARM_X`; dependent and upper skin as in :mod:`decaysim.validation.livor`.
+:data:`FOREARM_X`; dependent and upper skin as in :mod:`decaysim.analysis.validation.livor`.
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ def run_all(out_dir, scenario_dir=None) -> dict:
 
     Returns:
         ``{"claims": [...], "forensic_table": [...], "passed": int, "failed": int,
-        "seconds": float}``; each claim as :func:`~decaysim.validation.common.claim`.
+        "seconds": float}``; each claim as :func:`~decaysim.analysis.validation.common.claim`.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

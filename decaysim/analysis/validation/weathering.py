@@ -91,7 +91,7 @@ def uniform_deposit_size(prop, out_dir=None) -> dict:
 
 def rust_below_top(scenario, prop, out_dir=None) -> dict:
     """Height of the rust centroid as a share of the prop's height [1] after the rain passes."""
-    from decaysim.solvers.weathering.solver import WeatheringSolver, run_schedule
+    from decaysim.solvers.weathering import WeatheringSolver, run_schedule
 
     phase = scenario.config["phase"][0]
     (params,) = scenario.solver_params()[0]

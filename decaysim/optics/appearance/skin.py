@@ -3,11 +3,11 @@
 Per texel the livor and mummification outputs change only dermal chromophores: blood volume
 fraction (from livor's haemoglobin saturation), oxygen saturation, water fraction (moisture) and
 the degraded haemoglobin (methaemoglobin, sulfhaemoglobin). Scattering, the epidermis and the
-thicknesses are those of one base :class:`~decaysim.skin_optics.SkinState`. The dermal fields
+thicknesses are those of one base :class:`~decaysim.optics.skin_optics.SkinState`. The dermal fields
 enter the transport only through the dermal absorption coefficient ``mu_a,d(lambda)``
-(:func:`~decaysim.skin_optics.skin_layers`), so the table is, per wavelength, the subsurface
+(:func:`~decaysim.optics.skin_optics.skin_layers`), so the table is, per wavelength, the subsurface
 reflectance of the base skin as a function of that one number: adding-doubling
-(:func:`~decaysim.skin_optics.layered_rt`) on :data:`TABLE_POINTS` log-spaced values of
+(:func:`~decaysim.optics.skin_optics.layered_rt`) on :data:`TABLE_POINTS` log-spaced values of
 ``mu_a,d`` in :data:`TABLE_MU_A` [1/cm], built once per base state, vectorised over the grid.
 Per texel, ``mu_a,d(lambda)`` is evaluated analytically from the chromophore spectra and the
 table is interpolated linearly in ``log mu_a,d``; this equals a multilinear table over the
@@ -20,7 +20,7 @@ gives a per-texel spectrum for spectral variants as a mean spectrum plus :data:`
 principal-component spectra with one coefficient bitmap each, which the ``skin`` BSDF sums at
 ``si.wavelengths`` (:func:`~decaysim.mitsuba_plugins.skin_bsdf.basis_albedo`).
 
-Livor's saturation ``s = (h + f)/c`` [-] maps to the dermal blood volume fraction by
+Livor's saturation ``s = (h + f)/c`` [1] maps to the dermal blood volume fraction by
 :class:`BloodMapping` (piecewise linear: 0 when blanched, the base state's fraction at the
 resting saturation, ``full_blood_fraction`` at full capacity).
 """
@@ -44,29 +44,29 @@ from decaysim.optics.skin_optics import (
 )
 
 TABLE_MU_A = (1e-2, 1e4)  # range of the dermal absorption table [1/cm]
-TABLE_POINTS = 121  # table nodes, log-spaced (20 per decade) [-]
-BASIS_SIZE = 6  # principal-component spectra of the spectral-variant albedo [-]
-STATE_BASIS_SIZE = 10  # fixed-basis size: <= 0.01 reflectance error over the state grid [-]
-CHUNK_TEXELS = 16384  # texels per vectorised evaluation (memory bound) [-]
-LIVOR_REST_SATURATION = 0.45  # (h + f)/c at death: LivorParams.haematocrit default [-]
+TABLE_POINTS = 121  # table nodes, log-spaced (20 per decade) [1]
+BASIS_SIZE = 6  # principal-component spectra of the spectral-variant albedo [1]
+STATE_BASIS_SIZE = 10  # fixed-basis size: <= 0.01 reflectance error over the state grid [1]
+CHUNK_TEXELS = 16384  # texels per vectorised evaluation (memory bound) [1]
+LIVOR_REST_SATURATION = 0.45  # (h + f)/c at death: LivorParams.haematocrit default [1]
 
 
 SPECTRUM_NM = (380.0, 780.0, 5.0)  # grid of the tabulated albedo spectrum [nm]
 
 
 def subsurface_albedo(state: SkinState, wl) -> np.ndarray:
-    """Diffusely re-emitted reflectance [-] (total minus Fresnel specular), normal incidence."""
+    """Diffusely re-emitted reflectance [1] (total minus Fresnel specular), normal incidence."""
     return skin_rt(state, wl).r_collimated - fresnel(1.0, 1.0, TISSUE_INDEX)
 
 
 def base_from_total(r_collimated) -> np.ndarray:
-    """BSDF base albedo ``a`` [-] from total normal-incidence reflectance [-]: (R - F(1))/(1 - F(1))."""
+    """BSDF base albedo ``a`` [1] from total normal-incidence reflectance [1]: (R - F(1))/(1 - F(1))."""
     specular = fresnel(1.0, 1.0, TISSUE_INDEX)
     return (np.asarray(r_collimated, float) - specular) / (1.0 - specular)
 
 
 def base_albedo(state: SkinState, wl) -> np.ndarray:
-    """Base albedo ``a`` [-] of the ``skin`` BSDF, in [0, 1]: :func:`subsurface_albedo` / (1 - F(1)).
+    """Base albedo ``a`` [1] of the ``skin`` BSDF, in [0, 1]: :func:`subsurface_albedo` / (1 - F(1)).
 
     With the coat at the tissue index this makes the BSDF's diffuse albedo at normal incidence
     equal to the model's subsurface reflectance (see :mod:`decaysim.mitsuba_plugins.skin_bsdf`).
@@ -75,7 +75,7 @@ def base_albedo(state: SkinState, wl) -> np.ndarray:
 
 
 def spectrum_to_rgb(reflectance, wl) -> np.ndarray:
-    """Linear sRGB [-] of reflectance spectra [-] (..., len(wl)) under D65, ``wl`` [nm].
+    """Linear sRGB [1] of reflectance spectra [1] (..., len(wl)) under D65, ``wl`` [nm].
 
     CIE 1931 2-degree CMFs and D65 from colour-science (:func:`reflectance_to_xyz`).
     """
@@ -92,21 +92,21 @@ def spectrum_grid() -> np.ndarray:
 
 
 def albedo_rgb(state: SkinState) -> np.ndarray:
-    """Linear sRGB [-] of :func:`base_albedo` (shape ``state.shape + (3,)``)."""
+    """Linear sRGB [1] of :func:`base_albedo` (shape ``state.shape + (3,)``)."""
     wl = spectrum_grid()
     return spectrum_to_rgb(base_albedo(state, wl), wl)
 
 
 @dataclasses.dataclass(frozen=True)
 class BloodMapping:
-    """Livor haemoglobin saturation ``s = (h + f)/c`` [-] -> dermal blood volume fraction [-].
+    """Livor haemoglobin saturation ``s = (h + f)/c`` [1] -> dermal blood volume fraction [1].
 
     ``b(s) = b_0 s / s_0`` for ``s <= s_0`` and ``b_0 + (b_full - b_0)(s - s_0)/(1 - s_0)`` above,
     with ``b_0`` the base state's ``blood_fraction``. Parameters:
 
-    * ``rest_saturation`` s_0 [-], (0, 1): livor's saturation at death, where the dermis holds
+    * ``rest_saturation`` s_0 [1], (0, 1): livor's saturation at death, where the dermis holds
       ``b_0``; livor starts at ``h = haematocrit c`` (F17 5.2), default 0.45.
-    * ``full_blood_fraction`` b_full [-], [0.05, 0.5]: dermal blood volume at full vessel
+    * ``full_blood_fraction`` b_full [1], [0.05, 0.5]: dermal blood volume at full vessel
       capacity (``s = 1``, a fully pooled livor patch). Living dermis holds about 0.2-7 %
       (Jacques 2013); engorged livor patches are several times that. Default 0.15.
     """
@@ -116,13 +116,13 @@ class BloodMapping:
 
     def __post_init__(self):
         if not 0.0 < self.rest_saturation < 1.0:
-            raise ValueError(f"rest_saturation={self.rest_saturation!r} [-] outside (0, 1)")
+            raise ValueError(f"rest_saturation={self.rest_saturation!r} [1] outside (0, 1)")
         if not 0.05 <= self.full_blood_fraction <= 0.5:
-            raise ValueError(f"full_blood_fraction={self.full_blood_fraction!r} [-] outside "
+            raise ValueError(f"full_blood_fraction={self.full_blood_fraction!r} [1] outside "
                              "[0.05, 0.5]")
 
     def blood_fraction(self, saturation, base_fraction: float) -> np.ndarray:
-        """Dermal blood volume fraction [-] at livor saturation ``saturation`` [-] (clipped to [0, 1])."""
+        """Dermal blood volume fraction [1] at livor saturation ``saturation`` [1] (clipped to [0, 1])."""
         if base_fraction > self.full_blood_fraction:
             raise ValueError(f"base blood_fraction={base_fraction!r} exceeds full_blood_fraction="
                              f"{self.full_blood_fraction!r}")
@@ -134,7 +134,7 @@ class BloodMapping:
 
 
 # Texture name -> SkinState field it sets (livor: haemoglobin_saturation, oxygen_saturation;
-# mummification: moisture phi/phi_0 [-] and the degraded haemoglobin fractions).
+# mummification: moisture phi/phi_0 [1] and the degraded haemoglobin fractions).
 FIELDS = ("haemoglobin_saturation", "oxygen_saturation", "moisture", "methaemoglobin_fraction",
           "sulfhaemoglobin_fraction")
 
@@ -163,13 +163,13 @@ class SkinAppearance:
         layers = [Layer(*(np.broadcast_to(v, shape) for v in epidermis)),
                   Layer(mu_a, *(np.broadcast_to(v, shape) for v in dermis[1:]))]
         self.table = base_from_total(layered_rt(layers, n_tissue=TISSUE_INDEX).r_collimated).T
-        # self.table: (W, T) base albedo [-] per wavelength and table node
+        # self.table: (W, T) base albedo [1] per wavelength and table node
 
     def states(self, textures: dict) -> SkinState:
-        """Per-texel :class:`SkinState` (shape of the textures) from field textures [-].
+        """Per-texel :class:`SkinState` (shape of the textures) from field textures [1].
 
         ``textures`` maps names in :data:`FIELDS` to equal-shape arrays; missing fields keep the
-        base value. ``moisture`` is phi/phi_0 [-] and scales the base ``water_fraction``
+        base value. ``moisture`` is phi/phi_0 [1] and scales the base ``water_fraction``
         (clipped to its valid range); other names are ignored (e.g. livor's ``fixed_fraction``).
         """
         shapes = {np.shape(textures[k]) for k in FIELDS if k in textures}
@@ -194,7 +194,7 @@ class SkinAppearance:
         return SkinState(**fields)
 
     def lookup(self, state: SkinState) -> np.ndarray:
-        """Base albedo spectra [-] (state.shape + (W,)) of ``state`` from the table.
+        """Base albedo spectra [1] (state.shape + (W,)) of ``state`` from the table.
 
         Only the dermal fields of ``state`` may differ from the base state (not checked per field:
         the dermal mu_a carries every difference into the table).
@@ -217,11 +217,11 @@ class SkinAppearance:
         return out.reshape(state.shape + (self.wavelengths.size,))
 
     def spectra(self, textures: dict) -> np.ndarray:
-        """Base albedo spectra [-] (R, R, W) of field textures (see :meth:`states`)."""
+        """Base albedo spectra [1] (R, R, W) of field textures (see :meth:`states`)."""
         return self.lookup(self.states(textures))
 
     def albedo(self, textures: dict) -> np.ndarray:
-        """(R, R, 3) linear-sRGB base albedo [-] of field textures (RGB variants)."""
+        """(R, R, 3) linear-sRGB base albedo [1] of field textures (RGB variants)."""
         return spectrum_to_rgb(self.spectra(textures), self.wavelengths)
 
     def spectral_albedo(self, textures: dict, basis: dict | None = None) -> dict:
@@ -250,7 +250,7 @@ class SkinAppearance:
         """A fixed spectral basis for every state the simulations produce: the mean and leading
         principal components of the albedo spectra over a grid of the per-texel fields
         (blanched to fully pooled blood, no to full oxygen, dry to fresh, intact to fully
-        degraded haemoglobin). Returns ``mean`` (W,), ``basis`` (size, W), ``residual`` [-]
+        degraded haemoglobin). Returns ``mean`` (W,), ``basis`` (size, W), ``residual`` [1]
         (largest reconstruction error over the grid)."""
         s, o, m, met, sulf = np.meshgrid(np.linspace(0, 1, 6), np.linspace(0, 1, 5),
                                          np.linspace(0.1, 1, 4), np.linspace(0, 1, 5),
@@ -263,3 +263,9 @@ class SkinAppearance:
         vectors = np.linalg.svd(flat - mean, full_matrices=False)[2][:size]
         residual = np.abs((flat - mean) - (flat - mean) @ vectors.T @ vectors).max()
         return {"mean": mean, "basis": vectors, "residual": float(residual)}
+
+
+def optical_depth_spectrum(state: SkinState, wavelengths) -> np.ndarray:
+    """Epidermal optical depth ``mu_a d`` [1] at normal incidence of a scalar ``state``."""
+    epidermis = skin_layers(state, np.asarray(wavelengths, float))[0]
+    return np.asarray(epidermis.mu_a * epidermis.thickness / 10.0, float)   # [1/cm] * [mm -> cm]

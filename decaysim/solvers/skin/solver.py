@@ -85,7 +85,7 @@ class SkinSolver(Solver):
     run steps exactly like an uninterrupted one.
 
     Args:
-        body: the :class:`~decaysim.body.LayeredBody`.
+        body: the :class:`~decaysim.core.body.LayeredBody`.
         params: :class:`SkinParams`.
     """
 

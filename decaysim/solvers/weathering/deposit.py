@@ -29,9 +29,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from decaysim.core.atlas import MaterialAtlas
-from decaysim.core.body import barycentric
 from decaysim.geometry.raster import texels_in_boxes
 from decaysim.geometry.surface import SurfaceMesh
+from decaysim.geometry.tets import barycentric
 
 SPLAT_SIZE = 64
 """Side of the splat textures [texels]; loaded images are resampled to it."""

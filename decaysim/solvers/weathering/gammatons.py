@@ -7,8 +7,8 @@ and applies the surface reaction in the same kernel: reflectance lookup (eqs. 4.
 roulette (eq. 4.1, per-particle PCG32 streams), new velocity and motion state, and the booking of
 escaped material (``dr.scatter_reduce``). A particle leaves the loop when it is finished, runs
 out of steps, or has material to exchange with the surface (``pending``): that exchange is done
-on the host by :class:`decaysim.solvers.deposit.Depositor`, for the pending particles only, and
-the loop is launched again. Passes with nothing to deposit run as a single kernel.
+on the host by :class:`decaysim.solvers.weathering.deposit.Depositor`, for the pending particles
+only, and the loop is launched again. Passes with nothing to deposit run as a single kernel.
 
 :class:`Gammatons` is the same state as numpy arrays: emission builds it, ``on_step`` callbacks
 and tests read it.
@@ -233,12 +233,12 @@ class GammatonTracer:
         faces: (m, 3) triangle vertex indices.
         uv_tri: (m, 3, 2) texture coordinates of each triangle's corners.
         nearest_covered: (R^2,) chart texel nearest to each atlas texel
-            (:attr:`decaysim.atlas.MaterialAtlas.nearest_covered`).
-        params: the :class:`decaysim.solvers.weathering.WeatheringParams`.
+            (:attr:`decaysim.core.atlas.MaterialAtlas.nearest_covered`).
+        params: the :class:`decaysim.solvers.weathering.params.WeatheringParams`.
 
     Geometry is set by :meth:`set_geometry` (the rest or the deformed skin), the reflectance
-    texture by :meth:`set_reflectance`. ``escaped`` (C,) [kg] accumulates the material of
-    particles that left the scene.
+    texture by :meth:`set_reflectance`, gravity by :meth:`set_gravity`; all three before
+    :meth:`run`. ``escaped`` (C,) [kg] accumulates the material of particles that left the scene.
     """
 
     def __init__(self, faces: np.ndarray, uv_tri: np.ndarray, nearest_covered: np.ndarray, params):
@@ -251,8 +251,6 @@ class GammatonTracer:
         self.nearest_covered = mi.UInt32(nearest_covered.astype(np.uint32))
         self.scene = None
         self.escaped = dr.zeros(mi.Float64, len(params.channels))
-        gravity = np.asarray(params.gravity, float)
-        self.v_floor = float(np.sqrt(np.linalg.norm(gravity) * params.segment_length))  # [m/s]
 
     # ---------------------------------------------------------------- inputs
     def set_geometry(self, vertices: np.ndarray, face_normal: np.ndarray, centre: np.ndarray,
@@ -274,6 +272,14 @@ class GammatonTracer:
                                          for j in range(3)))
         self.centre = mi.Vector3f(*(dr.opaque(mi.Float, float(c)) for c in centre))
         self.radius2 = dr.opaque(mi.Float, float(radius) ** 2)
+
+    def set_gravity(self, gravity: np.ndarray) -> None:
+        """Trace under ``gravity`` [m/s^2], shape (3,), in the frame of the traced vertices.
+
+        Sets the speed floor ``v_floor = sqrt(|g| h)`` [m/s] of the segment time step too.
+        """
+        self.gravity = np.array(gravity, dtype=np.float64)
+        self.v_floor = float(np.sqrt(np.linalg.norm(self.gravity) * self.params.segment_length))
 
     def set_reflectance(self, delta: np.ndarray, texels: np.ndarray | None = None) -> None:
         """Surface reflectance (Delta_s, Delta_p, Delta_f) in [0, 1]: (R^2, 3), or (k, 3) at ``texels``."""
@@ -310,7 +316,7 @@ class GammatonTracer:
         mi, dr = _modules()
         p = self.params
         h, eps = p.segment_length, p.flow_offset
-        gravity = mi.Vector3f(*(float(x) for x in p.gravity))
+        gravity = mi.Vector3f(*(float(x) for x in self.gravity))
         gdir = _unit(gravity)
         speed = dr.norm(w.v)
         dt = h / dr.maximum(speed, self.v_floor)

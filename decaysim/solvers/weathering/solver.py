@@ -8,15 +8,17 @@ surface, F17 4.2.1). At each surface contact the probabilities are lowered by th
 reflectance (Delta_s, Delta_p, Delta_f) looked up in a texture (eqs. 4.2-4.4), a reaction
 (reflect, bounce, flow, settle) is drawn, and material moves between particle and atlas with
 per-channel transfer factors; settling deposits everything (F17 4.2.2). Deposits are recorded by
-depositing squares or the one-texel baseline (:mod:`decaysim.solvers.deposit`, F17 4.3).
+depositing squares or the one-texel baseline (:mod:`decaysim.solvers.weathering.deposit`, F17
+4.3).
 Second pass (:meth:`WeatheringSolver.apply_rules`): user-defined ageing rules over the atlas
 channels (eqs. 4.5, 4.6, 4.16-4.18), integrated with classical RK4.
 
-The whole wavefront is traced on the Dr.Jit device (:mod:`decaysim.solvers.gammatons`): segments,
-reflectance lookups, roulette and reactions run in one symbolic loop per kernel launch around
-``scene.ray_intersect_preliminary`` (Embree on the CPU through Mitsuba/Dr.Jit); only contacts that
-move material come back to numpy, for the depositing squares. The traced surface is the current
-(deformed) skin.
+The whole wavefront is traced on the Dr.Jit device (:mod:`decaysim.solvers.weathering.gammatons`):
+segments, reflectance lookups, roulette and reactions run in one symbolic loop per kernel launch
+around ``scene.ray_intersect_preliminary`` (Embree on the CPU through Mitsuba/Dr.Jit); only
+contacts that move material come back to numpy, for the depositing squares. The traced surface is
+the current (deformed) skin, under the gravity of the conditions (in the body frame). The
+parameters are :mod:`decaysim.solvers.weathering.params`.
 
 Deviations from F17, and why:
 
@@ -39,17 +41,17 @@ Deviations from F17, and why:
 
 from __future__ import annotations
 
-import math
-import os
+import dataclasses
 import time
-import tomllib
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from decaysim.core.atlas import MaterialAtlas
+from decaysim.core.conditions import Conditions
 from decaysim.geometry.surface import SurfaceMesh
-from decaysim.solvers.weathering.deposit import BUILTIN_SPLATS, DEPOSIT_MODES, Depositor
+from decaysim.solvers.base import Solver
+from decaysim.solvers.weathering.deposit import Depositor
 from decaysim.solvers.weathering.gammatons import (
     COMPACT_BELOW,
     CURVED,
@@ -61,305 +63,7 @@ from decaysim.solvers.weathering.gammatons import (
     Wavefront,
     launch_steps,
 )
-
-SOURCE_KINDS = ("point", "sphere", "disk", "quad", "environment")
-VELOCITY_MODES = ("random", "fixed", "normal")
-RENDER_KEYS = ("base", "base_channel", "base_amount", "colours", "wet_channel", "wet_density",
-               "height", "width", "height_px", "spp", "roughness")
-
-
-# ============================================================================================
-# configuration (TOML), validated with the key path and the allowed range in every message
-
-class ConfigError(ValueError):
-    """A weathering configuration value is missing, unknown or out of range."""
-
-
-def _check_keys(table: dict, allowed, path: str) -> None:
-    unknown = sorted(set(table) - set(allowed))
-    if unknown:
-        raise ConfigError(f"{path}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(sorted(allowed))}")
-
-
-def _number(table: dict, key: str, path: str, lo: float, hi: float, default=None,
-            integer: bool = False, open_lo: bool = False) -> float:
-    value = table.get(key, default)
-    where = f"{path}.{key}"
-    rng = f"{'(' if open_lo else '['}{lo:g}, {hi:g}]"
-    if value is None:
-        raise ConfigError(f"{where} is required ({'integer' if integer else 'number'} in {rng})")
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and not isinstance(value, int)):
-        raise ConfigError(f"{where} must be {'an integer' if integer else 'a number'} in {rng}, got {value!r}")
-    if not (lo < value if open_lo else lo <= value) or not value <= hi or not math.isfinite(value):
-        raise ConfigError(f"{where} = {value!r} is out of range; allowed {rng}")
-    return int(value) if integer else float(value)
-
-
-def _vector(table: dict, key: str, path: str, n: int, default=None, lo=-1e6, hi=1e6) -> np.ndarray:
-    value = table.get(key, default)
-    where = f"{path}.{key}"
-    if value is None:
-        raise ConfigError(f"{where} is required (a list of {n} numbers in [{lo:g}, {hi:g}])")
-    if (not isinstance(value, (list, tuple)) or len(value) != n
-            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value)):
-        raise ConfigError(f"{where} must be a list of {n} numbers in [{lo:g}, {hi:g}], got {value!r}")
-    arr = np.asarray(value, dtype=float)
-    if not np.all(np.isfinite(arr)) or arr.min() < lo or arr.max() > hi:
-        raise ConfigError(f"{where} = {value!r} is out of range; each in [{lo:g}, {hi:g}]")
-    return arr
-
-
-def _choice(table: dict, key: str, path: str, allowed, default=None) -> str:
-    value = table.get(key, default)
-    if value not in allowed:
-        raise ConfigError(f"{path}.{key} = {value!r}; allowed: {', '.join(map(str, allowed))}")
-    return value
-
-
-def _channel_map(table: dict, key: str, path: str, channels, lo: float, hi: float) -> np.ndarray:
-    """{channel: number} -> (C,) array, zeros for channels not named."""
-    value = table.get(key, {})
-    if not isinstance(value, dict):
-        raise ConfigError(f"{path}.{key} must be a table {{channel = number}}, got {value!r}")
-    out = np.zeros(len(channels))
-    for name in value:
-        if name not in channels:
-            raise ConfigError(f"{path}.{key}.{name}: unknown channel; channels: {', '.join(channels)}")
-        out[channels.index(name)] = _number(value, name, f"{path}.{key}", lo, hi)
-    return out
-
-
-@dataclass
-class SourceParams:
-    """A gamma-ton source (F17 4.2.1).
-
-    Attributes:
-        kind: "point" | "sphere" | "disk" | "quad" | "environment".
-        count: gamma-tons emitted per pass.
-        position: (3,) point or shape centre [m].
-        radius: sphere/disk radius [m].
-        normal: (3,) disk normal (unit).
-        edge_u, edge_v: (3,) quad edge vectors [m].
-        velocity: "random" | "fixed" | "normal" (along the shape normal; inward for environment).
-        direction: (3,) unit direction for "fixed".
-        speed: initial speed [m/s].
-        motion: (3,) k_s, k_p, k_f with sum <= 1.
-        carry: (C,) material carried per gamma-ton [kg].
-        size: (2,) depositing square edge length, uniform in [lo, hi] [m].
-        splat: splat name or greyscale image path.
-    """
-
-    kind: str
-    count: int
-    position: np.ndarray
-    radius: float
-    normal: np.ndarray
-    edge_u: np.ndarray
-    edge_v: np.ndarray
-    velocity: str
-    direction: np.ndarray
-    speed: float
-    motion: np.ndarray
-    carry: np.ndarray
-    size: np.ndarray
-    splat: str
-
-    KEYS = ("type", "count", "position", "radius", "normal", "edge_u", "edge_v", "velocity",
-            "direction", "speed", "motion", "carry", "size", "splat")
-
-    @classmethod
-    def parse(cls, t: dict, path: str, channels) -> "SourceParams":
-        _check_keys(t, cls.KEYS, path)
-        kind = _choice(t, "type", path, SOURCE_KINDS)
-        velocity = _choice(t, "velocity", path, VELOCITY_MODES, "fixed" if "direction" in t else "random")
-        if velocity == "normal" and kind == "point":
-            raise ConfigError(f"{path}.velocity = 'normal' needs an area or environment source; "
-                              f"allowed for a point source: random, fixed")
-        direction = _vector(t, "direction", path, 3, [0.0, 0.0, -1.0])
-        normal = _vector(t, "normal", path, 3, [0.0, 0.0, -1.0])
-        for name, vec in (("direction", direction), ("normal", normal)):
-            if np.linalg.norm(vec) == 0:
-                raise ConfigError(f"{path}.{name} must be a non-zero vector")
-        motion = _vector(t, "motion", path, 3, [0.0, 0.2, 0.8], 0.0, 1.0)
-        if motion.sum() > 1 + 1e-12:
-            raise ConfigError(f"{path}.motion: k_s + k_p + k_f = {motion.sum():g} must be <= 1")
-        size = t.get("size", 0.01)
-        size = [size, size] if isinstance(size, (int, float)) and not isinstance(size, bool) else size
-        size = _vector({"size": size}, "size", path, 2, lo=1e-6, hi=10.0)
-        if size[0] > size[1]:
-            raise ConfigError(f"{path}.size = {size.tolist()}: lower bound above upper bound")
-        splat = t.get("splat", "round")
-        if not isinstance(splat, str) or (splat not in BUILTIN_SPLATS and not os.path.exists(splat)):
-            raise ConfigError(f"{path}.splat = {splat!r}: use one of {', '.join(BUILTIN_SPLATS)} or an image path")
-        edge_u = _vector(t, "edge_u", path, 3, [1.0, 0.0, 0.0])
-        edge_v = _vector(t, "edge_v", path, 3, [0.0, 1.0, 0.0])
-        if kind == "quad" and np.linalg.norm(np.cross(edge_u, edge_v)) == 0:
-            raise ConfigError(f"{path}: edge_u and edge_v of a quad must not be parallel")
-        return cls(kind, _number(t, "count", path, 1, 1e8, integer=True),
-                   _vector(t, "position", path, 3, [0.0, 0.0, 0.0]),
-                   _number(t, "radius", path, 0.0, 1e3, 0.1), normal / np.linalg.norm(normal),
-                   edge_u, edge_v, velocity, direction / np.linalg.norm(direction),
-                   _number(t, "speed", path, 0.0, 1e3, 1.0), motion,
-                   _channel_map(t, "carry", path, channels, 0.0, 1e3), size, splat)
-
-
-@dataclass
-class AgeingRule:
-    """``dm_product/dt = rate * min(m_requires...) * (1 - m_product / capacity)`` [kg/m^2/s].
-
-    With no ``requires`` the factor is 1 (eq. 4.5 with a negative rate: constant removal; eq.
-    4.18 evaporation). With two requirements it is eq. 4.6 / 4.16; ``consume`` channels lose the
-    same amount (eq. 4.17). ``capacity`` (optional) limits growth logistically (moss).
-    ``rate`` is [1/s] with requirements, [kg/m^2/s] without.
-    """
-
-    product: int
-    rate: float
-    requires: tuple[int, ...] = ()
-    consume: tuple[int, ...] = ()
-    capacity: float | None = None
-
-    KEYS = ("product", "rate", "requires", "consume", "capacity")
-
-    @classmethod
-    def parse(cls, t: dict, path: str, channels) -> "AgeingRule":
-        _check_keys(t, cls.KEYS, path)
-
-        def names(key):
-            value = t.get(key, [])
-            if not isinstance(value, list) or any(v not in channels for v in value):
-                raise ConfigError(f"{path}.{key} = {value!r}: a list of channels from {', '.join(channels)}")
-            return tuple(channels.index(v) for v in value)
-
-        product = _choice(t, "product", path, channels)
-        cap = t.get("capacity")
-        return cls(channels.index(product), _number(t, "rate", path, -1e6, 1e6), names("requires"),
-                   names("consume"), None if cap is None else _number(t, "capacity", path, 0, 1e6, open_lo=True))
-
-    def derivative(self, m: np.ndarray) -> np.ndarray:
-        """The rule's term in dm/dt for densities ``m`` (C, n) [kg/m^2]: (C, n) [kg/m^2/s]."""
-        r = np.full(m.shape[1], self.rate)
-        if self.requires:
-            r = r * np.min(np.maximum(m[list(self.requires)], 0.0), axis=0)
-        if self.capacity is not None:
-            r = r * np.clip(1.0 - m[self.product] / self.capacity, 0.0, 1.0)
-        out = np.zeros_like(m)
-        out[self.product] += r
-        for c in self.consume:
-            out[c] -= r
-        return out
-
-
-@dataclass
-class WeatheringParams:
-    """Everything the weathering solver needs; see :func:`WeatheringParams.from_toml` for the file."""
-
-    channels: tuple[str, ...]
-    resolution: int = 512
-    initial: np.ndarray | None = None           # (C,) initial surface density [kg/m^2]
-    deposit_factor: np.ndarray | None = None    # (C,) c_i for deposits [1]
-    pickup_factor: np.ndarray | None = None     # (C,) c_i for pick-up [1]
-    delta: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.4, 0.005]))
-    delta_gain: np.ndarray | None = None        # (C, 3) change of Delta per kg/m^2 [m^2/kg]
-    sources: list[SourceParams] = field(default_factory=list)
-    rules: list[AgeingRule] = field(default_factory=list)
-    segment_length: float = 0.005               # h [m]
-    flow_offset: float = 0.0005                 # eps [m]
-    max_steps: int = 400
-    gravity: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -9.81]))  # [m/s^2]
-    restitution: float = 0.5                    # normal speed kept by a bounce [1]
-    deposit_mode: str = "square"
-    rule_substeps: int = 8
-    seed: int = 0
-    render: dict = field(default_factory=dict)  # raw [render] table, read by the BSDF maps
-
-    def __post_init__(self):
-        C = len(self.channels)
-        for name in ("initial", "deposit_factor", "pickup_factor"):
-            if getattr(self, name) is None:
-                setattr(self, name, np.zeros(C))
-        if self.delta_gain is None:
-            self.delta_gain = np.zeros((C, 3))
-
-    passes: int = 4                             # tracing passes of a schedule
-    dt: float = 3600.0                          # ageing time after each pass [s]
-
-    TOP_KEYS = ("atlas", "transport", "surface", "tracing", "source", "rule", "schedule", "render")
-
-    @classmethod
-    def from_toml(cls, path: str | os.PathLike) -> "WeatheringParams":
-        """Read and validate a TOML file (see ``scenes/weathering-rain.toml`` for an example)."""
-        path = os.fspath(path)
-        try:
-            with open(path, "rb") as fh:
-                data = tomllib.load(fh)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-        try:
-            return cls.from_dict(data)
-        except ConfigError as exc:
-            raise ConfigError(f"{path}: {exc}") from None
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "WeatheringParams":
-        """Validate a config table; messages name the key path and the allowed range."""
-        _check_keys(data, cls.TOP_KEYS, "config")
-        atlas = data.get("atlas", {})
-        _check_keys(atlas, ("channels", "resolution", "initial"), "atlas")
-        channels = atlas.get("channels")
-        if (not isinstance(channels, list) or not channels or len(set(channels)) != len(channels)
-                or not all(isinstance(c, str) and c for c in channels)):
-            raise ConfigError(f"atlas.channels must be a non-empty list of distinct names, got {channels!r}")
-        channels = tuple(channels)
-        transport = data.get("transport", {})
-        _check_keys(transport, ("deposit", "pickup"), "transport")
-        surface = data.get("surface", {})
-        _check_keys(surface, ("delta", "gain"), "surface")
-        gain = surface.get("gain", {})
-        if not isinstance(gain, dict):
-            raise ConfigError("surface.gain must be a table {channel = [d_s, d_p, d_f]}")
-        delta_gain = np.zeros((len(channels), 3))
-        for name in gain:
-            if name not in channels:
-                raise ConfigError(f"surface.gain.{name}: unknown channel; channels: {', '.join(channels)}")
-            delta_gain[channels.index(name)] = _vector(gain, name, "surface.gain", 3)
-        tracing = data.get("tracing", {})
-        _check_keys(tracing, ("segment_length", "flow_offset", "max_steps", "gravity", "restitution",
-                              "deposit", "rule_substeps", "seed"), "tracing")
-        sources = data.get("source", [])
-        if not isinstance(sources, list) or not sources:
-            raise ConfigError("source: at least one [[source]] table is required")
-        rules = data.get("rule", [])
-        if not isinstance(rules, list):
-            raise ConfigError("rule: use [[rule]] tables")
-        render = data.get("render", {})
-        if not isinstance(render, dict):
-            raise ConfigError("render must be a table")
-        _check_keys(render, RENDER_KEYS, "render")
-        schedule = data.get("schedule", {})
-        _check_keys(schedule, ("passes", "dt"), "schedule")
-        h = _number(tracing, "segment_length", "tracing", 0.0, 10.0, 0.005, open_lo=True)
-        return cls(
-            channels=channels,
-            resolution=_number(atlas, "resolution", "atlas", 16, 8192, 512, integer=True),
-            initial=_channel_map(atlas, "initial", "atlas", channels, 0.0, 1e6),
-            deposit_factor=_channel_map(transport, "deposit", "transport", channels, 0.0, 1.0),
-            pickup_factor=_channel_map(transport, "pickup", "transport", channels, 0.0, 1.0),
-            delta=_vector(surface, "delta", "surface", 3, [0.0, 0.4, 0.005], 0.0, 1.0),
-            delta_gain=delta_gain,
-            sources=[SourceParams.parse(s, f"source[{i}]", channels) for i, s in enumerate(sources)],
-            rules=[AgeingRule.parse(r, f"rule[{i}]", channels) for i, r in enumerate(rules)],
-            segment_length=h,
-            flow_offset=_number(tracing, "flow_offset", "tracing", 0.0, h, h / 10, open_lo=True),
-            max_steps=_number(tracing, "max_steps", "tracing", 1, 100000, 400, integer=True),
-            gravity=_vector(tracing, "gravity", "tracing", 3, [0.0, 0.0, -9.81]),
-            restitution=_number(tracing, "restitution", "tracing", 0.0, 1.0, 0.5),
-            deposit_mode=_choice(tracing, "deposit", "tracing", DEPOSIT_MODES, "square"),
-            rule_substeps=_number(tracing, "rule_substeps", "tracing", 1, 10000, 8, integer=True),
-            seed=_number(tracing, "seed", "tracing", 0, 2**63 - 1, 0, integer=True),
-            render=render,
-            passes=_number(schedule, "passes", "schedule", 1, 100000, 4, integer=True),
-            dt=_number(schedule, "dt", "schedule", 0.0, 1e10, 3600.0))
+from decaysim.solvers.weathering.params import SourceParams, WeatheringParams
 
 
 # ============================================================================================
@@ -482,22 +186,26 @@ class PassStats:
         self.contacts += int(contacts.sum())
 
 
-class WeatheringSolver:
+class WeatheringSolver(Solver):
     """Gamma-ton weathering on a UV-mapped surface (F17 4.2-4.3).
 
-    ``WeatheringSolver(surface, params=...)`` where ``surface`` is a :class:`SurfaceMesh` with UVs or
-    a ``LayeredBody`` (its skin is used). Reads ``state.skin_vertex_position`` (the deformed skin
-    is traced, :meth:`set_positions`) and reads and writes ``state.atlas_material`` (channel ->
-    (R, R) density [kg/m^2], :class:`decaysim.atlas.MaterialAtlas`). Atlas densities stay per
-    rest-skin area: a deposit's footprint is laid out on the deformed surface, its amount is
-    conserved in the atlas.
+    ``WeatheringSolver(body, params=...)`` where ``body`` is a ``LayeredBody`` (its skin is
+    traced; :attr:`body`) or a bare :class:`SurfaceMesh` with UVs (:attr:`body` is None). Reads
+    ``state.time`` (the pass's seed), ``state.skin_vertex_position`` (the deformed skin is
+    traced, :meth:`set_positions`) and reads and writes ``state.atlas_material`` (channel ->
+    (R, R) density [kg/m^2], :class:`decaysim.core.atlas.MaterialAtlas`). Atlas densities stay
+    per rest-skin area: a deposit's footprint is laid out on the deformed surface, its amount is
+    conserved in the atlas. Gravity is :attr:`Conditions.gravity_body` [m/s^2] of the
+    conditions (:meth:`set_conditions`). After each :meth:`step`, :attr:`last_stats` holds the
+    :class:`PassStats` fields of its tracing pass.
     """
 
-    reads = ("atlas_material", "skin_vertex_position")
+    reads = ("time", "atlas_material", "skin_vertex_position")
     writes = ("atlas_material",)
 
-    def __init__(self, surface, *, params: WeatheringParams):
-        surface = getattr(surface, "skin", surface)
+    def __init__(self, body, *, params: WeatheringParams):
+        self.body = None if isinstance(body, SurfaceMesh) else body
+        surface = body if self.body is None else body.skin
         self.surface, self.params = surface, params
         C = len(params.channels)
         self.atlas = MaterialAtlas.for_surface(surface, params.channels, params.resolution)
@@ -509,6 +217,7 @@ class WeatheringSolver:
         max_size = max(float(s.size[1]) for s in params.sources) if params.sources else 0.01
         self.depositor = Depositor(surface, self.atlas, params.deposit_mode, splats, max_size)
         self.tracer = GammatonTracer(surface.faces, self.depositor.uv_tri, self.atlas.nearest_covered, params)
+        self.tracer.set_gravity(self.conditions.gravity_body)
         self.positions = None
         self.set_positions(surface.vertices)
         R = params.resolution
@@ -539,16 +248,22 @@ class WeatheringSolver:
         self.tracer.set_geometry(vertices, self.depositor.normal, self.centre, self.radius)
 
     # ---------------------------------------------------------------- solver protocol
+    def set_conditions(self, conditions: Conditions) -> None:
+        """Adopt ``conditions``: the tracer falls along their gravity in the body frame."""
+        super().set_conditions(conditions)
+        self.tracer.set_gravity(self.conditions.gravity_body)
+
     def initialise(self, state) -> None:
         """Put the initial atlas (``[atlas].initial`` densities) into the state unless it has one."""
         if not state.atlas_material:
             state.atlas_material = self.atlas.to_dict()
 
-    def step(self, state, dt: float) -> PassStats:
+    def step(self, state, dt: float) -> None:
         """One weathering step on the current skin: a tracing pass, then the ageing rules over ``dt`` [s].
 
         The pass's random numbers are seeded by (``seed``, ``state.time``), so a resumed run
-        traces the same gamma-tons as an uninterrupted one.
+        traces the same gamma-tons as an uninterrupted one. The pass's :class:`PassStats` go to
+        :attr:`last_stats` (as a dict).
         """
         if state.atlas_material:
             self.atlas.load_dict(state.atlas_material)
@@ -558,7 +273,7 @@ class WeatheringSolver:
         stats = self.trace_pass()
         self.apply_rules(dt)
         state.atlas_material = self.atlas.to_dict()
-        return stats
+        self.__dict__["_last_stats"] = dataclasses.asdict(stats)
 
     # ---------------------------------------------------------------- first pass
     def emit(self) -> Gammatons:
@@ -705,7 +420,7 @@ class WeatheringSolver:
 
 
 # ============================================================================================
-# whole runs: scenario schedule and the `decaysim weather` entry point
+# whole runs: the schedule of `decaysim weather` and the validation
 
 def run_schedule(solver: WeatheringSolver, passes: int, dt: float) -> list[PassStats]:
     """``passes`` rounds of (tracing pass, ageing rules over ``dt`` [s]) (F17 4.2: two passes)."""
@@ -714,84 +429,3 @@ def run_schedule(solver: WeatheringSolver, passes: int, dt: float) -> list[PassS
         stats.append(solver.trace_pass())
         solver.apply_rules(dt)
     return stats
-
-
-def _load_colour_map(path: str, resolution: int) -> np.ndarray:
-    """(R, R, 3) linear RGB of an image file, resampled to the atlas resolution (row 0 = top)."""
-    from decaysim.render.backend import mitsuba
-    from decaysim.solvers.weathering.deposit import _bilinear
-
-    mi = mitsuba()
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"texture {path!r} does not exist")
-    bitmap = mi.Bitmap(path).convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32, srgb_gamma=False)
-    image = np.asarray(bitmap, dtype=np.float64).reshape(bitmap.height(), bitmap.width(), 3)
-    t = (np.arange(resolution) + 0.5) / resolution
-    u, v = (a.ravel() for a in np.meshgrid(t, t))
-    stack = np.moveaxis(image, 2, 0)
-    return np.stack([_bilinear(stack, np.full(u.size, c), u, v) for c in range(3)], 1).reshape(
-        resolution, resolution, 3)
-
-
-def weather_mesh(mesh_path, texture_path, config_path, out_dir) -> dict:
-    """Weather a user OBJ with UVs: ``decaysim weather --mesh X.obj [--texture Y.png] --config Z.toml``.
-
-    Runs ``[schedule].passes`` (default 4) tracing passes with the ageing rules over
-    ``[schedule].dt`` [s] (default 3600) after each, then writes to ``out_dir``: ``atlas.npz`` (channel ->
-    density [kg/m^2]), ``weathered_colour.png``, ``normal_map.png``, ``coverage.png`` and a
-    small render ``render.png`` with the ``weathered`` BSDF. Returns a summary with the paths.
-    """
-    from pathlib import Path
-
-    from decaysim.geometry.surface import load_obj
-
-    params = WeatheringParams.from_toml(config_path)
-    render = params.render
-    base = _choice(render, "base", "render", ("metal", "dielectric"), "dielectric" if texture_path else "metal")
-    surface = load_obj(mesh_path)
-    solver = WeatheringSolver(surface, params=params)
-    stats = run_schedule(solver, params.passes, params.dt)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    atlas = solver.atlas
-    np.savez_compressed(out / "atlas.npz", **atlas.to_dict())
-    colour = None if texture_path is None else _load_colour_map(os.fspath(texture_path), atlas.resolution)
-    paths, _ = render_weathered(surface, atlas, render, out, colour, base)
-    return {"atlas": str(out / "atlas.npz"), **paths, "passes": params.passes, "segments": int(sum(s.segments for s in stats)),
-            "deposits": int(sum(s.deposits for s in stats)),
-            "totals": dict(zip(atlas.channels, atlas.totals().tolist()))}
-
-
-def render_weathered(surface: SurfaceMesh, atlas: MaterialAtlas, render: dict, out, colour=None,
-                     base: str = "metal") -> tuple[dict, np.ndarray]:
-    """Write the weathered colour/normal/coverage maps and a small render of ``surface`` to ``out``.
-
-    Returns (paths by name, the rendered (H, W, 3) linear image).
-    """
-    from decaysim.mitsuba_plugins.weathered_bsdf import weathered_bsdf, weathering_maps
-    from decaysim.render.backend import mitsuba
-    from decaysim.render.scene import (
-        framing_camera,
-        load_scene,
-        studio_lights,
-        surface_mesh,
-        write_image,
-    )
-
-    mi = mitsuba()
-    maps = weathering_maps(atlas, render, colour)
-    paths = {}
-    for name, image in (("weathered_colour", maps["albedo"]), ("normal_map", 0.5 * maps["normal"] + 0.5),
-                        ("coverage", np.repeat(maps["coverage"][..., None], 3, axis=2))):
-        paths[name] = str(write_image(mi.TensorXf(np.ascontiguousarray(image, dtype=np.float32)),
-                                      os.path.join(out, f"{name}.png")))
-    lo, hi = surface.vertices.min(0), surface.vertices.max(0)
-    size = (int(render.get("width", 160)), int(render.get("height_px", 160)))
-    bsdf = weathered_bsdf(maps, base, colour, float(render.get("roughness", 0.3)))
-    shape = surface_mesh(surface, bsdf, name="surface")
-    scene = load_scene({"type": "scene", "integrator": {"type": "path", "max_depth": 4},
-                        "sensor": framing_camera(lo, hi, size, int(render.get("spp", 16))),
-                        **studio_lights(lo, hi), "surface": shape})
-    image = mi.render(scene)
-    paths["render"] = str(write_image(image, os.path.join(out, "render.png")))
-    return paths, np.asarray(image)

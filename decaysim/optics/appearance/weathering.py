@@ -1,0 +1,83 @@
+"""Weathering appearance: material atlas channels -> colour, coverage, wetness and relief maps.
+
+:func:`weathering_maps` turns atlas channels into render textures (F17 4.4): the weathered
+colour by normalised blending (eqs. 4.14-4.15), the deposit coverage ``1 - w_base``, a wetness
+map and a tangent-space normal map from a material height field. Erratum: eq. 4.14 sums
+``w_i c_i`` over the deposit channels without dividing by their total weight, which darkens
+4.15 twice (by ``w_i`` and by ``1 - w_j``); here ``c_deposit = sum_i w_i c_i / sum_i w_i``.
+The ``weathered`` BSDF (:mod:`decaysim.mitsuba_plugins.weathered_bsdf`) renders these maps.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from decaysim.core.atlas import MaterialAtlas
+
+# linear sRGB reflectances of deposits (rust: Fe2O3 brown; moss: dark green; dirt: soil brown)
+DEFAULT_COLOURS = {"rust": (0.30, 0.09, 0.03), "moss": (0.07, 0.16, 0.03),
+                   "dirt": (0.20, 0.15, 0.10), "mud": (0.16, 0.12, 0.08),
+                   "soot": (0.03, 0.03, 0.03)}
+WET_DARKENING = 0.55
+"""Albedo factor [1] of a fully wet diffuse surface (wet soil/rust darken to ~0.4-0.6, Lekner &
+Dorf 1988)."""
+
+
+def weathering_maps(atlas: MaterialAtlas, render: dict | None = None,
+                    base_colour: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Render textures of an atlas ([1], shape (R, R) or (R, R, 3); row 0 at the top).
+
+    ``render`` keys (all optional): ``base_channel`` (the original material, e.g. "metal"; default
+    none, then ``base_amount`` [kg/m^2] of the original material is assumed everywhere, default
+    1), ``colours`` {channel: [r, g, b]} (deposit colours, defaults for rust/moss/dirt),
+    ``wet_channel`` (default "water" if present), ``wet_density`` (density of full wetness
+    [kg/m^2], default 0.05), ``height`` {channel: relief per density [m per kg/m^2]}.
+    ``base_colour`` is an (R, R, 3) original colour map or an (3,) colour (default grey 0.5).
+
+    Returns ``albedo`` (weathered colour, eq. 4.15), ``deposit`` (deposit colour, eq. 4.14),
+    ``coverage`` (1 - w_base), ``wetness`` in [0, 1] and ``normal`` (tangent-space unit normals).
+    """
+    render = dict(render or {})
+    R = atlas.resolution
+    m = np.maximum(atlas.data, 0.0)
+    base_channel = render.get("base_channel")
+    wet_channel = render.get("wet_channel", "water" if "water" in atlas.channels else None)
+    colours = {**DEFAULT_COLOURS, **render.get("colours", {})}
+    deposit_channels = [i for i, c in enumerate(atlas.channels)
+                        if c != base_channel and c != wet_channel and c in colours]
+    base = (m[atlas.index(base_channel)] if base_channel
+            else np.full((R, R), float(render.get("base_amount", 1.0))))
+    amount = m[deposit_channels].sum(0) if deposit_channels else np.zeros((R, R))
+    total = base + amount
+    w_base = np.where(total > 0, base / np.where(total > 0, total, 1.0), 1.0)
+    deposit = np.zeros((R, R, 3))
+    for i in deposit_channels:
+        deposit += m[i][..., None] * np.asarray(colours[atlas.channels[i]], float)
+    deposit /= np.where(amount > 0, amount, 1.0)[..., None]             # eq. 4.14 (normalised)
+    original = np.broadcast_to(np.asarray(0.5 if base_colour is None else base_colour, float),
+                               (R, R, 3))
+    albedo = np.maximum(w_base[..., None] * original + (1 - w_base[..., None]) * deposit,
+                        0.0)                                                # eq. 4.15
+    wet = np.zeros((R, R))
+    if wet_channel:
+        wet = np.clip(m[atlas.index(wet_channel)] / float(render.get("wet_density", 0.05)),
+                      0.0, 1.0)
+    height = np.zeros((R, R))
+    for name, scale in render.get("height", {}).items():
+        height += float(scale) * m[atlas.index(name)]
+    return {"albedo": atlas.padded(albedo), "deposit": atlas.padded(deposit),
+            "coverage": atlas.padded(1.0 - w_base), "wetness": atlas.padded(wet),
+            "normal": atlas.padded(_normal_map(atlas, height))}
+
+
+def _normal_map(atlas: MaterialAtlas, height: np.ndarray) -> np.ndarray:
+    """Tangent-space unit normals [1], shape (R, R, 3) (x along +u, y along -v i.e. down the
+    rows, z out), of a height field [m], shape (R, R)."""
+    R = atlas.resolution
+    inside = atlas.texel_face >= 0
+    texel_size = np.sqrt(np.where(inside, atlas.texel_area, np.inf))   # world size of a texel [m]
+    h = atlas.padded(height, padding=2)
+    gx = np.gradient(h, axis=1) / texel_size
+    gy = np.gradient(h, axis=0) / texel_size
+    n = np.stack([-np.where(inside, gx, 0.0), -np.where(inside, gy, 0.0), np.ones((R, R))], axis=2)
+    return n / np.linalg.norm(n, axis=2, keepdims=True)
