@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from decaysim import __version__
-from decaysim.render.backend import LLVMNotFoundError
+from decaysim.core.backend import LLVMNotFoundError
 
 
 def _build_body(args) -> "LayeredBody":  # noqa: F821
@@ -65,18 +65,18 @@ def cmd_body_info(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    from decaysim.core.backend import mitsuba
     from decaysim.io.files import write_body_meshes
     from decaysim.io.package_data import scene_path
-    from decaysim.pipeline.scenario import Scenario, run_scenario
-    from decaysim.render.backend import mitsuba
-    from decaysim.render.pictures import (
+    from decaysim.io.run_folder import RunFolder
+    from decaysim.pipeline.pictures import (
         contact_sheet,
         plot_time_series,
         render_run,
-        select_outputs,
         time_lapse,
         time_series,
     )
+    from decaysim.pipeline.scenario import Scenario, run_scenario
     from decaysim.render.scene import body_scene, write_image
 
     out = Path(args.out)
@@ -89,18 +89,19 @@ def cmd_demo(args) -> int:
     mi = mitsuba()
     image = mi.render(body_scene(body, (args.width, args.height), args.spp))
     paths += [write_image(image, out / "arm.exr"), write_image(image, out / "arm.png")]
-    run_dir = out / "run"
-    manifest = run_scenario(scenario, run_dir, resume=(run_dir / "checkpoint.npz").exists())
+    run = RunFolder(out / "run")
+    run_scenario(scenario, run.path, resume=run.has_checkpoint)
     _log(f"rendering the stages at {args.width}x{args.height}, {args.spp} spp")
-    stages = select_outputs(manifest, times_h=[0.5, 2.0, 6.0, 12.0, 24.0 * 30, 24.0 * 60])
+    stages = run.select(times_h=[0.5, 2.0, 6.0, 12.0, 24.0 * 30, 24.0 * 60])
     # The arm lies palm up (turned 180 degrees about x): in its rest frame the dependent, lower
     # side faces +z. Look at it from the side and a little from that side to see the lividity.
-    pngs = render_run(run_dir, args.spp, (args.width, args.height), times_h=[
-        o["time_s"] / 3600 for o in stages], out=out / "renders", view=(0.25, -1.0, 0.6))
+    pngs = render_run(run.path, spp=args.spp, resolution=(args.width, args.height),
+                      frames=[o["step"] for o in stages], out=out / "renders",
+                      view=(0.25, -1.0, 0.6))
     paths += pngs
     paths.append(contact_sheet(pngs, stages, out / "contact_sheet.png", columns=3))
     paths.append(time_lapse(pngs, out / "time_lapse.gif"))
-    paths.append(plot_time_series(time_series(run_dir), out / "time_series.png"))
+    paths.append(plot_time_series(time_series(run.path), out / "time_series.png"))
     print(json.dumps(body.summary()))
     print(f"demo output in {out.resolve()}:")
     for path in paths:
@@ -109,31 +110,27 @@ def cmd_demo(args) -> int:
 
 
 def cmd_render(args) -> int:
-    from decaysim.render.pictures import (
-        contact_sheet,
-        load_run,
-        render_run,
-        select_outputs,
-        time_lapse,
-    )
+    from decaysim.io.run_folder import RunFolder
+    from decaysim.pipeline.pictures import contact_sheet, render_run, time_lapse
     from decaysim.render.scene import Volumetric
 
     width, height = (int(v) for v in args.res.lower().split("x"))
-    folder = Path(args.run) / "renders"
+    run = RunFolder.open(args.run)
+    folder = run.renders_path
     variant = args.variant or ("llvm_ad_spectral" if args.volumetric else "llvm_ad_rgb")
     volumetric = Volumetric(args.medium_voxels, args.max_depth) if args.volumetric else None
     if args.executor == "dask":
         from decaysim.pipeline.distributed import render_distributed
 
-        manifest = render_distributed(args.run, args.frames, args.spp, (width, height), args.lights,
-                                      variant, args.scheduler, args.workers,
-                                      volumetric=volumetric)
-        pngs = [Path(args.run) / f["png"] for f in manifest["frames"]]
+        manifest = render_distributed(args.run, frames=args.frames, spp=args.spp,
+                                      resolution=(width, height), lights=args.lights,
+                                      variant=variant, scheduler=args.scheduler,
+                                      workers=args.workers, volumetric=volumetric)
+        pngs = [run.path / f["png"] for f in manifest["frames"]]
     else:
-        pngs = render_run(args.run, args.spp, (width, height), args.lights, frames=args.frames,
-                          variant=variant, volumetric=volumetric)
-    _, manifest, _ = load_run(args.run)
-    outputs = select_outputs(manifest, args.frames)
+        pngs = render_run(args.run, spp=args.spp, resolution=(width, height), lights=args.lights,
+                          frames=args.frames, variant=variant, volumetric=volumetric)
+    outputs = run.select(frames=args.frames)
     if len(pngs) > 1:
         contact_sheet(pngs, outputs, folder / "contact_sheet.png")
         time_lapse(pngs, folder / "time_lapse.gif")
@@ -211,7 +208,7 @@ def cmd_export(args) -> int:
 
 
 def cmd_weather(args) -> int:
-    from decaysim.solvers.weathering.solver import weather_mesh
+    from decaysim.pipeline.weather import weather_mesh
 
     summary = weather_mesh(args.mesh, args.texture, args.config, args.out)
     print(json.dumps(summary, default=str))

@@ -2,7 +2,7 @@
 
 import pytest
 
-from decaysim.render import backend
+from decaysim.core import backend
 
 
 def test_environment_variable_wins(monkeypatch, tmp_path):

@@ -3,7 +3,7 @@
 import numpy as np
 
 from decaysim.analysis.colorchecker import linear_srgb_to_lab, reference_lab, validate_colorchecker
-from decaysim.render.backend import mitsuba
+from decaysim.core.backend import mitsuba
 
 
 def test_colorchecker_within_targets_and_variant_restored():

@@ -138,7 +138,7 @@ def test_splats_builtin_and_from_image(tmp_path):
     for name in BUILTIN_SPLATS:
         s = builtin_splat(name)
         assert s.shape == (64, 64) and s.min() >= 0 and s.max() <= 1 and s.sum() > 0
-    from decaysim.render.backend import mitsuba
+    from decaysim.core.backend import mitsuba
 
     mi = mitsuba()
     image = np.zeros((32, 32, 1), np.float32)

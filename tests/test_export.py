@@ -9,17 +9,12 @@ import numpy as np
 import pytest
 
 from decaysim.core.body import LayeredBody
+from decaysim.core.units import DAY
 from decaysim.geometry.surface import SurfaceMesh
-from decaysim.io.export import (
-    DAY,
-    DEFAULT_FIELDS,
-    export_gltf,
-    export_mitsuba_xml,
-    export_run,
-    export_usd,
-    srgb_encode,
-)
+from decaysim.io.export import export_gltf, export_mitsuba_xml, export_run, export_usd
 from decaysim.io.files import read_exr
+from decaysim.optics.appearance.base_colour import DEFAULT_FIELDS
+from decaysim.optics.colour import srgb_encode
 from decaysim.pipeline.scenario import Scenario, run_scenario
 
 # scenes/arm_mummification.toml shortened: two livor steps, then two 4 h drying steps with the
@@ -236,7 +231,7 @@ def test_usd_time_samples_points_and_field_primvars(run, body, tmp_path):
 # ------------------------------------------------------------------------------ Mitsuba
 @pytest.mark.parametrize("bsdf", ["principled", "skin"])
 def test_mitsuba_scene_loads_and_renders(run, body, tmp_path, bsdf):
-    from decaysim.render.backend import mitsuba
+    from decaysim.core.backend import mitsuba
 
     mi = mitsuba()
     path = export_mitsuba_xml(run, tmp_path, bsdf=bsdf, resolution=(32, 24), spp=4)

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from decaysim.render.backend import mitsuba
+from decaysim.core.backend import mitsuba
 from decaysim.render.scene import body_scene, surface_mesh, write_image
 
 

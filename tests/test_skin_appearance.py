@@ -4,9 +4,9 @@ import colour
 import numpy as np
 import pytest
 
+from decaysim.core.backend import mitsuba
 from decaysim.optics.appearance.skin import BloodMapping, SkinAppearance
 from decaysim.optics.skin_optics import SkinState, reflectance_to_lab
-from decaysim.render.backend import mitsuba
 from decaysim.render.scene import basis_albedo
 
 BASE = SkinState(blood_fraction=0.02, melanosome_fraction=0.05)

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from decaysim.analysis.colorchecker import linear_srgb_to_lab, render_plates
+from decaysim.core.backend import mitsuba
 from decaysim.optics.appearance import skin as skin_appearance
 from decaysim.optics.skin_optics import SkinState, fresnel
-from decaysim.render.backend import mitsuba
 from decaysim.render.scene import albedo_texture
 
 mi = mitsuba("llvm_ad_rgb")

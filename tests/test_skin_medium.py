@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from decaysim.optics.medium_fields import CHROMOPHORES, chromophore_weights, sample_node_field
+from decaysim.core.backend import mitsuba
+from decaysim.optics.appearance.medium import CHROMOPHORES, chromophore_weights, sample_node_field
 from decaysim.optics.skin_optics import SkinState, skin_layers
-from decaysim.render.backend import mitsuba
 from decaysim.render.scene import medium_dict
 
 mi = mitsuba("llvm_ad_rgb")  # the module's helpers need a variant; the medium itself is spectral

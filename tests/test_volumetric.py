@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
+from decaysim.core.backend import mitsuba
 from decaysim.optics.appearance.skin import SkinAppearance
-from decaysim.render.backend import mitsuba
 
 
 def test_medium_weights_follow_the_node_fields(blob_body):
-    from decaysim.optics.medium_fields import MediumGrid, chromophore_weights
+    from decaysim.optics.appearance.medium import MediumGrid, chromophore_weights
 
     appearance = SkinAppearance()
     grid = MediumGrid(blob_body, voxels=24)

@@ -232,7 +232,7 @@ def test_solver_step_reads_and_writes_state_atlas():
 
 def test_deposit_relief_tilts_the_shading_normal():
     """A flat relief leaves the weathered surface's shading unchanged; a sloped one changes it."""
-    from decaysim.render.backend import mitsuba
+    from decaysim.core.backend import mitsuba
 
     mi = mitsuba()  # the plugin modules bind to the variant: set it before importing them
     from decaysim.render.scene import surface_mesh, weathered_bsdf

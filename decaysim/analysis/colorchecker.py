@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from decaysim.render.backend import mitsuba
+from decaysim.core.backend import mitsuba
 
 CHECKER = "ColorChecker N Ohta"
 GRID = (6, 4)  # patches per row, rows [1]
@@ -37,7 +37,7 @@ def render_plates(bsdfs: list[dict], spp: int = 64, patch_pixels: int = PATCH_PI
                   seed: int = 0) -> np.ndarray:
     """Mean linear sRGB [1] (N, 3) of N <= 24 flat plates with BSDF dicts ``bsdfs`` under D65.
 
-    Uses the active Mitsuba variant (set it with :func:`decaysim.render.backend.mitsuba` first). Plates
+    Uses the active Mitsuba variant (set it with :func:`decaysim.core.backend.mitsuba` first). Plates
     are unit squares [scene units] facing the camera in a 6 x 4 grid, lit by a uniform
     environment of unit D65 radiance (a white Lambertian plate renders as ``(1, 1, 1)``).
     ``spp`` [samples/pixel]; pixels within :data:`MARGIN_PIXELS` of a patch edge are skipped.

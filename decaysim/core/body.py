@@ -29,7 +29,7 @@ from decaysim.geometry.tets import (
     dihedral_angles,
     tet_signed_volumes,
 )
-from decaysim.io.files import atomic_savez
+from decaysim.io.atomic import atomic_savez
 
 BODY_FORMAT_VERSION = 1
 

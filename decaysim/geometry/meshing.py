@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 
 from decaysim.geometry.surface import SurfaceMesh
 from decaysim.geometry.tets import tet_signed_volumes
-from decaysim.io.files import atomic_savez
+from decaysim.io.atomic import atomic_savez
 
 MESHING_CACHE_VERSION = 1
 

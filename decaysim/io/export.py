@@ -1,8 +1,8 @@
 """Exports of a run folder for other tools: glTF 2.0 (``.glb``), USD and Mitsuba scene XML.
 
-A run folder (:func:`decaysim.scenario.run_scenario`, finished or partial) holds ``body.npz``,
-``manifest.json`` and, per output step, the skin PLY (positions [m] + per-vertex float fields)
-and the UV textures (EXR). The exports read only those files.
+The exports read a run folder (:class:`decaysim.io.run_folder.RunFolder`, finished or
+partial): its body, manifest and, per output step, the skin PLY (positions [m] + per-vertex
+float fields) and the UV textures (EXR).
 
 Conventions shared by all formats:
 
@@ -10,8 +10,9 @@ Conventions shared by all formats:
   renders (``body_orientation`` is not applied).
 * Time: a step at simulated time ``t`` [s] plays at ``t / 86400 * seconds_per_day`` [s].
 * Base-colour texture (:func:`base_colour_png`): the caller's linear sRGB albedo array or PNG,
-  else a false-colour bake of one EXR field of the last exported step. Texture image row 0 is
-  ``v = 1`` (the top), as in :class:`decaysim.body.TextureOperator`.
+  else a false-colour bake of one EXR field of the last exported step (the colours come from
+  :mod:`decaysim.optics.appearance.base_colour`). Texture image row 0 is ``v = 1`` (the top), as
+  in :class:`decaysim.body.TextureOperator`.
 
 Per format:
 
@@ -42,125 +43,29 @@ import json
 import os
 import struct
 from dataclasses import dataclass
-from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
-from decaysim.core.body import LayeredBody
 from decaysim.core.units import DAY
 from decaysim.geometry.surface import vertex_normals
+from decaysim.io.atomic import atomic_file
+from decaysim.io.run_folder import RunFolder, Stage, step_name
+from decaysim.optics.appearance.base_colour import (
+    FALSE_COLOUR_MAP,
+    albedo_colour,
+    default_field,
+    false_colour,
+)
 from decaysim.render.scene import DEFAULT_SKIN_RGB
 
-# Fields baked as false colour when the caller names none: the first one the last step's EXR has.
-DEFAULT_FIELDS = ("haemoglobin_saturation", "moisture")
-# Matplotlib colour map of false-colour bakes (perceptually uniform, sRGB encoded): dark blue
-# (low) - green - yellow (high), linear in the field between the range's ends.
-FALSE_COLOUR_MAP = "viridis"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # Surface look without the spectral skin model (shared with Mitsuba's principled BSDF).
 SKIN_ROUGHNESS = 0.45
 SKIN_SPECULAR = 0.35
 
 
-# ------------------------------------------------------------------------------ reading a run
-@dataclass(frozen=True)
-class Stage:
-    """One stored output step of a run.
-
-    Attributes:
-        step: global step index; time_s: simulated time since death [s]; phase: process name.
-        positions: (n_skin, 3) skin vertex positions [m] (float32 values from the PLY).
-        fields: name -> (n_skin,) per-vertex field of the PLY (units as in the solvers).
-        texture_path: the step's EXR of UV textures, or None.
-    """
-
-    step: int
-    time_s: float
-    phase: str
-    positions: np.ndarray
-    fields: dict
-    texture_path: Path | None
-
-
-def read_ply_vertices(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """Vertex properties of a binary little-endian PLY with float properties
-    (:func:`decaysim.io.write_ply`): name -> (n,) float32."""
-    data = Path(path).read_bytes()
-    end = data.find(b"end_header\n")
-    header = data[:end].decode("ascii", "replace").splitlines() if end > 0 else []
-    if not header or header[0] != "ply" or "format binary_little_endian 1.0" not in header:
-        raise ValueError(f"{path}: not a binary little-endian PLY file")
-    names, count, element = [], 0, None
-    for line in header:
-        words = line.split()
-        if words[0] == "element":
-            element = words[1]
-            count = int(words[2]) if element == "vertex" else count
-        elif words[0] == "property" and element == "vertex":
-            if words[1] != "float":
-                raise ValueError(f"{path}: vertex property {words[-1]!r} is {words[1]}, expected float")
-            names.append(words[2])
-    vertex = np.frombuffer(data, dtype=[(n, "<f4") for n in names], count=count,
-                           offset=end + len(b"end_header\n"))
-    return {n: vertex[n].copy() for n in names}
-
-
-class RunFolder:
-    """The stored outputs of a run folder; raises ValueError / FileNotFoundError with the path."""
-
-    def __init__(self, run_dir: str | os.PathLike):
-        self.path = Path(run_dir)
-        if not self.path.is_dir():
-            raise FileNotFoundError(f"{self.path}: no such run folder")
-        manifest = self.path / "manifest.json"
-        if not manifest.exists():
-            raise FileNotFoundError(f"{manifest}: missing; is {self.path} a `decaysim run` folder?")
-        if not (self.path / "body.npz").exists():
-            raise FileNotFoundError(f"{self.path / 'body.npz'}: missing; the run folder is incomplete")
-        self.manifest = json.loads(manifest.read_text())
-        self.outputs = {int(o["step"]): o for o in self.manifest.get("outputs", [])}
-        if not self.outputs:
-            raise ValueError(f"{manifest}: the run has no output steps yet")
-
-    @cached_property
-    def body(self) -> LayeredBody:
-        return LayeredBody.load(self.path / "body.npz")
-
-    def select(self, steps=None) -> list[int]:
-        """Sorted unique output steps: ``steps`` (iterable of step indices) or all of them."""
-        if steps is None:
-            return sorted(self.outputs)
-        chosen = sorted({int(s) for s in steps})
-        unknown = [s for s in chosen if s not in self.outputs]
-        if not chosen or unknown:
-            have = sorted(self.outputs)
-            problem = f"unknown output step {unknown[0]}" if unknown else "no output steps given"
-            raise ValueError(f"{self.path}: {problem}; the run has {len(have)} output steps: "
-                             f"{_summarise(have)}")
-        return chosen
-
-    def stage(self, step: int) -> Stage:
-        """The stored output ``step`` (checked against the body's skin)."""
-        entry = self.outputs[step]
-        ply = self.path / f"step_{step:06d}.ply"
-        if not ply.exists():
-            raise FileNotFoundError(f"{ply}: missing although listed in the manifest")
-        vertex = read_ply_vertices(ply)
-        n = len(self.body.skin.vertices)
-        if len(vertex["x"]) != n:
-            raise ValueError(f"{ply}: {len(vertex['x'])} vertices, the body's skin has {n}")
-        positions = np.stack([vertex.pop(k) for k in "xyz"], axis=1)
-        exr = f"step_{step:06d}.exr"
-        return Stage(step, float(entry["time_s"]), entry["phase"], positions, vertex,
-                     self.path / exr if exr in entry["files"] else None)
-
-
-def _summarise(steps: list[int]) -> str:
-    return ", ".join(map(str, steps)) if len(steps) <= 8 else \
-        f"{', '.join(map(str, steps[:4]))}, ..., {', '.join(map(str, steps[-3:]))}"
-
-
+# ------------------------------------------------------------------------------ playback
 def playback_time(time_s, seconds_per_day: float) -> np.ndarray:
     """Playback time [s] of simulated times ``time_s`` [s] at ``seconds_per_day`` [s/day]."""
     if not seconds_per_day > 0:
@@ -177,33 +82,28 @@ class BaseColour:
     source: dict
 
 
-def srgb_encode(linear: np.ndarray) -> np.ndarray:
-    """IEC 61966-2-1 sRGB transfer function of linear values clipped to [0, 1]."""
-    c = np.clip(np.asarray(linear, dtype=np.float64), 0.0, 1.0)
-    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1 / 2.4) - 0.055)
-
-
-def _png_bytes(rgb8: np.ndarray) -> bytes:
+def _png_bytes(srgb: np.ndarray) -> bytes:
+    """8-bit PNG of sRGB-encoded colours [1] in [0, 1], shape (R, C, 3)."""
     from matplotlib import image
 
     buffer = io.BytesIO()
-    image.imsave(buffer, rgb8, format="png")
+    image.imsave(buffer, np.round(srgb * 255).astype(np.uint8), format="png")
     return buffer.getvalue()
 
 
-def base_colour_png(run: RunFolder, stage: Stage, field: str | None = None, albedo=None,
+def base_colour_png(run: RunFolder, stage: Stage, *, field: str | None = None, albedo=None,
                     field_range: tuple[float, float] | None = None) -> BaseColour | None:
     """The base-colour texture of ``stage`` as sRGB PNG, or None when there is nothing to bake.
 
-    ``albedo``: an (R, C, 3) linear sRGB reflectance array in [0, 1] (encoded with
-    :func:`srgb_encode`) or the path of a PNG (used as is). Otherwise the texture ``field`` of the
-    step's EXR (default: the first of :data:`DEFAULT_FIELDS` present; None if none is) in
-    :data:`FALSE_COLOUR_MAP`, linear from ``field_range`` [field units] (default: the texture's
-    minimum and maximum). Raises ValueError when a texture is asked for and the run has no UVs,
-    the step no EXR or the EXR not the field.
+    ``albedo``: an (R, C, 3) linear sRGB reflectance array in [0, 1] (sRGB-encoded by
+    :func:`decaysim.optics.appearance.base_colour.albedo_colour`) or the path of a PNG (used as
+    is). Otherwise the texture ``field`` of the step's EXR (default: the first of
+    :data:`~decaysim.optics.appearance.base_colour.DEFAULT_FIELDS` present; None if none is) in
+    false colour (:func:`~decaysim.optics.appearance.base_colour.false_colour`), linear from
+    ``field_range`` [field units] (default: the texture's minimum and maximum). Raises
+    ValueError when a texture is asked for and the run has no UVs, the step no EXR or the EXR
+    not the field.
     """
-    from decaysim.io.files import read_exr
-
     explicit = albedo is not None or field is not None
     if not run.body.skin.has_uv:
         if explicit:
@@ -215,27 +115,19 @@ def base_colour_png(run: RunFolder, stage: Stage, field: str | None = None, albe
             raise ValueError(f"{albedo}: not a PNG file")
         return BaseColour(png, {"albedo": str(albedo)})
     if albedo is not None:
-        albedo = np.asarray(albedo, dtype=np.float64)
-        if albedo.ndim != 3 or albedo.shape[2] != 3 or not np.isfinite(albedo).all():
-            raise ValueError(f"albedo must be a finite (R, C, 3) linear sRGB array, got shape {albedo.shape}")
-        rgb8 = np.round(srgb_encode(albedo) * 255).astype(np.uint8)
-        return BaseColour(_png_bytes(rgb8), {"albedo": "linear sRGB array, sRGB encoded"})
-    textures = read_exr(stage.texture_path) if stage.texture_path else {}
+        return BaseColour(_png_bytes(albedo_colour(albedo)),
+                          {"albedo": "linear sRGB array, sRGB encoded"})
+    textures = stage.textures()
     if field is None:
-        field = next((f for f in DEFAULT_FIELDS if f in textures), None)
+        field = default_field(textures)
         if field is None:
             return None
     if field not in textures:
         raise ValueError(f"{run.path}: step {stage.step} has no texture field {field!r}; it has: "
                          + (", ".join(sorted(textures)) or "no textures"))
-    image = textures[field].astype(np.float64)
-    lo, hi = field_range if field_range is not None else (float(image.min()), float(image.max()))
-    scale = (image - lo) / (hi - lo) if hi > lo else np.zeros_like(image)
-    from matplotlib import colormaps
-
-    rgb8 = np.round(colormaps[FALSE_COLOUR_MAP](np.clip(scale, 0, 1))[..., :3] * 255).astype(np.uint8)
-    return BaseColour(_png_bytes(rgb8), {"field": field, "step": stage.step, "range": [lo, hi],
-                                         "colour_map": FALSE_COLOUR_MAP})
+    colours, (lo, hi) = false_colour(textures[field], field_range)
+    return BaseColour(_png_bytes(colours), {"field": field, "step": stage.step, "range": [lo, hi],
+                                            "colour_map": FALSE_COLOUR_MAP})
 
 
 # ------------------------------------------------------------------------------ glTF 2.0
@@ -285,14 +177,8 @@ class _GlbBuffer:
         text += b" " * (-len(text) % 4)
         chunks = struct.pack("<II", len(text), 0x4E4F534A) + text
         chunks += struct.pack("<II", len(self.blob), 0x004E4942) + bytes(self.blob)
-        _atomic_write(path, struct.pack("<III", 0x46546C67, 2, 12 + len(chunks)) + chunks)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+        with atomic_file(path) as fh:
+            fh.write(struct.pack("<III", 0x46546C67, 2, 12 + len(chunks)) + chunks)
 
 
 def _output_path(path, suffixes: tuple[str, ...], what: str) -> Path:
@@ -302,8 +188,9 @@ def _output_path(path, suffixes: tuple[str, ...], what: str) -> Path:
     return path
 
 
-def export_gltf(run_dir, out_path, steps=None, field: str | None = None, albedo=None,
-                seconds_per_day: float = 1.0, field_range: tuple[float, float] | None = None) -> Path:
+def export_gltf(run_dir, out_path, *, steps=None, field: str | None = None, albedo=None,
+                seconds_per_day: float = 1.0,
+                field_range: tuple[float, float] | None = None) -> Path:
     """Write the run's skin as binary glTF 2.0 (``.glb``) with one morph target per step.
 
     Args:
@@ -318,12 +205,12 @@ def export_gltf(run_dir, out_path, steps=None, field: str | None = None, albedo=
     Returns ``out_path``.
     """
     out_path = _output_path(out_path, (".glb",), "binary glTF")
-    run = RunFolder(run_dir)
-    chosen = run.select(steps)
-    stages = [run.stage(s) for s in chosen]
+    run = RunFolder.open(run_dir)
+    stages = [run.stage(o) for o in run.select(frames=steps)]
+    chosen = [s.step for s in stages]
     times = playback_time([s.time_s for s in stages], seconds_per_day)
     body, layout = run.body, run.body.render_layout
-    texture = base_colour_png(run, stages[-1], field, albedo, field_range)
+    texture = base_colour_png(run, stages[-1], field=field, albedo=albedo, field_range=field_range)
 
     rest = body.skin.vertices
     rest_normals = vertex_normals(rest, body.skin.faces)
@@ -341,7 +228,7 @@ def export_gltf(run_dir, out_path, steps=None, field: str | None = None, albedo=
         targets.append({"POSITION": buffer.accessor(delta.astype(np.float32), ARRAY_BUFFER, bounds=True),
                         "NORMAL": buffer.accessor(normal_delta.astype(np.float32), ARRAY_BUFFER)})
     indices = buffer.accessor(layout.faces.ravel().astype(np.uint32), ELEMENT_ARRAY_BUFFER)
-    names = [f"step_{s.step:06d}" for s in stages]
+    names = [step_name(s.step) for s in stages]
     weights = np.eye(len(stages), dtype=np.float32)     # keyframe k: target k alone
     key_input = buffer.accessor(times.astype(np.float32), None, bounds=True)
     key_output = buffer.accessor(weights.ravel(), None)
@@ -379,7 +266,7 @@ def export_gltf(run_dir, out_path, steps=None, field: str | None = None, albedo=
 
 
 # ------------------------------------------------------------------------------ USD
-def export_usd(run_dir, out_path, steps=None, time_codes_per_second: float = 24.0,
+def export_usd(run_dir, out_path, *, steps=None, time_codes_per_second: float = 24.0,
                seconds_per_day: float = 1.0, field: str | None = None, albedo=None,
                field_range: tuple[float, float] | None = None) -> Path:
     """Write the run's skin as a USD layer (``.usda`` text, ``.usdc``/``.usd`` crate).
@@ -397,12 +284,12 @@ def export_usd(run_dir, out_path, steps=None, time_codes_per_second: float = 24.
     out_path = _output_path(out_path, (".usda", ".usdc", ".usd"), "USD")
     if not time_codes_per_second > 0:
         raise ValueError(f"time_codes_per_second = {time_codes_per_second}: must be > 0")
-    run = RunFolder(run_dir)
-    chosen = run.select(steps)
-    stages = [run.stage(s) for s in chosen]
+    run = RunFolder.open(run_dir)
+    stages = [run.stage(o) for o in run.select(frames=steps)]
+    chosen = [s.step for s in stages]
     codes = playback_time([s.time_s for s in stages], seconds_per_day) * time_codes_per_second
     skin = run.body.skin
-    texture = base_colour_png(run, stages[-1], field, albedo, field_range)
+    texture = base_colour_png(run, stages[-1], field=field, albedo=albedo, field_range=field_range)
 
     out_path.parent.mkdir(parents=True, exist_ok=True)
     stage = Usd.Stage.CreateNew(str(out_path))
@@ -451,7 +338,8 @@ def export_usd(run_dir, out_path, steps=None, time_codes_per_second: float = 24.
         colour.Set(Gf.Vec3f(*DEFAULT_SKIN_RGB))
     else:
         png = out_path.with_name(out_path.stem + "_basecolor.png")
-        _atomic_write(png, texture.png)
+        with atomic_file(png) as fh:
+            fh.write(texture.png)
         reader = UsdShade.Shader.Define(stage, "/Body/Looks/Skin/ReadST")
         reader.CreateIdAttr("UsdPrimvarReader_float2")
         reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
@@ -483,7 +371,7 @@ def _mitsuba_element(parent, key: str, value, attribute: str = "name") -> None:
     """Append ``value`` (a Mitsuba scene-dict entry) to the XML element ``parent``."""
     import xml.etree.ElementTree as ET
 
-    from decaysim.render.backend import mitsuba
+    from decaysim.core.backend import mitsuba
 
     mi = mitsuba()
     if isinstance(value, dict) and value["type"] == "rgb":
@@ -503,7 +391,7 @@ def _mitsuba_element(parent, key: str, value, attribute: str = "name") -> None:
         ET.SubElement(parent, tag, name=key, value=text)
 
 
-def export_mitsuba_xml(run_dir, out_dir, step: int | None = None, field: str | None = None,
+def export_mitsuba_xml(run_dir, out_dir, *, step: int | None = None, field: str | None = None,
                        albedo=None, bsdf: str = "principled", resolution=(640, 480), spp: int = 64,
                        field_range: tuple[float, float] | None = None) -> Path:
     """Write a Mitsuba 3 scene of one stored step (default: the last) into ``out_dir``.
@@ -523,21 +411,22 @@ def export_mitsuba_xml(run_dir, out_dir, step: int | None = None, field: str | N
 
     if bsdf not in ("principled", "skin"):
         raise ValueError(f"bsdf {bsdf!r}; allowed: principled, skin")
-    run = RunFolder(run_dir)
-    (step,) = run.select(None if step is None else [step])[-1:]
-    stage = run.stage(step)
+    run = RunFolder.open(run_dir)
+    stage = run.stage(run.select(frames=None if step is None else [step])[-1])
+    step = stage.step
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)      # write_ply needs the folder
-    stem = f"step_{step:06d}"
+    stem = step_name(step)
     layout, faces = run.body.render_layout, run.body.skin.faces
     normals = vertex_normals(stage.positions, faces)[layout.to_sim]
     write_ply(out_dir / f"{stem}_skin.ply", stage.positions[layout.to_sim], layout.faces,
               {"nx": normals[:, 0], "ny": normals[:, 1], "nz": normals[:, 2],
                "u": layout.uv[:, 0], "v": 1.0 - layout.uv[:, 1]})
-    texture = base_colour_png(run, stage, field, albedo, field_range)
+    texture = base_colour_png(run, stage, field=field, albedo=albedo, field_range=field_range)
     colour = {"type": "rgb", "value": list(DEFAULT_SKIN_RGB)}
     if texture is not None:
-        _atomic_write(out_dir / f"{stem}_basecolor.png", texture.png)
+        with atomic_file(out_dir / f"{stem}_basecolor.png") as fh:
+            fh.write(texture.png)
         colour = {"type": "bitmap", "filename": f"{stem}_basecolor.png"}
     material = ({"type": "principled", "base_color": colour, "roughness": SKIN_ROUGHNESS,
                  "specular": SKIN_SPECULAR} if bsdf == "principled" else
@@ -554,7 +443,8 @@ def export_mitsuba_xml(run_dir, out_dir, step: int | None = None, field: str | N
         _mitsuba_element(root, key, value, attribute="id")
     ET.indent(root)
     xml_path = out_dir / f"{stem}.xml"
-    _atomic_write(xml_path, b'<?xml version="1.0" encoding="utf-8"?>\n' + ET.tostring(root) + b"\n")
+    with atomic_file(xml_path) as fh:
+        fh.write(b'<?xml version="1.0" encoding="utf-8"?>\n' + ET.tostring(root) + b"\n")
     return xml_path
 
 
@@ -568,11 +458,11 @@ def export_run(run_dir, fmt: str, out, steps=None, **options) -> Path:
     ``mitsuba`` takes at most one step and ``out`` is a folder; the others take a file path.
     """
     if fmt == "gltf":
-        return export_gltf(run_dir, out, steps, **options)
+        return export_gltf(run_dir, out, steps=steps, **options)
     if fmt == "usd":
-        return export_usd(run_dir, out, steps, **options)
+        return export_usd(run_dir, out, steps=steps, **options)
     if fmt == "mitsuba":
         if steps is not None and len(steps) != 1:
             raise ValueError(f"--format mitsuba exports one step, got {len(steps)}")
-        return export_mitsuba_xml(run_dir, out, None if steps is None else steps[0], **options)
+        return export_mitsuba_xml(run_dir, out, step=None if steps is None else steps[0], **options)
     raise ValueError(f"export format {fmt!r}; allowed: {', '.join(EXPORT_FORMATS)}")

@@ -1,41 +1,14 @@
-"""File output that never leaves a half-written file behind."""
+"""File formats of the project (npz, EXR, PLY, VTU, JSON); the writes never leave a
+half-written file behind."""
 
 from __future__ import annotations
 
-import contextlib
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-
-@contextlib.contextmanager
-def atomic_file(path: str | os.PathLike, mode: str = "wb"):
-    """Open a temporary file beside ``path``; on success it is flushed to disk and renamed over
-    ``path`` (atomic on POSIX), so ``path`` is always absent, the old file or complete. The file
-    gets the usual permissions (0666 less the umask), not mkstemp's 0600."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as fh:
-            yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def atomic_savez(path: str | os.PathLike, arrays: dict, compressed: bool = True) -> None:
-    """Write ``arrays`` to an ``.npz`` atomically (:func:`atomic_file`)."""
-    with atomic_file(path) as fh:
-        (np.savez_compressed if compressed else np.savez)(fh, **arrays)
+from decaysim.io.atomic import atomic_file, atomic_savez
 
 
 def write_tet_mesh(nodes: np.ndarray, tets: np.ndarray, path: str | os.PathLike,
@@ -70,12 +43,14 @@ def write_body_meshes(body, folder: str | os.PathLike) -> list[Path]:
 
 
 def write_exr(path, channels: dict[str, np.ndarray]) -> None:
-    """Write (R, C) images as float32 channels of one scanline EXR (ZIP compressed)."""
+    """Write (R, C) images as float32 channels of one scanline EXR (ZIP compressed), atomically
+    (:func:`atomic_file`)."""
     import OpenEXR
 
     data = {name: np.ascontiguousarray(image, dtype=np.float32) for name, image in channels.items()}
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    OpenEXR.File(header, data).write(str(path))
+    with atomic_file(path) as fh:
+        OpenEXR.File(header, data).write(fh)
 
 
 def read_exr(path) -> dict[str, np.ndarray]:
@@ -126,14 +101,6 @@ def load_checkpoint(path: str | os.PathLike, scenario_hash: str):
     return BodyState.from_arrays(arrays), int(meta["step"])
 
 
-def atomic_write_json(path: str | os.PathLike, data: dict) -> None:
-    """Write ``data`` as indented JSON atomically (temp file + rename)."""
-    import json
-
-    with atomic_file(path, "w") as fh:
-        json.dump(data, fh, indent=1, default=float)
-
-
 def write_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
               vertex_fields: dict[str, np.ndarray] | None = None) -> Path:
     """Write a binary little-endian PLY triangle mesh with float32 per-vertex scalar fields."""
@@ -158,3 +125,27 @@ def write_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
         fh.write(vertex.tobytes())
         fh.write(face.tobytes())
     return Path(path)
+
+
+def read_ply_vertices(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Vertex properties of a binary little-endian PLY with float properties
+    (:func:`write_ply`): name -> (n,) float32."""
+    data = Path(path).read_bytes()
+    end = data.find(b"end_header\n")
+    header = data[:end].decode("ascii", "replace").splitlines() if end > 0 else []
+    if not header or header[0] != "ply" or "format binary_little_endian 1.0" not in header:
+        raise ValueError(f"{path}: not a binary little-endian PLY file")
+    names, count, element = [], 0, None
+    for line in header:
+        words = line.split()
+        if words[0] == "element":
+            element = words[1]
+            count = int(words[2]) if element == "vertex" else count
+        elif words[0] == "property" and element == "vertex":
+            if words[1] != "float":
+                raise ValueError(f"{path}: vertex property {words[-1]!r} is {words[1]}, "
+                                 "expected float")
+            names.append(words[2])
+    vertex = np.frombuffer(data, dtype=[(n, "<f4") for n in names], count=count,
+                           offset=end + len(b"end_header\n"))
+    return {n: vertex[n].copy() for n in names}

@@ -1,7 +1,7 @@
 """Mitsuba BSDF ``epidermis``: a thin absorbing epidermis film on a dielectric skin surface.
 
-Import after the variant is set (``decaysim.render.backend.mitsuba``); importing registers the plugin.
-The interface of the volumetric skin (:mod:`decaysim.optics.medium_fields`: the dermis as a
+Import after the variant is set (``decaysim.core.backend.mitsuba``); importing registers the plugin.
+The interface of the volumetric skin (:mod:`decaysim.optics.appearance.medium`: the dermis as a
 ``skin_medium`` inside the skin mesh): the nested BSDF (a ``roughdielectric`` with the tissue
 index) refracts, and light crossing the surface passes the epidermis once, with Beer-Lambert
 transmittance ``exp(-tau(lambda) / |cos theta_t|)`` along the refracted direction inside
@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import drjit as dr
 import mitsuba as mi
-import numpy as np
 
 from decaysim.optics.spectra import TABLE_RANGE_NM
 

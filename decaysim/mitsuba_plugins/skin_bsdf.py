@@ -1,6 +1,6 @@
 """Mitsuba BSDF ``skin``: rough dielectric (sebum) coat over the two-layer spectral skin base.
 
-Import after the variant is set (``decaysim.render.backend.mitsuba``); importing registers the plugin.
+Import after the variant is set (``decaysim.core.backend.mitsuba``); importing registers the plugin.
 
 Model: specular lobe = GGX microfacet reflection (Walter et al. 2007, visible-normal sampling) with
 dielectric Fresnel of index ``eta``; base lobe ``f_d = a (1 - F(mu_i)) (1 - F(mu_o)) / (pi (1 -
@@ -40,10 +40,8 @@ from __future__ import annotations
 
 import drjit as dr
 import mitsuba as mi
-import numpy as np
 
 from decaysim.optics.skin_optics import TISSUE_INDEX, fresnel_average
-
 
 
 class SkinBSDF(mi.BSDF):

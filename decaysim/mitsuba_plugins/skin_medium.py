@@ -1,10 +1,10 @@
 """Mitsuba medium ``skin_medium``: dermis with chromophore fields on a grid (spectral variants).
 
-Import after the variant is set (``decaysim.render.backend.mitsuba``); importing registers the plugin.
+Import after the variant is set (``decaysim.core.backend.mitsuba``); importing registers the plugin.
 For true subsurface renders inside the skin boundary (DESIGN 4: the BSDF is the fast path, the
 medium the film-quality path): attach it as the ``interior`` medium of the skin shape, whose
 BSDF is a ``dielectric`` (``int_ior`` = 1.4) or ``roughdielectric`` coat (``decaysim render
---volumetric``: an ``epidermis`` film on it, grids from :mod:`decaysim.optics.medium_fields`, rendered
+--volumetric``: an ``epidermis`` film on it, grids from :mod:`decaysim.optics.appearance.medium`, rendered
 with ``volpathmis``, whose spectral MIS tames the chromatic weights below). With ``volpath`` its
 estimates are unbiased but heavy-tailed here (typical values too dark, most in
 the red): it has no spectral MIS (the 4 wavelengths of a path, spread over 360-830 nm, share the
@@ -14,7 +14,7 @@ render narrow bands (``specfilm``) with ``rr_depth`` = ``max_depth`` = log(1e-4)
 ``tests/test_skin_medium.py`` does.
 
 Absorption is linear in chromophore weights: ``mu_a(x, lambda) = sum_k w_k(x) eps_k(lambda)``
-[1/cm], with the weights from :func:`decaysim.optics.medium_fields.chromophore_weights` (the dermal absorption of
+[1/cm], with the weights from :func:`decaysim.optics.appearance.medium.chromophore_weights` (the dermal absorption of
 :func:`decaysim.optics.skin_optics.skin_layers` without vessel packaging, split into HbO2, Hb, MetHb,
 SHb, bilirubin, bloodless baseline and water) stored as 1-channel ``gridvolume`` s and the
 spectra ``eps_k`` as Mitsuba ``regular`` spectra evaluated at the path's wavelengths.

@@ -1,6 +1,6 @@
 """Mitsuba BSDF ``weathered``: base material, dry deposits and a wet film mixed by textures.
 
-Registered on import, after ``mi.set_variant`` (``decaysim.render.backend.mitsuba`` reloads this
+Registered on import, after ``mi.set_variant`` (``decaysim.core.backend.mitsuba`` reloads this
 module per variant). A stochastic mix of three lobes weighted per shading point by the
 textures (F17 4.4): the base material (rough metal, or a rough dielectric coat over a diffuse
 base colour) with weight ``(1 - coverage)(1 - wet)``, the dry deposits (rust, moss, dirt:
@@ -34,7 +34,7 @@ IRON_K = [3.13, 2.95, 2.81]
 
 def _register():
     """Define and register the plugin class for the active variant (import after
-    ``decaysim.render.backend.mitsuba`` has set it; the backend reloads this module per variant)."""
+    ``decaysim.core.backend.mitsuba`` has set it; the backend reloads this module per variant)."""
     import drjit as dr
     import mitsuba as mi
 

@@ -35,6 +35,7 @@ from pathlib import Path
 from distributed import Client, LocalCluster, WorkerPlugin, get_worker
 
 from decaysim.core.config import ConfigError
+from decaysim.io.run_folder import RunFolder
 
 logger = logging.getLogger(__name__)
 
@@ -99,19 +100,17 @@ def _worker_address() -> str:
 _RENDERER: dict = {}    # worker process: (key, FrameRenderer) of the latest run and settings
 
 
-def _renderer(run_dir: str, settings: dict):
+def _renderer(run: RunFolder, settings: dict):
     """The worker's loaded FrameRenderer for this run and these settings, and whether it was
     just loaded (one per process: consecutive frames of the same run reuse the scene)."""
     from decaysim.optics.appearance.skin import SkinAppearance
-    from decaysim.render.pictures import load_run
     from decaysim.render.scene import FrameRenderer, Volumetric
 
-    key = (run_dir, os.stat(Path(run_dir) / "body.npz").st_mtime_ns, json.dumps(settings, sort_keys=True))
+    key = (str(run.path), run.body_path.stat().st_mtime_ns, json.dumps(settings, sort_keys=True))
     if _RENDERER.get("key") == key:
         return _RENDERER["renderer"], False
     _RENDERER.clear()
-    _, _, body = load_run(run_dir)
-    renderer = FrameRenderer(body, SkinAppearance(), settings["texture_size"],
+    renderer = FrameRenderer(run.body, SkinAppearance(), settings["texture_size"],
                              tuple(settings["resolution"]), settings["spp"], settings["lights"],
                              tuple(settings["view"]),
                              Volumetric(**settings["volumetric"]) if settings["volumetric"] else None)
@@ -121,17 +120,17 @@ def _renderer(run_dir: str, settings: dict):
 
 def _render_chunk(run_dir: str, outputs: list[dict], settings: dict) -> list[dict]:
     """Worker task: render ``outputs`` (manifest entries) of the run into ``RUN/renders``."""
-    from decaysim.render.backend import mitsuba
-    from decaysim.render.pictures import frame_inputs
+    from decaysim.core.backend import mitsuba
     from decaysim.render.scene import write_frame
 
     mitsuba(settings["variant"])
+    run = RunFolder.open(run_dir)
     records = []
     for output in outputs:
         started = time.perf_counter()
-        renderer, loaded = _renderer(run_dir, settings)
-        image = renderer.render(frame_inputs(Path(run_dir), output), seed=output["step"])
-        exr, png = write_frame(image, Path(run_dir) / "renders" / f"step_{output['step']:06d}")
+        renderer, loaded = _renderer(run, settings)
+        image = renderer.render(run.frame_inputs(output), seed=output["step"])
+        exr, png = write_frame(image, run.render_stem(output["step"]))
         records.append({"step": output["step"], "time_s": float(output["time_s"]),
                         "time_h": float(output["time_s"]) / 3600.0,
                         "png": str(png.relative_to(run_dir)), "exr": str(exr.relative_to(run_dir)),
@@ -140,7 +139,7 @@ def _render_chunk(run_dir: str, outputs: list[dict], settings: dict) -> list[dic
     return records
 
 
-def render_distributed(run_dir: str | Path, frames: list[int] | None = None, spp: int = 64,
+def render_distributed(run_dir: str | Path, *, frames: list[int] | None = None, spp: int = 64,
                        resolution=(800, 600), lights: str = "studio", variant: str = "llvm_ad_rgb",
                        scheduler: str | None = None, workers: int = 2, retries: int = 2,
                        chunk_size: int = 1, view=(0.35, -1.0, 0.45), volumetric=None) -> dict:
@@ -149,11 +148,11 @@ def render_distributed(run_dir: str | Path, frames: list[int] | None = None, spp
     Args:
         run_dir: output folder of ``decaysim run`` (absolute, on a shared filesystem, for a
             real cluster).
-        frames: output steps to render (default: all stored steps).
+        frames: output steps to render (default: all stored steps), rendered in step order.
         spp: samples per pixel; resolution: (width, height) [pixels]; lights: ``studio`` or
             ``overcast``; variant: Mitsuba variant each worker selects; view: direction from the
             body to the camera, volumetric: :class:`~decaysim.render.Volumetric` settings or
-            None (as in :func:`decaysim.pictures.render_run`).
+            None (as in :func:`decaysim.pipeline.pictures.render_run`).
         scheduler: ``tcp://host:port`` of a running cluster; None: a LocalCluster of
             ``workers`` single-threaded processes for this call.
         retries: how often a failed task (exception) is re-run, each independently of the
@@ -162,25 +161,25 @@ def render_distributed(run_dir: str | Path, frames: list[int] | None = None, spp
             loaded scene between tasks, so consecutive frames on a worker never reload it.
 
     Each frame is rendered with seed = its output step and the inputs and settings
-    :func:`render_run` uses, so the worker, the chunking and retries do not enter the image
-    (bitwise equality is limited by the renderer itself, which is not yet bitwise reproducible
-    from one process to the next). Writes ``renders/step_NNNNNN.exr`` (beauty + AOVs) and
-    ``.png`` into the run folder plus ``renders/manifest.json``; returns that manifest:
-    settings, and per frame (in step order) its index, step, time [s, h], EXR and PNG paths
-    (relative to the run folder), the worker's address, whether it loaded the scene, and
-    render-and-write time [s] (the scene load included where it loaded it).
+    :func:`render_run` uses, so the worker, the chunking and retries do not enter the image:
+    the frames are bitwise those of :func:`render_run` (scenes load through
+    :func:`decaysim.render.scene.load_scene`, without object merging or parallel loading, so a
+    render is bitwise reproducible from one process to the next). Writes
+    ``renders/step_NNNNNN.exr`` (beauty + AOVs) and ``.png`` into the run folder plus
+    ``renders/manifest.json``; returns that manifest: settings, and per frame (in step order)
+    its index, step, time [s, h], EXR and PNG paths (relative to the run folder), the worker's
+    address, whether it loaded the scene, and render-and-write time [s] (the scene load
+    included where it loaded it).
     """
-    from decaysim.io.files import atomic_write_json
-    from decaysim.render.pictures import frame_inputs, load_run, select_outputs, texture_size
-
-    run_dir, manifest, _ = load_run(Path(run_dir).resolve())
-    chosen = select_outputs(manifest, frames)
+    run = RunFolder.open(Path(run_dir).resolve())
+    run_dir = run.path
+    chosen = run.select(frames=frames)
     if chunk_size < 1:
         raise ValueError(f"chunk_size = {chunk_size}: need at least 1 frame per task")
     settings = {"spp": int(spp), "resolution": [int(v) for v in resolution], "lights": lights,
                 "variant": variant, "view": [float(v) for v in view],
                 "volumetric": dataclasses.asdict(volumetric) if volumetric else None,
-                "texture_size": texture_size(frame_inputs(run_dir, chosen[0]))}
+                "texture_size": run.texture_size(chosen[0])}
     chunks = [chosen[i:i + chunk_size] for i in range(0, len(chosen), chunk_size)]
     started = time.perf_counter()
     with dask_client(scheduler, workers) as client:
@@ -193,7 +192,7 @@ def render_distributed(run_dir: str | Path, frames: list[int] | None = None, spp
               "settings": settings, "retries": retries, "chunk_size": chunk_size,
               "total_seconds": time.perf_counter() - started,
               "frames": [{"frame": i, **r} for i, r in enumerate(records)]}
-    atomic_write_json(run_dir / "renders" / "manifest.json", result)
+    run.write_renders_manifest(result)
     return result
 
 
@@ -358,7 +357,7 @@ def sweep(scene_path: str | Path, params: dict[str, list], out_dir: str | Path,
     scene, grid, until_h, and per variant its index, parameter values, folder, completed and
     total steps, number of output steps, worker and wall time [s].
     """
-    from decaysim.io.files import atomic_write_json
+    from decaysim.io.atomic import atomic_write_json
     from decaysim.pipeline.scenario import Scenario
 
     scene_path, out_dir = Path(scene_path).resolve(), Path(out_dir).resolve()
@@ -382,9 +381,9 @@ def sweep(scene_path: str | Path, params: dict[str, list], out_dir: str | Path,
                 raise ConfigError(f"{scene_path}, variant {i} ({what}): {message}") from None
             documents.append(document)
     folders = [out_dir / f"variant_{i:03d}" for i in range(len(assignments))]
-    taken = [f for f in folders if (f / "checkpoint.npz").exists()]
+    taken = [run.checkpoint_path for run in map(RunFolder, folders) if run.has_checkpoint]
     if taken:
-        raise ConfigError(f"{out_dir}: holds a sweep already ({taken[0].name}/checkpoint.npz); "
+        raise ConfigError(f"{out_dir}: holds a sweep already ({taken[0].relative_to(out_dir)}); "
                           "choose another output folder")
     for folder, document in zip(folders, documents):
         folder.mkdir(parents=True, exist_ok=True)

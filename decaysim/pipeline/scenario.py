@@ -41,7 +41,7 @@ PROCESSES = {
                       ("decaysim.solvers.skin", "SkinSolver", "SkinParams", "skin"),
                       ("decaysim.solvers.degradation", "DegradationSolver", "DegradationParams",
                        "degradation")],
-    "weathering": [("decaysim.solvers.weathering.solver", "WeatheringSolver", "WeatheringParams", None)],
+    "weathering": [("decaysim.solvers.weathering", "WeatheringSolver", "WeatheringParams", None)],
 }
 # Parameter tables shared by several solvers of a phase: key -> (module, class).
 SHARED_PARAMS = {"tissue": ("decaysim.solvers.moisture", "TissueWater")}
@@ -205,72 +205,29 @@ def _versions() -> dict:
             "scipy": scipy.__version__, "mitsuba": mitsuba.__version__, "drjit": drjit.__version__}
 
 
-def write_outputs(folder: Path, step: int, state, body, timeline: Timeline, resolution: int) -> dict:
-    """Write one output step: skin PLY with fields, node fields (npz), textures (EXR).
-
-    Fields are every scalar node field of the state (``node_haemoglobin``, ``node_moisture``,
-    ...) plus the derived fields of the processes of the current phase (``node_fields``), carried
-    to the skin through the tracking points and rasterised into the UV atlas.
-    """
-    from decaysim.io.files import atomic_savez, write_exr, write_ply
-    from decaysim.optics.appearance.livor import solver_textures
-
-    phase_index = timeline.locate(min(step, timeline.total_steps) - 1)[0]
-    phase = timeline.phases[phase_index]
-    node_fields = {name[len("node_"):]: value for name, value in state.arrays().items()
-                   if name.startswith("node_") and np.shape(value) == (body.n_nodes,)}
-    textures = {}
-    # Derived fields of every process run so far (livor's saturations stay visible while drying).
-    for process in [p for ph in timeline.phases[:phase_index + 1] for p in ph.processes]:
-        node_fields.update(process.diagnostics(state))
-        if body.skin.has_uv:
-            textures.update(solver_textures(process, state, resolution))
-    skin_fields = {k: body.node_to_skin @ v for k, v in node_fields.items()}
-    if body.skin.has_uv:
-        operator = body.texture_operator(resolution)
-        textures.update({k: operator.apply(v) for k, v in skin_fields.items() if k not in textures})
-    stem = folder / f"step_{step:06d}"
-    positions = state.skin_vertex_position if state.skin_vertex_position is not None else body.skin.vertices
-    write_ply(stem.with_suffix(".ply"), positions, body.skin.faces, skin_fields)
-    atomic_savez(stem.with_name(stem.name + "_nodes.npz"),
-                 {"time": np.float64(state.time), **{f"derived/{k}": v for k, v in node_fields.items()},
-                  **state.arrays()})
-    files = [stem.with_suffix(".ply").name, stem.name + "_nodes.npz"]
-    if textures:
-        write_exr(stem.with_suffix(".exr"), textures)
-        files.append(stem.with_suffix(".exr").name)
-    if state.atlas_material:
-        atlas = stem.with_name(stem.name + "_atlas.exr")
-        write_exr(atlas, state.atlas_material)
-        files.append(atlas.name)
-    return {"step": step, "time_s": state.time, "phase": phase.name, "files": files}
-
-
-def run_scenario(scenario: Scenario, out: str | Path, resume: bool = False,
+def run_scenario(scenario: Scenario, out: str | Path, *, resume: bool = False,
                  until_h: float | None = None, show_progress: bool = True) -> dict:
-    """Run (or resume) ``scenario`` into ``out``; returns the manifest."""
+    """Run (or resume) ``scenario`` into the run folder ``out``
+    (:class:`~decaysim.io.run_folder.RunFolder`); returns the manifest."""
     from tqdm import tqdm
 
     from decaysim.core.body import BodyState
-    from decaysim.io.files import atomic_write_json, load_checkpoint, save_checkpoint
+    from decaysim.io.run_folder import RunFolder
 
     out = Path(out)
-    checkpoint = out / "checkpoint.npz"
-    manifest_path = out / "manifest.json"
-    if not resume and checkpoint.exists():
-        raise ConfigError(f"{out}: holds a run already (checkpoint.npz); pass --resume to continue "
-                          "it or choose another output folder")
+    run = RunFolder(out)
+    if not resume and run.has_checkpoint:
+        raise ConfigError(f"{out}: holds a run already ({run.checkpoint_path.name}); pass --resume "
+                          "to continue it or choose another output folder")
     body = scenario.build_body()
     timeline = scenario.build_timeline(body)
-    if not resume or not (out / "body.npz").exists():
-        out.mkdir(parents=True, exist_ok=True)
-        body.save(out / "body.npz")
+    if not resume or not run.body_path.exists():
+        run.save_body(body)
     stop = timeline.total_steps if until_h is None else timeline.steps_until(until_h * HOUR)
-    if resume and checkpoint.exists():
-        state, step = load_checkpoint(checkpoint, scenario.text_hash)
-        manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
+    if resume and run.has_checkpoint:
+        state, step = run.load_checkpoint(scenario.text_hash)
+        manifest = run.manifest if run.manifest_path.exists() else {}
     else:
-        out.mkdir(parents=True, exist_ok=True)
         state, step = BodyState.at_rest(body), 0
         manifest = {}
     manifest.update({"scenario": str(scenario.path), "scenario_hash": scenario.text_hash,
@@ -285,10 +242,11 @@ def run_scenario(scenario: Scenario, out: str | Path, resume: bool = False,
     def on_step(k, s):
         if k % every == 0 or k == stop:
             manifest["outputs"] = [o for o in manifest["outputs"] if o["step"] != k]
-            manifest["outputs"].append(write_outputs(out, k, s, body, timeline, resolution))
+            manifest["outputs"].append(run.write_outputs(k, s, body=body, timeline=timeline,
+                                                         resolution=resolution))
         if k % ckpt_every == 0 or k == stop:
-            save_checkpoint(checkpoint, s, k, scenario.text_hash)
-            atomic_write_json(manifest_path, manifest)
+            run.save_checkpoint(s, k, scenario.text_hash)
+            run.write_manifest(manifest)
 
     started = time.perf_counter()
     import sys
@@ -298,5 +256,5 @@ def run_scenario(scenario: Scenario, out: str | Path, resume: bool = False,
         step = timeline.run(state, step, stop, on_step=on_step, progress=bar)
     manifest["timings_s"][f"run_to_{step}"] = time.perf_counter() - started
     manifest["completed_steps"] = step
-    atomic_write_json(manifest_path, manifest)
+    run.write_manifest(manifest)
     return manifest

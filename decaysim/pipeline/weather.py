@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 
 from decaysim.core.atlas import MaterialAtlas
+from decaysim.core.backend import mitsuba
 from decaysim.core.conditions import DEFAULT_GRAVITY, Conditions
 from decaysim.core.config import ConfigError, Option, read_toml, validate
 from decaysim.geometry.surface import SurfaceMesh, load_obj
 from decaysim.optics.appearance.weathering import weathering_maps
-from decaysim.render.backend import mitsuba
 from decaysim.render.scene import (
     BASE_TYPES,
     framing_camera,

@@ -18,14 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
+from decaysim.core.backend import mitsuba
 from decaysim.core.body import LayeredBody
 from decaysim.geometry.surface import SurfaceMesh, vertex_normals
 from decaysim.optics import spectra
+from decaysim.optics.appearance.medium import CHROMOPHORES
 from decaysim.optics.appearance.skin import albedo_rgb, base_albedo, spectrum_grid
 from decaysim.optics.appearance.weathering import WET_DARKENING
-from decaysim.optics.medium_fields import CHROMOPHORES
 from decaysim.optics.skin_optics import SkinState
-from decaysim.render.backend import mitsuba
 
 # A neutral, light skin tone as linear sRGB reflectance; the spectral skin BSDF replaces it.
 DEFAULT_SKIN_RGB = (0.62, 0.42, 0.33)
@@ -219,7 +219,7 @@ def medium_dict(weights: dict[str, np.ndarray], bbox_min, bbox_max, state: SkinS
 
     ``state`` (scalar) gives the scattering (``scattering_scale``, ``anisotropy``); ``unit_cm``
     [cm] is the scene unit. Weight grids are the
-    :func:`~decaysim.optics.medium_fields.chromophore_weights` of per-voxel states.
+    :func:`~decaysim.optics.appearance.medium.chromophore_weights` of per-voxel states.
     """
     mi = mitsuba()
     wl = spectrum_grid()
@@ -325,7 +325,7 @@ class FrameRenderer:
     bitmap per basis spectrum, evaluated at the path's wavelengths. ``volumetric`` (spectral
     variants) renders true subsurface transport instead: an ``epidermis`` film on a rough
     dielectric surface over the dermis as a ``skin_medium`` whose chromophore grids come from the
-    tet-node fields (:class:`~decaysim.optics.medium_fields.MediumGrid`), with ``volpathmis`` (spectral
+    tet-node fields (:class:`~decaysim.optics.appearance.medium.MediumGrid`), with ``volpathmis`` (spectral
     MIS: the 4 wavelengths of a path see mu_s differ 2x). Per frame only the skin positions and
     those bitmaps (or grids) are pushed through ``mi.traverse``. Images carry AOVs (albedo,
     shading normal, depth) next to the beauty pass.
@@ -380,8 +380,8 @@ class FrameRenderer:
 
     def _volumetric_skin(self, voxels: int):
         """The skin mesh with its epidermis interface and the dermis medium (base skin)."""
+        from decaysim.optics.appearance.medium import MediumGrid
         from decaysim.optics.appearance.skin import optical_depth_spectrum
-        from decaysim.optics.medium_fields import MediumGrid
         from decaysim.optics.skin_optics import TISSUE_INDEX
 
         self.medium = MediumGrid(self.body, voxels)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from decaysim.render.backend import drjit
+from decaysim.core.backend import drjit
 
 ALIGNMENT = 128
 """Byte alignment of the buffers handed to Dr.Jit (its widest SIMD packet, 16 doubles)."""

@@ -32,8 +32,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
+from decaysim.core.backend import drjit
 from decaysim.core.config import validate_ranges
-from decaysim.render.backend import drjit
 from decaysim.solvers.base import Solver
 from decaysim.solvers.jit_arrays import floats, uints
 from decaysim.solvers.moisture import TetLaplacianAssembly, TissueWater, averaging_operator

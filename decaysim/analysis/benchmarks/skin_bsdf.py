@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from decaysim.render.backend import mitsuba
+from decaysim.core.backend import mitsuba
 
 
 def _scene(mi, bsdf: dict, resolution: int, spp: int) -> object:

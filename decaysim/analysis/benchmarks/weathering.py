@@ -60,7 +60,7 @@ def _raw_rays(scene, sizes: np.ndarray, lo: np.ndarray, hi: np.ndarray,
               segment_length: float | None = None) -> float:
     """Seconds for plain ``scene.ray_intersect`` on random rays in wavefronts of ``sizes``
     (``segment_length`` [m]: ``ray_intersect_preliminary`` on rays of that length instead)."""
-    from decaysim.render.backend import mitsuba
+    from decaysim.core.backend import mitsuba
 
     mi = mitsuba()
     import drjit as dr

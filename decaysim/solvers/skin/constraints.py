@@ -88,7 +88,7 @@ class ConstraintKernels:
     """
 
     def __init__(self, solver):
-        from decaysim.render.backend import drjit
+        from decaysim.core.backend import drjit
 
         dr = self.dr = drjit()
         self.Float, self.UInt = dr.llvm.Float64, dr.llvm.UInt32

@@ -76,7 +76,7 @@ def load_splat(name_or_path: str | os.PathLike, size: int = SPLAT_SIZE) -> np.nd
         return builtin_splat(name, size)
     if not os.path.exists(name):
         raise ValueError(f"splat {name!r} is neither built in ({', '.join(BUILTIN_SPLATS)}) nor a file")
-    from decaysim.render.backend import mitsuba
+    from decaysim.core.backend import mitsuba
 
     mi = mitsuba()
     bitmap = mi.Bitmap(name).convert(mi.Bitmap.PixelFormat.Y, mi.Struct.Type.Float32, srgb_gamma=False)

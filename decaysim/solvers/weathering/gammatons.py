@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from decaysim.render.backend import mitsuba
+from decaysim.core.backend import mitsuba
 
 STRAIGHT, CURVED, FLOW, DEAD = 0, 1, 2, 3
 REFLECT, BOUNCE, FLOWING, SETTLE = 0, 1, 2, 3

@@ -65,7 +65,6 @@ from decaysim.solvers.weathering.gammatons import (
 )
 from decaysim.solvers.weathering.params import SourceParams, WeatheringParams
 
-
 # ============================================================================================
 # particles
 
@@ -343,7 +342,7 @@ class WeatheringSolver(Solver):
         Deposit ``c_i s_i`` (everything when settling: those are DEAD already) and pick up
         ``c_i m_i``; the particles' loads are updated on the device.
         """
-        from decaysim.render.backend import mitsuba
+        from decaysim.core.backend import mitsuba
 
         mi = mitsuba()
         import drjit as dr

@@ -6,91 +6,46 @@ from pathlib import Path
 
 import numpy as np
 
-from decaysim.core.body import LayeredBody
-from decaysim.core.units import DAY
-from decaysim.io.files import read_exr
+from decaysim.core.units import DAY, HOUR
+from decaysim.io.run_folder import RunFolder, step_name
 
 
-def load_run(run_dir: str | Path) -> tuple[Path, dict, LayeredBody]:
-    """(folder, manifest, body) of a ``decaysim run`` output folder, checked by
-    :class:`decaysim.export.RunFolder` (clear errors naming the missing piece)."""
-    from decaysim.io.export import RunFolder
-
-    run = RunFolder(run_dir)
-    return run.path, run.manifest, run.body
-
-
-def select_outputs(manifest: dict, frames: list[int] | None = None,
-                   times_h: list[float] | None = None) -> list[dict]:
-    """Output entries by step number, or the ones closest to the given times [h] (default: all)."""
-    outputs = sorted(manifest["outputs"], key=lambda o: o["step"])
-    if frames:
-        by_step = {o["step"]: o for o in outputs}
-        missing = [f for f in frames if f not in by_step]
-        if missing:
-            raise ValueError(f"no output at step(s) {missing}; stored steps: "
-                             f"{[o['step'] for o in outputs]}")
-        return [by_step[f] for f in frames]
-    if times_h:
-        times = np.array([o["time_s"] for o in outputs]) / 3600.0
-        return [outputs[int(np.argmin(np.abs(times - t)))] for t in times_h]
-    return outputs
-
-
-def frame_inputs(run_dir: Path, output: dict):
-    """The :class:`~decaysim.render.Frame` of one stored output step (textures, skin positions,
-    node fields and positions)."""
-    from decaysim.optics.medium_fields import NODE_FIELD_KEYS
-    from decaysim.render.scene import Frame
-
-    files = output["files"]
-    textures = next((read_exr(run_dir / f) for f in files if f.endswith(".exr") and "_atlas" not in f), {})
-    with np.load(run_dir / next(f for f in files if f.endswith("_nodes.npz"))) as data:
-        stored = set(data.files)
-        return Frame(textures=textures,
-                     skin_positions=data["skin_vertex_position"] if "skin_vertex_position" in stored else None,
-                     node_fields={name: data[key] for name, key in NODE_FIELD_KEYS.items() if key in stored},
-                     node_positions=data["node_position"] if "node_position" in stored else None)
-
-
-def texture_size(frame) -> int:
-    """Albedo texture size [texels] for a run: its field textures', 256 without any."""
-    return next(iter(frame.textures.values())).shape[0] if frame.textures else 256
-
-
-def render_run(run_dir: str | Path, spp: int = 64, resolution=(800, 600), lights: str = "studio",
-               frames: list[int] | None = None, times_h: list[float] | None = None,
-               out: str | Path | None = None, progress: bool = True,
-               view=(0.35, -1.0, 0.45), variant: str | None = None,
+def render_run(run_dir: str | Path, *, spp: int = 64, resolution=(800, 600),
+               lights: str = "studio", frames: list[int] | None = None,
+               times_h: list[float] | None = None, out: str | Path | None = None,
+               progress: bool = True, view=(0.35, -1.0, 0.45), variant: str | None = None,
                volumetric=None) -> list[Path]:
     """Render stored steps of a run with the spectral skin model (scene loaded once).
 
-    Writes ``renders/step_NNNNNN.exr`` (beauty + albedo/normal/depth AOVs) and ``.png``; returns
-    the PNG paths. ``view`` is the direction from the body to the camera in the body's rest
-    frame (the renders show the body as meshed; z up); ``variant`` a Mitsuba variant (default:
-    the session's, ``llvm_ad_rgb``; spectral variants render the skin spectrally);
-    ``volumetric`` (:class:`~decaysim.render.Volumetric`) renders the dermis as a chromophore
-    medium (spectral variants).
+    ``frames`` / ``times_h``: the output steps, or those closest to these times [h]
+    (:meth:`~decaysim.io.run_folder.RunFolder.select`; default: all), rendered in step
+    order. Writes ``renders/step_NNNNNN.exr`` (beauty + albedo/normal/depth AOVs) and ``.png``
+    (or into ``out``); returns the PNG paths. ``view`` is the direction from the body to the
+    camera in the body's rest frame (the renders show the body as meshed; z up); ``variant`` a
+    Mitsuba variant (default: the session's, ``llvm_ad_rgb``; spectral variants render the skin
+    spectrally); ``volumetric`` (:class:`~decaysim.render.Volumetric`) renders the dermis as a
+    chromophore medium (spectral variants).
     """
     from tqdm import tqdm
 
+    from decaysim.core.backend import mitsuba
     from decaysim.optics.appearance.skin import SkinAppearance
-    from decaysim.render.backend import mitsuba
     from decaysim.render.scene import FrameRenderer, write_frame
 
     mitsuba(variant)
-    run_dir, manifest, body = load_run(run_dir)
-    chosen = select_outputs(manifest, frames, times_h)
-    out = Path(out) if out else run_dir / "renders"
-    size = texture_size(frame_inputs(run_dir, chosen[0]))
-    renderer = FrameRenderer(body, SkinAppearance(), size, resolution, spp, lights, view, volumetric)
+    run = RunFolder.open(run_dir)
+    chosen = run.select(frames=frames, times_h=times_h)
+    out = Path(out) if out else run.renders_path
+    size = run.texture_size(chosen[0])
+    renderer = FrameRenderer(run.body, SkinAppearance(), size, resolution, spp, lights, view,
+                             volumetric)
     pngs = []
     import sys
 
     for output in tqdm(chosen, desc="render", unit="frame", disable=not progress,
                        mininterval=0.2 if sys.stderr.isatty() else 30):
-        image = renderer.render(frame_inputs(run_dir, output), seed=output["step"])
-        pngs.append(write_frame(image, out / f"step_{output['step']:06d}")[1])
+        image = renderer.render(run.frame_inputs(output), seed=output["step"])
+        pngs.append(write_frame(image, out / step_name(output["step"]))[1])
     return pngs
 
 
@@ -134,16 +89,17 @@ def time_series(run_dir: str | Path) -> dict[str, np.ndarray]:
     """Per output step: time [h], mean skin blood saturation and oxygen saturation [1], water
     left [1], flesh volume ratio [1] and methaemoglobin fraction [1]; NaN where a quantity is
     not simulated at that step."""
-    run_dir, manifest, body = load_run(run_dir)
+    run = RunFolder.open(run_dir)
+    body = run.body
     from decaysim.geometry.tets import tet_signed_volumes
 
     flesh = ~body.tet_is_bone
     rest_volume = body.tet_volumes[flesh].sum()
     flesh_nodes = ~body.node_is_bone
     rows = []
-    for output in select_outputs(manifest):
-        with np.load(run_dir / next(f for f in output["files"] if f.endswith("_nodes.npz"))) as d:
-            row = {"time_h": output["time_s"] / 3600.0}
+    for output in run.outputs:
+        with run.nodes(output) as d:
+            row = {"time_h": output["time_s"] / HOUR}
             if "derived/haemoglobin_saturation" in d.files:
                 row["skin_blood_saturation"] = float((body.node_to_skin @ d["derived/haemoglobin_saturation"]).mean())
                 row["oxygen_saturation"] = float(np.average(d["derived/oxygen_saturation"][flesh_nodes]))

@@ -1,0 +1,46 @@
+"""Atomic file writes: a file is always absent, the old version or complete (temp file beside
+it, fsync, rename). The one writer primitive of every stage that writes files."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | os.PathLike, mode: str = "wb"):
+    """Open a temporary file beside ``path``; on success it is flushed to disk and renamed over
+    ``path`` (atomic on POSIX), so ``path`` is always absent, the old file or complete. The file
+    gets the usual permissions (0666 less the umask), not mkstemp's 0600."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def atomic_savez(path: str | os.PathLike, arrays: dict, compressed: bool = True) -> None:
+    """Write ``arrays`` to an ``.npz`` atomically (:func:`atomic_file`)."""
+    with atomic_file(path) as fh:
+        (np.savez_compressed if compressed else np.savez)(fh, **arrays)
+
+
+def atomic_write_json(path: str | os.PathLike, data: dict) -> None:
+    """Write ``data`` as indented JSON atomically (temp file + rename)."""
+    with atomic_file(path, "w") as fh:
+        json.dump(data, fh, indent=1, default=float)
