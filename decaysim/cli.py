@@ -1,4 +1,8 @@
-"""Command line: ``decaysim body build|info``, ``decaysim demo``."""
+"""Command line: ``decaysim body build|info``, ``run``, ``render``, ``export``, ``compare``,
+``weather``, ``validate``, ``sweep``, ``bench`` and ``demo`` (``decaysim --help``).
+
+Exit codes: 0 success, 2 usage and input errors (bad arguments, configs, meshes), 1 runtime
+errors."""
 
 from __future__ import annotations
 
@@ -12,7 +16,7 @@ from decaysim import __version__
 from decaysim.core.backend import LLVMNotFoundError
 
 
-def _build_body(args) -> "LayeredBody":  # noqa: F821
+def _build_body(args) -> LayeredBody:  # noqa: F821
     from decaysim.core.body import LayeredBody
     from decaysim.geometry.meshing import MeshingParams, tetrahedralize_layers
     from decaysim.geometry.surface import load_obj
@@ -22,7 +26,9 @@ def _build_body(args) -> "LayeredBody":  # noqa: F821
         flesh = load_obj(args.flesh) if args.flesh else None
         bones = [load_obj(p) for p in args.bone]
         if args.edge_length is None:
-            raise ValueError("--edge-length [m] is required with --skin (e.g. 1/40 of the body size)")
+            raise ValueError(
+                "--edge-length [m] is required with --skin (e.g. 1/40 of the body size)"
+            )
         params = MeshingParams(args.edge_length, args.envelope or args.edge_length / 20)
         name = Path(args.skin).stem
     else:
@@ -30,11 +36,14 @@ def _build_body(args) -> "LayeredBody":  # noqa: F821
 
         asset = build_asset(args.asset, args.preset, seed=args.seed)
         skin, flesh, bones = asset.skin, asset.flesh, asset.bones
-        params = MeshingParams(args.edge_length or asset.tet_edge_length,
-                               args.envelope or asset.tet_envelope)
+        params = MeshingParams(
+            args.edge_length or asset.tet_edge_length, args.envelope or asset.tet_envelope
+        )
         name = f"{args.asset}-{args.preset}"
-    _log(f"tetrahedralising {name}: {len(skin.faces)} skin triangles, {len(bones)} bones, "
-         f"edge length {params.edge_length * 1e3:.1f} mm")
+    _log(
+        f"tetrahedralising {name}: {len(skin.faces)} skin triangles, {len(bones)} bones, "
+        f"edge length {params.edge_length * 1e3:.1f} mm"
+    )
     tet = tetrahedralize_layers(skin, bones, params, flesh=flesh)
     return LayeredBody.from_meshes(skin, tet, name=name)
 
@@ -60,7 +69,11 @@ def cmd_body_info(args) -> int:
     else:
         width = max(map(len, summary))
         for key, value in summary.items():
-            print(f"{key:<{width}}  {value:.6g}" if isinstance(value, float) else f"{key:<{width}}  {value}")
+            print(
+                f"{key:<{width}}  {value:.6g}"
+                if isinstance(value, float)
+                else f"{key:<{width}}  {value}"
+            )
     return 0
 
 
@@ -82,12 +95,14 @@ def cmd_demo(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     scene = scene_path("demo")
-    scenario = Scenario.load(scene)
+    scenario = Scenario.load(
+        scene, overrides={"body": {"preset": args.preset}} if args.preset else None
+    )
     _log(f"scenario {scene.name}: building the arm ({scenario.config['body']['preset']} preset)")
     body = scenario.build_body()
     paths = write_body_meshes(body, out)
     mi = mitsuba()
-    image = mi.render(body_scene(body, (args.width, args.height), args.spp))
+    image = mi.render(body_scene(body, resolution=(args.width, args.height), spp=args.spp))
     paths += [write_image(image, out / "arm.exr"), write_image(image, out / "arm.png")]
     run = RunFolder(out / "run")
     run_scenario(scenario, run.path, resume=run.has_checkpoint)
@@ -95,9 +110,14 @@ def cmd_demo(args) -> int:
     stages = run.select(times_h=[0.5, 2.0, 6.0, 12.0, 24.0 * 30, 24.0 * 60])
     # The arm lies palm up (turned 180 degrees about x): in its rest frame the dependent, lower
     # side faces +z. Look at it from the side and a little from that side to see the lividity.
-    pngs = render_run(run.path, spp=args.spp, resolution=(args.width, args.height),
-                      frames=[o["step"] for o in stages], out=out / "renders",
-                      view=(0.25, -1.0, 0.6))
+    pngs = render_run(
+        run.path,
+        spp=args.spp,
+        resolution=(args.width, args.height),
+        frames=[o["step"] for o in stages],
+        out=out / "renders",
+        view=(0.25, -1.0, 0.6),
+    )
     paths += pngs
     paths.append(contact_sheet(pngs, stages, out / "contact_sheet.png", columns=3))
     paths.append(time_lapse(pngs, out / "time_lapse.gif"))
@@ -122,14 +142,28 @@ def cmd_render(args) -> int:
     if args.executor == "dask":
         from decaysim.pipeline.distributed import render_distributed
 
-        manifest = render_distributed(args.run, frames=args.frames, spp=args.spp,
-                                      resolution=(width, height), lights=args.lights,
-                                      variant=variant, scheduler=args.scheduler,
-                                      workers=args.workers, volumetric=volumetric)
+        manifest = render_distributed(
+            args.run,
+            frames=args.frames,
+            spp=args.spp,
+            resolution=(width, height),
+            lights=args.lights,
+            variant=variant,
+            scheduler=args.scheduler,
+            workers=args.workers,
+            volumetric=volumetric,
+        )
         pngs = [run.path / f["png"] for f in manifest["frames"]]
     else:
-        pngs = render_run(args.run, spp=args.spp, resolution=(width, height), lights=args.lights,
-                          frames=args.frames, variant=variant, volumetric=volumetric)
+        pngs = render_run(
+            args.run,
+            spp=args.spp,
+            resolution=(width, height),
+            lights=args.lights,
+            frames=args.frames,
+            variant=variant,
+            volumetric=volumetric,
+        )
     outputs = run.select(frames=args.frames)
     if len(pngs) > 1:
         contact_sheet(pngs, outputs, folder / "contact_sheet.png")
@@ -142,7 +176,14 @@ def cmd_sweep(args) -> int:
     from decaysim.pipeline.distributed import parse_param, sweep
 
     params = dict(parse_param(p) for p in args.param)
-    sweep(args.scene, params, args.out, args.scheduler, args.workers, args.until)
+    sweep(
+        args.scene,
+        params,
+        args.out,
+        scheduler=args.scheduler,
+        workers=args.workers,
+        until_h=args.until,
+    )
     _log(f"sweep done: {Path(args.out) / 'sweep.json'}")
     return 0
 
@@ -152,7 +193,10 @@ def cmd_run(args) -> int:
 
     scenario = Scenario.load(args.scene)
     manifest = run_scenario(scenario, args.out, resume=args.resume, until_h=args.until)
-    _log(f"{manifest['completed_steps']} of {manifest['total_steps']} steps done; outputs in {args.out}")
+    _log(
+        f"{manifest['completed_steps']} of {manifest['total_steps']} steps done; "
+        f"outputs in {args.out}"
+    )
     return 0
 
 
@@ -173,15 +217,21 @@ def cmd_validate(args) -> int:
         from decaysim.analysis.validation import run_all
 
         result = run_all(args.out or "decaysim-output/validation")
-        summary = {"passed": result["passed"], "failed": result["failed"],
-                   "forensic_table": result["forensic_table"],
-                   "report": str(Path(args.out or "decaysim-output/validation") / "report.md")}
+        summary = {
+            "passed": result["passed"],
+            "failed": result["failed"],
+            "forensic_table": result["forensic_table"],
+            "report": str(Path(args.out or "decaysim-output/validation") / "report.md"),
+        }
     else:
         from decaysim.analysis.colorchecker import validate_colorchecker
 
         result = validate_colorchecker(spp=args.spp)
-        summary = {"mean_de00": result["mean_de00"], "max_de00": result["max_de00"],
-                   "patches": result["patches"]}
+        summary = {
+            "mean_de00": result["mean_de00"],
+            "max_de00": result["max_de00"],
+            "patches": result["patches"],
+        }
     print(json.dumps(summary) if args.json else "\n".join(f"{k}: {v}" for k, v in summary.items()))
     return 0
 
@@ -189,13 +239,27 @@ def cmd_validate(args) -> int:
 def cmd_compare(args) -> int:
     from decaysim.analysis.compare import compare_images
 
-    report = compare_images(args.photo, args.render, args.mask, args.colorchecker, args.out,
-                            args.correction)
+    report = compare_images(
+        args.photo,
+        args.render,
+        mask_path=args.mask,
+        colorchecker=args.colorchecker,
+        out_dir=args.out,
+        correction=args.correction,
+    )
     for note in report["notes"]:
         _log(note)
     held_out = (report.get("colorchecker") or {}).get("held_out_dE00")
-    print(json.dumps({"overall": report["overall"], "held_out_dE00": held_out,
-                      "report": str(Path(args.out) / "report.json")}, default=float))
+    print(
+        json.dumps(
+            {
+                "overall": report["overall"],
+                "held_out_dE00": held_out,
+                "report": str(Path(args.out) / "report.json"),
+            },
+            default=float,
+        )
+    )
     return 0
 
 
@@ -224,7 +288,9 @@ def cmd_bench(args) -> int:
         else:
             from decaysim.analysis.benchmarks.skin_bsdf import bench_skin_bsdf as bench
         result = bench()
-        print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
+        print(
+            json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items())
+        )
         return 0
     body = LayeredBody.load(args.body) if args.body else _build_body(args)
     if args.what == "livor":
@@ -240,17 +306,27 @@ def cmd_bench(args) -> int:
 
 
 def _add_body_source(parser: argparse.ArgumentParser, with_user_meshes: bool) -> None:
-    parser.add_argument("--asset", default="arm", choices=("arm", "head", "prop"),
-                        help="built-in procedural asset (default: arm)")
-    parser.add_argument("--preset", default="test", choices=("test", "preview", "thesis"),
-                        help="asset resolution preset (default: test)")
+    parser.add_argument(
+        "--asset",
+        default="arm",
+        choices=("arm", "head", "prop"),
+        help="built-in procedural asset (default: arm)",
+    )
+    parser.add_argument(
+        "--preset",
+        default="test",
+        choices=("test", "preview", "thesis"),
+        help="asset resolution preset (default: test)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="asset variation seed")
     parser.add_argument("--edge-length", type=float, help="tet edge length [m] (default: preset)")
     parser.add_argument("--envelope", type=float, help="fTetWild envelope [m] (default: preset)")
     if with_user_meshes:
         parser.add_argument("--skin", help="skin surface OBJ (closed, outward, with UVs)")
         parser.add_argument("--flesh", help="optional separate flesh boundary OBJ inside the skin")
-        parser.add_argument("--bone", action="append", default=[], help="bone surface OBJ (repeatable)")
+        parser.add_argument(
+            "--bone", action="append", default=[], help="bone surface OBJ (repeatable)"
+        )
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -282,31 +358,51 @@ def make_parser() -> argparse.ArgumentParser:
     export.add_argument("run", help="output folder of `decaysim run`")
     export.add_argument("--format", required=True, choices=EXPORT_FORMATS)
     export.add_argument("--out", required=True, help="file (.glb, .usda/.usdc) or folder (mitsuba)")
-    export.add_argument("--steps", type=int, nargs="+", help="output steps (default all; mitsuba: one)")
+    export.add_argument(
+        "--steps", type=int, nargs="+", help="output steps (default all; mitsuba: one)"
+    )
     export.set_defaults(func=cmd_export)
 
-    compare = commands.add_parser("compare", help="CIEDE2000 comparison of a photograph and a render")
-    compare.add_argument("--photo", required=True, help="photograph (sRGB PNG/JPEG/TIFF or linear EXR)")
+    compare = commands.add_parser(
+        "compare", help="CIEDE2000 comparison of a photograph and a render"
+    )
+    compare.add_argument(
+        "--photo", required=True, help="photograph (sRGB PNG/JPEG/TIFF or linear EXR)"
+    )
     compare.add_argument("--render", required=True, help="render (linear EXR or sRGB PNG)")
     compare.add_argument("--mask", help="label image: 0 ignored, each label > 0 a region")
-    compare.add_argument("--colorchecker", choices=("auto", "off"), default="auto",
-                         help="detect a ColorChecker in the photo and colour-correct (default auto)")
-    compare.add_argument("--correction", choices=("Cheung 2004", "Finlayson 2015"),
-                         default="Finlayson 2015", help="colour-correction method")
+    compare.add_argument(
+        "--colorchecker",
+        choices=("auto", "off"),
+        default="auto",
+        help="detect a ColorChecker in the photo and colour-correct (default auto)",
+    )
+    compare.add_argument(
+        "--correction",
+        choices=("Cheung 2004", "Finlayson 2015"),
+        default="Finlayson 2015",
+        help="colour-correction method",
+    )
     compare.add_argument("--out", required=True, help="output folder")
     compare.set_defaults(func=cmd_compare)
 
     weather = commands.add_parser("weather", help="gamma-ton weathering of a UV-mapped OBJ")
     weather.add_argument("--mesh", required=True, help="surface OBJ with UVs")
     weather.add_argument("--texture", help="base colour image (PNG) of the surface")
-    weather.add_argument("--config", required=True, help="weathering TOML (sources, channels, rules)")
+    weather.add_argument(
+        "--config", required=True, help="weathering TOML (sources, channels, rules)"
+    )
     weather.add_argument("--out", default="decaysim-output/weather", help="output folder")
     weather.set_defaults(func=cmd_weather)
 
     validate = commands.add_parser("validate", help="compare the models with measured data")
     validate.add_argument("what", choices=("skin-spectra", "colorchecker", "all"))
-    validate.add_argument("csv", nargs="?", help="reflectance CSV (NIST layout); default: the "
-                          "NIST forearm data under $DECAYSIM_SHARED_DATA")
+    validate.add_argument(
+        "csv",
+        nargs="?",
+        help="reflectance CSV (NIST layout); default: the "
+        "NIST forearm data under $DECAYSIM_SHARED_DATA",
+    )
     validate.add_argument("--out", help="folder for the report and plots")
     validate.add_argument("--spp", type=int, default=64, help="samples per pixel (colorchecker)")
     validate.add_argument("--json", action="store_true", help="print one JSON object")
@@ -314,8 +410,12 @@ def make_parser() -> argparse.ArgumentParser:
 
     sweep = commands.add_parser("sweep", help="run parameter variants of a scenario (dask)")
     sweep.add_argument("scene", help="scenario file")
-    sweep.add_argument("--param", action="append", required=True,
-                       help="KEY=V1,V2,... with a dotted key path, e.g. phase.0.params.transport_rate=1e-5,2e-5")
+    sweep.add_argument(
+        "--param",
+        action="append",
+        required=True,
+        help="KEY=V1,V2,... with a dotted key path, e.g. phase.0.params.transport_rate=1e-5,2e-5",
+    )
     sweep.add_argument("--out", required=True, help="output folder (one run folder per variant)")
     sweep.add_argument("--until", type=float, help="stop each run at this simulated time [h]")
     sweep.add_argument("--scheduler", help="dask scheduler address (default: a local cluster)")
@@ -335,19 +435,39 @@ def make_parser() -> argparse.ArgumentParser:
     render.add_argument("--spp", type=int, default=64, help="samples per pixel")
     render.add_argument("--res", default="800x600", help="WIDTHxHEIGHT [pixels]")
     render.add_argument("--lights", choices=("studio", "overcast"), default="studio")
-    render.add_argument("--frames", type=int, nargs="+", help="output steps to render (default all)")
-    render.add_argument("--variant", default=None,
-                        help="Mitsuba variant, e.g. llvm_ad_spectral (default llvm_ad_rgb; "
-                             "llvm_ad_spectral with --volumetric)")
-    render.add_argument("--volumetric", action="store_true",
-                        help="render the dermis as a chromophore medium (true subsurface "
-                             "scattering, spectral variants; much slower than the skin BSDF)")
-    render.add_argument("--medium-voxels", type=int, default=96,
-                        help="--volumetric: voxels along the body's longest side")
-    render.add_argument("--max-depth", type=int, default=1024,
-                        help="--volumetric: scattering events per path (no roulette)")
-    render.add_argument("--executor", choices=("local", "dask"), default="local",
-                        help="render frames here, or as dask.distributed tasks")
+    render.add_argument(
+        "--frames", type=int, nargs="+", help="output steps to render (default all)"
+    )
+    render.add_argument(
+        "--variant",
+        default=None,
+        help="Mitsuba variant, e.g. llvm_ad_spectral (default llvm_ad_rgb; "
+        "llvm_ad_spectral with --volumetric)",
+    )
+    render.add_argument(
+        "--volumetric",
+        action="store_true",
+        help="render the dermis as a chromophore medium (true subsurface "
+        "scattering, spectral variants; much slower than the skin BSDF)",
+    )
+    render.add_argument(
+        "--medium-voxels",
+        type=int,
+        default=96,
+        help="--volumetric: voxels along the body's longest side",
+    )
+    render.add_argument(
+        "--max-depth",
+        type=int,
+        default=1024,
+        help="--volumetric: scattering events per path (no roulette)",
+    )
+    render.add_argument(
+        "--executor",
+        choices=("local", "dask"),
+        default="local",
+        help="render frames here, or as dask.distributed tasks",
+    )
     render.add_argument("--scheduler", help="dask scheduler address (default: a local cluster)")
     render.add_argument("--workers", type=int, default=2, help="local cluster worker processes")
     render.set_defaults(func=cmd_render)
@@ -357,6 +477,11 @@ def make_parser() -> argparse.ArgumentParser:
     demo.add_argument("--width", type=int, default=640)
     demo.add_argument("--height", type=int, default=480)
     demo.add_argument("--spp", type=int, default=32)
+    demo.add_argument(
+        "--preset",
+        choices=("test", "preview", "thesis"),
+        help="body resolution preset (default: the demo scene's, preview)",
+    )
     demo.set_defaults(func=cmd_demo)
     return parser
 
@@ -365,7 +490,11 @@ def main(argv: list[str] | None = None) -> int:
     args = make_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError, LLVMNotFoundError) as exc:  # ConfigError, MeshValidationError too
+    except (
+        ValueError,
+        FileNotFoundError,
+        LLVMNotFoundError,
+    ) as exc:  # ConfigError, MeshValidationError too
         print(f"decaysim: error: {exc}", file=sys.stderr)
         return 2
 

@@ -17,22 +17,30 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 VISIBLE_NM = (380.0, 780.0)
 
-PRAHL = ("Molar extinction coefficient of oxy- and deoxyhaemoglobin [cm^-1/M] (decadic, per "
-         "tetramer, 64500 g/mol). Source: S. Prahl (OMLC) compilation of W. B. Gratzer "
-         "(Med. Res. Council Labs) and N. Kollias (Wellman Labs) data, "
-         "https://omlc.org/spectra/hemoglobin/.")
-SEGELSTEIN = ("Absorption coefficient of pure water [1/cm]. Source: D. J. Segelstein, "
-              "'The complex refractive index of water', M.S. thesis, University of "
-              "Missouri-Kansas City (1981).")
-ZIJLSTRA = ("{what} absorptivity [cm^-1/M] (decadic, per tetramer = 4x per haem; source unit "
-            "mM^-1 cm^-1 x 1000). Source: W. G. Zijlstra, A. Buursma, W. P. Meeuwsen-van der "
-            "Roest, Clin. Chem. 37:1633-1638 (1991); Zijlstra, Buursma, van Assendelft, 'Visible "
-            "and near infrared absorption spectra of human and animal haemoglobin' (VSP, 2000).")
-PHOTOCHEMCAD = ("{what} molar extinction coefficient [cm^-1/M] (decadic), {solvent}, scaled to "
-                "{peak}. Source: PhotochemCAD 2.1a, H. Du, R. A. Fuh, J. Li, A. Corkan, "
-                "J. S. Lindsey, Photochem. Photobiol. 68:141-142 (1998); J. M. Dixon, "
-                "M. Taniguchi, J. S. Lindsey, Photochem. Photobiol. 81:212-213 (2005); data via "
-                "S. Prahl (OMLC). Resampled: 1 nm boxcar mean, negative noise clipped to 0.")
+PRAHL = (
+    "Molar extinction coefficient of oxy- and deoxyhaemoglobin [cm^-1/M] (decadic, per "
+    "tetramer, 64500 g/mol). Source: S. Prahl (OMLC) compilation of W. B. Gratzer "
+    "(Med. Res. Council Labs) and N. Kollias (Wellman Labs) data, "
+    "https://omlc.org/spectra/hemoglobin/."
+)
+SEGELSTEIN = (
+    "Absorption coefficient of pure water [1/cm]. Source: D. J. Segelstein, "
+    "'The complex refractive index of water', M.S. thesis, University of "
+    "Missouri-Kansas City (1981)."
+)
+ZIJLSTRA = (
+    "{what} absorptivity [cm^-1/M] (decadic, per tetramer = 4x per haem; source unit "
+    "mM^-1 cm^-1 x 1000). Source: W. G. Zijlstra, A. Buursma, W. P. Meeuwsen-van der "
+    "Roest, Clin. Chem. 37:1633-1638 (1991); Zijlstra, Buursma, van Assendelft, 'Visible "
+    "and near infrared absorption spectra of human and animal haemoglobin' (VSP, 2000)."
+)
+PHOTOCHEMCAD = (
+    "{what} molar extinction coefficient [cm^-1/M] (decadic), {solvent}, scaled to "
+    "{peak}. Source: PhotochemCAD 2.1a, H. Du, R. A. Fuh, J. Li, A. Corkan, "
+    "J. S. Lindsey, Photochem. Photobiol. 68:141-142 (1998); J. M. Dixon, "
+    "M. Taniguchi, J. S. Lindsey, Photochem. Photobiol. 81:212-213 (2005); data via "
+    "S. Prahl (OMLC). Resampled: 1 nm boxcar mean, negative noise clipped to 0."
+)
 
 
 def read_columns(path: Path, skip_header: int = 0, delimiter: str | None = None) -> np.ndarray:
@@ -62,8 +70,10 @@ def write_table(path: Path, header: str, names: tuple[str, ...], columns: list[n
     for row in np.column_stack(columns):
         lines.append(",".join(f"{row[0]:g}" if i == 0 else f"{v:.6g}" for i, v in enumerate(row)))
     path.write_text("\n".join(lines) + "\n")
-    print(f"wrote {path.relative_to(REPO) if path.is_relative_to(REPO) else path} "
-          f"({len(columns[0])} rows, {columns[0][0]:g}-{columns[0][-1]:g} nm)")
+    print(
+        f"wrote {path.relative_to(REPO) if path.is_relative_to(REPO) else path} "
+        f"({len(columns[0])} rows, {columns[0][0]:g}-{columns[0][-1]:g} nm)"
+    )
 
 
 def zijlstra(src: Path, stem: str) -> tuple[np.ndarray, np.ndarray]:
@@ -81,32 +91,57 @@ def derive(src: Path, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     hb = read_columns(src / "prahl_hemoglobin_molar_extinction.tsv", skip_header=2)
     grid = grid_within(hb[:, 0])
-    write_table(out / "haemoglobin_prahl.csv", PRAHL, ("wavelength_nm", "hbo2", "hb"),
-                [grid, np.interp(grid, hb[:, 0], hb[:, 1]), np.interp(grid, hb[:, 0], hb[:, 2])])
+    write_table(
+        out / "haemoglobin_prahl.csv",
+        PRAHL,
+        ("wavelength_nm", "hbo2", "hb"),
+        [grid, np.interp(grid, hb[:, 0], hb[:, 1]), np.interp(grid, hb[:, 0], hb[:, 2])],
+    )
 
     water = read_columns(src / "segelstein1981_water_absorption.csv", skip_header=2)
     grid = grid_within(water[:, 0])
     # Segelstein's table is tabulated on a log-spaced grid: interpolate log(mu_a).
-    write_table(out / "water_segelstein.csv", SEGELSTEIN, ("wavelength_nm", "mu_a_per_cm"),
-                [grid, np.exp(np.interp(grid, water[:, 0], np.log(water[:, 1])))])
+    write_table(
+        out / "water_segelstein.csv",
+        SEGELSTEIN,
+        ("wavelength_nm", "mu_a_per_cm"),
+        [grid, np.exp(np.interp(grid, water[:, 0], np.log(water[:, 1])))],
+    )
 
-    for stem, name, what in (("hi", "methaemoglobin_zijlstra.csv", "Methaemoglobin (Hi)"),
-                             ("shb", "sulfhaemoglobin_zijlstra.csv", "Sulfhaemoglobin (SHb)")):
+    for stem, name, what in (
+        ("hi", "methaemoglobin_zijlstra.csv", "Methaemoglobin (Hi)"),
+        ("shb", "sulfhaemoglobin_zijlstra.csv", "Sulfhaemoglobin (SHb)"),
+    ):
         grid, eps = zijlstra(src, stem)
-        write_table(out / name, ZIJLSTRA.format(what=what), ("wavelength_nm", "epsilon"),
-                    [grid, eps])
+        write_table(
+            out / name, ZIJLSTRA.format(what=what), ("wavelength_nm", "epsilon"), [grid, eps]
+        )
 
     for file, name, what, solvent, peak in (
-            ("photochemcad_bilirubin_119.txt", "bilirubin_photochemcad.csv", "Bilirubin",
-             "in chloroform", "55,000 cm^-1/M at 450.8 nm (Agati & Fusi 1990)"),
-            ("photochemcad_beta_carotene_041.txt", "beta_carotene_photochemcad.csv",
-             "beta-Carotene", "in hexane",
-             "139,500 cm^-1/M at 451 nm (Zechmeister & Polgar 1943)")):
+        (
+            "photochemcad_bilirubin_119.txt",
+            "bilirubin_photochemcad.csv",
+            "Bilirubin",
+            "in chloroform",
+            "55,000 cm^-1/M at 450.8 nm (Agati & Fusi 1990)",
+        ),
+        (
+            "photochemcad_beta_carotene_041.txt",
+            "beta_carotene_photochemcad.csv",
+            "beta-Carotene",
+            "in hexane",
+            "139,500 cm^-1/M at 451 nm (Zechmeister & Polgar 1943)",
+        ),
+    ):
         data = read_columns(src / file)
         grid = grid_within(data[:, 0])
         eps = np.clip(boxcar(data[:, 0], data[:, 1], grid), 0.0, None)
-        write_table(out / name, PHOTOCHEMCAD.format(what=what, solvent=solvent, peak=peak),
-                    ("wavelength_nm", "epsilon"), [grid, eps])
+        write_table(
+            out / name,
+            PHOTOCHEMCAD.format(what=what, solvent=solvent, peak=peak),
+            ("wavelength_nm", "epsilon"),
+            [grid, eps],
+        )
 
 
 def main() -> None:

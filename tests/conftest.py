@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("DECAYSIM_VARIANT", "llvm_ad_rgb")
-os.environ.setdefault("DECAYSIM_CACHE_DIR", os.path.join(tempfile.gettempdir(), "decaysim-test-cache"))
+os.environ.setdefault(
+    "DECAYSIM_CACHE_DIR", os.path.join(tempfile.gettempdir(), "decaysim-test-cache")
+)
 
 
 # A short scenario: the arm at the test preset, livor 1 h with a turn at 0.5 h; outputs at
@@ -39,7 +41,11 @@ def ellipsoid(radii, centre=(0.0, 0.0, 0.0), resolution=40, name="ellipsoid"):
 
     from decaysim.geometry.surface import SurfaceMesh
 
-    sphere = pv.Sphere(radius=1.0, theta_resolution=resolution, phi_resolution=resolution).triangulate().clean()
+    sphere = (
+        pv.Sphere(radius=1.0, theta_resolution=resolution, phi_resolution=resolution)
+        .triangulate()
+        .clean()
+    )
     faces = sphere.faces.reshape(-1, 4)[:, 1:].copy()
     mesh = SurfaceMesh(np.asarray(sphere.points) * radii + centre, faces, name=name)
     if mesh.enclosed_volume() < 0:

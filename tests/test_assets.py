@@ -32,7 +32,7 @@ def _components(n_vertices, faces):
 
 def _check_closed_surface(mesh):
     f = mesh.faces
-    face_neighbours(f)                       # raises unless every half-edge has an opposite twin
+    face_neighbours(f)  # raises unless every half-edge has an opposite twin
     edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
     _, count = np.unique(edges, axis=0, return_counts=True)
     assert np.all(count == 2), f"{mesh.name}: edges not shared by exactly two faces"
@@ -57,12 +57,17 @@ def test_invalid_arguments():
 def test_deterministic_for_seed():
     a, b = build_asset("arm", seed=3, resolution=0.02), build_asset("arm", seed=3, resolution=0.02)
     c = build_asset("arm", seed=4, resolution=0.02)
-    for x, y in [(a.skin.vertices, b.skin.vertices), (a.skin.faces, b.skin.faces),
-                 (a.skin.uvs, b.skin.uvs), (a.skin.uv_faces, b.skin.uv_faces),
-                 (a.bones[5].vertices, b.bones[5].vertices)]:
+    for x, y in [
+        (a.skin.vertices, b.skin.vertices),
+        (a.skin.faces, b.skin.faces),
+        (a.skin.uvs, b.skin.uvs),
+        (a.skin.uv_faces, b.skin.uv_faces),
+        (a.bones[5].vertices, b.bones[5].vertices),
+    ]:
         np.testing.assert_array_equal(x, y)
-    assert a.skin.vertices.shape != c.skin.vertices.shape or \
-        not np.array_equal(a.skin.vertices, c.skin.vertices)
+    assert a.skin.vertices.shape != c.skin.vertices.shape or not np.array_equal(
+        a.skin.vertices, c.skin.vertices
+    )
     assert not np.isclose(a.skin.enclosed_volume(), c.skin.enclosed_volume(), rtol=1e-6)
 
 
@@ -87,8 +92,12 @@ def test_skin_on_analytic_surface(asset):
 
 def test_arm_bone_names(arm):
     names = {b.name for b in arm.bones}
-    expected = {"radius", "ulna", "carpals"} | {f"metacarpal_{i}" for i in range(1, 6)} | \
-        {"phalanx_1_1", "phalanx_1_2"} | {f"phalanx_{i}_{k}" for i in range(2, 6) for k in (1, 2, 3)}
+    expected = (
+        {"radius", "ulna", "carpals"}
+        | {f"metacarpal_{i}" for i in range(1, 6)}
+        | {"phalanx_1_1", "phalanx_1_2"}
+        | {f"phalanx_{i}_{k}" for i in range(2, 6) for k in (1, 2, 3)}
+    )
     assert len(arm.bones) == 22 and names == expected
 
 
@@ -130,8 +139,8 @@ def test_uv_atlas_valid(asset):
     # UVs are continuous inside a chart: faces sharing an edge in one chart share its UV corners
     nb = face_neighbours(s.faces)
     same = asset.face_chart[nb] == asset.face_chart[:, None]
-    edge_uv = np.stack([s.uv_faces, np.roll(s.uv_faces, -1, axis=1)], axis=2)[same]   # (k, 2)
-    twin_uv = s.uv_faces[nb[same]]                                                    # (k, 3)
+    edge_uv = np.stack([s.uv_faces, np.roll(s.uv_faces, -1, axis=1)], axis=2)[same]  # (k, 2)
+    twin_uv = s.uv_faces[nb[same]]  # (k, 3)
     assert np.all((edge_uv[:, :, None] == twin_uv[:, None, :]).any(axis=2))
 
 

@@ -72,7 +72,13 @@ def test_body_save_load_round_trip(arm_body, tmp_path):
     arm_body.save(path)
     loaded = LayeredBody.load(path)
     assert loaded.summary() == arm_body.summary()
-    for name in ("tet_nodes", "tets", "tet_is_bone", "skin_tracking_face", "skin_tracking_barycentric"):
+    for name in (
+        "tet_nodes",
+        "tets",
+        "tet_is_bone",
+        "skin_tracking_face",
+        "skin_tracking_barycentric",
+    ):
         assert np.array_equal(getattr(loaded, name), getattr(arm_body, name))
     assert np.array_equal(loaded.skin.uvs, arm_body.skin.uvs)
     assert np.array_equal(loaded.skin.uv_faces, arm_body.skin.uv_faces)

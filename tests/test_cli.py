@@ -10,18 +10,45 @@ from conftest import ellipsoid
 from decaysim.cli import main
 from decaysim.geometry.surface import SurfaceMesh, load_obj, save_obj
 
-INFO_KEYS = {"skin_vertices", "skin_triangles", "tet_nodes", "tets", "edges", "flesh_nodes",
-             "bone_nodes", "boundary_faces", "inverted_tets", "min_dihedral_deg", "volume_tets",
-             "volume_skin"}
+INFO_KEYS = {
+    "skin_vertices",
+    "skin_triangles",
+    "tet_nodes",
+    "tets",
+    "edges",
+    "flesh_nodes",
+    "bone_nodes",
+    "boundary_faces",
+    "inverted_tets",
+    "min_dihedral_deg",
+    "volume_tets",
+    "volume_skin",
+}
 
 
 def test_build_and_info_from_user_meshes(tmp_path, capsys):
     save_obj(ellipsoid((0.04, 0.04, 0.12), name="skin"), tmp_path / "skin.obj")
     save_obj(ellipsoid((0.01, 0.01, 0.06), resolution=16), tmp_path / "bone.obj")
     out = tmp_path / "body.npz"
-    assert main(["body", "build", "--skin", str(tmp_path / "skin.obj"), "--bone",
-                 str(tmp_path / "bone.obj"), "--edge-length", "0.012", "--envelope", "0.0005",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "body",
+                "build",
+                "--skin",
+                str(tmp_path / "skin.obj"),
+                "--bone",
+                str(tmp_path / "bone.obj"),
+                "--edge-length",
+                "0.012",
+                "--envelope",
+                "0.0005",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
     assert main(["body", "info", str(out), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
@@ -35,8 +62,18 @@ def test_bad_mesh_error_names_file_and_element(tmp_path, capsys):
     skin = ellipsoid((0.04, 0.04, 0.12))
     broken = SurfaceMesh(skin.vertices, skin.faces[1:], name="x")
     save_obj(broken, tmp_path / "holey.obj")
-    code = main(["body", "build", "--skin", str(tmp_path / "holey.obj"), "--edge-length", "0.01",
-                 "--out", str(tmp_path / "b.npz")])
+    code = main(
+        [
+            "body",
+            "build",
+            "--skin",
+            str(tmp_path / "holey.obj"),
+            "--edge-length",
+            "0.01",
+            "--out",
+            str(tmp_path / "b.npz"),
+        ]
+    )
     assert code == 2
     err = capsys.readouterr().err
     assert "holey.obj: edge" in err and "not watertight" in err
@@ -53,6 +90,10 @@ def test_obj_round_trip_keeps_uv_seams(arm_asset, tmp_path):
 
 
 def test_console_script_runs():
-    result = subprocess.run([sys.executable, "-m", "decaysim.cli", "--version"], capture_output=True,
-                            text=True, check=True)
+    result = subprocess.run(
+        [sys.executable, "-m", "decaysim.cli", "--version"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert result.stdout.startswith("decaysim ")

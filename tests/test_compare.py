@@ -1,4 +1,5 @@
-"""``decaysim.compare``: ColorChecker correction of a synthetic photograph, match / mismatch, errors.
+"""``decaysim.compare``: ColorChecker correction of a synthetic photograph, match / mismatch,
+errors.
 
 The synthetic photograph is a painted ColorChecker Classic (colour-science reference values in
 linear sRGB, D65) on a grey background, rotated by a few degrees, seen through a known camera
@@ -26,9 +27,13 @@ CHART_CENTRE = (480.0, 360.0)  # x, y [px]
 PATCH, GAP = 100.0, 20.0  # patch side and black gap [px]
 ANGLE = np.radians(4.0)
 BACKGROUND, FRAME = 0.20, 0.05  # [linear sRGB] grey background and black chart frame
-CAST = np.array([[0.86, 0.11, 0.03],  # camera RGB = CAST @ scene [linear sRGB]
-                 [0.04, 0.72, 0.07],
-                 [0.02, 0.09, 0.56]])
+CAST = np.array(
+    [
+        [0.86, 0.11, 0.03],  # camera RGB = CAST @ scene [linear sRGB]
+        [0.04, 0.72, 0.07],
+        [0.02, 0.09, 0.56],
+    ]
+)
 VIGNETTING = 0.04  # relative loss in the image corners
 
 
@@ -51,8 +56,15 @@ def paint_scene() -> tuple[np.ndarray, np.ndarray]:
     on_chart = (u >= 0) & (u < 6 * PATCH + 7 * GAP) & (v >= 0) & (v < 4 * PATCH + 5 * GAP)
     labels[on_chart] = 2
     column, row = np.floor((u - GAP) / (PATCH + GAP)), np.floor((v - GAP) / (PATCH + GAP))
-    on_patch = (on_chart & ((u - GAP) % (PATCH + GAP) < PATCH) & ((v - GAP) % (PATCH + GAP) < PATCH)
-                & (column >= 0) & (column < 6) & (row >= 0) & (row < 4))
+    on_patch = (
+        on_chart
+        & ((u - GAP) % (PATCH + GAP) < PATCH)
+        & ((v - GAP) % (PATCH + GAP) < PATCH)
+        & (column >= 0)
+        & (column < 6)
+        & (row >= 0)
+        & (row < 4)
+    )
     labels[on_patch] = 3 + (row * 6 + column)[on_patch].astype(np.int64)
     scene = np.empty((HEIGHT, WIDTH, 3))
     scene[labels == 1], scene[labels == 2] = BACKGROUND, FRAME
@@ -68,7 +80,7 @@ def photograph(scene: np.ndarray, seed: int = 8) -> np.ndarray:
     r2 = ((x - WIDTH / 2) ** 2 + (y - HEIGHT / 2) ** 2) / ((WIDTH / 2) ** 2 + (HEIGHT / 2) ** 2)
     camera = scene @ CAST.T * (1 - VIGNETTING * r2)[..., None]
     rng = np.random.default_rng(seed)
-    camera += rng.normal(size=camera.shape) * np.sqrt((0.005 * camera) ** 2 + 0.0005 ** 2)
+    camera += rng.normal(size=camera.shape) * np.sqrt((0.005 * camera) ** 2 + 0.0005**2)
     assert camera.max() < 1, "the synthetic photograph must not clip"
     return np.rint(colour.models.eotf_inverse_sRGB(np.clip(camera, 0, 1)) * 255).astype(np.uint8)
 
@@ -78,8 +90,15 @@ def write_png(path, pixels: np.ndarray) -> None:
 
     pixels = pixels if pixels.ndim == 3 else pixels[..., None]
     output = oiio.ImageOutput.create(str(path))
-    output.open(str(path), oiio.ImageSpec(pixels.shape[1], pixels.shape[0], pixels.shape[2],
-                                          "uint16" if pixels.dtype == np.uint16 else "uint8"))
+    output.open(
+        str(path),
+        oiio.ImageSpec(
+            pixels.shape[1],
+            pixels.shape[0],
+            pixels.shape[2],
+            "uint16" if pixels.dtype == np.uint16 else "uint8",
+        ),
+    )
     output.write_image(pixels)
     output.close()
 
@@ -94,8 +113,12 @@ def synthetic(tmp_path_factory):
     2 chart frame, 3 patches) and the scene [linear sRGB]."""
     folder = tmp_path_factory.mktemp("compare")
     scene, labels = paint_scene()
-    paths = {"photo": folder / "photo.png", "render": folder / "render.exr",
-             "mask": folder / "mask.png", "folder": folder}
+    paths = {
+        "photo": folder / "photo.png",
+        "render": folder / "render.exr",
+        "mask": folder / "mask.png",
+        "folder": folder,
+    }
     write_png(paths["photo"], photograph(scene))
     write_rgb_exr(paths["render"], scene)
     write_png(paths["mask"], np.minimum(labels, 3).astype(np.uint8))  # background, frame, patches
@@ -105,8 +128,12 @@ def synthetic(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def matched(synthetic):
-    return compare_images(synthetic["photo"], synthetic["render"], synthetic["mask"],
-                          out_dir=synthetic["folder"] / "match")
+    return compare_images(
+        synthetic["photo"],
+        synthetic["render"],
+        mask_path=synthetic["mask"],
+        out_dir=synthetic["folder"] / "match",
+    )
 
 
 def test_colorchecker_is_found_and_corrects_the_cast_on_held_out_patches(matched):
@@ -134,15 +161,20 @@ def test_cast_free_render_is_a_match(matched):
     assert matched["overall"]["n_pixels"] == HEIGHT * WIDTH
 
 
-@pytest.mark.parametrize("name, shift, changed", [
-    ("darkened", np.diag([0.8, 0.8, 0.8]), ("1", "3")),  # the dark frame: dE00 2.5
-    # a hue rotation that keeps neutrals: only the patches (region 3) change
-    ("hue-shifted", np.array([[0.9, 0.1, 0.0], [0.0, 0.9, 0.1], [0.1, 0.0, 0.9]]), ("3",))])
+@pytest.mark.parametrize(
+    "name, shift, changed",
+    [
+        ("darkened", np.diag([0.8, 0.8, 0.8]), ("1", "3")),  # the dark frame: dE00 2.5
+        # a hue rotation that keeps neutrals: only the patches (region 3) change
+        ("hue-shifted", np.array([[0.9, 0.1, 0.0], [0.0, 0.9, 0.1], [0.1, 0.0, 0.9]]), ("3",)),
+    ],
+)
 def test_shifted_render_is_a_mismatch(synthetic, name, shift, changed):
     render = synthetic["folder"] / f"render_{name}.exr"
     write_rgb_exr(render, synthetic["scene"] @ shift.T)
-    report = compare_images(synthetic["photo"], render, synthetic["mask"],
-                            out_dir=synthetic["folder"] / name)
+    report = compare_images(
+        synthetic["photo"], render, mask_path=synthetic["mask"], out_dir=synthetic["folder"] / name
+    )
     assert report["colorchecker"]["methods"]["Finlayson 2015"]["held_out_dE00_mean"] <= 1
     assert not report["overall"]["match"] and report["overall"]["dE00_mean"] > 1.5
     for label in changed:
@@ -150,22 +182,51 @@ def test_shifted_render_is_a_mismatch(synthetic, name, shift, changed):
 
 
 def test_uncorrected_photograph_is_a_mismatch(synthetic):
-    report = compare_images(synthetic["photo"], synthetic["render"], colorchecker="off",
-                            out_dir=synthetic["folder"] / "off")
+    report = compare_images(
+        synthetic["photo"],
+        synthetic["render"],
+        colorchecker="off",
+        out_dir=synthetic["folder"] / "off",
+    )
     assert report["colorchecker"] is None
     assert not report["overall"]["match"] and report["overall"]["dE00_mean"] > 3
     assert set(report["regions"]) == {"1"}
 
 
 def test_outputs_and_report_keys(matched, synthetic):
-    assert set(matched) == {"photo", "render", "mask", "size", "notes", "colorchecker", "overall",
-                            "match_threshold_dE00", "regions", "files"}
+    assert set(matched) == {
+        "photo",
+        "render",
+        "mask",
+        "size",
+        "notes",
+        "colorchecker",
+        "overall",
+        "match_threshold_dE00",
+        "regions",
+        "files",
+    }
     assert set(matched["overall"]) == {"n_pixels", "dE00_mean", "dE00_median", "dE00_p95", "match"}
-    assert set(matched["colorchecker"]) == {"reference", "method", "charts_found", "quadrilateral_px",
-                                            "held_out_patches", "held_out_dE00_uncorrected_mean",
-                                            "methods"}
-    assert set(matched["regions"]["1"]) == {"n_pixels", "dE00_mean", "dE00_median", "dE00_p95", "match",
-                                            "photo_Lab_mean", "render_Lab_mean", "photo_xy", "render_xy"}
+    assert set(matched["colorchecker"]) == {
+        "reference",
+        "method",
+        "charts_found",
+        "quadrilateral_px",
+        "held_out_patches",
+        "held_out_dE00_uncorrected_mean",
+        "methods",
+    }
+    assert set(matched["regions"]["1"]) == {
+        "n_pixels",
+        "dE00_mean",
+        "dE00_median",
+        "dE00_p95",
+        "match",
+        "photo_Lab_mean",
+        "render_Lab_mean",
+        "photo_xy",
+        "render_xy",
+    }
     for name, path in matched["files"].items():
         assert (synthetic["folder"] / "match" / name).stat().st_size > 1000, path
     on_disk = json.loads((synthetic["folder"] / "match" / "report.json").read_text())
@@ -182,8 +243,12 @@ def test_smaller_srgb_render_is_resampled_with_a_note(synthetic):
     half = synthetic["scene"].reshape(HEIGHT // 2, 2, WIDTH // 2, 2, 3).mean(axis=(1, 3))
     render = synthetic["folder"] / "render_half.png"
     write_png(render, np.rint(colour.models.eotf_inverse_sRGB(half) * 65535).astype(np.uint16))
-    report = compare_images(synthetic["photo"], render, synthetic["mask"],
-                            out_dir=synthetic["folder"] / "half")
+    report = compare_images(
+        synthetic["photo"],
+        render,
+        mask_path=synthetic["mask"],
+        out_dir=synthetic["folder"] / "half",
+    )
     assert report["size"] == [HEIGHT, WIDTH]
     assert any("render resampled" in note and "480x360" in note for note in report["notes"])
     assert report["regions"]["1"]["dE00_mean"] <= 1  # the background, away from the chart's edges
@@ -217,7 +282,7 @@ def test_bad_inputs_name_the_file_and_the_problem(synthetic, tmp_path):
         compare_images(photo, tmp_path / "square.exr", out_dir=tmp_path)
     write_png(tmp_path / "empty_mask.png", np.zeros((HEIGHT, WIDTH), np.uint8))
     with pytest.raises(ValueError, match=r"empty_mask\.png: the mask has no pixel"):
-        compare_images(photo, render, tmp_path / "empty_mask.png", out_dir=tmp_path)
+        compare_images(photo, render, mask_path=tmp_path / "empty_mask.png", out_dir=tmp_path)
     with pytest.raises(ValueError, match="colorchecker must be 'auto' or 'off'"):
         compare_images(photo, render, colorchecker="on", out_dir=tmp_path)
     assert not list(tmp_path.glob("*.json"))  # nothing is written for a failed comparison

@@ -26,15 +26,21 @@ def test_constant_moisture_matches_the_analytic_solution(blob_body):
     k_s = params.sulfhaemoglobin_rate * 0.4
     converted = 1 - np.exp(-(k_m + k_s) * days * DAY)
     flesh = ~blob_body.node_is_bone
-    assert np.allclose(state.node_methaemoglobin_fraction[flesh], k_m / (k_m + k_s) * converted, rtol=1e-12)
-    assert np.allclose(state.node_sulfhaemoglobin_fraction[flesh], k_s / (k_m + k_s) * converted, rtol=1e-12)
+    assert np.allclose(
+        state.node_methaemoglobin_fraction[flesh], k_m / (k_m + k_s) * converted, rtol=1e-12
+    )
+    assert np.allclose(
+        state.node_sulfhaemoglobin_fraction[flesh], k_s / (k_m + k_s) * converted, rtol=1e-12
+    )
     assert np.all(state.node_methaemoglobin_fraction[~flesh] == 0)
 
 
 def test_step_size_does_not_change_the_result(blob_body):
     coarse = run(blob_body, 0.7, 4.0, dt=DAY)
     fine = run(blob_body, 0.7, 4.0, dt=DAY / 24)
-    assert np.allclose(coarse.node_methaemoglobin_fraction, fine.node_methaemoglobin_fraction, rtol=1e-10)
+    assert np.allclose(
+        coarse.node_methaemoglobin_fraction, fine.node_methaemoglobin_fraction, rtol=1e-10
+    )
 
 
 def test_fractions_stay_bounded_and_drying_favours_methaemoglobin(blob_body):
@@ -45,7 +51,9 @@ def test_fractions_stay_bounded_and_drying_favours_methaemoglobin(blob_body):
     dry, wet = run(blob_body, 0.05, 5.0), run(blob_body, 1.0, 5.0)
     flesh = ~blob_body.node_is_bone
     assert (dry.node_methaemoglobin_fraction[flesh] > wet.node_methaemoglobin_fraction[flesh]).all()
-    assert (dry.node_sulfhaemoglobin_fraction[flesh] < wet.node_sulfhaemoglobin_fraction[flesh]).all()
+    assert (
+        dry.node_sulfhaemoglobin_fraction[flesh] < wet.node_sulfhaemoglobin_fraction[flesh]
+    ).all()
 
 
 def test_parameter_ranges():

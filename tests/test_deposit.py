@@ -15,7 +15,7 @@ from decaysim.solvers.weathering.deposit import (
     polygon_area,
 )
 
-SIZE = 0.02          # depositing square edge [m]
+SIZE = 0.02  # depositing square edge [m]
 RESOLUTION = 1024
 
 
@@ -60,11 +60,15 @@ def test_uniform_deposit_size_squares_vs_one_texel(prop, atlas):
     x, face, bary = _flat_points(mesh, 400, SIZE, rng)
     density = chart_density(mesh.vertices, mesh.faces, mesh.uvs, mesh.uv_faces, prop.face_chart)
     hit_density = density[prop.face_chart[face]]
-    assert hit_density.max() / hit_density.min() >= 4.0      # charts >= 4x apart are sampled
+    assert hit_density.max() / hit_density.min() >= 4.0  # charts >= 4x apart are sampled
     k = len(x)
     sizes, splats = np.full(k, SIZE), np.zeros(k, int)
-    square = Depositor(mesh, atlas, "square", ["square"], SIZE).footprint(x, face, bary, sizes, splats)
-    texel = Depositor(mesh, atlas, "texel", ["square"], SIZE).footprint(x, face, bary, sizes, splats)
+    square = Depositor(mesh, atlas, "square", ["square"], SIZE).footprint(
+        x, face, bary, sizes, splats
+    )
+    texel = Depositor(mesh, atlas, "texel", ["square"], SIZE).footprint(
+        x, face, bary, sizes, splats
+    )
     a_square, a_texel = _areas(square, atlas, k), _areas(texel, atlas, k)
     cv_square = a_square.std() / a_square.mean()
     cv_texel = a_texel.std() / a_texel.mean()
@@ -100,9 +104,16 @@ def test_deposit_across_seam_matches_one_inside_a_chart(prop, atlas):
     bary_seam = np.linalg.lstsq(mesh.vertices[mesh.faces[f_seam]].T, x_seam, rcond=None)[0]
     rng = np.random.default_rng(3)
     x_in, f_in, b_in = _flat_points(mesh, 50, SIZE, rng)
-    charts_in = [np.unique(prop.face_chart[Depositor(mesh, atlas, "square", ["square"], SIZE)
-                                           .square_polygons(x_in[i:i + 1], f_in[i:i + 1], np.array([SIZE])).face])
-                 for i in range(len(x_in))]
+    charts_in = [
+        np.unique(
+            prop.face_chart[
+                Depositor(mesh, atlas, "square", ["square"], SIZE)
+                .square_polygons(x_in[i : i + 1], f_in[i : i + 1], np.array([SIZE]))
+                .face
+            ]
+        )
+        for i in range(len(x_in))
+    ]
     inside = next(i for i, c in enumerate(charts_in) if len(c) == 1)
     dep = Depositor(mesh, atlas, "square", ["round"], SIZE)
     results = []
@@ -114,9 +125,11 @@ def test_deposit_across_seam_matches_one_inside_a_chart(prop, atlas):
         written = np.flatnonzero(atlas.flat[0] > 0)
         charts = np.unique(prop.face_chart[polys.face])
         assert set(np.unique(prop.face_chart[atlas.texel_face.ravel()[written]])) <= set(charts)
-        results.append((atlas.totals()[0], _areas(fp, atlas, 1)[0], polys.world_area.sum(), len(charts)))
+        results.append(
+            (atlas.totals()[0], _areas(fp, atlas, 1)[0], polys.world_area.sum(), len(charts))
+        )
     (amount_s, area_s, poly_s, n_charts_s), (amount_i, area_i, poly_i, _) = results
-    assert n_charts_s >= 2                                   # the square really straddles the seam
+    assert n_charts_s >= 2  # the square really straddles the seam
     assert amount_s == pytest.approx(amount_i, rel=0.02)
     assert area_s == pytest.approx(area_i, rel=0.05)
     assert poly_s == pytest.approx(SIZE**2, rel=0.02) and poly_i == pytest.approx(SIZE**2, rel=0.02)

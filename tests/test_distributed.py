@@ -39,8 +39,11 @@ def assert_no_child_processes():
     import psutil
 
     def children():
-        return [p for p in psutil.Process().children(recursive=True)
-                if "multiprocessing.resource_tracker" not in " ".join(p.cmdline())]
+        return [
+            p
+            for p in psutil.Process().children(recursive=True)
+            if "multiprocessing.resource_tracker" not in " ".join(p.cmdline())
+        ]
 
     deadline = time.time() + 10
     while children() and time.time() < deadline:
@@ -58,12 +61,30 @@ def test_dask_frames_are_identical_to_local_frames(run_dir, tmp_path, monkeypatc
     # The local path as a user runs it: `decaysim render` in its own process, on a copy of the run.
     local_run = tmp_path / "local_run"
     shutil.copytree(run_dir, local_run)
-    subprocess.run([sys.executable, "-m", "decaysim.cli", "render", str(local_run), "--spp", "4",
-                    "--res", "48x36", "--frames", "60", "180"], check=True, capture_output=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "decaysim.cli",
+            "render",
+            str(local_run),
+            "--spp",
+            "4",
+            "--res",
+            "48x36",
+            "--frames",
+            "60",
+            "180",
+        ],
+        check=True,
+        capture_output=True,
+    )
     local = local_run / "renders"
-    cache_root = tmp_path / "drjit"     # inherited by the workers: their caches go below it
+    cache_root = tmp_path / "drjit"  # inherited by the workers: their caches go below it
     monkeypatch.setenv("DRJIT_CACHE_DIR", str(cache_root))
-    manifest = render_distributed(run_dir, frames=[60, 120, 180], spp=4, resolution=(48, 36), workers=2)
+    manifest = render_distributed(
+        run_dir, frames=[60, 120, 180], spp=4, resolution=(48, 36), workers=2
+    )
     assert_no_child_processes()
 
     assert manifest == json.loads((run_dir / "renders" / "manifest.json").read_text())
@@ -75,10 +96,13 @@ def test_dask_frames_are_identical_to_local_frames(run_dir, tmp_path, monkeypatc
     for step in (60, 180):
         frame = next(f for f in frames if f["step"] == step)
         ours, theirs = read_exr(run_dir / frame["exr"]), read_exr(local / f"step_{step:06d}.exr")
-        assert ours.keys() == theirs.keys() and len(ours) > 1     # beauty and AOVs
+        assert ours.keys() == theirs.keys() and len(ours) > 1  # beauty and AOVs
         differing = {k: float(np.abs(ours[k] - theirs[k]).max()) for k in ours}
         assert max(differing.values()) == 0.0, (step, differing)
-        png = [np.asarray(Image.open(p)) for p in (run_dir / frame["png"], local / f"step_{step:06d}.png")]
+        png = [
+            np.asarray(Image.open(p))
+            for p in (run_dir / frame["png"], local / f"step_{step:06d}.png")
+        ]
         assert np.array_equal(png[0], png[1]), step
     # Each worker loaded the scene once and compiled its kernels into its own cache folder.
     workers = {f["worker"] for f in frames}
@@ -106,36 +130,59 @@ def test_sweep_runs_every_variant_on_a_cluster_by_address(scene, run_dir, tmp_pa
     monkeypatch.setenv("DRJIT_CACHE_DIR", str(tmp_path / "drjit"))
     out = tmp_path / "sweep"
     key, values = parse_param(f"{RATE}=2e-4,2e-3")
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+    with LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
         summary = sweep(scene, {key: values}, out, scheduler=cluster.scheduler_address, until_h=0.4)
         with Client(cluster) as client:
             caches = client.run(lambda: __import__("os").environ["DRJIT_CACHE_DIR"])
     assert_no_child_processes()
-    assert sorted(caches.values()) == [str(tmp_path / "drjit" / "worker-0"), str(tmp_path / "drjit" / "worker-1")]
+    assert sorted(caches.values()) == [
+        str(tmp_path / "drjit" / "worker-0"),
+        str(tmp_path / "drjit" / "worker-1"),
+    ]
 
     assert summary == json.loads((out / "sweep.json").read_text())
     variants = summary["variants"]
     assert [(v["variant"], v["folder"], v["params"]) for v in variants] == [
-        (0, "variant_000", {RATE: 2e-4}), (1, "variant_001", {RATE: 2e-3})]
+        (0, "variant_000", {RATE: 2e-4}),
+        (1, "variant_001", {RATE: 2e-3}),
+    ]
     for v in variants:
         assert v["completed_steps"] == 72 and v["total_steps"] == 180 and v["outputs"] == 2
         written = tomllib.loads((out / v["folder"] / "scenario.toml").read_text())
         assert written["phase"][0]["params"]["transport_rate"] == v["params"][RATE]
-        assert json.loads((out / v["folder"] / "manifest.json").read_text())["completed_steps"] == 72
+        assert (
+            json.loads((out / v["folder"] / "manifest.json").read_text())["completed_steps"] == 72
+        )
     slow, fast = (haemoglobin_centroid_drop(out / v["folder"], 60) for v in variants)
-    assert 0 < slow < fast      # faster transport pools more blood low down in the same 20 min
+    assert 0 < slow < fast  # faster transport pools more blood low down in the same 20 min
 
 
-@pytest.mark.parametrize("param, message", [
-    (f"{RATE}=1e-3,5.0", rf"variant 1 \({RATE}=5.0\): phase\[0\].params: transport_rate = 5.0 is outside"),
-    ("phase.0.params.speed=1", r"phase\[0\].params.speed: unknown parameter of LivorParams"),
-    ("body.colour=red", r"body.colour: unknown key"),
-    ("phase.2.dt_s=10", r"--param phase.2.dt_s: phase is an array of 1; '2' must be an index in 0..0"),
-    ("output.every_steps.3=1", r"--param output.every_steps.3: output.every_steps = 60 is a value"),
-    ("phase..dt_s=1", r"--param phase..dt_s: empty name"),
-    ("output.every_steps=", r"expected KEY=V1,V2"),
-])
-def test_bad_sweep_keys_and_values_are_clear_errors_before_anything_runs(scene, tmp_path, param, message):
+@pytest.mark.parametrize(
+    "param, message",
+    [
+        (
+            f"{RATE}=1e-3,5.0",
+            rf"variant 1 \({RATE}=5.0\): phase\[0\].params: transport_rate = 5.0 is outside",
+        ),
+        ("phase.0.params.speed=1", r"phase\[0\].params.speed: unknown parameter of LivorParams"),
+        ("body.colour=red", r"body.colour: unknown key"),
+        (
+            "phase.2.dt_s=10",
+            r"--param phase.2.dt_s: phase is an array of 1; '2' must be an index in 0..0",
+        ),
+        (
+            "output.every_steps.3=1",
+            r"--param output.every_steps.3: output.every_steps = 60 is a value",
+        ),
+        ("phase..dt_s=1", r"--param phase..dt_s: empty name"),
+        ("output.every_steps=", r"expected KEY=V1,V2"),
+    ],
+)
+def test_bad_sweep_keys_and_values_are_clear_errors_before_anything_runs(
+    scene, tmp_path, param, message
+):
     out = tmp_path / "sweep"
     with pytest.raises(ConfigError, match=message):
         sweep(scene, dict([parse_param(param)]), out)
@@ -147,9 +194,15 @@ def test_param_values_and_toml_round_trip():
     assert parse_param("body.asset=arm,head") == ("body.asset", ["arm", "head"])
     assert parse_param("event.0.axis=[1, 0, 0],[0,1,0]") == ("event.0.axis", [[1, 0, 0], [0, 1, 0]])
     assert parse_param('name="a,b",c') == ("name", ["a,b", "c"])
-    tricky = {"name": 'say "hi"\n\tok', "weird key": {"x.y": [1.5e-5, -2, True]}, "flag": False,
-              "phase": [{"process": "livor", "params": {"inner": {"rate": 1e16}}, "list": [{"a": 1}, [2, 3]]},
-                        {"process": "mummification", "params": {}}]}
+    tricky = {
+        "name": 'say "hi"\n\tok',
+        "weird key": {"x.y": [1.5e-5, -2, True]},
+        "flag": False,
+        "phase": [
+            {"process": "livor", "params": {"inner": {"rate": 1e16}}, "list": [{"a": 1}, [2, 3]]},
+            {"process": "mummification", "params": {}},
+        ],
+    }
     assert tomllib.loads(toml_text(tricky)) == tricky
     for path in SCENES.glob("*.toml"):
         data = tomllib.loads(path.read_text())

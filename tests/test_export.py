@@ -1,4 +1,5 @@
-"""Exports of a run folder: glTF 2.0 (read back with pygltflib), USD (pxr), Mitsuba XML (mi.load_file)."""
+"""Exports of a run folder: glTF 2.0 (read back with pygltflib), USD (pxr), Mitsuba XML
+(mi.load_file)."""
 
 import dataclasses
 import io
@@ -75,7 +76,9 @@ def ply(run, step):
 
 
 def times(run):
-    return {o["step"]: o["time_s"] for o in json.loads((run / "manifest.json").read_text())["outputs"]}
+    return {
+        o["step"]: o["time_s"] for o in json.loads((run / "manifest.json").read_text())["outputs"]
+    }
 
 
 # ------------------------------------------------------------------------------ glTF
@@ -90,15 +93,16 @@ def load_glb(path):
         view = gltf.bufferViews[accessor.bufferView]
         dtype = {5126: np.float32, 5125: np.uint32}[accessor.componentType]
         width = {"SCALAR": 1, "VEC2": 2, "VEC3": 3}[accessor.type]
-        data = np.frombuffer(blob, dtype, accessor.count * width,
-                             view.byteOffset + (accessor.byteOffset or 0))
+        data = np.frombuffer(
+            blob, dtype, accessor.count * width, view.byteOffset + (accessor.byteOffset or 0)
+        )
         return data.reshape(accessor.count, width) if width > 1 else data
 
     def image(index):
         from PIL import Image
 
         view = gltf.bufferViews[gltf.images[index].bufferView]
-        png = blob[view.byteOffset:view.byteOffset + view.byteLength]
+        png = blob[view.byteOffset : view.byteOffset + view.byteLength]
         return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")), png
 
     return gltf, array, image
@@ -134,7 +138,7 @@ def test_gltf_morph_targets_reproduce_the_stored_stages(run, body, tmp_path):
         moved.append(np.abs(delta).max())
         blended = normals + array(target["NORMAL"])
         assert np.allclose(np.linalg.norm(blended, axis=1), 1, atol=1e-5)
-    assert moved[0] < 1e-6 and moved[-1] > 1e-4     # livor leaves the skin, drying shrinks it
+    assert moved[0] < 1e-6 and moved[-1] > 1e-4  # livor leaves the skin, drying shrinks it
 
     (animation,) = gltf.animations
     sampler = animation.samplers[0]
@@ -172,8 +176,10 @@ def test_gltf_uvs_sample_the_texture_where_the_vertex_is(run, body, tmp_path):
     field = ply(run, 2)[1]["haemoglobin"][body.render_layout.to_sim]
     column = np.clip((uv[:, 0] * RESOLUTION).astype(int), 0, RESOLUTION - 1)
 
-    def error(rows):       # median over the vertices of |nearest texel - vertex value|
-        return np.median(np.abs(texture[np.clip(rows.astype(int), 0, RESOLUTION - 1), column] - field))
+    def error(rows):  # median over the vertices of |nearest texel - vertex value|
+        return np.median(
+            np.abs(texture[np.clip(rows.astype(int), 0, RESOLUTION - 1), column] - field)
+        )
 
     assert error(uv[:, 1] * RESOLUTION) < 0.25 * field.std() < error((1 - uv[:, 1]) * RESOLUTION)
 
@@ -200,17 +206,23 @@ def test_usd_time_samples_points_and_field_primvars(run, body, tmp_path):
     stage = Usd.Stage.Open(str(path))
     assert stage.GetTimeCodesPerSecond() == 48 and UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Body/Skin"))
-    assert np.array_equal(np.array(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3), body.skin.faces)
+    assert np.array_equal(
+        np.array(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3), body.skin.faces
+    )
     assert set(mesh.GetFaceVertexCountsAttr().Get()) == {3}
     codes = [times(run)[s] / DAY * 6.0 * 48 for s in STEPS]
     assert np.allclose(mesh.GetPointsAttr().GetTimeSamples(), codes)
     primvars = UsdGeom.PrimvarsAPI(mesh)
     st = primvars.GetPrimvar("st")
     assert st.GetInterpolation() == UsdGeom.Tokens.faceVarying
-    assert np.allclose(np.array(st.ComputeFlattened()), body.skin.uvs[body.skin.uv_faces.ravel()], atol=1e-7)
+    assert np.allclose(
+        np.array(st.ComputeFlattened()), body.skin.uvs[body.skin.uv_faces.ravel()], atol=1e-7
+    )
     names = {p.GetPrimvarName() for p in primvars.GetAuthoredPrimvars()} - {"st"}
     present = [set(ply(run, s)[1]) for s in STEPS]
-    assert names == set.union(*present) and len(set.union(*present) - set.intersection(*present)) > 0
+    assert (
+        names == set.union(*present) and len(set.union(*present) - set.intersection(*present)) > 0
+    )
     for step, code in zip(STEPS, codes):
         stored, fields = ply(run, step)
         assert np.array_equal(np.array(mesh.GetPointsAttr().Get(code)), stored)
@@ -220,7 +232,7 @@ def test_usd_time_samples_points_and_field_primvars(run, body, tmp_path):
                 assert primvars.GetPrimvar(name).GetInterpolation() == UsdGeom.Tokens.vertex
                 assert np.array_equal(np.array(value), fields[name]), (step, name)
             else:
-                assert value is None, (step, name)       # blocked where the step lacks it
+                assert value is None, (step, name)  # blocked where the step lacks it
     material, _ = UsdShade.MaterialBindingAPI(mesh.GetPrim()).ComputeBoundMaterial()
     assert material.GetPath() == "/Body/Looks/Skin"
     texture = UsdShade.Shader(stage.GetPrimAtPath("/Body/Looks/Skin/BaseColour"))
@@ -242,7 +254,9 @@ def test_mitsuba_scene_loads_and_renders(run, body, tmp_path, bsdf):
     assert skin.vertex_count() == len(layout.to_sim) and skin.face_count() == len(layout.faces)
     params = mi.traverse(scene)
     stored, _ = ply(run, STEPS[-1])
-    assert np.array_equal(np.array(params["skin.vertex_positions"]).reshape(-1, 3), stored[layout.to_sim])
+    assert np.array_equal(
+        np.array(params["skin.vertex_positions"]).reshape(-1, 3), stored[layout.to_sim]
+    )
     texcoords = np.array(params["skin.vertex_texcoords"]).reshape(-1, 2)
     assert np.allclose(texcoords, np.stack([layout.uv[:, 0], 1 - layout.uv[:, 1]], 1), atol=1e-6)
     image = np.asarray(mi.render(scene, seed=0))
@@ -257,7 +271,9 @@ def test_clear_errors(run, tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match=r"manifest.json: missing"):
         export_usd(tmp_path / "empty", tmp_path / "a.usda")
-    with pytest.raises(ValueError, match=r"unknown output step 7; the run has 4 output steps: 1, 2, 3, 4"):
+    with pytest.raises(
+        ValueError, match=r"unknown output step 7; the run has 4 output steps: 1, 2, 3, 4"
+    ):
         export_gltf(run, tmp_path / "a.glb", steps=[1, 7])
     with pytest.raises(ValueError, match="no output steps given"):
         export_usd(run, tmp_path / "new" / "a.usda", steps=[])

@@ -7,9 +7,23 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "decaysim"
 
 # Stage order of the data flow; the first group serves every stage.
-RANK = {"core.config": -1, "core.units": -1, "core.backend": -1, "io.atomic": -1,
-        "geometry": 0, "assets": 1, "core": 2, "solvers": 3, "optics": 4,
-        "mitsuba_plugins": 5, "render": 5, "io": 6, "pipeline": 7, "analysis": 8, "cli": 9}
+RANK = {
+    "core.config": -1,
+    "core.units": -1,
+    "core.backend": -1,
+    "io.atomic": -1,
+    "geometry": 0,
+    "assets": 1,
+    "core": 2,
+    "solvers": 3,
+    "optics": 4,
+    "mitsuba_plugins": 5,
+    "render": 5,
+    "io": 6,
+    "pipeline": 7,
+    "analysis": 8,
+    "cli": 9,
+}
 
 
 def stage(module: str) -> str | None:
@@ -40,13 +54,15 @@ def test_stages_import_only_earlier_stages():
         seen += 1
         if there != here and RANK[there] > RANK[here]:
             wrong.append(f"{name}:{line} {here} imports {target}")
-    assert seen > 100          # the check sees the package's imports
+    assert seen > 100  # the check sees the package's imports
     assert not wrong, "\n".join(wrong)
 
 
 def test_solvers_and_plugins_stay_in_their_stage():
     for name, line, here, target in imports():
         if here == "solvers":
-            assert stage(target) not in ("render", "io", "mitsuba_plugins"), f"{name}:{line} {target}"
+            assert stage(target) not in ("render", "io", "mitsuba_plugins"), (
+                f"{name}:{line} {target}"
+            )
         if here == "mitsuba_plugins":
             assert not target.startswith("decaysim.solvers"), f"{name}:{line} {target}"

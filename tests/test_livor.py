@@ -15,9 +15,9 @@ from decaysim.optics.appearance.livor import livor_textures, texel_positions
 from decaysim.pipeline.timeline import advance
 from decaysim.solvers.livor import LivorParams, LivorSolver, VesselTexture, kelman_saturation
 
-GRAVITY = (-1.0, 0.0, 0.0)          # the blob lies on its side: blood pools at x < 0
+GRAVITY = (-1.0, 0.0, 0.0)  # the blob lies on its side: blood pools at x < 0
 DT = LivorParams().time_step
-TURN = Rotation.from_euler("z", 180, degrees=True).as_matrix()   # about the blob's long axis
+TURN = Rotation.from_euler("z", 180, degrees=True).as_matrix()  # about the blob's long axis
 SNAPSHOTS = {"2h": 2 * HOUR, "8h": 8 * HOUR, "12.5h": 12.5 * HOUR}
 # F17 Table 5.1's lambda_h (0.08/min): blood pools within the first hour, as in the thesis'
 # figures, so the turning and pressure tests see developed livor at the thesis' times (Fig. 34).
@@ -62,11 +62,19 @@ def blob_run(blob_body):
     solver.initialise(state)
     initial = copy.deepcopy(state)
     start = total(state)
-    worst = {"step_drift": 0.0, "min_h": 0.0, "overfill": 0.0, "bone": 0.0, "pressure_rise": 0.0,
-             "mean_oxygen_rise": -np.inf}
+    worst = {
+        "step_drift": 0.0,
+        "min_h": 0.0,
+        "overfill": 0.0,
+        "bone": 0.0,
+        "pressure_rise": 0.0,
+        "mean_oxygen_rise": -np.inf,
+    }
     snaps, bone = {}, blob_body.node_is_bone
-    previous_oxygen = np.average(solver.diagnostics(state)["oxygen_saturation"],
-                                 weights=state.node_haemoglobin + state.node_fixed_haemoglobin)
+    previous_oxygen = np.average(
+        solver.diagnostics(state)["oxygen_saturation"],
+        weights=state.node_haemoglobin + state.node_fixed_haemoglobin,
+    )
     while state.time < SNAPSHOTS["12.5h"] - 1e-6:
         before, pressure = total(state), state.node_oxygen_pressure.copy()
         solver.step(state, DT)
@@ -74,9 +82,13 @@ def blob_run(blob_body):
         h, f = state.node_haemoglobin, state.node_fixed_haemoglobin
         worst["step_drift"] = max(worst["step_drift"], abs(total(state) - before) / before)
         worst["min_h"] = min(worst["min_h"], h.min(), f.min())
-        worst["overfill"] = max(worst["overfill"], ((h + f - solver.capacity) / solver.capacity.max()).max())
+        worst["overfill"] = max(
+            worst["overfill"], ((h + f - solver.capacity) / solver.capacity.max()).max()
+        )
         worst["bone"] = max(worst["bone"], np.abs(h[bone]).max(), np.abs(f[bone]).max())
-        worst["pressure_rise"] = max(worst["pressure_rise"], (state.node_oxygen_pressure - pressure).max())
+        worst["pressure_rise"] = max(
+            worst["pressure_rise"], (state.node_oxygen_pressure - pressure).max()
+        )
         oxygen = np.average(solver.diagnostics(state)["oxygen_saturation"], weights=h + f)
         worst["mean_oxygen_rise"] = max(worst["mean_oxygen_rise"], oxygen - previous_oxygen)
         previous_oxygen = oxygen
@@ -92,10 +104,10 @@ def test_capacity_initialisation(blob_body):
     solver = LivorSolver(blob_body, params=params)
     state = BodyState.at_rest(blob_body)
     solver.initialise(state)
-    assert solver.capacity.sum() == pytest.approx(params.total_blood, rel=1e-12)        # 5.1
+    assert solver.capacity.sum() == pytest.approx(params.total_blood, rel=1e-12)  # 5.1
     assert np.all(solver.capacity[blob_body.node_is_bone] == 0)
     assert np.all(solver.capacity[~blob_body.node_is_bone] > 0)
-    np.testing.assert_allclose(state.node_haemoglobin, 0.45 * solver.capacity)           # 5.2
+    np.testing.assert_allclose(state.node_haemoglobin, 0.45 * solver.capacity)  # 5.2
 
 
 def test_conservation_bounds_and_bones(blob_run):
@@ -111,7 +123,7 @@ def test_blood_sinks_along_gravity(blob_body, blob_run):
     _, initial, snaps, _ = blob_run
     shift = centroid(blob_body, snaps["2h"]) - centroid(blob_body, initial)
     along = shift @ np.array(GRAVITY)
-    assert along > 0.01                                      # [m] on a 0.1 m wide body
+    assert along > 0.01  # [m] on a 0.1 m wide body
     assert np.linalg.norm(shift - along * np.array(GRAVITY)) < 0.1 * along
 
 
@@ -146,7 +158,10 @@ def test_turning_before_during_and_after_fixation(blob_body, blob_run):
     solver, _, snaps, _ = blob_run
     x = {}
     for name in ("2h", "8h", "12.5h"):
-        x[name] = centroid(blob_body, snaps[name])[0], centroid(blob_body, turned(solver, snaps[name]))[0]
+        x[name] = (
+            centroid(blob_body, snaps[name])[0],
+            centroid(blob_body, turned(solver, snaps[name]))[0],
+        )
     # Before fixation the pool moves to the new lower side (+x), past the long axis x = 0.
     assert x["2h"][0] < -0.01 and x["2h"][1] > 0.01
     shift = {name: after - before for name, (before, after) in x.items()}
@@ -173,8 +188,9 @@ def pressed_region(solver, state, finger):
 
 def finger_on_lowest_point(body):
     tip = body.tet_nodes[np.argmin(body.tet_nodes[:, 0])]
-    return PressureSphere.finger(tip, direction=(1.0, 0.0, 0.0), depth=0.008, radius=0.012,
-                                 falloff=0.01)
+    return PressureSphere.finger(
+        tip, direction=(1.0, 0.0, 0.0), depth=0.008, radius=0.012, falloff=0.01
+    )
 
 
 def test_pressure_blanches_before_fixation_only(blob_body, blob_run):
@@ -183,7 +199,7 @@ def test_pressure_blanches_before_fixation_only(blob_body, blob_run):
     inside = finger.distance(blob_body.tet_nodes) <= 0
     region = inside & solver.is_boundary
     assert region.sum() >= 3
-    saturation = lambda s: solver.diagnostics(s)["haemoglobin_saturation"]     # noqa: E731
+    saturation = lambda s: solver.diagnostics(s)["haemoglobin_saturation"]  # noqa: E731
 
     baseline, pressed = pressed_region(solver, snaps["2h"], finger)
     assert saturation(pressed)[region].mean() < 0.5 * saturation(baseline)[region].mean()
@@ -217,17 +233,21 @@ def test_support_plane_blanches_contact(blob_body):
 
 def test_oxygen_saturation_falls(blob_run):
     solver, initial, snaps, worst = blob_run
-    assert worst["pressure_rise"] <= 0.0               # no node regains oxygen
+    assert worst["pressure_rise"] <= 0.0  # no node regains oxygen
     # The haemoglobin-weighted mean can only rise by blood moving between nodes of different
     # tension (the tension is per node, not carried with the blood): at most slightly.
     assert worst["mean_oxygen_rise"] < 2e-3
-    mean = [np.average(solver.diagnostics(s)["oxygen_saturation"],
-                       weights=s.node_haemoglobin + s.node_fixed_haemoglobin)
-            for s in (snaps["2h"], snaps["8h"])]
+    mean = [
+        np.average(
+            solver.diagnostics(s)["oxygen_saturation"],
+            weights=s.node_haemoglobin + s.node_fixed_haemoglobin,
+        )
+        for s in (snaps["2h"], snaps["8h"])
+    ]
     assert mean[1] < 0.5 * mean[0]
     o0 = solver.diagnostics(initial)["oxygen_saturation"]
     o12 = solver.diagnostics(snaps["12.5h"])["oxygen_saturation"]
-    assert o0.max() > 0.2 and o12.max() == 0.0        # fully deoxygenated after 11.1 h
+    assert o0.max() > 0.2 and o12.max() == 0.0  # fully deoxygenated after 11.1 h
 
 
 def test_kelman_matches_literature():
@@ -241,10 +261,18 @@ def test_kelman_matches_literature():
     assert low.min() == 0.0 and low.max() <= 1.0 and np.all(np.diff(low) >= 0)
 
 
-@pytest.mark.parametrize("field, value", [
-    ("total_blood", 10.0), ("time_step", 120.0), ("transport_rate", 1.0 / MINUTE),
-    ("oxygen_decline_rate", 10.0), ("haematocrit", 0.0), ("fixation_onset", -1.0),
-    ("transport_rate", float("nan"))])
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("total_blood", 10.0),
+        ("time_step", 120.0),
+        ("transport_rate", 1.0 / MINUTE),
+        ("oxygen_decline_rate", 10.0),
+        ("haematocrit", 0.0),
+        ("fixation_onset", -1.0),
+        ("transport_rate", float("nan")),
+    ],
+)
 def test_parameter_validation(field, value):
     with pytest.raises(ValueError, match=f"{field} = .* outside the allowed range"):
         LivorParams(**{field: value})
@@ -286,6 +314,7 @@ def test_vessel_texture_scales_with_world_size(blob_body):
 
 # ----------------------------------------------------------------- UV outputs (arm with UVs)
 
+
 @pytest.fixture(scope="module")
 def arm_belt(arm_body):
     """Arm lying with a belt across its long axis: runs with and without the belt mask."""
@@ -293,12 +322,12 @@ def arm_belt(arm_body):
     pos = texel_positions(arm_body, resolution)
     extent = arm_body.tet_nodes.max(0) - arm_body.tet_nodes.min(0)
     axis = np.eye(3)[np.argmax(extent)]
-    down = -np.eye(3)[np.argsort(extent)[1]]           # lying: gravity across the arm
+    down = -np.eye(3)[np.argsort(extent)[1]]  # lying: gravity across the arm
     along = pos @ axis
     op = arm_body.texture_operator(resolution)
     centre = np.median(along[op.covered])
     width = 0.03
-    edge_distance = np.abs(along - centre) - width / 2          # > 0 outside the belt [m]
+    edge_distance = np.abs(along - centre) - width / 2  # > 0 outside the belt [m]
     mask = ((edge_distance <= 0) & op.padded).astype(float)
     results = []
     for belt in (None, mask):
@@ -318,11 +347,13 @@ def test_belt_mask_edge_is_sharper_than_tets(arm_body, arm_belt):
     s_free, s_belt = free_tex["haemoglobin_saturation"], belt_tex["haemoglobin_saturation"]
     use = op.covered & (s_free > 0.2)
     ratio, d = s_belt[use] / s_free[use], edge_distance[use]
-    assert ratio[d < 0].max() < 0.05                       # blanched under the belt
+    assert ratio[d < 0].max() < 0.05  # blanched under the belt
     # Mean profile across the edge in 1 mm bins: the transition 0.2 -> 0.8 is narrower than
     # half the mean tet edge (blanching per node would spread over about one edge length).
     e = arm_body.edges
-    spacing = np.linalg.norm(arm_body.tet_nodes[e[:, 0]] - arm_body.tet_nodes[e[:, 1]], axis=1).mean()
+    spacing = np.linalg.norm(
+        arm_body.tet_nodes[e[:, 0]] - arm_body.tet_nodes[e[:, 1]], axis=1
+    ).mean()
     bins = np.arange(-0.01, 0.02, 0.001)
     k = np.digitize(d, bins)
     centres, profile = [], []

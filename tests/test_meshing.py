@@ -1,4 +1,5 @@
-"""Input validation and the labelled tet mesh: invariants, not counts (fTetWild varies run to run)."""
+"""Input validation and the labelled tet mesh: invariants, not counts (fTetWild varies run to
+run)."""
 
 import igl
 import numpy as np
@@ -43,7 +44,9 @@ def test_degenerate_face_is_named():
 def test_open_surface_is_not_watertight():
     mesh = ellipsoid((0.05, 0.04, 0.1), name="open.obj")
     mesh = SurfaceMesh(mesh.vertices, np.delete(mesh.faces, 5, axis=0), name="open.obj")
-    with pytest.raises(MeshValidationError, match=r"open.obj: edge .* not watertight \(3 open edges\)"):
+    with pytest.raises(
+        MeshValidationError, match=r"open.obj: edge .* not watertight \(3 open edges\)"
+    ):
         validate_surface(mesh)
 
 
@@ -54,7 +57,9 @@ def test_non_manifold_edge():
     vertices = np.concatenate([a.vertices, b_vertices[2:]])
     b_faces = np.array([[0, 1, 4], [0, 5, 1], [0, 4, 5], [1, 5, 4]])
     mesh = SurfaceMesh(vertices, np.concatenate([a.faces, b_faces]), name="glued.obj")
-    with pytest.raises(MeshValidationError, match=r"glued.obj: edge \[0, 1\] is shared by 4 faces .* non-manifold"):
+    with pytest.raises(
+        MeshValidationError, match=r"glued.obj: edge \[0, 1\] is shared by 4 faces .* non-manifold"
+    ):
         validate_surface(mesh)
 
 
@@ -73,8 +78,10 @@ def test_inward_normals():
 
 
 def test_self_intersection():
-    crossing = concatenate([ellipsoid((0.05, 0.05, 0.05)), ellipsoid((0.05, 0.05, 0.05), (0.04, 0, 0))],
-                           name="crossing.obj")
+    crossing = concatenate(
+        [ellipsoid((0.05, 0.05, 0.05)), ellipsoid((0.05, 0.05, 0.05), (0.04, 0, 0))],
+        name="crossing.obj",
+    )
     with pytest.raises(MeshValidationError, match=r"crossing.obj: faces \d+ and \d+ intersect"):
         validate_surface(crossing)
     apart = concatenate([ellipsoid((0.05, 0.05, 0.05)), ellipsoid((0.05, 0.05, 0.05), (0.2, 0, 0))])
@@ -86,7 +93,9 @@ def test_bone_outside_flesh():
     inside = ellipsoid((0.01, 0.01, 0.05), name="inside_bone.obj")
     validate_layers(skin, [inside])
     poking = ellipsoid((0.01, 0.01, 0.05), (0.0, 0.045, 0.0), name="poking_bone.obj")
-    with pytest.raises(MeshValidationError, match=r"poking_bone.obj: vertex \d+ .* lies outside skin.obj"):
+    with pytest.raises(
+        MeshValidationError, match=r"poking_bone.obj: vertex \d+ .* lies outside skin.obj"
+    ):
         validate_layers(skin, [poking])
     overlapping = ellipsoid((0.01, 0.01, 0.05), (0.015, 0.0, 0.0), name="second_bone.obj")
     with pytest.raises(MeshValidationError, match=r"inside_bone.obj and second_bone.obj intersect"):
@@ -105,8 +114,14 @@ def test_tet_mesh_invariants(blob_body):
     assert summary["inverted_tets"] == 0
     assert summary["min_dihedral_deg"] > 1.0
     assert abs(summary["volume_tets"] / summary["volume_skin"] - 1) < 0.01
-    # The boundary of the tet mesh is closed: every boundary edge borders exactly two boundary faces.
-    edges = np.sort(np.stack([blob_body.boundary_faces, np.roll(blob_body.boundary_faces, -1, 1)], 2).reshape(-1, 2), 1)
+    # The boundary of the tet mesh is closed: every boundary edge borders exactly two boundary
+    # faces.
+    edges = np.sort(
+        np.stack([blob_body.boundary_faces, np.roll(blob_body.boundary_faces, -1, 1)], 2).reshape(
+            -1, 2
+        ),
+        1,
+    )
     _, counts = np.unique(edges, axis=0, return_counts=True)
     assert (counts == 2).all()
     assert np.isclose(blob_body.node_volumes.sum(), blob_body.tet_volumes.sum(), rtol=1e-12)
@@ -119,8 +134,10 @@ def test_bone_nodes_are_those_inside_the_bone(blob_body):
     assert (signed < -margin).sum() > 0
     assert blob_body.node_is_bone[signed < -margin].all()
     assert not blob_body.node_is_bone[signed > margin].any()
-    tet_centroid_inside = igl.winding_number(bone.vertices, bone.faces,
-                                             blob_body.tet_nodes[blob_body.tets].mean(1)) > 0.5
+    tet_centroid_inside = (
+        igl.winding_number(bone.vertices, bone.faces, blob_body.tet_nodes[blob_body.tets].mean(1))
+        > 0.5
+    )
     assert np.array_equal(tet_centroid_inside, blob_body.tet_is_bone)
 
 

@@ -17,36 +17,55 @@ D = 2e-10
 
 def robin_sphere(r_over_a, fourier, biot, terms=300):
     """(phi - phi_e)/(phi_0 - phi_e) in a sphere with a Robin surface (Crank 1975, eq. 6.40)."""
-    f = lambda x: x * np.cos(x) + (biot - 1.0) * np.sin(x)  # roots of 1 - x cot x = Bi
-    lam = np.array([brentq(f, (n - 1) * np.pi + 1e-9, n * np.pi - 1e-9) for n in range(1, terms + 1)])
+
+    def f(x):  # roots of 1 - x cot x = Bi
+        return x * np.cos(x) + (biot - 1.0) * np.sin(x)
+
+    lam = np.array(
+        [brentq(f, (n - 1) * np.pi + 1e-9, n * np.pi - 1e-9) for n in range(1, terms + 1)]
+    )
     coef = 4.0 * (np.sin(lam) - lam * np.cos(lam)) / (2.0 * lam - np.sin(2.0 * lam))
     x = np.outer(np.maximum(r_over_a, 1e-12), lam)
-    return (coef * np.exp(-lam ** 2 * fourier) * np.sin(x) / x).sum(axis=1)
+    return (coef * np.exp(-(lam**2) * fourier) * np.sin(x) / x).sum(axis=1)
 
 
 @pytest.fixture(scope="module")
 def sphere_run():
     """Constant diffusivity, no shrinkage, Bi = 2 on a 2 cm sphere; snapshots at Fo = .03 .1 .3."""
     skin = ellipsoid((0.02, 0.02, 0.02), resolution=48, name="sphere")
-    body = LayeredBody.from_meshes(skin, tetrahedralize_layers(skin, [], MeshingParams(0.002, 0.0001)))
+    body = LayeredBody.from_meshes(
+        skin, tetrahedralize_layers(skin, [], MeshingParams(0.002, 0.0001))
+    )
     radius = (3.0 * body.tet_volumes.sum() / (4.0 * np.pi)) ** (1.0 / 3.0)  # volume-equivalent
-    params = MoistureParams(tissue=TissueWater(water_mass_fraction=0.0), equilibrium_moisture=PHI_E,
-                            diffusivity=D, moisture_exponent=0.0, mass_transfer=BIOT * D / radius)
+    params = MoistureParams(
+        tissue=TissueWater(water_mass_fraction=0.0),
+        equilibrium_moisture=PHI_E,
+        diffusivity=D,
+        moisture_exponent=0.0,
+        mass_transfer=BIOT * D / radius,
+    )
     solver = MoistureSolver(body, params=params)
     state = BodyState.at_rest(body)
     solver.initialise(state)
-    tau = radius ** 2 / D
+    tau = radius**2 / D
     start, evaporated, snapshots = solver.moisture_volume(state), 0.0, []
     for fourier in (0.03, 0.1, 0.3):
         while state.time < fourier * tau * (1 - 1e-9):
             solver.step(state, 0.002 * tau)
             state.time += 0.002 * tau
             evaporated += solver.last_stats["evaporation"]
-            assert PHI_E - 1e-12 <= state.node_moisture.min() <= state.node_moisture.max() <= 1 + 1e-12
+            assert (
+                PHI_E - 1e-12 <= state.node_moisture.min() <= state.node_moisture.max() <= 1 + 1e-12
+            )
         snapshots.append((state.time / tau, state.node_moisture.copy()))
     r = np.linalg.norm(body.tet_nodes - body.tet_nodes.mean(axis=0), axis=1) / radius
-    return dict(r=r, snapshots=snapshots, lost=start - solver.moisture_volume(state),
-                evaporated=evaporated, start=start)
+    return dict(
+        r=r,
+        snapshots=snapshots,
+        lost=start - solver.moisture_volume(state),
+        evaporated=evaporated,
+        start=start,
+    )
 
 
 def test_sphere_matches_robin_series(sphere_run):
@@ -76,7 +95,7 @@ def test_bounds_and_bones_with_moisture_dependent_diffusion(blob_body):
         flesh = state.node_moisture[~bone]
         assert params.equilibrium_moisture - 1e-12 <= flesh.min() and flesh.max() <= 1.0 + 1e-12
         assert np.all(state.node_moisture[bone] == 0.0)
-    assert flesh.min() < 0.5 and flesh.max() > 0.9        # a drying front, not uniform decay
+    assert flesh.min() < 0.5 and flesh.max() > 0.9  # a drying front, not uniform decay
 
 
 def test_fingers_dry_first(arm_body):
@@ -85,8 +104,8 @@ def test_fingers_dry_first(arm_body):
     solver.initialise(state)
     x = arm_body.tet_nodes[:, 0]
     flesh = ~arm_body.node_is_bone
-    fingers = flesh & (x > 0.375)      # beyond the knuckles (assets.py: knuckles at x ~ 0.35)
-    forearm = flesh & (x < 0.20)       # wrist at x = 0.262
+    fingers = flesh & (x > 0.375)  # beyond the knuckles (assets.py: knuckles at x ~ 0.35)
+    forearm = flesh & (x < 0.20)  # wrist at x = 0.262
     assert fingers.sum() > 50 and forearm.sum() > 500
     start = solver.moisture_volume(state)
     while solver.moisture_volume(state) > 0.7 * start:
@@ -94,15 +113,21 @@ def test_fingers_dry_first(arm_body):
         state.time += DAY / 6
         assert state.time < 400 * DAY
     phi = state.node_moisture
-    assert phi[forearm].mean() - phi[fingers].mean() >= 0.2, (phi[forearm].mean(), phi[fingers].mean())
+    assert phi[forearm].mean() - phi[fingers].mean() >= 0.2, (
+        phi[forearm].mean(),
+        phi[fingers].mean(),
+    )
 
 
-@pytest.mark.parametrize("make, name", [
-    (lambda: MoistureParams(diffusivity=1e-3), "diffusivity"),
-    (lambda: MoistureParams(mass_transfer=-1.0), "mass_transfer"),
-    (lambda: MoistureParams(equilibrium_moisture=1.0), "equilibrium_moisture"),
-    (lambda: TissueWater(water_mass_fraction=0.99), "water_mass_fraction"),
-])
+@pytest.mark.parametrize(
+    "make, name",
+    [
+        (lambda: MoistureParams(diffusivity=1e-3), "diffusivity"),
+        (lambda: MoistureParams(mass_transfer=-1.0), "mass_transfer"),
+        (lambda: MoistureParams(equilibrium_moisture=1.0), "equilibrium_moisture"),
+        (lambda: TissueWater(water_mass_fraction=0.99), "water_mass_fraction"),
+    ],
+)
 def test_params_are_validated(make, name):
     with pytest.raises(ValueError, match=name):
         make()

@@ -22,8 +22,11 @@ def test_skin_renders_non_black(arm_body, tmp_path):
 
     with OpenEXR.File(str(tmp_path / "arm.exr")) as exr:
         channels = exr.channels()
-        stored = np.stack([channels[c].pixels for c in ("R", "G", "B")], -1) if "R" in channels \
+        stored = (
+            np.stack([channels[c].pixels for c in ("R", "G", "B")], -1)
+            if "R" in channels
             else channels["RGB"].pixels
+        )
     assert np.allclose(stored, image, atol=1e-3)
 
 
@@ -35,8 +38,14 @@ def test_mitsuba_texture_lookup_matches_texture_operator(arm_body):
     slope = np.array([3.0, -2.0, 5.0])
     field = arm_body.skin.vertices @ slope
     image = operator.apply(field).astype(np.float32)
-    texture = mi.load_dict({"type": "bitmap", "bitmap": mi.Bitmap(image[..., None]), "raw": True,
-                            "filter_type": "bilinear"})
+    texture = mi.load_dict(
+        {
+            "type": "bitmap",
+            "bitmap": mi.Bitmap(image[..., None]),
+            "raw": True,
+            "filter_type": "bilinear",
+        }
+    )
     scene = mi.load_dict({"type": "scene", "skin": surface_mesh(arm_body.skin)})
     # Rays from outside toward random skin vertices.
     rng = np.random.default_rng(4)
@@ -45,8 +54,9 @@ def test_mitsuba_texture_lookup_matches_texture_operator(arm_body):
     normal_guess = target - centre
     normal_guess /= np.linalg.norm(normal_guess, axis=1, keepdims=True)
     origin = target + 0.5 * normal_guess
-    rays = mi.Ray3f(mi.Point3f(*origin.T.astype(np.float32)),
-                    mi.Vector3f(*(-normal_guess).T.astype(np.float32)))
+    rays = mi.Ray3f(
+        mi.Point3f(*origin.T.astype(np.float32)), mi.Vector3f(*(-normal_guess).T.astype(np.float32))
+    )
     si = scene.ray_intersect(rays)
     valid = np.asarray(si.is_valid())
     looked_up = np.asarray(texture.eval_1(si))[valid]
@@ -69,14 +79,20 @@ def test_frames_agree_between_rgb_and_spectral_variants(arm_body):
     appearance = SkinAppearance()
     R = 64
     ramp = np.linspace(0.0, 1.0, R)[None, :].repeat(R, 0)
-    textures = {"haemoglobin_saturation": ramp, "oxygen_saturation": 1.0 - ramp,
-                "moisture": np.full((R, R), 0.8), "methaemoglobin_fraction": 0.3 * ramp}
+    textures = {
+        "haemoglobin_saturation": ramp,
+        "oxygen_saturation": 1.0 - ramp,
+        "moisture": np.full((R, R), 0.8),
+        "methaemoglobin_fraction": 0.3 * ramp,
+    }
     means = []
     try:
         for variant in ("llvm_ad_rgb", "llvm_ad_spectral"):
             mitsuba(variant)
-            image = FrameRenderer(arm_body, appearance, R, (64, 48), 64).render(Frame(textures), seed=1)
-            hit = image[..., -1] > 0          # depth AOV: pixels that see the skin
+            image = FrameRenderer(arm_body, appearance, R, (64, 48), 64).render(
+                Frame(textures), seed=1
+            )
+            hit = image[..., -1] > 0  # depth AOV: pixels that see the skin
             means.append(image[hit][:, :3].mean(0))
     finally:
         mitsuba("llvm_ad_rgb")
@@ -92,9 +108,13 @@ def test_state_space_basis_reconstructs_simulated_spectra():
     assert basis["residual"] <= 0.01
     rng = np.random.default_rng(5)
     met = rng.uniform(0, 0.8, (8, 8))
-    textures = {"haemoglobin_saturation": rng.uniform(0, 1, (8, 8)), "oxygen_saturation": rng.uniform(0, 1, (8, 8)),
-                "moisture": rng.uniform(0.1, 1, (8, 8)), "methaemoglobin_fraction": met,
-                "sulfhaemoglobin_fraction": rng.uniform(0, 0.2, (8, 8))}
+    textures = {
+        "haemoglobin_saturation": rng.uniform(0, 1, (8, 8)),
+        "oxygen_saturation": rng.uniform(0, 1, (8, 8)),
+        "moisture": rng.uniform(0.1, 1, (8, 8)),
+        "methaemoglobin_fraction": met,
+        "sulfhaemoglobin_fraction": rng.uniform(0, 0.2, (8, 8)),
+    }
     projected = appearance.spectral_albedo(textures, basis)
     rebuilt = projected["mean"] + projected["coefficients"] @ projected["basis"]
     assert np.abs(rebuilt - appearance.spectra(textures)).max() <= 0.015

@@ -20,7 +20,6 @@ from decaysim.pipeline.scenario import Scenario, run_scenario
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
 
-
 def write(tmp_path, text, name="scene.toml"):
     path = tmp_path / name
     path.write_text(text)
@@ -29,26 +28,45 @@ def write(tmp_path, text, name="scene.toml"):
 
 BAD = {
     "unknown top-level key": (SHORT + "\ncolour = 3\n", r"colour: unknown key; allowed keys here"),
-    "unknown nested key": (SHORT.replace('preset = "test"', 'preset = "test"\nsize = 2'),
-                           r"body.size: unknown key"),
-    "wrong type": (SHORT.replace("duration_h = 1.0", 'duration_h = "long"'),
-                   r"phase\[0\].duration_h = 'long': not a number"),
-    "out of range": (SHORT.replace("dt_s = 20.0", "dt_s = -5.0"),
-                     r"phase\[0\].dt_s = -5.0: out of range; allowed: float in \[0.001"),
-    "unknown choice": (SHORT.replace('asset = "arm"', 'asset = "leg"'),
-                       r"body.asset = 'leg': unknown choice; allowed: one of 'arm'"),
+    "unknown nested key": (
+        SHORT.replace('preset = "test"', 'preset = "test"\nsize = 2'),
+        r"body.size: unknown key",
+    ),
+    "wrong type": (
+        SHORT.replace("duration_h = 1.0", 'duration_h = "long"'),
+        r"phase\[0\].duration_h = 'long': not a number",
+    ),
+    "out of range": (
+        SHORT.replace("dt_s = 20.0", "dt_s = -5.0"),
+        r"phase\[0\].dt_s = -5.0: out of range; allowed: float in \[0.001",
+    ),
+    "unknown choice": (
+        SHORT.replace('asset = "arm"', 'asset = "leg"'),
+        r"body.asset = 'leg': unknown choice; allowed: one of 'arm'",
+    ),
     "missing required": (SHORT.replace('process = "livor"\n', ""), r"phase\[0\].process: missing"),
-    "vector length": (SHORT.replace("axis = [1.0, 0.0, 0.0]", "axis = [1.0, 0.0]"),
-                      r"event\[0\].axis = \[1.0, 0.0\]: has 2 entries"),
+    "vector length": (
+        SHORT.replace("axis = [1.0, 0.0, 0.0]", "axis = [1.0, 0.0]"),
+        r"event\[0\].axis = \[1.0, 0.0\]: has 2 entries",
+    ),
     "not TOML": ("name = [unclosed", r"not valid TOML"),
     "no phase": ('name = "x"\n', r"phase: needs at least 1 \[\[phase\]\]"),
-    "event after end": (SHORT.replace("at_h = 0.5", "at_h = 5.0"), r"event\[0\].at_h = 5.0: after the last phase"),
-    "solver parameter range": (SHORT.replace("dt_s = 20.0", "dt_s = 20.0\n[phase.params]\nhaematocrit = 3.0"),
-                               r"phase\[0\].params: haematocrit = 3.0? is outside the allowed range"),
-    "unknown solver parameter": (SHORT.replace("dt_s = 20.0", "dt_s = 20.0\n[phase.params]\nspeed = 1"),
-                                 r"phase\[0\].params.speed: unknown parameter of LivorParams"),
-    "missing mesh file": (SHORT.replace('asset = "arm"', 'skin = "nowhere.obj"\nedge_length_m = 0.01'),
-                          r"body.skin = 'nowhere.obj': no such file"),
+    "event after end": (
+        SHORT.replace("at_h = 0.5", "at_h = 5.0"),
+        r"event\[0\].at_h = 5.0: after the last phase",
+    ),
+    "solver parameter range": (
+        SHORT.replace("dt_s = 20.0", "dt_s = 20.0\n[phase.params]\nhaematocrit = 3.0"),
+        r"phase\[0\].params: haematocrit = 3.0? is outside the allowed range",
+    ),
+    "unknown solver parameter": (
+        SHORT.replace("dt_s = 20.0", "dt_s = 20.0\n[phase.params]\nspeed = 1"),
+        r"phase\[0\].params.speed: unknown parameter of LivorParams",
+    ),
+    "missing mesh file": (
+        SHORT.replace('asset = "arm"', 'skin = "nowhere.obj"\nedge_length_m = 0.01'),
+        r"body.skin = 'nowhere.obj': no such file",
+    ),
 }
 
 
@@ -88,12 +106,21 @@ def test_shipped_scenes_run_and_outputs_open(scene, tmp_path, arm_body):
         assert sum(v.sum() for v in atlas.values()) > 0
         return
     textures = read_exr(tmp_path / last["files"][2])
-    expected = {"livor": {"haemoglobin_saturation", "oxygen_saturation", "fixed_fraction"},
-                "mummification": {"moisture"}}[process]
+    expected = {
+        "livor": {"haemoglobin_saturation", "oxygen_saturation", "fixed_fraction"},
+        "mummification": {"moisture"},
+    }[process]
     assert expected <= textures.keys() and expected <= set(vertex.dtype.names)
     for name in expected:
-        assert np.isfinite(textures[name]).all() and 0 <= textures[name].min() and textures[name].max() <= 1
-    assert json.loads((tmp_path / "manifest.json").read_text())["scenario_hash"] == manifest["scenario_hash"]
+        assert (
+            np.isfinite(textures[name]).all()
+            and 0 <= textures[name].min()
+            and textures[name].max() <= 1
+        )
+    assert (
+        json.loads((tmp_path / "manifest.json").read_text())["scenario_hash"]
+        == manifest["scenario_hash"]
+    )
 
 
 def final_state(folder):
@@ -108,10 +135,18 @@ def test_kill_and_resume_is_bitwise_identical(tmp_path, arm_body):
 
     killed = tmp_path / "killed"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    process = subprocess.Popen([sys.executable, "-m", "decaysim.cli", "run", str(scene), "--out", str(killed)],
-                               env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "decaysim.cli", "run", str(scene), "--out", str(killed)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.time() + 120
-    while not (killed / "checkpoint.npz").exists() and time.time() < deadline and process.poll() is None:
+    while (
+        not (killed / "checkpoint.npz").exists()
+        and time.time() < deadline
+        and process.poll() is None
+    ):
         time.sleep(0.01)
     process.send_signal(signal.SIGKILL)
     process.wait()
@@ -137,7 +172,10 @@ def test_corrupted_and_foreign_checkpoints_are_refused(tmp_path, blob_body):
 
 
 def test_existing_run_needs_resume(tmp_path):
-    scene = write(tmp_path, SHORT.replace("duration_h = 1.0", "duration_h = 0.2").replace("at_h = 0.5", "at_h = 0.1"))
+    scene = write(
+        tmp_path,
+        SHORT.replace("duration_h = 1.0", "duration_h = 0.2").replace("at_h = 0.5", "at_h = 0.1"),
+    )
     run_scenario(Scenario.load(scene), tmp_path / "out", show_progress=False)
     with pytest.raises(ConfigError, match="holds a run already"):
         run_scenario(Scenario.load(scene), tmp_path / "out", show_progress=False)

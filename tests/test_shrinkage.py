@@ -27,9 +27,15 @@ def arm_run(arm_body):
     for _ in range(30):
         moisture.step(state, 2 * DAY)
         shrinkage.step(state, 2 * DAY)
-        worst_bone = max(worst_bone, np.abs(state.node_position[bone] - arm_body.tet_nodes[bone]).max())
-        worst_det = min(worst_det, determinant(shrinkage.deformation_gradients(state.node_position)).min())
-    return dict(state=state, shrinkage=shrinkage, worst_bone=worst_bone / diagonal, worst_det=worst_det)
+        worst_bone = max(
+            worst_bone, np.abs(state.node_position[bone] - arm_body.tet_nodes[bone]).max()
+        )
+        worst_det = min(
+            worst_det, determinant(shrinkage.deformation_gradients(state.node_position)).min()
+        )
+    return dict(
+        state=state, shrinkage=shrinkage, worst_bone=worst_bone / diagonal, worst_det=worst_det
+    )
 
 
 def test_bones_never_move(arm_run):
@@ -46,7 +52,7 @@ def test_volume_follows_moisture_loss(arm_run):
     rest = shrinkage.volumes.sum()
     expected = shrinkage.target_volume_ratio(state) @ shrinkage.volumes
     actual = shrinkage.flesh_volume(state.node_position)
-    assert rest - expected > 0.3 * rest                       # it really shrank
+    assert rest - expected > 0.3 * rest  # it really shrank
     assert abs(actual - expected) <= 0.05 * (rest - expected), (actual / rest, expected / rest)
 
 

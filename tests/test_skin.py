@@ -15,7 +15,7 @@ from decaysim.solvers.shrinkage import ShrinkageSolver
 from decaysim.solvers.skin import SkinParams, SkinSolver
 from decaysim.solvers.skin.constraints import dihedral_angle, skin_hinges
 
-DAYS, SKIN_STEPS = 12, 3    # 2-day process steps; skin PBD steps per process step
+DAYS, SKIN_STEPS = 12, 3  # 2-day process steps; skin PBD steps per process step
 
 
 def mean_curvature(vertices, faces):
@@ -32,12 +32,18 @@ def area(vertices, faces):
 
 def penetration(body, state):
     """Deepest skin vertex inside the deformed volume boundary [m] (positive inside)."""
-    signed, *_ = igl.signed_distance(state.skin_vertex_position, state.node_position, body.boundary_faces)
+    signed, *_ = igl.signed_distance(
+        state.skin_vertex_position, state.node_position, body.boundary_faces
+    )
     return float(-signed.min())
 
 
 def run(body, params, days=DAYS):
-    moisture, shrinkage, skin = MoistureSolver(body), ShrinkageSolver(body), SkinSolver(body, params=params)
+    moisture, shrinkage, skin = (
+        MoistureSolver(body),
+        ShrinkageSolver(body),
+        SkinSolver(body, params=params),
+    )
     state = BodyState.at_rest(body)
     moisture.initialise(state)
     shrinkage.initialise(state)
@@ -52,13 +58,16 @@ def run(body, params, days=DAYS):
             skin.step(state, 2 * DAY / SKIN_STEPS)
         tracked = body.tracking_points(state.node_position)
         x = state.skin_vertex_position
-        history.append(dict(
-            penetration=penetration(body, state),
-            area_ratio=area(x, faces) / area(tracked, faces),
-            curvature_variance=mean_curvature(x, faces).var(),
-            strain=np.abs(skin.edge_strain(x)),
-            speed=np.linalg.norm(state.skin_vertex_velocity, axis=1).max(),
-            finite=bool(np.isfinite(x).all() and np.isfinite(state.skin_vertex_velocity).all())))
+        history.append(
+            dict(
+                penetration=penetration(body, state),
+                area_ratio=area(x, faces) / area(tracked, faces),
+                curvature_variance=mean_curvature(x, faces).var(),
+                strain=np.abs(skin.edge_strain(x)),
+                speed=np.linalg.norm(state.skin_vertex_velocity, axis=1).max(),
+                finite=bool(np.isfinite(x).all() and np.isfinite(state.skin_vertex_velocity).all()),
+            )
+        )
     return dict(state=state, skin=skin, history=history)
 
 
@@ -87,7 +96,9 @@ def test_wrinkles_form_as_the_volume_shrinks(wet_run, arm_body):
     rest_variance = mean_curvature(rest, faces).var()
     history = wet_run["history"]
     ratios = [entry["area_ratio"] for entry in history]
-    assert ratios[0] > rest_ratio and ratios[-1] > ratios[0] and ratios[-1] > rest_ratio + 0.05, ratios
+    assert ratios[0] > rest_ratio and ratios[-1] > ratios[0] and ratios[-1] > rest_ratio + 0.05, (
+        ratios
+    )
     assert history[-1]["curvature_variance"] > 1.2 * rest_variance, (rest_variance, history[-1])
 
 
@@ -96,13 +107,15 @@ def test_dry_skin_slips_and_holds_together(dry_run, arm_body):
     assert np.all(skin.params.tracking_stiffness_at(skin.skin_moisture(state)) == 0.0)
     k = skin.params.tracking_stiffness_at(skin.skin_moisture(state))
     radius = skin.params.max_radius + skin.rest_tracking_distance
-    far = state.skin_vertex_position + 0.01   # far from the tracking points: a live pull would act
+    far = state.skin_vertex_position + 0.01  # far from the tracking points: a live pull would act
     assert np.abs(skin.pull_acceleration(far, skin.tracking_points(state), radius, k)).max() == 0.0
     # Until it comes down on the shrinking volume (no vertex inside the boundary) nothing acts on
     # it but gravity: it falls rigidly, unstretched (a contact on the wrong side of the boundary
     # stretched it by 0.1 here before the contact side came from pseudonormals).
     free = [entry for entry in dry_run["history"] if entry["penetration"] < 0.0]
-    assert free and max(entry["strain"].max() for entry in free) < 1e-9, [e["strain"].max() for e in free]
+    assert free and max(entry["strain"].max() for entry in free) < 1e-9, [
+        e["strain"].max() for e in free
+    ]
     # It holds together: 99 % of the edges stay within 10 % of their rest length. (The largest
     # strains, 0.15-0.25 depending on the tet mesh once the skin lies on the volume, are where it
     # hangs at the hand: the Jacobi XPBD sweeps do not converge in 10 iterations under its
@@ -116,21 +129,28 @@ def test_contact_side_is_exact_at_sharp_edges():
     tet, whose edges and corners are sharp (the normals of adjacent faces point apart, so a
     closest face's normal misjudges points beside them): the signed distance along the contact
     normal is the exact one."""
-    nodes = 0.05 * np.array([[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]])
+    nodes = 0.05 * np.array(
+        [[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]]
+    )
     tets = np.array([[0, 1, 2, 3]])
     if tet_signed_volumes(nodes, tets)[0] < 0:
         tets = tets[:, [0, 2, 1, 3]]
     faces = boundary_faces(tets)
-    vertices, skin_faces = igl.upsample(nodes, faces, 3)   # skin on the tet surface, edges included
-    body = LayeredBody.from_meshes(SurfaceMesh(vertices, skin_faces, name="tet"),
-                                   TetMesh(nodes, tets, np.zeros(1, dtype=bool)), name="tet")
+    vertices, skin_faces = igl.upsample(nodes, faces, 3)  # skin on the tet surface, edges included
+    body = LayeredBody.from_meshes(
+        SurfaceMesh(vertices, skin_faces, name="tet"),
+        TetMesh(nodes, tets, np.zeros(1, dtype=bool)),
+        name="tet",
+    )
     skin = SkinSolver(body)
     rng = np.random.default_rng(1)
     for scale in (2e-3, 5e-3, 1e-2):
         points = vertices + rng.normal(scale=scale, size=vertices.shape)
         closest, normal = skin.closest_boundary(points, nodes)
         signed = np.einsum("ij,ij->i", points - closest, normal)
-        exact, *_ = igl.signed_distance(points, nodes, faces, sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)
+        exact, *_ = igl.signed_distance(
+            points, nodes, faces, sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL
+        )
         assert np.allclose(signed, exact, rtol=0.0, atol=1e-12), np.abs(signed - exact).max()
 
 
@@ -153,8 +173,12 @@ def test_xpbd_stiffness_is_independent_of_iterations(arm_body):
     noise = np.random.default_rng(0).normal(scale=5e-4, size=arm_body.skin.vertices.shape)
 
     def relaxed_strain(iterations, compliance):
-        params = SkinParams(iterations=iterations, stretch_compliance_wet=compliance,
-                            stretch_compliance_dry=compliance, tracking_stiffness=0.0)
+        params = SkinParams(
+            iterations=iterations,
+            stretch_compliance_wet=compliance,
+            stretch_compliance_dry=compliance,
+            tracking_stiffness=0.0,
+        )
         skin = SkinSolver(arm_body, params=params)
         skin.set_conditions(Conditions(gravity_world=np.zeros(3)))
         state = BodyState.at_rest(arm_body)
@@ -166,7 +190,7 @@ def test_xpbd_stiffness_is_independent_of_iterations(arm_body):
     initial = np.abs(SkinSolver(arm_body).edge_strain(arm_body.skin.vertices + noise)).mean()
     soft10, soft20 = relaxed_strain(10, 0.3), relaxed_strain(20, 0.3)
     stiff = relaxed_strain(20, 0.03)
-    assert soft20 < 0.7 * initial                                  # it relaxed
+    assert soft20 < 0.7 * initial  # it relaxed
     assert abs(soft10 - soft20) < 0.08 * soft20, (soft10, soft20)
     assert stiff < 0.5 * soft20, (stiff, soft20)
 
@@ -176,9 +200,14 @@ def test_damping_keeps_rigid_motion_and_never_adds_energy(arm_body):
     rng = np.random.default_rng(3)
     x = arm_body.skin.vertices
     v = rng.normal(size=x.shape)
-    energy = lambda u: 0.5 * skin.mass @ (u * u).sum(axis=1)
+
+    def energy(u):
+        return 0.5 * skin.mass @ (u * u).sum(axis=1)
+
     rigid = SkinSolver(arm_body, params=SkinParams(damping=1.0)).damp_velocities(x, v)
-    assert np.allclose(SkinSolver(arm_body, params=SkinParams(damping=1.0)).damp_velocities(x, rigid), rigid)
+    assert np.allclose(
+        SkinSolver(arm_body, params=SkinParams(damping=1.0)).damp_velocities(x, rigid), rigid
+    )
     omega = np.array([0.3, -0.2, 0.5])
     spin = np.array([1.0, 2.0, 3.0]) + np.cross(omega, x - x.mean(axis=0))
     assert np.allclose(skin.damp_velocities(x, spin), spin)
@@ -191,7 +220,9 @@ def test_resumed_solver_steps_identically(arm_body):
     state.node_position = arm_body.tet_nodes * 0.99 + 0.01 * arm_body.tet_nodes.mean(axis=0)
     first = SkinSolver(arm_body)
     first.step(state, 1.0)
-    copy = BodyState.from_arrays({"time": state.time, **{k: v.copy() for k, v in state.arrays().items()}})
+    copy = BodyState.from_arrays(
+        {"time": state.time, **{k: v.copy() for k, v in state.arrays().items()}}
+    )
     first.step(state, 1.0)
     SkinSolver(arm_body).step(copy, 1.0)
     assert np.array_equal(state.skin_vertex_position, copy.skin_vertex_position)
@@ -207,7 +238,9 @@ def test_dihedral_gradient_matches_finite_differences():
         for axis in range(3):
             step = np.zeros_like(p)
             step[axis, vertex] = 1e-6
-            fd[vertex, axis] = (dihedral_angle(p + step, hinges) - dihedral_angle(p - step, hinges))[0] / 2e-6
+            fd[vertex, axis] = (
+                dihedral_angle(p + step, hinges) - dihedral_angle(p - step, hinges)
+            )[0] / 2e-6
     assert np.allclose(grad[:, :, 0], fd[hinges[0]], atol=1e-6)
 
 

@@ -56,17 +56,20 @@ def test_table_agrees_with_direct_adding_doubling(appearance):
     rng = np.random.default_rng(11)
     n = 40
     met = rng.uniform(0, 0.6, n)
-    textures = {"haemoglobin_saturation": rng.uniform(0, 1, (1, n)),
-                "oxygen_saturation": rng.uniform(0, 1, (1, n)),
-                "moisture": rng.uniform(0.05, 1.0, (1, n)),
-                "methaemoglobin_fraction": met[None],
-                "sulfhaemoglobin_fraction": (rng.uniform(0, 1, n) * (1 - met))[None]}
+    textures = {
+        "haemoglobin_saturation": rng.uniform(0, 1, (1, n)),
+        "oxygen_saturation": rng.uniform(0, 1, (1, n)),
+        "moisture": rng.uniform(0.05, 1.0, (1, n)),
+        "methaemoglobin_fraction": met[None],
+        "sulfhaemoglobin_fraction": (rng.uniform(0, 1, n) * (1 - met))[None],
+    }
     states = appearance.states(textures)
     wl = appearance.wavelengths
     table = appearance.lookup(states)
     direct = base_albedo(states, wl)
-    de = colour.delta_E(reflectance_to_lab(table, wl), reflectance_to_lab(direct, wl),
-                        method="CIE 2000")
+    de = colour.delta_E(
+        reflectance_to_lab(table, wl), reflectance_to_lab(direct, wl), method="CIE 2000"
+    )
     assert de.max() <= 0.5, de.max()
     assert np.abs(table - direct).max() < 0.005
 
@@ -74,8 +77,10 @@ def test_table_agrees_with_direct_adding_doubling(appearance):
 def test_rgb_albedo_is_the_integrated_spectrum(appearance):
     from decaysim.optics.appearance.skin import albedo_rgb
 
-    textures = {"haemoglobin_saturation": np.array([[0.2, 0.9]]),
-                "oxygen_saturation": np.array([[0.8, 0.1]])}
+    textures = {
+        "haemoglobin_saturation": np.array([[0.2, 0.9]]),
+        "oxygen_saturation": np.array([[0.8, 0.1]]),
+    }
     rgb = appearance.albedo(textures)
     assert rgb.shape == (1, 2, 3)
     np.testing.assert_allclose(rgb, albedo_rgb(appearance.states(textures)), atol=3e-3)
@@ -94,10 +99,12 @@ def test_spectral_basis_texture_reproduces_texel_spectra(appearance, spectral_bs
 
     rng = np.random.default_rng(5)
     r = 4
-    textures = {"haemoglobin_saturation": rng.uniform(0, 1, (r, r)),
-                "oxygen_saturation": rng.uniform(0, 1, (r, r)),
-                "moisture": rng.uniform(0.1, 1, (r, r)),
-                "methaemoglobin_fraction": rng.uniform(0, 0.5, (r, r))}
+    textures = {
+        "haemoglobin_saturation": rng.uniform(0, 1, (r, r)),
+        "oxygen_saturation": rng.uniform(0, 1, (r, r)),
+        "moisture": rng.uniform(0.1, 1, (r, r)),
+        "methaemoglobin_fraction": rng.uniform(0, 0.5, (r, r)),
+    }
     spectra = appearance.spectra(textures)
     args = basis_albedo(appearance.spectral_albedo(textures))
     wl = np.array([[420.0, 500.0, 542.0, 560.0], [576.0, 610.0, 660.0, 700.0]])
@@ -116,12 +123,19 @@ def test_spectral_basis_texture_reproduces_texel_spectra(appearance, spectral_bs
         return np.concatenate(out, axis=1)
 
     full = albedo_at(args)
-    flat = {"albedo": {"type": "regular", "wavelength_min": 380, "wavelength_max": 780,
-                       "values": "0.2, 0.2"}}
+    flat = {
+        "albedo": {
+            "type": "regular",
+            "wavelength_min": 380,
+            "wavelength_max": 780,
+            "values": "0.2, 0.2",
+        }
+    }
     low = albedo_at(flat)
     flat["albedo"]["values"] = "0.8, 0.8"
     high = albedo_at(flat)
     albedo = 0.2 + 0.6 * (full - low) / (high - low)  # eval is affine in the albedo
-    expected = np.stack([np.interp(wl.ravel(), appearance.wavelengths, spectra[a, b])
-                         for a, b in zip(i, j)])
+    expected = np.stack(
+        [np.interp(wl.ravel(), appearance.wavelengths, spectra[a, b]) for a, b in zip(i, j)]
+    )
     np.testing.assert_allclose(albedo, expected, atol=2e-3)

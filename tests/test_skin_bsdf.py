@@ -54,8 +54,12 @@ def test_sampling_weights_match_integrated_eval():
     bsdf = load(albedo_texture(STATE), alpha=0.4)
     rng = np.random.default_rng(0)
     n = 400_000
-    _, w = bsdf.sample(mi.BSDFContext(), interaction(WI), mi.Float(rng.random(n)),
-                       mi.Point2f(rng.random(n), rng.random(n)))
+    _, w = bsdf.sample(
+        mi.BSDFContext(),
+        interaction(WI),
+        mi.Float(rng.random(n)),
+        mi.Point2f(rng.random(n), rng.random(n)),
+    )
     w = np.array(w)
     estimate, sigma = w.mean(axis=1), w.std(axis=1) / np.sqrt(n)
     np.testing.assert_allclose(estimate, directional_albedo(bsdf, WI), atol=4 * sigma.max() + 1e-3)
@@ -74,8 +78,9 @@ def test_base_albedo_reproduces_the_model_at_normal_incidence():
     a = skin_appearance.base_albedo(STATE, wl)
     assert np.all((a > 0) & (a < 1))
     # Diffuse directional albedo a (1 - F(1)) at mu_i = 1 is the model's subsurface reflectance.
-    np.testing.assert_allclose(a * (1 - fresnel(1.0, 1.0, 1.4)),
-                               skin_appearance.subsurface_albedo(STATE, wl), rtol=1e-12)
+    np.testing.assert_allclose(
+        a * (1 - fresnel(1.0, 1.0, 1.4)), skin_appearance.subsurface_albedo(STATE, wl), rtol=1e-12
+    )
 
 
 @pytest.mark.parametrize("alpha", [0.01, 0.1, 0.3, 0.6, 1.0])
@@ -87,8 +92,12 @@ def test_white_furnace_energy_at_most_one(alpha, eta):
     n = 50_000
     rng = np.random.default_rng(7)
     wi = np.repeat(np.stack([np.sqrt(1 - mu**2), np.zeros_like(mu), mu]), n, axis=1)
-    _, w = bsdf.sample(mi.BSDFContext(), interaction(wi), mi.Float(rng.random(wi.shape[1])),
-                       mi.Point2f(rng.random(wi.shape[1]), rng.random(wi.shape[1])))
+    _, w = bsdf.sample(
+        mi.BSDFContext(),
+        interaction(wi),
+        mi.Float(rng.random(wi.shape[1])),
+        mi.Point2f(rng.random(wi.shape[1]), rng.random(wi.shape[1])),
+    )
     w = np.array(w)[0].reshape(mu.size, n)
     energy, sigma = w.mean(axis=1), w.std(axis=1) / np.sqrt(n)
     assert np.all(w >= 0)
@@ -117,10 +126,18 @@ def test_chi2_sampling_matches_pdf(alpha, theta_deg):
 
     theta = np.radians(theta_deg)
     wi = [float(np.sin(theta)), 0.0, float(np.cos(theta))]
-    sample, pdf = BSDFAdapter("skin", {"type": "skin", "alpha": alpha, "eta": 1.45,
-                                       "albedo": albedo_texture(STATE)}, wi=wi)
-    chi2 = ChiSquareTest(domain=SphericalDomain(), sample_func=sample, pdf_func=pdf,
-                         sample_dim=3, sample_count=400_000)
+    sample, pdf = BSDFAdapter(
+        "skin",
+        {"type": "skin", "alpha": alpha, "eta": 1.45, "albedo": albedo_texture(STATE)},
+        wi=wi,
+    )
+    chi2 = ChiSquareTest(
+        domain=SphericalDomain(),
+        sample_func=sample,
+        pdf_func=pdf,
+        sample_dim=3,
+        sample_count=400_000,
+    )
     assert chi2.run(), chi2.messages
 
 
@@ -142,8 +159,12 @@ def test_rgb_matches_colour_science_for_colorchecker():
     d65 = colour.SDS_ILLUMINANTS["D65"]
     cmfs = colour.MSDS_CMFS["CIE 1931 2 Degree Standard Observer"]
     xyz = colour.sd_to_XYZ(sd, cmfs, d65) / 100
-    ref = colour.XYZ_to_RGB(xyz, "sRGB", illuminant=colour.CCS_ILLUMINANTS[
-        "CIE 1931 2 Degree Standard Observer"]["D65"], chromatic_adaptation_transform=None)
+    ref = colour.XYZ_to_RGB(
+        xyz,
+        "sRGB",
+        illuminant=colour.CCS_ILLUMINANTS["CIE 1931 2 Degree Standard Observer"]["D65"],
+        chromatic_adaptation_transform=None,
+    )
     np.testing.assert_allclose(skin_appearance.spectrum_to_rgb(values, wl), ref, atol=3e-3)
 
 
@@ -163,9 +184,14 @@ def test_spectral_variant_uses_the_model_spectrum(spectral_variant):
     si.wavelengths = mi.Spectrum(*map(float, wl))
     wo = mi.Vector3f(0.3, 0.0, float(np.sqrt(1 - 0.09)))
     full = np.array(load(albedo_texture(STATE), alpha=0.5).eval(mi.BSDFContext(), si, wo))
+
     def flat(value):  # regular spectra must carry some mass: use two constant albedos
-        texture = {"type": "regular", "wavelength_min": 380, "wavelength_max": 780,
-                   "values": f"{value}, {value}"}
+        texture = {
+            "type": "regular",
+            "wavelength_min": 380,
+            "wavelength_max": 780,
+            "values": f"{value}, {value}",
+        }
         return np.array(load(texture, alpha=0.5).eval(mi.BSDFContext(), si, wo))
 
     low, high = flat(0.2), flat(0.8)
@@ -177,12 +203,20 @@ def test_spectral_variant_uses_the_model_spectrum(spectral_variant):
 
 def test_rgb_and_spectral_renders_of_a_patch_agree(spectral_variant):
     """The same skin patch under D65 in llvm_ad_spectral and llvm_ad_rgb: <= 2 dE00 apart."""
-    states = [STATE, SkinState(blood_fraction=0.12, oxygen_saturation=0.2),
-              SkinState(melanosome_fraction=0.3, water_fraction=0.2, methaemoglobin_fraction=0.4)]
+    states = [
+        STATE,
+        SkinState(blood_fraction=0.12, oxygen_saturation=0.2),
+        SkinState(melanosome_fraction=0.3, water_fraction=0.2, methaemoglobin_fraction=0.4),
+    ]
 
     def render():
-        return render_plates([{"type": "skin", "alpha": 0.3, "eta": 1.45,
-                               "albedo": albedo_texture(s)} for s in states], spp=64)
+        return render_plates(
+            [
+                {"type": "skin", "alpha": 0.3, "eta": 1.45, "albedo": albedo_texture(s)}
+                for s in states
+            ],
+            spp=64,
+        )
 
     spectral = render()
     mitsuba("llvm_ad_rgb")
@@ -192,17 +226,23 @@ def test_rgb_and_spectral_renders_of_a_patch_agree(spectral_variant):
 
 
 def test_renders_a_sphere():
-    scene = mi.load_dict({
-        "type": "scene", "integrator": {"type": "path", "max_depth": 4},
-        "sensor": {"type": "perspective", "fov": 30,
-                   "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 5], target=[0, 0, 0],
-                                                              up=[0, 1, 0]),
-                   "film": {"type": "hdrfilm", "width": 24, "height": 24},
-                   "sampler": {"type": "independent", "sample_count": 8}},
-        "sphere": {"type": "sphere",
-                   "bsdf": {"type": "skin", "albedo": albedo_texture(STATE)}},
-        "light": {"type": "constant"},
-    })
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "integrator": {"type": "path", "max_depth": 4},
+            "sensor": {
+                "type": "perspective",
+                "fov": 30,
+                "to_world": mi.ScalarTransform4f().look_at(
+                    origin=[0, 0, 5], target=[0, 0, 0], up=[0, 1, 0]
+                ),
+                "film": {"type": "hdrfilm", "width": 24, "height": 24},
+                "sampler": {"type": "independent", "sample_count": 8},
+            },
+            "sphere": {"type": "sphere", "bsdf": {"type": "skin", "albedo": albedo_texture(STATE)}},
+            "light": {"type": "constant"},
+        }
+    )
     image = np.array(mi.render(scene))
     centre = image[8:16, 8:16].reshape(-1, 3).mean(axis=0)
     assert np.all(np.isfinite(image))

@@ -1,4 +1,5 @@
-"""Chromophore medium: weights reproduce the model's dermal absorption; grid sampling of tet fields."""
+"""Chromophore medium: weights reproduce the model's dermal absorption; grid sampling of tet
+fields."""
 
 import numpy as np
 import pytest
@@ -15,9 +16,14 @@ def test_chromophore_weights_reproduce_dermal_absorption():
     rng = np.random.default_rng(2)
     n = 30
     met = rng.uniform(0, 0.5, n)
-    state = SkinState(blood_fraction=rng.uniform(0, 0.3, n), oxygen_saturation=rng.uniform(0, 1, n),
-                      methaemoglobin_fraction=met, sulfhaemoglobin_fraction=rng.uniform(0, 0.5, n),
-                      water_fraction=rng.uniform(0.05, 0.9, n), bilirubin=rng.uniform(0, 200, n))
+    state = SkinState(
+        blood_fraction=rng.uniform(0, 0.3, n),
+        oxygen_saturation=rng.uniform(0, 1, n),
+        methaemoglobin_fraction=met,
+        sulfhaemoglobin_fraction=rng.uniform(0, 0.5, n),
+        water_fraction=rng.uniform(0.05, 0.9, n),
+        bilirubin=rng.uniform(0, 200, n),
+    )
     wl = np.linspace(380.0, 780.0, 41)
     weights = chromophore_weights(state)
     mu_a = sum(w[:, None] * CHROMOPHORES[k](wl) for k, w in weights.items())
@@ -27,10 +33,13 @@ def test_chromophore_weights_reproduce_dermal_absorption():
 def test_node_field_sampling_is_exact_for_linear_fields(blob_body):
     nodes = blob_body.tet_nodes
     field = 2.0 + nodes @ np.array([30.0, -10.0, 5.0])  # linear: barycentric interpolation is exact
-    grid, inside_tets, lo, hi = sample_node_field(blob_body.tet_nodes, blob_body.tets, field, (12, 8, 8))
+    grid, inside_tets, lo, hi = sample_node_field(
+        blob_body.tet_nodes, blob_body.tets, field, (12, 8, 8)
+    )
     nz, ny, nx = grid.shape
-    centres = [lo[a] + (np.arange(n) + 0.5) * (hi[a] - lo[a]) / n
-               for a, n in zip((2, 1, 0), (nz, ny, nx))]
+    centres = [
+        lo[a] + (np.arange(n) + 0.5) * (hi[a] - lo[a]) / n for a, n in zip((2, 1, 0), (nz, ny, nx))
+    ]
     zz, yy, xx = np.meshgrid(*centres, indexing="ij")
     expected = 2.0 + 30.0 * xx - 10.0 * yy + 5.0 * zz
     inside = ((xx / 0.05) ** 2 + (yy / 0.05) ** 2 + (zz / 0.15) ** 2) < 0.8  # well inside the blob
@@ -61,35 +70,59 @@ SLAB_BANDS_NM = (450.0, 550.0, 620.0)
 SLAB_SPP = {450.0: 64, 550.0: 64, 620.0: 64}
 
 
-def _slab_reflectance(mi, state, band_nm, spp, depth, width=1000.0, thickness=40.0, res=16,
-                      integrator="volpath"):
+def _slab_reflectance(
+    mi, state, band_nm, spp, depth, width=1000.0, thickness=40.0, res=16, integrator="volpath"
+):
     """Mean and standard error [-] of the slab's pixels in a 2 nm band (scene in mm); with
     ``band_nm`` None, of its linear sRGB pixels (3,) under D65 (white = 1)."""
     weights = {k: np.full((2, 2, 2), float(v)) for k, v in chromophore_weights(state).items()}
     lo, hi = [-width / 2, -width / 2, -thickness], [width / 2, width / 2, 0.0]
     if band_nm is None:
-        film = {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"},
-                "pixel_format": "rgb"}
+        film = {
+            "type": "hdrfilm",
+            "width": res,
+            "height": res,
+            "rfilter": {"type": "box"},
+            "pixel_format": "rgb",
+        }
         light = {"type": "d65"}
     else:
-        band = {"type": "regular", "wavelength_min": band_nm - 1.0, "wavelength_max": band_nm + 1.0,
-                "values": "1, 1"}
-        film = {"type": "specfilm", "width": res, "height": res, "band": band, "rfilter": {"type": "box"}}
+        band = {
+            "type": "regular",
+            "wavelength_min": band_nm - 1.0,
+            "wavelength_max": band_nm + 1.0,
+            "values": "1, 1",
+        }
+        film = {
+            "type": "specfilm",
+            "width": res,
+            "height": res,
+            "band": band,
+            "rfilter": {"type": "box"},
+        }
         light = {"type": "uniform", "value": 1.0}
     T = mi.ScalarTransform4f
-    scene = mi.load_dict({
-        "type": "scene",
-        "integrator": {"type": integrator, "max_depth": depth, "rr_depth": depth},
-        "sensor": {"type": "orthographic",
-                   "to_world": T().look_at(origin=[0, 0, 10], target=[0, 0, 0], up=[0, 1, 0])
-                   @ T().scale([10.0, 10.0, 1.0]),  # 20 mm x 20 mm at the slab's centre
-                   "film": film, "sampler": {"type": "independent", "sample_count": spp}},
-        "light": {"type": "constant", "radiance": light},
-        "slab": {"type": "cube", "bsdf": {"type": "dielectric", "int_ior": 1.4, "ext_ior": 1.0},
-                 "to_world": T().translate([0, 0, -thickness / 2])
-                 @ T().scale([width / 2, width / 2, thickness / 2]),
-                 "interior": medium_dict(weights, lo, hi, state, unit_cm=0.1)},
-    })
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "integrator": {"type": integrator, "max_depth": depth, "rr_depth": depth},
+            "sensor": {
+                "type": "orthographic",
+                "to_world": T().look_at(origin=[0, 0, 10], target=[0, 0, 0], up=[0, 1, 0])
+                @ T().scale([10.0, 10.0, 1.0]),  # 20 mm x 20 mm at the slab's centre
+                "film": film,
+                "sampler": {"type": "independent", "sample_count": spp},
+            },
+            "light": {"type": "constant", "radiance": light},
+            "slab": {
+                "type": "cube",
+                "bsdf": {"type": "dielectric", "int_ior": 1.4, "ext_ior": 1.0},
+                "to_world": T().translate([0, 0, -thickness / 2])
+                @ T().scale([width / 2, width / 2, thickness / 2]),
+                "interior": medium_dict(weights, lo, hi, state, unit_cm=0.1),
+            },
+        }
+    )
     image = np.asarray(mi.render(scene, seed=int(band_nm or 0)))
     if band_nm is None:
         pixels = image.reshape(-1, 3)
@@ -113,10 +146,13 @@ def test_thick_slab_matches_adding_doubling(spectral_mi):
         wl = np.linspace(band - 1.0, band + 1.0, 5)
         dermis = skin_layers(state, wl)[1]
         albedo = np.max(dermis.mu_s / (dermis.mu_s + dermis.mu_a))
-        depth = int(np.ceil(np.log(1e-4) / np.log(albedo)))  # roulette off; weight albedo^depth < 1e-4
+        depth = int(
+            np.ceil(np.log(1e-4) / np.log(albedo))
+        )  # roulette off; weight albedo^depth < 1e-4
         mean, se = _slab_reflectance(spectral_mi, state, band, SLAB_SPP[band], depth)
-        model = layered_rt([dermis._replace(thickness=np.full(wl.shape, 40.0))],
-                           n_below=1.0).r_collimated.mean()
+        model = layered_rt(
+            [dermis._replace(thickness=np.full(wl.shape, 40.0))], n_below=1.0
+        ).r_collimated.mean()
         print(f"{band:.0f} nm: medium {mean:.4f} +- {3 * se:.4f} (3 sigma), model {model:.4f}")
         assert 3 * se < 0.012, (band, se)
         assert abs(mean - model) <= 0.02, (band, mean, model, se)
@@ -134,8 +170,14 @@ def test_rgb_slab_with_spectral_mis_matches_adding_doubling(spectral_mi):
     mean, se = _slab_reflectance(spectral_mi, state, None, 64, 400, res=16, integrator="volpathmis")
     wl = spectrum_grid()
     dermis = skin_layers(state, wl)[1]
-    model = np.asarray(spectrum_to_rgb(layered_rt([dermis._replace(thickness=np.full(wl.shape, 40.0))],
-                                                  n_below=1.0).r_collimated, wl))
+    model = np.asarray(
+        spectrum_to_rgb(
+            layered_rt(
+                [dermis._replace(thickness=np.full(wl.shape, 40.0))], n_below=1.0
+            ).r_collimated,
+            wl,
+        )
+    )
     print(f"sRGB medium {mean.round(4)} +- {(3 * se).round(4)} (3 sigma), model {model.round(4)}")
     assert np.all(3 * se < 0.02), se
     np.testing.assert_array_less(np.abs(mean - model), np.maximum(3 * se, 0.01))

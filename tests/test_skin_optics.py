@@ -76,8 +76,16 @@ def test_single_layers_match_iadpython():
         mu_a = np.broadcast_to(layer.mu_a[i], WL.shape)
         mu_s = np.broadcast_to(layer.mu_s[i], WL.shape)
         g, d = float(layer.g[i, 0]), float(layer.thickness[i, 0])
-        ref = iadpython.Sample(a=mu_s / (mu_a + mu_s), b=(mu_a + mu_s) * d / 10, g=g, d=d,
-                               n=n, n_above=1.0, n_below=1.0, quad_pts=16).rt()
+        ref = iadpython.Sample(
+            a=mu_s / (mu_a + mu_s),
+            b=(mu_a + mu_s) * d / 10,
+            g=g,
+            d=d,
+            n=n,
+            n_above=1.0,
+            n_below=1.0,
+            quad_pts=16,
+        ).rt()
         mine = layered_rt([Layer(mu_a, mu_s, g, d)], n_tissue=n, n_above=1.0, n_below=1.0)
         err = np.abs(np.array(mine) - np.array(ref))
         worst = max(worst, err.max())
@@ -94,10 +102,10 @@ def monte_carlo(layers, n_tissue, n_below, photons, diffuse, seed):
     Returns (R, T) as escaped-photon fractions (specular included) and their standard errors.
     """
     rng = np.random.default_rng(seed)
-    mua = np.array([l[0] for l in layers], float)
-    mus = np.array([l[1] for l in layers], float)
-    gg = np.array([l[2] for l in layers], float)
-    tops = np.concatenate([[0.0], np.cumsum([l[3] / 10 for l in layers])])  # [cm]
+    mua = np.array([layer[0] for layer in layers], float)
+    mus = np.array([layer[1] for layer in layers], float)
+    gg = np.array([layer[2] for layer in layers], float)
+    tops = np.concatenate([[0.0], np.cumsum([layer[3] / 10 for layer in layers])])  # [cm]
     n_reflected = 0
     if diffuse:
         mu_out = np.sqrt(rng.random(photons))
@@ -133,8 +141,9 @@ def monte_carlo(layers, n_tissue, n_below, photons, diffuse, seed):
         g = gg[layer[k]]
         xi = rng.random(k.size)
         with np.errstate(divide="ignore", invalid="ignore"):
-            ct = np.where(g != 0, (1 + g**2 - ((1 - g**2) / (1 - g + 2 * g * xi)) ** 2) / (2 * g),
-                          2 * xi - 1)
+            ct = np.where(
+                g != 0, (1 + g**2 - ((1 - g**2) / (1 - g + 2 * g * xi)) ** 2) / (2 * g), 2 * xi - 1
+            )
         ct = np.clip(ct, -1, 1)
         st = np.sqrt(1 - ct**2)
         ps = 2 * np.pi * rng.random(k.size)
@@ -180,12 +189,16 @@ def test_two_layers_match_monte_carlo():
     base = random_states(10, seed=7)
     # Light to medium skin (bright, many scattering events: the demanding case for transport);
     # the other fields span their whole ranges.
-    states = SkinState(**{**{n: getattr(base, n) for n in SKIN_PARAMETERS},
-                          "melanosome_fraction": rng.uniform(0.005, 0.1, 10),
-                          "blood_fraction": rng.uniform(0.002, 0.1, 10),
-                          "dermis_thickness": rng.uniform(0.3, 2.0, 10),
-                          "scattering_scale": rng.uniform(0.5, 2.0, 10),
-                          "anisotropy": rng.uniform(0.7, 0.9, 10)})
+    states = SkinState(
+        **{
+            **{n: getattr(base, n) for n in SKIN_PARAMETERS},
+            "melanosome_fraction": rng.uniform(0.005, 0.1, 10),
+            "blood_fraction": rng.uniform(0.002, 0.1, 10),
+            "dermis_thickness": rng.uniform(0.3, 2.0, 10),
+            "scattering_scale": rng.uniform(0.5, 2.0, 10),
+            "anisotropy": rng.uniform(0.7, 0.9, 10),
+        }
+    )
     epi, derm = skin_layers(states, wl)
     for i in range(10):
         n_below = (1.0, 1.4)[i % 2]
@@ -237,15 +250,23 @@ def hue(lab_values):
 
 
 def test_white_reference_is_lab_100():
-    np.testing.assert_allclose(reflectance_to_lab(np.ones_like(COLOUR_WL), COLOUR_WL),
-                               [100.0, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(
+        reflectance_to_lab(np.ones_like(COLOUR_WL), COLOUR_WL), [100.0, 0.0, 0.0], atol=1e-6
+    )
 
 
 def test_reflectance_to_lab_matches_colour_science():
     r = 0.3 + 0.2 * np.sin(COLOUR_WL / 40.0)
     sd = colour.SpectralDistribution(dict(zip(COLOUR_WL, r)))
-    xyz = colour.sd_to_XYZ(sd, colour.MSDS_CMFS["CIE 1931 2 Degree Standard Observer"],
-                           colour.SDS_ILLUMINANTS["D65"], method="Integration") / 100
+    xyz = (
+        colour.sd_to_XYZ(
+            sd,
+            colour.MSDS_CMFS["CIE 1931 2 Degree Standard Observer"],
+            colour.SDS_ILLUMINANTS["D65"],
+            method="Integration",
+        )
+        / 100
+    )
     white = colour.CCS_ILLUMINANTS["CIE 1931 2 Degree Standard Observer"]["D65"]
     ref = colour.XYZ_to_Lab(xyz, white)
     np.testing.assert_allclose(reflectance_to_lab(r, COLOUR_WL), ref, atol=0.05)
@@ -265,8 +286,13 @@ def test_blood_deprived_skin_is_paler():
 
 def test_drying_and_degradation_brown_the_skin():
     fresh = lab(blood_fraction=0.03, oxygen_saturation=0.5)
-    dried = lab(blood_fraction=0.03, oxygen_saturation=0.5, methaemoglobin_fraction=0.5,
-                sulfhaemoglobin_fraction=0.2, water_fraction=0.15)
+    dried = lab(
+        blood_fraction=0.03,
+        oxygen_saturation=0.5,
+        methaemoglobin_fraction=0.5,
+        sulfhaemoglobin_fraction=0.2,
+        water_fraction=0.15,
+    )
     assert hue(dried) > hue(fresh) + 5  # toward orange-brown (hue angle up from red)
     assert dried[0] < fresh[0] - 1
 
@@ -283,8 +309,11 @@ def test_fit_recovers_synthetic_parameters(tmp_path):
     spectrum = np.full(wl.shape, 0.5)
     spectrum[(wl >= 400) & (wl <= 700)] = skin_fit.model(truth, fit_wl)
     csv = tmp_path / "synthetic.csv"
-    csv.write_text("# synthetic\nwavelength_nm,a\n"
-                   + "\n".join(f"{w:g},{r:.8f}" for w, r in zip(wl, spectrum)) + "\n")
+    csv.write_text(
+        "# synthetic\nwavelength_nm,a\n"
+        + "\n".join(f"{w:g},{r:.8f}" for w, r in zip(wl, spectrum))
+        + "\n"
+    )
     result = skin_fit.fit_file(csv)
     assert list(result["subjects"]) == ["a"]
     assert result["rms_max"] < 1e-4
@@ -296,8 +325,14 @@ def test_fit_reaches_one_percent_on_nist_subjects(tmp_path):
     assert wl[0] <= 400 and wl[-1] >= 700 and refl.shape == (50, wl.size)
     picked = [0, 25, 49]  # first, middle, last column
     csv = tmp_path / "subset.csv"
-    csv.write_text("wavelength_nm," + ",".join(names[i] for i in picked) + "\n" + "\n".join(
-        f"{w:g}," + ",".join(f"{refl[i, k]:.4f}" for i in picked) for k, w in enumerate(wl)))
+    csv.write_text(
+        "wavelength_nm,"
+        + ",".join(names[i] for i in picked)
+        + "\n"
+        + "\n".join(
+            f"{w:g}," + ",".join(f"{refl[i, k]:.4f}" for i in picked) for k, w in enumerate(wl)
+        )
+    )
     result = skin_fit.fit_file(csv, plot_path=tmp_path / "fit.png")
     assert result["rms_max"] <= 0.01
     assert (tmp_path / "fit.png").stat().st_size > 0

@@ -77,26 +77,40 @@ def changed(before: dict, after: dict) -> set:
     return {name for name in FIELDS if not same(before[name], after[name])}
 
 
-WEATHER = {"atlas": {"channels": ["water", "moss"], "resolution": 32},
-           "transport": {"deposit": {"water": 0.5}},
-           "source": [{"type": "environment", "count": 200, "direction": [0.0, 0.0, -1.0],
-                       "speed": 3.0, "motion": [0.0, 0.5, 0.5], "carry": {"water": 1e-6}}],
-           "rule": [{"product": "moss", "rate": 1e-3, "requires": ["water"]}]}
+WEATHER = {
+    "atlas": {"channels": ["water", "moss"], "resolution": 32},
+    "transport": {"deposit": {"water": 0.5}},
+    "source": [
+        {
+            "type": "environment",
+            "count": 200,
+            "direction": [0.0, 0.0, -1.0],
+            "speed": 3.0,
+            "motion": [0.0, 0.5, 0.5],
+            "carry": {"water": 1e-6},
+        }
+    ],
+    "rule": [{"product": "moss", "rate": 1e-3, "requires": ["water"]}],
+}
 
 
 @pytest.fixture(scope="module")
 def solvers(arm_body):
     """Every solver on the test arm with the time step of its phase [s]."""
-    return [(LivorSolver(arm_body), 20.0), (MoistureSolver(arm_body), DAY),
-            (ShrinkageSolver(arm_body), DAY), (SkinSolver(arm_body), DAY),
-            (DegradationSolver(arm_body), DAY),
-            (WeatheringSolver(arm_body, params=WeatheringParams.from_dict(WEATHER)), DAY)]
+    return [
+        (LivorSolver(arm_body), 20.0),
+        (MoistureSolver(arm_body), DAY),
+        (ShrinkageSolver(arm_body), DAY),
+        (SkinSolver(arm_body), DAY),
+        (DegradationSolver(arm_body), DAY),
+        (WeatheringSolver(arm_body, params=WeatheringParams.from_dict(WEATHER)), DAY),
+    ]
 
 
 @pytest.fixture(scope="module")
 def initialised(arm_body, solvers):
     state = BodyState.at_rest(arm_body)
-    state.time = 10 * HOUR      # after the fixation onset: every livor branch runs
+    state.time = 10 * HOUR  # after the fixation onset: every livor branch runs
     for solver, _ in solvers:
         solver.initialise(state)
     return state
@@ -118,12 +132,15 @@ def test_step_reads_and_writes_only_its_declared_fields(solvers, initialised):
         result = solver.step(state, dt)
         assert result is None, f"{name}.step returned {type(result).__name__}"
         read, written = state._read, state._written
-        assert read <= set(solver.reads), f"{name} read undeclared {sorted(read - set(solver.reads))}"
-        assert written <= set(solver.writes), \
+        assert read <= set(solver.reads), (
+            f"{name} read undeclared {sorted(read - set(solver.reads))}"
+        )
+        assert written <= set(solver.writes), (
             f"{name} wrote undeclared {sorted(written - set(solver.writes))}"
+        )
         moved = changed(before, snapshot(state))
         assert moved <= set(solver.writes), f"{name} changed {sorted(moved - set(solver.writes))}"
-        assert moved, f"{name}.step changed nothing"   # the control: the check can see a change
+        assert moved, f"{name}.step changed nothing"  # the control: the check can see a change
 
 
 def test_initialise_leaves_existing_fields_untouched(solvers, initialised):
@@ -138,10 +155,10 @@ def test_initialise_leaves_existing_fields_untouched(solvers, initialised):
         assert not changed(before, snapshot(stepped)), f"{name}.initialise overwrote fields"
         missing = recording(BodyState.at_rest(solver.body))
         solver.initialise(missing)
-        for field_name in solver.writes:     # the control: from nothing, it fills its fields
-            assert getattr(missing, field_name) is not None and \
-                not (isinstance(getattr(missing, field_name), dict)
-                     and not getattr(missing, field_name)), f"{name} left {field_name} empty"
+        for field_name in solver.writes:  # the control: from nothing, it fills its fields
+            assert getattr(missing, field_name) is not None and not (
+                isinstance(getattr(missing, field_name), dict) and not getattr(missing, field_name)
+            ), f"{name} left {field_name} empty"
 
 
 def test_a_second_livor_phase_keeps_the_blood_of_the_first(tmp_path):
@@ -160,10 +177,11 @@ def test_a_second_livor_phase_keeps_the_blood_of_the_first(tmp_path):
 
     run_scenario(scene([1.0]), tmp_path / "one", show_progress=False)
     run_scenario(scene([0.5, 0.5]), tmp_path / "two", show_progress=False)
-    with np.load(tmp_path / "one" / "step_000060_nodes.npz") as one, \
-            np.load(tmp_path / "two" / "step_000060_nodes.npz") as two, \
-            np.load(tmp_path / "two" / "step_000030_nodes.npz") as half:
+    with (
+        np.load(tmp_path / "one" / "step_000060_nodes.npz") as one,
+        np.load(tmp_path / "two" / "step_000060_nodes.npz") as two,
+        np.load(tmp_path / "two" / "step_000030_nodes.npz") as half,
+    ):
         for name in ("node_haemoglobin", "node_fixed_haemoglobin", "node_oxygen_pressure"):
             assert np.array_equal(one[name], two[name]), name
         assert not np.array_equal(half["node_haemoglobin"], two["node_haemoglobin"])
-

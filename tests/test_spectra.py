@@ -58,7 +58,10 @@ def test_water_absorption_rises_into_the_red():
 
 def test_analytic_spectra_follow_their_power_laws():
     wl = np.array([450.0, 650.0])
-    slope = lambda f: np.log(f(wl)[1] / f(wl)[0]) / np.log(wl[1] / wl[0])
+
+    def slope(f):
+        return np.log(f(wl)[1] / f(wl)[0]) / np.log(wl[1] / wl[0])
+
     assert slope(spectra.eumelanin) == pytest.approx(-3.33)
     assert slope(spectra.pheomelanin) == pytest.approx(-4.75)
     assert spectra.reduced_scattering(500.0, *spectra.DERMIS_SCATTERING) == pytest.approx(43.6)

@@ -18,34 +18,34 @@ from decaysim.analysis.validation.forensic import first_time_above, time_from_wh
 # claim name -> threshold, as the report states it.
 THRESHOLDS = {
     # livor mortis, F17 5.5 (Figs. 29-35)
-    "livor.dependent_side": "> 0",                     # pink below, pale above the value at death
-    "livor.sinks_along_gravity": ">= 0.9",             # centroid moves along gravity (cosine)
-    "livor.patchy_then_confluent": ">= 2",             # variance 30 min / 6 h, dependent skin
-    "livor.turn_before_fixation": ">= 0.8",            # "all haemoglobin moved"
-    "livor.turn_during_fixation": "in (0.05, 0.5)",    # "only a slight reallocation"
-    "livor.turn_after_fixation": "< 1",                # dE00: no visible change
-    "livor.press_before_fixation": "> 3",              # dE00: clearly visible blanching
-    "livor.press_after_fixation": "< 1",               # dE00: no blanching
-    "livor.oxygen_never_rises": "<= 0",                # mmHg per step
-    "livor.deoxygenated_when_fixed": "<= 0.01",        # saturation at 12 h
+    "livor.dependent_side": "> 0",  # pink below, pale above the value at death
+    "livor.sinks_along_gravity": ">= 0.9",  # centroid moves along gravity (cosine)
+    "livor.patchy_then_confluent": ">= 2",  # variance 30 min / 6 h, dependent skin
+    "livor.turn_before_fixation": ">= 0.8",  # "all haemoglobin moved"
+    "livor.turn_during_fixation": "in (0.05, 0.5)",  # "only a slight reallocation"
+    "livor.turn_after_fixation": "< 1",  # dE00: no visible change
+    "livor.press_before_fixation": "> 3",  # dE00: clearly visible blanching
+    "livor.press_after_fixation": "< 1",  # dE00: no blanching
+    "livor.oxygen_never_rises": "<= 0",  # mmHg per step
+    "livor.deoxygenated_when_fixed": "<= 0.01",  # saturation at 12 h
     # forensic timings and the Lab trajectory of livor
-    "forensic.livor_visible": "in [20, 120]",          # min (Madea 2016; Saukko & Knight 2016)
-    "forensic.livor_fixed": "in [8, 12]",              # h (same sources)
+    "forensic.livor_visible": "in [20, 120]",  # min (Madea 2016; Saukko & Knight 2016)
+    "forensic.livor_fixed": "in [8, 12]",  # h (same sources)
     "forensic.trajectory_a_rises": "> 0",
     "forensic.trajectory_L_falls": "< 0",
     "forensic.trajectory_hue_to_purple": "in (0, 180)",
     # mummification, F17 6.8 (Figs. 46-52, 55-60)
-    "mummification.fingers_dry_first": ">= 0.2",       # moisture forearm - fingers at 70 % water
+    "mummification.fingers_dry_first": ">= 0.2",  # moisture forearm - fingers at 70 % water
     "mummification.volume_follows_moisture": "<= 0.05",
-    "mummification.skin_wrinkles": ">= 0.05",          # skin / volume surface area ratio rise
+    "mummification.skin_wrinkles": ">= 0.05",  # skin / volume surface area ratio rise
     "mummification.bones_fixed": "< 1e-09",
-    "shading.darkens": "<= -3",                        # L* of blood-deprived skin
-    "shading.browns": "in [30, 90]",                   # hue angle of the brown sector [deg]
+    "shading.darkens": "<= -3",  # L* of blood-deprived skin
+    "shading.browns": "in [30, 90]",  # hue angle of the brown sector [deg]
     "shading.fingers_first": "> 1",
-    "shading.pooled_darker": ">= 1",                   # L*
+    "shading.pooled_darker": ">= 1",  # L*
     # weathering, F17 4.5 (Figs. 15-19)
-    "weathering.uniform_deposit_size": "<= 0.05",      # CoV of the world area per deposit
-    "weathering.rust_below_top": "< 0.5",              # rust centroid height / prop height
+    "weathering.uniform_deposit_size": "<= 0.05",  # CoV of the world area per deposit
+    "weathering.rust_below_top": "< 0.5",  # rust centroid height / prop height
 }
 
 
@@ -83,7 +83,9 @@ def test_forensic_timings_of_the_default_parameters(report):
 
 def test_report_files(report):
     out, result = report
-    assert set(THRESHOLDS) | {"livor.press_during_fixation"} == {c["name"] for c in result["claims"]}
+    assert set(THRESHOLDS) | {"livor.press_during_fixation"} == {
+        c["name"] for c in result["claims"]
+    }
     text = (out / "report.md").read_text()
     for c in result["claims"]:
         assert f"`{c['name']}`" in text

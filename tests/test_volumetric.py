@@ -15,7 +15,9 @@ def test_medium_weights_follow_the_node_fields(blob_body):
     n = blob_body.n_nodes
     constant = {"haemoglobin_saturation": np.full(n, 0.8), "oxygen_saturation": np.full(n, 0.3)}
     weights = grid.weights(appearance, constant)
-    expected = chromophore_weights(appearance.states({k: np.array(v[0]) for k, v in constant.items()}))
+    expected = chromophore_weights(
+        appearance.states({k: np.array(v[0]) for k, v in constant.items()})
+    )
     assert set(weights) == set(expected)
     for name, w in weights.items():
         assert w.shape == grid.shape
@@ -26,7 +28,7 @@ def test_medium_weights_follow_the_node_fields(blob_body):
     fields = grid.fields({"haemoglobin_saturation": (z - z.min()) / np.ptp(z)})
     saturation = fields["haemoglobin_saturation"]
     assert saturation.min() >= 0.0 and saturation.max() <= 1.0
-    layer_means = saturation.mean(axis=(1, 2))               # along z (grid axis 0)
+    layer_means = saturation.mean(axis=(1, 2))  # along z (grid axis 0)
     assert np.all(np.diff(layer_means) > 0)
     with pytest.raises(ValueError, match="node positions"):
         grid.fields(constant, np.zeros((3, 3)))
@@ -37,8 +39,9 @@ def test_epidermis_film_attenuates_transmission_only():
     tau = 0.3
     nested = {"type": "roughdielectric", "int_ior": 1.4, "alpha": 0.5}
     plain = mi.load_dict(nested)
-    film = mi.load_dict({"type": "epidermis", "bsdf": nested,
-                         "optical_depth": {"type": "rgb", "value": [tau] * 3}})
+    film = mi.load_dict(
+        {"type": "epidermis", "bsdf": nested, "optical_depth": {"type": "rgb", "value": [tau] * 3}}
+    )
     rng = np.random.default_rng(3)
     n = 4096
     wi = rng.normal(size=(n, 3))
@@ -56,8 +59,11 @@ def test_epidermis_film_attenuates_transmission_only():
     expected = np.where(wo[:, 2] < 0, reference * np.exp(-tau / inside), reference)
     assert (reference[wo[:, 2] < 0] > 0).sum() > 200 and (reference[wo[:, 2] > 0] > 0).sum() > 200
     np.testing.assert_allclose(ours, expected, rtol=1e-5, atol=1e-7)
-    np.testing.assert_allclose(np.asarray(film.pdf(ctx, si, mi.Vector3f(wo.T))),
-                               np.asarray(plain.pdf(ctx, si, mi.Vector3f(wo.T))), rtol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(film.pdf(ctx, si, mi.Vector3f(wo.T))),
+        np.asarray(plain.pdf(ctx, si, mi.Vector3f(wo.T))),
+        rtol=1e-6,
+    )
 
 
 def test_volumetric_render_darkens_green_with_pooled_blood(blob_body):
@@ -65,18 +71,26 @@ def test_volumetric_render_darkens_green_with_pooled_blood(blob_body):
 
     try:
         mitsuba("llvm_ad_spectral")
-        renderer = FrameRenderer(blob_body, SkinAppearance(), 32, (16, 24), 16,
-                                 volumetric=Volumetric(voxels=24, max_depth=96))
+        renderer = FrameRenderer(
+            blob_body,
+            SkinAppearance(),
+            32,
+            (16, 24),
+            16,
+            volumetric=Volumetric(voxels=24, max_depth=96),
+        )
         n = blob_body.n_nodes
         ratios = []
-        for saturation in (0.45, 1.0):           # resting blood, then a fully pooled livor patch
-            fields = {"haemoglobin_saturation": np.full(n, saturation),
-                      "oxygen_saturation": np.full(n, 0.2)}
+        for saturation in (0.45, 1.0):  # resting blood, then a fully pooled livor patch
+            fields = {
+                "haemoglobin_saturation": np.full(n, saturation),
+                "oxygen_saturation": np.full(n, 0.2),
+            }
             image = renderer.render(Frame(textures={}, node_fields=fields), seed=5)
-            assert np.isfinite(image).all()   # single spectral samples may map below 0 in sRGB
+            assert np.isfinite(image).all()  # single spectral samples may map below 0 in sRGB
             hit = image[..., -1] > 0
             assert hit.sum() > 60
-            rgb = np.median(image[hit][:, :3], axis=0)   # robust to the medium's heavy tails
+            rgb = np.median(image[hit][:, :3], axis=0)  # robust to the medium's heavy tails
             assert rgb.min() > 0.0
             ratios.append(rgb[1] / rgb[0])
         # Blood absorbs green far more than red: the pooled skin is redder (measured off-test
@@ -108,10 +122,31 @@ def test_render_cli_volumetric_writes_frames(tmp_path, arm_body, capsys):
     run = tmp_path / "run"
     run_scenario(Scenario.load(scene), run, show_progress=False, until_h=1 / 3)
     try:
-        assert main(["render", str(run), "--volumetric", "--variant", "llvm_ad_rgb", "--frames", "60"]) == 2
+        assert (
+            main(["render", str(run), "--volumetric", "--variant", "llvm_ad_rgb", "--frames", "60"])
+            == 2
+        )
         assert "spectral variant" in capsys.readouterr().err
-        assert main(["render", str(run), "--volumetric", "--spp", "2", "--res", "16x12",
-                     "--frames", "60", "--medium-voxels", "16", "--max-depth", "32"]) == 0
+        assert (
+            main(
+                [
+                    "render",
+                    str(run),
+                    "--volumetric",
+                    "--spp",
+                    "2",
+                    "--res",
+                    "16x12",
+                    "--frames",
+                    "60",
+                    "--medium-voxels",
+                    "16",
+                    "--max-depth",
+                    "32",
+                ]
+            )
+            == 0
+        )
     finally:
         mitsuba("llvm_ad_rgb")
     image = read_exr(run / "renders" / "step_000060.exr")

@@ -1,4 +1,5 @@
-"""Gamma-ton weathering (F17 4.2): conservation, probabilities, rules, flow, rain-and-rust render."""
+"""Gamma-ton weathering (F17 4.2): conservation, probabilities, rules, flow, rain-and-rust
+render."""
 
 import numpy as np
 import pytest
@@ -26,7 +27,9 @@ def plane(size=0.4, n=20, tilt_deg=30.0):
     verts = np.stack([(u - 0.5) * size, y * np.cos(ang), y * np.sin(ang)], -1).reshape(-1, 3)
     idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
     a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]
-    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    faces = np.concatenate(
+        [np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)]
+    )
     uvs = np.stack([u, v], -1).reshape(-1, 2) * 0.98 + 0.01
     return SurfaceMesh(verts, faces, uvs, faces.copy(), name="plane")
 
@@ -36,22 +39,56 @@ RAIN = {
     "transport": {"deposit": {"water": 0.02, "rust": 0.2}, "pickup": {"rust": 0.05}},
     "surface": {"delta": [0.0, 0.4, 0.0005], "gain": {"water": [0.0, 0.0, -0.01]}},
     "tracing": {"segment_length": 0.01, "max_steps": 300, "seed": 1},
-    "source": [{"type": "environment", "count": 3000, "direction": [0, 0, -1], "speed": 3.0,
-                "motion": [0.0, 0.02, 0.98], "carry": {"water": 1e-5}, "size": 0.01, "splat": "blurred"}],
-    "rule": [{"product": "rust", "rate": 2e-4, "requires": ["metal", "water"], "consume": ["metal"]},
-             {"product": "water", "rate": -1e-4, "requires": ["water"]}],
+    "source": [
+        {
+            "type": "environment",
+            "count": 3000,
+            "direction": [0, 0, -1],
+            "speed": 3.0,
+            "motion": [0.0, 0.02, 0.98],
+            "carry": {"water": 1e-5},
+            "size": 0.01,
+            "splat": "blurred",
+        }
+    ],
+    "rule": [
+        {"product": "rust", "rate": 2e-4, "requires": ["metal", "water"], "consume": ["metal"]},
+        {"product": "water", "rate": -1e-4, "requires": ["water"]},
+    ],
     "render": {"base_channel": "metal", "spp": 4, "width": 48, "height_px": 48},
 }
 
 
 def test_material_conservation_and_probabilities_every_step(prop):
-    cfg = {**RAIN, "source": [
-        {"type": "disk", "position": [0.0, 0.0, 0.75], "normal": [0.0, 0.0, -1.0], "radius": 0.12,
-         "count": 1500, "velocity": "normal", "speed": 3.0, "motion": [0.2, 0.3, 0.5],
-         "carry": {"water": 1e-5, "rust": 2e-6}, "size": 0.01},
-        {"type": "sphere", "position": [0.0, 0.0, 0.8], "radius": 0.05, "count": 500,
-         "velocity": "normal", "speed": 2.0, "motion": [0.5, 0.3, 0.1], "carry": {"water": 3e-6},
-         "size": [0.005, 0.02], "splat": "splash"}]}
+    cfg = {
+        **RAIN,
+        "source": [
+            {
+                "type": "disk",
+                "position": [0.0, 0.0, 0.75],
+                "normal": [0.0, 0.0, -1.0],
+                "radius": 0.12,
+                "count": 1500,
+                "velocity": "normal",
+                "speed": 3.0,
+                "motion": [0.2, 0.3, 0.5],
+                "carry": {"water": 1e-5, "rust": 2e-6},
+                "size": 0.01,
+            },
+            {
+                "type": "sphere",
+                "position": [0.0, 0.0, 0.8],
+                "radius": 0.05,
+                "count": 500,
+                "velocity": "normal",
+                "speed": 2.0,
+                "motion": [0.5, 0.3, 0.1],
+                "carry": {"water": 3e-6},
+                "size": [0.005, 0.02],
+                "splat": "splash",
+            },
+        ],
+    }
     solver = WeatheringSolver(prop.skin, params=WeatheringParams.from_dict(cfg))
     checked = []
 
@@ -61,8 +98,12 @@ def test_material_conservation_and_probabilities_every_step(prop):
         carried = g.s[live].sum(0)
         scale = L.emitted.sum()
         assert np.allclose(carried, L.carried, rtol=0, atol=1e-6 * scale)
-        assert np.allclose(L.emitted, L.carried + L.deposited + L.escaped, rtol=0, atol=1e-6 * scale)
-        assert np.allclose(s.atlas.totals(), L.initial + L.deposited + L.rules, rtol=1e-6, atol=1e-6 * scale)
+        assert np.allclose(
+            L.emitted, L.carried + L.deposited + L.escaped, rtol=0, atol=1e-6 * scale
+        )
+        assert np.allclose(
+            s.atlas.totals(), L.initial + L.deposited + L.rules, rtol=1e-6, atol=1e-6 * scale
+        )
         k = g.k[live]
         assert (k >= 0).all() and (k <= 1).all() and (k.sum(1) <= 1 + 1e-12).all()
         checked.append(len(g))
@@ -72,7 +113,7 @@ def test_material_conservation_and_probabilities_every_step(prop):
     L = solver.ledger
     assert np.allclose(L.carried, 0.0, atol=1e-12)
     solver.apply_rules(3600.0)
-    assert L.rules[2] < 0 and L.rules[1] > 0                      # evaporation removed, rust made
+    assert L.rules[2] < 0 and L.rules[1] > 0  # evaporation removed, rust made
     assert np.allclose(solver.atlas.totals(), L.initial + L.deposited + L.rules, rtol=1e-6)
     assert L.rules[0] + L.rules[1] == pytest.approx(0.0, abs=1e-9 * L.initial[0])  # metal -> rust
 
@@ -90,10 +131,14 @@ def test_probability_update_bounds():
 
 
 def test_rust_rule_follows_equations_4_16_to_4_18():
-    lam_r, lam_w, w0 = 3e-4, 2e-6, 0.02        # [1/s], [kg/m^2/s], [kg/m^2]
-    params = WeatheringParams(channels=("metal", "rust", "water"), resolution=16,
-                              initial=np.array([1.0, 0.0, w0]), rule_substeps=4,
-                              rules=[AgeingRule(1, lam_r, (0, 2), (0,)), AgeingRule(2, -lam_w)])
+    lam_r, lam_w, w0 = 3e-4, 2e-6, 0.02  # [1/s], [kg/m^2/s], [kg/m^2]
+    params = WeatheringParams(
+        channels=("metal", "rust", "water"),
+        resolution=16,
+        initial=np.array([1.0, 0.0, w0]),
+        rule_substeps=4,
+        rules=[AgeingRule(1, lam_r, (0, 2), (0,)), AgeingRule(2, -lam_w)],
+    )
     solver = WeatheringSolver(plane(n=1), params=params)
     texel = np.argwhere(solver.atlas.texel_face >= 0)[0]
     dt, t = 600.0, 0.0
@@ -111,42 +156,73 @@ def test_rust_rule_follows_equations_4_16_to_4_18():
 
 def test_water_flows_down_an_incline_and_settles_below_release():
     release = np.array([0.0, 0.05, 0.3])
-    cfg = {"atlas": {"channels": ["water"], "resolution": 128},
-           "transport": {"deposit": {"water": 0.02}},
-           "surface": {"delta": [0.0, 0.4, 0.001]},
-           "tracing": {"segment_length": 0.004, "max_steps": 600},
-           "source": [{"type": "point", "position": release.tolist(), "count": 400, "velocity": "fixed",
-                       "direction": [0, 0, -1], "speed": 0.5, "motion": [0.0, 0.0, 1.0],
-                       "carry": {"water": 1e-6}, "size": 0.008}]}
+    cfg = {
+        "atlas": {"channels": ["water"], "resolution": 128},
+        "transport": {"deposit": {"water": 0.02}},
+        "surface": {"delta": [0.0, 0.4, 0.001]},
+        "tracing": {"segment_length": 0.004, "max_steps": 600},
+        "source": [
+            {
+                "type": "point",
+                "position": release.tolist(),
+                "count": 400,
+                "velocity": "fixed",
+                "direction": [0, 0, -1],
+                "speed": 0.5,
+                "motion": [0.0, 0.0, 1.0],
+                "carry": {"water": 1e-6},
+                "size": 0.008,
+            }
+        ],
+    }
     solver = WeatheringSolver(plane(), params=WeatheringParams.from_dict(cfg))
     solver.trace_pass()
     L = solver.ledger
-    assert L.escaped[0] == pytest.approx(0.0, abs=1e-12)         # all of it landed and settled
+    assert L.escaped[0] == pytest.approx(0.0, abs=1e-12)  # all of it landed and settled
     assert L.deposited[0] == pytest.approx(L.emitted[0], rel=1e-9)
     landing_z = release[1] * np.tan(np.radians(30.0))
     centroid = solver.atlas.centroid("water")
-    assert centroid[2] < landing_z - 0.01                          # settled well below the landing
-    assert centroid[1] < release[1] - 0.02                         # moved downhill (-y)
-    assert abs(centroid[0]) < 0.01                                 # straight down the slope
+    assert centroid[2] < landing_z - 0.01  # settled well below the landing
+    assert centroid[1] < release[1] - 0.02  # moved downhill (-y)
+    assert abs(centroid[0]) < 0.01  # straight down the slope
 
 
 def test_config_errors_name_key_and_range(tmp_path):
-    with pytest.raises(ConfigError, match=r"source\[0\]\.motion = \[0\.4, 0\.4, 0\.4\]: "
-                                          r"k_s \+ k_p \+ k_f = 1\.2 must be <= 1"):
-        WeatheringParams.from_dict({**RAIN, "source": [{**RAIN["source"][0], "motion": [0.4, 0.4, 0.4]}]})
-    with pytest.raises(ConfigError, match=r"tracing\.segment_length = -1\.0: out of range; "
-                                          r"allowed: float in \(0, 10\]"):
+    with pytest.raises(
+        ConfigError,
+        match=r"source\[0\]\.motion = \[0\.4, 0\.4, 0\.4\]: "
+        r"k_s \+ k_p \+ k_f = 1\.2 must be <= 1",
+    ):
+        WeatheringParams.from_dict(
+            {**RAIN, "source": [{**RAIN["source"][0], "motion": [0.4, 0.4, 0.4]}]}
+        )
+    with pytest.raises(
+        ConfigError,
+        match=r"tracing\.segment_length = -1\.0: out of range; "
+        r"allowed: float in \(0, 10\]",
+    ):
         WeatheringParams.from_dict({**RAIN, "tracing": {"segment_length": -1}})
-    with pytest.raises(ConfigError, match=r"transport\.deposit\.mud: unknown key; "
-                                          r"allowed keys here: metal, rust, water"):
+    with pytest.raises(
+        ConfigError,
+        match=r"transport\.deposit\.mud: unknown key; "
+        r"allowed keys here: metal, rust, water",
+    ):
         WeatheringParams.from_dict({**RAIN, "transport": {"deposit": {"mud": 0.1}}})
-    with pytest.raises(ConfigError, match=r"rule\[0\]\.product = 'iron': unknown choice; "
-                                          r"allowed: one of 'metal', 'rust', 'water'"):
+    with pytest.raises(
+        ConfigError,
+        match=r"rule\[0\]\.product = 'iron': unknown choice; "
+        r"allowed: one of 'metal', 'rust', 'water'",
+    ):
         WeatheringParams.from_dict({**RAIN, "rule": [{"product": "iron", "rate": 1.0}]})
     bad = tmp_path / "bad.toml"
-    bad.write_text("[atlas]\nchannels = ['water']\nresolution = 4\n[[source]]\ntype = 'point'\ncount = 1\n")
-    with pytest.raises(ConfigError, match=r"bad\.toml: atlas\.resolution = 4: out of range; "
-                                          r"allowed: int in \[16, 8192\]"):
+    bad.write_text(
+        "[atlas]\nchannels = ['water']\nresolution = 4\n[[source]]\ntype = 'point'\ncount = 1\n"
+    )
+    with pytest.raises(
+        ConfigError,
+        match=r"bad\.toml: atlas\.resolution = 4: out of range; "
+        r"allowed: int in \[16, 8192\]",
+    ):
         load_config(bad)
 
 
@@ -204,7 +280,9 @@ width = 32
 height_px = 32
 """)
     summary = weather_mesh(mesh_path, None, config, tmp_path / "out")
-    assert summary["deposits"] > 0 and summary["totals"]["moss"] > 0 and summary["totals"]["dirt"] > 0
+    assert (
+        summary["deposits"] > 0 and summary["totals"]["moss"] > 0 and summary["totals"]["dirt"] > 0
+    )
     for key in ("atlas", "weathered_colour", "normal_map", "render"):
         assert (tmp_path / "out").joinpath(summary[key].split("/")[-1]).exists()
 
@@ -212,17 +290,28 @@ height_px = 32
 def test_solver_step_reads_and_writes_state_atlas():
     from decaysim.core.body import BodyState
 
-    cfg = {"atlas": {"channels": ["water", "moss"], "resolution": 32},
-           "transport": {"deposit": {"water": 0.5}},
-           "source": [{"type": "point", "position": [0.0, 0.0, 0.3], "count": 50, "velocity": "fixed",
-                       "direction": [0, 0, -1], "motion": [0.0, 0.5, 0.5], "carry": {"water": 1e-6}}],
-           "rule": [{"product": "moss", "rate": 1e-3, "requires": ["water"]}]}
+    cfg = {
+        "atlas": {"channels": ["water", "moss"], "resolution": 32},
+        "transport": {"deposit": {"water": 0.5}},
+        "source": [
+            {
+                "type": "point",
+                "position": [0.0, 0.0, 0.3],
+                "count": 50,
+                "velocity": "fixed",
+                "direction": [0, 0, -1],
+                "motion": [0.0, 0.5, 0.5],
+                "carry": {"water": 1e-6},
+            }
+        ],
+        "rule": [{"product": "moss", "rate": 1e-3, "requires": ["water"]}],
+    }
     solver = WeatheringSolver(plane(), params=WeatheringParams.from_dict(cfg))
     state = BodyState()
     solver.step(state, 60.0)
     assert set(state.atlas_material) == {"water", "moss"}
     assert state.atlas_material["moss"].shape == (32, 32) and state.atlas_material["moss"].sum() > 0
-    state.atlas_material["water"][:] = 0.0                      # the state is the source of truth
+    state.atlas_material["water"][:] = 0.0  # the state is the source of truth
     deposited = solver.ledger.deposited[0]
     solver.step(state, 0.0)
     added = solver.ledger.deposited[0] - deposited
@@ -243,18 +332,40 @@ def test_deposit_relief_tilts_the_shading_normal():
     flat[..., 2] = 1.0
     sloped = np.zeros((R, R, 3))
     sloped[..., 0], sloped[..., 2] = np.sin(0.6), np.cos(0.6)
-    maps = {"albedo": np.full((R, R, 3), 0.5), "deposit": np.full((R, R, 3), 0.4),
-            "coverage": np.full((R, R), 0.7), "wetness": np.zeros((R, R))}
+    maps = {
+        "albedo": np.full((R, R, 3), 0.5),
+        "deposit": np.full((R, R, 3), 0.4),
+        "coverage": np.full((R, R), 0.7),
+        "wetness": np.zeros((R, R)),
+    }
 
     def render(bsdf):
-        scene = mi.load_dict({
-            "type": "scene", "integrator": {"type": "direct"},
-            "sensor": {"type": "perspective", "fov": 30,
-                       "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 1.2], target=[0, 0, 0], up=[0, 1, 0]),
-                       "film": {"type": "hdrfilm", "width": 24, "height": 24, "rfilter": {"type": "box"}},
-                       "sampler": {"type": "independent", "sample_count": 16}},
-            "light": {"type": "directional", "direction": [0.6, 0.0, -0.8], "irradiance": {"type": "rgb", "value": 3.0}},
-            "surface": surface_mesh(surface, bsdf, name="surface")})
+        scene = mi.load_dict(
+            {
+                "type": "scene",
+                "integrator": {"type": "direct"},
+                "sensor": {
+                    "type": "perspective",
+                    "fov": 30,
+                    "to_world": mi.ScalarTransform4f().look_at(
+                        origin=[0, 0, 1.2], target=[0, 0, 0], up=[0, 1, 0]
+                    ),
+                    "film": {
+                        "type": "hdrfilm",
+                        "width": 24,
+                        "height": 24,
+                        "rfilter": {"type": "box"},
+                    },
+                    "sampler": {"type": "independent", "sample_count": 16},
+                },
+                "light": {
+                    "type": "directional",
+                    "direction": [0.6, 0.0, -0.8],
+                    "irradiance": {"type": "rgb", "value": 3.0},
+                },
+                "surface": surface_mesh(surface, bsdf=bsdf, name="surface"),
+            }
+        )
         return np.asarray(mi.render(scene, seed=0))
 
     with_flat = weathered_bsdf({**maps, "normal": flat}, base="dielectric")
@@ -269,14 +380,26 @@ def test_tracing_follows_the_deformed_skin():
     """Moving the skin (``state.skin_vertex_position``) moves contacts and deposits with it."""
     from decaysim.core.body import BodyState
 
-    offset = np.array([0.053, 0.0, -0.05])                      # [m], off the grid lines
-    cfg = {"atlas": {"channels": ["water"], "resolution": 128},
-           "transport": {"deposit": {"water": 0.02}},
-           "surface": {"delta": [0.0, 0.4, 0.001]},
-           "tracing": {"segment_length": 0.004, "max_steps": 200},
-           "source": [{"type": "point", "position": [0.0, 0.05, 0.3], "count": 200, "velocity": "fixed",
-                       "direction": [0, 0, -1], "speed": 0.5, "motion": [0.0, 0.0, 1.0],
-                       "carry": {"water": 1e-6}, "size": 0.008}]}
+    offset = np.array([0.053, 0.0, -0.05])  # [m], off the grid lines
+    cfg = {
+        "atlas": {"channels": ["water"], "resolution": 128},
+        "transport": {"deposit": {"water": 0.02}},
+        "surface": {"delta": [0.0, 0.4, 0.001]},
+        "tracing": {"segment_length": 0.004, "max_steps": 200},
+        "source": [
+            {
+                "type": "point",
+                "position": [0.0, 0.05, 0.3],
+                "count": 200,
+                "velocity": "fixed",
+                "direction": [0, 0, -1],
+                "speed": 0.5,
+                "motion": [0.0, 0.0, 1.0],
+                "carry": {"water": 1e-6},
+                "size": 0.008,
+            }
+        ],
+    }
     surface = plane()
     centroids, contacts = [], []
     for shift in (np.zeros(3), offset):
@@ -284,14 +407,19 @@ def test_tracing_follows_the_deformed_skin():
         scene = solver.tracer.scene
         state = BodyState(skin_vertex_position=surface.vertices + shift)
         solver.step(state, 0.0)
-        assert solver.tracer.scene is scene                      # vertices moved, scene kept
-        centroids.append(solver.atlas.centroid("water"))         # rest-skin (material) coordinates
+        assert solver.tracer.scene is scene  # vertices moved, scene kept
+        centroids.append(solver.atlas.centroid("water"))  # rest-skin (material) coordinates
         flowing = []
-        solver.trace_pass(on_step=lambda s, g: flowing.append(g.p[g.state == FLOW]))
+        solver.trace_pass(
+            on_step=lambda s, g, flowing=flowing: flowing.append(g.p[g.state == FLOW])
+        )
         contacts.append(np.concatenate(flowing))
     # the particles land where the moved plane is: x - dx on the rest skin
     assert centroids[1][0] == pytest.approx(centroids[0][0] - offset[0], abs=0.01)
     # flowing particles lie on the moved plane z = y tan(30 deg) + dz
     for shift, p in zip((np.zeros(3), offset), contacts):
         assert len(p) > 100
-        assert np.abs(p[:, 2] - (p[:, 1] - shift[1]) * np.tan(np.radians(30.0)) - shift[2]).max() < 1e-3
+        assert (
+            np.abs(p[:, 2] - (p[:, 1] - shift[1]) * np.tan(np.radians(30.0)) - shift[2]).max()
+            < 1e-3
+        )

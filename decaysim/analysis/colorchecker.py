@@ -28,17 +28,23 @@ def linear_srgb_to_lab(rgb) -> np.ndarray:
     import colour
 
     white = colour.CCS_ILLUMINANTS["CIE 1931 2 Degree Standard Observer"]["D65"]
-    xyz = colour.RGB_to_XYZ(np.asarray(rgb, float), "sRGB", illuminant=white,
-                            chromatic_adaptation_transform=None, apply_cctf_decoding=False)
+    xyz = colour.RGB_to_XYZ(
+        np.asarray(rgb, float),
+        "sRGB",
+        illuminant=white,
+        chromatic_adaptation_transform=None,
+        apply_cctf_decoding=False,
+    )
     return colour.XYZ_to_Lab(xyz, white)
 
 
-def render_plates(bsdfs: list[dict], spp: int = 64, patch_pixels: int = PATCH_PIXELS,
-                  seed: int = 0) -> np.ndarray:
+def render_plates(
+    bsdfs: list[dict], *, spp: int = 64, patch_pixels: int = PATCH_PIXELS, seed: int = 0
+) -> np.ndarray:
     """Mean linear sRGB [1] (N, 3) of N <= 24 flat plates with BSDF dicts ``bsdfs`` under D65.
 
-    Uses the active Mitsuba variant (set it with :func:`decaysim.core.backend.mitsuba` first). Plates
-    are unit squares [scene units] facing the camera in a 6 x 4 grid, lit by a uniform
+    Uses the active Mitsuba variant (set it with :func:`decaysim.core.backend.mitsuba` first).
+    Plates are unit squares [scene units] facing the camera in a 6 x 4 grid, lit by a uniform
     environment of unit D65 radiance (a white Lambertian plate renders as ``(1, 1, 1)``).
     ``spp`` [samples/pixel]; pixels within :data:`MARGIN_PIXELS` of a patch edge are skipped.
     """
@@ -47,33 +53,55 @@ def render_plates(bsdfs: list[dict], spp: int = 64, patch_pixels: int = PATCH_PI
     cols, rows = GRID
     if len(bsdfs) > cols * rows:
         raise ValueError(f"at most {cols * rows} plates, got {len(bsdfs)}")
-    scene = {"type": "scene", "integrator": {"type": "direct"},
-             "light": {"type": "constant", "radiance": {"type": "d65"} if mi.is_spectral
-                       else {"type": "rgb", "value": [1.0, 1.0, 1.0]}},
-             "sensor": {"type": "orthographic",
-                        "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 5],
-                                                                   target=[0, 0, 0], up=[0, 1, 0])
-                        # the orthographic view spans x in [-1, 1], y by the film aspect ratio
-                        @ mi.ScalarTransform4f().scale([cols / 2, cols / 2, 1]),
-                        "film": {"type": "hdrfilm", "width": cols * patch_pixels,
-                                 "height": rows * patch_pixels, "rfilter": {"type": "box"}},
-                        "sampler": {"type": "independent", "sample_count": spp, "seed": seed}}}
+    scene = {
+        "type": "scene",
+        "integrator": {"type": "direct"},
+        "light": {
+            "type": "constant",
+            "radiance": {"type": "d65"}
+            if mi.is_spectral
+            else {"type": "rgb", "value": [1.0, 1.0, 1.0]},
+        },
+        "sensor": {
+            "type": "orthographic",
+            "to_world": mi.ScalarTransform4f().look_at(
+                origin=[0, 0, 5], target=[0, 0, 0], up=[0, 1, 0]
+            )
+            # the orthographic view spans x in [-1, 1], y by the film aspect ratio
+            @ mi.ScalarTransform4f().scale([cols / 2, cols / 2, 1]),
+            "film": {
+                "type": "hdrfilm",
+                "width": cols * patch_pixels,
+                "height": rows * patch_pixels,
+                "rfilter": {"type": "box"},
+            },
+            "sampler": {"type": "independent", "sample_count": spp, "seed": seed},
+        },
+    }
     for k, bsdf in enumerate(bsdfs):
         row, col = divmod(k, cols)
         centre = [col + 0.5 - cols / 2, rows / 2 - row - 0.5, 0.0]
-        scene[f"plate{k:02d}"] = {"type": "rectangle", "bsdf": bsdf,
-                                  "to_world": mi.ScalarTransform4f().translate(centre)
-                                  @ mi.ScalarTransform4f().scale(0.5)}
+        scene[f"plate{k:02d}"] = {
+            "type": "rectangle",
+            "bsdf": bsdf,
+            "to_world": mi.ScalarTransform4f().translate(centre)
+            @ mi.ScalarTransform4f().scale(0.5),
+        }
     image = np.array(mi.render(mi.load_dict(scene)))[..., :3]
     # Seen from +z with up = +y: image row 0 is the top row (+y), column 0 the left (-x).
     tiles = image.reshape(rows, patch_pixels, cols, patch_pixels, 3)
-    inner = tiles[:, MARGIN_PIXELS:patch_pixels - MARGIN_PIXELS, :,
-                  MARGIN_PIXELS:patch_pixels - MARGIN_PIXELS]
-    return inner.mean(axis=(1, 3)).reshape(cols * rows, 3)[:len(bsdfs)]
+    inner = tiles[
+        :,
+        MARGIN_PIXELS : patch_pixels - MARGIN_PIXELS,
+        :,
+        MARGIN_PIXELS : patch_pixels - MARGIN_PIXELS,
+    ]
+    return inner.mean(axis=(1, 3)).reshape(cols * rows, 3)[: len(bsdfs)]
 
 
 def reference_lab() -> tuple[list[str], np.ndarray]:
-    """Patch names and reference L*a*b* [1] (24, 3) of the Ohta spectra under D65 (colour-science)."""
+    """Patch names and reference L*a*b* [1] (24, 3) of the Ohta spectra under D65
+    (colour-science)."""
     import colour
 
     sds = colour.SDS_COLOURCHECKERS[CHECKER]
@@ -97,15 +125,26 @@ def validate_colorchecker(spp: int = 64, patch_pixels: int = PATCH_PIXELS) -> di
     mitsuba("llvm_ad_spectral")
     try:
         sds = colour.SDS_COLOURCHECKERS[CHECKER]
-        bsdfs = [{"type": "diffuse", "reflectance": {
-            "type": "regular", "wavelength_min": float(sd.shape.start),
-            "wavelength_max": float(sd.shape.end),
-            "values": ", ".join(f"{v:.6f}" for v in sd.values)}} for sd in sds.values()]
+        bsdfs = [
+            {
+                "type": "diffuse",
+                "reflectance": {
+                    "type": "regular",
+                    "wavelength_min": float(sd.shape.start),
+                    "wavelength_max": float(sd.shape.end),
+                    "values": ", ".join(f"{v:.6f}" for v in sd.values),
+                },
+            }
+            for sd in sds.values()
+        ]
         rgb = render_plates(bsdfs, spp=spp, patch_pixels=patch_pixels)
     finally:
         if previous is not None:
             mitsuba(previous)
     names, lab_ref = reference_lab()
     de = colour.delta_E(linear_srgb_to_lab(rgb), lab_ref, method="CIE 2000")
-    return {"mean_de00": float(de.mean()), "max_de00": float(de.max()),
-            "patches": dict(zip(names, map(float, de)))}
+    return {
+        "mean_de00": float(de.mean()),
+        "max_de00": float(de.max()),
+        "patches": dict(zip(names, map(float, de))),
+    }

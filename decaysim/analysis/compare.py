@@ -53,6 +53,7 @@ HEATMAP_MAX_DE00 = 10.0
 ASPECT_TOLERANCE = 0.01
 """Relative aspect-ratio difference up to which a render (or mask) is resampled to the photo."""
 
+
 def _read_native(path):
     """Pixels of an image file as (H, W, C) float32 (integer formats scaled to [0, 1]) and the
     OpenImageIO base type of the stored values."""
@@ -129,8 +130,9 @@ def reference_colorchecker() -> tuple[list[str], np.ndarray]:
 
     chart = colour.CCS_COLOURCHECKERS[COLORCHECKER]
     xyY = np.array(list(chart.data.values()))
-    rgb = colour.XYZ_to_RGB(colour.xyY_to_XYZ(xyY), "sRGB", chart.illuminant,
-                            chromatic_adaptation_transform="CAT02")
+    rgb = colour.XYZ_to_RGB(
+        colour.xyY_to_XYZ(xyY), "sRGB", chart.illuminant, chromatic_adaptation_transform="CAT02"
+    )
     return list(chart.data.keys()), rgb
 
 
@@ -150,7 +152,8 @@ def delta_e00(lab_a: np.ndarray, lab_b: np.ndarray) -> np.ndarray:
 
 
 def detect_colorchecker(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, int] | None:
-    """Find a ColorChecker Classic in a [linear sRGB] image (colour-checker-detection, segmentation).
+    """Find a ColorChecker Classic in a [linear sRGB] image (colour-checker-detection,
+    segmentation).
 
     Returns ``(swatches, quadrilateral, count)``: the (24, 3) mean [linear sRGB] of each patch in
     the chart's reading order, the (4, 2) corners of the chart in image pixels (x right, y down)
@@ -188,35 +191,51 @@ def fit_correction(measured: np.ndarray, reference: np.ndarray, method: str):
     kwargs = CORRECTION_METHODS[method]
 
     def correct(rgb):
-        return colour.colour_correction(rgb, measured[train], reference[train], method=method, **kwargs)
+        return colour.colour_correction(
+            rgb, measured[train], reference[train], method=method, **kwargs
+        )
 
     error = delta_e00(rgb_to_lab(correct(measured)), rgb_to_lab(reference))
-    scores = {"training_dE00_mean": float(error[train].mean()),
-              "held_out_dE00_mean": float(error[~train].mean()),
-              "held_out_dE00_max": float(error[~train].max())}
+    scores = {
+        "training_dE00_mean": float(error[train].mean()),
+        "held_out_dE00_mean": float(error[~train].mean()),
+        "held_out_dE00_max": float(error[~train].max()),
+    }
     return correct, scores
 
 
 def _resample_to(image: np.ndarray, shape: tuple[int, int], path, order: int) -> np.ndarray:
-    """Resample ``image`` to ``shape`` (order 1: bilinear, 0: nearest) if the aspect ratios agree."""
+    """Resample ``image`` to ``shape`` (order 1: bilinear, 0: nearest) if the aspect ratios
+    agree."""
     from scipy.ndimage import zoom
 
     (h, w), (H, W) = image.shape[:2], shape
     if abs((w / h) / (W / H) - 1) > ASPECT_TOLERANCE:
-        raise ValueError(f"{path}: size {w}x{h} does not match the photograph's {W}x{H} "
-                         f"(aspect ratios differ by more than {ASPECT_TOLERANCE:.0%})")
+        raise ValueError(
+            f"{path}: size {w}x{h} does not match the photograph's {W}x{H} "
+            f"(aspect ratios differ by more than {ASPECT_TOLERANCE:.0%})"
+        )
     factors = (H / h, W / w) + (1,) * (image.ndim - 2)
     return zoom(image, factors, order=order, grid_mode=True, mode="nearest")
 
 
 def _stats(values: np.ndarray) -> dict:
-    return {"dE00_mean": float(values.mean()), "dE00_median": float(np.median(values)),
-            "dE00_p95": float(np.percentile(values, 95))}
+    return {
+        "dE00_mean": float(values.mean()),
+        "dE00_median": float(np.median(values)),
+        "dE00_p95": float(np.percentile(values, 95)),
+    }
 
 
-def region_statistics(dE: np.ndarray, rgb_photo: np.ndarray, rgb_render: np.ndarray,
-                      lab_photo: np.ndarray, lab_render: np.ndarray, labels: np.ndarray,
-                      match_threshold: float = MATCH_THRESHOLD_DE00) -> dict:
+def region_statistics(
+    dE: np.ndarray,
+    rgb_photo: np.ndarray,
+    rgb_render: np.ndarray,
+    lab_photo: np.ndarray,
+    lab_render: np.ndarray,
+    labels: np.ndarray,
+    match_threshold: float = MATCH_THRESHOLD_DE00,
+) -> dict:
     """CIEDE2000 statistics and mean colours of each label (> 0) of ``labels``.
 
     Per region: pixel count, dE00 mean / median / 95th percentile, whether the mean is at most
@@ -266,8 +285,13 @@ def _write_heatmap(path, dE: np.ndarray, inside: np.ndarray) -> None:
     h, w = dE.shape
     fig = Figure(figsize=(7, 7 * h / w + 0.3), layout="constrained")
     ax = fig.add_subplot()
-    image = ax.imshow(np.where(inside, dE, np.nan), cmap="magma", vmin=0,
-                      vmax=HEATMAP_MAX_DE00, interpolation="nearest")
+    image = ax.imshow(
+        np.where(inside, dE, np.nan),
+        cmap="magma",
+        vmin=0,
+        vmax=HEATMAP_MAX_DE00,
+        interpolation="nearest",
+    )
     fig.colorbar(image, ax=ax, extend="max", label="CIEDE2000 (photo vs render)")
     ax.set_axis_off()
     fig.savefig(path, dpi=150)
@@ -280,7 +304,9 @@ def _write_chromaticity(path, regions: dict) -> None:
 
     fig = Figure(figsize=(11, 5.5), layout="constrained")
     ax_xy, ax_ab = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
-    plot_chromaticity_diagram_CIE1931(axes=ax_xy, show=False, title="CIE 1931 xy of the region means")
+    plot_chromaticity_diagram_CIE1931(
+        axes=ax_xy, show=False, title="CIE 1931 xy of the region means"
+    )
     for ax, key, index in ((ax_xy, "xy", slice(0, 2)), (ax_ab, "Lab_mean", slice(1, 3))):
         for label, region in regions.items():
             photo, render = region[f"photo_{key}"][index], region[f"render_{key}"][index]
@@ -291,15 +317,24 @@ def _write_chromaticity(path, regions: dict) -> None:
         ax.plot([], [], "o", mfc="white", mec="black", label="photo")
         ax.plot([], [], "s", color="black", label="render")
         ax.legend(loc="upper right")
-    ax_ab.set(xlabel="a*", ylabel="b*", title="CIE Lab (D65) a*b* of the region means", aspect="equal")
+    ax_ab.set(
+        xlabel="a*", ylabel="b*", title="CIE Lab (D65) a*b* of the region means", aspect="equal"
+    )
     ax_ab.margins(0.3)
     ax_ab.grid(alpha=0.3)
     fig.savefig(path, dpi=120)
 
 
-def compare_images(photo_path, render_path, mask_path=None, colorchecker: str = "auto",
-                   out_dir="compare", correction: str = "Finlayson 2015",
-                   match_threshold: float = MATCH_THRESHOLD_DE00) -> dict:
+def compare_images(
+    photo_path,
+    render_path,
+    *,
+    mask_path=None,
+    colorchecker: str = "auto",
+    out_dir="compare",
+    correction: str = "Finlayson 2015",
+    match_threshold: float = MATCH_THRESHOLD_DE00,
+) -> dict:
     """Compare a photograph with a render in [CIE Lab D65] and write pictures and a JSON report.
 
     ``photo_path`` / ``render_path``: image files read by :func:`read_linear_rgb`. The render is
@@ -315,9 +350,9 @@ def compare_images(photo_path, render_path, mask_path=None, colorchecker: str = 
 
     Writes to ``out_dir``: ``report.json`` (the returned dict), ``side_by_side.png``,
     ``dE00_heatmap.png`` (fixed scale 0..:data:`HEATMAP_MAX_DE00`), ``chromaticity.png`` (CIE
-    1931 xy and a*b* of the region means), ``dE00.exr`` (per-pixel CIEDE2000, channel ``Y``, 0 outside
-    the mask) and ``photo_linear.exr`` (the compared, possibly corrected, photograph in [linear
-    sRGB], channels R, G, B).
+    1931 xy and a*b* of the region means), ``dE00.exr`` (per-pixel CIEDE2000, channel ``Y``, 0
+    outside the mask) and ``photo_linear.exr`` (the compared, possibly corrected, photograph in
+    [linear sRGB], channels R, G, B).
 
     Report keys: ``photo``, ``render``, ``mask`` (paths), ``size`` ([height, width] px),
     ``notes`` (list of str), ``colorchecker`` (``None`` or ``{"reference", "method",
@@ -332,14 +367,18 @@ def compare_images(photo_path, render_path, mask_path=None, colorchecker: str = 
     if colorchecker not in ("auto", "off"):
         raise ValueError(f"colorchecker must be 'auto' or 'off', not {colorchecker!r}")
     if correction not in CORRECTION_METHODS:
-        raise ValueError(f"correction must be one of {sorted(CORRECTION_METHODS)}, not {correction!r}")
+        raise ValueError(
+            f"correction must be one of {sorted(CORRECTION_METHODS)}, not {correction!r}"
+        )
     photo = read_linear_rgb(photo_path)
     render = read_linear_rgb(render_path)
     shape = photo.shape[:2]
     notes = []
     if render.shape[:2] != shape:
-        notes.append(f"render resampled (bilinear) from {render.shape[1]}x{render.shape[0]} to the "
-                     f"photograph's {shape[1]}x{shape[0]} px")
+        notes.append(
+            f"render resampled (bilinear) from {render.shape[1]}x{render.shape[0]} to the "
+            f"photograph's {shape[1]}x{shape[0]} px"
+        )
         render = _resample_to(render, shape, render_path, order=1)
     if mask_path is None:
         labels = np.ones(shape, np.int64)
@@ -366,11 +405,15 @@ def compare_images(photo_path, render_path, mask_path=None, colorchecker: str = 
                 if method == correction:
                     photo = correct(photo)
             uncorrected = delta_e00(rgb_to_lab(swatches), rgb_to_lab(reference))[HELD_OUT]
-            report_checker = {"reference": COLORCHECKER, "method": correction, "charts_found": count,
-                              "quadrilateral_px": corners.tolist(),
-                              "held_out_patches": names[HELD_OUT],
-                              "held_out_dE00_uncorrected_mean": float(uncorrected.mean()),
-                              "methods": methods}
+            report_checker = {
+                "reference": COLORCHECKER,
+                "method": correction,
+                "charts_found": count,
+                "quadrilateral_px": corners.tolist(),
+                "held_out_patches": names[HELD_OUT],
+                "held_out_dE00_uncorrected_mean": float(uncorrected.mean()),
+                "methods": methods,
+            }
 
     lab_photo, lab_render = rgb_to_lab(photo), rgb_to_lab(render)
     dE = delta_e00(lab_photo, lab_render)
@@ -381,8 +424,17 @@ def compare_images(photo_path, render_path, mask_path=None, colorchecker: str = 
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    files = {name: str(out / name) for name in ("report.json", "side_by_side.png", "dE00_heatmap.png",
-                                               "chromaticity.png", "dE00.exr", "photo_linear.exr")}
+    files = {
+        name: str(out / name)
+        for name in (
+            "report.json",
+            "side_by_side.png",
+            "dE00_heatmap.png",
+            "chromaticity.png",
+            "dE00.exr",
+            "photo_linear.exr",
+        )
+    }
     panels = [("photo (corrected)" if report_checker else "photo", photo), ("render", render)]
     if report_checker:
         panels.insert(0, ("photo (as captured)", photo_as_captured))
@@ -392,9 +444,17 @@ def compare_images(photo_path, render_path, mask_path=None, colorchecker: str = 
     write_exr(files["dE00.exr"], {"Y": np.where(inside, dE, 0.0)})
     write_exr(files["photo_linear.exr"], {c: photo[..., i] for i, c in enumerate("RGB")})
 
-    report = {"photo": os.fspath(photo_path), "render": os.fspath(render_path),
-              "mask": None if mask_path is None else os.fspath(mask_path), "size": list(shape),
-              "notes": notes, "colorchecker": report_checker, "overall": overall,
-              "match_threshold_dE00": match_threshold, "regions": regions, "files": files}
+    report = {
+        "photo": os.fspath(photo_path),
+        "render": os.fspath(render_path),
+        "mask": None if mask_path is None else os.fspath(mask_path),
+        "size": list(shape),
+        "notes": notes,
+        "colorchecker": report_checker,
+        "overall": overall,
+        "match_threshold_dE00": match_threshold,
+        "regions": regions,
+        "files": files,
+    }
     Path(files["report.json"]).write_text(json.dumps(report, indent=2))
     return report

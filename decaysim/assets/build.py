@@ -57,23 +57,29 @@ class LayeredAsset:
 
 @dataclass(frozen=True)
 class _Preset:
-    skin_edge: float      # [m] target skin edge length
-    bone_edge: float      # [m] target bone edge length
-    tet_edge: float       # [m]
-    tet_envelope: float   # [m]
+    skin_edge: float  # [m] target skin edge length
+    bone_edge: float  # [m] target bone edge length
+    tet_edge: float  # [m]
+    tet_envelope: float  # [m]
 
 
 # skin_edge is the marching-cubes grid spacing; relaxed meshes have mean edges ~7 % shorter
 _PRESETS = {
-    "arm": {"test": _Preset(0.0075, 0.005, 0.020, 0.0006),
-            "preview": _Preset(0.0055, 0.004, 0.013, 0.0004),
-            "thesis": _Preset(0.0040, 0.003, 0.0054, 0.0003)},
-    "head": {"test": _Preset(0.0075, 0.007, 0.022, 0.0006),
-             "preview": _Preset(0.0055, 0.0055, 0.015, 0.0004),
-             "thesis": _Preset(0.0045, 0.0045, 0.010, 0.0003)},
-    "prop": {"test": _Preset(0.013, 0.0, 0.025, 0.001),
-             "preview": _Preset(0.0095, 0.0, 0.018, 0.0007),
-             "thesis": _Preset(0.007, 0.0, 0.012, 0.0005)},
+    "arm": {
+        "test": _Preset(0.0075, 0.005, 0.020, 0.0006),
+        "preview": _Preset(0.0055, 0.004, 0.013, 0.0004),
+        "thesis": _Preset(0.0040, 0.003, 0.0054, 0.0003),
+    },
+    "head": {
+        "test": _Preset(0.0075, 0.007, 0.022, 0.0006),
+        "preview": _Preset(0.0055, 0.0055, 0.015, 0.0004),
+        "thesis": _Preset(0.0045, 0.0045, 0.010, 0.0003),
+    },
+    "prop": {
+        "test": _Preset(0.013, 0.0, 0.025, 0.001),
+        "preview": _Preset(0.0095, 0.0, 0.018, 0.0007),
+        "thesis": _Preset(0.007, 0.0, 0.012, 0.0005),
+    },
 }
 
 FLESH_MARGIN = 0.003
@@ -106,13 +112,16 @@ def _grid(lo, hi, spacing: float) -> np.ndarray:
     return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
 
 
-_BOXES = {"arm": ([-0.02, -0.10, -0.08], [0.50, 0.14, 0.06]),
-          "head": ([-0.12, -0.14, -0.23], [0.12, 0.15, 0.16]),
-          "prop": ([-0.16, -0.16, -0.01], [0.16, 0.16, 0.66])}
+_BOXES = {
+    "arm": ([-0.02, -0.10, -0.08], [0.50, 0.14, 0.06]),
+    "head": ([-0.12, -0.14, -0.23], [0.12, 0.15, 0.16]),
+    "prop": ([-0.16, -0.16, -0.01], [0.16, 0.16, 0.66]),
+}
 
 
-def build_asset(name: str, preset: str = "test", seed: int = 0,
-                resolution: float | None = None) -> LayeredAsset:
+def build_asset(
+    name: str, preset: str = "test", *, seed: int = 0, resolution: float | None = None
+) -> LayeredAsset:
     """Build a procedural asset.
 
     Args:
@@ -137,7 +146,9 @@ def build_asset(name: str, preset: str = "test", seed: int = 0,
     lo, hi = _bounds(skin_sdf, _grid(*_BOXES[name], 0.01), 0.01)
     skin = mesh_sdf(skin_sdf, lo, hi, skin_edge, name=f"{name}_skin")
     scale = None if density is None else density(skin.vertices[skin.faces].mean(axis=1))
-    skin.uvs, skin.uv_faces, face_chart = build_atlas(skin.vertices, skin.faces, scale)
+    skin.uvs, skin.uv_faces, face_chart = build_atlas(
+        skin.vertices, skin.faces, density_scale=scale
+    )
     bones = []
     pad = 0.004
     flesh_points = _grid(lo, hi, pad)
@@ -145,12 +156,20 @@ def build_asset(name: str, preset: str = "test", seed: int = 0,
     for part in bone_parts:
         blo, bhi = _bounds(part.sdf, flesh_points, pad)
         spacing = min(bone_edge, ((bhi - blo).min() - 2 * pad) / BONE_CELLS_ACROSS)
-        bones.append(mesh_sdf(_clip_to_flesh(part.sdf, skin_sdf), blo, bhi,
-                              spacing, name=part.name))
+        bones.append(
+            mesh_sdf(_clip_to_flesh(part.sdf, skin_sdf), blo, bhi, spacing, name=part.name)
+        )
     bone_sdf = None
     if bone_parts:
         clipped_all = [_clip_to_flesh(part.sdf, skin_sdf) for part in bone_parts]
         bone_sdf = smooth_union(clipped_all, 0.0)
-    return LayeredAsset(name=name, skin=skin, bones=bones, tet_edge_length=cfg.tet_edge,
-                        tet_envelope=cfg.tet_envelope, skin_sdf=skin_sdf, bone_sdf=bone_sdf,
-                        face_chart=face_chart)
+    return LayeredAsset(
+        name=name,
+        skin=skin,
+        bones=bones,
+        tet_edge_length=cfg.tet_edge,
+        tet_envelope=cfg.tet_envelope,
+        skin_sdf=skin_sdf,
+        bone_sdf=bone_sdf,
+        face_chart=face_chart,
+    )

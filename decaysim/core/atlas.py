@@ -1,11 +1,13 @@
-"""Material atlas: named material channels stored as surface densities in a UV texture (F17 4.2, 4.3).
+"""Material atlas: named material channels stored as surface densities in a UV texture
+(F17 4.2, 4.3).
 
 Each texel of a ``resolution`` x ``resolution`` texture over the surface's UV layout holds, per
 channel, an amount of material per unit world area [kg/m^2] (any consistent mass unit works).
-Image row 0 is the top of the texture (``v = 1``), as in :class:`decaysim.core.body.TextureOperator`.
-A texel belongs to the single UV triangle that contains its centre (``texel_face``); texels in the
-gutters between charts belong to no face and never hold material, so the world-space integral
-``sum(m * texel_area)`` of a channel is exactly the amount on the surface.
+Image row 0 is the top of the texture (``v = 1``), as in
+:class:`decaysim.core.body.TextureOperator`. A texel belongs to the single UV triangle that contains
+its centre (``texel_face``); texels in the gutters between charts belong to no face and never hold
+material, so the world-space integral ``sum(m * texel_area)`` of a channel is exactly the amount on
+the surface.
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ class MaterialAtlas:
     nearest_covered: np.ndarray
 
     @classmethod
-    def for_surface(cls, surface: SurfaceMesh, channels, resolution: int) -> "MaterialAtlas":
+    def for_surface(cls, surface: SurfaceMesh, channels, resolution: int) -> MaterialAtlas:
         """An empty atlas over ``surface``'s UV layout (the surface must have UVs)."""
         if not surface.has_uv:
             raise ValueError(f"{surface.name}: the mesh has no UVs; a material atlas needs them")
@@ -65,15 +67,24 @@ class MaterialAtlas:
         position[texel] = np.einsum("kc,kcd->kd", bary, surface.vertices[surface.faces[face]])
         covered = (texel_face >= 0).reshape(R, R)
         _, (ii, jj) = ndimage.distance_transform_edt(~covered, return_indices=True)
-        return cls(channels, R, np.zeros((len(channels), R, R)), texel_face.reshape(R, R),
-                   area.reshape(R, R), position.reshape(R, R, 3), (ii * R + jj).ravel())
+        return cls(
+            channels,
+            R,
+            np.zeros((len(channels), R, R)),
+            texel_face.reshape(R, R),
+            area.reshape(R, R),
+            position.reshape(R, R, 3),
+            (ii * R + jj).ravel(),
+        )
 
     # ---------------------------------------------------------------- channels
     def index(self, name: str) -> int:
         try:
             return self.channels.index(name)
         except ValueError:
-            raise ValueError(f"unknown atlas channel {name!r}; channels: {', '.join(self.channels)}") from None
+            raise ValueError(
+                f"unknown atlas channel {name!r}; channels: {', '.join(self.channels)}"
+            ) from None
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.data[self.index(name)]
@@ -100,7 +111,8 @@ class MaterialAtlas:
 
     # ---------------------------------------------------------------- texel lookup
     def texel_at(self, uv: np.ndarray) -> np.ndarray:
-        """(k,) flat texel index containing UV points (k, 2), snapped into the nearest chart texel."""
+        """(k,) flat texel index containing UV points (k, 2), snapped into the nearest chart
+        texel."""
         R = self.resolution
         col = np.clip(np.floor(uv[:, 0] * R), 0, R - 1).astype(np.int64)
         row = np.clip(np.floor((1.0 - uv[:, 1]) * R), 0, R - 1).astype(np.int64)
@@ -130,6 +142,8 @@ class MaterialAtlas:
         for name, values in channels.items():
             values = np.asarray(values, dtype=np.float64)
             if values.shape != self.texel_face.shape:
-                raise ValueError(f"atlas channel {name!r} has shape {values.shape}, expected "
-                                 f"{self.texel_face.shape}")
+                raise ValueError(
+                    f"atlas channel {name!r} has shape {values.shape}, expected "
+                    f"{self.texel_face.shape}"
+                )
             self[name][...] = values

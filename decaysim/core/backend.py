@@ -14,18 +14,26 @@ import sys
 
 DEFAULT_VARIANT = "llvm_ad_rgb"
 SUPPORTED_LLVM_MAJORS = (19, 18, 17, 16)
-_LIB_DIRS = ("/usr/lib/x86_64-linux-gnu", "/usr/lib/aarch64-linux-gnu", "/usr/lib64", "/usr/lib",
-             "/usr/local/lib")
+_LIB_DIRS = (
+    "/usr/lib/x86_64-linux-gnu",
+    "/usr/lib/aarch64-linux-gnu",
+    "/usr/lib64",
+    "/usr/lib",
+    "/usr/local/lib",
+)
 # Glob patterns tried for each major version (``{major}`` is substituted), in order.
 LLVM_SEARCH_PATTERNS = tuple(
-    f"{d}/{name}" for d in _LIB_DIRS for name in ("libLLVM-{major}.so", "libLLVM-{major}*.so*",
-                                                   "libLLVM.so.{major}*")
+    f"{d}/{name}"
+    for d in _LIB_DIRS
+    for name in ("libLLVM-{major}.so", "libLLVM-{major}*.so*", "libLLVM.so.{major}*")
 ) + ("/usr/lib/llvm-{major}/lib/libLLVM*.so*", "/opt/homebrew/opt/llvm@{major}/lib/libLLVM*.dylib")
 # Modules under decaysim.mitsuba_plugins that register Mitsuba plugins on import.
-PLUGIN_MODULES: tuple[str, ...] = ("decaysim.mitsuba_plugins.skin_bsdf",
-                                   "decaysim.mitsuba_plugins.epidermis",
-                                   "decaysim.mitsuba_plugins.weathered_bsdf",
-                                   "decaysim.mitsuba_plugins.skin_medium")
+PLUGIN_MODULES: tuple[str, ...] = (
+    "decaysim.mitsuba_plugins.skin_bsdf",
+    "decaysim.mitsuba_plugins.epidermis",
+    "decaysim.mitsuba_plugins.weathered_bsdf",
+    "decaysim.mitsuba_plugins.skin_medium",
+)
 
 
 class LLVMNotFoundError(RuntimeError):
@@ -44,7 +52,8 @@ def find_libllvm(patterns: tuple[str, ...] = LLVM_SEARCH_PATTERNS) -> str:
             return configured
         raise LLVMNotFoundError(
             f"DRJIT_LIBLLVM_PATH={configured!r} does not exist; unset it or point it at "
-            "libLLVM 16-19 (Debian/Ubuntu: apt-get install -y libllvm19).")
+            "libLLVM 16-19 (Debian/Ubuntu: apt-get install -y libllvm19)."
+        )
     for major in SUPPORTED_LLVM_MAJORS:
         for pattern in patterns:
             hits = sorted(glob.glob(pattern.format(major=major)), key=len)
@@ -53,7 +62,8 @@ def find_libllvm(patterns: tuple[str, ...] = LLVM_SEARCH_PATTERNS) -> str:
     raise LLVMNotFoundError(
         "Dr.Jit's LLVM backend needs libLLVM 16-19 and none was found (Debian 12's LLVM 14/15 "
         "crash inside kernels). Install it with `apt-get install -y libllvm19` (Debian 12 / "
-        "Ubuntu) or set DRJIT_LIBLLVM_PATH to the library.")
+        "Ubuntu) or set DRJIT_LIBLLVM_PATH to the library."
+    )
 
 
 def configure_llvm() -> str:
@@ -90,7 +100,9 @@ def mitsuba(variant: str | None = None):
     import mitsuba as mi
 
     if variant not in mi.variants():
-        raise ValueError(f"unknown Mitsuba variant {variant!r}; available: {', '.join(mi.variants())}")
+        raise ValueError(
+            f"unknown Mitsuba variant {variant!r}; available: {', '.join(mi.variants())}"
+        )
     if mi.variant() != variant:
         mi.set_variant(variant)
         for name in PLUGIN_MODULES:

@@ -60,7 +60,7 @@ class LayeredBody:
 
     # ----------------------------------------------------------------- construction, I/O
     @classmethod
-    def from_meshes(cls, skin: SurfaceMesh, tet: TetMesh, name: str = "body") -> "LayeredBody":
+    def from_meshes(cls, skin: SurfaceMesh, tet: TetMesh, name: str = "body") -> LayeredBody:
         """Couple ``skin`` to ``tet``: each skin vertex tracks its closest tet boundary point."""
         import igl
 
@@ -75,17 +75,21 @@ class LayeredBody:
         """Write the body to one ``.npz`` file atomically."""
         meta = {"format": BODY_FORMAT_VERSION, "name": self.name, "skin_name": self.skin.name}
         arrays = dict(
-            skin_vertices=self.skin.vertices, skin_faces=self.skin.faces,
-            tet_nodes=self.tet_nodes, tets=self.tets, tet_is_bone=self.tet_is_bone,
+            skin_vertices=self.skin.vertices,
+            skin_faces=self.skin.faces,
+            tet_nodes=self.tet_nodes,
+            tets=self.tets,
+            tet_is_bone=self.tet_is_bone,
             skin_tracking_face=self.skin_tracking_face,
             skin_tracking_barycentric=self.skin_tracking_barycentric,
-            meta=np.array(json.dumps(meta)))
+            meta=np.array(json.dumps(meta)),
+        )
         if self.skin.has_uv:
             arrays.update(skin_uvs=self.skin.uvs, skin_uv_faces=self.skin.uv_faces)
         atomic_savez(path, arrays)
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "LayeredBody":
+    def load(cls, path: str | os.PathLike) -> LayeredBody:
         """Read a body written by :meth:`save`; raises ValueError for foreign or newer files."""
         try:
             data = np.load(path, allow_pickle=False)
@@ -93,13 +97,24 @@ class LayeredBody:
         except (OSError, KeyError, ValueError) as exc:
             raise ValueError(f"{path}: not a decaysim body file ({exc})") from None
         if meta.get("format") != BODY_FORMAT_VERSION:
-            raise ValueError(f"{path}: body format {meta.get('format')}, this version reads "
-                             f"{BODY_FORMAT_VERSION}")
+            raise ValueError(
+                f"{path}: body format {meta.get('format')}, this version reads "
+                f"{BODY_FORMAT_VERSION}"
+            )
         with data:
             uv = (data["skin_uvs"], data["skin_uv_faces"]) if "skin_uvs" in data else (None, None)
-            skin = SurfaceMesh(data["skin_vertices"], data["skin_faces"], *uv, name=meta["skin_name"])
-            return cls(skin, data["tet_nodes"], data["tets"], data["tet_is_bone"],
-                       data["skin_tracking_face"], data["skin_tracking_barycentric"], meta["name"])
+            skin = SurfaceMesh(
+                data["skin_vertices"], data["skin_faces"], *uv, name=meta["skin_name"]
+            )
+            return cls(
+                skin,
+                data["tet_nodes"],
+                data["tets"],
+                data["tet_is_bone"],
+                data["skin_tracking_face"],
+                data["skin_tracking_barycentric"],
+                meta["name"],
+            )
 
     # ----------------------------------------------------------------- tet topology
     @property
@@ -177,15 +192,17 @@ class LayeredBody:
         """(n_skin, n) interpolation of node fields at the skin's tracking points."""
         nodes = self.boundary_faces[self.skin_tracking_face]
         rows = np.repeat(np.arange(len(nodes)), 3)
-        return sp.csr_matrix((self.skin_tracking_barycentric.ravel(), (rows, nodes.ravel())),
-                             shape=(len(nodes), self.n_nodes))
+        return sp.csr_matrix(
+            (self.skin_tracking_barycentric.ravel(), (rows, nodes.ravel())),
+            shape=(len(nodes), self.n_nodes),
+        )
 
     @cached_property
     def render_layout(self):
         """Render vertices of the skin (split at UV seams), see :class:`surface.RenderLayout`."""
         return self.skin.render_layout()
 
-    def texture_operator(self, resolution: int, padding: int = 4) -> "TextureOperator":
+    def texture_operator(self, resolution: int, padding: int = 4) -> TextureOperator:
         """Rasterise skin-vertex fields into a ``resolution`` x ``resolution`` UV texture."""
         key = (resolution, padding)
         cache = self.__dict__.setdefault("_texture_operators", {})
@@ -238,7 +255,7 @@ class TextureOperator:
     texel_face: np.ndarray
 
     @classmethod
-    def build(cls, body: LayeredBody, resolution: int, padding: int) -> "TextureOperator":
+    def build(cls, body: LayeredBody, resolution: int, padding: int) -> TextureOperator:
         if not body.skin.has_uv:
             raise ValueError(f"{body.skin.name}: the skin has no UVs, cannot build a texture")
         layout = body.render_layout
@@ -247,7 +264,8 @@ class TextureOperator:
         corners = layout.to_sim[layout.faces[face]]
         covered_op = sp.csr_matrix(
             (bary.ravel(), (np.repeat(texel, 3), corners.ravel())),
-            shape=(n_texels, len(body.skin.vertices)))
+            shape=(n_texels, len(body.skin.vertices)),
+        )
         covered = np.zeros(n_texels, dtype=bool)
         covered[texel] = True
         texel_face = np.full(n_texels, -1, dtype=np.int64)
@@ -257,9 +275,16 @@ class TextureOperator:
         source = (ii * resolution + jj).ravel()
         padded = (distance <= padding).ravel() & covered[source]
         rows = np.flatnonzero(padded)
-        select = sp.csr_matrix((np.ones(len(rows)), (rows, source[rows])), shape=(n_texels, n_texels))
-        return cls(resolution, (select @ covered_op).tocsr(), grid, padded.reshape(grid.shape),
-                   texel_face.reshape(grid.shape))
+        select = sp.csr_matrix(
+            (np.ones(len(rows)), (rows, source[rows])), shape=(n_texels, n_texels)
+        )
+        return cls(
+            resolution,
+            (select @ covered_op).tocsr(),
+            grid,
+            padded.reshape(grid.shape),
+            texel_face.reshape(grid.shape),
+        )
 
     def apply(self, skin_field: np.ndarray, background: float = 0.0) -> np.ndarray:
         """(resolution, resolution[, c]) texture of a (n_skin[, c]) skin-vertex field."""
@@ -309,16 +334,22 @@ class BodyState:
     atlas_material: dict[str, np.ndarray] = field(default_factory=dict)
 
     @classmethod
-    def at_rest(cls, body: LayeredBody) -> "BodyState":
+    def at_rest(cls, body: LayeredBody) -> BodyState:
         """The state at death: undeformed volume and skin, no process fields yet."""
-        return cls(body_orientation=np.eye(3), node_position=body.tet_nodes.copy(),
-                   skin_vertex_position=body.skin.vertices.copy(),
-                   skin_vertex_velocity=np.zeros_like(body.skin.vertices))
+        return cls(
+            body_orientation=np.eye(3),
+            node_position=body.tet_nodes.copy(),
+            skin_vertex_position=body.skin.vertices.copy(),
+            skin_vertex_velocity=np.zeros_like(body.skin.vertices),
+        )
 
     def arrays(self) -> dict[str, np.ndarray]:
         """All set array fields, atlas channels as ``atlas_material/<channel>``."""
-        out = {f.name: getattr(self, f.name) for f in fields(self)
-               if f.name not in ("time", "atlas_material") and getattr(self, f.name) is not None}
+        out = {
+            f.name: getattr(self, f.name)
+            for f in fields(self)
+            if f.name not in ("time", "atlas_material") and getattr(self, f.name) is not None
+        }
         out.update({f"atlas_material/{k}": v for k, v in self.atlas_material.items()})
         return out
 
@@ -327,12 +358,12 @@ class BodyState:
         atomic_savez(path, {"time": np.float64(self.time), **self.arrays()})
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "BodyState":
+    def load(cls, path: str | os.PathLike) -> BodyState:
         with np.load(path, allow_pickle=False) as data:
             return cls.from_arrays({key: data[key] for key in data.files})
 
     @classmethod
-    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "BodyState":
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> BodyState:
         """Inverse of ``{"time": ..., **state.arrays()}``; unknown keys are an error."""
         names = {f.name for f in fields(cls)} - {"time", "atlas_material"}
         state = cls(time=float(arrays["time"]))

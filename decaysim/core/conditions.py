@@ -34,6 +34,7 @@ def rotation_matrix(axis, angle_deg: float) -> np.ndarray:
 
 # --------------------------------------------------------------------------- pressing objects
 
+
 @dataclass(frozen=True)
 class PressureObject:
     """Something pressing on the body (F17 5.3.4): lowers the available capacity near it.
@@ -90,9 +91,18 @@ class PressureSphere(PressureObject):
     direction: tuple | None = None
 
     @classmethod
-    def finger(cls, tip, direction, *, depth: float = 0.005, radius: float = 0.008,
-               falloff: float = 0.01, contact: float = 0.0) -> PressureSphere:
-        """A fingertip touching the skin at ``tip`` [m], pressed ``depth`` [m] along ``direction``."""
+    def finger(
+        cls,
+        tip,
+        direction,
+        *,
+        depth: float = 0.005,
+        radius: float = 0.008,
+        falloff: float = 0.01,
+        contact: float = 0.0,
+    ) -> PressureSphere:
+        """A fingertip touching the skin at ``tip`` [m], pressed ``depth`` [m] along
+        ``direction``."""
         d = unit(direction)
         centre = np.asarray(tip, dtype=np.float64) + (depth - radius) * d
         return cls(falloff, contact, tuple(centre), radius, tuple(d))
@@ -129,6 +139,7 @@ class SupportPlane(PressureObject):
 
 # --------------------------------------------------------------------------- conditions
 
+
 @dataclass(frozen=True, eq=False)
 class Conditions:
     """How the body lies and what acts on it at one time.
@@ -149,8 +160,11 @@ class Conditions:
 
     def __post_init__(self):
         R = np.asarray(self.rotation, dtype=np.float64)
-        if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-9) \
-                or np.linalg.det(R) < 0:
+        if (
+            R.shape != (3, 3)
+            or not np.allclose(R @ R.T, np.eye(3), atol=1e-9)
+            or np.linalg.det(R) < 0
+        ):
             raise ValueError(f"rotation must be a proper (3, 3) rotation matrix, got {R.tolist()}")
         g = np.asarray(self.gravity_world, dtype=np.float64)
         if g.shape != (3,) or not np.isfinite(g).all():
@@ -158,10 +172,17 @@ class Conditions:
         mask = self.pressure_mask
         if mask is not None:
             mask = np.asarray(mask, dtype=np.float64)
-            if mask.ndim != 2 or mask.shape[0] != mask.shape[1] or not np.isfinite(mask).all() \
-                    or mask.min() < 0 or mask.max() > 1:
-                raise ValueError(f"pressure mask must be a square (R, R) image in [0, 1], got "
-                                 f"shape {mask.shape}, range [{np.nanmin(mask)}, {np.nanmax(mask)}]")
+            if (
+                mask.ndim != 2
+                or mask.shape[0] != mask.shape[1]
+                or not np.isfinite(mask).all()
+                or mask.min() < 0
+                or mask.max() > 1
+            ):
+                raise ValueError(
+                    f"pressure mask must be a square (R, R) image in [0, 1], got "
+                    f"shape {mask.shape}, range [{np.nanmin(mask)}, {np.nanmax(mask)}]"
+                )
         object.__setattr__(self, "rotation", R)
         object.__setattr__(self, "gravity_world", g)
         object.__setattr__(self, "pressures", tuple(self.pressures))

@@ -84,12 +84,19 @@ class Option:
         elif self.kind is list:
             numeric = self.item is float
             entries = value
-            if (self.broadcast and numeric and isinstance(value, (int, float))
-                    and not isinstance(value, bool)):
+            if (
+                self.broadcast
+                and numeric
+                and isinstance(value, (int, float))
+                and not isinstance(value, bool)
+            ):
                 entries = [value] * self.length
             if not isinstance(entries, list) or not all(
-                    (isinstance(v, (int, float)) and not isinstance(v, bool)) if numeric
-                    else isinstance(v, self.item) for v in entries):
+                (isinstance(v, (int, float)) and not isinstance(v, bool))
+                if numeric
+                else isinstance(v, self.item)
+                for v in entries
+            ):
                 fail("not a list of the right kind")
             if numeric and not all(math.isfinite(v) for v in entries):
                 fail("has non-finite entries")
@@ -134,8 +141,9 @@ def _check_keys(data: dict, allowed, path: str) -> None:
     unknown = sorted(set(data) - set(allowed))
     if unknown:
         where = f"{path}." if path else ""
-        raise ConfigError(f"{where}{unknown[0]}: unknown key; allowed keys here: "
-                          + ", ".join(sorted(allowed)))
+        raise ConfigError(
+            f"{where}{unknown[0]}: unknown key; allowed keys here: " + ", ".join(sorted(allowed))
+        )
 
 
 def validate(data: dict, schema: dict, path: str = "") -> dict:
@@ -151,8 +159,10 @@ def validate(data: dict, schema: dict, path: str = "") -> dict:
             if present:
                 out[key] = spec.check(data[key], key_path)
             elif spec.default is REQUIRED:
-                raise ConfigError(f"{key_path}: missing; required: {spec.allowed()}"
-                                  + (f" ({spec.doc})" if spec.doc else ""))
+                raise ConfigError(
+                    f"{key_path}: missing; required: {spec.allowed()}"
+                    + (f" ({spec.doc})" if spec.doc else "")
+                )
             else:
                 out[key] = spec.default
         elif isinstance(spec, TableList):
@@ -161,7 +171,9 @@ def validate(data: dict, schema: dict, path: str = "") -> dict:
                 raise ConfigError(f"{key_path}: expected an array of tables ([[{key}]])")
             if len(items) < spec.min_items:
                 raise ConfigError(f"{key_path}: needs at least {spec.min_items} [[{key}]] table(s)")
-            out[key] = [validate(item, spec.schema, f"{key_path}[{i}]") for i, item in enumerate(items)]
+            out[key] = [
+                validate(item, spec.schema, f"{key_path}[{i}]") for i, item in enumerate(items)
+            ]
         elif isinstance(spec, FreeTable):
             value = data.get(key, spec.default)
             if not isinstance(value, dict):
@@ -194,14 +206,16 @@ def load_toml(path: str | Path, schema: dict) -> dict:
         raise ConfigError(f"{path}: {exc}") from None
 
 
-def check_range(name: str, value: float, low: float, high: float, unit: str,
-                low_inclusive: bool = True) -> None:
+def check_range(
+    name: str, value: float, low: float, high: float, unit: str, low_inclusive: bool = True
+) -> None:
     """Raise ValueError unless ``low <= value <= high`` (``low < value`` if not inclusive)."""
     ok = math.isfinite(value) and value <= high and (value >= low if low_inclusive else value > low)
     if not ok:
         bracket = "[" if low_inclusive else "("
-        raise ValueError(f"{name} = {value!r} is outside the allowed range "
-                         f"{bracket}{low:g}, {high:g}] {unit}")
+        raise ValueError(
+            f"{name} = {value!r} is outside the allowed range {bracket}{low:g}, {high:g}] {unit}"
+        )
 
 
 def validate_ranges(params) -> None:
@@ -221,8 +235,10 @@ def build_params(cls, values: dict, path: str):
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - names)
     if unknown:
-        raise ConfigError(f"{path}.{unknown[0]}: unknown parameter of {cls.__name__}; allowed: "
-                          + ", ".join(sorted(names)))
+        raise ConfigError(
+            f"{path}.{unknown[0]}: unknown parameter of {cls.__name__}; allowed: "
+            + ", ".join(sorted(names))
+        )
     try:
         return cls(**values)
     except (TypeError, ValueError) as exc:

@@ -72,8 +72,17 @@ class ClosestPointQuery:
 
     CLUSTER, GROUP = 8, 16
 
-    def __init__(self, faces: np.ndarray, rest_nodes: np.ndarray, seed_face: np.ndarray,
-                 seed_point: np.ndarray, *, dr, floats, uints):
+    def __init__(
+        self,
+        faces: np.ndarray,
+        rest_nodes: np.ndarray,
+        seed_face: np.ndarray,
+        seed_point: np.ndarray,
+        *,
+        dr,
+        floats,
+        uints,
+    ):
         self.dr, self.Float, self.UInt = dr, dr.llvm.Float64, dr.llvm.UInt32
         self._floats = floats
         self.nodes = np.unique(faces)
@@ -91,8 +100,10 @@ class ClosestPointQuery:
         # Pseudonormal features: the mesh vertices, then the mesh edges (the side of each face
         # opposite its corner k), each with its incident faces and its corner in each face
         # (0-2; 3 for an edge), then an empty feature (a closest point inside a face).
-        sides = np.sort(np.stack([self.faces[:, [1, 2]], self.faces[:, [2, 0]],
-                                  self.faces[:, [0, 1]]], axis=1), axis=2)
+        sides = np.sort(
+            np.stack([self.faces[:, [1, 2]], self.faces[:, [2, 0]], self.faces[:, [0, 1]]], axis=1),
+            axis=2,
+        )
         _, face_edges = np.unique(sides.reshape(-1, 2), axis=0, return_inverse=True)
         face_edges = face_edges.reshape(-1, 3)
         self.n_vertices = len(self.nodes)
@@ -101,24 +112,28 @@ class ClosestPointQuery:
         incidence = np.arange(3 * self.n_faces)
         f_order, f_offsets = csr_groups(
             np.concatenate([self.faces.ravel(), self.n_vertices + face_edges.ravel()]),
-            self.no_feature + 1)
+            self.no_feature + 1,
+        )
         self.feature_face = uints(np.concatenate([incidence // 3, incidence // 3])[f_order])
         self.feature_corner = uints(
-            np.concatenate([incidence % 3, np.full(3 * self.n_faces, 3)])[f_order])
+            np.concatenate([incidence % 3, np.full(3 * self.n_faces, 3)])[f_order]
+        )
         self.feature_start, self.feature_end = uints(f_offsets[:-1]), uints(f_offsets[1:])
         self.cluster_starts = np.arange(0, self.n_faces, self.CLUSTER)
         self.group_starts = np.arange(0, self.n_clusters, self.GROUP)
         # First candidates of each query point: the faces around its seed face.
         v_order, v_offsets = csr_groups(self.faces.ravel(), len(self.nodes))
-        ring_faces = v_order // 3                                       # vertex -> incident faces
-        corners = self.faces[rank[seed_face]]                           # (q, 3) local vertices
-        counts = (v_offsets[1:] - v_offsets[:-1])[corners]             # (q, 3)
+        ring_faces = v_order // 3  # vertex -> incident faces
+        corners = self.faces[rank[seed_face]]  # (q, 3) local vertices
+        counts = (v_offsets[1:] - v_offsets[:-1])[corners]  # (q, 3)
         owner = np.repeat(np.repeat(np.arange(len(corners)), 3), counts.ravel())
         first = v_offsets[:-1][corners].ravel()
-        within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts.ravel()) - counts.ravel(),
-                                                     counts.ravel())
-        key = np.unique(owner * self.n_faces
-                        + ring_faces[np.repeat(first, counts.ravel()) + within])
+        within = np.arange(counts.sum()) - np.repeat(
+            np.cumsum(counts.ravel()) - counts.ravel(), counts.ravel()
+        )
+        key = np.unique(
+            owner * self.n_faces + ring_faces[np.repeat(first, counts.ravel()) + within]
+        )
         cand_owner, cand = key // self.n_faces, key % self.n_faces
         offsets = np.concatenate([[0], np.cumsum(np.bincount(cand_owner, minlength=len(corners)))])
         self.candidates = uints(cand)
@@ -128,19 +143,25 @@ class ClosestPointQuery:
         self.cand_inner = [floats(inner[:, i]) for i in range(3)]
         self.separation = floats(self._separation(rest_nodes, seed_point, corners))
 
-    def _separation(self, rest_nodes: np.ndarray, seed_point: np.ndarray,
-                    corners: np.ndarray) -> np.ndarray:
+    def _separation(
+        self, rest_nodes: np.ndarray, seed_point: np.ndarray, corners: np.ndarray
+    ) -> np.ndarray:
         """Lower bound [m], shape (q,), on the rest distance of each seed point to the faces
         outside the 3-ring of its seed face (``corners``, shape (q, 3): its local vertices)."""
         n_faces, n_nodes, n = self.n_faces, len(self.nodes), len(corners)
         incidence = sp.csr_matrix(
             (np.ones(3 * n_faces), (np.repeat(np.arange(n_faces), 3), self.faces.ravel())),
-            shape=(n_faces, n_nodes))
+            shape=(n_faces, n_nodes),
+        )
         adjacency = (incidence.T @ incidence).astype(bool).astype(np.float64)
-        seeds = sp.csr_matrix((np.ones(3 * n), (np.repeat(np.arange(n), 3), corners.ravel())),
-                              shape=(n, n_nodes))
-        ring = ((seeds @ adjacency).astype(bool).astype(np.float64)
-                @ adjacency).astype(bool).astype(np.float64)
+        seeds = sp.csr_matrix(
+            (np.ones(3 * n), (np.repeat(np.arange(n), 3), corners.ravel())), shape=(n, n_nodes)
+        )
+        ring = (
+            ((seeds @ adjacency).astype(bool).astype(np.float64) @ adjacency)
+            .astype(bool)
+            .astype(np.float64)
+        )
         near = (ring @ incidence.T).tocsr()
         near.sort_indices()
         rest = rest_nodes[self.nodes][self.faces]
@@ -191,19 +212,19 @@ class ClosestPointQuery:
         d4, d5, d6 = dot(ac, bp), dot(ab, cp), dot(ac, cp)
         va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
         inv = 1.0 / safe(va + vb + vc)
-        v, w = vb * inv, vc * inv                                              # interior
+        v, w = vb * inv, vc * inv  # interior
         t = (d4 - d3) / safe((d4 - d3) + (d5 - d6))
-        m = (va <= 0.0) & (d4 - d3 >= 0.0) & (d5 - d6 >= 0.0)                  # edge BC
+        m = (va <= 0.0) & (d4 - d3 >= 0.0) & (d5 - d6 >= 0.0)  # edge BC
         v, w = dr.select(m, 1.0 - t, v), dr.select(m, t, w)
-        m = (vb <= 0.0) & (d2 >= 0.0) & (d6 <= 0.0)                            # edge AC
+        m = (vb <= 0.0) & (d2 >= 0.0) & (d6 <= 0.0)  # edge AC
         v, w = dr.select(m, 0.0, v), dr.select(m, d2 / safe(d2 - d6), w)
-        m = (d6 >= 0.0) & (d5 <= d6)                                           # vertex C
+        m = (d6 >= 0.0) & (d5 <= d6)  # vertex C
         v, w = dr.select(m, 0.0, v), dr.select(m, 1.0, w)
-        m = (vc <= 0.0) & (d1 >= 0.0) & (d3 <= 0.0)                            # edge AB
+        m = (vc <= 0.0) & (d1 >= 0.0) & (d3 <= 0.0)  # edge AB
         v, w = dr.select(m, d1 / safe(d1 - d3), v), dr.select(m, 0.0, w)
-        m = (d3 >= 0.0) & (d4 <= d3)                                           # vertex B
+        m = (d3 >= 0.0) & (d4 <= d3)  # vertex B
         v, w = dr.select(m, 1.0, v), dr.select(m, 0.0, w)
-        m = (d1 <= 0.0) & (d2 <= 0.0)                                          # vertex A
+        m = (d1 <= 0.0) & (d2 <= 0.0)  # vertex A
         v, w = dr.select(m, 0.0, v), dr.select(m, 0.0, w)
         x = [a[i] + v * ab[i] + w * ac[i] for i in range(3)]
         o = [p[i] - x[i] for i in range(3)]
@@ -219,15 +240,28 @@ class ClosestPointQuery:
             d2, x, bary = self._closest(p, vertex, f)
             inner = sum(dr.gather(F, m, i) * b for m, b in zip(self.cand_inner, bary))
             better = d2 < best
-            return (i + 1, dr.select(better, d2, best), dr.select(better, x[0], x0),
-                    dr.select(better, x[1], x1), dr.select(better, x[2], x2),
-                    dr.select(better, f, face), dr.select(better, inner <= 1e-9, rim))
+            return (
+                i + 1,
+                dr.select(better, d2, best),
+                dr.select(better, x[0], x0),
+                dr.select(better, x[1], x1),
+                dr.select(better, x[2], x2),
+                dr.select(better, f, face),
+                dr.select(better, inner <= 1e-9, rim),
+            )
 
         width = dr.width(p[0])
-        state = (dr.full(F, np.inf, width), dr.zeros(F, width), dr.zeros(F, width),
-                 dr.zeros(F, width), dr.zeros(U, width), dr.full(dr.llvm.Bool, True, width))
-        *state, rim = dr.while_loop((U(self.cand_start), *state),
-                                    lambda i, *_: i < self.cand_end, body)[1:]
+        state = (
+            dr.full(F, np.inf, width),
+            dr.zeros(F, width),
+            dr.zeros(F, width),
+            dr.zeros(F, width),
+            dr.zeros(U, width),
+            dr.full(dr.llvm.Bool, True, width),
+        )
+        *state, rim = dr.while_loop(
+            (U(self.cand_start), *state), lambda i, *_: i < self.cand_end, body
+        )[1:]
         local = ~rim & (state[0] <= dr.square(0.5 * self.separation))
         dr.eval(state, local)
         return state, local
@@ -243,23 +277,33 @@ class ClosestPointQuery:
         def box2(lo, hi, index):
             total = F(0.0)
             for axis in range(3):
-                g = dr.maximum(dr.maximum(dr.gather(F, lo[axis], index) - p[axis],
-                                          p[axis] - dr.gather(F, hi[axis], index)), 0.0)
+                g = dr.maximum(
+                    dr.maximum(
+                        dr.gather(F, lo[axis], index) - p[axis],
+                        p[axis] - dr.gather(F, hi[axis], index),
+                    ),
+                    0.0,
+                )
                 total = total + g * g
             return total
 
         def test(f, best, x0, x1, x2, face):
             d2, x, _ = self._closest(p, vertex, f)
             better = d2 < best
-            return (dr.select(better, d2, best), dr.select(better, x[0], x0),
-                    dr.select(better, x[1], x1), dr.select(better, x[2], x2),
-                    dr.select(better, f, face))
+            return (
+                dr.select(better, d2, best),
+                dr.select(better, x[0], x0),
+                dr.select(better, x[1], x1),
+                dr.select(better, x[2], x2),
+                dr.select(better, f, face),
+            )
 
         def faces(j, end, *state):
             def body(j, *state):
                 hit = box2(flo, fhi, j) < state[0]
                 state = dr.if_stmt((j, *state), hit, lambda j, *s: test(j, *s), lambda j, *s: s)
                 return (j + 1, *state)
+
             return dr.while_loop((j, *state), lambda j, *_: j < end, body)[1:]
 
         def clusters(c, end, *state):
@@ -268,6 +312,7 @@ class ClosestPointQuery:
                 stop = dr.minimum(start + cluster, n_faces)
                 j = dr.select(box2(clo, chi, c) < state[0], start, stop)
                 return (c + 1, *faces(j, stop, *state))
+
             return dr.while_loop((c, *state), lambda c, *_: c < end, body)[1:]
 
         def groups(g, *state):
@@ -291,8 +336,9 @@ class ClosestPointQuery:
         feature = dr.full(U, self.no_feature, dr.width(face))
         for k in range(3):
             i, j = (k + 1) % 3, (k + 2) % 3
-            feature = dr.select(zero[k] & ~zero[i] & ~zero[j],
-                                dr.gather(U, self.face_edge[k], face), feature)
+            feature = dr.select(
+                zero[k] & ~zero[i] & ~zero[j], dr.gather(U, self.face_edge[k], face), feature
+            )
             feature = dr.select(zero[i] & zero[j], dr.gather(U, self.face_index[k], face), feature)
 
         def body(m, *acc):
@@ -300,14 +346,19 @@ class ClosestPointQuery:
             a, b, c = self._corners(vertex, f)
 
             def pick(x1, x2, x0):
-                return [dr.select(corner == 1, u, dr.select(corner == 2, w, z))
-                        for u, w, z in zip(x1, x2, x0)]
+                return [
+                    dr.select(corner == 1, u, dr.select(corner == 2, w, z))
+                    for u, w, z in zip(x1, x2, x0)
+                ]
 
             at, after, before = pick(b, c, a), pick(c, a, b), pick(a, b, c)
             ab = [b[i] - a[i] for i in range(3)]
             ac = [c[i] - a[i] for i in range(3)]
-            n = [ab[1] * ac[2] - ab[2] * ac[1], ab[2] * ac[0] - ab[0] * ac[2],
-                 ab[0] * ac[1] - ab[1] * ac[0]]
+            n = [
+                ab[1] * ac[2] - ab[2] * ac[1],
+                ab[2] * ac[0] - ab[0] * ac[2],
+                ab[0] * ac[1] - ab[1] * ac[0],
+            ]
             twice_area = dr.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
             cosine = sum((u - x) * (w - x) for u, w, x in zip(after, before, at))
             weight = dr.select(corner == 3, 1.0, dr.atan2(twice_area, cosine))
@@ -316,8 +367,9 @@ class ClosestPointQuery:
 
         start = dr.gather(U, self.feature_start, feature)
         end = dr.gather(U, self.feature_end, feature)
-        _, *pseudo = dr.while_loop((start, *(dr.zeros(F, dr.width(face)) for _ in range(3))),
-                                   lambda m, *_: m < end, body)
+        _, *pseudo = dr.while_loop(
+            (start, *(dr.zeros(F, dr.width(face)) for _ in range(3))), lambda m, *_: m < end, body
+        )
         in_face = feature == self.no_feature
         return [dr.select(in_face, u, s) for u, s in zip(face_normal, pseudo)]
 
@@ -337,25 +389,31 @@ class ClosestPointQuery:
         state, local = self._local(p, vertex)
         far = dr.compress(~local)
         if dr.width(far) > 0:
-            exact = self._exact([dr.gather(F, c, far) for c in p], prepared,
-                                [dr.gather(type(s), s, far) for s in state])
+            exact = self._exact(
+                [dr.gather(F, c, far) for c in p],
+                prepared,
+                [dr.gather(type(s), s, far) for s in state],
+            )
             for target, value in zip(state, exact):
                 dr.scatter(target, value, far)
         best, x0, x1, x2, face = state
         a, b, c = self._corners(vertex, face)
         ab = [b[i] - a[i] for i in range(3)]
         ac = [c[i] - a[i] for i in range(3)]
-        nrm = [ab[1] * ac[2] - ab[2] * ac[1], ab[2] * ac[0] - ab[0] * ac[2],
-               ab[0] * ac[1] - ab[1] * ac[0]]
-        inv = 1.0 / dr.maximum(dr.sqrt(nrm[0] * nrm[0] + nrm[1] * nrm[1] + nrm[2] * nrm[2]),
-                               1e-300)
+        nrm = [
+            ab[1] * ac[2] - ab[2] * ac[1],
+            ab[2] * ac[0] - ab[0] * ac[2],
+            ab[0] * ac[1] - ab[1] * ac[0],
+        ]
+        inv = 1.0 / dr.maximum(dr.sqrt(nrm[0] * nrm[0] + nrm[1] * nrm[1] + nrm[2] * nrm[2]), 1e-300)
         nrm = [u * inv for u in nrm]
         x = [x0, x1, x2]
         offset = [p[i] - x[i] for i in range(3)]
         distance = dr.sqrt(best)
         pseudo = self._pseudonormal(p, vertex, face, nrm)
-        side = dr.select(offset[0] * pseudo[0] + offset[1] * pseudo[1] + offset[2] * pseudo[2]
-                         < 0.0, -1.0, 1.0)
+        side = dr.select(
+            offset[0] * pseudo[0] + offset[1] * pseudo[1] + offset[2] * pseudo[2] < 0.0, -1.0, 1.0
+        )
         away = distance > 1e-12
         scale = side / dr.select(away, distance, 1.0)
         nrm = [dr.select(away, o * scale, u) for o, u in zip(offset, nrm)]

@@ -52,7 +52,8 @@ class MeshingParams:
             raise ValueError(f"edge_length must be > 0 [m], got {self.edge_length}")
         if not (np.isfinite(self.envelope) and 0 < self.envelope < self.edge_length):
             raise ValueError(
-                f"envelope must be in (0, edge_length={self.edge_length}) [m], got {self.envelope}")
+                f"envelope must be in (0, edge_length={self.edge_length}) [m], got {self.envelope}"
+            )
 
 
 @dataclass
@@ -71,6 +72,7 @@ class TetMesh:
 
 
 # --------------------------------------------------------------------------- validation
+
 
 def _edge_table(faces: np.ndarray):
     """Directed half-edges (a, b) of every face corner, and their undirected keys."""
@@ -107,13 +109,15 @@ def validate_surface(mesh: SurfaceMesh) -> None:
     if bad.size:
         raise MeshValidationError(
             f"{name}: vertex {bad[0]} has non-finite coordinates {V[bad[0]].tolist()} "
-            f"({bad.size} such vertices); all coordinates must be finite numbers [m]")
+            f"({bad.size} such vertices); all coordinates must be finite numbers [m]"
+        )
     if len(F) == 0:
         raise MeshValidationError(f"{name}: has no faces")
     out = np.flatnonzero(((F < 0) | (F >= len(V))).any(axis=1))
     if out.size:
         raise MeshValidationError(
-            f"{name}: face {out[0]} references vertex {F[out[0]].tolist()}, allowed 0..{len(V) - 1}")
+            f"{name}: face {out[0]} references vertex {F[out[0]].tolist()}, allowed 0..{len(V) - 1}"
+        )
     repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
     tiny = mesh.face_areas() <= 1e-12 * mesh.bbox_diagonal() ** 2
     bad = np.flatnonzero(repeated | tiny)
@@ -122,7 +126,8 @@ def validate_surface(mesh: SurfaceMesh) -> None:
         raise MeshValidationError(
             f"{name}: face {f} (vertices {F[f].tolist()}) is degenerate: area "
             f"{mesh.face_areas()[f]:.3g} m^2 ({bad.size} degenerate faces); faces need three "
-            "distinct, non-collinear vertices")
+            "distinct, non-collinear vertices"
+        )
     directed, undirected = _edge_table(F)
     keys, inverse, counts = np.unique(undirected, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.ravel()
@@ -133,14 +138,16 @@ def validate_surface(mesh: SurfaceMesh) -> None:
         raise MeshValidationError(
             f"{name}: edge {keys[e].tolist()} is shared by {counts[e]} faces "
             f"{faces_on.tolist()}: non-manifold ({over.size} such edges); every edge must "
-            "border exactly 2 faces")
+            "border exactly 2 faces"
+        )
     open_ = np.flatnonzero(counts == 1)
     if open_.size:
         e = open_[0]
         f = int(np.flatnonzero(inverse == e)[0] // 3)
         raise MeshValidationError(
             f"{name}: edge {keys[e].tolist()} of face {f} borders only one face: the surface is "
-            f"not watertight ({open_.size} open edges); close the holes")
+            f"not watertight ({open_.size} open edges); close the holes"
+        )
     _, dcounts = np.unique(directed, axis=0, return_counts=True)
     if (dcounts > 1).any():
         d_keys, d_inv = np.unique(directed, axis=0, return_inverse=True)
@@ -149,7 +156,8 @@ def validate_surface(mesh: SurfaceMesh) -> None:
         raise MeshValidationError(
             f"{name}: faces {faces_on} both traverse edge {d_keys[e].tolist()} in the same "
             "direction: inconsistent orientation; orient all faces counter-clockwise seen "
-            "from outside")
+            "from outside"
+        )
     labels = face_components(F, len(V))
     volumes = _component_volumes(mesh, labels)
     inward = np.flatnonzero(volumes <= 0)
@@ -158,12 +166,14 @@ def validate_surface(mesh: SurfaceMesh) -> None:
         f = int(np.flatnonzero(labels == c)[0])
         raise MeshValidationError(
             f"{name}: the component containing face {f} faces inward (enclosed volume "
-            f"{volumes[c]:.4g} m^3, must be > 0); flip its face winding")
+            f"{volumes[c]:.4g} m^3, must be > 0); flip its face winding"
+        )
     hit = find_self_intersection(V, F)
     if hit is not None:
         raise MeshValidationError(
             f"{name}: faces {hit[0]} and {hit[1]} intersect each other (vertices "
-            f"{F[hit[0]].tolist()} and {F[hit[1]].tolist()}); the surface must not self-intersect")
+            f"{F[hit[0]].tolist()} and {F[hit[1]].tolist()}); the surface must not self-intersect"
+        )
 
 
 def _segments_hit_triangles(p0, p1, a, b, c, eps=1e-12):
@@ -172,7 +182,9 @@ def _segments_hit_triangles(p0, p1, a, b, c, eps=1e-12):
     e1, e2 = b - a, c - a
     pvec = np.cross(d, e2)
     det = np.einsum("ij,ij->i", e1, pvec)
-    ok = np.abs(det) > eps * np.linalg.norm(d, axis=1) * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
+    ok = np.abs(det) > eps * np.linalg.norm(d, axis=1) * np.linalg.norm(
+        e1, axis=1
+    ) * np.linalg.norm(e2, axis=1)
     inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
     tvec = p0 - a
     u = np.einsum("ij,ij->i", tvec, pvec) * inv
@@ -214,18 +226,25 @@ def find_self_intersection(V: np.ndarray, F: np.ndarray) -> tuple[int, int] | No
 def concatenate(meshes: list[SurfaceMesh], name: str = "layers") -> SurfaceMesh:
     """One surface holding all ``meshes`` (vertex indices offset, UVs dropped)."""
     offsets = np.cumsum([0] + [len(m.vertices) for m in meshes])
-    return SurfaceMesh(np.concatenate([m.vertices for m in meshes]),
-                       np.concatenate([m.faces + o for m, o in zip(meshes, offsets)]), name=name)
+    return SurfaceMesh(
+        np.concatenate([m.vertices for m in meshes]),
+        np.concatenate([m.faces + o for m, o in zip(meshes, offsets)]),
+        name=name,
+    )
 
 
 def winding_numbers(surface: SurfaceMesh, points: np.ndarray) -> np.ndarray:
     """(n,) generalised winding number of ``points`` w.r.t. ``surface`` (1 inside, 0 outside)."""
     import igl
 
-    return igl.fast_winding_number(surface.vertices, surface.faces, np.ascontiguousarray(points, float))
+    return igl.fast_winding_number(
+        surface.vertices, surface.faces, np.ascontiguousarray(points, float)
+    )
 
 
-def validate_layers(skin: SurfaceMesh, bones: list[SurfaceMesh], flesh: SurfaceMesh | None = None) -> None:
+def validate_layers(
+    skin: SurfaceMesh, bones: list[SurfaceMesh], flesh: SurfaceMesh | None = None
+) -> None:
     """Validate each surface and their nesting: bones inside the flesh, flesh inside the skin.
 
     Raises :class:`MeshValidationError` naming the offending mesh and vertex.
@@ -246,7 +265,9 @@ def validate_layers(skin: SurfaceMesh, bones: list[SurfaceMesh], flesh: SurfaceM
             names = [layers[owner[h]].name for h in hit]
             raise MeshValidationError(
                 f"surfaces {names[0]} and {names[1]} intersect (faces {hit[0]} and {hit[1]} of the "
-                "combined layers); bones must lie strictly inside the flesh and apart from each other")
+                "combined layers); bones must lie strictly inside the flesh and apart from each "
+                "other"
+            )
 
 
 def _require_inside(inner: SurfaceMesh, outer: SurfaceMesh, outer_name: str) -> None:
@@ -256,10 +277,12 @@ def _require_inside(inner: SurfaceMesh, outer: SurfaceMesh, outer_name: str) -> 
         v = outside[0]
         raise MeshValidationError(
             f"{inner.name}: vertex {v} at {np.round(inner.vertices[v], 6).tolist()} lies outside "
-            f"{outer_name} (winding number {w[v]:.3f}, must be 1; {outside.size} vertices outside)")
+            f"{outer_name} (winding number {w[v]:.3f}, must be 1; {outside.size} vertices outside)"
+        )
 
 
 # --------------------------------------------------------------------------- tetrahedralisation
+
 
 def cache_dir() -> Path:
     """Folder of cached tet meshes: ``$DECAYSIM_CACHE_DIR`` or ``~/.cache/decaysim``."""
@@ -278,9 +301,15 @@ def _input_hash(volume: SurfaceMesh, bones: list[SurfaceMesh], params: MeshingPa
     return h.hexdigest()[:24]
 
 
-def tetrahedralize_layers(skin: SurfaceMesh, bones: list[SurfaceMesh], params: MeshingParams,
-                          flesh: SurfaceMesh | None = None, use_cache: bool = True,
-                          validate: bool = True) -> TetMesh:
+def tetrahedralize_layers(
+    skin: SurfaceMesh,
+    bones: list[SurfaceMesh],
+    params: MeshingParams,
+    *,
+    flesh: SurfaceMesh | None = None,
+    use_cache: bool = True,
+    validate: bool = True,
+) -> TetMesh:
     """Tetrahedralise the flesh volume (``flesh`` or else ``skin``) with the bones embedded.
 
     Tets are positively oriented, unreferenced nodes removed and tets labelled bone when their
@@ -299,9 +328,14 @@ def tetrahedralize_layers(skin: SurfaceMesh, bones: list[SurfaceMesh], params: M
     # fTetWild writes a scratch file (__tracked_surface.stl) into the working directory.
     with tempfile.TemporaryDirectory() as scratch, contextlib.chdir(scratch):
         nodes, tets = pytetwild.tetrahedralize(
-            combined.vertices, combined.faces.astype(np.int32), edge_length_abs=params.edge_length,
-            epsilon=params.envelope / combined.bbox_diagonal(), optimize=params.optimize,
-            vtk_ordering=True, quiet=True)
+            combined.vertices,
+            combined.faces.astype(np.int32),
+            edge_length_abs=params.edge_length,
+            epsilon=params.envelope / combined.bbox_diagonal(),
+            optimize=params.optimize,
+            vtk_ordering=True,
+            quiet=True,
+        )
     nodes = np.asarray(nodes, dtype=np.float64)
     tets = np.asarray(tets, dtype=np.int64)
     negative = tet_signed_volumes(nodes, tets) < 0

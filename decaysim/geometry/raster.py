@@ -27,8 +27,9 @@ def texels_in_boxes(lo: np.ndarray, hi: np.ndarray, resolution: int):
     return box, lo[box, 0] + local % width, lo[box, 1] + local // width
 
 
-def rasterize_uv(uv: np.ndarray, faces: np.ndarray, resolution: int, *, strict: bool = False,
-                 every: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def rasterize_uv(
+    uv: np.ndarray, faces: np.ndarray, resolution: int, *, strict: bool = False, every: bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Texels of a ``resolution`` x ``resolution`` texture whose centre lies in a UV triangle.
 
     Texel (row i, column j) has the flat index ``i * resolution + j`` and its centre at
@@ -61,8 +62,9 @@ def rasterize_uv(uv: np.ndarray, faces: np.ndarray, resolution: int, *, strict: 
         a, b, c = tri[face, 0], tri[face, 1], tri[face, 2]
 
         def edge(s, t):
-            return ((t[:, 0] - s[:, 0]) * (p[:, 1] - s[:, 1])
-                    - (t[:, 1] - s[:, 1]) * (p[:, 0] - s[:, 0]))
+            return (t[:, 0] - s[:, 0]) * (p[:, 1] - s[:, 1]) - (t[:, 1] - s[:, 1]) * (
+                p[:, 0] - s[:, 0]
+            )
 
         e0, e1, e2 = edge(a, b), edge(b, c), edge(c, a)
         inside = ((e0 > 0) & (e1 > 0) & (e2 > 0)) | ((e0 < 0) & (e1 < 0) & (e2 < 0))

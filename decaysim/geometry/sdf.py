@@ -27,6 +27,7 @@ inside."""
 # ---------------------------------------------------------------------------------------------
 # SDF primitives (vectorised over points p of shape (n, 3)); all lengths [m]
 
+
 def _length(v: np.ndarray) -> np.ndarray:
     """Euclidean length over the last axis: shape (..., 3) -> shape (...)."""
     return np.sqrt(np.einsum("...i,...i->...", v, v))
@@ -59,8 +60,10 @@ def round_cone(a, b, ra, rb) -> Sdf:
         d_b = np.sqrt(x2 + z2) / l2 - rb
         d_a = np.sqrt(x2 + y2) / l2 - ra
         d_side = (np.sqrt(x2 * a2 / l2) + y * rr) / l2 - ra
-        return np.where(np.sign(z) * a2 * z2 > k, d_b,
-                        np.where(np.sign(y) * a2 * y2 < k, d_a, d_side))
+        return np.where(
+            np.sign(z) * a2 * z2 > k, d_b, np.where(np.sign(y) * a2 * y2 < k, d_a, d_side)
+        )
+
     return f
 
 
@@ -69,10 +72,16 @@ def capsule(a, b, r) -> Sdf:
     return round_cone(a, b, r, r)
 
 
-def euler_rotation(yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
+def euler_rotation(*, yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
     """Rotation matrix Rz(yaw) Ry(pitch) Rx(roll) [rad]."""
-    cz, sz, cy, sy, cx, sx = (np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch),
-                              np.cos(roll), np.sin(roll))
+    cz, sz, cy, sy, cx, sx = (
+        np.cos(yaw),
+        np.sin(yaw),
+        np.cos(pitch),
+        np.sin(pitch),
+        np.cos(roll),
+        np.sin(roll),
+    )
     rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
     ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
@@ -85,10 +94,11 @@ def ellipsoid(c, radii, rotation=None) -> Sdf:
     rot = np.eye(3) if rotation is None else np.asarray(rotation, float)
 
     def f(p):
-        q = (p - c) @ (rot / r)                      # local coordinates over the semi-axes
+        q = (p - c) @ (rot / r)  # local coordinates over the semi-axes
         k0 = _length(q)
         k1 = _length(q / r)
         return k0 * (k0 - 1.0) / np.maximum(k1, 1e-12)
+
     return f
 
 
@@ -100,6 +110,7 @@ def round_box(c, half, rounding, rotation=None) -> Sdf:
     def f(p):
         q = np.abs((p - c) @ rot) - b
         return _length(np.maximum(q, 0.0)) + np.minimum(q.max(axis=1), 0.0) - rounding
+
     return f
 
 
@@ -114,11 +125,13 @@ def round_cylinder(base, axis, radius, height, rounding) -> Sdf:
         radial = np.sqrt(np.maximum(np.einsum("ij,ij->i", q, q) - along * along, 0.0))
         d = np.stack([radial - radius + rounding, np.abs(along) - 0.5 * height + rounding], axis=1)
         return np.minimum(d.max(axis=1), 0.0) + _length(np.maximum(d, 0.0)) - rounding
+
     return f
 
 
 def smooth_union(parts: list[Sdf], k: float) -> Sdf:
     """Polynomial smooth minimum of all parts with blend radius k [m] (k = 0: plain union)."""
+
     def f(p):
         d = parts[0](p)
         for part in parts[1:]:
@@ -129,6 +142,7 @@ def smooth_union(parts: list[Sdf], k: float) -> Sdf:
             else:
                 d = np.minimum(d, e)
         return d
+
     return f
 
 
@@ -139,10 +153,12 @@ def smooth_subtract(base: Sdf, cut: Sdf, k: float) -> Sdf:
 
 def smooth_intersect(a: Sdf, b: Sdf, k: float) -> Sdf:
     """Polynomial smooth maximum of a and b with blend radius k [m]."""
+
     def f(p):
         d, e = a(p), b(p)
         h = np.clip(0.5 - 0.5 * (e - d) / k, 0.0, 1.0)
         return e + (d - e) * h + k * h * (1.0 - h)
+
     return f
 
 
@@ -162,8 +178,7 @@ def displaced(base: Sdf, field: Sdf) -> Sdf:
     return lambda p: base(p) + field(p)
 
 
-def sdf_value_and_gradient(sdf: Sdf, p: np.ndarray,
-                           step: float) -> tuple[np.ndarray, np.ndarray]:
+def sdf_value_and_gradient(sdf: Sdf, p: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
     """Values (n,) and forward-difference gradient (n, 3) of ``sdf`` with step ``step`` [m]."""
     offsets = np.vstack([np.zeros(3), np.eye(3) * step])
     values = sdf((p[None] + offsets[:, None]).reshape(-1, 3)).reshape(4, len(p))
@@ -172,6 +187,7 @@ def sdf_value_and_gradient(sdf: Sdf, p: np.ndarray,
 
 # ---------------------------------------------------------------------------------------------
 # meshing
+
 
 def project_to_zero_set(sdf: Sdf, v: np.ndarray, step: float, iterations: int = 3) -> np.ndarray:
     """Newton steps x -= f grad f / |grad f|^2 onto the zero set of ``sdf``."""
@@ -186,10 +202,16 @@ def _marching_cubes(sdf: Sdf, lo: np.ndarray, hi: np.ndarray, spacing: float, na
     n = np.ceil((hi - lo) / spacing).astype(int) + 1
     axes = [lo[k] + spacing * np.arange(n[k]) for k in range(3)]
     gz, gy, gx = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
-    grid = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)   # x fastest
+    grid = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)  # x fastest
     s = sdf(grid)
-    border = ((gx == axes[0][0]) | (gx == axes[0][-1]) | (gy == axes[1][0]) | (gy == axes[1][-1])
-              | (gz == axes[2][0]) | (gz == axes[2][-1])).ravel()
+    border = (
+        (gx == axes[0][0])
+        | (gx == axes[0][-1])
+        | (gy == axes[1][0])
+        | (gy == axes[1][-1])
+        | (gz == axes[2][0])
+        | (gz == axes[2][-1])
+    ).ravel()
     if np.any(s[border] <= 0):
         raise ValueError(f"{name}: surface reaches the meshing box")
     eps = 0.05 * spacing
@@ -204,15 +226,18 @@ def _marching_cubes(sdf: Sdf, lo: np.ndarray, hi: np.ndarray, spacing: float, na
 
 def _is_sphere(faces: np.ndarray, n_vertices: int) -> bool:
     """True for one connected closed surface of genus 0 (Euler characteristic 2)."""
-    edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]],
-                                              faces[:, [2, 0]]]), axis=1), axis=0)
+    edges = np.unique(
+        np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1),
+        axis=0,
+    )
     adj = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n_vertices,) * 2)
     n_parts = connected_components(adj, directed=False)[0]
     return n_parts == 1 and n_vertices - len(edges) + len(faces) == 2
 
 
-def mesh_sdf(sdf: Sdf, lo, hi, spacing: float, name: str, relax_passes: int = 8,
-             max_refinements: int = 6) -> SurfaceMesh:
+def mesh_sdf(
+    sdf: Sdf, lo, hi, spacing: float, name: str, relax_passes: int = 8, max_refinements: int = 6
+) -> SurfaceMesh:
     """Closed, genus-0, outward-facing triangle mesh of the zero set of ``sdf`` inside [lo, hi].
 
     Marching cubes on a grid of ``spacing`` [m] (grid values within 5 % of the spacing of zero are
@@ -231,10 +256,12 @@ def mesh_sdf(sdf: Sdf, lo, hi, spacing: float, name: str, relax_passes: int = 8,
     else:
         raise RuntimeError(f"{name}: no genus-0 surface down to grid spacing {spacing:.4g} m")
     v, f = mesh.vertices, mesh.faces
-    edges = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1),
-                      axis=0)
-    adj = sp.coo_matrix((np.ones(2 * len(edges)), (edges.ravel(), edges[:, ::-1].ravel())),
-                        shape=(len(v), len(v))).tocsr()
+    edges = np.unique(
+        np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0
+    )
+    adj = sp.coo_matrix(
+        (np.ones(2 * len(edges)), (edges.ravel(), edges[:, ::-1].ravel())), shape=(len(v), len(v))
+    ).tocsr()
     degree = np.asarray(adj.sum(axis=1)).ravel()
     step = 0.02 * spacing
     v = project_to_zero_set(sdf, v, step)

@@ -57,7 +57,9 @@ class SurfaceMesh:
             self.uv_faces = np.asarray(self.uv_faces, dtype=np.int64).reshape(-1, 3)
             if self.uv_faces.shape != self.faces.shape:
                 raise ValueError(
-                    f"{self.name}: uv_faces has shape {self.uv_faces.shape}, faces {self.faces.shape}")
+                    f"{self.name}: uv_faces has shape {self.uv_faces.shape}, "
+                    f"faces {self.faces.shape}"
+                )
 
     @property
     def has_uv(self) -> bool:
@@ -143,8 +145,13 @@ def load_obj(path: str | os.PathLike, name: str | None = None) -> SurfaceMesh:
     if has_uv and (uv_faces.min() < 0 or uv_faces.max() >= len(uvs)):
         has_uv = False
         uv_faces = None
-    return SurfaceMesh(np.asarray(vertices), faces, np.asarray(uvs) if has_uv else None,
-                       uv_faces, name=name or os.path.basename(path))
+    return SurfaceMesh(
+        np.asarray(vertices),
+        faces,
+        np.asarray(uvs) if has_uv else None,
+        uv_faces,
+        name=name or os.path.basename(path),
+    )
 
 
 def save_obj(mesh: SurfaceMesh, path: str | os.PathLike) -> None:

@@ -43,8 +43,9 @@ def boundary_faces(tets: np.ndarray) -> np.ndarray:
     ``tets`` positively oriented node indices, shape (m, 4); faces come in tet order.
     """
     faces = tets[:, TET_FACES].reshape(-1, 3)
-    _, inverse, counts = np.unique(np.sort(faces, axis=1), axis=0, return_inverse=True,
-                                   return_counts=True)
+    _, inverse, counts = np.unique(
+        np.sort(faces, axis=1), axis=0, return_inverse=True, return_counts=True
+    )
     return faces[counts[inverse.ravel()] == 1]
 
 

@@ -67,7 +67,7 @@ def _components(n_faces: int, neighbours: np.ndarray, same: np.ndarray) -> np.nd
 
 def _smoothed_directions(normals: np.ndarray, neighbours: np.ndarray, rounds: int) -> np.ndarray:
     """Closest-axis direction per face, then ``rounds`` of neighbour majority voting."""
-    facing = normals @ _DIRECTIONS.T                       # (m, 6) cosines
+    facing = normals @ _DIRECTIONS.T  # (m, 6) cosines
     label = np.argmax(facing, axis=1)
     rows = np.arange(len(label))
     for _ in range(rounds):
@@ -107,8 +107,8 @@ def _shelf_pack(widths: np.ndarray, heights: np.ndarray, gutter: float, scale: f
     while start < len(order):
         run = np.cumsum(w[order[start:]])
         n_row = max(int(np.searchsorted(run, 1.0, side="right")), 1)
-        row = order[start:start + n_row]
-        offsets[row, 0] = np.concatenate([[0.0], run[:n_row - 1]]) + 0.5 * gutter
+        row = order[start : start + n_row]
+        offsets[row, 0] = np.concatenate([[0.0], run[: n_row - 1]]) + 0.5 * gutter
         offsets[row, 1] = y + 0.5 * gutter
         y += h[row[0]]
         start += n_row
@@ -122,9 +122,16 @@ def _split_chart(chart_faces: np.ndarray, centroids: np.ndarray) -> np.ndarray:
     return c[:, axis] > np.median(c[:, axis])
 
 
-def build_atlas(vertices: np.ndarray, faces: np.ndarray, density_scale: np.ndarray | None = None,
-                gutter_texels: float = 4.0, resolution: int = 1024, smoothing_rounds: int = 4,
-                max_split_rounds: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def build_atlas(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    *,
+    density_scale: np.ndarray | None = None,
+    gutter_texels: float = 4.0,
+    resolution: int = 1024,
+    smoothing_rounds: int = 4,
+    max_split_rounds: int = 8,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """UV atlas of a closed, manifold, outward-oriented triangle mesh.
 
     Args:
@@ -145,8 +152,11 @@ def build_atlas(vertices: np.ndarray, faces: np.ndarray, density_scale: np.ndarr
     vertices = np.asarray(vertices, float)
     faces = np.asarray(faces, np.int64)
     m = len(faces)
-    scale_face = np.ones(m) if density_scale is None else np.broadcast_to(
-        np.asarray(density_scale, float), (m,)).copy()
+    scale_face = (
+        np.ones(m)
+        if density_scale is None
+        else np.broadcast_to(np.asarray(density_scale, float), (m,)).copy()
+    )
     if np.any(scale_face <= 0):
         raise ValueError("density_scale must be positive")
     normals, areas = face_normals(vertices, faces)
@@ -160,15 +170,22 @@ def build_atlas(vertices: np.ndarray, faces: np.ndarray, density_scale: np.ndarr
     for _ in range(max_split_rounds + 1):
         n_charts = int(face_chart.max()) + 1
         # planar projection of every face corner along its chart direction
-        d = label[np.unique(face_chart, return_index=True)[1]]          # direction per chart
-        axes = _UV_AXES[d[face_chart]]                                  # (m, 2)
-        corner = vertices[faces]                                        # (m, 3, 3)
-        proj = np.stack([np.take_along_axis(corner, axes[:, None, k:k + 1].repeat(3, 1), 2)[..., 0]
-                         for k in range(2)], axis=2)                    # (m, 3, 2)
+        d = label[np.unique(face_chart, return_index=True)[1]]  # direction per chart
+        axes = _UV_AXES[d[face_chart]]  # (m, 2)
+        corner = vertices[faces]  # (m, 3, 3)
+        proj = np.stack(
+            [
+                np.take_along_axis(corner, axes[:, None, k : k + 1].repeat(3, 1), 2)[..., 0]
+                for k in range(2)
+            ],
+            axis=2,
+        )  # (m, 3, 2)
         proj_area = 0.5 * np.abs(_cross2(proj[:, 1] - proj[:, 0], proj[:, 2] - proj[:, 0]))
         world = np.bincount(face_chart, areas, n_charts)
         projected = np.bincount(face_chart, proj_area, n_charts)
-        chart_scale = np.bincount(face_chart, scale_face, n_charts) / np.bincount(face_chart, None, n_charts)
+        chart_scale = np.bincount(face_chart, scale_face, n_charts) / np.bincount(
+            face_chart, None, n_charts
+        )
         stretch = chart_scale * np.sqrt(world / np.maximum(projected, 1e-300))
         proj = proj * stretch[face_chart][:, None, None]
         lo = np.full((n_charts, 2), np.inf)
@@ -196,7 +213,7 @@ def build_atlas(vertices: np.ndarray, faces: np.ndarray, density_scale: np.ndarr
         for c in bad:
             members = np.flatnonzero(face_chart == c)
             face_chart[members[_split_chart(members, centroids)]] = face_chart.max() + 1
-        same = (face_chart[neighbours] == face_chart[:, None])
+        same = face_chart[neighbours] == face_chart[:, None]
         face_chart = _components(m, neighbours, same)
     else:
         raise RuntimeError(f"charts {bad.tolist()} still overlap themselves after splitting")

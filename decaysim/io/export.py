@@ -69,7 +69,9 @@ SKIN_SPECULAR = 0.35
 def playback_time(time_s, seconds_per_day: float) -> np.ndarray:
     """Playback time [s] of simulated times ``time_s`` [s] at ``seconds_per_day`` [s/day]."""
     if not seconds_per_day > 0:
-        raise ValueError(f"seconds_per_day = {seconds_per_day}: must be > 0 [s of playback per day]")
+        raise ValueError(
+            f"seconds_per_day = {seconds_per_day}: must be > 0 [s of playback per day]"
+        )
     return np.asarray(time_s, dtype=np.float64) / DAY * seconds_per_day
 
 
@@ -91,8 +93,14 @@ def _png_bytes(srgb: np.ndarray) -> bytes:
     return buffer.getvalue()
 
 
-def base_colour_png(run: RunFolder, stage: Stage, *, field: str | None = None, albedo=None,
-                    field_range: tuple[float, float] | None = None) -> BaseColour | None:
+def base_colour_png(
+    run: RunFolder,
+    stage: Stage,
+    *,
+    field: str | None = None,
+    albedo=None,
+    field_range: tuple[float, float] | None = None,
+) -> BaseColour | None:
     """The base-colour texture of ``stage`` as sRGB PNG, or None when there is nothing to bake.
 
     ``albedo``: an (R, C, 3) linear sRGB reflectance array in [0, 1] (sRGB-encoded by
@@ -115,24 +123,29 @@ def base_colour_png(run: RunFolder, stage: Stage, *, field: str | None = None, a
             raise ValueError(f"{albedo}: not a PNG file")
         return BaseColour(png, {"albedo": str(albedo)})
     if albedo is not None:
-        return BaseColour(_png_bytes(albedo_colour(albedo)),
-                          {"albedo": "linear sRGB array, sRGB encoded"})
+        return BaseColour(
+            _png_bytes(albedo_colour(albedo)), {"albedo": "linear sRGB array, sRGB encoded"}
+        )
     textures = stage.textures()
     if field is None:
         field = default_field(textures)
         if field is None:
             return None
     if field not in textures:
-        raise ValueError(f"{run.path}: step {stage.step} has no texture field {field!r}; it has: "
-                         + (", ".join(sorted(textures)) or "no textures"))
+        raise ValueError(
+            f"{run.path}: step {stage.step} has no texture field {field!r}; it has: "
+            + (", ".join(sorted(textures)) or "no textures")
+        )
     colours, (lo, hi) = false_colour(textures[field], field_range)
-    return BaseColour(_png_bytes(colours), {"field": field, "step": stage.step, "range": [lo, hi],
-                                            "colour_map": FALSE_COLOUR_MAP})
+    return BaseColour(
+        _png_bytes(colours),
+        {"field": field, "step": stage.step, "range": [lo, hi], "colour_map": FALSE_COLOUR_MAP},
+    )
 
 
 # ------------------------------------------------------------------------------ glTF 2.0
-FLOAT, UNSIGNED_INT = 5126, 5125                    # accessor componentType (spec 5.1.3)
-ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963   # bufferView target (spec 5.11.4)
+FLOAT, UNSIGNED_INT = 5126, 5125  # accessor componentType (spec 5.1.3)
+ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963  # bufferView target (spec 5.11.4)
 LINEAR, LINEAR_MIPMAP_LINEAR, CLAMP_TO_EDGE = 9729, 9987, 33071
 ACCESSOR_TYPE = {1: "SCALAR", 2: "VEC2", 3: "VEC3"}
 # Node rotation (x, y, z, w) taking the body frame (+z up) to glTF's +y up: -90 deg about x.
@@ -148,7 +161,7 @@ class _GlbBuffer:
         self.accessors: list[dict] = []
 
     def view(self, data: bytes, target: int | None = None) -> int:
-        self.blob.extend(b"\0" * (-len(self.blob) % 4))     # 4-byte aligned views
+        self.blob.extend(b"\0" * (-len(self.blob) % 4))  # 4-byte aligned views
         view = {"buffer": 0, "byteOffset": len(self.blob), "byteLength": len(data)}
         if target is not None:
             view["target"] = target
@@ -160,9 +173,12 @@ class _GlbBuffer:
         """Accessor of a float32 (n[, k]) or uint32 (n,) array; ``bounds`` adds min/max."""
         array = np.ascontiguousarray(array)
         width = 1 if array.ndim == 1 else array.shape[1]
-        accessor = {"bufferView": self.view(array.tobytes(), target), "count": len(array),
-                    "componentType": FLOAT if array.dtype == np.float32 else UNSIGNED_INT,
-                    "type": ACCESSOR_TYPE[width]}
+        accessor = {
+            "bufferView": self.view(array.tobytes(), target),
+            "count": len(array),
+            "componentType": FLOAT if array.dtype == np.float32 else UNSIGNED_INT,
+            "type": ACCESSOR_TYPE[width],
+        }
         if bounds:
             accessor["min"] = np.atleast_1d(array.min(axis=0)).tolist()
             accessor["max"] = np.atleast_1d(array.max(axis=0)).tolist()
@@ -188,9 +204,16 @@ def _output_path(path, suffixes: tuple[str, ...], what: str) -> Path:
     return path
 
 
-def export_gltf(run_dir, out_path, *, steps=None, field: str | None = None, albedo=None,
-                seconds_per_day: float = 1.0,
-                field_range: tuple[float, float] | None = None) -> Path:
+def export_gltf(
+    run_dir,
+    out_path,
+    *,
+    steps=None,
+    field: str | None = None,
+    albedo=None,
+    seconds_per_day: float = 1.0,
+    field_range: tuple[float, float] | None = None,
+) -> Path:
     """Write the run's skin as binary glTF 2.0 (``.glb``) with one morph target per step.
 
     Args:
@@ -216,59 +239,119 @@ def export_gltf(run_dir, out_path, *, steps=None, field: str | None = None, albe
     rest_normals = vertex_normals(rest, body.skin.faces)
     buffer = _GlbBuffer()
     attributes = {
-        "POSITION": buffer.accessor(rest[layout.to_sim].astype(np.float32), ARRAY_BUFFER, bounds=True),
-        "NORMAL": buffer.accessor(rest_normals[layout.to_sim].astype(np.float32), ARRAY_BUFFER)}
+        "POSITION": buffer.accessor(
+            rest[layout.to_sim].astype(np.float32), ARRAY_BUFFER, bounds=True
+        ),
+        "NORMAL": buffer.accessor(rest_normals[layout.to_sim].astype(np.float32), ARRAY_BUFFER),
+    }
     if body.skin.has_uv:
         uv = np.stack([layout.uv[:, 0], 1.0 - layout.uv[:, 1]], axis=1)
         attributes["TEXCOORD_0"] = buffer.accessor(uv.astype(np.float32), ARRAY_BUFFER)
     targets = []
     for stage in stages:
         delta = (stage.positions.astype(np.float64) - rest)[layout.to_sim]
-        normal_delta = (vertex_normals(stage.positions, body.skin.faces) - rest_normals)[layout.to_sim]
-        targets.append({"POSITION": buffer.accessor(delta.astype(np.float32), ARRAY_BUFFER, bounds=True),
-                        "NORMAL": buffer.accessor(normal_delta.astype(np.float32), ARRAY_BUFFER)})
+        normal_delta = (vertex_normals(stage.positions, body.skin.faces) - rest_normals)[
+            layout.to_sim
+        ]
+        targets.append(
+            {
+                "POSITION": buffer.accessor(delta.astype(np.float32), ARRAY_BUFFER, bounds=True),
+                "NORMAL": buffer.accessor(normal_delta.astype(np.float32), ARRAY_BUFFER),
+            }
+        )
     indices = buffer.accessor(layout.faces.ravel().astype(np.uint32), ELEMENT_ARRAY_BUFFER)
     names = [step_name(s.step) for s in stages]
-    weights = np.eye(len(stages), dtype=np.float32)     # keyframe k: target k alone
+    weights = np.eye(len(stages), dtype=np.float32)  # keyframe k: target k alone
     key_input = buffer.accessor(times.astype(np.float32), None, bounds=True)
     key_output = buffer.accessor(weights.ravel(), None)
 
-    material = {"name": "skin", "pbrMetallicRoughness": {
-        "baseColorFactor": [*DEFAULT_SKIN_RGB, 1.0], "metallicFactor": 0.0,
-        "roughnessFactor": SKIN_ROUGHNESS}}
+    material = {
+        "name": "skin",
+        "pbrMetallicRoughness": {
+            "baseColorFactor": [*DEFAULT_SKIN_RGB, 1.0],
+            "metallicFactor": 0.0,
+            "roughnessFactor": SKIN_ROUGHNESS,
+        },
+    }
     document = {"asset": {"version": "2.0", "generator": "decaysim export"}}
     if texture is not None:
-        material["pbrMetallicRoughness"].update(baseColorFactor=[1.0, 1.0, 1.0, 1.0],
-                                                baseColorTexture={"index": 0, "texCoord": 0})
+        material["pbrMetallicRoughness"].update(
+            baseColorFactor=[1.0, 1.0, 1.0, 1.0], baseColorTexture={"index": 0, "texCoord": 0}
+        )
         material["extras"] = {"baseColorTexture": texture.source}
         document.update(
-            images=[{"bufferView": buffer.view(texture.png), "mimeType": "image/png",
-                     "name": f"{names[-1]}_basecolor"}],
-            samplers=[{"magFilter": LINEAR, "minFilter": LINEAR_MIPMAP_LINEAR,
-                       "wrapS": CLAMP_TO_EDGE, "wrapT": CLAMP_TO_EDGE}],
-            textures=[{"source": 0, "sampler": 0}])
+            images=[
+                {
+                    "bufferView": buffer.view(texture.png),
+                    "mimeType": "image/png",
+                    "name": f"{names[-1]}_basecolor",
+                }
+            ],
+            samplers=[
+                {
+                    "magFilter": LINEAR,
+                    "minFilter": LINEAR_MIPMAP_LINEAR,
+                    "wrapS": CLAMP_TO_EDGE,
+                    "wrapT": CLAMP_TO_EDGE,
+                }
+            ],
+            textures=[{"source": 0, "sampler": 0}],
+        )
     document.update(
-        scene=0, scenes=[{"name": run.manifest.get("name", "run"), "nodes": [0]}],
+        scene=0,
+        scenes=[{"name": run.manifest.get("name", "run"), "nodes": [0]}],
         nodes=[{"name": "skin", "mesh": 0, "rotation": Z_UP_TO_Y_UP}],
-        meshes=[{"name": "skin", "weights": weights[-1].tolist(), "extras": {"targetNames": names},
-                 "primitives": [{"attributes": attributes, "indices": indices, "material": 0,
-                                 "mode": 4, "targets": targets}]}],
+        meshes=[
+            {
+                "name": "skin",
+                "weights": weights[-1].tolist(),
+                "extras": {"targetNames": names},
+                "primitives": [
+                    {
+                        "attributes": attributes,
+                        "indices": indices,
+                        "material": 0,
+                        "mode": 4,
+                        "targets": targets,
+                    }
+                ],
+            }
+        ],
         materials=[material],
-        animations=[{"name": "decay", "samplers": [
-            {"input": key_input, "output": key_output, "interpolation": "LINEAR"}],
-            "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}]}],
-        extras={"decaysim": {"run": run.manifest.get("name"), "steps": chosen,
-                             "time_s": [s.time_s for s in stages], "phase": [s.phase for s in stages],
-                             "seconds_per_day": seconds_per_day,
-                             "frame": "body frame, z up, metres; node rotated to glTF y up"}})
+        animations=[
+            {
+                "name": "decay",
+                "samplers": [{"input": key_input, "output": key_output, "interpolation": "LINEAR"}],
+                "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}],
+            }
+        ],
+        extras={
+            "decaysim": {
+                "run": run.manifest.get("name"),
+                "steps": chosen,
+                "time_s": [s.time_s for s in stages],
+                "phase": [s.phase for s in stages],
+                "seconds_per_day": seconds_per_day,
+                "frame": "body frame, z up, metres; node rotated to glTF y up",
+            }
+        },
+    )
     buffer.write(out_path, document)
     return out_path
 
 
 # ------------------------------------------------------------------------------ USD
-def export_usd(run_dir, out_path, *, steps=None, time_codes_per_second: float = 24.0,
-               seconds_per_day: float = 1.0, field: str | None = None, albedo=None,
-               field_range: tuple[float, float] | None = None) -> Path:
+def export_usd(
+    run_dir,
+    out_path,
+    *,
+    steps=None,
+    time_codes_per_second: float = 24.0,
+    seconds_per_day: float = 1.0,
+    field: str | None = None,
+    albedo=None,
+    field_range: tuple[float, float] | None = None,
+) -> Path:
     """Write the run's skin as a USD layer (``.usda`` text, ``.usdc``/``.usd`` crate).
 
     ``/Body/Skin`` is a ``UsdGeom.Mesh`` whose ``points``, ``normals`` and ``extent`` are
@@ -300,9 +383,11 @@ def export_usd(run_dir, out_path, *, steps=None, time_codes_per_second: float = 
     stage.SetStartTimeCode(float(codes[0]))
     stage.SetEndTimeCode(float(codes[-1]))
     stage.GetRootLayer().customLayerData = {
-        "decaysim:run": run.manifest.get("name", ""), "decaysim:steps": Vt.IntArray(chosen),
+        "decaysim:run": run.manifest.get("name", ""),
+        "decaysim:steps": Vt.IntArray(chosen),
         "decaysim:time_s": Vt.DoubleArray([s.time_s for s in stages]),
-        "decaysim:seconds_per_day": float(seconds_per_day)}
+        "decaysim:seconds_per_day": float(seconds_per_day),
+    }
     root = UsdGeom.Xform.Define(stage, "/Body")
     stage.SetDefaultPrim(root.GetPrim())
     mesh = UsdGeom.Mesh.Define(stage, "/Body/Skin")
@@ -310,15 +395,23 @@ def export_usd(run_dir, out_path, *, steps=None, time_codes_per_second: float = 
     mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(skin.faces), 3, np.int32)))
     mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(skin.faces.ravel().astype(np.int32)))
     mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
-    points, normals, extent = mesh.CreatePointsAttr(), mesh.CreateNormalsAttr(), mesh.CreateExtentAttr()
+    points, normals, extent = (
+        mesh.CreatePointsAttr(),
+        mesh.CreateNormalsAttr(),
+        mesh.CreateExtentAttr(),
+    )
     primvars = UsdGeom.PrimvarsAPI(mesh)
     if skin.has_uv:
-        st = primvars.CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
+        st = primvars.CreatePrimvar(
+            "st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying
+        )
         st.Set(Vt.Vec2fArray.FromNumpy(skin.uvs.astype(np.float32)))
         st.SetIndices(Vt.IntArray.FromNumpy(skin.uv_faces.ravel().astype(np.int32)))
     names = list(dict.fromkeys(name for s in stages for name in s.fields))
-    fields = {n: primvars.CreatePrimvar(n, Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex)
-              for n in names}
+    fields = {
+        n: primvars.CreatePrimvar(n, Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex)
+        for n in names
+    }
     for code, s in zip(codes.tolist(), stages):
         p = s.positions.astype(np.float32)
         points.Set(Vt.Vec3fArray.FromNumpy(p), code)
@@ -350,10 +443,13 @@ def export_usd(run_dir, out_path, *, steps=None, time_codes_per_second: float = 
         for wrap in ("wrapS", "wrapT"):
             image.CreateInput(wrap, Sdf.ValueTypeNames.Token).Set("clamp")
         image.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(
-            reader.CreateOutput("result", Sdf.ValueTypeNames.Float2))
+            reader.CreateOutput("result", Sdf.ValueTypeNames.Float2)
+        )
         colour.ConnectToSource(image.CreateOutput("rgb", Sdf.ValueTypeNames.Float3))
         image.GetPrim().SetCustomDataByKey("decaysim:source", json.dumps(texture.source))
-    material.CreateSurfaceOutput().ConnectToSource(surface.CreateOutput("surface", Sdf.ValueTypeNames.Token))
+    material.CreateSurfaceOutput().ConnectToSource(
+        surface.CreateOutput("surface", Sdf.ValueTypeNames.Token)
+    )
     UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
     stage.GetRootLayer().Save()
     return out_path
@@ -361,10 +457,21 @@ def export_usd(run_dir, out_path, *, steps=None, time_codes_per_second: float = 
 
 # ------------------------------------------------------------------------------ Mitsuba XML
 # Mitsuba plugin -> XML element of its object class (the plugins this module writes).
-MITSUBA_TAGS = {"perspective": "sensor", "hdrfilm": "film", "box": "rfilter", "gaussian": "rfilter",
-                "independent": "sampler", "area": "emitter", "constant": "emitter",
-                "rectangle": "shape", "ply": "shape", "principled": "bsdf", "skin": "bsdf",
-                "bitmap": "texture", "path": "integrator"}
+MITSUBA_TAGS = {
+    "perspective": "sensor",
+    "hdrfilm": "film",
+    "box": "rfilter",
+    "gaussian": "rfilter",
+    "independent": "sampler",
+    "area": "emitter",
+    "constant": "emitter",
+    "rectangle": "shape",
+    "ply": "shape",
+    "principled": "bsdf",
+    "skin": "bsdf",
+    "bitmap": "texture",
+    "path": "integrator",
+}
 
 
 def _mitsuba_element(parent, key: str, value, attribute: str = "name") -> None:
@@ -377,23 +484,37 @@ def _mitsuba_element(parent, key: str, value, attribute: str = "name") -> None:
     if isinstance(value, dict) and value["type"] == "rgb":
         ET.SubElement(parent, "rgb", name=key, value=", ".join(f"{v:.9g}" for v in value["value"]))
     elif isinstance(value, dict):
-        element = ET.SubElement(parent, MITSUBA_TAGS[value["type"]], {"type": value["type"], attribute: key})
+        element = ET.SubElement(
+            parent, MITSUBA_TAGS[value["type"]], {"type": value["type"], attribute: key}
+        )
         for child_key, child in value.items():
             if child_key != "type":
                 _mitsuba_element(element, child_key, child)
     elif isinstance(value, mi.ScalarTransform4f):
         matrix = np.array(value.matrix, dtype=np.float64).ravel()
-        ET.SubElement(ET.SubElement(parent, "transform", name=key), "matrix",
-                      value=" ".join(f"{v:.17g}" for v in matrix))
+        ET.SubElement(
+            ET.SubElement(parent, "transform", name=key),
+            "matrix",
+            value=" ".join(f"{v:.17g}" for v in matrix),
+        )
     else:
         tag = {bool: "boolean", int: "integer", float: "float", str: "string"}[type(value)]
         text = str(value).lower() if isinstance(value, bool) else str(value)
         ET.SubElement(parent, tag, name=key, value=text)
 
 
-def export_mitsuba_xml(run_dir, out_dir, *, step: int | None = None, field: str | None = None,
-                       albedo=None, bsdf: str = "principled", resolution=(640, 480), spp: int = 64,
-                       field_range: tuple[float, float] | None = None) -> Path:
+def export_mitsuba_xml(
+    run_dir,
+    out_dir,
+    *,
+    step: int | None = None,
+    field: str | None = None,
+    albedo=None,
+    bsdf: str = "principled",
+    resolution=(640, 480),
+    spp: int = 64,
+    field_range: tuple[float, float] | None = None,
+) -> Path:
     """Write a Mitsuba 3 scene of one stored step (default: the last) into ``out_dir``.
 
     Files: ``step_NNNNNN.xml`` (scene version 3.0.0: path integrator, the framing perspective
@@ -415,30 +536,53 @@ def export_mitsuba_xml(run_dir, out_dir, *, step: int | None = None, field: str 
     stage = run.stage(run.select(frames=None if step is None else [step])[-1])
     step = stage.step
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)      # write_ply needs the folder
+    out_dir.mkdir(parents=True, exist_ok=True)  # write_ply needs the folder
     stem = step_name(step)
     layout, faces = run.body.render_layout, run.body.skin.faces
     normals = vertex_normals(stage.positions, faces)[layout.to_sim]
-    write_ply(out_dir / f"{stem}_skin.ply", stage.positions[layout.to_sim], layout.faces,
-              {"nx": normals[:, 0], "ny": normals[:, 1], "nz": normals[:, 2],
-               "u": layout.uv[:, 0], "v": 1.0 - layout.uv[:, 1]})
+    write_ply(
+        out_dir / f"{stem}_skin.ply",
+        stage.positions[layout.to_sim],
+        layout.faces,
+        {
+            "nx": normals[:, 0],
+            "ny": normals[:, 1],
+            "nz": normals[:, 2],
+            "u": layout.uv[:, 0],
+            "v": 1.0 - layout.uv[:, 1],
+        },
+    )
     texture = base_colour_png(run, stage, field=field, albedo=albedo, field_range=field_range)
     colour = {"type": "rgb", "value": list(DEFAULT_SKIN_RGB)}
     if texture is not None:
         with atomic_file(out_dir / f"{stem}_basecolor.png") as fh:
             fh.write(texture.png)
         colour = {"type": "bitmap", "filename": f"{stem}_basecolor.png"}
-    material = ({"type": "principled", "base_color": colour, "roughness": SKIN_ROUGHNESS,
-                 "specular": SKIN_SPECULAR} if bsdf == "principled" else
-                {"type": "skin", "albedo": colour, "alpha": 0.3})
+    material = (
+        {
+            "type": "principled",
+            "base_color": colour,
+            "roughness": SKIN_ROUGHNESS,
+            "specular": SKIN_SPECULAR,
+        }
+        if bsdf == "principled"
+        else {"type": "skin", "albedo": colour, "alpha": 0.3}
+    )
     lo, hi = stage.positions.min(0).astype(np.float64), stage.positions.max(0).astype(np.float64)
-    scene = {"integrator": {"type": "path", "max_depth": 6},
-             "sensor": framing_camera(lo, hi, resolution, spp), **studio_lights(lo, hi),
-             "skin": {"type": "ply", "filename": f"{stem}_skin.ply", "bsdf": material}}
+    scene = {
+        "integrator": {"type": "path", "max_depth": 6},
+        "sensor": framing_camera(lo, hi, resolution=resolution, spp=spp),
+        **studio_lights(lo, hi),
+        "skin": {"type": "ply", "filename": f"{stem}_skin.ply", "bsdf": material},
+    }
     root = ET.Element("scene", version="3.0.0")
-    root.append(ET.Comment(f" decaysim run {run.manifest.get('name', '')}: step {step}, "
-                           f"t = {stage.time_s:.9g} s, phase {stage.phase}; texture: "
-                           f"{json.dumps(texture.source) if texture else 'none'} "))
+    root.append(
+        ET.Comment(
+            f" decaysim run {run.manifest.get('name', '')}: step {step}, "
+            f"t = {stage.time_s:.9g} s, phase {stage.phase}; texture: "
+            f"{json.dumps(texture.source) if texture else 'none'} "
+        )
+    )
     for key, value in scene.items():
         _mitsuba_element(root, key, value, attribute="id")
     ET.indent(root)

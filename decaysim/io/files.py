@@ -11,8 +11,13 @@ import numpy as np
 from decaysim.io.atomic import atomic_file, atomic_savez
 
 
-def write_tet_mesh(nodes: np.ndarray, tets: np.ndarray, path: str | os.PathLike,
-                   point_data: dict | None = None, cell_data: dict | None = None) -> Path:
+def write_tet_mesh(
+    nodes: np.ndarray,
+    tets: np.ndarray,
+    path: str | os.PathLike,
+    point_data: dict | None = None,
+    cell_data: dict | None = None,
+) -> Path:
     """Write a tet mesh as VTK ``.vtu`` (ParaView, pyvista) with named point and cell fields."""
     import pyvista as pv
 
@@ -35,10 +40,15 @@ def write_body_meshes(body, folder: str | os.PathLike) -> list[Path]:
     skin_path = folder / "skin.obj"
     save_obj(body.skin, skin_path)
     volume_path = write_tet_mesh(
-        body.tet_nodes, body.tets, folder / "volume.vtu",
-        point_data={"node_is_bone": body.node_is_bone.astype(np.uint8),
-                    "node_volume": body.node_volumes},
-        cell_data={"tet_is_bone": body.tet_is_bone.astype(np.uint8)})
+        body.tet_nodes,
+        body.tets,
+        folder / "volume.vtu",
+        point_data={
+            "node_is_bone": body.node_is_bone.astype(np.uint8),
+            "node_volume": body.node_volumes,
+        },
+        cell_data={"tet_is_bone": body.tet_is_bone.astype(np.uint8)},
+    )
     return [skin_path, volume_path]
 
 
@@ -73,12 +83,20 @@ def save_checkpoint(path: str | os.PathLike, state, step: int, scenario_hash: st
     import json
 
     meta = {"format": CHECKPOINT_FORMAT, "step": int(step), "scenario_hash": scenario_hash}
-    atomic_savez(path, {"checkpoint_meta": np.array(json.dumps(meta)), "time": np.float64(state.time),
-                        **state.arrays()}, compressed=False)
+    atomic_savez(
+        path,
+        {
+            "checkpoint_meta": np.array(json.dumps(meta)),
+            "time": np.float64(state.time),
+            **state.arrays(),
+        },
+        compressed=False,
+    )
 
 
 def load_checkpoint(path: str | os.PathLike, scenario_hash: str):
-    """Return ``(state, step)`` from a checkpoint; :class:`CheckpointError` when it cannot be used."""
+    """Return ``(state, step)`` from a checkpoint; :class:`CheckpointError` when it cannot be
+    used."""
     import json
     import zipfile
 
@@ -90,19 +108,27 @@ def load_checkpoint(path: str | os.PathLike, scenario_hash: str):
             meta = json.loads(str(data["checkpoint_meta"]))
             arrays = {k: data[k] for k in data.files if k != "checkpoint_meta"}
     except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise CheckpointError(f"{path}: corrupted or not a decaysim checkpoint ({exc}); "
-                              "delete it to start over") from None
+        raise CheckpointError(
+            f"{path}: corrupted or not a decaysim checkpoint ({exc}); delete it to start over"
+        ) from None
     if meta.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path}: checkpoint format {meta.get('format')}, expected {CHECKPOINT_FORMAT}")
+        raise CheckpointError(
+            f"{path}: checkpoint format {meta.get('format')}, expected {CHECKPOINT_FORMAT}"
+        )
     if meta.get("scenario_hash") != scenario_hash:
         raise CheckpointError(
             f"{path}: written for another scenario (hash {meta.get('scenario_hash')}, this one "
-            f"{scenario_hash}); resume only with the unchanged scenario file, or start a new run")
+            f"{scenario_hash}); resume only with the unchanged scenario file, or start a new run"
+        )
     return BodyState.from_arrays(arrays), int(meta["step"])
 
 
-def write_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
-              vertex_fields: dict[str, np.ndarray] | None = None) -> Path:
+def write_ply(
+    path: str | os.PathLike,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    vertex_fields: dict[str, np.ndarray] | None = None,
+) -> Path:
     """Write a binary little-endian PLY triangle mesh with float32 per-vertex scalar fields."""
     vertex_fields = vertex_fields or {}
     n = len(vertices)
@@ -143,9 +169,11 @@ def read_ply_vertices(path: str | os.PathLike) -> dict[str, np.ndarray]:
             count = int(words[2]) if element == "vertex" else count
         elif words[0] == "property" and element == "vertex":
             if words[1] != "float":
-                raise ValueError(f"{path}: vertex property {words[-1]!r} is {words[1]}, "
-                                 "expected float")
+                raise ValueError(
+                    f"{path}: vertex property {words[-1]!r} is {words[1]}, expected float"
+                )
             names.append(words[2])
-    vertex = np.frombuffer(data, dtype=[(n, "<f4") for n in names], count=count,
-                           offset=end + len(b"end_header\n"))
+    vertex = np.frombuffer(
+        data, dtype=[(n, "<f4") for n in names], count=count, offset=end + len(b"end_header\n")
+    )
     return {n: vertex[n].copy() for n in names}

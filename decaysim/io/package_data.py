@@ -17,8 +17,9 @@ def data_file(*parts: str) -> Traversable:
     """The packaged file ``decaysim/data/<parts...>``; FileNotFoundError names what is missing."""
     item = resources.files("decaysim").joinpath("data", *parts)
     if not item.is_file():
-        raise FileNotFoundError(f"decaysim package data {'/'.join(parts)!r} is missing "
-                                "(a broken install?)")
+        raise FileNotFoundError(
+            f"decaysim package data {'/'.join(parts)!r} is missing (a broken install?)"
+        )
     return item
 
 

@@ -93,8 +93,9 @@ class RunFolder:
         if not run.path.is_dir():
             raise FileNotFoundError(f"{run.path}: no such run folder")
         if not run.manifest_path.exists():
-            raise FileNotFoundError(f"{run.manifest_path}: missing; is {run.path} a "
-                                    "`decaysim run` folder?")
+            raise FileNotFoundError(
+                f"{run.manifest_path}: missing; is {run.path} a `decaysim run` folder?"
+            )
         if not run.body_path.exists():
             raise FileNotFoundError(f"{run.body_path}: missing; the run folder is incomplete")
         if not run.outputs:
@@ -182,8 +183,9 @@ class RunFolder:
         if not chosen or unknown:
             have = sorted(by_step)
             problem = f"unknown output step {unknown[0]}" if unknown else "no output steps given"
-            raise ValueError(f"{self.path}: {problem}; the run has {len(have)} output steps: "
-                             f"{_summarise(have)}")
+            raise ValueError(
+                f"{self.path}: {problem}; the run has {len(have)} output steps: {_summarise(have)}"
+            )
         return [by_step[s] for s in chosen]
 
     # -------------------------------------------------------------------------- body, checkpoint
@@ -224,27 +226,39 @@ class RunFolder:
 
         phase_index = timeline.locate(min(step, timeline.total_steps) - 1)[0]
         phase = timeline.phases[phase_index]
-        node_fields = {name[len("node_"):]: value for name, value in state.arrays().items()
-                       if name.startswith("node_") and np.shape(value) == (body.n_nodes,)}
+        node_fields = {
+            name[len("node_") :]: value
+            for name, value in state.arrays().items()
+            if name.startswith("node_") and np.shape(value) == (body.n_nodes,)
+        }
         textures = {}
         # Derived fields of every process run so far (livor's saturations stay visible while
         # drying).
-        for process in [p for ph in timeline.phases[:phase_index + 1] for p in ph.processes]:
+        for process in [p for ph in timeline.phases[: phase_index + 1] for p in ph.processes]:
             node_fields.update(process.diagnostics(state))
             if body.skin.has_uv:
                 textures.update(solver_textures(process, state, resolution))
         skin_fields = {k: body.node_to_skin @ v for k, v in node_fields.items()}
         if body.skin.has_uv:
             operator = body.texture_operator(resolution)
-            textures.update({k: operator.apply(v) for k, v in skin_fields.items()
-                             if k not in textures})
-        positions = (state.skin_vertex_position if state.skin_vertex_position is not None
-                     else body.skin.vertices)
+            textures.update(
+                {k: operator.apply(v) for k, v in skin_fields.items() if k not in textures}
+            )
+        positions = (
+            state.skin_vertex_position
+            if state.skin_vertex_position is not None
+            else body.skin.vertices
+        )
         ply, nodes = self.ply_path(step), self.nodes_path(step)
         write_ply(ply, positions, body.skin.faces, skin_fields)
-        atomic_savez(nodes, {"time": np.float64(state.time),
-                             **{f"derived/{k}": v for k, v in node_fields.items()},
-                             **state.arrays()})
+        atomic_savez(
+            nodes,
+            {
+                "time": np.float64(state.time),
+                **{f"derived/{k}": v for k, v in node_fields.items()},
+                **state.arrays(),
+            },
+        )
         files = [ply.name, nodes.name]
         if textures:
             write_exr(self.textures_path(step), textures)
@@ -265,8 +279,14 @@ class RunFolder:
         if len(vertex["x"]) != n:
             raise ValueError(f"{ply}: {len(vertex['x'])} vertices, the body's skin has {n}")
         positions = np.stack([vertex.pop(k) for k in "xyz"], axis=1)
-        return Stage(step, float(output["time_s"]), output["phase"], positions, vertex,
-                     self._texture_file(output))
+        return Stage(
+            step,
+            float(output["time_s"]),
+            output["phase"],
+            positions,
+            vertex,
+            self._texture_file(output),
+        )
 
     def _texture_file(self, output: dict) -> Path | None:
         path = self.textures_path(output["step"])
@@ -293,11 +313,14 @@ class RunFolder:
             stored = set(data.files)
             return Frame(
                 textures=textures,
-                skin_positions=(data["skin_vertex_position"] if "skin_vertex_position" in stored
-                                else None),
-                node_fields={name: data[key] for name, key in NODE_FIELD_KEYS.items()
-                             if key in stored},
-                node_positions=data["node_position"] if "node_position" in stored else None)
+                skin_positions=(
+                    data["skin_vertex_position"] if "skin_vertex_position" in stored else None
+                ),
+                node_fields={
+                    name: data[key] for name, key in NODE_FIELD_KEYS.items() if key in stored
+                },
+                node_positions=data["node_position"] if "node_position" in stored else None,
+            )
 
     def texture_size(self, output: dict) -> int:
         """Albedo texture size [texels] for rendering the run: that of the field textures of
@@ -307,5 +330,8 @@ class RunFolder:
 
 
 def _summarise(steps: list[int]) -> str:
-    return ", ".join(map(str, steps)) if len(steps) <= 8 else \
-        f"{', '.join(map(str, steps[:4]))}, ..., {', '.join(map(str, steps[-3:]))}"
+    return (
+        ", ".join(map(str, steps))
+        if len(steps) <= 8
+        else f"{', '.join(map(str, steps[:4]))}, ..., {', '.join(map(str, steps[-3:]))}"
+    )

@@ -6,10 +6,10 @@ The interface of the volumetric skin (:mod:`decaysim.optics.appearance.medium`: 
 index) refracts, and light crossing the surface passes the epidermis once, with Beer-Lambert
 transmittance ``exp(-tau(lambda) / |cos theta_t|)`` along the refracted direction inside
 (``tau = mu_a,epi d_epi``, the optical depth at normal incidence; the epidermis of
-:func:`decaysim.optics.skin_optics.skin_layers`). Reflected light is not attenuated (the sebum/stratum
-corneum surface reflects). The film's scattering (reduced optical depth ~0.05 at 0.08 mm) is left
-to the dermis below. Spectral variants evaluate ``tau`` at the path's wavelengths (clamped to the
-tables' 380-780 nm); RGB variants get an RGB ``tau``.
+:func:`decaysim.optics.skin_optics.skin_layers`). Reflected light is not attenuated (the
+sebum/stratum corneum surface reflects). The film's scattering (reduced optical depth ~0.05 at
+0.08 mm) is left to the dermis below. Spectral variants evaluate ``tau`` at the path's wavelengths
+(clamped to the tables' 380-780 nm); RGB variants get an RGB ``tau``.
 
 ==============  ======  ===================================================================
 Parameter       Unit    Meaning
@@ -30,7 +30,6 @@ from decaysim.optics.spectra import TABLE_RANGE_NM
 MIN_COSINE = 0.05
 
 
-
 class EpidermisBSDF(mi.BSDF):
     """Nested dielectric whose transmitted light is attenuated by the epidermis film."""
 
@@ -45,7 +44,9 @@ class EpidermisBSDF(mi.BSDF):
         """Film transmittance [-] for the pair (si.wi, wo); 1 for reflection."""
         cos_i, cos_o = mi.Frame3f.cos_theta(si.wi), mi.Frame3f.cos_theta(wo)
         transmitted = cos_i * cos_o < 0
-        inside = dr.maximum(-dr.minimum(cos_i, cos_o), MIN_COSINE)  # the direction below the surface
+        inside = dr.maximum(
+            -dr.minimum(cos_i, cos_o), MIN_COSINE
+        )  # the direction below the surface
         it = dr.zeros(mi.SurfaceInteraction3f)
         if mi.is_spectral:
             it.wavelengths = dr.clip(si.wavelengths, TABLE_RANGE_NM[0], TABLE_RANGE_NM[1])

@@ -94,14 +94,22 @@ class SkinBSDF(mi.BSDF):
         active = active & (cos_i > 0) & (cos_o > 0)
         distr = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self.alpha, True)
         m = dr.normalize(si.wi + wo)
-        spec = (mi.fresnel(dr.dot(si.wi, m), self.eta)[0] * distr.eval(m)
-                * distr.G(si.wi, wo, m) / (4.0 * cos_i))
-        weight = ((1.0 - mi.fresnel(cos_i, self.eta)[0]) * (1.0 - mi.fresnel(cos_o, self.eta)[0])
-                  / (dr.pi * (1.0 - self.f_avg)))
+        spec = (
+            mi.fresnel(dr.dot(si.wi, m), self.eta)[0]
+            * distr.eval(m)
+            * distr.G(si.wi, wo, m)
+            / (4.0 * cos_i)
+        )
+        weight = (
+            (1.0 - mi.fresnel(cos_i, self.eta)[0])
+            * (1.0 - mi.fresnel(cos_o, self.eta)[0])
+            / (dr.pi * (1.0 - self.f_avg))
+        )
         value = mi.Spectrum(spec) + self._albedo(si, active) * weight * cos_o
         p = self._spec_probability(cos_i)
-        pdf = (p * distr.pdf(si.wi, m) / (4.0 * dr.abs(dr.dot(wo, m)))
-               + (1.0 - p) * cos_o * dr.inv_pi)
+        pdf = (
+            p * distr.pdf(si.wi, m) / (4.0 * dr.abs(dr.dot(wo, m))) + (1.0 - p) * cos_o * dr.inv_pi
+        )
         return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
 
     def eval(self, ctx, si, wo, active=True):
@@ -116,14 +124,18 @@ class SkinBSDF(mi.BSDF):
         pick_spec = sample1 < self._spec_probability(cos_i)
         distr = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self.alpha, True)
         m = distr.sample(si.wi, sample2)[0]
-        wo = dr.select(pick_spec, mi.reflect(si.wi, m),
-                       mi.warp.square_to_cosine_hemisphere(sample2))
+        wo = dr.select(
+            pick_spec, mi.reflect(si.wi, m), mi.warp.square_to_cosine_hemisphere(sample2)
+        )
         bs = mi.BSDFSample3f()
         bs.wo = wo
         bs.eta = 1.0
         bs.sampled_component = dr.select(pick_spec, mi.UInt32(0), mi.UInt32(1))
-        bs.sampled_type = dr.select(pick_spec, mi.UInt32(+mi.BSDFFlags.GlossyReflection),
-                                    mi.UInt32(+mi.BSDFFlags.DiffuseReflection))
+        bs.sampled_type = dr.select(
+            pick_spec,
+            mi.UInt32(+mi.BSDFFlags.GlossyReflection),
+            mi.UInt32(+mi.BSDFFlags.DiffuseReflection),
+        )
         value, pdf = self.eval_pdf(ctx, si, wo, active)
         bs.pdf = pdf
         active = active & (pdf > 0)

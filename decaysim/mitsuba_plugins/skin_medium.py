@@ -4,26 +4,28 @@ Import after the variant is set (``decaysim.core.backend.mitsuba``); importing r
 For true subsurface renders inside the skin boundary (DESIGN 4: the BSDF is the fast path, the
 medium the film-quality path): attach it as the ``interior`` medium of the skin shape, whose
 BSDF is a ``dielectric`` (``int_ior`` = 1.4) or ``roughdielectric`` coat (``decaysim render
---volumetric``: an ``epidermis`` film on it, grids from :mod:`decaysim.optics.appearance.medium`, rendered
-with ``volpathmis``, whose spectral MIS tames the chromatic weights below). With ``volpath`` its
-estimates are unbiased but heavy-tailed here (typical values too dark, most in
-the red): it has no spectral MIS (the 4 wavelengths of a path, spread over 360-830 nm, share the
-hero's free flights while mu_s differs 2x blue to red) and its Russian roulette caps survival at
-0.99 (weights grow like (albedo/0.99)^n at dermal red albedo ~0.99-0.998). For reference values
-render narrow bands (``specfilm``) with ``rr_depth`` = ``max_depth`` = log(1e-4)/log(albedo), as
+--volumetric``: an ``epidermis`` film on it, grids from :mod:`decaysim.optics.appearance.medium`,
+rendered with ``volpathmis``, whose spectral MIS tames the chromatic weights below). With
+``volpath`` its estimates are unbiased but heavy-tailed here (typical values too dark, most in the
+red): it has no spectral MIS (the 4 wavelengths of a path, spread over 360-830 nm, share the hero's
+free flights while mu_s differs 2x blue to red) and its Russian roulette caps survival at 0.99
+(weights grow like (albedo/0.99)^n at dermal red albedo ~0.99-0.998). For reference values render
+narrow bands (``specfilm``) with ``rr_depth`` = ``max_depth`` = log(1e-4)/log(albedo), as
 ``tests/test_skin_medium.py`` does.
 
 Absorption is linear in chromophore weights: ``mu_a(x, lambda) = sum_k w_k(x) eps_k(lambda)``
-[1/cm], with the weights from :func:`decaysim.optics.appearance.medium.chromophore_weights` (the dermal absorption of
-:func:`decaysim.optics.skin_optics.skin_layers` without vessel packaging, split into HbO2, Hb, MetHb,
-SHb, bilirubin, bloodless baseline and water) stored as 1-channel ``gridvolume`` s and the
-spectra ``eps_k`` as Mitsuba ``regular`` spectra evaluated at the path's wavelengths.
+[1/cm], with the weights from :func:`decaysim.optics.appearance.medium.chromophore_weights` (the
+dermal absorption of :func:`decaysim.optics.skin_optics.skin_layers` without vessel packaging, split
+into HbO2, Hb, MetHb, SHb, bilirubin, bloodless baseline and water) stored as 1-channel
+``gridvolume`` s and the spectra ``eps_k`` as Mitsuba ``regular`` spectra evaluated at the path's
+wavelengths.
 Scattering is homogeneous, ``mu_s(lambda)`` of the dermis (Jacques 2013, ``scattering_scale``,
 ``mu_s = mu_s'/(1 - g)``), with a Henyey-Greenstein phase function of the state's anisotropy.
 Mitsuba samples 360-830 nm; the spectra are evaluated at wavelengths clamped to the tables'
-380-780 nm (the CIE weights beyond are below 1e-3 of their peak). Free-flight sampling is delta tracking against the majorant ``sum_k max(w_k) eps_k + mu_s``
-(Woodcock et al. 1965), so the medium is unbiased for any field. Spectral variants only (the
-spectra are evaluated per wavelength). :func:`decaysim.render.scene.medium_dict` builds the dict.
+380-780 nm (the CIE weights beyond are below 1e-3 of their peak). Free-flight sampling is delta
+tracking against the majorant ``sum_k max(w_k) eps_k + mu_s`` (Woodcock et al. 1965), so the medium
+is unbiased for any field. Spectral variants only (the spectra are evaluated per wavelength).
+:func:`decaysim.render.scene.medium_dict` builds the dict.
 
 ==============  ======  ===================================================================
 Parameter       Unit    Meaning
@@ -97,7 +99,8 @@ class SkinMedium(mi.Medium):
 
     def intersect_aabb(self, ray):
         # Slab test in plain arithmetic (as BoundingBox3f.ray_intersect): once backend.mitsuba has
-        # switched variants, ``mi.BoundingBox3f`` can be another variant's class and rejects the ray.
+        # switched variants, ``mi.BoundingBox3f`` can be another variant's class and rejects the
+        # ray.
         mint, maxt = -dr.inf, dr.inf
         for a in range(3):
             inv = dr.rcp(ray.d[a])

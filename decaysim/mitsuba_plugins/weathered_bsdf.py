@@ -46,15 +46,32 @@ def _register():
             alpha = props.get("alpha", 0.3)
             colour = props["base_colour"]
             if props.get("base", "metal") == "metal":
-                self.base = mi.load_dict({"type": "roughconductor", "alpha": alpha,
-                                          "eta": {"type": "rgb", "value": IRON_ETA},
-                                          "k": {"type": "rgb", "value": IRON_K}})
+                self.base = mi.load_dict(
+                    {
+                        "type": "roughconductor",
+                        "alpha": alpha,
+                        "eta": {"type": "rgb", "value": IRON_ETA},
+                        "k": {"type": "rgb", "value": IRON_K},
+                    }
+                )
             else:
-                self.base = mi.load_dict({"type": "roughplastic", "alpha": alpha, "int_ior": 1.5,
-                                          "diffuse_reflectance": colour})
+                self.base = mi.load_dict(
+                    {
+                        "type": "roughplastic",
+                        "alpha": alpha,
+                        "int_ior": 1.5,
+                        "diffuse_reflectance": colour,
+                    }
+                )
             self.dry = mi.load_dict({"type": "diffuse", "reflectance": props["deposit"]})
-            self.wet = mi.load_dict({"type": "roughplastic", "alpha": 0.05, "int_ior": 1.33,
-                                     "diffuse_reflectance": props["wet_colour"]})
+            self.wet = mi.load_dict(
+                {
+                    "type": "roughplastic",
+                    "alpha": 0.05,
+                    "int_ior": 1.33,
+                    "diffuse_reflectance": props["wet_colour"],
+                }
+            )
             self.coverage = props["coverage"]
             self.wetness = props["wetness"]
             self.lobes = (self.base, self.dry, self.wet)
@@ -81,7 +98,9 @@ def _register():
             c2 = c1 + weights[1]
             choice = dr.select(sample1 < c1, 0, dr.select(sample1 < c2, 1, 2))
             lo = dr.select(choice == 0, 0.0, dr.select(choice == 1, c1, c2))
-            width = dr.select(choice == 0, weights[0], dr.select(choice == 1, weights[1], weights[2]))
+            width = dr.select(
+                choice == 0, weights[0], dr.select(choice == 1, weights[1], weights[2])
+            )
             s1 = dr.clip((sample1 - lo) / dr.maximum(width, 1e-8), 0.0, 0.99999994)
             bs = None
             for k, lobe in enumerate(self.lobes):

@@ -4,7 +4,8 @@ Data: Cooksey, Allen, Tsai, 'Reference data set of human skin reflectance', J. R
 (2017), doi:10.18434/M38597: CSV with ``#`` comment lines, a header ``wavelength_nm,<subject>...``
 and one reflectance-factor column [1] per subject. Each subject is fitted independently by bounded
 least squares (scipy ``least_squares``, trust-region reflective) on 400-700 nm; the Jacobian is
-one batched forward evaluation of all parameter perturbations (:func:`~decaysim.optics.skin_optics.skin_rt`).
+one batched forward evaluation of all parameter perturbations
+(:func:`~decaysim.optics.skin_optics.skin_rt`).
 """
 
 from __future__ import annotations
@@ -27,9 +28,13 @@ def nist_default() -> Path:
     """The NIST forearm CSV under $DECAYSIM_SHARED_DATA; ValueError when the variable is unset."""
     root = os.environ.get("DECAYSIM_SHARED_DATA")
     if not root:
-        raise ValueError("no reflectance CSV given and $DECAYSIM_SHARED_DATA is not set: pass "
-                         "the CSV path or point DECAYSIM_SHARED_DATA at the shared/data folder")
+        raise ValueError(
+            "no reflectance CSV given and $DECAYSIM_SHARED_DATA is not set: pass "
+            "the CSV path or point DECAYSIM_SHARED_DATA at the shared/data folder"
+        )
     return Path(root) / NIST_RELATIVE
+
+
 FIT_RANGE_NM = (400.0, 700.0)
 # Free parameters with (start, lower, upper); the rest keep SkinState defaults.
 FREE = {
@@ -75,8 +80,15 @@ def fit_subject(wl: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.nd
         values = model(np.vstack([x, probe]), wl)
         return ((values[1:] - values[0]) / np.diag(probe - x)[:, None]).T
 
-    result = least_squares(lambda x: model(x, wl) - measured, start, jac=jac,
-                           bounds=(lower, upper), x_scale=upper - lower, xtol=1e-8, ftol=1e-10)
+    result = least_squares(
+        lambda x: model(x, wl) - measured,
+        start,
+        jac=jac,
+        bounds=(lower, upper),
+        x_scale=upper - lower,
+        xtol=1e-8,
+        ftol=1e-10,
+    )
     return result.x, model(result.x, wl)
 
 
@@ -96,9 +108,15 @@ def fit_file(path, plot_path=None) -> dict:
         rms = float(np.sqrt(np.mean((fitted[i] - refl[i]) ** 2)))
         subjects[name] = {**dict(zip(FREE, map(float, x))), "rms": rms}
     rms_all = np.array([s["rms"] for s in subjects.values()])
-    result = {"subjects": subjects, "rms_median": float(np.median(rms_all)),
-              "rms_p90": float(np.percentile(rms_all, 90)), "rms_max": float(rms_all.max()),
-              "wavelengths": wl, "measured": refl, "fitted": fitted}
+    result = {
+        "subjects": subjects,
+        "rms_median": float(np.median(rms_all)),
+        "rms_p90": float(np.percentile(rms_all, 90)),
+        "rms_max": float(rms_all.max()),
+        "wavelengths": wl,
+        "measured": refl,
+        "fitted": fitted,
+    }
     if plot_path is not None:
         plot_fits(result, plot_path)
     return result
@@ -114,18 +132,20 @@ def plot_fits(result: dict, path) -> None:
     names = list(result["subjects"])
     cols = 10
     rows = -(-len(names) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(2.2 * cols, 1.8 * rows), sharex=True,
-                             sharey=True, squeeze=False)
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(2.2 * cols, 1.8 * rows), sharex=True, sharey=True, squeeze=False
+    )
     for ax, name, meas, fit in zip(axes.flat, names, result["measured"], result["fitted"]):
         ax.plot(result["wavelengths"], meas, ".", ms=2, color="0.4")
         ax.plot(result["wavelengths"], fit, "-", lw=1, color="C3")
         ax.set_title(f"{name} {100 * result['subjects'][name]['rms']:.2f}%", fontsize=7)
         ax.tick_params(labelsize=6)
-    for ax in axes.flat[len(names):]:
+    for ax in axes.flat[len(names) :]:
         ax.axis("off")
-    fig.suptitle(f"two-layer adding-doubling fit: RMS median {100 * result['rms_median']:.2f}%, "
-                 f"p90 {100 * result['rms_p90']:.2f}%, max {100 * result['rms_max']:.2f}%")
+    fig.suptitle(
+        f"two-layer adding-doubling fit: RMS median {100 * result['rms_median']:.2f}%, "
+        f"p90 {100 * result['rms_p90']:.2f}%, max {100 * result['rms_max']:.2f}%"
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-

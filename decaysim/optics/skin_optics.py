@@ -85,11 +85,11 @@ def fresnel(mu_i, n_i: float, n_t: float) -> np.ndarray:
     return np.where(sin_t2 >= 1.0, 1.0, 0.5 * (rs**2 + rp**2))
 
 
-
 def fresnel_average(eta: float) -> float:
     """Cosine-weighted hemispherical mean [1] of the external Fresnel reflectance, index ``eta``."""
     mu = (np.arange(4096) + 0.5) / 4096
     return float(np.sum(2.0 * mu * fresnel(mu, 1.0, eta)) / 4096)
+
 
 def _phase(g: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Delta-M truncated azimuth-averaged HG redistribution h(mu_i, +-mu_j), shape (..., n, n)."""
@@ -108,10 +108,11 @@ def _phase(g: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def layer_matrices(layer: Layer, mu: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Flux-space reflection and transmission matrices (..., n, n) of a homogeneous slab."""
     mu_t = np.asarray(layer.mu_a, float) + np.asarray(layer.mu_s, float)
-    albedo = np.divide(layer.mu_s, mu_t, out=np.zeros(np.broadcast(layer.mu_s, mu_t).shape),
-                       where=mu_t > 0)
+    albedo = np.divide(
+        layer.mu_s, mu_t, out=np.zeros(np.broadcast(layer.mu_s, mu_t).shape), where=mu_t > 0
+    )
     g = np.asarray(layer.g, float)
-    f = g ** mu.size
+    f = g**mu.size
     a_star = albedo * (1.0 - f) / (1.0 - albedo * f)
     b_star = (1.0 - albedo * f) * mu_t * np.asarray(layer.thickness, float) / 10.0
     a_star, b_star = np.broadcast_arrays(a_star, b_star)
@@ -141,12 +142,22 @@ def _add(top: tuple, bottom: tuple) -> tuple:
     eye = np.eye(r1t.shape[-1])
     down = np.linalg.inv(eye - r2t @ r1b)  # inter-reflections, first bounce off the bottom
     up = np.linalg.inv(eye - r1b @ r2t)
-    return (r1t + t1u @ down @ r2t @ t1d, r2b + t2d @ up @ r1b @ t2u,
-            t2d @ up @ t1d, t1u @ down @ t2u)
+    return (
+        r1t + t1u @ down @ r2t @ t1d,
+        r2b + t2d @ up @ r1b @ t2u,
+        t2d @ up @ t1d,
+        t1u @ down @ t2u,
+    )
 
 
-def layered_rt(layers: list[Layer], n_tissue: float = TISSUE_INDEX, n_above: float = 1.0,
-               n_below: float = TISSUE_INDEX, n_points: int = QUAD_POINTS) -> RT:
+def layered_rt(
+    layers: list[Layer],
+    *,
+    n_tissue: float = TISSUE_INDEX,
+    n_above: float = 1.0,
+    n_below: float = TISSUE_INDEX,
+    n_points: int = QUAD_POINTS,
+) -> RT:
     """Total R and T [1] of stacked index-matched layers (top first) between two media.
 
     ``n_tissue`` is the index of all layers, ``n_above``/``n_below`` those of the media above and
@@ -178,8 +189,9 @@ def layered_rt(layers: list[Layer], n_tissue: float = TISSUE_INDEX, n_above: flo
     collimated_in = np.zeros_like(mu)
     collimated_in[-1] = 1.0 - r_normal
     incident = np.stack([collimated_in, diffuse_in], axis=-1)  # (n, 2)
-    u = np.linalg.solve(eye - rt[:, None] * r_int, np.broadcast_to(incident, r_int.shape[:-2]
-                                                                   + incident.shape))
+    u = np.linalg.solve(
+        eye - rt[:, None] * r_int, np.broadcast_to(incident, r_int.shape[:-2] + incident.shape)
+    )
     up = (1.0 - rt) @ (r_int @ u)
     down = (t_int[..., None, :] @ u)[..., 0, :]
     return RT(r_normal + up[..., 0], down[..., 0], spec_diffuse + up[..., 1], down[..., 1])
@@ -243,14 +255,18 @@ class SkinState:
             value = np.asarray(getattr(self, name), dtype=float)
             bad = ~((value >= low) & (value <= high))
             if bad.any():
-                raise ValueError(f"{name}={float(value[bad].flat[0])!r} [{unit}] outside the valid "
-                                 f"range [{low}, {high}]")
+                raise ValueError(
+                    f"{name}={float(value[bad].flat[0])!r} [{unit}] outside the valid "
+                    f"range [{low}, {high}]"
+                )
             object.__setattr__(self, name, value)
         total = self.methaemoglobin_fraction + self.sulfhaemoglobin_fraction
         if (total > 1.0).any():
-            raise ValueError("methaemoglobin_fraction + sulfhaemoglobin_fraction="
-                             f"{float(total[total > 1].flat[0])!r} exceeds 1")
-        self.shape  # raises if the fields do not broadcast
+            raise ValueError(
+                "methaemoglobin_fraction + sulfhaemoglobin_fraction="
+                f"{float(total[total > 1].flat[0])!r} exceeds 1"
+            )
+        _ = self.shape  # raises if the fields do not broadcast
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -279,38 +295,49 @@ def skin_layers(state: SkinState, wl) -> tuple[Layer, Layer]:
     wl = np.asarray(wl, dtype=float)
     p = {n: getattr(state, n)[(...,) + (None,) * wl.ndim] for n in SKIN_PARAMETERS}
     f_mel, rho = p["melanosome_fraction"], p["pheomelanin_fraction"]
-    mua_epi = (f_mel * ((1 - rho) * spectra.eumelanin(wl) + rho * spectra.pheomelanin(wl))
-               + (1 - f_mel) * spectra.skin_baseline(wl) + spectra.beta_carotene(wl, p["carotene"]))
-    met, sulf, sat = (p["methaemoglobin_fraction"], p["sulfhaemoglobin_fraction"],
-                      p["oxygen_saturation"])
-    blood = ((1 - met - sulf) * (sat * spectra.oxyhaemoglobin_blood(wl)
-                                 + (1 - sat) * spectra.deoxyhaemoglobin_blood(wl))
-             + met * spectra.methaemoglobin_blood(wl) + sulf * spectra.sulfhaemoglobin_blood(wl))
+    mua_epi = (
+        f_mel * ((1 - rho) * spectra.eumelanin(wl) + rho * spectra.pheomelanin(wl))
+        + (1 - f_mel) * spectra.skin_baseline(wl)
+        + spectra.beta_carotene(wl, p["carotene"])
+    )
+    met, sulf, sat = (
+        p["methaemoglobin_fraction"],
+        p["sulfhaemoglobin_fraction"],
+        p["oxygen_saturation"],
+    )
+    blood = (
+        (1 - met - sulf)
+        * (sat * spectra.oxyhaemoglobin_blood(wl) + (1 - sat) * spectra.deoxyhaemoglobin_blood(wl))
+        + met * spectra.methaemoglobin_blood(wl)
+        + sulf * spectra.sulfhaemoglobin_blood(wl)
+    )
     water = p["water_fraction"]
     conc = (1 - water) / (1 - REFERENCE_WATER_FRACTION)
     bf = p["blood_fraction"]
     packed_blood = bf * packaging_factor(blood, p["vessel_radius"]) * blood
-    mua_derm = (conc * (packed_blood + spectra.bilirubin(wl, p["bilirubin"])
-                        + (1 - bf) * spectra.skin_baseline(wl))
-                + water * spectra.water(wl))
+    mua_derm = conc * (
+        packed_blood + spectra.bilirubin(wl, p["bilirubin"]) + (1 - bf) * spectra.skin_baseline(wl)
+    ) + water * spectra.water(wl)
     g = p["anisotropy"]
     scale = p["scattering_scale"] / (1 - g)
     mus_epi = scale * spectra.reduced_scattering(wl, *spectra.EPIDERMIS_SCATTERING)
     mus_derm = scale * spectra.reduced_scattering(wl, *spectra.DERMIS_SCATTERING)
-    return (Layer(mua_epi, mus_epi, g, p["epidermis_thickness"]),
-            Layer(mua_derm, mus_derm, g, p["dermis_thickness"]))
+    return (
+        Layer(mua_epi, mus_epi, g, p["epidermis_thickness"]),
+        Layer(mua_derm, mus_derm, g, p["dermis_thickness"]),
+    )
 
 
-def skin_rt(state: SkinState, wl, n_below: float = TISSUE_INDEX,
-            n_points: int = QUAD_POINTS) -> RT:
+def skin_rt(state: SkinState, wl, n_below: float = TISSUE_INDEX, n_points: int = QUAD_POINTS) -> RT:
     """Total R and T [1] of epidermis over dermis, shape ``state.shape + wl.shape``, ``wl`` [nm].
 
     Air above, skin index 1.4; below the dermis a medium of index ``n_below`` (default: matched
     subcutis, light passing the dermis is lost). See :func:`layered_rt`.
     """
     layers = [Layer(*np.broadcast_arrays(*layer)) for layer in skin_layers(state, wl)]
-    return layered_rt(layers, n_tissue=TISSUE_INDEX, n_above=1.0, n_below=n_below,
-                      n_points=n_points)
+    return layered_rt(
+        layers, n_tissue=TISSUE_INDEX, n_above=1.0, n_below=n_below, n_points=n_points
+    )
 
 
 def reflectance_to_xyz(reflectance, wl) -> np.ndarray:

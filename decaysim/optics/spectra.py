@@ -9,7 +9,7 @@ defined on 380-780 nm: wavelengths outside raise ``ValueError``.
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 from importlib import resources
 
 import numpy as np
@@ -20,7 +20,7 @@ HAEMOGLOBIN_G_PER_L = 150.0  # whole-blood haemoglobin concentration [g/L]
 HAEMOGLOBIN_G_PER_MOL = 64500.0  # haemoglobin tetramer molar mass [g/mol]
 
 
-@lru_cache(maxsize=None)
+@cache
 def _table(name: str) -> tuple[np.ndarray, np.ndarray]:
     """(wavelength [nm], columns (k, n)) of ``decaysim/data/<name>``; ``#`` lines are comments."""
     with resources.files("decaysim").joinpath("data", name).open("r") as fh:
@@ -41,8 +41,10 @@ def _lookup(name: str, column: int, wl, fill_right: float | None = None) -> np.n
     if fill_right is None:
         lo, hi = max(lo, grid[0]), min(hi, grid[-1])
     if wl.size and (wl.min() < lo or wl.max() > hi):
-        raise ValueError(f"wavelengths must lie in [{lo:g}, {hi:g}] nm for {name}; got "
-                         f"[{wl.min():g}, {wl.max():g}] nm")
+        raise ValueError(
+            f"wavelengths must lie in [{lo:g}, {hi:g}] nm for {name}; got "
+            f"[{wl.min():g}, {wl.max():g}] nm"
+        )
     return np.interp(wl, grid, cols[column], right=fill_right)
 
 
@@ -80,8 +82,11 @@ def _zijlstra_blood(name: str, wl) -> np.ndarray:
     start = grid[0]
     scale = cols[0][0] / _lookup("haemoglobin_prahl.csv", 1, start)
     below = wl < start
-    eps = np.where(below, scale * _lookup("haemoglobin_prahl.csv", 1, np.where(below, wl, start)),
-                   _lookup(name, 0, np.where(below, start, wl)))
+    eps = np.where(
+        below,
+        scale * _lookup("haemoglobin_prahl.csv", 1, np.where(below, wl, start)),
+        _lookup(name, 0, np.where(below, start, wl)),
+    )
     return _whole_blood(eps)
 
 

@@ -55,15 +55,21 @@ class DrJitCachePlugin(WorkerPlugin):
     name = "decaysim-drjit-cache"
 
     def setup(self, worker) -> None:
-        folder = str(Path(_cache_root()) / f"worker-{re.sub(r'[^A-Za-z0-9_.-]', '_', str(worker.name))}")
+        folder = str(
+            Path(_cache_root()) / f"worker-{re.sub(r'[^A-Za-z0-9_.-]', '_', str(worker.name))}"
+        )
         if "drjit" in sys.modules and os.environ.get("DRJIT_CACHE_DIR") != folder:
-            logger.warning("worker %s imported drjit before decaysim's plugin ran; it keeps the "
-                           "kernel cache %s", worker.name, os.environ.get("DRJIT_CACHE_DIR", "~/.drjit"))
+            logger.warning(
+                "worker %s imported drjit before decaysim's plugin ran; it keeps the "
+                "kernel cache %s",
+                worker.name,
+                os.environ.get("DRJIT_CACHE_DIR", "~/.drjit"),
+            )
             return
         os.environ["DRJIT_CACHE_DIR"] = folder
 
 
-_CACHE_ROOT: list[str] = []     # the worker process's DRJIT_CACHE_DIR before the plugin changed it
+_CACHE_ROOT: list[str] = []  # the worker process's DRJIT_CACHE_DIR before the plugin changed it
 
 
 def _cache_root() -> str:
@@ -85,8 +91,11 @@ def dask_client(scheduler: str | None = None, workers: int = 2):
         else:
             if workers < 1:
                 raise ValueError(f"workers = {workers}: need at least 1")
-            cluster = stack.enter_context(LocalCluster(n_workers=workers, threads_per_worker=1,
-                                                       processes=True, dashboard_address=None))
+            cluster = stack.enter_context(
+                LocalCluster(
+                    n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None
+                )
+            )
             client = stack.enter_context(Client(cluster))
         client.register_plugin(DrJitCachePlugin())
         yield client
@@ -97,7 +106,7 @@ def _worker_address() -> str:
 
 
 # ---------------------------------------------------------------------------- rendering
-_RENDERER: dict = {}    # worker process: (key, FrameRenderer) of the latest run and settings
+_RENDERER: dict = {}  # worker process: (key, FrameRenderer) of the latest run and settings
 
 
 def _renderer(run: RunFolder, settings: dict):
@@ -110,10 +119,16 @@ def _renderer(run: RunFolder, settings: dict):
     if _RENDERER.get("key") == key:
         return _RENDERER["renderer"], False
     _RENDERER.clear()
-    renderer = FrameRenderer(run.body, SkinAppearance(), settings["texture_size"],
-                             tuple(settings["resolution"]), settings["spp"], settings["lights"],
-                             tuple(settings["view"]),
-                             Volumetric(**settings["volumetric"]) if settings["volumetric"] else None)
+    renderer = FrameRenderer(
+        run.body,
+        SkinAppearance(),
+        settings["texture_size"],
+        tuple(settings["resolution"]),
+        settings["spp"],
+        settings["lights"],
+        tuple(settings["view"]),
+        Volumetric(**settings["volumetric"]) if settings["volumetric"] else None,
+    )
     _RENDERER.update(key=key, renderer=renderer)
     return renderer, True
 
@@ -131,18 +146,36 @@ def _render_chunk(run_dir: str, outputs: list[dict], settings: dict) -> list[dic
         renderer, loaded = _renderer(run, settings)
         image = renderer.render(run.frame_inputs(output), seed=output["step"])
         exr, png = write_frame(image, run.render_stem(output["step"]))
-        records.append({"step": output["step"], "time_s": float(output["time_s"]),
-                        "time_h": float(output["time_s"]) / 3600.0,
-                        "png": str(png.relative_to(run_dir)), "exr": str(exr.relative_to(run_dir)),
-                        "worker": _worker_address(), "scene_loaded": loaded,
-                        "seconds": time.perf_counter() - started})
+        records.append(
+            {
+                "step": output["step"],
+                "time_s": float(output["time_s"]),
+                "time_h": float(output["time_s"]) / 3600.0,
+                "png": str(png.relative_to(run_dir)),
+                "exr": str(exr.relative_to(run_dir)),
+                "worker": _worker_address(),
+                "scene_loaded": loaded,
+                "seconds": time.perf_counter() - started,
+            }
+        )
     return records
 
 
-def render_distributed(run_dir: str | Path, *, frames: list[int] | None = None, spp: int = 64,
-                       resolution=(800, 600), lights: str = "studio", variant: str = "llvm_ad_rgb",
-                       scheduler: str | None = None, workers: int = 2, retries: int = 2,
-                       chunk_size: int = 1, view=(0.35, -1.0, 0.45), volumetric=None) -> dict:
+def render_distributed(
+    run_dir: str | Path,
+    *,
+    frames: list[int] | None = None,
+    spp: int = 64,
+    resolution=(800, 600),
+    lights: str = "studio",
+    variant: str = "llvm_ad_rgb",
+    scheduler: str | None = None,
+    workers: int = 2,
+    retries: int = 2,
+    chunk_size: int = 1,
+    view=(0.35, -1.0, 0.45),
+    volumetric=None,
+) -> dict:
     """Render stored output steps of a run as dask tasks, as :func:`render_run` renders them.
 
     Args:
@@ -176,22 +209,40 @@ def render_distributed(run_dir: str | Path, *, frames: list[int] | None = None, 
     chosen = run.select(frames=frames)
     if chunk_size < 1:
         raise ValueError(f"chunk_size = {chunk_size}: need at least 1 frame per task")
-    settings = {"spp": int(spp), "resolution": [int(v) for v in resolution], "lights": lights,
-                "variant": variant, "view": [float(v) for v in view],
-                "volumetric": dataclasses.asdict(volumetric) if volumetric else None,
-                "texture_size": run.texture_size(chosen[0])}
-    chunks = [chosen[i:i + chunk_size] for i in range(0, len(chosen), chunk_size)]
+    settings = {
+        "spp": int(spp),
+        "resolution": [int(v) for v in resolution],
+        "lights": lights,
+        "variant": variant,
+        "view": [float(v) for v in view],
+        "volumetric": dataclasses.asdict(volumetric) if volumetric else None,
+        "texture_size": run.texture_size(chosen[0]),
+    }
+    chunks = [chosen[i : i + chunk_size] for i in range(0, len(chosen), chunk_size)]
     started = time.perf_counter()
     with dask_client(scheduler, workers) as client:
-        futures = [client.submit(_render_chunk, str(run_dir), chunk, settings, retries=retries,
-                                 key=f"decaysim-render-{run_dir.name}-{chunk[0]['step']}-{os.urandom(4).hex()}")
-                   for chunk in chunks]
+        futures = [
+            client.submit(
+                _render_chunk,
+                str(run_dir),
+                chunk,
+                settings,
+                retries=retries,
+                key=f"decaysim-render-{run_dir.name}-{chunk[0]['step']}-{os.urandom(4).hex()}",
+            )
+            for chunk in chunks
+        ]
         records = [r for chunk in client.gather(futures) for r in chunk]
     records.sort(key=lambda r: r["step"])
-    result = {"run": str(run_dir), "scheduler": scheduler or "local",
-              "settings": settings, "retries": retries, "chunk_size": chunk_size,
-              "total_seconds": time.perf_counter() - started,
-              "frames": [{"frame": i, **r} for i, r in enumerate(records)]}
+    result = {
+        "run": str(run_dir),
+        "scheduler": scheduler or "local",
+        "settings": settings,
+        "retries": retries,
+        "chunk_size": chunk_size,
+        "total_seconds": time.perf_counter() - started,
+        "frames": [{"frame": i, **r} for i, r in enumerate(records)],
+    }
     run.write_renders_manifest(result)
     return result
 
@@ -200,6 +251,7 @@ def render_distributed(run_dir: str | Path, *, frames: list[int] | None = None, 
 def toml_text(data: dict) -> str:
     """``data`` (TOML's types but dates: tables, arrays, str, int, float, bool) as TOML text;
     ``tomllib.loads`` gives ``data`` back."""
+
     def key(k: str) -> str:
         return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else string(k)
 
@@ -210,7 +262,7 @@ def toml_text(data: dict) -> str:
         if isinstance(v, bool):
             return "true" if v else "false"
         if isinstance(v, (int, float)):
-            return repr(v)      # Python's float repr (1e-05, inf, nan) is TOML
+            return repr(v)  # Python's float repr (1e-05, inf, nan) is TOML
         if isinstance(v, str):
             return string(v)
         if isinstance(v, list):
@@ -223,8 +275,11 @@ def toml_text(data: dict) -> str:
         return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
 
     def table(data: dict, name: list[str], lines: list[str]) -> None:
-        lines += [f"{key(k)} = {value(v)}" for k, v in data.items()
-                  if not isinstance(v, dict) and not table_array(v)]
+        lines += [
+            f"{key(k)} = {value(v)}"
+            for k, v in data.items()
+            if not isinstance(v, dict) and not table_array(v)
+        ]
         for k, v in data.items():
             path = ".".join([*name, key(k)])
             if isinstance(v, dict):
@@ -255,8 +310,10 @@ def parse_param(text: str) -> tuple[str, list]:
     key, sep, rest = text.partition("=")
     key = key.strip()
     if not sep or not key or not rest.strip():
-        raise ConfigError(f"--param {text!r}: expected KEY=V1,V2,... (e.g. "
-                          "phase.0.params.transport_rate=1e-3,2e-3)")
+        raise ConfigError(
+            f"--param {text!r}: expected KEY=V1,V2,... (e.g. "
+            "phase.0.params.transport_rate=1e-3,2e-3)"
+        )
     values, depth, quote, start = [], 0, "", 0
     for i, ch in enumerate(rest + ","):
         if quote:
@@ -279,28 +336,34 @@ def parse_param(text: str) -> tuple[str, list]:
 def set_key(data: dict, key: str, value) -> None:
     """Set ``value`` at the dotted key path ``key`` of a TOML document (in place).
 
-    Key paths: names separated by dots, an integer indexing an array from 0 — ``output.every_steps``,
-    ``phase.0.dt_s``, ``phase.1.params.moisture.diffusivity``, ``event.0.axis.2``. Missing tables
-    on the way are created (``phase.0.params`` need not be in the file); whether the key is
-    allowed is for the scenario schema to say.
+    Key paths: names separated by dots, an integer indexing an array from 0 —
+    ``output.every_steps``, ``phase.0.dt_s``, ``phase.1.params.moisture.diffusivity``,
+    ``event.0.axis.2``. Missing tables on the way are created (``phase.0.params`` need not be in the
+    file); whether the key is allowed is for the scenario schema to say.
     """
     parts = key.split(".")
     if not all(parts):
-        raise ConfigError(f"--param {key}: empty name in the key path (names are separated by single dots)")
+        raise ConfigError(
+            f"--param {key}: empty name in the key path (names are separated by single dots)"
+        )
     node = data
     for i, part in enumerate(parts):
         where = ".".join(parts[:i]) or "the top level"
         last = i == len(parts) - 1
         if isinstance(node, list):
             if not part.isdigit() or int(part) >= len(node):
-                raise ConfigError(f"--param {key}: {where} is an array of {len(node)}; "
-                                  f"'{part}' must be an index in 0..{len(node) - 1}")
+                raise ConfigError(
+                    f"--param {key}: {where} is an array of {len(node)}; "
+                    f"'{part}' must be an index in 0..{len(node) - 1}"
+                )
             part = int(part)
         elif isinstance(node, dict):
             if not last and part not in node:
                 if parts[i + 1].isdigit():
-                    raise ConfigError(f"--param {key}: {'.'.join(parts[:i + 1])} is not in the "
-                                      "scenario, so it has no entry to index")
+                    raise ConfigError(
+                        f"--param {key}: {'.'.join(parts[: i + 1])} is not in the "
+                        "scenario, so it has no entry to index"
+                    )
                 node[part] = {}
         else:
             raise ConfigError(f"--param {key}: {where} = {node!r} is a value, not a table or array")
@@ -315,12 +378,14 @@ def _variant_document(base: dict, scene_dir: Path, assignment: dict) -> dict:
     for key, value in assignment.items():
         set_key(data, key, value)
     body = data.get("body")
-    if isinstance(body, dict):      # mesh paths stay valid in the variant's folder
+    if isinstance(body, dict):  # mesh paths stay valid in the variant's folder
         for name in ("skin", "flesh"):
             if isinstance(body.get(name), str) and body[name]:
                 body[name] = str((scene_dir / body[name]).resolve())
         if isinstance(body.get("bones"), list):
-            body["bones"] = [str((scene_dir / b).resolve()) if isinstance(b, str) else b for b in body["bones"]]
+            body["bones"] = [
+                str((scene_dir / b).resolve()) if isinstance(b, str) else b for b in body["bones"]
+            ]
     return data
 
 
@@ -329,16 +394,28 @@ def _run_variant(scene_toml: str, folder: str, until_h: float | None) -> dict:
     from decaysim.pipeline.scenario import Scenario, run_scenario
 
     started = time.perf_counter()
-    manifest = run_scenario(Scenario.load(scene_toml), folder, resume=True, until_h=until_h,
-                            show_progress=False)
-    return {"completed_steps": manifest["completed_steps"], "total_steps": manifest["total_steps"],
-            "outputs": len(manifest["outputs"]), "worker": _worker_address(),
-            "seconds": time.perf_counter() - started}
+    manifest = run_scenario(
+        Scenario.load(scene_toml), folder, resume=True, until_h=until_h, show_progress=False
+    )
+    return {
+        "completed_steps": manifest["completed_steps"],
+        "total_steps": manifest["total_steps"],
+        "outputs": len(manifest["outputs"]),
+        "worker": _worker_address(),
+        "seconds": time.perf_counter() - started,
+    }
 
 
-def sweep(scene_path: str | Path, params: dict[str, list], out_dir: str | Path,
-          scheduler: str | None = None, workers: int = 2, until_h: float | None = None,
-          retries: int = 1) -> dict:
+def sweep(
+    scene_path: str | Path,
+    params: dict[str, list],
+    out_dir: str | Path,
+    *,
+    scheduler: str | None = None,
+    workers: int = 2,
+    until_h: float | None = None,
+    retries: int = 1,
+) -> dict:
     """Run the variants of a scenario over a grid of parameter values as dask tasks.
 
     Args:
@@ -363,7 +440,7 @@ def sweep(scene_path: str | Path, params: dict[str, list], out_dir: str | Path,
     scene_path, out_dir = Path(scene_path).resolve(), Path(out_dir).resolve()
     if not params or not all(params.values()):
         raise ConfigError("a sweep needs at least one --param with at least one value")
-    Scenario.load(scene_path)       # the base scenario must be valid itself (clear errors)
+    Scenario.load(scene_path)  # the base scenario must be valid itself (clear errors)
     base = tomllib.loads(scene_path.read_text(encoding="utf-8"))
     keys = list(params)
     assignments = [dict(zip(keys, values)) for values in itertools.product(*params.values())]
@@ -383,21 +460,36 @@ def sweep(scene_path: str | Path, params: dict[str, list], out_dir: str | Path,
     folders = [out_dir / f"variant_{i:03d}" for i in range(len(assignments))]
     taken = [run.checkpoint_path for run in map(RunFolder, folders) if run.has_checkpoint]
     if taken:
-        raise ConfigError(f"{out_dir}: holds a sweep already ({taken[0].relative_to(out_dir)}); "
-                          "choose another output folder")
+        raise ConfigError(
+            f"{out_dir}: holds a sweep already ({taken[0].relative_to(out_dir)}); "
+            "choose another output folder"
+        )
     for folder, document in zip(folders, documents):
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "scenario.toml").write_text(toml_text(document), encoding="utf-8")
     started = time.perf_counter()
     with dask_client(scheduler, workers) as client:
-        futures = [client.submit(_run_variant, str(folder / "scenario.toml"), str(folder), until_h,
-                                 retries=retries, key=f"decaysim-sweep-{folder.name}-{os.urandom(4).hex()}")
-                   for folder in folders]
+        futures = [
+            client.submit(
+                _run_variant,
+                str(folder / "scenario.toml"),
+                str(folder),
+                until_h,
+                retries=retries,
+                key=f"decaysim-sweep-{folder.name}-{os.urandom(4).hex()}",
+            )
+            for folder in folders
+        ]
         results = client.gather(futures)
-    summary = {"scene": str(scene_path), "params": params, "until_h": until_h,
-               "total_seconds": time.perf_counter() - started,
-               "variants": [{"variant": i, "params": assignment, "folder": folder.name, **result}
-                            for i, (assignment, folder, result)
-                            in enumerate(zip(assignments, folders, results))]}
+    summary = {
+        "scene": str(scene_path),
+        "params": params,
+        "until_h": until_h,
+        "total_seconds": time.perf_counter() - started,
+        "variants": [
+            {"variant": i, "params": assignment, "folder": folder.name, **result}
+            for i, (assignment, folder, result) in enumerate(zip(assignments, folders, results))
+        ],
+    }
     atomic_write_json(out_dir / "sweep.json", summary)
     return summary

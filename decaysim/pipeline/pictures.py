@@ -10,11 +10,20 @@ from decaysim.core.units import DAY, HOUR
 from decaysim.io.run_folder import RunFolder, step_name
 
 
-def render_run(run_dir: str | Path, *, spp: int = 64, resolution=(800, 600),
-               lights: str = "studio", frames: list[int] | None = None,
-               times_h: list[float] | None = None, out: str | Path | None = None,
-               progress: bool = True, view=(0.35, -1.0, 0.45), variant: str | None = None,
-               volumetric=None) -> list[Path]:
+def render_run(
+    run_dir: str | Path,
+    *,
+    spp: int = 64,
+    resolution=(800, 600),
+    lights: str = "studio",
+    frames: list[int] | None = None,
+    times_h: list[float] | None = None,
+    out: str | Path | None = None,
+    progress: bool = True,
+    view=(0.35, -1.0, 0.45),
+    variant: str | None = None,
+    volumetric=None,
+) -> list[Path]:
     """Render stored steps of a run with the spectral skin model (scene loaded once).
 
     ``frames`` / ``times_h``: the output steps, or those closest to these times [h]
@@ -37,13 +46,19 @@ def render_run(run_dir: str | Path, *, spp: int = 64, resolution=(800, 600),
     chosen = run.select(frames=frames, times_h=times_h)
     out = Path(out) if out else run.renders_path
     size = run.texture_size(chosen[0])
-    renderer = FrameRenderer(run.body, SkinAppearance(), size, resolution, spp, lights, view,
-                             volumetric)
+    renderer = FrameRenderer(
+        run.body, SkinAppearance(), size, resolution, spp, lights, view, volumetric
+    )
     pngs = []
     import sys
 
-    for output in tqdm(chosen, desc="render", unit="frame", disable=not progress,
-                       mininterval=0.2 if sys.stderr.isatty() else 30):
+    for output in tqdm(
+        chosen,
+        desc="render",
+        unit="frame",
+        disable=not progress,
+        mininterval=0.2 if sys.stderr.isatty() else 30,
+    ):
         image = renderer.render(run.frame_inputs(output), seed=output["step"])
         pngs.append(write_frame(image, out / step_name(output["step"]))[1])
     return pngs
@@ -54,7 +69,9 @@ def _label(output: dict) -> str:
     return f"{t / 3600:.1f} h" if t < 2 * DAY else f"{t / DAY:.0f} d"
 
 
-def contact_sheet(pngs: list[Path], outputs: list[dict], path: str | Path, columns: int = 4) -> Path:
+def contact_sheet(
+    pngs: list[Path], outputs: list[dict], path: str | Path, columns: int = 4
+) -> Path:
     """A grid of rendered frames labelled with their simulated time."""
     import matplotlib
 
@@ -62,8 +79,12 @@ def contact_sheet(pngs: list[Path], outputs: list[dict], path: str | Path, colum
     import matplotlib.pyplot as plt
 
     rows = int(np.ceil(len(pngs) / columns))
-    fig, axes = plt.subplots(rows, min(columns, len(pngs)), figsize=(3.2 * min(columns, len(pngs)), 2.6 * rows),
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        rows,
+        min(columns, len(pngs)),
+        figsize=(3.2 * min(columns, len(pngs)), 2.6 * rows),
+        squeeze=False,
+    )
     for ax in axes.ravel():
         ax.axis("off")
     for ax, png, output in zip(axes.ravel(), pngs, outputs):
@@ -80,8 +101,13 @@ def time_lapse(pngs: list[Path], path: str | Path, seconds_per_frame: float = 0.
     from PIL import Image
 
     images = [Image.open(p).convert("RGB") for p in pngs]
-    images[0].save(path, save_all=True, append_images=images[1:], loop=0,
-                   duration=int(seconds_per_frame * 1000))
+    images[0].save(
+        path,
+        save_all=True,
+        append_images=images[1:],
+        loop=0,
+        duration=int(seconds_per_frame * 1000),
+    )
     return Path(path)
 
 
@@ -101,16 +127,26 @@ def time_series(run_dir: str | Path) -> dict[str, np.ndarray]:
         with run.nodes(output) as d:
             row = {"time_h": output["time_s"] / HOUR}
             if "derived/haemoglobin_saturation" in d.files:
-                row["skin_blood_saturation"] = float((body.node_to_skin @ d["derived/haemoglobin_saturation"]).mean())
-                row["oxygen_saturation"] = float(np.average(d["derived/oxygen_saturation"][flesh_nodes]))
+                row["skin_blood_saturation"] = float(
+                    (body.node_to_skin @ d["derived/haemoglobin_saturation"]).mean()
+                )
+                row["oxygen_saturation"] = float(
+                    np.average(d["derived/oxygen_saturation"][flesh_nodes])
+                )
             if "node_moisture" in d.files:
-                row["water_left"] = float(np.average(d["node_moisture"][flesh_nodes],
-                                                     weights=body.node_volumes[flesh_nodes]))
+                row["water_left"] = float(
+                    np.average(
+                        d["node_moisture"][flesh_nodes], weights=body.node_volumes[flesh_nodes]
+                    )
+                )
             if "node_position" in d.files:
-                row["volume_ratio"] = float(tet_signed_volumes(d["node_position"], body.tets[flesh]).sum()
-                                            / rest_volume)
+                row["volume_ratio"] = float(
+                    tet_signed_volumes(d["node_position"], body.tets[flesh]).sum() / rest_volume
+                )
             if "node_methaemoglobin_fraction" in d.files:
-                row["methaemoglobin_fraction"] = float(d["node_methaemoglobin_fraction"][flesh_nodes].mean())
+                row["methaemoglobin_fraction"] = float(
+                    d["node_methaemoglobin_fraction"][flesh_nodes].mean()
+                )
         rows.append(row)
     keys = list(dict.fromkeys(k for row in rows for k in row))
     return {k: np.array([row.get(k, np.nan) for row in rows]) for k in keys}

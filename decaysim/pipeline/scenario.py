@@ -26,7 +26,8 @@ from decaysim.core.config import (
     Option,
     TableList,
     build_params,
-    load_toml,
+    read_toml,
+    validate,
 )
 from decaysim.core.units import HOUR
 from decaysim.pipeline.timeline import Event, Phase, Timeline
@@ -36,11 +37,12 @@ VECTOR = dict(kind=list, length=3)
 # Process name -> the solvers it steps, in order: (module, class, params class, params key).
 PROCESSES = {
     "livor": [("decaysim.solvers.livor", "LivorSolver", "LivorParams", None)],
-    "mummification": [("decaysim.solvers.moisture", "MoistureSolver", "MoistureParams", "moisture"),
-                      ("decaysim.solvers.shrinkage", "ShrinkageSolver", "ShrinkageParams", "shrinkage"),
-                      ("decaysim.solvers.skin", "SkinSolver", "SkinParams", "skin"),
-                      ("decaysim.solvers.degradation", "DegradationSolver", "DegradationParams",
-                       "degradation")],
+    "mummification": [
+        ("decaysim.solvers.moisture", "MoistureSolver", "MoistureParams", "moisture"),
+        ("decaysim.solvers.shrinkage", "ShrinkageSolver", "ShrinkageParams", "shrinkage"),
+        ("decaysim.solvers.skin", "SkinSolver", "SkinParams", "skin"),
+        ("decaysim.solvers.degradation", "DegradationSolver", "DegradationParams", "degradation"),
+    ],
     "weathering": [("decaysim.solvers.weathering", "WeatheringSolver", "WeatheringParams", None)],
 }
 # Parameter tables shared by several solvers of a phase: key -> (module, class).
@@ -55,8 +57,13 @@ EVENT_SCHEMA = {
     "direction": Option(default=[0.0, 0.0, -1.0], doc="press direction, body frame", **VECTOR),
     "radius_m": Option(float, 0.008, low=1e-4, high=0.5, doc="pressing sphere radius [m]"),
     "depth_m": Option(float, 0.005, low=0.0, high=0.1, doc="press depth [m]"),
-    "height_m": Option(float, -1e9, low=-1e9, high=1e3,
-                       doc="support plane height [m]; default: the body's lowest point"),
+    "height_m": Option(
+        float,
+        -1e9,
+        low=-1e9,
+        high=1e3,
+        doc="support plane height [m]; default: the body's lowest point",
+    ),
 }
 
 SCENARIO_SCHEMA = {
@@ -68,19 +75,24 @@ SCENARIO_SCHEMA = {
         "skin": Option(str, "", doc="user skin OBJ (instead of the asset)"),
         "flesh": Option(str, "", doc="optional separate flesh boundary OBJ"),
         "bones": Option(list, [], item=str, doc="user bone OBJs"),
-        "edge_length_m": Option(float, 0.0, low=0.0, high=1.0, doc="tet edge length [m], 0: preset"),
+        "edge_length_m": Option(
+            float, 0.0, low=0.0, high=1.0, doc="tet edge length [m], 0: preset"
+        ),
         "orientation_axis": Option(default=[1.0, 0.0, 0.0], doc="initial rotation axis", **VECTOR),
         "orientation_deg": Option(float, 0.0, low=-360.0, high=360.0, doc="initial rotation [deg]"),
     },
     "environment": {
         "gravity": Option(default=[0.0, 0.0, -9.81], doc="gravity, world frame [m/s^2]", **VECTOR),
     },
-    "phase": TableList({
-        "process": Option(str, REQUIRED, choices=tuple(PROCESSES)),
-        "duration_h": Option(float, REQUIRED, low=1e-6, high=1e5, doc="phase length [h]"),
-        "dt_s": Option(float, REQUIRED, low=1e-3, high=1e7, doc="time step [s]"),
-        "params": FreeTable(doc="parameters of the phase's solvers"),
-    }, min_items=1),
+    "phase": TableList(
+        {
+            "process": Option(str, REQUIRED, choices=tuple(PROCESSES)),
+            "duration_h": Option(float, REQUIRED, low=1e-6, high=1e5, doc="phase length [h]"),
+            "dt_s": Option(float, REQUIRED, low=1e-3, high=1e7, doc="time step [s]"),
+            "params": FreeTable(doc="parameters of the phase's solvers"),
+        },
+        min_items=1,
+    ),
     "event": TableList(EVENT_SCHEMA),
     "output": {
         "every_steps": Option(int, 30, low=1, high=10**9, doc="steps between outputs"),
@@ -99,9 +111,20 @@ class Scenario:
     text_hash: str
 
     @classmethod
-    def load(cls, path: str | Path) -> "Scenario":
+    def load(cls, path: str | Path, *, overrides: dict | None = None) -> Scenario:
+        """Read and check the scenario file ``path``.
+
+        ``overrides``: tables merged over the file's before validation, e.g.
+        ``{"body": {"preset": "test"}}`` (validated like the file; part of the run's hash).
+        """
         path = Path(path)
-        config = load_toml(path, SCENARIO_SCHEMA)
+        data = read_toml(path)
+        for table, values in (overrides or {}).items():
+            data[table] = {**data.get(table, {}), **values} if isinstance(values, dict) else values
+        try:
+            config = validate(data, SCENARIO_SCHEMA)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: {exc}") from None
         body = config["body"]
         for key in ("skin", "flesh", *[f"bones[{i}]" for i in range(len(body["bones"]))]):
             value = body["bones"][int(key[6:-1])] if key.startswith("bones") else body[key]
@@ -114,9 +137,15 @@ class Scenario:
         total_h = sum(p["duration_h"] for p in config["phase"])
         for i, event in enumerate(config["event"]):
             if event["at_h"] > total_h:
-                raise ConfigError(f"{path}: event[{i}].at_h = {event['at_h']}: after the last "
-                                  f"phase ends; allowed: [0, {total_h}] h")
-        scenario = cls(path, config, hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16])
+                raise ConfigError(
+                    f"{path}: event[{i}].at_h = {event['at_h']}: after the last "
+                    f"phase ends; allowed: [0, {total_h}] h"
+                )
+        scenario = cls(
+            path,
+            config,
+            hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16],
+        )
         scenario.solver_params()  # validate the phase parameters now, before anything is written
         return scenario
 
@@ -133,16 +162,22 @@ class Scenario:
                 allowed = keys | set(SHARED_PARAMS)
                 unknown = sorted(set(params) - allowed)
                 if unknown:
-                    raise ConfigError(f"{where}.{unknown[0]}: unknown table; allowed: "
-                                      + ", ".join(sorted(allowed)))
-            shared = {key: build_params(getattr(importlib.import_module(m), c), params.pop(key, {}),
-                                        f"{where}.{key}")
-                      for key, (m, c) in SHARED_PARAMS.items() if keys}
+                    raise ConfigError(
+                        f"{where}.{unknown[0]}: unknown table; allowed: "
+                        + ", ".join(sorted(allowed))
+                    )
+            shared = {
+                key: build_params(
+                    getattr(importlib.import_module(m), c), params.pop(key, {}), f"{where}.{key}"
+                )
+                for key, (m, c) in SHARED_PARAMS.items()
+                if keys
+            }
             built = []
             for module, _, params_class, key in entries:
                 cls = getattr(importlib.import_module(module), params_class)
                 values = dict(params.get(key, {}) if key else params)
-                if hasattr(cls, "from_dict"):     # nested configurations validate themselves
+                if hasattr(cls, "from_dict"):  # nested configurations validate themselves
                     try:
                         built.append(cls.from_dict(values))
                     except ValueError as exc:
@@ -180,17 +215,23 @@ class Scenario:
         b = self.config["body"]
         phases = []
         for phase, params in zip(self.config["phase"], self.solver_params()):
-            solvers = [getattr(importlib.import_module(module), cls)(body, params=p)
-                       for (module, cls, _, _), p in zip(PROCESSES[phase["process"]], params)]
-            phases.append(Phase(phase["process"], solvers, phase["duration_h"] * HOUR, phase["dt_s"]))
+            solvers = [
+                getattr(importlib.import_module(module), cls)(body, params=p)
+                for (module, cls, _, _), p in zip(PROCESSES[phase["process"]], params)
+            ]
+            phases.append(
+                Phase(phase["process"], solvers, phase["duration_h"] * HOUR, phase["dt_s"])
+            )
         events = []
         for e in self.config["event"]:
             params = {k: v for k, v in e.items() if k not in ("at_h", "action")}
             if params["height_m"] <= -1e9:
                 params["height_m"] = None
             events.append(Event(e["at_h"] * HOUR, e["action"], params))
-        initial = Conditions(rotation_matrix(b["orientation_axis"], b["orientation_deg"]),
-                             np.asarray(self.config["environment"]["gravity"], float))
+        initial = Conditions(
+            rotation_matrix(b["orientation_axis"], b["orientation_deg"]),
+            np.asarray(self.config["environment"]["gravity"], float),
+        )
         return Timeline(phases, events, initial)
 
 
@@ -201,12 +242,24 @@ def _versions() -> dict:
 
     from decaysim import __version__
 
-    return {"decaysim": __version__, "python": platform.python_version(), "numpy": np.__version__,
-            "scipy": scipy.__version__, "mitsuba": mitsuba.__version__, "drjit": drjit.__version__}
+    return {
+        "decaysim": __version__,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "mitsuba": mitsuba.__version__,
+        "drjit": drjit.__version__,
+    }
 
 
-def run_scenario(scenario: Scenario, out: str | Path, *, resume: bool = False,
-                 until_h: float | None = None, show_progress: bool = True) -> dict:
+def run_scenario(
+    scenario: Scenario,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    until_h: float | None = None,
+    show_progress: bool = True,
+) -> dict:
     """Run (or resume) ``scenario`` into the run folder ``out``
     (:class:`~decaysim.io.run_folder.RunFolder`); returns the manifest."""
     from tqdm import tqdm
@@ -217,8 +270,10 @@ def run_scenario(scenario: Scenario, out: str | Path, *, resume: bool = False,
     out = Path(out)
     run = RunFolder(out)
     if not resume and run.has_checkpoint:
-        raise ConfigError(f"{out}: holds a run already ({run.checkpoint_path.name}); pass --resume "
-                          "to continue it or choose another output folder")
+        raise ConfigError(
+            f"{out}: holds a run already ({run.checkpoint_path.name}); pass --resume "
+            "to continue it or choose another output folder"
+        )
     body = scenario.build_body()
     timeline = scenario.build_timeline(body)
     if not resume or not run.body_path.exists():
@@ -230,9 +285,16 @@ def run_scenario(scenario: Scenario, out: str | Path, *, resume: bool = False,
     else:
         state, step = BodyState.at_rest(body), 0
         manifest = {}
-    manifest.update({"scenario": str(scenario.path), "scenario_hash": scenario.text_hash,
-                     "name": scenario.config["name"], "versions": _versions(),
-                     "body": body.summary(), "total_steps": timeline.total_steps})
+    manifest.update(
+        {
+            "scenario": str(scenario.path),
+            "scenario_hash": scenario.text_hash,
+            "name": scenario.config["name"],
+            "versions": _versions(),
+            "body": body.summary(),
+            "total_steps": timeline.total_steps,
+        }
+    )
     manifest.setdefault("outputs", [])
     manifest.setdefault("timings_s", {})
     every = scenario.config["output"]["every_steps"]
@@ -242,8 +304,9 @@ def run_scenario(scenario: Scenario, out: str | Path, *, resume: bool = False,
     def on_step(k, s):
         if k % every == 0 or k == stop:
             manifest["outputs"] = [o for o in manifest["outputs"] if o["step"] != k]
-            manifest["outputs"].append(run.write_outputs(k, s, body=body, timeline=timeline,
-                                                         resolution=resolution))
+            manifest["outputs"].append(
+                run.write_outputs(k, s, body=body, timeline=timeline, resolution=resolution)
+            )
         if k % ckpt_every == 0 or k == stop:
             run.save_checkpoint(s, k, scenario.text_hash)
             run.write_manifest(manifest)
@@ -251,9 +314,15 @@ def run_scenario(scenario: Scenario, out: str | Path, *, resume: bool = False,
     started = time.perf_counter()
     import sys
 
-    with tqdm(total=stop, initial=step, unit="step", disable=not show_progress,
-              desc=scenario.config["name"], mininterval=0.2 if sys.stderr.isatty() else 30) as bar:
-        step = timeline.run(state, step, stop, on_step=on_step, progress=bar)
+    with tqdm(
+        total=stop,
+        initial=step,
+        unit="step",
+        disable=not show_progress,
+        desc=scenario.config["name"],
+        mininterval=0.2 if sys.stderr.isatty() else 30,
+    ) as bar:
+        step = timeline.run(state, start_step=step, stop_step=stop, on_step=on_step, progress=bar)
     manifest["timings_s"][f"run_to_{step}"] = time.perf_counter() - started
     manifest["completed_steps"] = step
     run.write_manifest(manifest)

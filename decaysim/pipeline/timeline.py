@@ -40,8 +40,11 @@ def conditions_at(time: float, events: list[Event], initial: Conditions) -> Cond
         if event.action == "turn":
             rotation = rotation_matrix(p["axis"], p["angle_deg"]) @ rotation
         elif event.action == "press":
-            pressures.append(PressureSphere.finger(p["position"], p["direction"],
-                                                   depth=p["depth_m"], radius=p["radius_m"]))
+            pressures.append(
+                PressureSphere.finger(
+                    p["position"], p["direction"], depth=p["depth_m"], radius=p["radius_m"]
+                )
+            )
         elif event.action == "release":
             pressures = [o for o in pressures if not isinstance(o, PressureSphere)]
         elif event.action == "lay_on_surface":
@@ -72,8 +75,10 @@ class Phase:
     def __post_init__(self):
         for process in self.processes:
             if not isinstance(process, Solver):
-                raise TypeError(f"phase {self.name!r}: {type(process).__name__} does not "
-                                "implement the Solver protocol (decaysim.solvers.base)")
+                raise TypeError(
+                    f"phase {self.name!r}: {type(process).__name__} does not "
+                    "implement the Solver protocol (decaysim.solvers.base)"
+                )
 
     @property
     def steps(self) -> int:
@@ -111,16 +116,27 @@ class Timeline:
 
     def steps_until(self, time: float) -> int:
         """The number of global steps whose end time is at most ``time`` [s] (plus rounding)."""
-        ends = np.concatenate([self.phase_start_times[i] + self.phases[i].dt * np.arange(1, p.steps + 1)
-                               for i, p in enumerate(self.phases)])
+        ends = np.concatenate(
+            [
+                self.phase_start_times[i] + self.phases[i].dt * np.arange(1, p.steps + 1)
+                for i, p in enumerate(self.phases)
+            ]
+        )
         return int(np.searchsorted(ends, time + 1e-9, side="right"))
 
     def initialise(self, state, phase_index: int) -> None:
         for process in self.phases[phase_index].processes:
             process.initialise(state)
 
-    def run(self, state, start_step: int = 0, stop_step: int | None = None, on_step=None,
-            progress=None) -> int:
+    def run(
+        self,
+        state,
+        *,
+        start_step: int = 0,
+        stop_step: int | None = None,
+        on_step=None,
+        progress=None,
+    ) -> int:
         """Advance ``state`` from ``start_step`` to ``stop_step`` (default: the end).
 
         Each process is initialised at the first step of its phase (``initialise`` fills only
@@ -149,8 +165,15 @@ class Timeline:
         return step
 
 
-def advance(solvers, state, duration: float, dt: float, *, conditions: Conditions | None = None,
-            on_step=None) -> None:
+def advance(
+    solvers,
+    state,
+    duration: float,
+    dt: float,
+    *,
+    conditions: Conditions | None = None,
+    on_step=None,
+) -> None:
     """Step ``solvers`` (in order) for ``round(duration / dt)`` steps of ``dt`` [s] under fixed
     ``conditions`` (default: each solver keeps its own), advancing ``state.time``.
 

@@ -33,8 +33,9 @@ from decaysim.solvers.weathering import WeatheringParams, WeatheringSolver, run_
 from decaysim.solvers.weathering.deposit import _bilinear
 
 ENVIRONMENT_SCHEMA = {
-    "gravity": Option(list, list(DEFAULT_GRAVITY), length=3,
-                      doc="gravity, world frame (the mesh's) [m/s^2]"),
+    "gravity": Option(
+        list, list(DEFAULT_GRAVITY), length=3, doc="gravity, world frame (the mesh's) [m/s^2]"
+    ),
 }
 BASE = Option(str, choices=BASE_TYPES, doc="base material of the weathered BSDF")
 
@@ -60,14 +61,16 @@ def _load_colour_map(path: str, resolution: int) -> np.ndarray:
     mi = mitsuba()
     if not os.path.exists(path):
         raise FileNotFoundError(f"texture {path!r} does not exist")
-    bitmap = mi.Bitmap(path).convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32,
-                                     srgb_gamma=False)
+    bitmap = mi.Bitmap(path).convert(
+        mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32, srgb_gamma=False
+    )
     image = np.asarray(bitmap, dtype=np.float64).reshape(bitmap.height(), bitmap.width(), 3)
     t = (np.arange(resolution) + 0.5) / resolution
     u, v = (a.ravel() for a in np.meshgrid(t, t))
     stack = np.moveaxis(image, 2, 0)
     return np.stack([_bilinear(stack, np.full(u.size, c), u, v) for c in range(3)], 1).reshape(
-        resolution, resolution, 3)
+        resolution, resolution, 3
+    )
 
 
 def weather_mesh(mesh_path, texture_path, config_path, out_dir) -> dict:
@@ -92,17 +95,25 @@ def weather_mesh(mesh_path, texture_path, config_path, out_dir) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     atlas = solver.atlas
     np.savez_compressed(out / "atlas.npz", **atlas.to_dict())
-    colour = (None if texture_path is None
-              else _load_colour_map(os.fspath(texture_path), atlas.resolution))
+    colour = (
+        None
+        if texture_path is None
+        else _load_colour_map(os.fspath(texture_path), atlas.resolution)
+    )
     paths, _ = render_weathered(surface, atlas, render, out, colour, base)
-    return {"atlas": str(out / "atlas.npz"), **paths, "passes": params.passes,
-            "segments": int(sum(s.segments for s in stats)),
-            "deposits": int(sum(s.deposits for s in stats)),
-            "totals": dict(zip(atlas.channels, atlas.totals().tolist()))}
+    return {
+        "atlas": str(out / "atlas.npz"),
+        **paths,
+        "passes": params.passes,
+        "segments": int(sum(s.segments for s in stats)),
+        "deposits": int(sum(s.deposits for s in stats)),
+        "totals": dict(zip(atlas.channels, atlas.totals().tolist())),
+    }
 
 
-def render_weathered(surface: SurfaceMesh, atlas: MaterialAtlas, render: dict, out, colour=None,
-                     base: str = "metal") -> tuple[dict, np.ndarray]:
+def render_weathered(
+    surface: SurfaceMesh, atlas: MaterialAtlas, render: dict, out, colour=None, base: str = "metal"
+) -> tuple[dict, np.ndarray]:
     """Write the weathered colour/normal/coverage maps and a small render of ``surface`` to ``out``.
 
     Returns (paths by name, the rendered (H, W, 3) linear image).
@@ -110,18 +121,32 @@ def render_weathered(surface: SurfaceMesh, atlas: MaterialAtlas, render: dict, o
     mi = mitsuba()
     maps = weathering_maps(atlas, render, colour)
     paths = {}
-    for name, image in (("weathered_colour", maps["albedo"]),
-                        ("normal_map", 0.5 * maps["normal"] + 0.5),
-                        ("coverage", np.repeat(maps["coverage"][..., None], 3, axis=2))):
-        paths[name] = str(write_image(mi.TensorXf(np.ascontiguousarray(image, dtype=np.float32)),
-                                      os.path.join(out, f"{name}.png")))
+    for name, image in (
+        ("weathered_colour", maps["albedo"]),
+        ("normal_map", 0.5 * maps["normal"] + 0.5),
+        ("coverage", np.repeat(maps["coverage"][..., None], 3, axis=2)),
+    ):
+        paths[name] = str(
+            write_image(
+                mi.TensorXf(np.ascontiguousarray(image, dtype=np.float32)),
+                os.path.join(out, f"{name}.png"),
+            )
+        )
     lo, hi = surface.vertices.min(0), surface.vertices.max(0)
     size = (int(render.get("width", 160)), int(render.get("height_px", 160)))
-    bsdf = weathered_bsdf(maps, base, colour, float(render.get("roughness", 0.3)))
-    shape = surface_mesh(surface, bsdf, name="surface")
-    scene = load_scene({"type": "scene", "integrator": {"type": "path", "max_depth": 4},
-                        "sensor": framing_camera(lo, hi, size, int(render.get("spp", 16))),
-                        **studio_lights(lo, hi), "surface": shape})
+    bsdf = weathered_bsdf(
+        maps, base=base, base_colour=colour, roughness=float(render.get("roughness", 0.3))
+    )
+    shape = surface_mesh(surface, bsdf=bsdf, name="surface")
+    scene = load_scene(
+        {
+            "type": "scene",
+            "integrator": {"type": "path", "max_depth": 4},
+            "sensor": framing_camera(lo, hi, resolution=size, spp=int(render.get("spp", 16))),
+            **studio_lights(lo, hi),
+            "surface": shape,
+        }
+    )
     image = mi.render(scene)
     paths["render"] = str(write_image(image, os.path.join(out, "render.png")))
     return paths, np.asarray(image)

@@ -31,16 +31,26 @@ from decaysim.optics.skin_optics import SkinState
 DEFAULT_SKIN_RGB = (0.62, 0.42, 0.33)
 
 
-def surface_mesh(surface: SurfaceMesh, bsdf: dict | None = None, positions: np.ndarray | None = None,
-                 name: str = "skin", interior: dict | None = None):
+def surface_mesh(
+    surface: SurfaceMesh,
+    *,
+    bsdf: dict | None = None,
+    positions: np.ndarray | None = None,
+    name: str = "skin",
+    interior: dict | None = None,
+):
     """A ``mi.Mesh`` of a surface's render vertices at ``positions`` (default: rest) [m].
 
     ``positions`` are per simulation vertex; ``bsdf`` is a Mitsuba BSDF dict (default: a
     principled skin tone); ``interior`` an optional Mitsuba medium dict inside the surface.
     """
     mi = mitsuba()
-    bsdf = bsdf or {"type": "principled", "roughness": 0.45, "specular": 0.35,
-                    "base_color": {"type": "rgb", "value": list(DEFAULT_SKIN_RGB)}}
+    bsdf = bsdf or {
+        "type": "principled",
+        "roughness": 0.45,
+        "specular": 0.35,
+        "base_color": {"type": "rgb", "value": list(DEFAULT_SKIN_RGB)},
+    }
     props = mi.Properties()
     props["bsdf"] = mi.load_dict(bsdf)
     if interior is not None:
@@ -48,10 +58,18 @@ def surface_mesh(surface: SurfaceMesh, bsdf: dict | None = None, positions: np.n
     layout = surface.render_layout()
     sim_positions = surface.vertices if positions is None else np.asarray(positions)
     if sim_positions.shape != surface.vertices.shape or not np.isfinite(sim_positions).all():
-        raise ValueError(f"{surface.name}: positions must be finite with shape "
-                         f"{surface.vertices.shape}, got {sim_positions.shape}")
-    mesh = mi.Mesh(name, len(layout.to_sim), len(layout.faces), props=props,
-                   has_vertex_normals=True, has_vertex_texcoords=True)
+        raise ValueError(
+            f"{surface.name}: positions must be finite with shape "
+            f"{surface.vertices.shape}, got {sim_positions.shape}"
+        )
+    mesh = mi.Mesh(
+        name,
+        len(layout.to_sim),
+        len(layout.faces),
+        props=props,
+        has_vertex_normals=True,
+        has_vertex_texcoords=True,
+    )
     params = mi.traverse(mesh)
     params["vertex_positions"] = mi.Float(sim_positions[layout.to_sim].astype(np.float32).ravel())
     params["faces"] = mi.UInt32(layout.faces.astype(np.uint32).ravel())
@@ -68,8 +86,16 @@ def _render_normals(faces: np.ndarray, to_sim: np.ndarray, positions: np.ndarray
     return mi.Float(vertex_normals(positions, faces)[to_sim].astype(np.float32).ravel())
 
 
-def framing_camera(bbox_min, bbox_max, resolution=(640, 480), spp=64,
-                   direction=(0.35, -1.0, 0.45), fov=30.0, margin=1.08) -> dict:
+def framing_camera(
+    bbox_min,
+    bbox_max,
+    *,
+    resolution=(640, 480),
+    spp=64,
+    direction=(0.35, -1.0, 0.45),
+    fov=30.0,
+    margin=1.08,
+) -> dict:
     """A perspective sensor looking at the box centre from ``direction`` (z up), placed so that
     the box's projection fills the frame (``margin`` > 1 leaves a border); ``fov`` [deg] is
     horizontal. The box pixel filter puts each sample into exactly one pixel, so a render is
@@ -81,8 +107,17 @@ def framing_camera(bbox_min, bbox_max, resolution=(640, 480), spp=64,
     right = np.cross([0.0, 0.0, 1.0], back)
     right /= np.linalg.norm(right)
     up = np.cross(back, right)
-    corners = np.array([[x, y, z] for x in (bbox_min[0], bbox_max[0]) for y in (bbox_min[1], bbox_max[1])
-                        for z in (bbox_min[2], bbox_max[2])]) - centre
+    corners = (
+        np.array(
+            [
+                [x, y, z]
+                for x in (bbox_min[0], bbox_max[0])
+                for y in (bbox_min[1], bbox_max[1])
+                for z in (bbox_min[2], bbox_max[2])
+            ]
+        )
+        - centre
+    )
     aspect = resolution[0] / resolution[1]
     tan_x = np.tan(np.radians(fov) / 2)
     half_width, half_height = np.abs(corners @ right).max(), np.abs(corners @ up).max()
@@ -90,11 +125,19 @@ def framing_camera(bbox_min, bbox_max, resolution=(640, 480), spp=64,
     distance = margin * max(half_width / tan_x, half_height * aspect / tan_x) + depth
     mi = mitsuba()
     return {
-        "type": "perspective", "fov": fov, "fov_axis": "x",
+        "type": "perspective",
+        "fov": fov,
+        "fov_axis": "x",
         "to_world": mi.ScalarTransform4f().look_at(
-            origin=(centre + distance * back).tolist(), target=centre.tolist(), up=[0, 0, 1]),
-        "film": {"type": "hdrfilm", "width": int(resolution[0]), "height": int(resolution[1]),
-                 "rfilter": {"type": "box"}, "pixel_format": "rgb"},
+            origin=(centre + distance * back).tolist(), target=centre.tolist(), up=[0, 0, 1]
+        ),
+        "film": {
+            "type": "hdrfilm",
+            "width": int(resolution[0]),
+            "height": int(resolution[1]),
+            "rfilter": {"type": "box"},
+            "pixel_format": "rgb",
+        },
         "sampler": {"type": "independent", "sample_count": int(spp)},
     }
 
@@ -107,13 +150,17 @@ def overcast_sky(resolution: int = 64) -> dict:
     (Moon & Spencer 1942) over a dark ground, z up; total scale as a bright overcast day."""
     mi = mitsuba()
     height, width = resolution, 2 * resolution
-    theta = (np.arange(height) + 0.5) / height * np.pi          # 0 at the zenith
+    theta = (np.arange(height) + 0.5) / height * np.pi  # 0 at the zenith
     cos = np.cos(theta)
     radiance = np.where(cos > 0, (1 + 2 * cos) / 3, 0.05)[:, None] * np.ones((1, width))
     image = np.repeat(radiance[..., None], 3, axis=2).astype(np.float32)
     # Mitsuba's envmap has +y up: turn it so the zenith is +z.
-    return {"type": "envmap", "bitmap": mi.Bitmap(image), "scale": 1.0,
-            "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], 90)}
+    return {
+        "type": "envmap",
+        "bitmap": mi.Bitmap(image),
+        "scale": 1.0,
+        "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], 90),
+    }
 
 
 def scene_lights(preset: str, bbox_min, bbox_max) -> dict:
@@ -134,15 +181,20 @@ def studio_lights(bbox_min, bbox_max) -> dict:
 
     def area(offset, power):
         position = centre + size * np.asarray(offset)
-        return {"type": "rectangle",
-                "to_world": mi.ScalarTransform4f().look_at(
-                    origin=position.tolist(), target=centre.tolist(), up=[0, 0, 1]
-                ).scale([0.4 * size] * 3),
-                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [power] * 3}}}
+        return {
+            "type": "rectangle",
+            "to_world": mi.ScalarTransform4f()
+            .look_at(origin=position.tolist(), target=centre.tolist(), up=[0, 0, 1])
+            .scale([0.4 * size] * 3),
+            "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [power] * 3}},
+        }
 
-    return {"key": area((0.8, -1.2, 1.6), 14.0), "fill": area((-1.6, -1.0, 0.3), 4.0),
-            "rim": area((-0.5, 1.5, 1.0), 6.0),
-            "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": [0.05] * 3}}}
+    return {
+        "key": area((0.8, -1.2, 1.6), 14.0),
+        "fill": area((-1.6, -1.0, 0.3), 4.0),
+        "rim": area((-0.5, 1.5, 1.0), 6.0),
+        "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": [0.05] * 3}},
+    }
 
 
 def load_scene(description: dict):
@@ -156,12 +208,18 @@ def load_scene(description: dict):
     return mitsuba().load_dict(description, parallel=False, optimize=False)
 
 
-def body_scene(body: LayeredBody, resolution=(640, 480), spp=64, bsdf: dict | None = None):
+def body_scene(body: LayeredBody, *, resolution=(640, 480), spp=64, bsdf: dict | None = None):
     """A loaded Mitsuba scene with the body's skin (shape id ``skin``) under studio lights."""
     lo, hi = body.skin.vertices.min(0), body.skin.vertices.max(0)
-    return load_scene({"type": "scene", "integrator": {"type": "path", "max_depth": 6},
-                       "sensor": framing_camera(lo, hi, resolution, spp),
-                       **studio_lights(lo, hi), "skin": surface_mesh(body.skin, bsdf)})
+    return load_scene(
+        {
+            "type": "scene",
+            "integrator": {"type": "path", "max_depth": 6},
+            "sensor": framing_camera(lo, hi, resolution=resolution, spp=spp),
+            **studio_lights(lo, hi),
+            "skin": surface_mesh(body.skin, bsdf=bsdf),
+        }
+    )
 
 
 def write_image(image, path: str | os.PathLike) -> Path:
@@ -173,17 +231,23 @@ def write_image(image, path: str | os.PathLike) -> Path:
     if path.suffix.lower() == ".exr":
         bitmap.write(str(path))
     else:
-        bitmap.convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.UInt8, srgb_gamma=True).write(str(path))
+        bitmap.convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.UInt8, srgb_gamma=True).write(
+            str(path)
+        )
     return path
 
 
 # --------------------------------------------------------------------------- plugin dicts
 
+
 def regular_spectrum(values, wavelengths) -> dict:
     """Mitsuba ``regular`` spectrum of ``values`` [1] on a uniform grid ``wavelengths`` [nm]."""
-    return {"type": "regular", "wavelength_min": float(wavelengths[0]),
-            "wavelength_max": float(wavelengths[-1]),
-            "values": ", ".join(f"{v:.7g}" for v in np.asarray(values, float))}
+    return {
+        "type": "regular",
+        "wavelength_min": float(wavelengths[0]),
+        "wavelength_max": float(wavelengths[-1]),
+        "values": ", ".join(f"{v:.7g}" for v in np.asarray(values, float)),
+    }
 
 
 def albedo_texture(state: SkinState) -> dict:
@@ -208,13 +272,14 @@ def basis_albedo(spectral: dict) -> dict:
         shift = float(np.ptp(spectrum) - spectrum.min())  # non-negative with positive mass
         args[f"basis_{k}"] = regular_spectrum(spectrum + shift, wl)
         args[f"basis_shift_{k}"] = shift
-        image = np.ascontiguousarray(coefficients[..., k:k + 1], dtype=np.float32)
+        image = np.ascontiguousarray(coefficients[..., k : k + 1], dtype=np.float32)
         args[f"coefficient_{k}"] = {"type": "bitmap", "bitmap": mi.Bitmap(image), "raw": True}
     return args
 
 
-def medium_dict(weights: dict[str, np.ndarray], bbox_min, bbox_max, state: SkinState,
-                unit_cm: float = 1.0) -> dict:
+def medium_dict(
+    weights: dict[str, np.ndarray], bbox_min, bbox_max, state: SkinState, unit_cm: float = 1.0
+) -> dict:
     """``skin_medium`` dict from weight grids (nz, ny, nx) over the box [scene units].
 
     ``state`` (scalar) gives the scattering (``scattering_scale``, ``anisotropy``); ``unit_cm``
@@ -225,16 +290,29 @@ def medium_dict(weights: dict[str, np.ndarray], bbox_min, bbox_max, state: SkinS
     wl = spectrum_grid()
     lo, hi = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
     to_world = mi.ScalarTransform4f().translate(lo.tolist()) @ mi.ScalarTransform4f().scale(
-        (hi - lo).tolist())
+        (hi - lo).tolist()
+    )
     g = float(state.anisotropy)
-    mus = (float(state.scattering_scale) / (1 - g)
-           * spectra.reduced_scattering(wl, *spectra.DERMIS_SCATTERING))
-    out = {"type": "skin_medium", "count": len(weights), "unit_cm": unit_cm,
-           "scattering": regular_spectrum(mus, wl), "phase": {"type": "hg", "g": g}}
+    mus = (
+        float(state.scattering_scale)
+        / (1 - g)
+        * spectra.reduced_scattering(wl, *spectra.DERMIS_SCATTERING)
+    )
+    out = {
+        "type": "skin_medium",
+        "count": len(weights),
+        "unit_cm": unit_cm,
+        "scattering": regular_spectrum(mus, wl),
+        "phase": {"type": "hg", "g": g},
+    }
     for k, (name, grid) in enumerate(weights.items()):
         data = np.ascontiguousarray(np.asarray(grid, np.float32)[..., None])
-        out[f"weight_{k}"] = {"type": "gridvolume", "grid": mi.VolumeGrid(data),
-                              "to_world": to_world, "filter_type": "trilinear"}
+        out[f"weight_{k}"] = {
+            "type": "gridvolume",
+            "grid": mi.VolumeGrid(data),
+            "to_world": to_world,
+            "filter_type": "trilinear",
+        }
         out[f"absorption_{k}"] = regular_spectrum(CHROMOPHORES[name](wl), wl)
     return out
 
@@ -248,8 +326,9 @@ def _texture(mi, image: np.ndarray) -> dict:
     return {"type": "bitmap", "bitmap": mi.Bitmap(image), "raw": True, "filter_type": "bilinear"}
 
 
-def weathered_bsdf(maps: dict[str, np.ndarray], base: str = "metal", base_colour=None,
-                   roughness: float = 0.3) -> dict:
+def weathered_bsdf(
+    maps: dict[str, np.ndarray], *, base: str = "metal", base_colour=None, roughness: float = 0.3
+) -> dict:
     """A Mitsuba dict for the ``weathered`` BSDF over
     :func:`~decaysim.optics.appearance.weathering.weathering_maps` output.
 
@@ -264,15 +343,27 @@ def weathered_bsdf(maps: dict[str, np.ndarray], base: str = "metal", base_colour
         raise ValueError(f"base = {base!r}; allowed: {', '.join(BASE_TYPES)}")
     if base_colour is None:
         base_colour = maps["albedo"]
-    colour = (_texture(mi, base_colour) if np.ndim(base_colour) == 3
-              else {"type": "rgb", "value": [float(c) for c in base_colour]})
+    colour = (
+        _texture(mi, base_colour)
+        if np.ndim(base_colour) == 3
+        else {"type": "rgb", "value": [float(c) for c in base_colour]}
+    )
     wet_colour = maps["albedo"] * (1.0 - (1.0 - WET_DARKENING) * maps["wetness"][..., None])
-    surface = {"type": "weathered", "base": base, "alpha": float(roughness),
-               "base_colour": colour, "deposit": _texture(mi, maps["deposit"]),
-               "wet_colour": _texture(mi, wet_colour), "coverage": _texture(mi, maps["coverage"]),
-               "wetness": _texture(mi, maps["wetness"])}
-    return {"type": "normalmap", "normalmap": _texture(mi, 0.5 * maps["normal"] + 0.5),
-            "bsdf": surface}
+    surface = {
+        "type": "weathered",
+        "base": base,
+        "alpha": float(roughness),
+        "base_colour": colour,
+        "deposit": _texture(mi, maps["deposit"]),
+        "wet_colour": _texture(mi, wet_colour),
+        "coverage": _texture(mi, maps["coverage"]),
+        "wetness": _texture(mi, maps["wetness"]),
+    }
+    return {
+        "type": "normalmap",
+        "normalmap": _texture(mi, 0.5 * maps["normal"] + 0.5),
+        "bsdf": surface,
+    }
 
 
 # --------------------------------------------------------------------------- frames
@@ -305,9 +396,10 @@ class Volumetric:
 class Frame:
     """What one stored output step gives the renderer.
 
-    ``textures``: field textures (R, R) [-] by name (:data:`decaysim.optics.appearance.skin.FIELDS`);
-    ``skin_positions``: (n_skin, 3) [m] or None (rest); ``node_fields``: (n_nodes,) [-] by the
-    same names (for the volumetric medium); ``node_positions``: (n_nodes, 3) [m] or None (rest).
+    ``textures``: field textures (R, R) [-] by name
+    (:data:`decaysim.optics.appearance.skin.FIELDS`); ``skin_positions``: (n_skin, 3) [m] or None
+    (rest); ``node_fields``: (n_nodes,) [-] by the same names (for the volumetric medium);
+    ``node_positions``: (n_nodes, 3) [m] or None (rest).
     """
 
     textures: dict
@@ -325,10 +417,10 @@ class FrameRenderer:
     bitmap per basis spectrum, evaluated at the path's wavelengths. ``volumetric`` (spectral
     variants) renders true subsurface transport instead: an ``epidermis`` film on a rough
     dielectric surface over the dermis as a ``skin_medium`` whose chromophore grids come from the
-    tet-node fields (:class:`~decaysim.optics.appearance.medium.MediumGrid`), with ``volpathmis`` (spectral
-    MIS: the 4 wavelengths of a path see mu_s differ 2x). Per frame only the skin positions and
-    those bitmaps (or grids) are pushed through ``mi.traverse``. Images carry AOVs (albedo,
-    shading normal, depth) next to the beauty pass.
+    tet-node fields (:class:`~decaysim.optics.appearance.medium.MediumGrid`), with ``volpathmis``
+    (spectral MIS: the 4 wavelengths of a path see mu_s differ 2x). Per frame only the skin
+    positions and those bitmaps (or grids) are pushed through ``mi.traverse``. Images carry AOVs
+    (albedo, shading normal, depth) next to the beauty pass.
 
     Args:
         body: the run's :class:`LayeredBody`.
@@ -341,30 +433,47 @@ class FrameRenderer:
             variants only), None for the skin BSDF.
     """
 
-    def __init__(self, body: LayeredBody, appearance, texture_resolution: int, resolution=(800, 600),
-                 spp: int = 64, lights: str = "studio", view=(0.35, -1.0, 0.45),
-                 volumetric: Volumetric | None = None):
+    def __init__(
+        self,
+        body: LayeredBody,
+        appearance,
+        texture_resolution: int,
+        resolution=(800, 600),
+        spp: int = 64,
+        lights: str = "studio",
+        view=(0.35, -1.0, 0.45),
+        volumetric: Volumetric | None = None,
+    ):
         mi = mitsuba()
         self.body, self.appearance = body, appearance
         self.spectral = bool(mi.is_spectral)
         self.volumetric = volumetric
         if volumetric is not None:
             if not self.spectral:
-                raise ValueError(f"volumetric renders need a spectral variant (e.g. llvm_ad_spectral), "
-                                 f"not {mi.variant()}: the medium evaluates its spectra per wavelength")
+                raise ValueError(
+                    f"volumetric renders need a spectral variant (e.g. llvm_ad_spectral), "
+                    f"not {mi.variant()}: the medium evaluates its spectra per wavelength"
+                )
             skin = self._volumetric_skin(volumetric.voxels)
             depth = int(volumetric.max_depth)
             integrator = {"type": "volpathmis", "max_depth": depth, "rr_depth": depth}
         else:
-            skin = surface_mesh(body.skin, self._skin_bsdf(texture_resolution))
+            skin = surface_mesh(body.skin, bsdf=self._skin_bsdf(texture_resolution))
             integrator = {"type": "path", "max_depth": 8}
         lo, hi = body.skin.vertices.min(0), body.skin.vertices.max(0)
-        self.scene = load_scene({
-            "type": "scene",
-            "integrator": {"type": "aov", "aovs": "albedo:albedo,normal:sh_normal,depth:depth",
-                           "integrator": integrator},
-            "sensor": framing_camera(lo, hi, resolution, spp, direction=view),
-            **scene_lights(lights, lo, hi), "skin": skin})
+        self.scene = load_scene(
+            {
+                "type": "scene",
+                "integrator": {
+                    "type": "aov",
+                    "aovs": "albedo:albedo,normal:sh_normal,depth:depth",
+                    "integrator": integrator,
+                },
+                "sensor": framing_camera(lo, hi, resolution=resolution, spp=spp, direction=view),
+                **scene_lights(lights, lo, hi),
+                "skin": skin,
+            }
+        )
         self.params = mi.traverse(self.scene)
 
     def _skin_bsdf(self, R: int) -> dict:
@@ -372,11 +481,18 @@ class FrameRenderer:
         mi = mitsuba()
         if self.spectral:
             self.basis = self.appearance.state_space_basis()
-            blank = {"wavelengths": self.appearance.wavelengths, "mean": self.basis["mean"],
-                     "basis": self.basis["basis"], "coefficients": np.zeros((R, R, len(self.basis["basis"])))}
+            blank = {
+                "wavelengths": self.appearance.wavelengths,
+                "mean": self.basis["mean"],
+                "basis": self.basis["basis"],
+                "coefficients": np.zeros((R, R, len(self.basis["basis"]))),
+            }
             return {"type": "skin", **basis_albedo(blank)}
         blank = np.full((R, R, 3), 0.5, dtype=np.float32)
-        return {"type": "skin", "albedo": {"type": "bitmap", "bitmap": mi.Bitmap(blank), "raw": True}}
+        return {
+            "type": "skin",
+            "albedo": {"type": "bitmap", "bitmap": mi.Bitmap(blank), "raw": True},
+        }
 
     def _volumetric_skin(self, voxels: int):
         """The skin mesh with its epidermis interface and the dermis medium (base skin)."""
@@ -388,19 +504,28 @@ class FrameRenderer:
         base = self.appearance.base
         wl = self.appearance.wavelengths
         weights = self.medium.weights(self.appearance, {})
-        interior = medium_dict(weights, self.medium.bbox_min, self.medium.bbox_max, base, unit_cm=100.0)
-        bsdf = {"type": "epidermis",
-                "bsdf": {"type": "roughdielectric", "int_ior": TISSUE_INDEX, "ext_ior": 1.0,
-                         "alpha": 0.3, "distribution": "ggx"},
-                "optical_depth": regular_spectrum(optical_depth_spectrum(base, wl), wl)}
-        return surface_mesh(self.body.skin, bsdf, interior=interior)
+        interior = medium_dict(
+            weights, self.medium.bbox_min, self.medium.bbox_max, base, unit_cm=100.0
+        )
+        bsdf = {
+            "type": "epidermis",
+            "bsdf": {
+                "type": "roughdielectric",
+                "int_ior": TISSUE_INDEX,
+                "ext_ior": 1.0,
+                "alpha": 0.3,
+                "distribution": "ggx",
+            },
+            "optical_depth": regular_spectrum(optical_depth_spectrum(base, wl), wl),
+        }
+        return surface_mesh(self.body.skin, bsdf=bsdf, interior=interior)
 
     def _set_albedo(self, textures: dict) -> None:
         mi = mitsuba()
         if self.spectral:
             coefficients = self.appearance.spectral_albedo(textures, self.basis)["coefficients"]
             for k in range(coefficients.shape[-1]):
-                image = np.ascontiguousarray(coefficients[..., k:k + 1], dtype=np.float32)
+                image = np.ascontiguousarray(coefficients[..., k : k + 1], dtype=np.float32)
                 self.params[f"skin.bsdf.coefficient_{k}.data"] = mi.TensorXf(image)
         else:
             albedo = np.clip(self.appearance.albedo(textures), 0.0, 1.0).astype(np.float32)
@@ -423,10 +548,16 @@ class FrameRenderer:
         if frame.skin_positions is not None:
             positions = np.asarray(frame.skin_positions)
             if positions.shape != self.body.skin.vertices.shape or not np.isfinite(positions).all():
-                raise ValueError(f"skin positions must be finite with shape {self.body.skin.vertices.shape}")
+                raise ValueError(
+                    f"skin positions must be finite with shape {self.body.skin.vertices.shape}"
+                )
             layout = self.body.render_layout
-            self.params["skin.vertex_positions"] = mi.Float(positions[layout.to_sim].astype(np.float32).ravel())
-            self.params["skin.vertex_normals"] = _render_normals(self.body.skin.faces, layout.to_sim, positions)
+            self.params["skin.vertex_positions"] = mi.Float(
+                positions[layout.to_sim].astype(np.float32).ravel()
+            )
+            self.params["skin.vertex_normals"] = _render_normals(
+                self.body.skin.faces, layout.to_sim, positions
+            )
         self.params.update()
         return np.asarray(mi.render(self.scene, seed=seed))
 
@@ -437,8 +568,9 @@ def write_frame(image: np.ndarray, stem: str | os.PathLike) -> list[Path]:
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     exr = stem.with_suffix(".exr")
-    bitmap = mi.Bitmap(np.ascontiguousarray(image, dtype=np.float32),
-                       channel_names=["R", "G", "B", *AOV_CHANNELS])
+    bitmap = mi.Bitmap(
+        np.ascontiguousarray(image, dtype=np.float32), channel_names=["R", "G", "B", *AOV_CHANNELS]
+    )
     bitmap.write(str(exr))
     png = write_image(np.ascontiguousarray(image[..., :3]), stem.with_suffix(".png"))
     return [exr, png]

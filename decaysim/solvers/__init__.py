@@ -10,11 +10,14 @@ import importlib
 
 _EXPORTS = {
     "Solver": "decaysim.solvers.base",
-    "LivorSolver": "decaysim.solvers.livor", "LivorParams": "decaysim.solvers.livor",
-    "MoistureSolver": "decaysim.solvers.moisture", "MoistureParams": "decaysim.solvers.moisture",
+    "LivorSolver": "decaysim.solvers.livor",
+    "LivorParams": "decaysim.solvers.livor",
+    "MoistureSolver": "decaysim.solvers.moisture",
+    "MoistureParams": "decaysim.solvers.moisture",
     "ShrinkageSolver": "decaysim.solvers.shrinkage",
     "ShrinkageParams": "decaysim.solvers.shrinkage",
-    "SkinSolver": "decaysim.solvers.skin", "SkinParams": "decaysim.solvers.skin",
+    "SkinSolver": "decaysim.solvers.skin",
+    "SkinParams": "decaysim.solvers.skin",
     "DegradationSolver": "decaysim.solvers.degradation",
     "DegradationParams": "decaysim.solvers.degradation",
     "WeatheringSolver": "decaysim.solvers.weathering",

@@ -85,5 +85,7 @@ class Solver(abc.ABC):
         """ValueError naming the first of ``names`` that ``state`` does not hold yet."""
         for name in names:
             if getattr(state, name) is None:
-                raise ValueError(f"{type(self).__name__}: the state has no {name}; initialise "
-                                 "the solver that writes it first")
+                raise ValueError(
+                    f"{type(self).__name__}: the state has no {name}; initialise "
+                    "the solver that writes it first"
+                )

@@ -90,8 +90,11 @@ class DegradationSolver(Solver):
         """Advance the fractions by ``dt`` [s] (exact for the step's rates)."""
         check_range("dt", dt, 0.0, 365 * DAY, "s", low_inclusive=False)
         self.require(state, "node_methaemoglobin_fraction", "node_sulfhaemoglobin_fraction")
-        moisture = (state.node_moisture if state.node_moisture is not None
-                    else np.full(self.body.n_nodes, self.params.initial_moisture))
+        moisture = (
+            state.node_moisture
+            if state.node_moisture is not None
+            else np.full(self.body.n_nodes, self.params.initial_moisture)
+        )
         k_m, k_s = self.rates(moisture)
         m, s = state.node_methaemoglobin_fraction, state.node_sulfhaemoglobin_fraction
         intact = 1.0 - m - s

@@ -22,7 +22,7 @@ def _aligned(a, dtype) -> np.ndarray:
     a = np.asarray(a, dtype=dtype).ravel()
     buffer = np.empty(a.nbytes + ALIGNMENT, dtype=np.uint8)
     start = -buffer.ctypes.data % ALIGNMENT
-    out = buffer[start:start + a.nbytes].view(dtype)
+    out = buffer[start : start + a.nbytes].view(dtype)
     out[...] = a
     return out
 

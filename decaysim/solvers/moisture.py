@@ -119,11 +119,18 @@ class MoistureParams:
 
     def __post_init__(self):
         validate_ranges(self)
-        check_range("equilibrium_moisture", self.equilibrium_moisture, 0.0,
-                    self.tissue.initial_moisture, "1 (below initial_moisture)")
+        check_range(
+            "equilibrium_moisture",
+            self.equilibrium_moisture,
+            0.0,
+            self.tissue.initial_moisture,
+            "1 (below initial_moisture)",
+        )
         if self.equilibrium_moisture == self.tissue.initial_moisture:
-            raise ValueError(f"equilibrium_moisture = {self.equilibrium_moisture!r} must be below "
-                             f"initial_moisture = {self.tissue.initial_moisture!r}")
+            raise ValueError(
+                f"equilibrium_moisture = {self.equilibrium_moisture!r} must be below "
+                f"initial_moisture = {self.tissue.initial_moisture!r}"
+            )
 
     def diffusion(self, moisture: np.ndarray) -> np.ndarray:
         """D(phi) [m^2/s], the moisture-dependent diffusivity (6.43, normalised at phi_0)."""
@@ -135,12 +142,20 @@ class MoistureParams:
 def averaging_operator(cells: np.ndarray, n: int) -> sp.csr_matrix:
     """(len(cells), n) sparse mean of node values over each cell's (tet's or face's) nodes."""
     k = cells.shape[1]
-    return sp.csr_matrix((np.full(cells.size, 1.0 / k), (np.repeat(np.arange(len(cells)), k),
-                                                         cells.ravel())), shape=(len(cells), n))
+    return sp.csr_matrix(
+        (np.full(cells.size, 1.0 / k), (np.repeat(np.arange(len(cells)), k), cells.ravel())),
+        shape=(len(cells), n),
+    )
 
 
-def conjugate_gradient(A: sp.csr_matrix, b: np.ndarray, x: np.ndarray, inverse_diagonal: np.ndarray,
-                       rtol: float, max_iterations: int = 1000) -> tuple[np.ndarray, int]:
+def conjugate_gradient(
+    A: sp.csr_matrix,
+    b: np.ndarray,
+    x: np.ndarray,
+    inverse_diagonal: np.ndarray,
+    rtol: float,
+    max_iterations: int = 1000,
+) -> tuple[np.ndarray, int]:
     """Jacobi-preconditioned CG from ``x`` until ``|b - A x| <= rtol |b|``; (x, iterations).
 
     Raises RuntimeError when it does not converge within ``max_iterations``.
@@ -189,12 +204,16 @@ class TetLaplacianAssembly:
         n, m = len(nodes), len(tets)
         self.gradients, self.volumes = tet_gradients(nodes, tets)
         a, b = TET_EDGES[:, 0], TET_EDGES[:, 1]
-        local = np.einsum("eka,eka->ek", self.gradients[:, a], self.gradients[:, b]) * self.volumes[:, None]
+        local = (
+            np.einsum("eka,eka->ek", self.gradients[:, a], self.gradients[:, b])
+            * self.volumes[:, None]
+        )
         pairs = np.sort(tets[:, TET_EDGES], axis=2).reshape(-1, 2)
         keys, edge = np.unique(pairs[:, 0] * n + pairs[:, 1], return_inverse=True)
         self.edges = np.stack([keys // n, keys % n], axis=1)
-        self.edge_scatter = sp.csr_matrix((local.ravel(), (edge.ravel(), np.repeat(np.arange(m), 6))),
-                                          shape=(len(keys), m))
+        self.edge_scatter = sp.csr_matrix(
+            (local.ravel(), (edge.ravel(), np.repeat(np.arange(m), 6))), shape=(len(keys), m)
+        )
         i, j = self.edges[:, 0], self.edges[:, 1]
         entries = np.concatenate([i * n + j, j * n + i, np.arange(n) * (n + 1)])
         pattern, slot = np.unique(entries, return_inverse=True)
@@ -208,8 +227,11 @@ class TetLaplacianAssembly:
         return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
 
     def edge_weights(self, coefficient) -> np.ndarray:
-        """(E,) off-diagonal entries K_ij of :attr:`edges` for per-tet ``coefficient`` (or a scalar)."""
-        c = np.broadcast_to(np.asarray(coefficient, dtype=np.float64), (self.edge_scatter.shape[1],))
+        """(E,) off-diagonal entries K_ij of :attr:`edges` for per-tet ``coefficient`` (or a
+        scalar)."""
+        c = np.broadcast_to(
+            np.asarray(coefficient, dtype=np.float64), (self.edge_scatter.shape[1],)
+        )
         return self.edge_scatter @ c
 
     def data(self, edge_weights: np.ndarray) -> np.ndarray:
@@ -260,10 +282,16 @@ class MoistureSolver(Solver):
         tet, face = np.nonzero(neighbours < 0)
         self.faces = self.tets[tet[:, None], TET_FACES[face]]
         p = body.tet_nodes[self.flesh_nodes][self.faces]
-        self.face_areas = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+        self.face_areas = 0.5 * np.linalg.norm(
+            np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1
+        )
         self.face_scatter = sp.csr_matrix(
-            (np.full(3 * len(self.faces), 1.0 / 3.0), (self.faces.ravel(), np.repeat(np.arange(len(self.faces)), 3))),
-            shape=(n, len(self.faces)))
+            (
+                np.full(3 * len(self.faces), 1.0 / 3.0),
+                (self.faces.ravel(), np.repeat(np.arange(len(self.faces)), 3)),
+            ),
+            shape=(n, len(self.faces)),
+        )
         self.tet_mean = averaging_operator(self.tets, n)
         self.face_mean = averaging_operator(self.faces, n)
         self._iterations = 0
@@ -309,24 +337,32 @@ class MoistureSolver(Solver):
             new = self._flux_correct(low, new, weights, dt)
         self.__dict__["_last_stats"] = {
             "evaporation": float(dt * (h @ (low - p.equilibrium_moisture))),
-            "cg_iterations": self._iterations}
+            "cg_iterations": self._iterations,
+        }
         state.node_moisture = state.node_moisture.copy()
         state.node_moisture[self.flesh_nodes] = new
         state.node_moisture_rate = np.zeros(self.body.n_nodes)
         state.node_moisture_rate[self.flesh_nodes] = (new - phi) / dt
 
-    def _solve(self, weights: np.ndarray, h: np.ndarray, b: np.ndarray, dt: float,
-               guess: np.ndarray) -> np.ndarray:
+    def _solve(
+        self, weights: np.ndarray, h: np.ndarray, b: np.ndarray, dt: float, guess: np.ndarray
+    ) -> np.ndarray:
         """Solve (M + dt (K + H)) phi = b for K with off-diagonal edge ``weights`` (6.58)."""
         data = dt * self.assembly.data(weights)
         data[self.assembly.diagonal] += self.capacity + dt * h
-        phi, iterations = conjugate_gradient(self.assembly.matrix(data), b, guess,
-                                             1.0 / data[self.assembly.diagonal], self.params.tolerance)
+        phi, iterations = conjugate_gradient(
+            self.assembly.matrix(data),
+            b,
+            guess,
+            1.0 / data[self.assembly.diagonal],
+            self.params.tolerance,
+        )
         self._iterations += iterations
         return phi
 
-    def _flux_correct(self, low: np.ndarray, high: np.ndarray, weights: np.ndarray,
-                      dt: float) -> np.ndarray:
+    def _flux_correct(
+        self, low: np.ndarray, high: np.ndarray, weights: np.ndarray, dt: float
+    ) -> np.ndarray:
         """``low`` plus the edge fluxes that turn it into ``high``, limited to [phi_e, phi_0].
 
         With ``K = L + D`` (``L`` the non-positive, ``D`` the positive off-diagonal part),
@@ -334,8 +370,10 @@ class MoistureSolver(Solver):
         """
         i, j = self.assembly.edges[:, 0], self.assembly.edges[:, 1]
         delta = high - low
-        flux = -dt * (np.minimum(weights, 0.0) * (delta[j] - delta[i])
-                      + np.maximum(weights, 0.0) * (high[j] - high[i]))  # gained by i [m^3]
+        flux = -dt * (
+            np.minimum(weights, 0.0) * (delta[j] - delta[i])
+            + np.maximum(weights, 0.0) * (high[j] - high[i])
+        )  # gained by i [m^3]
         n = len(low)
         gain = np.bincount(i, np.maximum(flux, 0), n) + np.bincount(j, np.maximum(-flux, 0), n)
         loss = np.bincount(i, np.minimum(flux, 0), n) + np.bincount(j, np.minimum(-flux, 0), n)

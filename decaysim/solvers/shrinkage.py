@@ -79,8 +79,11 @@ def _stack(columns) -> np.ndarray:
 
 def _det(f):
     """Determinants of 3x3 matrices given as their 9 row-major components (numpy or Dr.Jit)."""
-    return (f[0] * (f[4] * f[8] - f[5] * f[7]) - f[1] * (f[3] * f[8] - f[5] * f[6])
-            + f[2] * (f[3] * f[7] - f[4] * f[6]))
+    return (
+        f[0] * (f[4] * f[8] - f[5] * f[7])
+        - f[1] * (f[3] * f[8] - f[5] * f[6])
+        + f[2] * (f[3] * f[7] - f[4] * f[6])
+    )
 
 
 def determinant(F: np.ndarray) -> np.ndarray:
@@ -108,11 +111,22 @@ def _rotate(f: list, r: list) -> list:
     ax, ay, az = wx * inv_angle, wy * inv_angle, wz * inv_angle
     s, c = dr.sincos(angle)
     t = 1.0 - c
-    Q = [c + t * ax * ax, t * ax * ay - s * az, t * ax * az + s * ay,
-         t * ay * ax + s * az, c + t * ay * ay, t * ay * az - s * ax,
-         t * az * ax - s * ay, t * az * ay + s * ax, c + t * az * az]
-    return [Q[3 * i] * r[j] + Q[3 * i + 1] * r[3 + j] + Q[3 * i + 2] * r[6 + j]
-            for i in range(3) for j in range(3)]
+    Q = [
+        c + t * ax * ax,
+        t * ax * ay - s * az,
+        t * ax * az + s * ay,
+        t * ay * ax + s * az,
+        c + t * ay * ay,
+        t * ay * az - s * ax,
+        t * az * ax - s * ay,
+        t * az * ay + s * ax,
+        c + t * az * az,
+    ]
+    return [
+        Q[3 * i] * r[j] + Q[3 * i + 1] * r[3 + j] + Q[3 * i + 2] * r[6 + j]
+        for i in range(3)
+        for j in range(3)
+    ]
 
 
 def rotation_update(F: np.ndarray, R: np.ndarray, iterations: int = 1) -> np.ndarray:
@@ -145,8 +159,9 @@ class _FleshKernels:
         n: number of nodes.
     """
 
-    def __init__(self, tets: np.ndarray, gradients: np.ndarray, volumes: np.ndarray,
-                 free: np.ndarray, n: int):
+    def __init__(
+        self, tets: np.ndarray, gradients: np.ndarray, volumes: np.ndarray, free: np.ndarray, n: int
+    ):
         dr = self.dr = drjit()
         self.Float, self.UInt = dr.llvm.Float64, dr.llvm.UInt32
         self.corners = [uints(tets[:, k]) for k in range(4)]
@@ -157,7 +172,8 @@ class _FleshKernels:
         self.incidences = [self._incidences(row[tets[:, k]], len(free)) for k in range(4)]
 
     def _incidences(self, rows: np.ndarray, n_rows: int):
-        """CSR (tets, start, end) of the tets by free row ``rows`` (m,) of one corner (-1: fixed)."""
+        """CSR (tets, start, end) of the tets by free row ``rows`` (m,) of one corner
+        (-1: fixed)."""
         tets = np.flatnonzero(rows >= 0)
         order = tets[np.argsort(rows[tets], kind="stable")]
         offsets = np.concatenate([[0], np.cumsum(np.bincount(rows[tets], minlength=n_rows))])
@@ -169,8 +185,11 @@ class _FleshKernels:
         dr = self.dr
         p = [[dr.gather(self.Float, c, corner) for c in x] for corner in self.corners]
         g = self.gradients
-        return [p[0][a] * g[0][b] + p[1][a] * g[1][b] + p[2][a] * g[2][b] + p[3][a] * g[3][b]
-                for a in range(3) for b in range(3)]
+        return [
+            p[0][a] * g[0][b] + p[1][a] * g[1][b] + p[2][a] * g[2][b] + p[3][a] * g[3][b]
+            for a in range(3)
+            for b in range(3)
+        ]
 
     def inverted(self, x: list) -> bool:
         """Whether some flesh tet has ``det F <= 0`` at the node positions ``x`` [m]."""
@@ -179,8 +198,10 @@ class _FleshKernels:
     def corner_forces(self, P: list) -> list:
         """``V_e P_e grad N_k`` [m^2] (4 corners x 3 components, lazy) of the per-tet targets ``P``
         (9 row-major components)."""
-        return [[P[3 * a] * w[0] + P[3 * a + 1] * w[1] + P[3 * a + 2] * w[2] for a in range(3)]
-                for w in self.weights]
+        return [
+            [P[3 * a] * w[0] + P[3 * a + 1] * w[1] + P[3 * a + 2] * w[2] for a in range(3)]
+            for w in self.weights
+        ]
 
     def forces(self, corner: list) -> np.ndarray:
         """(n_free, 3) right-hand side ``B^T V P`` [m^2]: per free node, the sum of the evaluated
@@ -234,14 +255,18 @@ class ShrinkageSolver(Solver):
         self.free = np.flatnonzero(~self.fixed)
         L = assembly.assemble(1.0).tocsc()
         L_ff = L[self.free][:, self.free]
-        if not self.fixed.any():   # no bone: pin the drift with a tiny anchor to the last state
+        if not self.fixed.any():  # no bone: pin the drift with a tiny anchor to the last state
             self._anchor = 1e-9 * L_ff.diagonal().mean()
             L_ff = L_ff + self._anchor * sp.identity(len(self.free), format="csc")
         else:
             self._anchor = 0.0
         # Symmetric positive definite: a symmetric ordering halves SuperLU's fill (and solve time).
-        self._factor = splu(L_ff.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                            options={"SymmetricMode": True})
+        self._factor = splu(
+            L_ff.tocsc(),
+            permc_spec="MMD_AT_PLUS_A",
+            diag_pivot_thresh=0.0,
+            options={"SymmetricMode": True},
+        )
         self._L_fb = L[self.free][:, np.flatnonzero(self.fixed)].tocsr()
         self._kernels = _FleshKernels(self.tets, self.gradients, self.volumes, self.free, n)
         self.tet_mean = averaging_operator(self.tets, n)
@@ -303,9 +328,12 @@ class ShrinkageSolver(Solver):
             rhs = k.forces(corner) - fixed_load
             x[self.free] = self._factor.solve(rhs + self._anchor * x[self.free])
             positions = _columns(x)
-            if iteration == limit and limit < self.params.iterations + UNTANGLE_ITERATIONS \
-                    and k.inverted(positions):
-                limit += 1   # an inverted tet: iterate on (its target is its rotated rest shape)
+            if (
+                iteration == limit
+                and limit < self.params.iterations + UNTANGLE_ITERATIONS
+                and k.inverted(positions)
+            ):
+                limit += 1  # an inverted tet: iterate on (its target is its rotated rest shape)
         state.node_position = x
         state.tet_rotation = state.tet_rotation.copy()
         state.tet_rotation[self.flesh_tets] = _stack(rotations).reshape(-1, 3, 3)

@@ -56,7 +56,7 @@ def bench_livor(body, steps: int = 60, params: LivorParams | None = None) -> dic
     def step():
         solver.step(state, dt)
 
-    solver.step(state, dt)                                    # builds the gravity matrices
+    solver.step(state, dt)  # builds the gravity matrices
     before = _median_ms(step, steps)
     state.time = max(state.time, params.fixation_onset + dt)
 
@@ -66,9 +66,15 @@ def bench_livor(body, steps: int = 60, params: LivorParams | None = None) -> dic
     field = np.array(state.node_haemoglobin)
     n = body.n_nodes
     during, floor = _interleaved_median_ms(
-        [step, lambda: np.bincount(dst, field[src] * weight, n)], steps)
+        [step, lambda: np.bincount(dst, field[src] * weight, n)], steps
+    )
     return {
-        "nodes": int(n), "tets": int(len(body.tets)), "edges": int(len(edges)),
-        "step_ms": during, "step_ms_before_fixation": before, "floor_ms": floor,
-        "ratio_to_floor": during / floor, "thesis_step_ms": THESIS_STEP_MS,
+        "nodes": int(n),
+        "tets": int(len(body.tets)),
+        "edges": int(len(edges)),
+        "step_ms": during,
+        "step_ms_before_fixation": before,
+        "floor_ms": floor,
+        "ratio_to_floor": during / floor,
+        "thesis_step_ms": THESIS_STEP_MS,
     }

@@ -21,7 +21,7 @@ def _timed_ms(call) -> float:
     return 1e3 * (time.perf_counter() - start)
 
 
-def bench_mummify(body, steps: int = 20, dt: float = DAY / 6, warmup_days: float = 10.0) -> dict:
+def bench_mummify(body, *, steps: int = 20, dt: float = DAY / 6, warmup_days: float = 10.0) -> dict:
     """Median step times [ms] of the moisture, volume and skin solvers on ``body``.
 
     The state is first dried for ``warmup_days`` (so the coefficients vary, as in a run), then
@@ -37,10 +37,17 @@ def bench_mummify(body, steps: int = 20, dt: float = DAY / 6, warmup_days: float
     skin.initialise(state)
     for _ in range(int(round(warmup_days * DAY / dt))):
         moisture.step(state, dt)
-    shrinkage.step(state)
-    timings = np.array([(_timed_ms(lambda: moisture.step(state, dt)), _timed_ms(lambda: shrinkage.step(state)),
-                         _timed_ms(lambda: skin.step(state, dt)))
-                        for _ in range(steps)])
+    shrinkage.step(state, dt)
+    timings = np.array(
+        [
+            (
+                _timed_ms(lambda: moisture.step(state, dt)),
+                _timed_ms(lambda: shrinkage.step(state, dt)),
+                _timed_ms(lambda: skin.step(state, dt)),
+            )
+            for _ in range(steps)
+        ]
+    )
     return {
         "body": body.name,
         "tet_nodes": int(body.n_nodes),

@@ -17,22 +17,33 @@ from decaysim.core.backend import mitsuba
 
 
 def _scene(mi, bsdf: dict, resolution: int, spp: int) -> object:
-    return mi.load_dict({
-        "type": "scene", "integrator": {"type": "path", "max_depth": 6},
-        "sensor": {"type": "perspective", "fov": 30,
-                   "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 5], target=[0, 0, 0],
-                                                              up=[0, 1, 0]),
-                   "film": {"type": "hdrfilm", "width": resolution, "height": resolution},
-                   "sampler": {"type": "independent", "sample_count": spp}},
-        "sphere": {"type": "sphere", "bsdf": bsdf},
-        "env": {"type": "constant", "radiance": {"type": "rgb", "value": [0.3, 0.3, 0.3]}},
-        "light": {"type": "point", "position": [2.0, 3.0, 4.0],
-                  "intensity": {"type": "rgb", "value": [20.0, 20.0, 20.0]}},
-    })
+    return mi.load_dict(
+        {
+            "type": "scene",
+            "integrator": {"type": "path", "max_depth": 6},
+            "sensor": {
+                "type": "perspective",
+                "fov": 30,
+                "to_world": mi.ScalarTransform4f().look_at(
+                    origin=[0, 0, 5], target=[0, 0, 0], up=[0, 1, 0]
+                ),
+                "film": {"type": "hdrfilm", "width": resolution, "height": resolution},
+                "sampler": {"type": "independent", "sample_count": spp},
+            },
+            "sphere": {"type": "sphere", "bsdf": bsdf},
+            "env": {"type": "constant", "radiance": {"type": "rgb", "value": [0.3, 0.3, 0.3]}},
+            "light": {
+                "type": "point",
+                "position": [2.0, 3.0, 4.0],
+                "intensity": {"type": "rgb", "value": [20.0, 20.0, 20.0]},
+            },
+        }
+    )
 
 
-def bench_skin_bsdf(resolution: int = 256, spp: int = 64, repeats: int = 5,
-                    variant: str = "llvm_ad_rgb") -> dict:
+def bench_skin_bsdf(
+    *, resolution: int = 256, spp: int = 64, repeats: int = 5, variant: str = "llvm_ad_rgb"
+) -> dict:
     """Median render time [s] with ``skin`` (``ours_s``) and ``principled`` (``builtin_s``).
 
     Returns ``ours_s, builtin_s, ratio`` (ours/builtin) and the settings (``variant``,
@@ -49,11 +60,23 @@ def bench_skin_bsdf(resolution: int = 256, spp: int = 64, repeats: int = 5,
     alpha, state = 0.3, SkinState()
     colour = [float(v) for v in np.clip(albedo_rgb(state), 0.0, 1.0)]
     scenes = {
-        "ours": _scene(mi, {"type": "skin", "albedo": albedo_texture(state), "alpha": alpha,
-                            "eta": TISSUE_INDEX}, resolution, spp),
-        "builtin": _scene(mi, {"type": "principled", "base_color": {"type": "rgb", "value": colour},
-                               "roughness": float(np.sqrt(alpha)), "eta": TISSUE_INDEX},
-                          resolution, spp),
+        "ours": _scene(
+            mi,
+            {"type": "skin", "albedo": albedo_texture(state), "alpha": alpha, "eta": TISSUE_INDEX},
+            resolution,
+            spp,
+        ),
+        "builtin": _scene(
+            mi,
+            {
+                "type": "principled",
+                "base_color": {"type": "rgb", "value": colour},
+                "roughness": float(np.sqrt(alpha)),
+                "eta": TISSUE_INDEX,
+            },
+            resolution,
+            spp,
+        ),
     }
     times = {name: [] for name in scenes}
     for run in range(repeats + 1):
@@ -65,5 +88,12 @@ def bench_skin_bsdf(resolution: int = 256, spp: int = 64, repeats: int = 5,
             if run:  # run 0 compiles the kernels
                 times[name].append(time.perf_counter() - start)
     ours, builtin = (float(np.median(times[n])) for n in ("ours", "builtin"))
-    return {"ours_s": ours, "builtin_s": builtin, "ratio": ours / builtin, "variant": variant,
-            "resolution": resolution, "spp": spp, "repeats": repeats}
+    return {
+        "ours_s": ours,
+        "builtin_s": builtin,
+        "ratio": ours / builtin,
+        "variant": variant,
+        "resolution": resolution,
+        "spp": spp,
+        "repeats": repeats,
+    }

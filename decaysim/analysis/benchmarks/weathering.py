@@ -9,10 +9,10 @@ the best of ``repeats`` alternating runs after a warm-up (compiled kernels), so 
 processes on the machine hits them alike. Those rays are unbounded and ask for full surface
 interactions, while most gamma-ton segments are short preliminary queries, so the ratio can
 exceed 1; ``raw_segment_casts_per_s`` is the stricter floor (the same rays cut to the segment
-length, ``ray_intersect_preliminary``) and ``segment_ratio`` the quotient against it. ``deposits_per_s`` times depositing squares
-(footprint + atlas update) on the contacts of a second, recording pass. The numbers are given
-for the procedural prop and for the prop subdivided to over 100k triangles (``fine_mesh``). The
-thesis gives no timing for this chapter.
+length, ``ray_intersect_preliminary``) and ``segment_ratio`` the quotient against it.
+``deposits_per_s`` times depositing squares (footprint + atlas update) on the contacts of a second,
+recording pass. The numbers are given for the procedural prop and for the prop subdivided to over
+100k triangles (``fine_mesh``). The thesis gives no timing for this chapter.
 """
 
 from __future__ import annotations
@@ -26,15 +26,30 @@ from decaysim.solvers.weathering import WeatheringParams, WeatheringSolver
 
 
 def _rain(count: int, resolution: int, deposit: bool) -> WeatheringParams:
-    return WeatheringParams.from_dict({
-        "atlas": {"channels": ["metal", "rust", "water"], "resolution": resolution,
-                  "initial": {"metal": 1.0}},
-        "transport": {"deposit": {"water": 0.02 if deposit else 0.0}},
-        "surface": {"delta": [0.0, 0.4, 0.0005]},
-        "tracing": {"segment_length": 0.01, "max_steps": 300},
-        "source": [{"type": "environment", "count": count, "direction": [0.2, 0.0, -1.0],
-                    "speed": 3.0, "motion": [0.3, 0.02, 0.68],
-                    "carry": {"water": 1e-5 if deposit else 0.0}, "size": 0.01, "splat": "blurred"}]})
+    return WeatheringParams.from_dict(
+        {
+            "atlas": {
+                "channels": ["metal", "rust", "water"],
+                "resolution": resolution,
+                "initial": {"metal": 1.0},
+            },
+            "transport": {"deposit": {"water": 0.02 if deposit else 0.0}},
+            "surface": {"delta": [0.0, 0.4, 0.0005]},
+            "tracing": {"segment_length": 0.01, "max_steps": 300},
+            "source": [
+                {
+                    "type": "environment",
+                    "count": count,
+                    "direction": [0.2, 0.0, -1.0],
+                    "speed": 3.0,
+                    "motion": [0.3, 0.02, 0.68],
+                    "carry": {"water": 1e-5 if deposit else 0.0},
+                    "size": 0.01,
+                    "splat": "blurred",
+                }
+            ],
+        }
+    )
 
 
 def _split(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -44,7 +59,9 @@ def _split(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarra
     ab, bc, ca = (len(points) + inverse.reshape(-1, 3)).T
     a, b, c = faces.T
     points = np.concatenate([points, 0.5 * (points[unique[:, 0]] + points[unique[:, 1]])])
-    return points, np.concatenate([np.stack(t, 1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
+    return points, np.concatenate(
+        [np.stack(t, 1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))]
+    )
 
 
 def subdivide(surface: SurfaceMesh, levels: int = 1) -> SurfaceMesh:
@@ -56,8 +73,9 @@ def subdivide(surface: SurfaceMesh, levels: int = 1) -> SurfaceMesh:
     return SurfaceMesh(v, f, uv, uf, name=surface.name)
 
 
-def _raw_rays(scene, sizes: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-              segment_length: float | None = None) -> float:
+def _raw_rays(
+    scene, sizes: np.ndarray, lo: np.ndarray, hi: np.ndarray, segment_length: float | None = None
+) -> float:
     """Seconds for plain ``scene.ray_intersect`` on random rays in wavefronts of ``sizes``
     (``segment_length`` [m]: ``ray_intersect_preliminary`` on rays of that length instead)."""
     from decaysim.core.backend import mitsuba
@@ -71,7 +89,9 @@ def _raw_rays(scene, sizes: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     start = time.perf_counter()
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     for n in sizes:
-        ray = mi.Ray3f(mi.Point3f(o[:n, 0], o[:n, 1], o[:n, 2]), mi.Vector3f(d[:n, 0], d[:n, 1], d[:n, 2]))
+        ray = mi.Ray3f(
+            mi.Point3f(o[:n, 0], o[:n, 1], o[:n, 2]), mi.Vector3f(d[:n, 0], d[:n, 1], d[:n, 2])
+        )
         if segment_length is None:
             si = scene.ray_intersect(ray)
         else:
@@ -82,12 +102,13 @@ def _raw_rays(scene, sizes: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     return time.perf_counter() - start
 
 
-def _throughput(surface: SurfaceMesh, particles: int, deposit_particles: int, resolution: int,
-                repeats: int) -> dict:
+def _throughput(
+    surface: SurfaceMesh, particles: int, deposit_particles: int, resolution: int, repeats: int
+) -> dict:
     """The benchmark numbers on one surface."""
     solver = WeatheringSolver(surface, params=_rain(particles, resolution, deposit=False))
     lo, hi = surface.vertices.min(0), surface.vertices.max(0)
-    stats = solver.trace_pass()                            # warm-up: kernels compiled and cached
+    stats = solver.trace_pass()  # warm-up: kernels compiled and cached
     length = solver.params.segment_length
     _raw_rays(solver.tracer.scene, stats.live_per_step[:2], lo, hi)
     _raw_rays(solver.tracer.scene, stats.live_per_step[:2], lo, hi, length)
@@ -101,7 +122,7 @@ def _throughput(surface: SurfaceMesh, particles: int, deposit_particles: int, re
     raw = stats.live_per_step.sum() / min(raw_s)
     short = stats.live_per_step.sum() / min(short_s)
     recording = WeatheringSolver(surface, params=_rain(deposit_particles, resolution, deposit=True))
-    recording.trace_pass()                                 # warm-up
+    recording.trace_pass()  # warm-up
     rec = recording.trace_pass()
     return {
         "triangles": int(len(surface.faces)),
@@ -120,8 +141,15 @@ def _throughput(surface: SurfaceMesh, particles: int, deposit_particles: int, re
     }
 
 
-def bench_weathering(surface=None, particles: int = 200_000, deposit_particles: int = 20_000,
-                     resolution: int = 512, repeats: int = 3, fine_levels: int = 2) -> dict:
+def bench_weathering(
+    surface=None,
+    *,
+    particles: int = 200_000,
+    deposit_particles: int = 20_000,
+    resolution: int = 512,
+    repeats: int = 3,
+    fine_levels: int = 2,
+) -> dict:
     """Throughput on ``surface`` (default: the procedural prop, ``test`` preset), and on it
     subdivided ``fine_levels`` times under ``fine_mesh`` (the prop: 118k triangles)."""
     if surface is None:
@@ -130,6 +158,7 @@ def bench_weathering(surface=None, particles: int = 200_000, deposit_particles: 
         surface = build_asset("prop", "test").skin
     result = _throughput(surface, particles, deposit_particles, resolution, repeats)
     if fine_levels > 0:
-        result["fine_mesh"] = _throughput(subdivide(surface, fine_levels), particles, deposit_particles,
-                                          resolution, repeats)
+        result["fine_mesh"] = _throughput(
+            subdivide(surface, fine_levels), particles, deposit_particles, resolution, repeats
+        )
     return result

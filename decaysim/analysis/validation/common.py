@@ -41,8 +41,15 @@ def threshold_text(threshold) -> str:
     return f"{op} {limit:g}"
 
 
-def claim(name: str, claim_text: str, value: float, threshold, units: str,
-          picture: str | None = None, **details) -> dict:
+def claim(
+    name: str,
+    claim_text: str,
+    value: float,
+    threshold,
+    units: str,
+    picture: str | None = None,
+    **details,
+) -> dict:
     """One validation record; ``passed`` is ``value`` checked against ``threshold``.
 
     Args:
@@ -58,8 +65,16 @@ def claim(name: str, claim_text: str, value: float, threshold, units: str,
     op, limit = threshold
     value = float(value)
     passed = bool(math.isfinite(value) and OPERATORS[op](value, limit))
-    return {"name": name, "claim": claim_text, "value": value, "threshold": threshold_text(threshold),
-            "passed": passed, "units": units, "picture": picture, "details": details}
+    return {
+        "name": name,
+        "claim": claim_text,
+        "value": value,
+        "threshold": threshold_text(threshold),
+        "passed": passed,
+        "units": units,
+        "picture": picture,
+        "details": details,
+    }
 
 
 def load_scenario(name: str, scenario_dir: str | Path | None = None):
@@ -94,8 +109,8 @@ def appearance():
 def skin_lab(fields: dict, regions: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Mean CIE Lab (D65) of skin regions for per-vertex field arrays.
 
-    ``fields`` maps :data:`~decaysim.optics.appearance.skin.FIELDS` names to (..., n_skin) arrays [1];
-    ``regions`` maps names to (n_skin,) boolean masks. The colour of each vertex is the
+    ``fields`` maps :data:`~decaysim.optics.appearance.skin.FIELDS` names to (..., n_skin) arrays
+    [1]; ``regions`` maps names to (n_skin,) boolean masks. The colour of each vertex is the
     linear-sRGB base albedo of :meth:`SkinAppearance.albedo`; a region's colour is the mean
     linear sRGB of its vertices (what a camera integrating over the region sees) converted to
     Lab by :func:`decaysim.analysis.compare.rgb_to_lab`. Returns (..., 3) Lab per region.
@@ -125,15 +140,16 @@ def lab_to_display(lab) -> np.ndarray:
     return np.clip(rgb, 0.0, 1.0)
 
 
-def figure(rows: int = 1, columns: int = 1, size=(4.0, 3.2)):
+def figure(rows: int = 1, columns: int = 1, *, size=(4.0, 3.2)):
     """A matplotlib (Agg) figure and its axes array (rows x columns)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(rows, columns, figsize=(size[0] * columns, size[1] * rows),
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        rows, columns, figsize=(size[0] * columns, size[1] * rows), squeeze=False
+    )
     return fig, axes
 
 

@@ -44,8 +44,10 @@ FIXED_RANGE_S = (8 * HOUR, 12 * HOUR)
 PRESS_EVERY_H = 0.5
 """Spacing of the press probes [h]."""
 
-SOURCES = ("Madea 2016 (Estimation of the Time Since Death, 3rd ed.); Saukko & Knight 2016 "
-           "(Knight's Forensic Pathology, 4th ed.); Prahlow & Byard 2012 via F17 5.2")
+SOURCES = (
+    "Madea 2016 (Estimation of the Time Since Death, 3rd ed.); Saukko & Knight 2016 "
+    "(Knight's Forensic Pathology, 4th ed.); Prahlow & Byard 2012 via F17 5.2"
+)
 
 
 def colour_series(exp) -> dict:
@@ -91,35 +93,67 @@ def timing_table(exp, out_dir=None) -> tuple[list[dict], list[dict]]:
     start, end = lab[0], lab[-1]
     hue_drop = float((hue_angle(start) - hue_angle(end)) % 360.0)
     claims = [
-        claim("forensic.livor_visible",
-              "livor becomes visible 20 min to 2 h after death (" + SOURCES + "); visible: dE00 "
-              "of the dependent skin to its colour at death > 3",
-              visible / MINUTE, ("in", tuple(v / MINUTE for v in VISIBLE_RANGE_S)), "min",
-              picture_timing),
-        claim("forensic.livor_fixed",
-              "livor is fixed (no longer blanches under pressure) 8-12 h after death (" + SOURCES
-              + "); fixed: a 1 min finger press changes the skin by < 1 dE00 from then on",
-              fixed / HOUR, ("in", tuple(v / HOUR for v in FIXED_RANGE_S)), "h", picture_timing),
-        claim("forensic.trajectory_a_rises",
-              "pooling skin reddens: a* rises (F17 5.5.2 \"turning the areas a pinkish colour\")",
-              float(end[1] - start[1]), (">", 0.0), "a* (end of run - death)", picture_lab),
-        claim("forensic.trajectory_L_falls",
-              "livid skin darkens: L* falls (F17 5.5.2, Fig. 33: deep red to purple)",
-              float(end[0] - start[0]), ("<", 0.0), "L* (end of run - death)", picture_lab),
-        claim("forensic.trajectory_hue_to_purple",
-              "\"the skin colour turns more purple as the blood turns a deeper red ... due to "
-              "oxygen dissociation\" (F17 5.5.2, Fig. 27d): the hue angle falls from skin's "
-              "orange-red towards red-purple",
-              hue_drop, ("between", (0.0, 180.0)), "deg (hue angle at death - at the end)",
-              picture_lab),
+        claim(
+            "forensic.livor_visible",
+            "livor becomes visible 20 min to 2 h after death (" + SOURCES + "); visible: dE00 "
+            "of the dependent skin to its colour at death > 3",
+            visible / MINUTE,
+            ("in", tuple(v / MINUTE for v in VISIBLE_RANGE_S)),
+            "min",
+            picture_timing,
+        ),
+        claim(
+            "forensic.livor_fixed",
+            "livor is fixed (no longer blanches under pressure) 8-12 h after death ("
+            + SOURCES
+            + "); fixed: a 1 min finger press changes the skin by < 1 dE00 from then on",
+            fixed / HOUR,
+            ("in", tuple(v / HOUR for v in FIXED_RANGE_S)),
+            "h",
+            picture_timing,
+        ),
+        claim(
+            "forensic.trajectory_a_rises",
+            "pooling skin reddens: a* rises (F17 5.5.2 \"turning the areas a pinkish colour\")",
+            float(end[1] - start[1]),
+            (">", 0.0),
+            "a* (end of run - death)",
+            picture_lab,
+        ),
+        claim(
+            "forensic.trajectory_L_falls",
+            "livid skin darkens: L* falls (F17 5.5.2, Fig. 33: deep red to purple)",
+            float(end[0] - start[0]),
+            ("<", 0.0),
+            "L* (end of run - death)",
+            picture_lab,
+        ),
+        claim(
+            "forensic.trajectory_hue_to_purple",
+            "\"the skin colour turns more purple as the blood turns a deeper red ... due to "
+            "oxygen dissociation\" (F17 5.5.2, Fig. 27d): the hue angle falls from skin's "
+            "orange-red towards red-purple",
+            hue_drop,
+            ("between", (0.0, 180.0)),
+            "deg (hue angle at death - at the end)",
+            picture_lab,
+        ),
     ]
     rows = [
-        {"quantity": "livor visible (dE00 > 3, dependent skin)", "simulated_h": visible / HOUR,
-         "range_h": [v / HOUR for v in VISIBLE_RANGE_S], "source": SOURCES,
-         "inside": claims[0]["passed"]},
-        {"quantity": "fixed: finger press no longer blanches (dE00 < 1)", "simulated_h": fixed / HOUR,
-         "range_h": [v / HOUR for v in FIXED_RANGE_S], "source": SOURCES,
-         "inside": claims[1]["passed"]},
+        {
+            "quantity": "livor visible (dE00 > 3, dependent skin)",
+            "simulated_h": visible / HOUR,
+            "range_h": [v / HOUR for v in VISIBLE_RANGE_S],
+            "source": SOURCES,
+            "inside": claims[0]["passed"],
+        },
+        {
+            "quantity": "fixed: finger press no longer blanches (dE00 < 1)",
+            "simulated_h": fixed / HOUR,
+            "range_h": [v / HOUR for v in FIXED_RANGE_S],
+            "source": SOURCES,
+            "inside": claims[1]["passed"],
+        },
     ]
     return claims, rows
 
@@ -129,7 +163,9 @@ def _plot_timing(colours, presses, visible, fixed, out_dir):
     ax = axes[0, 0]
     ax.plot(colours["time_s"] / HOUR, colours["dE00"], lw=1.2)
     ax.axhline(VISIBLE_DE00, color="k", ls=":", lw=0.8)
-    ax.axvspan(*(v / HOUR for v in VISIBLE_RANGE_S), color="tab:green", alpha=0.15, label="forensic")
+    ax.axvspan(
+        *(v / HOUR for v in VISIBLE_RANGE_S), color="tab:green", alpha=0.15, label="forensic"
+    )
     ax.axvline(visible / HOUR, color="tab:red", lw=0.8, label="simulated")
     ax.set_xlim(0, 4)
     ax.set_xlabel("time after death [h]")

@@ -73,14 +73,17 @@ class LivorExperiment:
     def __init__(self, scenario):
         phase = scenario.config["phase"][0]
         if phase["process"] != "livor":
-            raise ValueError(f"{scenario.path}: the first phase must be livor, got {phase['process']!r}")
+            raise ValueError(
+                f"{scenario.path}: the first phase must be livor, got {phase['process']!r}"
+            )
         (params,) = scenario.solver_params()[0]
         self.body = shared_body(scenario)
         b = scenario.config["body"]
         self.orientation = rotation_matrix(b["orientation_axis"], b["orientation_deg"])
         self.gravity = unit(scenario.config["environment"]["gravity"])
-        self.conditions = Conditions(rotation=self.orientation,
-                                     gravity_world=scenario.config["environment"]["gravity"])
+        self.conditions = Conditions(
+            rotation=self.orientation, gravity_world=scenario.config["environment"]["gravity"]
+        )
         self.solver = LivorSolver(self.body, params=params)
         self.solver.set_conditions(self.conditions)
         self.dt, self.duration = phase["dt_s"], phase["duration_h"] * HOUR
@@ -103,7 +106,7 @@ class LivorExperiment:
         self.max_oxygen_rise = None
 
     # ----------------------------------------------------------------- the run
-    def run(self) -> "LivorExperiment":
+    def run(self) -> LivorExperiment:
         """Step to :attr:`duration`, keeping a snapshot every :attr:`record_every` steps (once)."""
         if self.snapshots:
             return self
@@ -126,10 +129,13 @@ class LivorExperiment:
         """A copy of the livor fields of ``state`` (all that the solver reads)."""
         from decaysim.core.body import BodyState
 
-        return BodyState(time=state.time, body_orientation=state.body_orientation.copy(),
-                         node_haemoglobin=state.node_haemoglobin.copy(),
-                         node_fixed_haemoglobin=state.node_fixed_haemoglobin.copy(),
-                         node_oxygen_pressure=state.node_oxygen_pressure.copy())
+        return BodyState(
+            time=state.time,
+            body_orientation=state.body_orientation.copy(),
+            node_haemoglobin=state.node_haemoglobin.copy(),
+            node_fixed_haemoglobin=state.node_fixed_haemoglobin.copy(),
+            node_oxygen_pressure=state.node_oxygen_pressure.copy(),
+        )
 
     def initial_state(self):
         """A state at death in the scenario's orientation."""
@@ -156,10 +162,14 @@ class LivorExperiment:
     def skin_fields(self, states) -> dict:
         """Per-vertex livor fields [1], shape (k, n_skin), of a list of states."""
         to_skin = self.body.node_to_skin
-        per_state = [{name: to_skin @ value for name, value in self.solver.diagnostics(s).items()}
-                     for s in states]
-        return {k: np.stack([f[k] for f in per_state]) for k in ("haemoglobin_saturation",
-                                                                 "oxygen_saturation")}
+        per_state = [
+            {name: to_skin @ value for name, value in self.solver.diagnostics(s).items()}
+            for s in states
+        ]
+        return {
+            k: np.stack([f[k] for f in per_state])
+            for k in ("haemoglobin_saturation", "oxygen_saturation")
+        }
 
     def region_lab(self, states, regions=None) -> dict:
         """Mean Lab (k, 3) of the regions (default :attr:`regions`) for each state."""
@@ -210,6 +220,7 @@ def experiment(scenario_dir=None, name: str = "livor_lying") -> LivorExperiment:
 
 # --------------------------------------------------------------------------- metrics
 
+
 def _saturation(exp: LivorExperiment, hours: float, region: str) -> np.ndarray:
     fields = exp.skin_fields([exp.at(hours)])["haemoglobin_saturation"][0]
     return fields[exp.regions[region]]
@@ -236,12 +247,18 @@ def dependent_side(exp: LivorExperiment, out_dir=None) -> dict:
         ax.set_aspect("equal")
     fig.colorbar(im, ax=axes[0, 1], shrink=0.8)
     picture = save_figure(fig, out_dir, "livor_saturation.png")
-    return claim("livor.dependent_side",
-                 "\"lower areas turn pink and higher areas turn pale\"; livor is visible in the lower "
-                 "lying areas (F17 5.5.1, Figs. 29-31)",
-                 min(dep - s0, s0 - up), (">", 0.0), "1 (saturation above/below that at death)",
-                 picture,
-                 dependent_saturation=float(dep), upper_saturation=float(up), at_death=float(s0))
+    return claim(
+        "livor.dependent_side",
+        "\"lower areas turn pink and higher areas turn pale\"; livor is visible in the lower "
+        "lying areas (F17 5.5.1, Figs. 29-31)",
+        min(dep - s0, s0 - up),
+        (">", 0.0),
+        "1 (saturation above/below that at death)",
+        picture,
+        dependent_saturation=float(dep),
+        upper_saturation=float(up),
+        at_death=float(s0),
+    )
 
 
 def sinks_along_gravity(exp: LivorExperiment, out_dir=None) -> dict:
@@ -255,10 +272,16 @@ def sinks_along_gravity(exp: LivorExperiment, out_dir=None) -> dict:
     shift = centroid(exp.at(2.0)) - centroid(exp.at(0.0))
     g_body = exp.orientation.T @ exp.gravity
     cosine = float(shift @ g_body / np.linalg.norm(shift))
-    return claim("livor.sinks_along_gravity",
-                 "\"the red blood cells move downwards under the influence of gravity\" "
-                 "(F17 5.2, 5.5.1, Fig. 29)",
-                 cosine, (">=", 0.9), "1 (cosine)", None, shift_m=float(np.linalg.norm(shift)))
+    return claim(
+        "livor.sinks_along_gravity",
+        "\"the red blood cells move downwards under the influence of gravity\" "
+        "(F17 5.2, 5.5.1, Fig. 29)",
+        cosine,
+        (">=", 0.9),
+        "1 (cosine)",
+        None,
+        shift_m=float(np.linalg.norm(shift)),
+    )
 
 
 def patchy_then_confluent(exp: LivorExperiment, out_dir=None) -> dict:
@@ -268,13 +291,18 @@ def patchy_then_confluent(exp: LivorExperiment, out_dir=None) -> dict:
     Variances below :data:`VARIANCE_FLOOR` are rounding and count as the floor.
     """
     early, late = _saturation(exp, 0.5, "dependent"), _saturation(exp, 6.0, "dependent")
-    return claim("livor.patchy_then_confluent",
-                 "\"At the start of livor mortis the skin looks patchy ... The irregular edge network "
-                 "causes a similar patchy appearance\"; the patches then enlarge to confluent "
-                 "lividity (F17 5.2, 5.5.2, Figs. 30b, 32)",
-                 early.var() / max(late.var(), VARIANCE_FLOOR), (">=", 2.0),
-                 "1 (variance ratio 30 min / 6 h)", "livor_saturation.png",
-                 variance_30min=float(early.var()), variance_6h=float(late.var()))
+    return claim(
+        "livor.patchy_then_confluent",
+        "\"At the start of livor mortis the skin looks patchy ... The irregular edge network "
+        "causes a similar patchy appearance\"; the patches then enlarge to confluent "
+        "lividity (F17 5.2, 5.5.2, Figs. 30b, 32)",
+        early.var() / max(late.var(), VARIANCE_FLOOR),
+        (">=", 2.0),
+        "1 (variance ratio 30 min / 6 h)",
+        "livor_saturation.png",
+        variance_30min=float(early.var()),
+        variance_6h=float(late.var()),
+    )
 
 
 def turning(exp: LivorExperiment, out_dir=None) -> list[dict]:
@@ -295,7 +323,9 @@ def turning(exp: LivorExperiment, out_dir=None) -> list[dict]:
     fig, axes = figure(size=(4.2, 3.0))
     ax = axes[0, 0]
     names = list(TURN_TIMES_H)
-    ax.bar(np.arange(3) - 0.18, [result[n]["before"] * 1e3 for n in names], 0.36, label="not turned")
+    ax.bar(
+        np.arange(3) - 0.18, [result[n]["before"] * 1e3 for n in names], 0.36, label="not turned"
+    )
     ax.bar(np.arange(3) + 0.18, [result[n]["after"] * 1e3 for n in names], 0.36, label="turned")
     ax.axhline(0, color="k", lw=0.5)
     ax.set_xticks(range(3), [f"{n}\n{TURN_TIMES_H[n]:g} h" for n in names])
@@ -303,21 +333,37 @@ def turning(exp: LivorExperiment, out_dir=None) -> list[dict]:
     ax.legend(fontsize=8)
     picture = save_figure(fig, out_dir, "livor_turning.png")
     return [
-        claim("livor.turn_before_fixation",
-              "\"As the arm was turned early on, all haemoglobin moved into the newly lowered "
-              "areas\" (F17 5.5.1, Fig. 34b)",
-              mirrored, (">=", 0.8), "1 (new pool offset / old pool offset)", picture,
-              offset_before_m=early["before"], offset_after_m=early["after"]),
-        claim("livor.turn_during_fixation",
-              "\"Turning the object during fixation ... shows only a slight reallocation of "
-              "lividity\" (F17 5.5.3, Fig. 34c)",
-              shift["during"] / shift["early"], ("between", (0.05, 0.5)),
-              "1 (shift / shift of the early turn)", picture, shift_m=shift["during"]),
-        claim("livor.turn_after_fixation",
-              "\"Turning the object after livor mortis has become fixed ... lividity is visible at "
-              "the same areas ... not affected by gravity\" (F17 5.5.3, Fig. 34d)",
-              de_after, ("<", JND_DE00), "dE00 (mean over the skin, turned vs not)", picture,
-              shift_ratio=shift["after"] / shift["early"]),
+        claim(
+            "livor.turn_before_fixation",
+            "\"As the arm was turned early on, all haemoglobin moved into the newly lowered "
+            "areas\" (F17 5.5.1, Fig. 34b)",
+            mirrored,
+            (">=", 0.8),
+            "1 (new pool offset / old pool offset)",
+            picture,
+            offset_before_m=early["before"],
+            offset_after_m=early["after"],
+        ),
+        claim(
+            "livor.turn_during_fixation",
+            "\"Turning the object during fixation ... shows only a slight reallocation of "
+            "lividity\" (F17 5.5.3, Fig. 34c)",
+            shift["during"] / shift["early"],
+            ("between", (0.05, 0.5)),
+            "1 (shift / shift of the early turn)",
+            picture,
+            shift_m=shift["during"],
+        ),
+        claim(
+            "livor.turn_after_fixation",
+            "\"Turning the object after livor mortis has become fixed ... lividity is visible at "
+            "the same areas ... not affected by gravity\" (F17 5.5.3, Fig. 34d)",
+            de_after,
+            ("<", JND_DE00),
+            "dE00 (mean over the skin, turned vs not)",
+            picture,
+            shift_ratio=shift["after"] / shift["early"],
+        ),
     ]
 
 
@@ -327,20 +373,34 @@ def blanching(exp: LivorExperiment, out_dir=None) -> list[dict]:
     before, during, after = (de[n]["dE00"] for n in ("before", "during", "after"))
     lighter = float(de["before"]["pressed"][0] - de["before"]["free"][0])
     return [
-        claim("livor.press_before_fixation",
-              "\"applying pressure to an area on the skin results in blanching ... The area turns "
-              "white as blood is pressed out\" (F17 5.5.4, Figs. 35b, 36)",
-              before, (">", VISIBLE_DE00), "dE00 (pressed vs free skin)", "forensic_blanching.png",
-              lightness_gain=lighter),
-        claim("livor.press_during_fixation",
-              "\"pressure being applied during fixation. Some blanching still occurs, though not "
-              "all colouration disappears\" (F17 5.5.4, Fig. 35c)",
-              during, ("between", (JND_DE00, before)), "dE00 (pressed vs free skin)",
-              "forensic_blanching.png"),
-        claim("livor.press_after_fixation",
-              "\"pressure is applied after livor mortis has become fixed no blanching occurs\" "
-              "(F17 5.5.4, Fig. 35d)",
-              after, ("<", JND_DE00), "dE00 (pressed vs free skin)", "forensic_blanching.png"),
+        claim(
+            "livor.press_before_fixation",
+            "\"applying pressure to an area on the skin results in blanching ... The area turns "
+            "white as blood is pressed out\" (F17 5.5.4, Figs. 35b, 36)",
+            before,
+            (">", VISIBLE_DE00),
+            "dE00 (pressed vs free skin)",
+            "forensic_blanching.png",
+            lightness_gain=lighter,
+        ),
+        claim(
+            "livor.press_during_fixation",
+            "\"pressure being applied during fixation. Some blanching still occurs, though not "
+            "all colouration disappears\" (F17 5.5.4, Fig. 35c)",
+            during,
+            ("between", (JND_DE00, before)),
+            "dE00 (pressed vs free skin)",
+            "forensic_blanching.png",
+        ),
+        claim(
+            "livor.press_after_fixation",
+            "\"pressure is applied after livor mortis has become fixed no blanching occurs\" "
+            "(F17 5.5.4, Fig. 35d)",
+            after,
+            ("<", JND_DE00),
+            "dE00 (pressed vs free skin)",
+            "forensic_blanching.png",
+        ),
     ]
 
 
@@ -349,18 +409,31 @@ def oxygen_falls(exp: LivorExperiment, out_dir=None) -> list[dict]:
     exp.run()
     final = exp.solver.diagnostics(exp.at(12.0))["oxygen_saturation"]
     return [
-        claim("livor.oxygen_never_rises",
-              "oxygen saturation decreases over time: \"the gradual discolouration of blood filled "
-              "area to purple and blue due to oxygen loss\" (F17 5.2, 7.1, Figs. 31d, 33b)",
-              exp.max_oxygen_rise, ("<=", 0.0), "mmHg (largest rise of a node's tension in a step)"),
-        claim("livor.deoxygenated_when_fixed",
-              "complete deoxygenation within about 11 h (F17 5.5, 2000 steps of 1/3 min)",
-              float(final.max()) + 0.0, ("<=", 0.01), "1 (largest oxygen saturation at 12 h)"),
+        claim(
+            "livor.oxygen_never_rises",
+            "oxygen saturation decreases over time: \"the gradual discolouration of blood filled "
+            "area to purple and blue due to oxygen loss\" (F17 5.2, 7.1, Figs. 31d, 33b)",
+            exp.max_oxygen_rise,
+            ("<=", 0.0),
+            "mmHg (largest rise of a node's tension in a step)",
+        ),
+        claim(
+            "livor.deoxygenated_when_fixed",
+            "complete deoxygenation within about 11 h (F17 5.5, 2000 steps of 1/3 min)",
+            float(final.max()) + 0.0,
+            ("<=", 0.01),
+            "1 (largest oxygen saturation at 12 h)",
+        ),
     ]
 
 
 def metrics(exp: LivorExperiment, out_dir=None) -> list[dict]:
     """Every livor claim, in report order."""
-    return [dependent_side(exp, out_dir), sinks_along_gravity(exp, out_dir),
-            patchy_then_confluent(exp, out_dir), *turning(exp, out_dir), *blanching(exp, out_dir),
-            *oxygen_falls(exp, out_dir)]
+    return [
+        dependent_side(exp, out_dir),
+        sinks_along_gravity(exp, out_dir),
+        patchy_then_confluent(exp, out_dir),
+        *turning(exp, out_dir),
+        *blanching(exp, out_dir),
+        *oxygen_falls(exp, out_dir),
+    ]

@@ -1,9 +1,9 @@
 """Mummification claims of F17 6.8: moisture and deformation (Figs. 46-52), shading (58-60).
 
 One :class:`MummificationExperiment` runs the scenario ``validation/mummification.toml`` through
-the ordinary :class:`~decaysim.pipeline.timeline.Timeline` (12 h of livor mortis, then 60 days of drying
-in 2-day steps: moisture, shrinkage, skin PBD, haemoglobin degradation, default parameters) and
-records every drying step. Skin colours come from
+the ordinary :class:`~decaysim.pipeline.timeline.Timeline` (12 h of livor mortis, then 60 days of
+drying in 2-day steps: moisture, shrinkage, skin PBD, haemoglobin degradation, default parameters)
+and records every drying step. Skin colours come from
 :class:`~decaysim.optics.appearance.skin.SkinAppearance` on the simulated per-vertex fields (livor
 saturation and oxygen, moisture, methaemoglobin and sulfhaemoglobin).
 
@@ -67,7 +67,7 @@ class MummificationExperiment:
         self.records: list[dict] = []
         self.livor_fields = None
 
-    def run(self) -> "MummificationExperiment":
+    def run(self) -> MummificationExperiment:
         """Run the whole timeline once, recording every drying step."""
         if self.records:
             return self
@@ -84,13 +84,18 @@ class MummificationExperiment:
     def _record(self, state) -> None:
         bone = self.body.node_is_bone
         position = state.node_position if state.node_position is not None else self.body.tet_nodes
-        self.records.append({
-            "time_s": state.time, "water_left": self.moisture.moisture_volume(state) / self.start_volume,
-            "moisture": state.node_moisture.copy(), "position": position.copy(),
-            "skin": state.skin_vertex_position.copy(),
-            "methaemoglobin": state.node_methaemoglobin_fraction.copy(),
-            "sulfhaemoglobin": state.node_sulfhaemoglobin_fraction.copy(),
-            "bone_shift": float(np.abs(position[bone] - self.body.tet_nodes[bone]).max())})
+        self.records.append(
+            {
+                "time_s": state.time,
+                "water_left": self.moisture.moisture_volume(state) / self.start_volume,
+                "moisture": state.node_moisture.copy(),
+                "position": position.copy(),
+                "skin": state.skin_vertex_position.copy(),
+                "methaemoglobin": state.node_methaemoglobin_fraction.copy(),
+                "sulfhaemoglobin": state.node_sulfhaemoglobin_fraction.copy(),
+                "bone_shift": float(np.abs(position[bone] - self.body.tet_nodes[bone]).max()),
+            }
+        )
 
     @property
     def partial(self) -> dict:
@@ -112,8 +117,12 @@ class MummificationExperiment:
         k = len(records)
         fields = {name: np.repeat(value, k, axis=0) for name, value in self.livor_fields.items()}
         fields["moisture"] = np.stack([to_skin @ r["moisture"] for r in records]) / phi0
-        fields["methaemoglobin_fraction"] = np.stack([to_skin @ r["methaemoglobin"] for r in records])
-        fields["sulfhaemoglobin_fraction"] = np.stack([to_skin @ r["sulfhaemoglobin"] for r in records])
+        fields["methaemoglobin_fraction"] = np.stack(
+            [to_skin @ r["methaemoglobin"] for r in records]
+        )
+        fields["sulfhaemoglobin_fraction"] = np.stack(
+            [to_skin @ r["sulfhaemoglobin"] for r in records]
+        )
         return skin_lab(fields, self.skin_regions())
 
     def area_ratio(self, record) -> float:
@@ -122,7 +131,9 @@ class MummificationExperiment:
 
         faces = self.body.skin.faces
         tracked = self.body.tracking_points(record["position"])
-        return float(igl.doublearea(record["skin"], faces).sum() / igl.doublearea(tracked, faces).sum())
+        return float(
+            igl.doublearea(record["skin"], faces).sum() / igl.doublearea(tracked, faces).sum()
+        )
 
 
 def experiment(scenario_dir=None) -> MummificationExperiment:
@@ -132,6 +143,7 @@ def experiment(scenario_dir=None) -> MummificationExperiment:
 
 # --------------------------------------------------------------------------- moisture, shape
 
+
 def fingers_dry_first(exp: MummificationExperiment, out_dir=None) -> dict:
     """Forearm minus finger mean moisture [1] when 30 % of the water has gone (Fig. 46)."""
     x, flesh = exp.body.tet_nodes[:, 0], ~exp.body.node_is_bone
@@ -139,19 +151,26 @@ def fingers_dry_first(exp: MummificationExperiment, out_dir=None) -> dict:
     fingers, forearm = phi[flesh & (x > FINGERS_X)].mean(), phi[flesh & (x < FOREARM_X)].mean()
     fig, axes = figure(size=(6.0, 2.4))
     skin = exp.body.skin.vertices
-    im = axes[0, 0].scatter(skin[:, 0], skin[:, 1], c=exp.body.node_to_skin @ phi, s=3,
-                            cmap="RdYlBu", vmin=0, vmax=1)
+    im = axes[0, 0].scatter(
+        skin[:, 0], skin[:, 1], c=exp.body.node_to_skin @ phi, s=3, cmap="RdYlBu", vmin=0, vmax=1
+    )
     axes[0, 0].set_aspect("equal")
     axes[0, 0].set_title(f"skin moisture, day {exp.partial['time_s'] / DAY - 0.5:.0f} of drying")
     fig.colorbar(im, ax=axes[0, 0], shrink=0.8)
     picture = save_figure(fig, out_dir, "mummification_moisture.png")
-    return claim("mummification.fingers_dry_first",
-                 "\"As expected, the fingers dry out quickest ... nearly completely dehydrated. The "
-                 "forearm and wrist on the other hand still contain about two third of the initial "
-                 "water content\" (F17 6.8.1, Fig. 46)",
-                 forearm - fingers, (">=", 0.2), "1 (moisture, forearm - fingers)", picture,
-                 fingers=float(fingers), forearm=float(forearm),
-                 water_left=exp.partial["water_left"])
+    return claim(
+        "mummification.fingers_dry_first",
+        "\"As expected, the fingers dry out quickest ... nearly completely dehydrated. The "
+        "forearm and wrist on the other hand still contain about two third of the initial "
+        "water content\" (F17 6.8.1, Fig. 46)",
+        forearm - fingers,
+        (">=", 0.2),
+        "1 (moisture, forearm - fingers)",
+        picture,
+        fingers=float(fingers),
+        forearm=float(forearm),
+        water_left=exp.partial["water_left"],
+    )
 
 
 def volume_follows_moisture(exp: MummificationExperiment, out_dir=None) -> dict:
@@ -161,13 +180,18 @@ def volume_follows_moisture(exp: MummificationExperiment, out_dir=None) -> dict:
     rest = exp.shrinkage.volumes.sum()
     expected = exp.shrinkage.target_volume_ratio(state) @ exp.shrinkage.volumes
     actual = exp.shrinkage.flesh_volume(last["position"])
-    return claim("mummification.volume_follows_moisture",
-                 "\"The change in the moisture content causes internal body strains that lead to the "
-                 "deformation of the flesh volume\"; \"The arm has shrunk significantly\" "
-                 "(F17 6.8.2, Figs. 49, 51); volume through S_v (6.95)",
-                 abs(actual - expected) / (rest - expected), ("<=", 0.05),
-                 "1 (volume error / expected loss)", "mummification_shape.png",
-                 volume_ratio=float(actual / rest), expected_ratio=float(expected / rest))
+    return claim(
+        "mummification.volume_follows_moisture",
+        "\"The change in the moisture content causes internal body strains that lead to the "
+        "deformation of the flesh volume\"; \"The arm has shrunk significantly\" "
+        "(F17 6.8.2, Figs. 49, 51); volume through S_v (6.95)",
+        abs(actual - expected) / (rest - expected),
+        ("<=", 0.05),
+        "1 (volume error / expected loss)",
+        "mummification_shape.png",
+        volume_ratio=float(actual / rest),
+        expected_ratio=float(expected / rest),
+    )
 
 
 def skin_wrinkles(exp: MummificationExperiment, out_dir=None) -> dict:
@@ -184,24 +208,35 @@ def skin_wrinkles(exp: MummificationExperiment, out_dir=None) -> dict:
     for ax in axes[0]:
         ax.set_xlabel("days of drying")
     picture = save_figure(fig, out_dir, "mummification_shape.png")
-    return claim("mummification.skin_wrinkles",
-                 "\"The skin dynamics are applied ... This results in a more wrinkled look\"; skin "
-                 "folds as the volume under it shrinks (F17 6.8.3, Figs. 55-56)",
-                 ratios[-1] - ratios[0], (">=", 0.05), "1 (area ratio, end - start)", picture,
-                 start=float(ratios[0]), end=float(ratios[-1]))
+    return claim(
+        "mummification.skin_wrinkles",
+        "\"The skin dynamics are applied ... This results in a more wrinkled look\"; skin "
+        "folds as the volume under it shrinks (F17 6.8.3, Figs. 55-56)",
+        ratios[-1] - ratios[0],
+        (">=", 0.05),
+        "1 (area ratio, end - start)",
+        picture,
+        start=float(ratios[0]),
+        end=float(ratios[-1]),
+    )
 
 
 def bones_fixed(exp: MummificationExperiment, out_dir=None) -> dict:
     """Largest bone node displacement over the run relative to the body diagonal [1]."""
     diagonal = np.linalg.norm(np.ptp(exp.body.tet_nodes, axis=0))
     worst = max(r["bone_shift"] for r in exp.run().records)
-    return claim("mummification.bones_fixed",
-                 "bones stay rigid; \"the bone can be seen underneath the skin\" as the flesh shrinks "
-                 "onto it (F17 6.5, 6.8.2, Fig. 51b)",
-                 worst / diagonal, ("<", 1e-9), "1 (displacement / body diagonal)")
+    return claim(
+        "mummification.bones_fixed",
+        "bones stay rigid; \"the bone can be seen underneath the skin\" as the flesh shrinks "
+        "onto it (F17 6.5, 6.8.2, Fig. 51b)",
+        worst / diagonal,
+        ("<", 1e-9),
+        "1 (displacement / body diagonal)",
+    )
 
 
 # --------------------------------------------------------------------------- shading
+
 
 def shading(exp: MummificationExperiment, out_dir=None) -> list[dict]:
     """Figs. 58-60: blood-deprived skin browns and darkens, fingers first, pooled skin darker."""
@@ -212,27 +247,48 @@ def shading(exp: MummificationExperiment, out_dir=None) -> list[dict]:
     forearm_change = float(delta_e00(lab["forearm"][1], lab["forearm"][0]))
     picture = _plot_swatches(exp, out_dir)
     return [
-        claim("shading.darkens",
-              "areas \"dehydrated, and as such, are appearing drier and darker\" (F17 6.8.4, "
-              "Fig. 60b); blood-deprived (upper) skin",
-              float(upper[2, 0] - upper[0, 0]), ("<=", -VISIBLE_DE00), "L* (end - start of drying)",
-              picture, start_L=float(upper[0, 0]), end_L=float(upper[2, 0])),
-        claim("shading.browns",
-              "\"brown colouration on the fingers that spreads to the rest of the arm\"; \"the brown "
-              "areas are the blood deprived areas\" (F17 6.8.4, Figs. 58-59): hue in the brown sector",
-              float(hue_angle(upper[2])), ("in", BROWN_HUE_DEG), "deg (hue angle h_ab, upper skin)",
-              picture, start_hue=float(hue_angle(upper[0]))),
-        claim("shading.fingers_first",
-              "\"In Figure 58b the arm has started to dehydrate, showing a brown colouration on the "
-              "fingers\" (F17 6.8.4)",
-              finger_change / max(forearm_change, 1e-12), (">", 1.0),
-              "1 (dE00 fingers / dE00 forearm since drying began)", picture,
-              fingers_dE00=finger_change, forearm_dE00=forearm_change),
-        claim("shading.pooled_darker",
-              "\"The areas that are full of blood have turned a darker brown than the blood "
-              "deprived areas\" (F17 6.8.4, Figs. 58d, 59a)",
-              float(upper[2, 0] - dependent[2, 0]), (">=", 1.0), "L* (upper - dependent skin, end)",
-              picture),
+        claim(
+            "shading.darkens",
+            "areas \"dehydrated, and as such, are appearing drier and darker\" (F17 6.8.4, "
+            "Fig. 60b); blood-deprived (upper) skin",
+            float(upper[2, 0] - upper[0, 0]),
+            ("<=", -VISIBLE_DE00),
+            "L* (end - start of drying)",
+            picture,
+            start_L=float(upper[0, 0]),
+            end_L=float(upper[2, 0]),
+        ),
+        claim(
+            "shading.browns",
+            "\"brown colouration on the fingers that spreads to the rest of the arm\"; "
+            "\"the brown areas are the blood deprived areas\" (F17 6.8.4, Figs. 58-59): "
+            "hue in the brown sector",
+            float(hue_angle(upper[2])),
+            ("in", BROWN_HUE_DEG),
+            "deg (hue angle h_ab, upper skin)",
+            picture,
+            start_hue=float(hue_angle(upper[0])),
+        ),
+        claim(
+            "shading.fingers_first",
+            "\"In Figure 58b the arm has started to dehydrate, showing a brown colouration on the "
+            "fingers\" (F17 6.8.4)",
+            finger_change / max(forearm_change, 1e-12),
+            (">", 1.0),
+            "1 (dE00 fingers / dE00 forearm since drying began)",
+            picture,
+            fingers_dE00=finger_change,
+            forearm_dE00=forearm_change,
+        ),
+        claim(
+            "shading.pooled_darker",
+            "\"The areas that are full of blood have turned a darker brown than the blood "
+            "deprived areas\" (F17 6.8.4, Figs. 58d, 59a)",
+            float(upper[2, 0] - dependent[2, 0]),
+            (">=", 1.0),
+            "L* (upper - dependent skin, end)",
+            picture,
+        ),
     ]
 
 
@@ -245,7 +301,9 @@ def _plot_swatches(exp, out_dir):
     image = np.stack([lab_to_display(lab[n]) for n in names])
     ax.imshow(image, aspect="auto")
     ax.set_yticks(range(len(names)), names)
-    ax.set_xticks(range(len(records)), [f"{(r['time_s'] - exp.records[0]['time_s']) / DAY:.0f}"
-                                        for r in records])
+    ax.set_xticks(
+        range(len(records)),
+        [f"{(r['time_s'] - exp.records[0]['time_s']) / DAY:.0f}" for r in records],
+    )
     ax.set_xlabel("days of drying")
     return save_figure(fig, out_dir, "shading_swatches.png")

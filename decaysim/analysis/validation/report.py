@@ -24,20 +24,30 @@ def run_all(out_dir, scenario_dir=None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     livor_run = livor.experiment(scenario_dir)
-    timing_claims, table = forensic.timing_table(livor.experiment(scenario_dir, "livor_forensic"), out)
+    timing_claims, table = forensic.timing_table(
+        livor.experiment(scenario_dir, "livor_forensic"), out
+    )
     claims = [*livor.metrics(livor_run, out), *timing_claims]
     drying = mummification.experiment(scenario_dir)
-    claims += [mummification.fingers_dry_first(drying, out),
-               mummification.volume_follows_moisture(drying, out),
-               mummification.skin_wrinkles(drying, out), mummification.bones_fixed(drying, out),
-               *mummification.shading(drying, out)]
+    claims += [
+        mummification.fingers_dry_first(drying, out),
+        mummification.volume_follows_moisture(drying, out),
+        mummification.skin_wrinkles(drying, out),
+        mummification.bones_fixed(drying, out),
+        *mummification.shading(drying, out),
+    ]
     claims += weathering.metrics(scenario_dir, out)
     for c in claims:
         if c["picture"] is not None and not (out / c["picture"]).exists():
             c["picture"] = None
     passed = sum(c["passed"] for c in claims)
-    result = {"claims": claims, "forensic_table": table, "passed": passed,
-              "failed": len(claims) - passed, "seconds": time.perf_counter() - start}
+    result = {
+        "claims": claims,
+        "forensic_table": table,
+        "passed": passed,
+        "failed": len(claims) - passed,
+        "seconds": time.perf_counter() - start,
+    }
     (out / "report.json").write_text(json.dumps(result, indent=2, default=_plain))
     (out / "report.md").write_text(markdown(result))
     return result
@@ -54,25 +64,38 @@ def _number(value: float) -> str:
 
 def markdown(result: dict) -> str:
     """The report as Markdown: claims table, forensic table, pictures (relative paths)."""
-    lines = ["# decaysim validation report", "",
-             f"{result['passed']} of {len(result['claims'])} claims pass "
-             f"({result['seconds']:.0f} s on the `test` presets). Thresholds are fixed in advance "
-             "from the thesis' wording (F17 = Frerichs 2017) or the forensic literature; "
-             "colour differences are CIEDE2000 of the skin model's albedo (1 = just noticeable).",
-             "", "| claim | value | threshold | units | result |", "|---|---|---|---|---|"]
+    lines = [
+        "# decaysim validation report",
+        "",
+        f"{result['passed']} of {len(result['claims'])} claims pass "
+        f"({result['seconds']:.0f} s on the `test` presets). Thresholds are fixed in advance "
+        "from the thesis' wording (F17 = Frerichs 2017) or the forensic literature; "
+        "colour differences are CIEDE2000 of the skin model's albedo (1 = just noticeable).",
+        "",
+        "| claim | value | threshold | units | result |",
+        "|---|---|---|---|---|",
+    ]
     for c in result["claims"]:
         mark = "pass" if c["passed"] else "**FAIL**"
         text = c["claim"].replace("|", "/")
-        lines.append(f"| `{c['name']}`: {text} | {_number(c['value'])} | {c['threshold']} | "
-                     f"{c['units']} | {mark} |")
-    lines += ["", "## Forensic timing table (default livor parameters)", "",
-              "| quantity | simulated [h] | forensic range [h] | inside | source |",
-              "|---|---|---|---|---|"]
+        lines.append(
+            f"| `{c['name']}`: {text} | {_number(c['value'])} | {c['threshold']} | "
+            f"{c['units']} | {mark} |"
+        )
+    lines += [
+        "",
+        "## Forensic timing table (default livor parameters)",
+        "",
+        "| quantity | simulated [h] | forensic range [h] | inside | source |",
+        "|---|---|---|---|---|",
+    ]
     for row in result["forensic_table"]:
         low, high = row["range_h"]
         inside = "yes" if row["inside"] else "**no**"
-        lines.append(f"| {row['quantity']} | {_number(row['simulated_h'])} | {low:.3g}-{high:.3g} | "
-                     f"{inside} | {row['source']} |")
+        lines.append(
+            f"| {row['quantity']} | {_number(row['simulated_h'])} | {low:.3g}-{high:.3g} | "
+            f"{inside} | {row['source']} |"
+        )
     pictures = list(dict.fromkeys(c["picture"] for c in result["claims"] if c["picture"]))
     lines += ["", "## Pictures", ""]
     for picture in pictures:
@@ -81,7 +104,9 @@ def markdown(result: dict) -> str:
     lines += ["## Details", ""]
     for c in result["claims"]:
         if c["details"]:
-            numbers = ", ".join(f"{k} = {_number(v) if isinstance(v, float) else v}"
-                                for k, v in c["details"].items())
+            numbers = ", ".join(
+                f"{k} = {_number(v) if isinstance(v, float) else v}"
+                for k, v in c["details"].items()
+            )
             lines.append(f"- `{c['name']}`: {numbers}")
     return "\n".join(lines) + "\n"

@@ -65,7 +65,8 @@ def deposit_areas(prop, mode: str, seed: int = 0) -> np.ndarray:
     x, face, bary = flat_points(mesh, DEPOSIT_POINTS, DEPOSIT_SIZE, np.random.default_rng(seed))
     k = len(x)
     footprint = Depositor(mesh, atlas, mode, ["square"], DEPOSIT_SIZE).footprint(
-        x, face, bary, np.full(k, DEPOSIT_SIZE), np.zeros(k, int))
+        x, face, bary, np.full(k, DEPOSIT_SIZE), np.zeros(k, int)
+    )
     written = atlas.texel_area.ravel()[footprint.texel] * (footprint.weight > 0)
     return np.bincount(footprint.event, written, minlength=k)
 
@@ -76,17 +77,22 @@ def uniform_deposit_size(prop, out_dir=None) -> dict:
     cov = {name: float(a.std() / a.mean()) for name, a in (("square", square), ("texel", texel))}
     fig, axes = figure(size=(4.2, 3.0))
     ax = axes[0, 0]
-    ax.hist(square / DEPOSIT_SIZE ** 2, bins=30, alpha=0.7, label=f"square (CoV {cov['square']:.3f})")
+    ax.hist(square / DEPOSIT_SIZE**2, bins=30, alpha=0.7, label=f"square (CoV {cov['square']:.3f})")
     ax.hist(texel / texel.mean(), bins=30, alpha=0.7, label=f"one texel (CoV {cov['texel']:.2f})")
     ax.set_xlabel("deposit area / mean (square: / size^2)")
     ax.legend(fontsize=8)
     picture = save_figure(fig, out_dir, "weathering_deposits.png")
-    return claim("weathering.uniform_deposit_size",
-                 "\"all deposits have a uniform size over the bunny's surface. This also results in a "
-                 "more even rusting\" (F17 4.5.1, Fig. 15b; one-texel baseline Fig. 15a)",
-                 cov["square"], ("<=", 0.05), "1 (coefficient of variation of deposit area)", picture,
-                 texel_baseline_cov=cov["texel"],
-                 mean_area_over_size2=float(square.mean() / DEPOSIT_SIZE ** 2))
+    return claim(
+        "weathering.uniform_deposit_size",
+        "\"all deposits have a uniform size over the bunny's surface. This also results in a "
+        "more even rusting\" (F17 4.5.1, Fig. 15b; one-texel baseline Fig. 15a)",
+        cov["square"],
+        ("<=", 0.05),
+        "1 (coefficient of variation of deposit area)",
+        picture,
+        texel_baseline_cov=cov["texel"],
+        mean_area_over_size2=float(square.mean() / DEPOSIT_SIZE**2),
+    )
 
 
 def rust_below_top(scenario, prop, out_dir=None) -> dict:
@@ -104,10 +110,15 @@ def rust_below_top(scenario, prop, out_dir=None) -> dict:
     axes[0, 0].set_title("rust atlas")
     axes[0, 0].axis("off")
     picture = save_figure(fig, out_dir, "weathering_rust_atlas.png")
-    return claim("weathering.rust_below_top",
-                 "rain water flows down the surface and settles; rust grows where metal and water "
-                 "meet (F17 4.2, 4.16-4.18, Figs. 16-19)",
-                 height, ("<", 0.5), "1 (rust centroid height / prop height)", picture)
+    return claim(
+        "weathering.rust_below_top",
+        "rain water flows down the surface and settles; rust grows where metal and water "
+        "meet (F17 4.2, 4.16-4.18, Figs. 16-19)",
+        height,
+        ("<", 0.5),
+        "1 (rust centroid height / prop height)",
+        picture,
+    )
 
 
 def metrics(scenario_dir=None, out_dir=None) -> list[dict]:

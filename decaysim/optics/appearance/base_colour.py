@@ -25,8 +25,9 @@ def default_field(textures: Mapping[str, np.ndarray]) -> str | None:
     return next((f for f in DEFAULT_FIELDS if f in textures), None)
 
 
-def false_colour(image: np.ndarray, field_range: tuple[float, float] | None = None
-                 ) -> tuple[np.ndarray, tuple[float, float]]:
+def false_colour(
+    image: np.ndarray, field_range: tuple[float, float] | None = None
+) -> tuple[np.ndarray, tuple[float, float]]:
     """False colour of a field texture ``image`` [field units], shape (R, C), in
     :data:`FALSE_COLOUR_MAP`, linear from ``field_range`` (low, high) [field units] (default:
     the image's minimum and maximum; a constant image maps to the low end).
@@ -46,6 +47,7 @@ def albedo_colour(albedo) -> np.ndarray:
     shape (R, C, 3) (clipped to [0, 1]); ValueError unless it is finite with that shape."""
     albedo = np.asarray(albedo, dtype=np.float64)
     if albedo.ndim != 3 or albedo.shape[2] != 3 or not np.isfinite(albedo).all():
-        raise ValueError("albedo must be a finite (R, C, 3) linear sRGB array, "
-                         f"got shape {albedo.shape}")
+        raise ValueError(
+            f"albedo must be a finite (R, C, 3) linear sRGB array, got shape {albedo.shape}"
+        )
     return srgb_encode(albedo)

@@ -24,8 +24,11 @@ def _mask_at(mask: np.ndarray | None, resolution: int) -> np.ndarray:
         return np.zeros((resolution, resolution))
     if mask.shape[0] == resolution:
         return mask
-    return np.clip(ndimage.zoom(mask, resolution / mask.shape[0], order=1, grid_mode=True,
-                                mode="nearest"), 0.0, 1.0)
+    return np.clip(
+        ndimage.zoom(mask, resolution / mask.shape[0], order=1, grid_mode=True, mode="nearest"),
+        0.0,
+        1.0,
+    )
 
 
 def livor_textures(livor, state, resolution: int) -> dict[str, np.ndarray]:

@@ -6,8 +6,8 @@ renders true subsurface transport with ``volpathmis``. The medium's chromophore 
 the same tet-node fields the textures do (livor's haemoglobin and oxygen saturation, moisture,
 degraded haemoglobin), sampled onto a fixed voxel grid (barycentric inside each tet) and mapped to
 per-voxel :class:`~decaysim.optics.skin_optics.SkinState` s by the same
-:class:`~decaysim.optics.appearance.skin.SkinAppearance` the BSDF path uses. Voxels outside every tet
-take the value of the nearest voxel inside, so the skin surface (which lies up to the meshing
+:class:`~decaysim.optics.appearance.skin.SkinAppearance` the BSDF path uses. Voxels outside every
+tet take the value of the nearest voxel inside, so the skin surface (which lies up to the meshing
 envelope outside the tets) sees the boundary values rather than an empty dermis.
 """
 
@@ -22,12 +22,15 @@ from decaysim.optics import spectra
 from decaysim.optics.appearance.skin import FIELDS
 from decaysim.optics.skin_optics import REFERENCE_WATER_FRACTION, SkinState
 
-# Field of SkinAppearance -> key in an output step's ``_nodes.npz`` (decaysim.pipeline.scenario.write_outputs).
-NODE_FIELD_KEYS = {"haemoglobin_saturation": "derived/haemoglobin_saturation",
-                   "oxygen_saturation": "derived/oxygen_saturation",
-                   "moisture": "node_moisture",
-                   "methaemoglobin_fraction": "node_methaemoglobin_fraction",
-                   "sulfhaemoglobin_fraction": "node_sulfhaemoglobin_fraction"}
+# Field of SkinAppearance -> key in an output step's ``_nodes.npz``
+# (decaysim.pipeline.scenario.write_outputs).
+NODE_FIELD_KEYS = {
+    "haemoglobin_saturation": "derived/haemoglobin_saturation",
+    "oxygen_saturation": "derived/oxygen_saturation",
+    "moisture": "node_moisture",
+    "methaemoglobin_fraction": "node_methaemoglobin_fraction",
+    "sulfhaemoglobin_fraction": "node_sulfhaemoglobin_fraction",
+}
 
 
 # Chromophore -> absorption spectrum [1/cm] per unit weight, at wavelengths [nm].
@@ -51,20 +54,33 @@ def chromophore_weights(state: SkinState) -> dict[str, np.ndarray]:
     if np.any(state.vessel_radius > 0):
         raise ValueError("the medium resolves no vessel packaging: vessel_radius must be 0")
     conc = (1 - state.water_fraction) / (1 - REFERENCE_WATER_FRACTION)
-    met, sulf, sat = (state.methaemoglobin_fraction, state.sulfhaemoglobin_fraction,
-                      state.oxygen_saturation)
+    met, sulf, sat = (
+        state.methaemoglobin_fraction,
+        state.sulfhaemoglobin_fraction,
+        state.oxygen_saturation,
+    )
     blood = conc * state.blood_fraction
-    weights = {"oxyhaemoglobin": blood * (1 - met - sulf) * sat,
-               "deoxyhaemoglobin": blood * (1 - met - sulf) * (1 - sat),
-               "methaemoglobin": blood * met, "sulfhaemoglobin": blood * sulf,
-               "bilirubin": conc * state.bilirubin, "baseline": conc * (1 - state.blood_fraction),
-               "water": state.water_fraction}
+    weights = {
+        "oxyhaemoglobin": blood * (1 - met - sulf) * sat,
+        "deoxyhaemoglobin": blood * (1 - met - sulf) * (1 - sat),
+        "methaemoglobin": blood * met,
+        "sulfhaemoglobin": blood * sulf,
+        "bilirubin": conc * state.bilirubin,
+        "baseline": conc * (1 - state.blood_fraction),
+        "water": state.water_fraction,
+    }
     return {k: np.broadcast_to(v, state.shape).astype(float) for k, v in weights.items()}
 
 
-def sample_node_field(nodes: np.ndarray, tets: np.ndarray, values: np.ndarray,
-                      shape: tuple[int, int, int], bounds: tuple | None = None):
-    """Sample tet-node fields onto a regular grid: (grid (nz, ny, nx[, k]), inside, bbox_min, bbox_max).
+def sample_node_field(
+    nodes: np.ndarray,
+    tets: np.ndarray,
+    values: np.ndarray,
+    shape: tuple[int, int, int],
+    bounds: tuple | None = None,
+):
+    """Sample tet-node fields onto a regular grid: (grid (nz, ny, nx[, k]), inside, bbox_min,
+    bbox_max).
 
     ``values`` (n_nodes,) or (n_nodes, k) on ``nodes`` (n, 3) [m] (k fields share one pairing
     of tets and voxels); ``shape`` (nz, ny, nx) voxels; ``bounds`` a
@@ -87,8 +103,9 @@ def sample_node_field(nodes: np.ndarray, tets: np.ndarray, values: np.ndarray,
     tet = np.repeat(np.arange(len(tets)), counts)
     local = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
     ex = extent[tet]
-    ijk = first[tet] + np.stack([local % ex[:, 0], (local // ex[:, 0]) % ex[:, 1],
-                                 local // (ex[:, 0] * ex[:, 1])], -1)
+    ijk = first[tet] + np.stack(
+        [local % ex[:, 0], (local // ex[:, 0]) % ex[:, 1], local // (ex[:, 0] * ex[:, 1])], -1
+    )
     points = lo + (ijk + 0.5) * h
     v0 = corners[:, 0]
     inv = np.linalg.inv(np.stack([corners[:, k] - v0 for k in (1, 2, 3)], -1))
@@ -120,29 +137,39 @@ class MediumGrid:
         grow = padding * np.linalg.norm(hi - lo)
         self.bbox_min, self.bbox_max = lo - grow, hi + grow
         size = self.bbox_max - self.bbox_min
-        counts = np.maximum(np.round(voxels * size / size.max()), 2).astype(int)   # x, y, z
-        self.shape = tuple(int(v) for v in counts[::-1])                            # (nz, ny, nx)
+        counts = np.maximum(np.round(voxels * size / size.max()), 2).astype(int)  # x, y, z
+        self.shape = tuple(int(v) for v in counts[::-1])  # (nz, ny, nx)
         self.body = body
 
     def fields(self, node_fields: dict, node_positions: np.ndarray | None = None) -> dict:
         """Per-voxel field grids (nz, ny, nx) [1] of node fields (names of :data:`FIELDS`)."""
         nodes = self.body.tet_nodes if node_positions is None else np.asarray(node_positions)
         if nodes.shape != self.body.tet_nodes.shape or not np.isfinite(nodes).all():
-            raise ValueError(f"node positions must be finite with shape {self.body.tet_nodes.shape}, "
-                             f"got {nodes.shape}")
+            raise ValueError(
+                f"node positions must be finite with shape {self.body.tet_nodes.shape}, "
+                f"got {nodes.shape}"
+            )
         names = [name for name in node_fields if name in FIELDS]
         if not names:
             return {}
-        grid, inside, _, _ = sample_node_field(nodes, self.body.tets,
-                                               np.stack([node_fields[n] for n in names], axis=1),
-                                               self.shape, (self.bbox_min, self.bbox_max))
+        grid, inside, _, _ = sample_node_field(
+            nodes,
+            self.body.tets,
+            np.stack([node_fields[n] for n in names], axis=1),
+            self.shape,
+            (self.bbox_min, self.bbox_max),
+        )
         if not inside.any():
             raise ValueError("no voxel centre lies inside a tet: raise the medium voxels")
-        nearest = ndimage.distance_transform_edt(~inside, return_distances=False, return_indices=True)
+        nearest = ndimage.distance_transform_edt(
+            ~inside, return_distances=False, return_indices=True
+        )
         filled = grid[tuple(nearest)]
         return {name: filled[..., c] for c, name in enumerate(names)}
 
-    def weights(self, appearance, node_fields: dict, node_positions: np.ndarray | None = None) -> dict:
+    def weights(
+        self, appearance, node_fields: dict, node_positions: np.ndarray | None = None
+    ) -> dict:
         """``skin_medium`` chromophore weight grids (nz, ny, nx) of node fields through
         ``appearance`` (fields it does not get keep the base skin's values; the medium resolves
         no vessel packaging, so ``vessel_radius`` is 0)."""

@@ -60,13 +60,15 @@ def subsurface_albedo(state: SkinState, wl) -> np.ndarray:
 
 
 def base_from_total(r_collimated) -> np.ndarray:
-    """BSDF base albedo ``a`` [1] from total normal-incidence reflectance [1]: (R - F(1))/(1 - F(1))."""
+    """BSDF base albedo ``a`` [1] from total normal-incidence reflectance [1]:
+    (R - F(1))/(1 - F(1))."""
     specular = fresnel(1.0, 1.0, TISSUE_INDEX)
     return (np.asarray(r_collimated, float) - specular) / (1.0 - specular)
 
 
 def base_albedo(state: SkinState, wl) -> np.ndarray:
-    """Base albedo ``a`` [1] of the ``skin`` BSDF, in [0, 1]: :func:`subsurface_albedo` / (1 - F(1)).
+    """Base albedo ``a`` [1] of the ``skin`` BSDF, in [0, 1]:
+    :func:`subsurface_albedo` / (1 - F(1)).
 
     With the coat at the tissue index this makes the BSDF's diffuse albedo at normal incidence
     equal to the model's subsurface reflectance (see :mod:`decaysim.mitsuba_plugins.skin_bsdf`).
@@ -82,8 +84,13 @@ def spectrum_to_rgb(reflectance, wl) -> np.ndarray:
     import colour
 
     white = colour.XYZ_to_xy(reflectance_to_xyz(np.ones(np.shape(wl)), wl))
-    return colour.XYZ_to_RGB(reflectance_to_xyz(reflectance, wl), "sRGB", illuminant=white,
-                             chromatic_adaptation_transform=None, apply_cctf_encoding=False)
+    return colour.XYZ_to_RGB(
+        reflectance_to_xyz(reflectance, wl),
+        "sRGB",
+        illuminant=white,
+        chromatic_adaptation_transform=None,
+        apply_cctf_encoding=False,
+    )
 
 
 def spectrum_grid() -> np.ndarray:
@@ -118,25 +125,39 @@ class BloodMapping:
         if not 0.0 < self.rest_saturation < 1.0:
             raise ValueError(f"rest_saturation={self.rest_saturation!r} [1] outside (0, 1)")
         if not 0.05 <= self.full_blood_fraction <= 0.5:
-            raise ValueError(f"full_blood_fraction={self.full_blood_fraction!r} [1] outside "
-                             "[0.05, 0.5]")
+            raise ValueError(
+                f"full_blood_fraction={self.full_blood_fraction!r} [1] outside [0.05, 0.5]"
+            )
 
     def blood_fraction(self, saturation, base_fraction: float) -> np.ndarray:
-        """Dermal blood volume fraction [1] at livor saturation ``saturation`` [1] (clipped to [0, 1])."""
+        """Dermal blood volume fraction [1] at livor saturation ``saturation`` [1]
+        (clipped to [0, 1])."""
         if base_fraction > self.full_blood_fraction:
-            raise ValueError(f"base blood_fraction={base_fraction!r} exceeds full_blood_fraction="
-                             f"{self.full_blood_fraction!r}")
+            raise ValueError(
+                f"base blood_fraction={base_fraction!r} exceeds full_blood_fraction="
+                f"{self.full_blood_fraction!r}"
+            )
         s = np.clip(np.asarray(saturation, float), 0.0, 1.0)
         s0 = self.rest_saturation
-        return np.where(s <= s0, base_fraction * s / s0,
-                        base_fraction + (self.full_blood_fraction - base_fraction)
-                        * (s - s0) / (1.0 - s0))
+        return np.where(
+            s <= s0,
+            base_fraction * s / s0,
+            base_fraction + (self.full_blood_fraction - base_fraction) * (s - s0) / (1.0 - s0),
+        )
 
 
 # Texture name -> SkinState field it sets (livor: haemoglobin_saturation, oxygen_saturation;
 # mummification: moisture phi/phi_0 [1] and the degraded haemoglobin fractions).
-FIELDS = ("haemoglobin_saturation", "oxygen_saturation", "moisture", "methaemoglobin_fraction",
-          "sulfhaemoglobin_fraction")
+FIELDS = (
+    "haemoglobin_saturation",
+    "oxygen_saturation",
+    "moisture",
+    "methaemoglobin_fraction",
+    "sulfhaemoglobin_fraction",
+)
+
+# Default ``base`` of SkinAppearance (SkinState is frozen, so one shared instance is safe).
+DEFAULT_BASE_STATE = SkinState()
 
 
 class SkinAppearance:
@@ -149,19 +170,27 @@ class SkinAppearance:
         wavelengths: spectral grid [nm] of the table (default: the BSDF's 380-780 nm, 5 nm).
     """
 
-    def __init__(self, base: SkinState = SkinState(), mapping: BloodMapping = BloodMapping(),
-                 wavelengths=None):
+    def __init__(
+        self,
+        base: SkinState = DEFAULT_BASE_STATE,
+        mapping: BloodMapping = BloodMapping(),
+        wavelengths=None,
+    ):
         if base.shape != ():
             raise ValueError(f"base state must be scalar, got shape {base.shape}")
         self.base, self.mapping = base, mapping
-        self.wavelengths = spectrum_grid() if wavelengths is None else np.asarray(wavelengths, float)
+        self.wavelengths = (
+            spectrum_grid() if wavelengths is None else np.asarray(wavelengths, float)
+        )
         mapping.blood_fraction(0.0, float(base.blood_fraction))  # validates b_0 <= b_full
         self.log_mu = np.linspace(*np.log(TABLE_MU_A), TABLE_POINTS)
         epidermis, dermis = skin_layers(base, self.wavelengths)
         shape = (TABLE_POINTS, self.wavelengths.size)  # (table node, wavelength)
         mu_a = np.broadcast_to(np.exp(self.log_mu)[:, None], shape)
-        layers = [Layer(*(np.broadcast_to(v, shape) for v in epidermis)),
-                  Layer(mu_a, *(np.broadcast_to(v, shape) for v in dermis[1:]))]
+        layers = [
+            Layer(*(np.broadcast_to(v, shape) for v in epidermis)),
+            Layer(mu_a, *(np.broadcast_to(v, shape) for v in dermis[1:])),
+        ]
         self.table = base_from_total(layered_rt(layers, n_tissue=TISSUE_INDEX).r_collimated).T
         # self.table: (W, T) base albedo [1] per wavelength and table node
 
@@ -178,11 +207,13 @@ class SkinAppearance:
         fields = {name: getattr(self.base, name) for name in SKIN_PARAMETERS}
         if "haemoglobin_saturation" in textures:
             fields["blood_fraction"] = self.mapping.blood_fraction(
-                textures["haemoglobin_saturation"], float(self.base.blood_fraction))
+                textures["haemoglobin_saturation"], float(self.base.blood_fraction)
+            )
         if "moisture" in textures:
             _, low, high, _ = SKIN_PARAMETERS["water_fraction"]
-            fields["water_fraction"] = np.clip(self.base.water_fraction
-                                               * np.asarray(textures["moisture"], float), low, high)
+            fields["water_fraction"] = np.clip(
+                self.base.water_fraction * np.asarray(textures["moisture"], float), low, high
+            )
         for name in ("oxygen_saturation", "methaemoglobin_fraction", "sulfhaemoglobin_fraction"):
             if name in textures:
                 fields[name] = np.clip(np.asarray(textures[name], float), 0.0, 1.0)
@@ -199,21 +230,27 @@ class SkinAppearance:
         Only the dermal fields of ``state`` may differ from the base state (not checked per field:
         the dermal mu_a carries every difference into the table).
         """
-        flat = SkinState(**{n: np.broadcast_to(getattr(state, n), state.shape).ravel()
-                            for n in SKIN_PARAMETERS})
+        flat = SkinState(
+            **{n: np.broadcast_to(getattr(state, n), state.shape).ravel() for n in SKIN_PARAMETERS}
+        )
         out = np.empty((flat.shape[0], self.wavelengths.size))
         step = self.log_mu[1] - self.log_mu[0]
         rows = np.arange(self.wavelengths.size)
         for start in range(0, flat.shape[0], CHUNK_TEXELS):
-            chunk = SkinState(**{n: getattr(flat, n)[start:start + CHUNK_TEXELS]
-                                 for n in SKIN_PARAMETERS})
+            chunk = SkinState(
+                **{n: getattr(flat, n)[start : start + CHUNK_TEXELS] for n in SKIN_PARAMETERS}
+            )
             mu_a = skin_layers(chunk, self.wavelengths)[1].mu_a
-            x = np.clip((np.log(np.maximum(mu_a, TABLE_MU_A[0])) - self.log_mu[0]) / step,
-                        0.0, TABLE_POINTS - 1.0)
+            x = np.clip(
+                (np.log(np.maximum(mu_a, TABLE_MU_A[0])) - self.log_mu[0]) / step,
+                0.0,
+                TABLE_POINTS - 1.0,
+            )
             i = np.minimum(x.astype(int), TABLE_POINTS - 2)
             f = x - i
-            out[start:start + CHUNK_TEXELS] = ((1.0 - f) * self.table[rows, i]
-                                               + f * self.table[rows, i + 1])
+            out[start : start + CHUNK_TEXELS] = (1.0 - f) * self.table[rows, i] + f * self.table[
+                rows, i + 1
+            ]
         return out.reshape(state.shape + (self.wavelengths.size,))
 
     def spectra(self, textures: dict) -> np.ndarray:
@@ -243,8 +280,12 @@ class SkinAppearance:
         else:
             mean, vectors = basis["mean"], basis["basis"]
         coefficients = (flat - mean) @ vectors.T
-        return {"wavelengths": self.wavelengths, "mean": mean, "basis": vectors,
-                "coefficients": coefficients.reshape(spectra.shape[:-1] + (vectors.shape[0],))}
+        return {
+            "wavelengths": self.wavelengths,
+            "mean": mean,
+            "basis": vectors,
+            "coefficients": coefficients.reshape(spectra.shape[:-1] + (vectors.shape[0],)),
+        }
 
     def state_space_basis(self, size: int = STATE_BASIS_SIZE) -> dict:
         """A fixed spectral basis for every state the simulations produce: the mean and leading
@@ -252,12 +293,22 @@ class SkinAppearance:
         (blanched to fully pooled blood, no to full oxygen, dry to fresh, intact to fully
         degraded haemoglobin). Returns ``mean`` (W,), ``basis`` (size, W), ``residual`` [1]
         (largest reconstruction error over the grid)."""
-        s, o, m, met, sulf = np.meshgrid(np.linspace(0, 1, 6), np.linspace(0, 1, 5),
-                                         np.linspace(0.1, 1, 4), np.linspace(0, 1, 5),
-                                         np.linspace(0, 0.4, 3), indexing="ij")
+        s, o, m, met, sulf = np.meshgrid(
+            np.linspace(0, 1, 6),
+            np.linspace(0, 1, 5),
+            np.linspace(0.1, 1, 4),
+            np.linspace(0, 1, 5),
+            np.linspace(0, 0.4, 3),
+            indexing="ij",
+        )
         keep = met + sulf <= 1.0
-        grid = {"haemoglobin_saturation": s[keep], "oxygen_saturation": o[keep], "moisture": m[keep],
-                "methaemoglobin_fraction": met[keep], "sulfhaemoglobin_fraction": sulf[keep]}
+        grid = {
+            "haemoglobin_saturation": s[keep],
+            "oxygen_saturation": o[keep],
+            "moisture": m[keep],
+            "methaemoglobin_fraction": met[keep],
+            "sulfhaemoglobin_fraction": sulf[keep],
+        }
         flat = self.spectra(grid)
         mean = flat.mean(axis=0)
         vectors = np.linalg.svd(flat - mean, full_matrices=False)[2][:size]
@@ -268,4 +319,4 @@ class SkinAppearance:
 def optical_depth_spectrum(state: SkinState, wavelengths) -> np.ndarray:
     """Epidermal optical depth ``mu_a d`` [1] at normal incidence of a scalar ``state``."""
     epidermis = skin_layers(state, np.asarray(wavelengths, float))[0]
-    return np.asarray(epidermis.mu_a * epidermis.thickness / 10.0, float)   # [1/cm] * [mm -> cm]
+    return np.asarray(epidermis.mu_a * epidermis.thickness / 10.0, float)  # [1/cm] * [mm -> cm]

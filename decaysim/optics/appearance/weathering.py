@@ -15,16 +15,21 @@ import numpy as np
 from decaysim.core.atlas import MaterialAtlas
 
 # linear sRGB reflectances of deposits (rust: Fe2O3 brown; moss: dark green; dirt: soil brown)
-DEFAULT_COLOURS = {"rust": (0.30, 0.09, 0.03), "moss": (0.07, 0.16, 0.03),
-                   "dirt": (0.20, 0.15, 0.10), "mud": (0.16, 0.12, 0.08),
-                   "soot": (0.03, 0.03, 0.03)}
+DEFAULT_COLOURS = {
+    "rust": (0.30, 0.09, 0.03),
+    "moss": (0.07, 0.16, 0.03),
+    "dirt": (0.20, 0.15, 0.10),
+    "mud": (0.16, 0.12, 0.08),
+    "soot": (0.03, 0.03, 0.03),
+}
 WET_DARKENING = 0.55
 """Albedo factor [1] of a fully wet diffuse surface (wet soil/rust darken to ~0.4-0.6, Lekner &
 Dorf 1988)."""
 
 
-def weathering_maps(atlas: MaterialAtlas, render: dict | None = None,
-                    base_colour: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def weathering_maps(
+    atlas: MaterialAtlas, render: dict | None = None, base_colour: np.ndarray | None = None
+) -> dict[str, np.ndarray]:
     """Render textures of an atlas ([1], shape (R, R) or (R, R, 3); row 0 at the top).
 
     ``render`` keys (all optional): ``base_channel`` (the original material, e.g. "metal"; default
@@ -43,31 +48,44 @@ def weathering_maps(atlas: MaterialAtlas, render: dict | None = None,
     base_channel = render.get("base_channel")
     wet_channel = render.get("wet_channel", "water" if "water" in atlas.channels else None)
     colours = {**DEFAULT_COLOURS, **render.get("colours", {})}
-    deposit_channels = [i for i, c in enumerate(atlas.channels)
-                        if c != base_channel and c != wet_channel and c in colours]
-    base = (m[atlas.index(base_channel)] if base_channel
-            else np.full((R, R), float(render.get("base_amount", 1.0))))
+    deposit_channels = [
+        i
+        for i, c in enumerate(atlas.channels)
+        if c != base_channel and c != wet_channel and c in colours
+    ]
+    base = (
+        m[atlas.index(base_channel)]
+        if base_channel
+        else np.full((R, R), float(render.get("base_amount", 1.0)))
+    )
     amount = m[deposit_channels].sum(0) if deposit_channels else np.zeros((R, R))
     total = base + amount
     w_base = np.where(total > 0, base / np.where(total > 0, total, 1.0), 1.0)
     deposit = np.zeros((R, R, 3))
     for i in deposit_channels:
         deposit += m[i][..., None] * np.asarray(colours[atlas.channels[i]], float)
-    deposit /= np.where(amount > 0, amount, 1.0)[..., None]             # eq. 4.14 (normalised)
-    original = np.broadcast_to(np.asarray(0.5 if base_colour is None else base_colour, float),
-                               (R, R, 3))
-    albedo = np.maximum(w_base[..., None] * original + (1 - w_base[..., None]) * deposit,
-                        0.0)                                                # eq. 4.15
+    deposit /= np.where(amount > 0, amount, 1.0)[..., None]  # eq. 4.14 (normalised)
+    original = np.broadcast_to(
+        np.asarray(0.5 if base_colour is None else base_colour, float), (R, R, 3)
+    )
+    albedo = np.maximum(
+        w_base[..., None] * original + (1 - w_base[..., None]) * deposit, 0.0
+    )  # eq. 4.15
     wet = np.zeros((R, R))
     if wet_channel:
-        wet = np.clip(m[atlas.index(wet_channel)] / float(render.get("wet_density", 0.05)),
-                      0.0, 1.0)
+        wet = np.clip(
+            m[atlas.index(wet_channel)] / float(render.get("wet_density", 0.05)), 0.0, 1.0
+        )
     height = np.zeros((R, R))
     for name, scale in render.get("height", {}).items():
         height += float(scale) * m[atlas.index(name)]
-    return {"albedo": atlas.padded(albedo), "deposit": atlas.padded(deposit),
-            "coverage": atlas.padded(1.0 - w_base), "wetness": atlas.padded(wet),
-            "normal": atlas.padded(_normal_map(atlas, height))}
+    return {
+        "albedo": atlas.padded(albedo),
+        "deposit": atlas.padded(deposit),
+        "coverage": atlas.padded(1.0 - w_base),
+        "wetness": atlas.padded(wet),
+        "normal": atlas.padded(_normal_map(atlas, height)),
+    }
 
 
 def _normal_map(atlas: MaterialAtlas, height: np.ndarray) -> np.ndarray:
@@ -75,7 +93,7 @@ def _normal_map(atlas: MaterialAtlas, height: np.ndarray) -> np.ndarray:
     rows, z out), of a height field [m], shape (R, R)."""
     R = atlas.resolution
     inside = atlas.texel_face >= 0
-    texel_size = np.sqrt(np.where(inside, atlas.texel_area, np.inf))   # world size of a texel [m]
+    texel_size = np.sqrt(np.where(inside, atlas.texel_area, np.inf))  # world size of a texel [m]
     h = atlas.padded(height, padding=2)
     gx = np.gradient(h, axis=1) / texel_size
     gy = np.gradient(h, axis=0) / texel_size

@@ -12,8 +12,15 @@ from decaysim.core.config import check_range, validate_ranges
 from decaysim.core.units import HOUR, MINUTE
 
 # Kelman (1966) oxygen dissociation coefficients a1..a7 for p in mmHg (DESIGN 3.1).
-KELMAN_COEFFICIENTS = (-8.5322289e3, 2.1214010e3, -6.7073989e1, 9.3596087e5, -3.1346258e4,
-                       2.3961674e3, -6.7104406e1)
+KELMAN_COEFFICIENTS = (
+    -8.5322289e3,
+    2.1214010e3,
+    -6.7073989e1,
+    9.3596087e5,
+    -3.1346258e4,
+    2.3961674e3,
+    -6.7104406e1,
+)
 
 
 def kelman_saturation(pressure) -> np.ndarray:
@@ -29,7 +36,6 @@ def kelman_saturation(pressure) -> np.ndarray:
     return np.clip(num / den, 0.0, 1.0)
 
 
-
 @dataclass(frozen=True)
 class LivorParams:
     """Blood dynamics parameters (F17 Table 5.1, converted to seconds; validated on creation).
@@ -40,8 +46,8 @@ class LivorParams:
 
     Attributes:
         total_blood: b, total blood in the body part [ml]; Table 5.1 [1e3, 1e8], 5000.
-        time_step: default step for benchmarks and validation (F17's reference step) [s]; Table 5.1 [1e-4, 1] min,
-            1/3 min.
+        time_step: default step for benchmarks and validation (F17's reference step) [s];
+            Table 5.1 [1e-4, 1] min, 1/3 min.
         transport_rate: lambda_h, share of a node's capacity that may leave it per time
             [1/s]; Table 5.1 [1e-6, 0.99] per min (F17 prints "m/min"; it is a rate). F17 uses
             0.08 per min, which makes livor visible (dE00 > 3 on the dependent skin) 2 min after
@@ -105,17 +111,33 @@ class VesselTexture:
         seed: permutation seed.
     """
 
-    _GRADIENTS = np.array([[1, 1, 0], [-1, 1, 0], [1, -1, 0], [-1, -1, 0], [1, 0, 1], [-1, 0, 1],
-                           [1, 0, -1], [-1, 0, -1], [0, 1, 1], [0, -1, 1], [0, 1, -1], [0, -1, -1]],
-                          dtype=np.float64)
+    _GRADIENTS = np.array(
+        [
+            [1, 1, 0],
+            [-1, 1, 0],
+            [1, -1, 0],
+            [-1, -1, 0],
+            [1, 0, 1],
+            [-1, 0, 1],
+            [1, 0, -1],
+            [-1, 0, -1],
+            [0, 1, 1],
+            [0, -1, 1],
+            [0, 1, -1],
+            [0, -1, -1],
+        ],
+        dtype=np.float64,
+    )
 
-    def __init__(self, feature_size: float = 0.02, floor: float = 0.5, octaves: int = 3,
-                 seed: int = 0):
+    def __init__(
+        self, feature_size: float = 0.02, floor: float = 0.5, octaves: int = 3, seed: int = 0
+    ):
         check_range("feature_size", feature_size, 0.0, 10.0, "m", low_inclusive=False)
         check_range("floor", floor, 0.0, 1.0, "1")
         if floor == 1.0 or int(octaves) != octaves or not 1 <= octaves <= 8:
-            raise ValueError(f"floor must be < 1 (got {floor}) and octaves an integer in [1, 8] "
-                             f"(got {octaves})")
+            raise ValueError(
+                f"floor must be < 1 (got {floor}) and octaves an integer in [1, 8] (got {octaves})"
+            )
         self.feature_size, self.floor, self.octaves = feature_size, floor, int(octaves)
         perm = np.random.default_rng(seed).permutation(256)
         self._perm = np.concatenate([perm, perm])
@@ -125,7 +147,7 @@ class VesselTexture:
         cell = np.floor(p)
         frac = p - cell
         cell = cell.astype(np.int64) & 255
-        fade = frac ** 3 * (frac * (frac * 6.0 - 15.0) + 10.0)
+        fade = frac**3 * (frac * (frac * 6.0 - 15.0) + 10.0)
         perm, total = self._perm, np.zeros(len(p))
         for corner in np.ndindex(2, 2, 2):
             c = np.asarray(corner)
@@ -140,7 +162,7 @@ class VesselTexture:
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3) / self.feature_size
         value, amplitude = np.zeros(len(p)), 1.0
         for octave in range(self.octaves):
-            value += amplitude * self._perlin(p * 2.0 ** octave + 17.31 * octave)
+            value += amplitude * self._perlin(p * 2.0**octave + 17.31 * octave)
             amplitude *= 0.5
         unit = np.clip(0.5 + value / (2.0 - 2.0 ** (1 - self.octaves)), 0.0, 1.0)
         return self.floor + (1.0 - self.floor) * unit

@@ -6,9 +6,9 @@ capacity ``c`` (F17 5.1), mobile haemoglobin ``h`` that sinks along the edges un
 the tissue once the vessels break down (5.11-5.14) and an oxygen tension that falls with time
 (Kelman 1966 dissociation curve, 5.6-5.8). Skin colour inputs follow F17 5.15.
 
-Every transfer uses one vectorised kernel (:func:`.transfer.transfer`): sparse matrix-vector products over
-the edge network, limited per receiver by its free space, so haemoglobin is conserved to
-rounding and ``0 <= h``, ``h + f <= c`` hold after every step.
+Every transfer uses one vectorised kernel (:func:`.transfer.transfer`): sparse matrix-vector
+products over the edge network, limited per receiver by its free space, so haemoglobin is conserved
+to rounding and ``0 <= h``, ``h + f <= c`` hold after every step.
 
 Deviations from F17 (each one where it is implemented): the free space of 5.9 (sign of its min
 term), the leak of 5.12 (DESIGN 3.1 erratum), a rate-limited ``min(dt lambda c, h)`` instead of
@@ -82,18 +82,18 @@ class LivorSolver(Solver):
         src, dst = np.concatenate([e[:, 0], e[:, 1]]), np.concatenate([e[:, 1], e[:, 0]])
         longest = np.zeros(n)
         np.maximum.at(longest, src, np.concatenate([length, length]))
-        closeness = 1.0 - np.concatenate([length, length]) / longest[src]        # 5.14
+        closeness = 1.0 - np.concatenate([length, length]) / longest[src]  # 5.14
         self._leak_W, self._leak_WT = pair_matrix(src, dst, closeness, n)
         order = np.argsort(src, kind="stable")
-        self._out_dst = dst[order]        # out-edges grouped by sender, CSR-style
+        self._out_dst = dst[order]  # out-edges grouped by sender, CSR-style
         self._out_unit = np.concatenate([self._edge_unit, -self._edge_unit])[order]
         self._out_start = np.searchsorted(src[order], np.arange(n + 1))
 
-        self.gravity = np.array([0.0, 0.0, -1.0])   # world direction, set by set_conditions
+        self.gravity = np.array([0.0, 0.0, -1.0])  # world direction, set by set_conditions
         self._pressure_objects: list = []
-        self._mask = None               # the conditions' (R, R) pressure mask in [0, 1]
+        self._mask = None  # the conditions' (R, R) pressure mask in [0, 1]
         self._mask_nodes = np.zeros(n)  # the mask averaged onto boundary nodes
-        self._config = 0                # bumped when gravity or pressure change
+        self._config = 0  # bumped when gravity or pressure change
         self._cache_key = None
         self.set_conditions(self.conditions)
 
@@ -115,8 +115,9 @@ class LivorSolver(Solver):
         if state.node_fixed_haemoglobin is None:
             state.node_fixed_haemoglobin = np.zeros_like(c)
         if state.node_oxygen_pressure is None:
-            state.node_oxygen_pressure = np.where(c > 0, self.params.initial_oxygen_tension
-                                                  * self.params.haematocrit, 0.0)
+            state.node_oxygen_pressure = np.where(
+                c > 0, self.params.initial_oxygen_tension * self.params.haematocrit, 0.0
+            )
 
     # ----------------------------------------------------------------- conditions
     def set_conditions(self, conditions) -> None:
@@ -143,11 +144,13 @@ class LivorSolver(Solver):
         else:
             op = self.body.texture_operator(mask.shape[0])
             covered = op.covered.ravel()
-            to_nodes = self.body.node_to_skin.T @ op.matrix[covered].T     # (n, texels)
+            to_nodes = self.body.node_to_skin.T @ op.matrix[covered].T  # (n, texels)
             weight = np.asarray(to_nodes.sum(axis=1)).ravel()
             pressed = to_nodes @ mask.ravel()[covered]
-            self._mask_nodes = np.divide(pressed, weight, out=np.zeros_like(weight),
-                                         where=weight > 0) * self.is_boundary
+            self._mask_nodes = (
+                np.divide(pressed, weight, out=np.zeros_like(weight), where=weight > 0)
+                * self.is_boundary
+            )
         self._mask = mask
         self._config += 1
 
@@ -166,7 +169,7 @@ class LivorSolver(Solver):
         n, e = self.body.n_nodes, self._edges
         g_body = R.T @ self.gravity
         cos = self._edge_unit @ g_body
-        down = cos > 0                                        # 5.5: only downhill edges
+        down = cos > 0  # 5.5: only downhill edges
         rows = np.where(down, e[:, 0], e[:, 1])[cos != 0]
         cols = np.where(down, e[:, 1], e[:, 0])[cos != 0]
         self._grav_W, self._grav_WT = pair_matrix(rows, cols, (np.abs(cos[cos != 0]) + 1) / 2, n)
@@ -174,7 +177,7 @@ class LivorSolver(Solver):
         # Available capacity a (5.9-5.10): vessel texture and skin mask, then pressure objects.
         self.texture_capacity = self.capacity * self.vessel * (1.0 - self._mask_nodes)
         factor = np.ones(n)
-        push = -self.boundary_normals                         # mask and vessel push inward
+        push = -self.boundary_normals  # mask and vessel push inward
         body_points = self.body.tet_nodes
         for obj in self._pressure_objects:
             world = obj.frame == "world"
@@ -204,25 +207,27 @@ class LivorSolver(Solver):
         # Both read only: the new h and f are new arrays (the caller may keep the old ones).
         h = np.asarray(state.node_haemoglobin, dtype=np.float64)
         f = np.asarray(state.node_fixed_haemoglobin, dtype=np.float64)
-        self.mobile_limit(f, out=limit)   # f changes only in _fix, after its last use
+        self.mobile_limit(f, out=limit)  # f changes only in _fix, after its last use
         # 5.3-5.5 with 5.9. Erratum: F17 5.9 reads delta = a - h + min(0, a - c - f), which is
         # negative for any a < c without fixed haemoglobin; fixed haemoglobin may fill the
         # pressed-out capacity c - a, so the mobile space is min(a, c - f) - h.
         np.subtract(limit, h, out=space)
-        if (space < self._press_threshold).any():      # some node holds more than it may
+        if (space < self._press_threshold).any():  # some node holds more than it may
             h = self._press_out(h, limit)
             np.subtract(limit, h, out=space)
         np.maximum(space, 0.0, out=space)
         # Rate-limited form of 5.4 (F17 writes dt min(lambda c, h), mixing a rate and an amount).
         np.minimum(self._rate_times_capacity("transport", dt * p.transport_rate), h, out=out)
-        inflow, outflow = transfer(self._grav_W, self._grav_WT, out, space, space, NO_SELF_WEIGHT, flow)
+        inflow, outflow = transfer(
+            self._grav_W, self._grav_WT, out, space, space, NO_SELF_WEIGHT, flow
+        )
         h = np.add(h, inflow)
         h -= outflow
         np.maximum(h, 0.0, out=h)
 
         leak_time = min(dt, state.time + dt - p.fixation_onset)
         if leak_time > 0:
-            f = self._fix(h, f, leak_time, limit, [out, space, preference, *flow])   # h in place
+            f = self._fix(h, f, leak_time, limit, [out, space, preference, *flow])  # h in place
 
         # 5.6-5.8: rho falls linearly; the tension follows the fill (5.7) but can only fall:
         # 5.7 alone raises the saturation of pooling nodes, i.e. it creates oxygen post mortem.
@@ -284,8 +289,9 @@ class LivorSolver(Solver):
         moved = deposit.sum() / excess.sum()
         return np.maximum(h - excess * moved + deposit, 0.0)
 
-    def _fix(self, h: np.ndarray, f: np.ndarray, dt: float, limit: np.ndarray,
-             work: list[np.ndarray]) -> np.ndarray:
+    def _fix(
+        self, h: np.ndarray, f: np.ndarray, dt: float, limit: np.ndarray, work: list[np.ndarray]
+    ) -> np.ndarray:
         """Fixation of hypostasis (F17 5.11-5.14) over ``dt`` [s].
 
         A node loses L = min(dt lambda_f c, h) of mobile haemoglobin (5.12 erratum: all of it
@@ -298,7 +304,9 @@ class LivorSolver(Solver):
         new ``f``.
         """
         leak, space, preference, *flow = work
-        np.minimum(self._rate_times_capacity("fixation", dt * self.params.fixation_rate), h, out=leak)
+        np.minimum(
+            self._rate_times_capacity("fixation", dt * self.params.fixation_rate), h, out=leak
+        )
         # Space before the leak leaves: the share fixed at i stays in i's capacity.
         np.maximum(np.subtract(limit, h, out=space), 0.0, out=space)
         np.divide(space, self._capacity_safe, out=preference)
@@ -306,7 +314,7 @@ class LivorSolver(Solver):
         f = f + leak
         f -= outflow
         f += inflow
-        np.maximum(f, 0.0, out=f)   # rounding can leave -1e-323 where all of f leaked on
+        np.maximum(f, 0.0, out=f)  # rounding can leave -1e-323 where all of f leaked on
         h -= leak
         return f
 

@@ -16,8 +16,15 @@ from scipy.sparse._sparsetools import csr_matvec as _csr_matvec
 NO_SELF_WEIGHT = 1e-300
 
 
-def transfer(W: sp.csr_matrix, WT: sp.csr_matrix, out: np.ndarray, preference: np.ndarray,
-              space: np.ndarray, self_weight: float, work: list[np.ndarray]):
+def transfer(
+    W: sp.csr_matrix,
+    WT: sp.csr_matrix,
+    out: np.ndarray,
+    preference: np.ndarray,
+    space: np.ndarray,
+    self_weight: float,
+    work: list[np.ndarray],
+):
     """Move up to ``out[i]`` from each node i to nodes j along the edges of ``W``.
 
     Node i sends to j in proportion to ``W[i, j] * preference[j]``; a self weight (> 0) keeps
@@ -29,9 +36,9 @@ def transfer(W: sp.csr_matrix, WT: sp.csr_matrix, out: np.ndarray, preference: n
     to rounding.
     """
     edge_total, share, inflow, outflow, flag = work[0], work[1], work[2], work[3], work[4]
-    flag = flag.view(bool)[:len(out)]
+    flag = flag.view(bool)[: len(out)]
     matvec(W, preference, edge_total)
-    np.add(edge_total, self_weight, out=share)      # weights, preferences >= 0: share finite
+    np.add(edge_total, self_weight, out=share)  # weights, preferences >= 0: share finite
     np.divide(out, share, out=share)
     matvec(WT, share, inflow)
     inflow *= preference

@@ -21,11 +21,13 @@ def skin_hinges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     edge ``(i, j)`` with the faces ``(i, j, k)`` and ``(j, i, l)``, the row ``(k, l, i, j)``
     (opposite vertices first, the shared edge last, as in Bridson et al. 2003).
     """
-    half = np.stack([faces[:, [0, 1, 2]], faces[:, [1, 2, 0]], faces[:, [2, 0, 1]]],
-                    axis=1).reshape(-1, 3)
+    half = np.stack(
+        [faces[:, [0, 1, 2]], faces[:, [1, 2, 0]], faces[:, [2, 0, 1]]], axis=1
+    ).reshape(-1, 3)
     key = np.sort(half[:, :2], axis=1)
-    _, first, inverse, counts = np.unique(key, axis=0, return_index=True, return_inverse=True,
-                                          return_counts=True)
+    _, first, inverse, counts = np.unique(
+        key, axis=0, return_index=True, return_inverse=True, return_counts=True
+    )
     inverse = inverse.ravel()
     edges = key[first]
     order = np.argsort(inverse, kind="stable")
@@ -37,8 +39,9 @@ def skin_hinges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cross products of (3, k) component arrays (faster than ``np.cross``)."""
-    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
-                     a[0] * b[1] - a[1] * b[0]])
+    return np.stack(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
 
 
 def dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -94,7 +97,7 @@ class ConstraintKernels:
         self.Float, self.UInt = dr.llvm.Float64, dr.llvm.UInt32
         n = len(solver.mass)
         self.n = n
-        self.perm = morton_order(solver.body.skin.vertices)      # internal i <- mesh perm[i]
+        self.perm = morton_order(solver.body.skin.vertices)  # internal i <- mesh perm[i]
         self.inverse = np.empty_like(self.perm)
         self.inverse[self.perm] = np.arange(n)
         edges, hinges = self.inverse[solver.edges], self.inverse[solver.hinges]
@@ -120,7 +123,7 @@ class ConstraintKernels:
         Returns ``(slots, start, end)``: ``slots[r]`` (c,) is where constraint j stores its
         impulse on its role-r vertex, and ``start``/``end`` (n,) delimit each vertex's slots.
         """
-        order, offsets = csr_groups(constraints.T.ravel(), self.n)          # role-major entries
+        order, offsets = csr_groups(constraints.T.ravel(), self.n)  # role-major entries
         slot = np.empty_like(order)
         slot[order] = np.arange(len(order))
         slots = [uints(row) for row in slot.reshape(constraints.shape[1], -1)]
@@ -173,8 +176,11 @@ class ConstraintKernels:
         dr, F = self.dr, self.Float
         d = [dr.gather(F, c, self.e[0]) - dr.gather(F, c, self.e[1]) for c in q]
         length = dr.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-        d_lam = (self.edge_scale * (-(length - self.rest_length) - alpha * lam)
-                 / (self.edge_mass + alpha))
+        d_lam = (
+            self.edge_scale
+            * (-(length - self.rest_length) - alpha * lam)
+            / (self.edge_mass + alpha)
+        )
         s = d_lam / dr.maximum(length, 1e-300)
         impulse = [c * s for c in d]
         lam = lam + d_lam
@@ -194,8 +200,7 @@ class ConstraintKernels:
             return [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 
         def cross(a, b):
-            return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
-                    a[0] * b[1] - a[1] * b[0]]
+            return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 
         e = sub(x4, x3)
         a13, a14, a23, a24 = sub(x1, x3), sub(x1, x4), sub(x2, x3), sub(x2, x4)
@@ -208,9 +213,12 @@ class ConstraintKernels:
         m1, m2 = [c * s1 for c in n1], [c * s2 for c in n2]
         f3a, f3b = dot3(a14, e) * inv_e, dot3(a24, e) * inv_e
         f4a, f4b = dot3(a13, e) * inv_e, dot3(a23, e) * inv_e
-        grad = [[-len_e * c for c in m1], [-len_e * c for c in m2],
-                [-(f3a * a + f3b * b) for a, b in zip(m1, m2)],
-                [f4a * a + f4b * b for a, b in zip(m1, m2)]]
+        grad = [
+            [-len_e * c for c in m1],
+            [-len_e * c for c in m2],
+            [-(f3a * a + f3b * b) for a, b in zip(m1, m2)],
+            [f4a * a + f4b * b for a, b in zip(m1, m2)],
+        ]
         t = theta - self.rest_angle + np.pi
         c = t - (2.0 * np.pi) * dr.floor(t * (0.5 / np.pi)) - np.pi
         denominator = alpha

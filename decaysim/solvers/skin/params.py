@@ -97,6 +97,6 @@ class SkinParams:
         """Compliance [units of ``wet``] at moisture [1]: log-linear from ``dry`` (moisture 0)
         to ``wet`` (moisture 1)."""
         m = np.clip(np.asarray(moisture, dtype=np.float64), 0.0, 1.0)
-        if wet <= 0.0 or dry <= 0.0:   # a rigid end: interpolate linearly instead
+        if wet <= 0.0 or dry <= 0.0:  # a rigid end: interpolate linearly instead
             return dry + (wet - dry) * m
         return dry * (wet / dry) ** m

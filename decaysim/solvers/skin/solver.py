@@ -102,13 +102,19 @@ class SkinSolver(Solver):
         self.rest_length = np.linalg.norm(rest[self.edges[:, 0]] - rest[self.edges[:, 1]], axis=1)
         self.rest_angle = dihedral_angle(rest.T, self.hinges)
         areas = body.skin.face_areas()
-        self.mass = self.params.areal_density * np.bincount(faces.ravel(), np.repeat(areas / 3.0, 3), n)
+        self.mass = self.params.areal_density * np.bincount(
+            faces.ravel(), np.repeat(areas / 3.0, 3), n
+        )
         self.inv_mass = 1.0 / self.mass
         self.rest_tracking_distance = np.linalg.norm(body.tracking_points() - rest, axis=1)
         # Jacobi relaxation per constraint: omega over the largest constraint count at a vertex.
         omega = self.params.relaxation
-        self._edge_scale = omega / np.bincount(self.edges.ravel(), minlength=n)[self.edges].max(axis=1)
-        self._hinge_scale = omega / np.bincount(self.hinges.ravel(), minlength=n)[self.hinges].max(axis=1)
+        self._edge_scale = omega / np.bincount(self.edges.ravel(), minlength=n)[self.edges].max(
+            axis=1
+        )
+        self._hinge_scale = omega / np.bincount(self.hinges.ravel(), minlength=n)[self.hinges].max(
+            axis=1
+        )
         self._hinge_mass = self.inv_mass[self.hinges.T]
         self._edge_mass = self.inv_mass[self.edges].sum(axis=1)
 
@@ -122,10 +128,15 @@ class SkinSolver(Solver):
         """Closest-point structure of the volume boundary (built on first use); its query
         points are the skin vertices in the kernels' internal order."""
         perm = self._kernels.perm
-        return ClosestPointQuery(self.body.boundary_faces, self.body.tet_nodes,
-                                 self.body.skin_tracking_face[perm],
-                                 self.body.tracking_points()[perm],
-                                 dr=self._kernels.dr, floats=floats, uints=uints)
+        return ClosestPointQuery(
+            self.body.boundary_faces,
+            self.body.tet_nodes,
+            self.body.skin_tracking_face[perm],
+            self.body.tracking_points()[perm],
+            dr=self._kernels.dr,
+            floats=floats,
+            uints=uints,
+        )
 
     # ----------------------------------------------------------------- state
     def initialise(self, state) -> None:
@@ -157,7 +168,9 @@ class SkinSolver(Solver):
         """
         k = self._kernels
         query = self._boundary_query
-        closest, normal = query.query(k.to_dr(np.asarray(points, dtype=np.float64)), query.prepare(nodes))
+        closest, normal = query.query(
+            k.to_dr(np.asarray(points, dtype=np.float64)), query.prepare(nodes)
+        )
         return k.to_numpy(closest), k.to_numpy(normal)
 
     # ----------------------------------------------------------------- step
@@ -177,8 +190,13 @@ class SkinSolver(Solver):
         target = self.tracking_points(state)
         edge_moisture = 0.5 * (moisture[self.edges[:, 0]] + moisture[self.edges[:, 1]])
         hinge_moisture = 0.5 * (moisture[self.hinges[:, 2]] + moisture[self.hinges[:, 3]])
-        stretch_alpha = p.compliance_at(edge_moisture, p.stretch_compliance_wet, p.stretch_compliance_dry) / h ** 2
-        bend_alpha = p.compliance_at(hinge_moisture, p.bend_compliance_wet, p.bend_compliance_dry) / h ** 2
+        stretch_alpha = (
+            p.compliance_at(edge_moisture, p.stretch_compliance_wet, p.stretch_compliance_dry)
+            / h**2
+        )
+        bend_alpha = (
+            p.compliance_at(hinge_moisture, p.bend_compliance_wet, p.bend_compliance_dry) / h**2
+        )
         gravity = self.conditions.gravity_body
         k, query = self._kernels, self._boundary_query
         dr = k.dr
@@ -187,16 +205,16 @@ class SkinSolver(Solver):
         x = state.skin_vertex_position.copy()
         v = state.skin_vertex_velocity.copy()
         for _ in range(int(p.substeps)):
-            v += h * (gravity + self.pull_acceleration(x, target, radius, k_track))   # lines 6-7
-            v = self.damp_velocities(x, v)                                              # line 8
-            predicted = x + h * v                                                       # line 11
+            v += h * (gravity + self.pull_acceleration(x, target, radius, k_track))  # lines 6-7
+            v = self.damp_velocities(x, v)  # line 8
+            predicted = x + h * v  # line 11
             q = k.to_dr(predicted)
-            contact, normal = query.query(q, boundary)                                  # line 14
+            contact, normal = query.query(q, boundary)  # line 14
             pairs = self.self_contacts(predicted)
             lam_s, lam_b = dr.zeros(k.Float, len(self.edges)), dr.zeros(k.Float, len(self.hinges))
-            for _ in range(int(p.iterations)):                                          # line 16
+            for _ in range(int(p.iterations)):  # line 16
                 q, lam_s = k.stretch(q, lam_s, stretch_alpha)
-                if len(pairs) == 0:   # bending and collision in one vertex update
+                if len(pairs) == 0:  # bending and collision in one vertex update
                     q, lam_b = k.bending(q, lam_b, bend_alpha, contact, normal, p.thickness)
                 else:
                     q, lam_b = k.bending(q, lam_b, bend_alpha)
@@ -208,38 +226,44 @@ class SkinSolver(Solver):
             contact, normal = query.query(q, boundary)
             q = k.collide(q, contact, normal, p.thickness)
             q, contact, normal = k.to_numpy(q), k.to_numpy(contact), k.to_numpy(normal)
-            v = (q - x) / h                                                             # line 20
+            v = (q - x) / h  # line 20
             inward = np.einsum("ij,ij->i", v, normal)
             touching = np.einsum("ij,ij->i", q - contact, normal) <= -p.thickness * (1.0 - 1e-9)
-            v -= np.where(touching & (inward < 0.0), inward, 0.0)[:, None] * normal      # line 23
+            v -= np.where(touching & (inward < 0.0), inward, 0.0)[:, None] * normal  # line 23
             x = q
         state.skin_vertex_position = np.ascontiguousarray(x)
         state.skin_vertex_velocity = np.ascontiguousarray(v)
 
     # ----------------------------------------------------------------- forces
-    def pull_acceleration(self, x: np.ndarray, target: np.ndarray, radius: np.ndarray,
-                          k_track: np.ndarray) -> np.ndarray:
-        """(n_skin, 3) tracking pull [m/s^2] toward the tracking points beyond ``radius`` (6.130-6.133)."""
+    def pull_acceleration(
+        self, x: np.ndarray, target: np.ndarray, radius: np.ndarray, k_track: np.ndarray
+    ) -> np.ndarray:
+        """(n_skin, 3) tracking pull [m/s^2] toward the tracking points beyond ``radius``
+        (6.130-6.133)."""
         d = target - x
         length = np.linalg.norm(d, axis=1)
         excess = np.maximum(length - radius, 0.0)
-        return d * (self.params.pull_strength * k_track * excess / np.maximum(length, 1e-300))[:, None]
+        return (
+            d * (self.params.pull_strength * k_track * excess / np.maximum(length, 1e-300))[:, None]
+        )
 
     def damp_velocities(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Velocities damped toward the rigid motion of the skin (Mueller et al. 2007, F17 Alg. 4)."""
+        """Velocities damped toward the rigid motion of the skin
+        (Mueller et al. 2007, F17 Alg. 4)."""
         m = self.mass
         total = m.sum()
         x_cm = m @ x / total
         v_cm = m @ v / total
         r = x - x_cm
         mr = r * m[:, None]
-        moment = mr.T @ v                                 # sum_i m_i r_i v_i^T
-        angular = np.array([moment[1, 2] - moment[2, 1], moment[2, 0] - moment[0, 2],
-                            moment[0, 1] - moment[1, 0]])  # sum_i m_i r_i x v_i
-        second = mr.T @ r                                 # sum_i m_i r_i r_i^T
+        moment = mr.T @ v  # sum_i m_i r_i v_i^T
+        angular = np.array(
+            [moment[1, 2] - moment[2, 1], moment[2, 0] - moment[0, 2], moment[0, 1] - moment[1, 0]]
+        )  # sum_i m_i r_i x v_i
+        second = mr.T @ r  # sum_i m_i r_i r_i^T
         inertia = np.trace(second) * np.eye(3) - second
         wx, wy, wz = np.linalg.lstsq(inertia, angular, rcond=None)[0]
-        spin = np.array([[0.0, wz, -wy], [-wz, 0.0, wx], [wy, -wx, 0.0]])   # r @ spin = omega x r
+        spin = np.array([[0.0, wz, -wy], [-wz, 0.0, wx], [wy, -wx, 0.0]])  # r @ spin = omega x r
         return v + self.params.damping * (v_cm + r @ spin - v)
 
     # ----------------------------------------------------------------- constraints
@@ -263,12 +287,16 @@ class SkinSolver(Solver):
         d = q[:, pairs[:, 0]] - q[:, pairs[:, 1]]
         length = np.sqrt(dot3(d, d))
         w = self.inv_mass[pairs]
-        s = np.minimum(length - self.params.self_distance, 0.0) / (w.sum(axis=1) * np.maximum(length, 1e-300))
+        s = np.minimum(length - self.params.self_distance, 0.0) / (
+            w.sum(axis=1) * np.maximum(length, 1e-300)
+        )
         count = np.maximum(np.bincount(pairs.ravel(), minlength=n), 1)
         step = d * s
         for axis in range(3):
-            q[axis] += (np.bincount(pairs[:, 1], w[:, 1] * step[axis], n)
-                        - np.bincount(pairs[:, 0], w[:, 0] * step[axis], n)) / count
+            q[axis] += (
+                np.bincount(pairs[:, 1], w[:, 1] * step[axis], n)
+                - np.bincount(pairs[:, 0], w[:, 0] * step[axis], n)
+            ) / count
 
     # ----------------------------------------------------------------- measures
     def edge_strain(self, positions: np.ndarray) -> np.ndarray:

@@ -37,13 +37,14 @@ SPLAT_SIZE = 64
 """Side of the splat textures [texels]; loaded images are resampled to it."""
 BUILTIN_SPLATS = ("square", "round", "blurred", "splash")
 DEPOSIT_MODES = ("square", "texel")
-_MAX_POLY = 8          # a triangle clipped by four half-planes has at most 7 vertices
+_MAX_POLY = 8  # a triangle clipped by four half-planes has at most 7 vertices
 MIN_FACING = 0.2
 """Triangles whose normal makes a cosine below this with the square's normal get no polygon."""
 
 
 # --------------------------------------------------------------------------------------------
 # splat textures (F17 4.3.3, Fig. 14)
+
 
 def builtin_splat(name: str, size: int = SPLAT_SIZE) -> np.ndarray:
     """(size, size) greyscale stencil in [0, 1]: "square", "round", "blurred" or "splash"."""
@@ -59,31 +60,47 @@ def builtin_splat(name: str, size: int = SPLAT_SIZE) -> np.ndarray:
     if name == "splash":
         rng = np.random.default_rng(7)
         theta = np.arctan2(y, x)
-        edge = 0.26 + sum(a * np.cos(k * theta + p) for a, k, p in
-                          zip(rng.uniform(0.02, 0.06, 4), (3, 5, 7, 11), rng.uniform(0, 2 * np.pi, 4)))
+        edge = 0.26 + sum(
+            a * np.cos(k * theta + p)
+            for a, k, p in zip(
+                rng.uniform(0.02, 0.06, 4), (3, 5, 7, 11), rng.uniform(0, 2 * np.pi, 4)
+            )
+        )
         out = (r <= edge).astype(float)
         for c, s in zip(rng.uniform(-0.38, 0.38, (7, 2)), rng.uniform(0.02, 0.05, 7)):
             out = np.maximum(out, (np.hypot(x - c[0], y - c[1]) <= s).astype(float))
         return out
-    raise ValueError(f"unknown splat {name!r}; built in: {', '.join(BUILTIN_SPLATS)} "
-                     "(or give the path of a greyscale image)")
+    raise ValueError(
+        f"unknown splat {name!r}; built in: {', '.join(BUILTIN_SPLATS)} "
+        "(or give the path of a greyscale image)"
+    )
 
 
 def load_splat(name_or_path: str | os.PathLike, size: int = SPLAT_SIZE) -> np.ndarray:
-    """A built-in splat by name, or any greyscale (or RGB, averaged) image file resampled to size^2."""
+    """A built-in splat by name, or any greyscale (or RGB, averaged) image file resampled to
+    size^2."""
     name = os.fspath(name_or_path)
     if name in BUILTIN_SPLATS:
         return builtin_splat(name, size)
     if not os.path.exists(name):
-        raise ValueError(f"splat {name!r} is neither built in ({', '.join(BUILTIN_SPLATS)}) nor a file")
+        raise ValueError(
+            f"splat {name!r} is neither built in ({', '.join(BUILTIN_SPLATS)}) nor a file"
+        )
     from decaysim.core.backend import mitsuba
 
     mi = mitsuba()
-    bitmap = mi.Bitmap(name).convert(mi.Bitmap.PixelFormat.Y, mi.Struct.Type.Float32, srgb_gamma=False)
+    bitmap = mi.Bitmap(name).convert(
+        mi.Bitmap.PixelFormat.Y, mi.Struct.Type.Float32, srgb_gamma=False
+    )
     image = np.asarray(bitmap, dtype=np.float64).reshape(bitmap.height(), bitmap.width())
     t = (np.arange(size) + 0.5) / size
-    return np.clip(_bilinear(image[None], np.zeros(size * size, np.int64),
-                             *(a.ravel() for a in np.meshgrid(t, t))).reshape(size, size), 0.0, 1.0)
+    return np.clip(
+        _bilinear(
+            image[None], np.zeros(size * size, np.int64), *(a.ravel() for a in np.meshgrid(t, t))
+        ).reshape(size, size),
+        0.0,
+        1.0,
+    )
 
 
 def _bilinear(stack: np.ndarray, which: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -95,15 +112,18 @@ def _bilinear(stack: np.ndarray, which: np.ndarray, u: np.ndarray, v: np.ndarray
     y0 = np.minimum(y.astype(np.int64), h - 2 if h > 1 else 0)
     fx, fy = x - x0, y - y0
     x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
-    return ((stack[which, y0, x0] * (1 - fx) + stack[which, y0, x1] * fx) * (1 - fy)
-            + (stack[which, y1, x0] * (1 - fx) + stack[which, y1, x1] * fx) * fy)
+    return (stack[which, y0, x0] * (1 - fx) + stack[which, y0, x1] * fx) * (1 - fy) + (
+        stack[which, y1, x0] * (1 - fx) + stack[which, y1, x1] * fx
+    ) * fy
 
 
 # --------------------------------------------------------------------------------------------
 # spatial hash of triangles (F17 3.3.1)
 
+
 class TriangleGrid:
-    """Uniform grid of cell size ``cell`` [m]; every triangle is listed in each cell its box touches."""
+    """Uniform grid of cell size ``cell`` [m]; every triangle is listed in each cell its box
+    touches."""
 
     MAX_CELLS = 4_000_000
 
@@ -159,8 +179,10 @@ class TriangleGrid:
 # --------------------------------------------------------------------------------------------
 # polygon clipping (F17 4.3.2)
 
+
 def clip_polygons(poly: np.ndarray, count: np.ndarray, normal, offset: np.ndarray):
-    """Clip convex polygons (P, M, 2) with ``count`` vertices to the half-plane normal . p <= offset.
+    """Clip convex polygons (P, M, 2) with ``count`` vertices to the half-plane
+    normal . p <= offset.
 
     One Sutherland-Hodgman pass, vectorised over the polygons that cross the line (the others
     are returned as they are). Returns (polygons (P, M, 2), counts).
@@ -182,7 +204,7 @@ def clip_polygons(poly: np.ndarray, count: np.ndarray, normal, offset: np.ndarra
     t = np.where(crossing, di / np.where(di != dj, di - dj, 1.0), 0.0)
     cand = np.stack([p, p + t[..., None] * (q - p)], axis=2).reshape(len(cut), 2 * M, 2)
     keep = np.stack([valid & inside_i, crossing], axis=2).reshape(len(cut), 2 * M)
-    slot = np.cumsum(keep, axis=1) - 1                      # kept vertices in order, packed
+    slot = np.cumsum(keep, axis=1) - 1  # kept vertices in order, packed
     row, col = np.nonzero(keep & (slot < M))
     out = np.zeros_like(p)
     out[row, slot[row, col]] = cand[row, col]
@@ -207,10 +229,15 @@ def _affine(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     e1, e2 = src[:, 1] - src[:, 0], src[:, 2] - src[:, 0]
     det = e1[:, 0] * e2[:, 1] - e2[:, 0] * e1[:, 1]
     det = np.where(np.abs(det) > 1e-300, det, np.nan)
-    inv = np.stack([np.stack([e2[:, 1], -e2[:, 0]], 1), np.stack([-e1[:, 1], e1[:, 0]], 1)], 1) / det[:, None, None]
-    f = np.stack([dst[:, 1] - dst[:, 0], dst[:, 2] - dst[:, 0]], axis=2)        # columns: edges
+    inv = (
+        np.stack([np.stack([e2[:, 1], -e2[:, 0]], 1), np.stack([-e1[:, 1], e1[:, 0]], 1)], 1)
+        / det[:, None, None]
+    )
+    f = np.stack([dst[:, 1] - dst[:, 0], dst[:, 2] - dst[:, 0]], axis=2)  # columns: edges
     m = np.einsum("pij,pjk->pik", f, inv)
-    return np.concatenate([m, (dst[:, 0] - np.einsum("pij,pj->pi", m, src[:, 0]))[..., None]], axis=2)
+    return np.concatenate(
+        [m, (dst[:, 0] - np.einsum("pij,pj->pi", m, src[:, 0]))[..., None]], axis=2
+    )
 
 
 @dataclass
@@ -267,8 +294,14 @@ class Depositor:
         max_size: largest depositing square expected [m] (sets the spatial hash cell).
     """
 
-    def __init__(self, surface: SurfaceMesh, atlas: MaterialAtlas, mode: str = "square",
-                 splats=("round",), max_size: float = 0.01):
+    def __init__(
+        self,
+        surface: SurfaceMesh,
+        atlas: MaterialAtlas,
+        mode: str = "square",
+        splats=("round",),
+        max_size: float = 0.01,
+    ):
         if mode not in DEPOSIT_MODES:
             raise ValueError(f"deposit mode {mode!r}; allowed: {', '.join(DEPOSIT_MODES)}")
         self.surface, self.atlas, self.mode = surface, atlas, mode
@@ -288,8 +321,11 @@ class Depositor:
         mean_edge = float(np.linalg.norm(edge, axis=1).mean())
         self.grid = TriangleGrid(vertices, f, max(2.0 * mean_edge, 0.5 * self.max_size))
         self.centroid = self.tri.mean(1)
-        self.radius = np.sqrt(np.einsum("fjd,fjd->fj", self.tri - self.centroid[:, None],
-                                        self.tri - self.centroid[:, None]).max(1))
+        self.radius = np.sqrt(
+            np.einsum(
+                "fjd,fjd->fj", self.tri - self.centroid[:, None], self.tri - self.centroid[:, None]
+            ).max(1)
+        )
 
     # ---------------------------------------------------------------- geometry
     def square_polygons(self, x: np.ndarray, face: np.ndarray, size: np.ndarray) -> SquarePolygons:
@@ -304,8 +340,14 @@ class Depositor:
         for normal in ((1, 0), (-1, 0), (0, 1), (0, -1)):
             poly, count = clip_polygons(poly, count, normal, half[event])
         keep = count >= 3
-        event, cand, poly, count, facing = event[keep], cand[keep], poly[keep], count[keep], facing[keep]
-        tri2 = np.stack([a[keep], b[keep]], axis=2)                       # (P, 3, 2) square frame
+        event, cand, poly, count, facing = (
+            event[keep],
+            cand[keep],
+            poly[keep],
+            count[keep],
+            facing[keep],
+        )
+        tri2 = np.stack([a[keep], b[keep]], axis=2)  # (P, 3, 2) square frame
         # texel-centre coordinates (x = u R - 1/2, y = (1 - v) R - 1/2) of each polygon's face
         R = self.atlas.resolution
         t = self.uv_tri[cand]
@@ -327,29 +369,35 @@ class Depositor:
         """
         k = len(x)
         corners = x[:, None] + half[:, None, None] * (
-            np.array([-1, 1, -1, 1])[None, :, None] * e[:, None] +
-            np.array([1, 1, -1, -1])[None, :, None] * v[:, None])              # ul ur ll lr, 4.7-4.10
-        bary = barycentric(corners.reshape(-1, 3), *(np.repeat(self.tri[face, j], 4, axis=0)
-                                                     for j in range(3))).reshape(k, 4, 3)
+            np.array([-1, 1, -1, 1])[None, :, None] * e[:, None]
+            + np.array([1, 1, -1, -1])[None, :, None] * v[:, None]
+        )  # ul ur ll lr, 4.7-4.10
+        bary = barycentric(
+            corners.reshape(-1, 3), *(np.repeat(self.tri[face, j], 4, axis=0) for j in range(3))
+        ).reshape(k, 4, 3)
         single = (bary >= -1e-12).all(axis=(1, 2))
         ext = half[:, None] * (np.abs(e) + np.abs(v) + np.abs(n))
         many = np.flatnonzero(~single)
         ev, fc = self.grid.query(x[many] - ext[many], x[many] + ext[many])
         ev = many[ev]
         reach = self.radius[fc] + half[ev]
-        near = (np.einsum("pd,pd->p", self.centroid[fc] - x[ev], self.centroid[fc] - x[ev]) <= 3 * reach ** 2)
+        near = (
+            np.einsum("pd,pd->p", self.centroid[fc] - x[ev], self.centroid[fc] - x[ev])
+            <= 3 * reach**2
+        )
         near &= np.einsum("pd,pd->p", self.normal[fc], n[ev]) >= MIN_FACING
         event = np.concatenate([np.flatnonzero(single), ev[near]])
         cand = np.concatenate([face[single], fc[near]])
-        frame = np.stack([e, v, n], axis=2)[event]                         # columns e, v, n
-        abh = np.matmul(self.tri[cand] - x[event, None], frame)            # (P, 3 corners, 3)
+        frame = np.stack([e, v, n], axis=2)[event]  # columns e, v, n
+        abh = np.matmul(self.tri[cand] - x[event, None], frame)  # (P, 3 corners, 3)
         facing = np.einsum("pd,pd->p", self.normal[cand], n[event])
         hp = half[event, None]
-        keep = ((facing >= MIN_FACING) & (abh.min(1) <= hp).all(1) & (abh.max(1) >= -hp).all(1))
+        keep = (facing >= MIN_FACING) & (abh.min(1) <= hp).all(1) & (abh.max(1) >= -hp).all(1)
         return event[keep], cand[keep], abh[keep, :, 0], abh[keep, :, 1], facing[keep]
 
-    def footprint(self, x: np.ndarray, face: np.ndarray, bary: np.ndarray, size: np.ndarray,
-                  splat: np.ndarray) -> Footprint:
+    def footprint(
+        self, x: np.ndarray, face: np.ndarray, bary: np.ndarray, size: np.ndarray, splat: np.ndarray
+    ) -> Footprint:
         """Atlas texels and splat weights of deposit events at ``x`` (k, 3) [m] on ``face``.
 
         ``bary`` (k, 3) are the barycentrics of ``x`` on its face, ``size`` (k,) the square edge
@@ -379,8 +427,9 @@ class Depositor:
         inside = (np.abs(sa) <= half) & (np.abs(sb) <= half)
         ev, texel, sa, sb, half = ev[inside], texel[inside], sa[inside], sb[inside], half[inside]
         # splat coordinates by scalar projection onto the square edges (4.11-4.12): ul -> (0, 0)
-        weight = _bilinear(self.splats, np.asarray(splat)[ev], (sa + half) / (2 * half),
-                           (half - sb) / (2 * half))
+        weight = _bilinear(
+            self.splats, np.asarray(splat)[ev], (sa + half) / (2 * half), (half - sb) / (2 * half)
+        )
         norm = np.bincount(ev, weight * area[texel], minlength=k).astype(np.float64)  # int if empty
         empty = np.flatnonzero(norm <= 0)
         if len(empty):
@@ -401,7 +450,7 @@ class Depositor:
         (k, C) [kg]. Atlas world totals change by exactly ``deposit.sum(0) - picked.sum(0)``.
         """
         atlas = self.atlas
-        RR = atlas.resolution ** 2
+        RR = atlas.resolution**2
         flat = atlas.flat
         area = atlas.texel_area.ravel()[fp.texel]
         k, C = deposit.shape

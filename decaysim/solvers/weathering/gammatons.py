@@ -49,6 +49,7 @@ def _modules():
 # ============================================================================================
 # particle state
 
+
 @dataclass
 class Gammatons:
     """A wavefront of gamma-tons (F17 Table 4.1) as numpy arrays over n particles.
@@ -80,12 +81,14 @@ class Gammatons:
     def __len__(self) -> int:
         return len(self.p)
 
-    def take(self, index) -> "Gammatons":
+    def take(self, index) -> Gammatons:
         return Gammatons(*(getattr(self, f)[index] for f in self.__dataclass_fields__))
 
     @classmethod
-    def concat(cls, parts: list["Gammatons"]) -> "Gammatons":
-        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in cls.__dataclass_fields__))
+    def concat(cls, parts: list[Gammatons]) -> Gammatons:
+        return cls(
+            *(np.concatenate([getattr(p, f) for p in parts]) for f in cls.__dataclass_fields__)
+        )
 
 
 @dataclass
@@ -120,7 +123,7 @@ class Wavefront:
     pending: object
 
     @classmethod
-    def from_numpy(cls, g: Gammatons, seed: int) -> "Wavefront":
+    def from_numpy(cls, g: Gammatons, seed: int) -> Wavefront:
         """Upload ``g``; particle i draws from PCG32 stream i of the pass seed ``seed``."""
         mi, dr = _modules()
         n = len(g)
@@ -128,17 +131,25 @@ class Wavefront:
         def vec(a, kind):
             return kind(*(np.ascontiguousarray(a[:, j]) for j in range(a.shape[1])))
 
-        return cls(p=vec(g.p.astype(np.float32), mi.Vector3f), v=vec(g.v.astype(np.float32), mi.Vector3f),
-                   k=vec(g.k.astype(np.float64), mi.Vector3d),
-                   s=[mi.Float64(np.ascontiguousarray(g.s[:, c], dtype=np.float64)) for c in range(g.s.shape[1])],
-                   size=mi.Float64(g.size.astype(np.float64)), splat=mi.UInt32(g.splat.astype(np.uint32)),
-                   state=mi.UInt32(g.state.astype(np.uint32)),
-                   normal=vec(g.normal.astype(np.float32), mi.Vector3f),
-                   face=mi.UInt32(np.maximum(g.face, 0).astype(np.uint32)),
-                   bary=vec(g.bary[:, 1:].astype(np.float32), mi.Vector2f),
-                   steps=dr.zeros(mi.UInt32, n), contacts=dr.zeros(mi.UInt32, n),
-                   rng=mi.PCG32(n, mi.UInt64(seed), dr.arange(mi.UInt64, n)),
-                   pending=dr.zeros(mi.Bool, n))
+        return cls(
+            p=vec(g.p.astype(np.float32), mi.Vector3f),
+            v=vec(g.v.astype(np.float32), mi.Vector3f),
+            k=vec(g.k.astype(np.float64), mi.Vector3d),
+            s=[
+                mi.Float64(np.ascontiguousarray(g.s[:, c], dtype=np.float64))
+                for c in range(g.s.shape[1])
+            ],
+            size=mi.Float64(g.size.astype(np.float64)),
+            splat=mi.UInt32(g.splat.astype(np.uint32)),
+            state=mi.UInt32(g.state.astype(np.uint32)),
+            normal=vec(g.normal.astype(np.float32), mi.Vector3f),
+            face=mi.UInt32(np.maximum(g.face, 0).astype(np.uint32)),
+            bary=vec(g.bary[:, 1:].astype(np.float32), mi.Vector2f),
+            steps=dr.zeros(mi.UInt32, n),
+            contacts=dr.zeros(mi.UInt32, n),
+            rng=mi.PCG32(n, mi.UInt64(seed), dr.arange(mi.UInt64, n)),
+            pending=dr.zeros(mi.Bool, n),
+        )
 
     def __len__(self) -> int:
         import drjit as dr
@@ -153,14 +164,20 @@ class Wavefront:
             return np.asarray(a.numpy(), dtype=np.float64).reshape(m, n).T
 
         b = rows(self.bary, 2)
-        return Gammatons(p=rows(self.p), v=rows(self.v), k=rows(self.k),
-                         s=np.asarray([c.numpy() for c in self.s], dtype=np.float64).reshape(len(self.s), n).T,
-                         size=self.size.numpy(), splat=self.splat.numpy().astype(np.int64),
-                         state=self.state.numpy().astype(np.int64), normal=rows(self.normal),
-                         face=self.face.numpy().astype(np.int64),
-                         bary=np.concatenate([1.0 - b.sum(1, keepdims=True), b], axis=1))
+        return Gammatons(
+            p=rows(self.p),
+            v=rows(self.v),
+            k=rows(self.k),
+            s=np.asarray([c.numpy() for c in self.s], dtype=np.float64).reshape(len(self.s), n).T,
+            size=self.size.numpy(),
+            splat=self.splat.numpy().astype(np.int64),
+            state=self.state.numpy().astype(np.int64),
+            normal=rows(self.normal),
+            face=self.face.numpy().astype(np.int64),
+            bary=np.concatenate([1.0 - b.sum(1, keepdims=True), b], axis=1),
+        )
 
-    def take(self, index) -> "Wavefront":
+    def take(self, index) -> Wavefront:
         """The particles at ``index`` (``mi.UInt32``), evaluated."""
         _, dr = _modules()
         out = dr.gather(Wavefront, self, index)
@@ -174,6 +191,7 @@ class Wavefront:
 
 # ============================================================================================
 # surface reactions (eqs. 4.1-4.4), shared by the kernel and the numpy entry point
+
 
 def updated_probabilities(k, delta):
     """Motion probabilities after a contact (eqs. 4.2-4.4, 4.4 capped so the sum <= 1).
@@ -202,8 +220,15 @@ def reaction(k, r):
     """REFLECT, BOUNCE, FLOWING or SETTLE by Russian roulette (eq. 4.1) for ``r`` in [0, 1)."""
     mi, dr = _modules()
     c1 = k.x + k.y
-    return dr.select(r < k.x, mi.UInt32(REFLECT), dr.select(
-        r < c1, mi.UInt32(BOUNCE), dr.select(r < c1 + k.z, mi.UInt32(FLOWING), mi.UInt32(SETTLE))))
+    return dr.select(
+        r < k.x,
+        mi.UInt32(REFLECT),
+        dr.select(
+            r < c1,
+            mi.UInt32(BOUNCE),
+            dr.select(r < c1 + k.z, mi.UInt32(FLOWING), mi.UInt32(SETTLE)),
+        ),
+    )
 
 
 def _unit(x):
@@ -215,8 +240,10 @@ def _unit(x):
 # ============================================================================================
 # the tracer
 
+
 def tracing_scene(vertices: np.ndarray, faces: np.ndarray, name: str = "surface"):
-    """A Mitsuba scene holding one mesh ``vertices`` (n, 3) [m], ``faces`` (m, 3) for ray queries."""
+    """A Mitsuba scene holding one mesh ``vertices`` (n, 3) [m], ``faces`` (m, 3) for ray
+    queries."""
     mi, _ = _modules()
     mesh = mi.Mesh(name, len(vertices), len(faces), props=mi.Properties())
     params = mi.traverse(mesh)
@@ -246,15 +273,17 @@ class GammatonTracer:
         self.params = params
         self.faces = faces
         self.resolution = int(round(np.sqrt(len(nearest_covered))))
-        self.uv = mi.Vector2f(*(np.ascontiguousarray(uv_tri.reshape(-1, 2)[:, j], dtype=np.float32)
-                                for j in range(2)))
+        self.uv = mi.Vector2f(
+            *(np.ascontiguousarray(uv_tri.reshape(-1, 2)[:, j], dtype=np.float32) for j in range(2))
+        )
         self.nearest_covered = mi.UInt32(nearest_covered.astype(np.uint32))
         self.scene = None
         self.escaped = dr.zeros(mi.Float64, len(params.channels))
 
     # ---------------------------------------------------------------- inputs
-    def set_geometry(self, vertices: np.ndarray, face_normal: np.ndarray, centre: np.ndarray,
-                     radius: float) -> None:
+    def set_geometry(
+        self, vertices: np.ndarray, face_normal: np.ndarray, centre: np.ndarray, radius: float
+    ) -> None:
         """Trace against ``vertices`` (n, 3) [m] from now on; ``face_normal`` (m, 3) unit.
 
         The first call builds the scene; later ones move its vertices in place
@@ -266,10 +295,13 @@ class GammatonTracer:
             self.scene = tracing_scene(vertices, self.faces)
             self._scene_params = mi.traverse(self.scene)
         else:
-            self._scene_params["surface.vertex_positions"] = mi.Float(vertices.astype(np.float32).ravel())
+            self._scene_params["surface.vertex_positions"] = mi.Float(
+                vertices.astype(np.float32).ravel()
+            )
             self._scene_params.update()
-        self.face_normal = mi.Vector3f(*(np.ascontiguousarray(face_normal[:, j], dtype=np.float32)
-                                         for j in range(3)))
+        self.face_normal = mi.Vector3f(
+            *(np.ascontiguousarray(face_normal[:, j], dtype=np.float32) for j in range(3))
+        )
         self.centre = mi.Vector3f(*(dr.opaque(mi.Float, float(c)) for c in centre))
         self.radius2 = dr.opaque(mi.Float, float(radius) ** 2)
 
@@ -282,9 +314,12 @@ class GammatonTracer:
         self.v_floor = float(np.sqrt(np.linalg.norm(self.gravity) * self.params.segment_length))
 
     def set_reflectance(self, delta: np.ndarray, texels: np.ndarray | None = None) -> None:
-        """Surface reflectance (Delta_s, Delta_p, Delta_f) in [0, 1]: (R^2, 3), or (k, 3) at ``texels``."""
+        """Surface reflectance (Delta_s, Delta_p, Delta_f) in [0, 1]: (R^2, 3), or (k, 3) at
+        ``texels``."""
         mi, dr = _modules()
-        values = mi.Vector3d(*(np.ascontiguousarray(delta[:, j], dtype=np.float64) for j in range(3)))
+        values = mi.Vector3d(
+            *(np.ascontiguousarray(delta[:, j], dtype=np.float64) for j in range(3))
+        )
         if texels is None:
             self.delta = values
         else:
@@ -300,7 +335,8 @@ class GammatonTracer:
 
     # ---------------------------------------------------------------- tracing
     def run(self, wf: Wavefront, per_launch: int) -> Wavefront:
-        """Advance every live, non-pending particle by up to ``per_launch`` segments (one kernel)."""
+        """Advance every live, non-pending particle by up to ``per_launch`` segments (one
+        kernel)."""
         mi, dr = _modules()
         limit = dr.minimum(wf.steps + dr.opaque(mi.UInt32, per_launch), self.params.max_steps)
 
@@ -356,33 +392,58 @@ class GammatonTracer:
         react = reaction(k, w.rng.next_float64(hit))
         vn = dr.dot(v, n)
         v_tan = v - vn * n
-        v_new = dr.select(react == REFLECT, v - 2 * vn * n,
-                          dr.select(react == BOUNCE, v_tan - p.restitution * vn * n, v_tan))
-        state_new = dr.select(react == REFLECT, mi.UInt32(STRAIGHT), dr.select(
-            react == BOUNCE, mi.UInt32(CURVED), dr.select(react == FLOWING, mi.UInt32(FLOW), mi.UInt32(DEAD))))
-        return Wavefront(p=dr.select(hit, dr.select(react == FLOWING, x, x + eps * n), pos),
-                         v=dr.select(hit, v_new, v), k=dr.select(hit, k, w.k), s=s, size=w.size,
-                         splat=w.splat, state=dr.select(hit, state_new, state),
-                         normal=dr.select(hit, n, w.normal), face=dr.select(hit, pi.prim_index, w.face),
-                         bary=dr.select(hit, mi.Vector2f(pi.prim_uv), w.bary), steps=w.steps + 1,
-                         contacts=w.contacts + dr.select(hit, mi.UInt32(1), mi.UInt32(0)), rng=w.rng,
-                         pending=hit & self._moves(s, react == SETTLE))
+        v_new = dr.select(
+            react == REFLECT,
+            v - 2 * vn * n,
+            dr.select(react == BOUNCE, v_tan - p.restitution * vn * n, v_tan),
+        )
+        state_new = dr.select(
+            react == REFLECT,
+            mi.UInt32(STRAIGHT),
+            dr.select(
+                react == BOUNCE,
+                mi.UInt32(CURVED),
+                dr.select(react == FLOWING, mi.UInt32(FLOW), mi.UInt32(DEAD)),
+            ),
+        )
+        return Wavefront(
+            p=dr.select(hit, dr.select(react == FLOWING, x, x + eps * n), pos),
+            v=dr.select(hit, v_new, v),
+            k=dr.select(hit, k, w.k),
+            s=s,
+            size=w.size,
+            splat=w.splat,
+            state=dr.select(hit, state_new, state),
+            normal=dr.select(hit, n, w.normal),
+            face=dr.select(hit, pi.prim_index, w.face),
+            bary=dr.select(hit, mi.Vector2f(pi.prim_uv), w.bary),
+            steps=w.steps + 1,
+            contacts=w.contacts + dr.select(hit, mi.UInt32(1), mi.UInt32(0)),
+            rng=w.rng,
+            pending=hit & self._moves(s, react == SETTLE),
+        )
 
     def _never_returns(self, pos, v, gravity):
         """Outside the bounding sphere, moving out, on its downhill side and falling."""
         _, dr = _modules()
         rel = pos - self.centre
-        return ((dr.dot(v, gravity) >= 0) & (dr.dot(rel, gravity) >= 0) & (dr.dot(rel, v) > 0)
-                & (dr.squared_norm(rel) > self.radius2))
+        return (
+            (dr.dot(v, gravity) >= 0)
+            & (dr.dot(rel, gravity) >= 0)
+            & (dr.dot(rel, v) > 0)
+            & (dr.squared_norm(rel) > self.radius2)
+        )
 
     def _texel(self, pi, active):
         """Flat chart texel holding the contact (the atlas' ``texel_at`` on the device)."""
         mi, dr = _modules()
         b1, b2 = pi.prim_uv.x, pi.prim_uv.y
         corner = pi.prim_index * 3
-        uv = ((1.0 - b1 - b2) * dr.gather(mi.Vector2f, self.uv, corner, active)
-              + b1 * dr.gather(mi.Vector2f, self.uv, corner + 1, active)
-              + b2 * dr.gather(mi.Vector2f, self.uv, corner + 2, active))
+        uv = (
+            (1.0 - b1 - b2) * dr.gather(mi.Vector2f, self.uv, corner, active)
+            + b1 * dr.gather(mi.Vector2f, self.uv, corner + 1, active)
+            + b2 * dr.gather(mi.Vector2f, self.uv, corner + 2, active)
+        )
         R = self.resolution
         col = mi.UInt32(dr.clip(dr.floor(uv.x * R), 0, R - 1))
         row = mi.UInt32(dr.clip(dr.floor((1.0 - uv.y) * R), 0, R - 1))

@@ -20,8 +20,19 @@ from decaysim.solvers.weathering.deposit import BUILTIN_SPLATS, DEPOSIT_MODES
 
 SOURCE_KINDS = ("point", "sphere", "disk", "quad", "environment")
 VELOCITY_MODES = ("random", "fixed", "normal")
-RENDER_KEYS = ("base", "base_channel", "base_amount", "colours", "wet_channel", "wet_density",
-               "height", "width", "height_px", "spp", "roughness")
+RENDER_KEYS = (
+    "base",
+    "base_channel",
+    "base_amount",
+    "colours",
+    "wet_channel",
+    "wet_density",
+    "height",
+    "width",
+    "height_px",
+    "spp",
+    "roughness",
+)
 VECTOR = dict(kind=list, length=3, low=-1e6, high=1e6)
 
 CHANNELS = Option(list, REQUIRED, item=str, doc="distinct names of the atlas channels")
@@ -47,58 +58,116 @@ def config_schema(channels: tuple[str, ...]) -> dict:
     """The schema of a weathering config over the atlas ``channels``."""
     names = Option(list, [], item=str, choices=channels, doc="atlas channels")
     return {
-        "atlas": {"channels": CHANNELS, "resolution": RESOLUTION,
-                  "initial": _channel_table(channels, 0.0, 1e6, "initial density [kg/m^2]")},
+        "atlas": {
+            "channels": CHANNELS,
+            "resolution": RESOLUTION,
+            "initial": _channel_table(channels, 0.0, 1e6, "initial density [kg/m^2]"),
+        },
         "transport": {
             "deposit": _channel_table(channels, 0.0, 1.0, "share of the load deposited [1]"),
-            "pickup": _channel_table(channels, 0.0, 1.0, "share of the surface picked up [1]")},
+            "pickup": _channel_table(channels, 0.0, 1.0, "share of the surface picked up [1]"),
+        },
         "surface": {
-            "delta": Option(list, [0.0, 0.4, 0.005], length=3, low=0.0, high=1.0,
-                            doc="reflectance Delta_s, Delta_p, Delta_f [1]"),
-            "gain": {c: Option(default=[0.0, 0.0, 0.0], doc="change of Delta per density "
-                               "[m^2/kg]", **VECTOR) for c in channels}},
+            "delta": Option(
+                list,
+                [0.0, 0.4, 0.005],
+                length=3,
+                low=0.0,
+                high=1.0,
+                doc="reflectance Delta_s, Delta_p, Delta_f [1]",
+            ),
+            "gain": {
+                c: Option(
+                    default=[0.0, 0.0, 0.0], doc="change of Delta per density [m^2/kg]", **VECTOR
+                )
+                for c in channels
+            },
+        },
         "tracing": {
             "segment_length": Option(float, 0.005, low=0, high=10, low_open=True, doc="h [m]"),
-            "flow_offset": Option(float, None, low=0, high=10, low_open=True,
-                                  doc="eps [m], at most segment_length; default h / 10"),
+            "flow_offset": Option(
+                float,
+                None,
+                low=0,
+                high=10,
+                low_open=True,
+                doc="eps [m], at most segment_length; default h / 10",
+            ),
             "max_steps": Option(int, 400, low=1, high=100000, doc="segments per particle"),
             "restitution": Option(float, 0.5, low=0, high=1, doc="normal speed kept [1]"),
             "deposit": Option(str, "square", choices=DEPOSIT_MODES),
             "rule_substeps": Option(int, 8, low=1, high=10000, doc="RK4 steps per dt"),
-            "seed": Option(int, 0, low=0, high=2**63 - 1)},
-        "source": TableList({
-            "type": Option(str, REQUIRED, choices=SOURCE_KINDS),
-            "count": Option(int, REQUIRED, low=1, high=10**8, doc="gamma-tons per pass"),
-            "position": Option(default=[0.0, 0.0, 0.0], doc="point or shape centre [m]",
-                               **VECTOR),
-            "radius": Option(float, 0.1, low=0, high=1e3, doc="sphere or disk radius [m]"),
-            "normal": Option(default=[0.0, 0.0, -1.0], doc="disk normal", **VECTOR),
-            "edge_u": Option(default=[1.0, 0.0, 0.0], doc="quad edge [m]", **VECTOR),
-            "edge_v": Option(default=[0.0, 1.0, 0.0], doc="quad edge [m]", **VECTOR),
-            "velocity": Option(str, None, choices=VELOCITY_MODES,
-                               doc="default: fixed with a direction, else random"),
-            "direction": Option(default=None, doc="direction of fixed velocities, default -z",
-                                **VECTOR),
-            "speed": Option(float, 1.0, low=0, high=1e3, doc="initial speed [m/s]"),
-            "motion": Option(list, [0.0, 0.2, 0.8], length=3, low=0, high=1,
-                             doc="k_s, k_p, k_f with a sum <= 1"),
-            "carry": _channel_table(channels, 0.0, 1e3, "load per gamma-ton [kg]"),
-            "size": Option(list, [0.01, 0.01], length=2, low=1e-6, high=10, broadcast=True,
-                           doc="depositing square edge, uniform in [lo, hi] [m]"),
-            "splat": Option(str, "round", doc="splat name or greyscale image path"),
-        }, min_items=1),
-        "rule": TableList({
-            "product": Option(str, REQUIRED, choices=channels),
-            "rate": Option(float, REQUIRED, low=-1e6, high=1e6,
-                           doc="[1/s] with requires, [kg/m^2/s] without"),
-            "requires": names,
-            "consume": names,
-            "capacity": Option(float, None, low=0, high=1e6, low_open=True,
-                               doc="logistic limit of the product [kg/m^2]"),
-        }),
+            "seed": Option(int, 0, low=0, high=2**63 - 1),
+        },
+        "source": TableList(
+            {
+                "type": Option(str, REQUIRED, choices=SOURCE_KINDS),
+                "count": Option(int, REQUIRED, low=1, high=10**8, doc="gamma-tons per pass"),
+                "position": Option(
+                    default=[0.0, 0.0, 0.0], doc="point or shape centre [m]", **VECTOR
+                ),
+                "radius": Option(float, 0.1, low=0, high=1e3, doc="sphere or disk radius [m]"),
+                "normal": Option(default=[0.0, 0.0, -1.0], doc="disk normal", **VECTOR),
+                "edge_u": Option(default=[1.0, 0.0, 0.0], doc="quad edge [m]", **VECTOR),
+                "edge_v": Option(default=[0.0, 1.0, 0.0], doc="quad edge [m]", **VECTOR),
+                "velocity": Option(
+                    str,
+                    None,
+                    choices=VELOCITY_MODES,
+                    doc="default: fixed with a direction, else random",
+                ),
+                "direction": Option(
+                    default=None, doc="direction of fixed velocities, default -z", **VECTOR
+                ),
+                "speed": Option(float, 1.0, low=0, high=1e3, doc="initial speed [m/s]"),
+                "motion": Option(
+                    list,
+                    [0.0, 0.2, 0.8],
+                    length=3,
+                    low=0,
+                    high=1,
+                    doc="k_s, k_p, k_f with a sum <= 1",
+                ),
+                "carry": _channel_table(channels, 0.0, 1e3, "load per gamma-ton [kg]"),
+                "size": Option(
+                    list,
+                    [0.01, 0.01],
+                    length=2,
+                    low=1e-6,
+                    high=10,
+                    broadcast=True,
+                    doc="depositing square edge, uniform in [lo, hi] [m]",
+                ),
+                "splat": Option(str, "round", doc="splat name or greyscale image path"),
+            },
+            min_items=1,
+        ),
+        "rule": TableList(
+            {
+                "product": Option(str, REQUIRED, choices=channels),
+                "rate": Option(
+                    float,
+                    REQUIRED,
+                    low=-1e6,
+                    high=1e6,
+                    doc="[1/s] with requires, [kg/m^2/s] without",
+                ),
+                "requires": names,
+                "consume": names,
+                "capacity": Option(
+                    float,
+                    None,
+                    low=0,
+                    high=1e6,
+                    low_open=True,
+                    doc="logistic limit of the product [kg/m^2]",
+                ),
+            }
+        ),
         "schedule": {
             "passes": Option(int, 4, low=1, high=100000, doc="tracing passes"),
-            "dt": Option(float, 3600.0, low=0, high=1e10, doc="ageing after each pass [s]")},
+            "dt": Option(float, 3600.0, low=0, high=1e10, doc="ageing after each pass [s]"),
+        },
         "render": FreeTable(keys=RENDER_KEYS, doc="weathered maps and render (decaysim weather)"),
     }
 
@@ -144,8 +213,12 @@ class SourceParams:
         kind = t["type"]
         velocity = t["velocity"] or ("fixed" if t["direction"] is not None else "random")
         if velocity == "normal" and kind == "point":
-            _fail(f"{path}.velocity", velocity, "needs an area or environment source",
-                  "'random' or 'fixed' for a point source")
+            _fail(
+                f"{path}.velocity",
+                velocity,
+                "needs an area or environment source",
+                "'random' or 'fixed' for a point source",
+            )
         direction = np.asarray([0.0, 0.0, -1.0] if t["direction"] is None else t["direction"])
         normal = np.asarray(t["normal"])
         for name, vec in (("direction", direction), ("normal", normal)):
@@ -153,24 +226,47 @@ class SourceParams:
                 _fail(f"{path}.{name}", vec.tolist(), "zero vector", "a non-zero vector")
         motion = np.asarray(t["motion"])
         if motion.sum() > 1 + 1e-12:
-            _fail(f"{path}.motion", t["motion"],
-                  f"k_s + k_p + k_f = {motion.sum():g} must be <= 1",
-                  "3 probabilities in [0, 1] with a sum <= 1")
+            _fail(
+                f"{path}.motion",
+                t["motion"],
+                f"k_s + k_p + k_f = {motion.sum():g} must be <= 1",
+                "3 probabilities in [0, 1] with a sum <= 1",
+            )
         size = np.asarray(t["size"])
         if size[0] > size[1]:
             _fail(f"{path}.size", t["size"], "lower bound above upper bound", "[lo, hi], lo <= hi")
         splat = t["splat"]
         if splat not in BUILTIN_SPLATS and not os.path.exists(splat):
-            _fail(f"{path}.splat", splat, "no such splat or image file",
-                  ", ".join(repr(s) for s in BUILTIN_SPLATS) + " or an image path")
+            _fail(
+                f"{path}.splat",
+                splat,
+                "no such splat or image file",
+                ", ".join(repr(s) for s in BUILTIN_SPLATS) + " or an image path",
+            )
         edge_u, edge_v = np.asarray(t["edge_u"]), np.asarray(t["edge_v"])
         if kind == "quad" and np.linalg.norm(np.cross(edge_u, edge_v)) == 0:
-            _fail(f"{path}.edge_v", t["edge_v"], "parallel to edge_u",
-                  "an edge not parallel to edge_u")
-        return cls(kind, t["count"], np.asarray(t["position"]), t["radius"],
-                   normal / np.linalg.norm(normal), edge_u, edge_v, velocity,
-                   direction / np.linalg.norm(direction), t["speed"], motion,
-                   _by_channel(t["carry"], channels), size, splat)
+            _fail(
+                f"{path}.edge_v",
+                t["edge_v"],
+                "parallel to edge_u",
+                "an edge not parallel to edge_u",
+            )
+        return cls(
+            kind,
+            t["count"],
+            np.asarray(t["position"]),
+            t["radius"],
+            normal / np.linalg.norm(normal),
+            edge_u,
+            edge_v,
+            velocity,
+            direction / np.linalg.norm(direction),
+            t["speed"],
+            motion,
+            _by_channel(t["carry"], channels),
+            size,
+            splat,
+        )
 
 
 @dataclass
@@ -192,9 +288,13 @@ class AgeingRule:
     @classmethod
     def from_table(cls, t: dict, channels) -> AgeingRule:
         """A rule from its validated ``[[rule]]`` table ``t``."""
-        return cls(channels.index(t["product"]), t["rate"],
-                   tuple(channels.index(c) for c in t["requires"]),
-                   tuple(channels.index(c) for c in t["consume"]), t["capacity"])
+        return cls(
+            channels.index(t["product"]),
+            t["rate"],
+            tuple(channels.index(c) for c in t["requires"]),
+            tuple(channels.index(c) for c in t["consume"]),
+            t["capacity"],
+        )
 
     def derivative(self, m: np.ndarray) -> np.ndarray:
         """The rule's term in dm/dt [kg/m^2/s], shape (C, n), for densities ``m`` [kg/m^2],
@@ -269,20 +369,30 @@ class WeatheringParams:
     def from_dict(cls, data: dict) -> WeatheringParams:
         """Validate the config tables ``data`` (:func:`config_schema`); ConfigError names the
         key path, the value and the allowed range."""
-        atlas = validate(data.get("atlas", {}),
-                         {"channels": CHANNELS, "resolution": RESOLUTION, "initial": FreeTable()},
-                         "atlas")
+        atlas = validate(
+            data.get("atlas", {}),
+            {"channels": CHANNELS, "resolution": RESOLUTION, "initial": FreeTable()},
+            "atlas",
+        )
         channels = tuple(atlas["channels"])
         if not channels or len(set(channels)) != len(channels) or not all(channels):
-            _fail("atlas.channels", list(channels), "not distinct non-empty names",
-                  "a non-empty list of distinct names")
+            _fail(
+                "atlas.channels",
+                list(channels),
+                "not distinct non-empty names",
+                "a non-empty list of distinct names",
+            )
         c = validate(data, config_schema(channels))
         tracing, schedule = c["tracing"], c["schedule"]
         h = tracing["segment_length"]
         flow_offset = h / 10 if tracing["flow_offset"] is None else tracing["flow_offset"]
         if flow_offset > h:
-            _fail("tracing.flow_offset", flow_offset, "above tracing.segment_length",
-                  f"float in (0, {h}]")
+            _fail(
+                "tracing.flow_offset",
+                flow_offset,
+                "above tracing.segment_length",
+                f"float in (0, {h}]",
+            )
         return cls(
             channels=channels,
             resolution=c["atlas"]["resolution"],
@@ -291,8 +401,10 @@ class WeatheringParams:
             pickup_factor=_by_channel(c["transport"]["pickup"], channels),
             delta=np.asarray(c["surface"]["delta"]),
             delta_gain=_by_channel(c["surface"]["gain"], channels),
-            sources=[SourceParams.from_table(s, f"source[{i}]", channels)
-                     for i, s in enumerate(c["source"])],
+            sources=[
+                SourceParams.from_table(s, f"source[{i}]", channels)
+                for i, s in enumerate(c["source"])
+            ],
             rules=[AgeingRule.from_table(r, channels) for r in c["rule"]],
             segment_length=h,
             flow_offset=flow_offset,
@@ -303,4 +415,5 @@ class WeatheringParams:
             seed=tracing["seed"],
             render=c["render"],
             passes=schedule["passes"],
-            dt=schedule["dt"])
+            dt=schedule["dt"],
+        )

@@ -1,4 +1,5 @@
-"""Surface weathering by gamma-ton tracing (F17 ch. 4.2, after Chen et al. 2005, Guenther et al. 2012).
+"""Surface weathering by gamma-ton tracing (F17 ch. 4.2, after Chen et al. 2005,
+Guenther et al. 2012).
 
 First pass (:meth:`WeatheringSolver.trace_pass`): gamma-tons leave their sources (point, sphere,
 disk, quad or environment; velocity random, fixed or along the source normal), move in one of
@@ -68,6 +69,7 @@ from decaysim.solvers.weathering.params import SourceParams, WeatheringParams
 # ============================================================================================
 # particles
 
+
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
 
@@ -83,9 +85,11 @@ def _sphere_directions(rng, n: int) -> np.ndarray:
     return _unit(rng.normal(size=(n, 3)))
 
 
-def emit(src: SourceParams, rng: np.random.Generator, centre: np.ndarray, radius: float,
-         splat_index: int) -> Gammatons:
-    """New gamma-tons from one source (F17 4.2.1); the scene bounding sphere is (centre, radius) [m]."""
+def emit(
+    src: SourceParams, rng: np.random.Generator, centre: np.ndarray, radius: float, splat_index: int
+) -> Gammatons:
+    """New gamma-tons from one source (F17 4.2.1); the scene bounding sphere is
+    (centre, radius) [m]."""
     n = src.count
     normal = None
     if src.kind == "point":
@@ -109,8 +113,12 @@ def emit(src: SourceParams, rng: np.random.Generator, centre: np.ndarray, radius
             t, b = _basis(src.direction)
             r = radius * np.sqrt(rng.random(n))
             phi = 2 * np.pi * rng.random(n)
-            p = (centre - 1.05 * radius * src.direction + (r * np.cos(phi))[:, None] * t
-                 + (r * np.sin(phi))[:, None] * b)
+            p = (
+                centre
+                - 1.05 * radius * src.direction
+                + (r * np.cos(phi))[:, None] * t
+                + (r * np.sin(phi))[:, None] * b
+            )
         else:
             out = _sphere_directions(rng, n)
             p = centre + 1.05 * radius * out
@@ -121,13 +129,22 @@ def emit(src: SourceParams, rng: np.random.Generator, centre: np.ndarray, radius
         d = normal
     else:
         d = _sphere_directions(rng, n)
-        if src.kind == "environment":          # random but into the scene
+        if src.kind == "environment":  # random but into the scene
             d = np.where((np.einsum("ij,ij->i", d, normal) < 0)[:, None], -d, d)
     size = rng.uniform(src.size[0], src.size[1], n)
     k = np.repeat(src.motion[None], n, axis=0)
-    return Gammatons(p=p, v=d * src.speed, k=k, s=np.repeat(src.carry[None], n, axis=0), size=size,
-                     splat=np.full(n, splat_index), state=_air_state(k, rng),
-                     normal=np.zeros((n, 3)), face=np.full(n, -1), bary=np.zeros((n, 3)))
+    return Gammatons(
+        p=p,
+        v=d * src.speed,
+        k=k,
+        s=np.repeat(src.carry[None], n, axis=0),
+        size=size,
+        splat=np.full(n, splat_index),
+        state=_air_state(k, rng),
+        normal=np.zeros((n, 3)),
+        face=np.full(n, -1),
+        bary=np.zeros((n, 3)),
+    )
 
 
 def _air_state(k: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -138,6 +155,7 @@ def _air_state(k: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 # ============================================================================================
 # the solver
+
 
 @dataclass
 class Ledger:
@@ -162,11 +180,11 @@ class PassStats:
     """Counts and timing of one tracing pass."""
 
     particles: int = 0
-    steps: int = 0             # wavefront steps (the most segments any particle cast)
-    segments: int = 0          # ray segments cast (one per live particle per step)
-    contacts: int = 0          # surface interactions
-    deposits: int = 0          # deposit events (contacts with material to move, and settling)
-    launches: int = 0          # tracing kernel launches
+    steps: int = 0  # wavefront steps (the most segments any particle cast)
+    segments: int = 0  # ray segments cast (one per live particle per step)
+    contacts: int = 0  # surface interactions
+    deposits: int = 0  # deposit events (contacts with material to move, and settling)
+    launches: int = 0  # tracing kernel launches
     seconds_trace: float = 0.0  # tracing kernels [s]
     seconds_deposit: float = 0.0  # footprints and atlas updates [s]
     seconds_total: float = 0.0
@@ -177,8 +195,12 @@ class PassStats:
         """Count the segments and contacts of particles that are done."""
         steps = done.steps.numpy().astype(np.int64)
         contacts = done.contacts.numpy().astype(np.int64)
-        per_step = np.bincount(steps, minlength=len(self.live_per_step) + 1)[::-1].cumsum()[::-1][1:]
-        self.live_per_step = np.pad(self.live_per_step, (0, len(per_step) - len(self.live_per_step)))
+        per_step = np.bincount(steps, minlength=len(self.live_per_step) + 1)[::-1].cumsum()[::-1][
+            1:
+        ]
+        self.live_per_step = np.pad(
+            self.live_per_step, (0, len(per_step) - len(self.live_per_step))
+        )
         self.live_per_step += per_step
         self.steps = len(self.live_per_step)
         self.segments += int(steps.sum())
@@ -215,7 +237,9 @@ class WeatheringSolver(Solver):
         self._splat_index = {name: i for i, name in enumerate(splats)}
         max_size = max(float(s.size[1]) for s in params.sources) if params.sources else 0.01
         self.depositor = Depositor(surface, self.atlas, params.deposit_mode, splats, max_size)
-        self.tracer = GammatonTracer(surface.faces, self.depositor.uv_tri, self.atlas.nearest_covered, params)
+        self.tracer = GammatonTracer(
+            surface.faces, self.depositor.uv_tri, self.atlas.nearest_covered, params
+        )
         self.tracer.set_gravity(self.conditions.gravity_body)
         self.positions = None
         self.set_positions(surface.vertices)
@@ -224,8 +248,14 @@ class WeatheringSolver(Solver):
         self.reflectance = np.repeat(params.delta[None], R * R, axis=0)
         self.rng = np.random.default_rng(params.seed)
         zeros = np.zeros(C)
-        self.ledger = Ledger(zeros.copy(), zeros.copy(), zeros.copy(), zeros.copy(), zeros.copy(),
-                             self.atlas.totals())
+        self.ledger = Ledger(
+            zeros.copy(),
+            zeros.copy(),
+            zeros.copy(),
+            zeros.copy(),
+            zeros.copy(),
+            self.atlas.totals(),
+        )
 
     def set_positions(self, vertices: np.ndarray) -> None:
         """Trace and deposit on the surface with ``vertices`` (n, 3) [m] (same faces and UVs).
@@ -237,8 +267,10 @@ class WeatheringSolver(Solver):
         if self.positions is not None and np.array_equal(vertices, self.positions):
             return
         if vertices.shape != self.surface.vertices.shape or not np.isfinite(vertices).all():
-            raise ValueError(f"skin positions must be finite, shape {self.surface.vertices.shape}; "
-                             f"got shape {vertices.shape}")
+            raise ValueError(
+                f"skin positions must be finite, shape {self.surface.vertices.shape}; "
+                f"got shape {vertices.shape}"
+            )
         self.positions = vertices.copy()
         self.depositor.set_vertices(vertices)
         lo, hi = vertices.min(0), vertices.max(0)
@@ -253,12 +285,14 @@ class WeatheringSolver(Solver):
         self.tracer.set_gravity(self.conditions.gravity_body)
 
     def initialise(self, state) -> None:
-        """Put the initial atlas (``[atlas].initial`` densities) into the state unless it has one."""
+        """Put the initial atlas (``[atlas].initial`` densities) into the state unless it has
+        one."""
         if not state.atlas_material:
             state.atlas_material = self.atlas.to_dict()
 
     def step(self, state, dt: float) -> None:
-        """One weathering step on the current skin: a tracing pass, then the ageing rules over ``dt`` [s].
+        """One weathering step on the current skin: a tracing pass, then the ageing rules over
+        ``dt`` [s].
 
         The pass's random numbers are seeded by (``seed``, ``state.time``), so a resumed run
         traces the same gamma-tons as an uninterrupted one. The pass's :class:`PassStats` go to
@@ -276,8 +310,10 @@ class WeatheringSolver(Solver):
 
     # ---------------------------------------------------------------- first pass
     def emit(self) -> Gammatons:
-        parts = [emit(s, self.rng, self.centre, self.radius, self._splat_index[s.splat])
-                 for s in self.params.sources]
+        parts = [
+            emit(s, self.rng, self.centre, self.radius, self._splat_index[s.splat])
+            for s in self.params.sources
+        ]
         g = Gammatons.concat(parts)
         self.ledger.emitted += g.s.sum(0)
         self.ledger.carried += g.s.sum(0)
@@ -318,7 +354,7 @@ class WeatheringSolver(Solver):
                 break
             if count < COMPACT_BELOW * len(wf):
                 wf = self._retire(wf, going, stats)
-        wf = self._retire(wf, wf.live(), stats)      # out of steps: flowing ones settle, others escape
+        wf = self._retire(wf, wf.live(), stats)  # out of steps: flowing ones settle, others escape
         g = wf.numpy()
         on_surface = g.state == FLOW
         settled = g.take(on_surface)
@@ -364,7 +400,8 @@ class WeatheringSolver(Solver):
         stats.seconds_deposit += time.perf_counter() - t0
 
     def _deposit(self, g: Gammatons, give: np.ndarray, take: np.ndarray) -> np.ndarray:
-        """Deposit ``give`` (k, C) [kg] and pick up fractions ``take`` (k, C) at the contacts of ``g``.
+        """Deposit ``give`` (k, C) [kg] and pick up fractions ``take`` (k, C) at the contacts of
+        ``g``.
 
         Books the ledger, refreshes the reflectance texture where the atlas changed, and
         returns the picked-up amounts (k, C) [kg].
@@ -383,7 +420,8 @@ class WeatheringSolver(Solver):
         return picked
 
     def _reflectance(self, texels: np.ndarray | None = None) -> np.ndarray:
-        """(k, 3) Delta = clip(Delta_0 + sum_c gain_c m_c, 0, 1) at ``texels`` (default: all) [1]."""
+        """(k, 3) Delta = clip(Delta_0 + sum_c gain_c m_c, 0, 1)
+        at ``texels`` (default: all) [1]."""
         texels = slice(None) if texels is None else texels
         delta = self.reflectance[texels]
         if self.params.delta_gain.any():
@@ -420,6 +458,7 @@ class WeatheringSolver(Solver):
 
 # ============================================================================================
 # whole runs: the schedule of `decaysim weather` and the validation
+
 
 def run_schedule(solver: WeatheringSolver, passes: int, dt: float) -> list[PassStats]:
     """``passes`` rounds of (tracing pass, ageing rules over ``dt`` [s]) (F17 4.2: two passes)."""
