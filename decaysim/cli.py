@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -329,6 +330,17 @@ def _add_body_source(parser: argparse.ArgumentParser, with_user_meshes: bool) ->
         )
 
 
+def hours(text: str) -> float:
+    """A simulated time [h] from the command line: a finite number >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of hours") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: allowed: a finite time >= 0 [h]")
+    return value
+
+
 def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="decaysim", description=__doc__)
     parser.add_argument("--version", action="version", version=f"decaysim {__version__}")
@@ -349,7 +361,7 @@ def make_parser() -> argparse.ArgumentParser:
     run.add_argument("scene", help="scenario file, e.g. scenes/arm_supine.toml")
     run.add_argument("--out", required=True, help="output folder")
     run.add_argument("--resume", action="store_true", help="continue from the folder's checkpoint")
-    run.add_argument("--until", type=float, help="stop at this simulated time [h]")
+    run.add_argument("--until", type=hours, help="stop at this simulated time [h]")
     run.set_defaults(func=cmd_run)
 
     from decaysim.io.export import EXPORT_FORMATS
@@ -417,7 +429,7 @@ def make_parser() -> argparse.ArgumentParser:
         help="KEY=V1,V2,... with a dotted key path, e.g. phase.0.params.transport_rate=1e-5,2e-5",
     )
     sweep.add_argument("--out", required=True, help="output folder (one run folder per variant)")
-    sweep.add_argument("--until", type=float, help="stop each run at this simulated time [h]")
+    sweep.add_argument("--until", type=hours, help="stop each run at this simulated time [h]")
     sweep.add_argument("--scheduler", help="dask scheduler address (default: a local cluster)")
     sweep.add_argument("--workers", type=int, default=2, help="local cluster worker processes")
     sweep.set_defaults(func=cmd_sweep)

@@ -13,7 +13,7 @@ from decaysim.geometry.meshing import (
     validate_layers,
     validate_surface,
 )
-from decaysim.geometry.surface import SurfaceMesh
+from decaysim.geometry.surface import SurfaceMesh, load_obj
 
 
 def tetrahedron_surface(offset=(0, 0, 0), name="tet"):
@@ -150,3 +150,31 @@ def test_tet_adjacency_is_symmetric(blob_body):
     adjacency = blob_body.node_adjacency
     assert (adjacency != adjacency.T).nnz == 0
     assert adjacency.nnz == 2 * len(blob_body.edges)
+
+
+OBJ = """v 0 0 0
+v 1 0 0
+v 0 1 0
+v 0 0 1
+vt 0 0
+vt 1 0
+vt 0 1
+"""
+
+
+@pytest.mark.parametrize("faces, message", [
+    ("f 1/1 2/2 3/9\nf 1/1 3/3 4/2\n", r"bad.obj:8: face 0 references a texture coordinate "
+                                         r"\(vt\) outside 1..3"),
+    ("f 1/1 2/2 3/3\nf 1 3 4\n", r"bad.obj:9: face without texture indices"),
+    ("f 1/1 2/2 3\n", r"bad.obj:8: .* some corners have a texture index"),
+])
+def test_obj_texture_indices_are_checked(tmp_path, faces, message):
+    path = tmp_path / "bad.obj"
+    path.write_text(OBJ + faces)
+    with pytest.raises(ValueError, match=message):
+        load_obj(path)
+    path.write_text(OBJ + "f 1/1 2/2 3/3\nf 1/1 3/3 4/2\n")   # the control: valid UVs load
+    assert load_obj(path).has_uv
+    path.write_text(OBJ + "f 1 2 3\nf 1 3 4\n")               # and no UVs at all is fine
+    assert not load_obj(path).has_uv
+

@@ -63,6 +63,22 @@ BAD = {
         SHORT.replace("dt_s = 20.0", "dt_s = 20.0\n[phase.params]\nspeed = 1"),
         r"phase\[0\].params.speed: unknown parameter of LivorParams",
     ),
+    "zero orientation axis": (
+        SHORT.replace('preset = "test"', 'preset = "test"\norientation_axis = [0.0, 0.0, 0.0]'),
+        r"body.orientation_axis = \[0, 0, 0\]: has no direction",
+    ),
+    "zero turn axis": (
+        SHORT.replace("axis = [1.0, 0.0, 0.0]", "axis = [0.0, 0.0, 0.0]"),
+        r"event\[0\].axis = \[0, 0, 0\]: a turn needs a direction",
+    ),
+    "phase shorter than its step": (
+        SHORT.replace("duration_h = 1.0", "duration_h = 0.001").replace("at_h = 0.5", "at_h = 0.0"),
+        r"phase\[0\].duration_h = 0.001: not a whole number of time steps dt_s = 20.0 s",
+    ),
+    "phase not a multiple of its step": (
+        SHORT.replace("duration_h = 1.0", "duration_h = 1.001"),
+        r"phase\[0\].duration_h = 1.001: not a whole number of time steps",
+    ),
     "missing mesh file": (
         SHORT.replace('asset = "arm"', 'skin = "nowhere.obj"\nedge_length_m = 0.01'),
         r"body.skin = 'nowhere.obj': no such file",
@@ -158,7 +174,7 @@ def test_kill_and_resume_is_bitwise_identical(tmp_path, arm_body):
     assert a.keys() == b.keys()
     for key in a:
         assert np.array_equal(a[key], b[key]), key
-    assert step <= 180
+    assert 0 < step < 180      # the kill came before the end: the resume path ran
 
 
 def test_corrupted_and_foreign_checkpoints_are_refused(tmp_path, blob_body):
@@ -179,3 +195,97 @@ def test_existing_run_needs_resume(tmp_path):
     run_scenario(Scenario.load(scene), tmp_path / "out", show_progress=False)
     with pytest.raises(ConfigError, match="holds a run already"):
         run_scenario(Scenario.load(scene), tmp_path / "out", show_progress=False)
+
+
+def short_scene(tmp_path):
+    return write(
+        tmp_path,
+        SHORT.replace("duration_h = 1.0", "duration_h = 0.2").replace("at_h = 0.5", "at_h = 0.1"),
+    )
+
+
+def test_a_second_writer_is_refused(tmp_path):
+    from decaysim.io.run_folder import RunFolder, RunFolderBusy
+
+    scene = short_scene(tmp_path)
+    with RunFolder(tmp_path / "out").writing():      # another run holds the folder
+        with pytest.raises(RunFolderBusy, match=r"another decaysim run \(pid \d+\) is writing"):
+            run_scenario(Scenario.load(scene), tmp_path / "out", show_progress=False)
+        done = subprocess.run(
+            [sys.executable, "-m", "decaysim.cli", "run", str(scene), "--out", tmp_path / "out"],
+            capture_output=True, text=True,
+        )
+        assert done.returncode == 2 and "is writing into this folder" in done.stderr
+        assert "Traceback" not in done.stderr
+    assert not (tmp_path / "out" / "checkpoint.npz").exists()
+    run_scenario(Scenario.load(scene), tmp_path / "out", show_progress=False)   # free again
+
+
+def test_resume_uses_the_runs_own_body_and_clears_temporaries(tmp_path, monkeypatch):
+    """Resume continues on body.npz (no new tet mesh: fTetWild differs run to run, and the mesh
+    cache may be gone) and removes the temporaries of a killed write."""
+    scene = short_scene(tmp_path)
+    reference = run_scenario(Scenario.load(scene), tmp_path / "reference", show_progress=False)
+    out = tmp_path / "out"
+    run_scenario(Scenario.load(scene), out, until_h=0.1, show_progress=False)
+    stale = out / "step_000036.plyk2j3h4.tmp"
+    stale.write_bytes(b"half a file")
+
+    def no_meshing(self):
+        raise AssertionError("resume built a new body")
+
+    monkeypatch.setattr(Scenario, "build_body", no_meshing)
+    resumed = run_scenario(Scenario.load(scene), out, resume=True, show_progress=False)
+    assert not stale.exists() and not list(out.glob("*.tmp"))
+    assert resumed["completed_steps"] == reference["completed_steps"] == 36
+    assert [o for o in resumed["outputs"] if o["step"] == 36] == reference["outputs"]
+    a, b = final_state(tmp_path / "reference"), final_state(out)
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_a_kill_between_manifest_and_checkpoint_loses_no_outputs(tmp_path, monkeypatch):
+    """The manifest is written before the checkpoint: a crash between the two leaves an older
+    checkpoint, and the resumed run lists every output step, as an uninterrupted run does."""
+    from decaysim.io.run_folder import RunFolder
+
+    scene = short_scene(tmp_path)
+    reference = run_scenario(Scenario.load(scene), tmp_path / "reference", show_progress=False)
+    save = RunFolder.save_checkpoint
+    calls = []
+
+    def crash_on_the_second(self, state, step, scenario_hash):
+        calls.append(step)
+        if len(calls) == 2:
+            raise KeyboardInterrupt   # killed right after the manifest of this step
+        save(self, state, step, scenario_hash)
+
+    monkeypatch.setattr(RunFolder, "save_checkpoint", crash_on_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        run_scenario(Scenario.load(scene), tmp_path / "out", show_progress=False)
+    monkeypatch.setattr(RunFolder, "save_checkpoint", save)
+    resumed = run_scenario(Scenario.load(scene), tmp_path / "out", resume=True, show_progress=False)
+    assert [o["step"] for o in resumed["outputs"]] == [o["step"] for o in reference["outputs"]]
+    assert resumed["outputs"] == reference["outputs"]
+
+
+@pytest.mark.parametrize("until", ["-1", "nan", "inf", "soon"])
+def test_until_must_be_a_time(tmp_path, until):
+    scene = short_scene(tmp_path)
+    done = subprocess.run(
+        [sys.executable, "-m", "decaysim.cli", "run", str(scene), "--out", str(tmp_path / "out"),
+         "--until", until],
+        capture_output=True, text=True,
+    )
+    assert done.returncode == 2 and "--until" in done.stderr and "Traceback" not in done.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_large_textures_are_announced(tmp_path, capsys):
+    from decaysim.pipeline.scenario import _warn_texture_size
+
+    scenario = Scenario.load(short_scene(tmp_path))
+    _warn_texture_size(scenario, 8192)
+    assert "8192 writes about 1611 MB" in capsys.readouterr().err
+    _warn_texture_size(scenario, 256)                 # the control: a normal size says nothing
+    assert capsys.readouterr().err == ""
+

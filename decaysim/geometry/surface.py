@@ -109,7 +109,7 @@ def load_obj(path: str | os.PathLike, name: str | None = None) -> SurfaceMesh:
     for malformed input.
     """
     path = os.fspath(path)
-    vertices, uvs, faces, uv_faces = [], [], [], []
+    vertices, uvs, faces, uv_faces, textured = [], [], [], [], []
     with open(path, encoding="utf-8", errors="replace") as fh:
         for lineno, line in enumerate(fh, 1):
             parts = line.split()
@@ -127,11 +127,15 @@ def load_obj(path: str | os.PathLike, name: str | None = None) -> SurfaceMesh:
                         raise ValueError("a face needs at least 3 corners")
                     vi = [int(c[0]) for c in corners]
                     ti = [int(c[1]) if len(c) > 1 and c[1] else 0 for c in corners]
+                    has_vt = [t != 0 for t in ti]
+                    if any(has_vt) and not all(has_vt):
+                        raise ValueError("some corners have a texture index (vt) and some not")
                     vi = [i - 1 if i > 0 else len(vertices) + i for i in vi]
                     ti = [i - 1 if i > 0 else len(uvs) + i for i in ti]
                     for k in range(1, len(vi) - 1):
                         faces.append([vi[0], vi[k], vi[k + 1]])
                         uv_faces.append([ti[0], ti[k], ti[k + 1]])
+                        textured.append((all(has_vt), lineno))
             except (ValueError, IndexError) as exc:
                 raise ValueError(f"{path}:{lineno}: cannot parse {line.strip()!r}: {exc}") from None
     if not faces:
@@ -140,11 +144,17 @@ def load_obj(path: str | os.PathLike, name: str | None = None) -> SurfaceMesh:
     if faces.max() >= len(vertices) or faces.min() < 0:
         bad = int(np.flatnonzero((faces >= len(vertices)).any(1) | (faces < 0).any(1))[0])
         raise ValueError(f"{path}: face {bad} references vertex outside 1..{len(vertices)}")
-    has_uv = bool(uvs) and all(len(u) == 3 for u in uv_faces)
+    with_uv = np.array([t for t, _ in textured])
+    if with_uv.any() and not with_uv.all():
+        first = textured[int(np.argmin(with_uv))][1]
+        raise ValueError(f"{path}:{first}: face without texture indices (vt) in a mesh whose "
+                         "other faces have them; give every face UVs or none")
+    has_uv = bool(with_uv.all())
     uv_faces = np.asarray(uv_faces, dtype=np.int64) if has_uv else None
     if has_uv and (uv_faces.min() < 0 or uv_faces.max() >= len(uvs)):
-        has_uv = False
-        uv_faces = None
+        bad = int(np.flatnonzero((uv_faces >= len(uvs)).any(1) | (uv_faces < 0).any(1))[0])
+        raise ValueError(f"{path}:{textured[bad][1]}: face {bad} references a texture "
+                         f"coordinate (vt) outside 1..{len(uvs)}")
     return SurfaceMesh(
         np.asarray(vertices),
         faces,

@@ -12,11 +12,17 @@ partial) holds:
   arrays), ``.exr`` (UV textures, skins with UVs) and ``_atlas.exr`` (atlas material channels,
   states that carry them);
 * ``renders/``: rendered frames ``step_NNNNNN.exr`` / ``.png`` and, from distributed renders,
-  ``manifest.json``.
+  ``manifest.json``;
+* ``run.lock``: held (``flock``) by the process that writes the run, so a second writer refuses.
+
+Writes are atomic (a temporary ``*.tmp`` beside the file, then a rename); temporaries that a
+killed process left behind are removed when the run is resumed (:meth:`RunFolder.writing`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 from dataclasses import dataclass
@@ -41,8 +47,13 @@ BODY = "body.npz"
 MANIFEST = "manifest.json"
 CHECKPOINT = "checkpoint.npz"
 RENDERS = "renders"
+LOCK = "run.lock"
 # Textures size [texels] for rendering a run that has no field textures.
 DEFAULT_TEXTURE_SIZE = 256
+
+
+class RunFolderBusy(ValueError):
+    """Another process holds the run folder's write lock."""
 
 
 def step_name(step: int) -> str:
@@ -187,6 +198,35 @@ class RunFolder:
                 f"{self.path}: {problem}; the run has {len(have)} output steps: {_summarise(have)}"
             )
         return [by_step[s] for s in chosen]
+
+    # -------------------------------------------------------------------------- writing
+    @contextlib.contextmanager
+    def writing(self):
+        """Hold the folder's write lock for a run (creates the folder) and clear what a killed
+        writer left behind (``*.tmp``); :class:`RunFolderBusy` when another process writes
+        the run."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        with open(self.path / LOCK, "a+") as lock:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                lock.seek(0)
+                owner = lock.read().strip() or "another process"
+                raise RunFolderBusy(
+                    f"{self.path}: another decaysim run (pid {owner}) is writing into this "
+                    "folder; wait for it or choose another output folder"
+                ) from None
+            lock.seek(0)
+            lock.truncate()
+            lock.write(str(os.getpid()))
+            lock.flush()
+            for folder in (self.path, self.renders_path):
+                for stale in folder.glob("*.tmp") if folder.is_dir() else ():
+                    stale.unlink()
+            try:
+                yield self
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
 
     # -------------------------------------------------------------------------- body, checkpoint
     @cached_property

@@ -12,6 +12,7 @@ import hashlib
 import importlib
 import json
 import platform
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +32,9 @@ from decaysim.core.config import (
 )
 from decaysim.core.units import HOUR
 from decaysim.pipeline.timeline import Event, Phase, Timeline
+
+LARGE_OUTPUT_BYTES = 256e6
+"""Textures of one output step above this size [bytes] get a warning before the run starts."""
 
 VECTOR = dict(kind=list, length=3)
 
@@ -134,8 +138,23 @@ class Scenario:
             raise ConfigError(f"{path}: body.bones needs body.skin")
         if body["skin"] and body["edge_length_m"] <= 0:
             raise ConfigError(f"{path}: body.edge_length_m: required (> 0 [m]) with body.skin")
+        if not any(body["orientation_axis"]):
+            raise ConfigError(f"{path}: body.orientation_axis = [0, 0, 0]: has no direction; "
+                              "allowed: any non-zero vector")
+        for i, phase in enumerate(config["phase"]):
+            duration, dt = phase["duration_h"] * HOUR, phase["dt_s"]
+            steps = round(duration / dt)
+            if steps < 1 or abs(steps * dt - duration) > 1e-9 * duration:
+                raise ConfigError(
+                    f"{path}: phase[{i}].duration_h = {phase['duration_h']}: not a whole number "
+                    f"of time steps dt_s = {dt} s; allowed: multiples of {dt / HOUR:g} h, e.g. "
+                    f"{max(steps, 1) * dt / HOUR:g} h"
+                )
         total_h = sum(p["duration_h"] for p in config["phase"])
         for i, event in enumerate(config["event"]):
+            if event["action"] == "turn" and not any(event["axis"]):
+                raise ConfigError(f"{path}: event[{i}].axis = [0, 0, 0]: a turn needs a "
+                                  "direction; allowed: any non-zero vector")
             if event["at_h"] > total_h:
                 raise ConfigError(
                     f"{path}: event[{i}].at_h = {event['at_h']}: after the last "
@@ -261,10 +280,11 @@ def run_scenario(
     show_progress: bool = True,
 ) -> dict:
     """Run (or resume) ``scenario`` into the run folder ``out``
-    (:class:`~decaysim.io.run_folder.RunFolder`); returns the manifest."""
-    from tqdm import tqdm
+    (:class:`~decaysim.io.run_folder.RunFolder`); returns the manifest.
 
-    from decaysim.core.body import BodyState
+    The folder is locked while the run writes; ``resume=True`` continues from the checkpoint on
+    the run's own ``body.npz``, bitwise as if uninterrupted.
+    """
     from decaysim.io.run_folder import RunFolder
 
     out = Path(out)
@@ -274,12 +294,39 @@ def run_scenario(
             f"{out}: holds a run already ({run.checkpoint_path.name}); pass --resume "
             "to continue it or choose another output folder"
         )
-    body = scenario.build_body()
+    resolution = scenario.config["output"]["texture_resolution"]
+    _warn_texture_size(scenario, resolution)
+    with run.writing():
+        return _run(scenario, run, resume=resume, until_h=until_h, show_progress=show_progress)
+
+
+def _warn_texture_size(scenario: Scenario, resolution: int) -> None:
+    """A warning on stderr when an output step's textures exceed :data:`LARGE_OUTPUT_BYTES`."""
+    channels = 4 if any(p["process"] == "weathering" for p in scenario.config["phase"]) else 6
+    size = resolution * resolution * 4 * channels
+    if size > LARGE_OUTPUT_BYTES:
+        print(
+            f"decaysim: warning: {scenario.path}: output.texture_resolution = {resolution} "
+            f"writes about {size / 1e6:.0f} MB of uncompressed textures per output step",
+            file=sys.stderr,
+        )
+
+
+def _run(scenario: Scenario, run, *, resume: bool, until_h, show_progress: bool) -> dict:
+    """The body of :func:`run_scenario`, under the run folder's write lock."""
+    from tqdm import tqdm
+
+    from decaysim.core.body import BodyState
+
+    resumed = resume and run.has_checkpoint
+    # A resumed run continues on its own body, not on a new tet mesh of the (cached or edited)
+    # input meshes: fTetWild does not give the same mesh twice.
+    body = run.body if resumed and run.body_path.exists() else scenario.build_body()
     timeline = scenario.build_timeline(body)
-    if not resume or not run.body_path.exists():
+    if not (resumed and run.body_path.exists()):
         run.save_body(body)
     stop = timeline.total_steps if until_h is None else timeline.steps_until(until_h * HOUR)
-    if resume and run.has_checkpoint:
+    if resumed:
         state, step = run.load_checkpoint(scenario.text_hash)
         manifest = run.manifest if run.manifest_path.exists() else {}
     else:
@@ -308,12 +355,12 @@ def run_scenario(
                 run.write_outputs(k, s, body=body, timeline=timeline, resolution=resolution)
             )
         if k % ckpt_every == 0 or k == stop:
-            run.save_checkpoint(s, k, scenario.text_hash)
+            # The manifest first: a kill between the two leaves an older checkpoint, whose
+            # resume rewrites the same outputs; never a checkpoint ahead of its manifest.
             run.write_manifest(manifest)
+            run.save_checkpoint(s, k, scenario.text_hash)
 
     started = time.perf_counter()
-    import sys
-
     with tqdm(
         total=stop,
         initial=step,
