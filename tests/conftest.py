@@ -1,15 +1,32 @@
-"""Shared fixtures: bodies are built once per session (tet meshes cached by input hash)."""
+"""Shared fixtures: bodies are built once per session from fixed tet meshes.
 
+fTetWild gives a different mesh on every run, so the tet meshes of the bodies the tests build
+are stored in ``tests/data/tetmesh`` (named by the input hash of
+:func:`decaysim.geometry.meshing.tetrahedralize_layers`): every session, and every subprocess
+it starts, meshes from a fresh cache folder seeded with them, so each test sees the same mesh
+in CI and locally and no test depends on a local cache. ``scripts/freeze_test_meshes.py``
+adds to the store.
+"""
+
+import atexit
 import os
+import shutil
 import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+FIXED_MESHES = Path(__file__).resolve().parent / "data" / "tetmesh"
+
 os.environ.setdefault("DECAYSIM_VARIANT", "llvm_ad_rgb")
-os.environ.setdefault(
-    "DECAYSIM_CACHE_DIR", os.path.join(tempfile.gettempdir(), "decaysim-test-cache")
-)
+# DECAYSIM_TEST_CACHE names the folder instead (to collect new meshes for the store).
+_CACHE = os.environ.get("DECAYSIM_TEST_CACHE")
+if not _CACHE:
+    _CACHE = tempfile.mkdtemp(prefix="decaysim-test-cache-")
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+shutil.copytree(FIXED_MESHES, Path(_CACHE) / "tetmesh", dirs_exist_ok=True)
+os.environ["DECAYSIM_CACHE_DIR"] = _CACHE
 
 
 # A short scenario: the arm at the test preset, livor 1 h with a turn at 0.5 h; outputs at

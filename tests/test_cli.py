@@ -97,3 +97,12 @@ def test_console_script_runs():
         check=True,
     )
     assert result.stdout.startswith("decaysim ")
+
+
+def test_skin_spectra_without_reference_data_says_where_to_point(monkeypatch, capsys):
+    """The measured spectra are not package data: without a CSV or $DECAYSIM_SHARED_DATA the
+    command names both (no path next to the source tree is guessed)."""
+    monkeypatch.delenv("DECAYSIM_SHARED_DATA", raising=False)
+    assert main(["validate", "skin-spectra", "--json"]) == 2
+    err = capsys.readouterr().err
+    assert "DECAYSIM_SHARED_DATA is not set" in err and "CSV" in err

@@ -2,8 +2,9 @@
 
 import numpy as np
 
-from decaysim.analysis.colorchecker import linear_srgb_to_lab, reference_lab, validate_colorchecker
+from decaysim.analysis.colorchecker import reference_lab, validate_colorchecker
 from decaysim.core.backend import mitsuba
+from decaysim.optics.colour import linear_srgb_to_lab
 
 
 def test_colorchecker_within_targets_and_variant_restored():

@@ -162,19 +162,46 @@ vt 0 1
 """
 
 
-@pytest.mark.parametrize("faces, message", [
-    ("f 1/1 2/2 3/9\nf 1/1 3/3 4/2\n", r"bad.obj:8: face 0 references a texture coordinate "
-                                         r"\(vt\) outside 1..3"),
-    ("f 1/1 2/2 3/3\nf 1 3 4\n", r"bad.obj:9: face without texture indices"),
-    ("f 1/1 2/2 3\n", r"bad.obj:8: .* some corners have a texture index"),
-])
+@pytest.mark.parametrize(
+    "faces, message",
+    [
+        (
+            "f 1/1 2/2 3/9\nf 1/1 3/3 4/2\n",
+            r"bad.obj:8: face 0 references a texture coordinate "
+            r"\(vt\) outside 1..3",
+        ),
+        ("f 1/1 2/2 3/3\nf 1 3 4\n", r"bad.obj:9: face without texture indices"),
+        ("f 1/1 2/2 3\n", r"bad.obj:8: .* some corners have a texture index"),
+    ],
+)
 def test_obj_texture_indices_are_checked(tmp_path, faces, message):
     path = tmp_path / "bad.obj"
     path.write_text(OBJ + faces)
     with pytest.raises(ValueError, match=message):
         load_obj(path)
-    path.write_text(OBJ + "f 1/1 2/2 3/3\nf 1/1 3/3 4/2\n")   # the control: valid UVs load
+    path.write_text(OBJ + "f 1/1 2/2 3/3\nf 1/1 3/3 4/2\n")  # the control: valid UVs load
     assert load_obj(path).has_uv
-    path.write_text(OBJ + "f 1 2 3\nf 1 3 4\n")               # and no UVs at all is fine
+    path.write_text(OBJ + "f 1 2 3\nf 1 3 4\n")  # and no UVs at all is fine
     assert not load_obj(path).has_uv
 
+
+def test_the_test_bodies_mesh_from_the_fixed_store(arm_asset):
+    """Every session meshes the test bodies from tests/data/tetmesh (conftest), so no test
+    sees a new fTetWild mesh; when the inputs change, rebuild the store with
+    scripts/freeze_test_meshes.py."""
+    from conftest import FIXED_MESHES
+
+    from decaysim.geometry.meshing import MeshingParams, _input_hash
+
+    blob = _input_hash(
+        ellipsoid((0.05, 0.05, 0.15), name="blob_skin"),
+        [ellipsoid((0.015, 0.015, 0.08), resolution=24, name="blob_bone")],
+        MeshingParams(0.012, 0.0005),
+    )
+    arm = _input_hash(
+        arm_asset.skin,
+        arm_asset.bones,
+        MeshingParams(arm_asset.tet_edge_length, arm_asset.tet_envelope),
+    )
+    stored = {p.stem for p in FIXED_MESHES.glob("*.npz")}
+    assert {blob, arm} <= stored, "the test meshes changed: run scripts/freeze_test_meshes.py"

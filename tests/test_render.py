@@ -72,8 +72,8 @@ def test_mitsuba_texture_lookup_matches_texture_operator(arm_body):
 
 def test_frames_agree_between_rgb_and_spectral_variants(arm_body):
     """The same simulated textures render to the same skin colour in both variants."""
-    from decaysim.analysis.compare import delta_e00, rgb_to_lab
     from decaysim.optics.appearance.skin import SkinAppearance
+    from decaysim.optics.colour import delta_e00, linear_srgb_to_lab
     from decaysim.render.scene import Frame, FrameRenderer
 
     appearance = SkinAppearance()
@@ -97,7 +97,7 @@ def test_frames_agree_between_rgb_and_spectral_variants(arm_body):
     finally:
         mitsuba("llvm_ad_rgb")
     assert hit.sum() > 200
-    assert float(delta_e00(rgb_to_lab(means[0]), rgb_to_lab(means[1]))) <= 2.0
+    assert float(delta_e00(linear_srgb_to_lab(means[0]), linear_srgb_to_lab(means[1]))) <= 2.0
 
 
 def test_state_space_basis_reconstructs_simulated_spectra():

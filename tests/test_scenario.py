@@ -174,7 +174,7 @@ def test_kill_and_resume_is_bitwise_identical(tmp_path, arm_body):
     assert a.keys() == b.keys()
     for key in a:
         assert np.array_equal(a[key], b[key]), key
-    assert 0 < step < 180      # the kill came before the end: the resume path ran
+    assert 0 < step < 180  # the kill came before the end: the resume path ran
 
 
 def test_corrupted_and_foreign_checkpoints_are_refused(tmp_path, blob_body):
@@ -208,17 +208,18 @@ def test_a_second_writer_is_refused(tmp_path):
     from decaysim.io.run_folder import RunFolder, RunFolderBusy
 
     scene = short_scene(tmp_path)
-    with RunFolder(tmp_path / "out").writing():      # another run holds the folder
+    with RunFolder(tmp_path / "out").writing():  # another run holds the folder
         with pytest.raises(RunFolderBusy, match=r"another decaysim run \(pid \d+\) is writing"):
             run_scenario(Scenario.load(scene), tmp_path / "out", show_progress=False)
         done = subprocess.run(
             [sys.executable, "-m", "decaysim.cli", "run", str(scene), "--out", tmp_path / "out"],
-            capture_output=True, text=True,
+            capture_output=True,
+            text=True,
         )
         assert done.returncode == 2 and "is writing into this folder" in done.stderr
         assert "Traceback" not in done.stderr
     assert not (tmp_path / "out" / "checkpoint.npz").exists()
-    run_scenario(Scenario.load(scene), tmp_path / "out", show_progress=False)   # free again
+    run_scenario(Scenario.load(scene), tmp_path / "out", show_progress=False)  # free again
 
 
 def test_resume_uses_the_runs_own_body_and_clears_temporaries(tmp_path, monkeypatch):
@@ -256,7 +257,7 @@ def test_a_kill_between_manifest_and_checkpoint_loses_no_outputs(tmp_path, monke
     def crash_on_the_second(self, state, step, scenario_hash):
         calls.append(step)
         if len(calls) == 2:
-            raise KeyboardInterrupt   # killed right after the manifest of this step
+            raise KeyboardInterrupt  # killed right after the manifest of this step
         save(self, state, step, scenario_hash)
 
     monkeypatch.setattr(RunFolder, "save_checkpoint", crash_on_the_second)
@@ -272,9 +273,19 @@ def test_a_kill_between_manifest_and_checkpoint_loses_no_outputs(tmp_path, monke
 def test_until_must_be_a_time(tmp_path, until):
     scene = short_scene(tmp_path)
     done = subprocess.run(
-        [sys.executable, "-m", "decaysim.cli", "run", str(scene), "--out", str(tmp_path / "out"),
-         "--until", until],
-        capture_output=True, text=True,
+        [
+            sys.executable,
+            "-m",
+            "decaysim.cli",
+            "run",
+            str(scene),
+            "--out",
+            str(tmp_path / "out"),
+            "--until",
+            until,
+        ],
+        capture_output=True,
+        text=True,
     )
     assert done.returncode == 2 and "--until" in done.stderr and "Traceback" not in done.stderr
     assert not (tmp_path / "out").exists()
@@ -286,6 +297,5 @@ def test_large_textures_are_announced(tmp_path, capsys):
     scenario = Scenario.load(short_scene(tmp_path))
     _warn_texture_size(scenario, 8192)
     assert "8192 writes about 1611 MB" in capsys.readouterr().err
-    _warn_texture_size(scenario, 256)                 # the control: a normal size says nothing
+    _warn_texture_size(scenario, 256)  # the control: a normal size says nothing
     assert capsys.readouterr().err == ""
-

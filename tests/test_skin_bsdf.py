@@ -6,9 +6,10 @@ import colour
 import numpy as np
 import pytest
 
-from decaysim.analysis.colorchecker import linear_srgb_to_lab, render_plates
+from decaysim.analysis.colorchecker import render_plates
 from decaysim.core.backend import mitsuba
 from decaysim.optics.appearance import skin as skin_appearance
+from decaysim.optics.colour import linear_srgb_to_lab
 from decaysim.optics.skin_optics import SkinState, fresnel
 from decaysim.render.scene import albedo_texture
 

@@ -75,8 +75,8 @@ def test_volumetric_render_darkens_green_with_pooled_blood(blob_body):
             blob_body,
             SkinAppearance(),
             32,
-            (16, 24),
-            16,
+            (32, 48),
+            32,
             volumetric=Volumetric(voxels=24, max_depth=96),
         )
         n = blob_body.n_nodes
@@ -89,12 +89,15 @@ def test_volumetric_render_darkens_green_with_pooled_blood(blob_body):
             image = renderer.render(Frame(textures={}, node_fields=fields), seed=5)
             assert np.isfinite(image).all()  # single spectral samples may map below 0 in sRGB
             hit = image[..., -1] > 0
-            assert hit.sum() > 60
+            assert hit.sum() > 240
             rgb = np.median(image[hit][:, :3], axis=0)  # robust to the medium's heavy tails
             assert rgb.min() > 0.0
             ratios.append(rgb[1] / rgb[0])
-        # Blood absorbs green far more than red: the pooled skin is redder (measured off-test
-        # over 4 seeds: green/red 0.68-0.99 resting, 0.36-0.42 pooled).
+        # Blood absorbs green far more than red: the pooled skin is redder. The median is taken
+        # over enough pixels and samples that the medium's heavy tails do not decide it: at
+        # 16 x 24 px and 16 spp four of six seeds missed the threshold; at 32 x 48 px and
+        # 32 spp (measured off-test, seeds 0-5) green/red is 0.83-1.11 resting and 0.46-0.59
+        # pooled, pooled/resting 0.50-0.55.
         assert ratios[1] < 0.75 * ratios[0], ratios
     finally:
         mitsuba("llvm_ad_rgb")

@@ -16,26 +16,12 @@ from __future__ import annotations
 import numpy as np
 
 from decaysim.core.backend import mitsuba
+from decaysim.optics.colour import delta_e00, linear_srgb_to_lab
 
 CHECKER = "ColorChecker N Ohta"
 GRID = (6, 4)  # patches per row, rows [1]
 PATCH_PIXELS = 16  # film pixels per patch edge [px]
 MARGIN_PIXELS = 3  # pixels left out at each patch edge when averaging [px]
-
-
-def linear_srgb_to_lab(rgb) -> np.ndarray:
-    """CIE L*a*b* [1] of linear sRGB colours [1] (..., 3), D65 reference white (Y = 1)."""
-    import colour
-
-    white = colour.CCS_ILLUMINANTS["CIE 1931 2 Degree Standard Observer"]["D65"]
-    xyz = colour.RGB_to_XYZ(
-        np.asarray(rgb, float),
-        "sRGB",
-        illuminant=white,
-        chromatic_adaptation_transform=None,
-        apply_cctf_decoding=False,
-    )
-    return colour.XYZ_to_Lab(xyz, white)
 
 
 def render_plates(
@@ -142,7 +128,7 @@ def validate_colorchecker(spp: int = 64, patch_pixels: int = PATCH_PIXELS) -> di
         if previous is not None:
             mitsuba(previous)
     names, lab_ref = reference_lab()
-    de = colour.delta_E(linear_srgb_to_lab(rgb), lab_ref, method="CIE 2000")
+    de = delta_e00(linear_srgb_to_lab(rgb), lab_ref)
     return {
         "mean_de00": float(de.mean()),
         "max_de00": float(de.max()),

@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from decaysim.optics.colour import delta_e00, linear_srgb_to_lab
+
 COLORCHECKER = "ColorChecker24 - After November 2014"
 """Reference chart of colour-science (CIE xyY under D50, adapted to D65 with CAT02)."""
 
@@ -136,21 +138,6 @@ def reference_colorchecker() -> tuple[list[str], np.ndarray]:
     return list(chart.data.keys()), rgb
 
 
-def rgb_to_lab(rgb: np.ndarray) -> np.ndarray:
-    """[linear sRGB] -> [CIE Lab D65] (Y = 1 for RGB = (1, 1, 1))."""
-    import colour
-
-    d65 = colour.CCS_ILLUMINANTS["CIE 1931 2 Degree Standard Observer"]["D65"]
-    return colour.XYZ_to_Lab(colour.RGB_to_XYZ(rgb, "sRGB"), d65)
-
-
-def delta_e00(lab_a: np.ndarray, lab_b: np.ndarray) -> np.ndarray:
-    """CIEDE2000 colour difference of two [CIE Lab D65] arrays (Sharma et al. 2005)."""
-    import colour
-
-    return colour.delta_E(lab_a, lab_b, method="CIE 2000")
-
-
 def detect_colorchecker(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, int] | None:
     """Find a ColorChecker Classic in a [linear sRGB] image (colour-checker-detection,
     segmentation).
@@ -195,7 +182,7 @@ def fit_correction(measured: np.ndarray, reference: np.ndarray, method: str):
             rgb, measured[train], reference[train], method=method, **kwargs
         )
 
-    error = delta_e00(rgb_to_lab(correct(measured)), rgb_to_lab(reference))
+    error = delta_e00(linear_srgb_to_lab(correct(measured)), linear_srgb_to_lab(reference))
     scores = {
         "training_dE00_mean": float(error[train].mean()),
         "held_out_dE00_mean": float(error[~train].mean()),
@@ -404,7 +391,9 @@ def compare_images(
                 correct, methods[method] = fit_correction(swatches, reference, method)
                 if method == correction:
                     photo = correct(photo)
-            uncorrected = delta_e00(rgb_to_lab(swatches), rgb_to_lab(reference))[HELD_OUT]
+            uncorrected = delta_e00(linear_srgb_to_lab(swatches), linear_srgb_to_lab(reference))[
+                HELD_OUT
+            ]
             report_checker = {
                 "reference": COLORCHECKER,
                 "method": correction,
@@ -415,7 +404,7 @@ def compare_images(
                 "methods": methods,
             }
 
-    lab_photo, lab_render = rgb_to_lab(photo), rgb_to_lab(render)
+    lab_photo, lab_render = linear_srgb_to_lab(photo), linear_srgb_to_lab(render)
     dE = delta_e00(lab_photo, lab_render)
     inside = labels > 0
     overall = {"n_pixels": int(inside.sum()), **_stats(dE[inside])}

@@ -22,6 +22,6 @@ def unit(v) -> np.ndarray:
 
 
 def unit_rows(v: np.ndarray) -> np.ndarray:
-    """Rows of ``v`` (k, 3) normalised [1]; zero rows stay zero."""
-    norm = np.linalg.norm(v, axis=1, keepdims=True)
+    """``v`` normalised along its last axis [1], shape (..., 3); zero vectors stay zero."""
+    norm = np.linalg.norm(v, axis=-1, keepdims=True)
     return np.divide(v, norm, out=np.zeros_like(v), where=norm > 0)

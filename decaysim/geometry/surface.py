@@ -147,14 +147,18 @@ def load_obj(path: str | os.PathLike, name: str | None = None) -> SurfaceMesh:
     with_uv = np.array([t for t, _ in textured])
     if with_uv.any() and not with_uv.all():
         first = textured[int(np.argmin(with_uv))][1]
-        raise ValueError(f"{path}:{first}: face without texture indices (vt) in a mesh whose "
-                         "other faces have them; give every face UVs or none")
+        raise ValueError(
+            f"{path}:{first}: face without texture indices (vt) in a mesh whose "
+            "other faces have them; give every face UVs or none"
+        )
     has_uv = bool(with_uv.all())
     uv_faces = np.asarray(uv_faces, dtype=np.int64) if has_uv else None
     if has_uv and (uv_faces.min() < 0 or uv_faces.max() >= len(uvs)):
         bad = int(np.flatnonzero((uv_faces >= len(uvs)).any(1) | (uv_faces < 0).any(1))[0])
-        raise ValueError(f"{path}:{textured[bad][1]}: face {bad} references a texture "
-                         f"coordinate (vt) outside 1..{len(uvs)}")
+        raise ValueError(
+            f"{path}:{textured[bad][1]}: face {bad} references a texture "
+            f"coordinate (vt) outside 1..{len(uvs)}"
+        )
     return SurfaceMesh(
         np.asarray(vertices),
         faces,

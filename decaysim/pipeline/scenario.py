@@ -139,8 +139,10 @@ class Scenario:
         if body["skin"] and body["edge_length_m"] <= 0:
             raise ConfigError(f"{path}: body.edge_length_m: required (> 0 [m]) with body.skin")
         if not any(body["orientation_axis"]):
-            raise ConfigError(f"{path}: body.orientation_axis = [0, 0, 0]: has no direction; "
-                              "allowed: any non-zero vector")
+            raise ConfigError(
+                f"{path}: body.orientation_axis = [0, 0, 0]: has no direction; "
+                "allowed: any non-zero vector"
+            )
         for i, phase in enumerate(config["phase"]):
             duration, dt = phase["duration_h"] * HOUR, phase["dt_s"]
             steps = round(duration / dt)
@@ -153,8 +155,10 @@ class Scenario:
         total_h = sum(p["duration_h"] for p in config["phase"])
         for i, event in enumerate(config["event"]):
             if event["action"] == "turn" and not any(event["axis"]):
-                raise ConfigError(f"{path}: event[{i}].axis = [0, 0, 0]: a turn needs a "
-                                  "direction; allowed: any non-zero vector")
+                raise ConfigError(
+                    f"{path}: event[{i}].axis = [0, 0, 0]: a turn needs a "
+                    "direction; allowed: any non-zero vector"
+                )
             if event["at_h"] > total_h:
                 raise ConfigError(
                     f"{path}: event[{i}].at_h = {event['at_h']}: after the last "

@@ -115,14 +115,14 @@ def skin_lab(fields: dict, regions: dict[str, np.ndarray]) -> dict[str, np.ndarr
     linear sRGB of its vertices (what a camera integrating over the region sees) converted to
     Lab by :func:`decaysim.analysis.compare.rgb_to_lab`. Returns (..., 3) Lab per region.
     """
-    from decaysim.analysis.compare import rgb_to_lab
+    from decaysim.optics.colour import linear_srgb_to_lab
 
     union = np.zeros_like(next(iter(regions.values())))
     for mask in regions.values():
         union |= mask
     rgb = appearance().albedo({k: np.asarray(v)[..., union] for k, v in fields.items()})
     local = {name: mask[union] for name, mask in regions.items()}
-    return {name: rgb_to_lab(rgb[..., m, :].mean(axis=-2)) for name, m in local.items()}
+    return {name: linear_srgb_to_lab(rgb[..., m, :].mean(axis=-2)) for name, m in local.items()}
 
 
 def hue_angle(lab) -> np.ndarray:

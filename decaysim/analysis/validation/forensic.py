@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from decaysim.analysis.compare import delta_e00
 from decaysim.analysis.validation.common import (
     JND_DE00,
     VISIBLE_DE00,
@@ -34,6 +33,7 @@ from decaysim.analysis.validation.common import (
     save_figure,
 )
 from decaysim.core.units import HOUR, MINUTE
+from decaysim.optics.colour import delta_e00
 
 VISIBLE_RANGE_S = (20 * MINUTE, 2 * HOUR)
 """Forensic onset of visible livor [s] (Madea 2016; Saukko & Knight 2016)."""

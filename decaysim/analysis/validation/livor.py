@@ -18,7 +18,6 @@ import dataclasses
 
 import numpy as np
 
-from decaysim.analysis.compare import delta_e00, rgb_to_lab
 from decaysim.analysis.validation.common import (
     JND_DE00,
     VISIBLE_DE00,
@@ -32,6 +31,7 @@ from decaysim.analysis.validation.common import (
 )
 from decaysim.core.conditions import Conditions, PressureSphere, rotation_matrix
 from decaysim.core.units import HOUR, MINUTE, unit
+from decaysim.optics.colour import delta_e00, linear_srgb_to_lab
 from decaysim.pipeline.timeline import advance
 from decaysim.solvers.livor import LivorSolver
 
@@ -318,7 +318,9 @@ def turning(exp: LivorExperiment, out_dir=None) -> list[dict]:
     early = result["early"]
     mirrored = early["after"] / abs(early["before"])
     after = result["after"]
-    lab = rgb_to_lab(appearance().albedo(exp.skin_fields([after["turned"], after["still"]])))
+    lab = linear_srgb_to_lab(
+        appearance().albedo(exp.skin_fields([after["turned"], after["still"]]))
+    )
     de_after = float(delta_e00(lab[0], lab[1]).mean())
     fig, axes = figure(size=(4.2, 3.0))
     ax = axes[0, 0]

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from decaysim.analysis.compare import delta_e00
 from decaysim.analysis.validation.common import (
     VISIBLE_DE00,
     claim,
@@ -31,6 +30,7 @@ from decaysim.analysis.validation.common import (
 from decaysim.analysis.validation.livor import LivorExperiment
 from decaysim.core.body import BodyState
 from decaysim.core.units import DAY
+from decaysim.optics.colour import delta_e00
 
 FINGERS_X = 0.375
 """Fingers: rest x beyond this [m] (past the knuckles of the arm asset)."""

@@ -50,6 +50,7 @@ import numpy as np
 
 from decaysim.core.atlas import MaterialAtlas
 from decaysim.core.conditions import Conditions
+from decaysim.core.units import unit_rows
 from decaysim.geometry.surface import SurfaceMesh
 from decaysim.solvers.base import Solver
 from decaysim.solvers.weathering.deposit import Depositor
@@ -70,19 +71,15 @@ from decaysim.solvers.weathering.params import SourceParams, WeatheringParams
 # particles
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
-
-
 def _basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors orthogonal to unit ``n`` (3,) and to each other."""
     a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    t = _unit(np.cross(n, a))
+    t = unit_rows(np.cross(n, a))
     return t, np.cross(n, t)
 
 
 def _sphere_directions(rng, n: int) -> np.ndarray:
-    return _unit(rng.normal(size=(n, 3)))
+    return unit_rows(rng.normal(size=(n, 3)))
 
 
 def emit(
@@ -107,7 +104,7 @@ def emit(
     elif src.kind == "quad":
         a, b = rng.random(n) - 0.5, rng.random(n) - 0.5
         p = src.position + a[:, None] * src.edge_u + b[:, None] * src.edge_v
-        normal = np.repeat(_unit(np.cross(src.edge_u, src.edge_v))[None], n, axis=0)
+        normal = np.repeat(unit_rows(np.cross(src.edge_u, src.edge_v))[None], n, axis=0)
     else:  # environment: parallel rain over the scene's cross-section, or inward from a sphere
         if src.velocity == "fixed":
             t, b = _basis(src.direction)
