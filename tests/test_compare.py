@@ -12,15 +12,13 @@ import json
 import numpy as np
 import pytest
 
-pytest.importorskip("colour_checker_detection")
-
-from decaysim.analysis.compare import (  # noqa: E402
+from decaysim.analysis.compare import (
     HELD_OUT,
     compare_images,
     read_linear_rgb,
     reference_colorchecker,
 )
-from decaysim.io.files import write_exr  # noqa: E402
+from decaysim.io.files import write_exr
 
 HEIGHT, WIDTH = 720, 960
 CHART_CENTRE = (480.0, 360.0)  # x, y [px]

@@ -75,13 +75,25 @@ def test_diffuse_part_has_the_analytic_albedo():
 
 
 def test_base_albedo_reproduces_the_model_at_normal_incidence():
+    """The plugin lit from straight above, integrated over the hemisphere, re-emits the
+    adding-doubling model's subsurface reflectance when its texture is the base albedo."""
     wl = np.array([450.0, 560.0, 650.0])
     a = skin_appearance.base_albedo(STATE, wl)
     assert np.all((a > 0) & (a < 1))
-    # Diffuse directional albedo a (1 - F(1)) at mu_i = 1 is the model's subsurface reflectance.
-    np.testing.assert_allclose(
-        a * (1 - fresnel(1.0, 1.0, 1.4)), skin_appearance.subsurface_albedo(STATE, wl), rtol=1e-12
-    )
+    up = (0.0, 0.0, 1.0)
+    coat = directional_albedo(load({"type": "rgb", "value": [0.0, 0.0, 0.0]}, alpha=0.5), up)[0]
+
+    def diffuse(value):
+        return (
+            directional_albedo(load({"type": "rgb", "value": [value] * 3}, alpha=0.5), up)[0] - coat
+        )
+
+    model = skin_appearance.subsurface_albedo(STATE, wl)
+    rendered = np.array([diffuse(v) for v in a])
+    np.testing.assert_allclose(rendered, model, rtol=2e-3)
+    # The control: the model's reflectance used directly as the texture is 1/(1 - F(1)) too dark.
+    plain = np.array([diffuse(v) for v in model])
+    assert np.all(np.abs(plain - model) > 5 * 2e-3 * model)
 
 
 @pytest.mark.parametrize("alpha", [0.01, 0.1, 0.3, 0.6, 1.0])

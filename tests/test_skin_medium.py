@@ -155,7 +155,10 @@ def test_thick_slab_matches_adding_doubling(spectral_mi):
         ).r_collimated.mean()
         print(f"{band:.0f} nm: medium {mean:.4f} +- {3 * se:.4f} (3 sigma), model {model:.4f}")
         assert 3 * se < 0.012, (band, se)
-        assert abs(mean - model) <= 0.02, (band, mean, model, se)
+        # Within the noise or 10 % of the diffuse reflectance, whichever is larger (measured:
+        # 450/550/620 nm differ by 0.0003/0.0002/0.0038 at 3 sigma 0.0044/0.0047/0.0079); a
+        # medium that returns 10 % too much or too little light at 450 nm fails.
+        assert abs(mean - model) <= max(3 * se, 0.1 * model), (band, mean, model, se)
 
 
 def test_rgb_slab_with_spectral_mis_matches_adding_doubling(spectral_mi):

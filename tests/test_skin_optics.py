@@ -89,7 +89,9 @@ def test_single_layers_match_iadpython():
         mine = layered_rt([Layer(mu_a, mu_s, g, d)], n_tissue=n, n_above=1.0, n_below=1.0)
         err = np.abs(np.array(mine) - np.array(ref))
         worst = max(worst, err.max())
-        assert err.max() <= 0.01, (i, err.max(axis=1))
+        # Two adding-doubling codes with the same quadrature agree to rounding (measured
+        # worst 2e-6 over these 24 x 31 cases): 1e-4 leaves room for platform differences.
+        assert err.max() <= 1e-4, (i, err.max(axis=1))
     print(f"max |AD - iadpython| over 24 sets x {WL.size} wavelengths: {worst:.2e}")
 
 
@@ -317,6 +319,11 @@ def test_fit_recovers_synthetic_parameters(tmp_path):
     result = skin_fit.fit_file(csv)
     assert list(result["subjects"]) == ["a"]
     assert result["rms_max"] < 1e-4
+    # From its start values (skin_fit.FREE) the fit finds the parameters that made the spectrum.
+    found = np.array([result["subjects"]["a"][name] for name in skin_fit.FREE])
+    starts = np.array([start for start, _, _ in skin_fit.FREE.values()])
+    assert np.all(np.abs(starts - truth) > 0.1 * truth)     # the control: it had to move
+    np.testing.assert_allclose(found, truth, rtol=1e-3)
 
 
 def test_fit_reaches_one_percent_on_nist_subjects(tmp_path):
