@@ -193,7 +193,22 @@ def cmd_run(args) -> int:
     from decaysim.pipeline.scenario import Scenario, run_scenario
 
     scenario = Scenario.load(args.scene)
-    manifest = run_scenario(scenario, args.out, resume=args.resume, until_h=args.until)
+    try:
+        manifest = run_scenario(scenario, args.out, resume=args.resume, until_h=args.until)
+    except KeyboardInterrupt:
+        from decaysim.io.run_folder import RunFolder
+
+        run = RunFolder(args.out)
+        where = "no checkpoint yet: it starts again"
+        if run.has_checkpoint:
+            _, step = run.load_checkpoint(scenario.text_hash)
+            where = f"it continues from the checkpoint at step {step}"
+        print(
+            f"decaysim: interrupted; resume with `decaysim run {args.scene} --out {args.out} "
+            f"--resume` ({where})",
+            file=sys.stderr,
+        )
+        return 130
     _log(
         f"{manifest['completed_steps']} of {manifest['total_steps']} steps done; "
         f"outputs in {args.out}"

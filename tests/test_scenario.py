@@ -299,3 +299,28 @@ def test_large_textures_are_announced(tmp_path, capsys):
     assert "8192 writes about 1611 MB" in capsys.readouterr().err
     _warn_texture_size(scenario, 256)  # the control: a normal size says nothing
     assert capsys.readouterr().err == ""
+
+
+def test_ctrl_c_says_how_to_resume(tmp_path):
+    scene = write(tmp_path, SHORT)
+    out = tmp_path / "out"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "decaysim.cli", "run", str(scene), "--out", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 120
+    while (
+        not (out / "checkpoint.npz").exists() and time.time() < deadline and process.poll() is None
+    ):
+        time.sleep(0.01)
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 130, err[-2000:]
+    assert "interrupted; resume with `decaysim run" in err and "--resume`" in err
+    assert "Traceback" not in err
+    step = int(err.split("checkpoint at step ")[1].split(")")[0])
+    assert 0 < step < 180
+    resumed = run_scenario(Scenario.load(scene), out, resume=True, show_progress=False)
+    assert resumed["completed_steps"] == 180
