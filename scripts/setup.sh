@@ -8,7 +8,11 @@ cd "$(dirname "$0")/.."
 extra="${1:-}"
 
 need_apt=()
-ls /usr/lib/*/libLLVM-19.so* /usr/lib/llvm-19/lib/libLLVM*.so* >/dev/null 2>&1 || need_apt+=(libllvm19)
+have_llvm=""
+for lib in /usr/lib/*/libLLVM-19.so* /usr/lib/llvm-19/lib/libLLVM*.so*; do
+  [ -e "$lib" ] && have_llvm=1
+done
+[ -n "$have_llvm" ] || need_apt+=(libllvm19)
 ldconfig -p 2>/dev/null | grep -q libatomic.so.1 || need_apt+=(libatomic1)
 # OpenCV (ColorChecker detection in `decaysim compare`) links libGL and GLib.
 ldconfig -p 2>/dev/null | grep -q libGL.so.1 || need_apt+=(libgl1)
