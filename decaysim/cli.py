@@ -524,6 +524,13 @@ def main(argv: list[str] | None = None) -> int:
     ) as exc:  # ConfigError, MeshValidationError too
         print(f"decaysim: error: {exc}", file=sys.stderr)
         return 2
+    except RuntimeError as exc:
+        from decaysim.pipeline.timeline import NonFiniteError
+
+        if not isinstance(exc, NonFiniteError):
+            raise
+        print(f"decaysim: error: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

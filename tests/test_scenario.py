@@ -324,3 +324,16 @@ def test_ctrl_c_says_how_to_resume(tmp_path):
     assert 0 < step < 180
     resumed = run_scenario(Scenario.load(scene), out, resume=True, show_progress=False)
     assert resumed["completed_steps"] == 180
+
+
+def test_an_output_folder_that_cannot_be_written_is_refused_before_work(tmp_path):
+    scene = short_scene(tmp_path)
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    done = subprocess.run(
+        [sys.executable, "-m", "decaysim.cli", "run", str(scene), "--out", blocker / "out"],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 2 and "cannot write the run folder here" in done.stderr
+    assert "Traceback" not in done.stderr

@@ -185,3 +185,19 @@ def test_a_second_livor_phase_keeps_the_blood_of_the_first(tmp_path):
         for name in ("node_haemoglobin", "node_fixed_haemoglobin", "node_oxygen_pressure"):
             assert np.array_equal(one[name], two[name]), name
         assert not np.array_equal(half["node_haemoglobin"], two["node_haemoglobin"])
+
+
+def test_a_step_that_leaves_nan_stops_the_run_naming_solver_and_field(arm_body):
+    from decaysim.core.conditions import Conditions
+    from decaysim.pipeline.timeline import NonFiniteError, Phase, Timeline
+
+    def timeline():
+        return Timeline([Phase("livor", [LivorSolver(arm_body)], 120.0, 20.0)], [], Conditions())
+
+    state = BodyState.at_rest(arm_body)
+    assert timeline().run(state) == 6  # the control: a clean state runs to the end
+    state = BodyState.at_rest(arm_body)
+    LivorSolver(arm_body).initialise(state)
+    state.node_haemoglobin[7] = np.nan
+    with pytest.raises(NonFiniteError, match=r"LivorSolver step 1: node_haemoglobin\[\d+\] = nan"):
+        timeline().run(state)

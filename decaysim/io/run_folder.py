@@ -204,9 +204,16 @@ class RunFolder:
     def writing(self):
         """Hold the folder's write lock for a run (creates the folder) and clear what a killed
         writer left behind (``*.tmp``); :class:`RunFolderBusy` when another process writes
-        the run."""
-        self.path.mkdir(parents=True, exist_ok=True)
-        with open(self.path / LOCK, "a+") as lock:
+        the run; ValueError when the folder cannot be created or written."""
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+            lock_file = open(self.path / LOCK, "a+")  # closed by the with block below
+        except OSError as exc:
+            raise ValueError(
+                f"{self.path}: cannot write the run folder here ({exc.strerror}); choose "
+                "another --out"
+            ) from None
+        with lock_file as lock:
             try:
                 fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:

@@ -18,6 +18,30 @@ from decaysim.core.conditions import Conditions, PressureSphere, SupportPlane, r
 from decaysim.solvers.base import Solver
 
 
+class NonFiniteError(RuntimeError):
+    """A solver step produced NaN or infinite values."""
+
+
+def check_finite(solver: Solver, state, step: int) -> None:
+    """:class:`NonFiniteError` naming the solver, field, step and first bad index when a field in
+    ``solver.writes`` holds a NaN or an infinity after global step ``step``."""
+    for name in solver.writes:
+        value = getattr(state, name)
+        arrays = value.items() if isinstance(value, dict) else [(None, value)]
+        for channel, array in arrays:
+            if array is None:
+                continue
+            bad = ~np.isfinite(array)
+            if bad.any():
+                where = f"{name}[{channel!r}]" if channel is not None else name
+                index = tuple(int(i) for i in np.argwhere(bad)[0])
+                raise NonFiniteError(
+                    f"{type(solver).__name__} step {step + 1}: {where}{list(index)} = "
+                    f"{float(array[index])} ({int(bad.sum())} non-finite values); the run stops "
+                    "before writing it (check the parameters and conditions)"
+                )
+
+
 @dataclass(frozen=True)
 class Event:
     """A change of handling at ``time`` [s]: ``turn`` (axis, angle_deg: world frame, about the
@@ -142,7 +166,8 @@ class Timeline:
         Each process is initialised at the first step of its phase (``initialise`` fills only
         missing fields, so earlier phases' fields carry over) and receives the conditions of
         the current time before each step. ``on_step(step, state)`` is called after every
-        completed global step. Returns the step reached.
+        completed global step. Returns the step reached; :class:`NonFiniteError` when a step
+        leaves a NaN or infinity in a field it writes (nothing of that step is output).
         """
         stop = self.total_steps if stop_step is None else min(stop_step, self.total_steps)
         step = start_step
@@ -156,6 +181,7 @@ class Timeline:
             for process in phase.processes:
                 process.set_conditions(conditions)
                 process.step(state, phase.dt)
+                check_finite(process, state, step)
             step += 1
             state.time = self.step_time(step)
             if progress is not None:
