@@ -192,7 +192,7 @@ def cmd_sweep(args) -> int:
 def cmd_run(args) -> int:
     from decaysim.pipeline.scenario import Scenario, run_scenario
 
-    scenario = Scenario.load(args.scene)
+    scenario = Scenario.load(args.scene, allow_outside=args.allow_outside)
     try:
         manifest = run_scenario(scenario, args.out, resume=args.resume, until_h=args.until)
     except KeyboardInterrupt:
@@ -376,6 +376,11 @@ def make_parser() -> argparse.ArgumentParser:
     run.add_argument("scene", help="scenario file, e.g. scenes/arm_supine.toml")
     run.add_argument("--out", required=True, help="output folder")
     run.add_argument("--resume", action="store_true", help="continue from the folder's checkpoint")
+    run.add_argument(
+        "--allow-outside",
+        action="store_true",
+        help="accept mesh paths that climb out of the scenario's folder (../)",
+    )
     run.add_argument("--until", type=hours, help="stop at this simulated time [h]")
     run.set_defaults(func=cmd_run)
 

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import SHORT_SCENARIO as SHORT
+from conftest import ellipsoid
 
 from decaysim.core.body import BodyState, LayeredBody
 from decaysim.core.config import ConfigError
@@ -337,3 +338,17 @@ def test_an_output_folder_that_cannot_be_written_is_refused_before_work(tmp_path
     )
     assert done.returncode == 2 and "cannot write the run folder here" in done.stderr
     assert "Traceback" not in done.stderr
+
+
+def test_mesh_paths_outside_the_scenario_folder_need_allow_outside(tmp_path):
+    from decaysim.geometry.surface import save_obj
+
+    save_obj(ellipsoid((0.04, 0.04, 0.12)), tmp_path / "skin.obj")
+    (tmp_path / "scenes").mkdir()
+    text = SHORT.replace('asset = "arm"', 'skin = "../skin.obj"\nedge_length_m = 0.02')
+    scene = write(tmp_path / "scenes", text)
+    with pytest.raises(ConfigError, match=r"body.skin = '../skin.obj': outside the scenario"):
+        Scenario.load(scene)
+    assert Scenario.load(scene, allow_outside=True).config["body"]["skin"] == "../skin.obj"
+    inside = write(tmp_path, text.replace("../skin.obj", "skin.obj"), name="inside.toml")
+    assert Scenario.load(inside).config["body"]["skin"] == "skin.obj"  # the control

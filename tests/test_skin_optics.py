@@ -322,7 +322,7 @@ def test_fit_recovers_synthetic_parameters(tmp_path):
     # From its start values (skin_fit.FREE) the fit finds the parameters that made the spectrum.
     found = np.array([result["subjects"]["a"][name] for name in skin_fit.FREE])
     starts = np.array([start for start, _, _ in skin_fit.FREE.values()])
-    assert np.all(np.abs(starts - truth) > 0.1 * truth)     # the control: it had to move
+    assert np.all(np.abs(starts - truth) > 0.1 * truth)  # the control: it had to move
     np.testing.assert_allclose(found, truth, rtol=1e-3)
 
 

@@ -115,11 +115,15 @@ class Scenario:
     text_hash: str
 
     @classmethod
-    def load(cls, path: str | Path, *, overrides: dict | None = None) -> Scenario:
+    def load(
+        cls, path: str | Path, *, overrides: dict | None = None, allow_outside: bool = False
+    ) -> Scenario:
         """Read and check the scenario file ``path``.
 
         ``overrides``: tables merged over the file's before validation, e.g.
         ``{"body": {"preset": "test"}}`` (validated like the file; part of the run's hash).
+        Relative mesh paths that climb out of the scenario's folder (``../``) are refused
+        unless ``allow_outside``; absolute paths are taken as given.
         """
         path = Path(path)
         data = read_toml(path)
@@ -134,6 +138,16 @@ class Scenario:
             value = body["bones"][int(key[6:-1])] if key.startswith("bones") else body[key]
             if value and not (path.parent / value).exists():
                 raise ConfigError(f"{path}: body.{key} = {value!r}: no such file")
+            folder = path.parent.resolve()
+            if value and not (
+                allow_outside
+                or Path(value).is_absolute()
+                or (folder / value).resolve().is_relative_to(folder)
+            ):
+                raise ConfigError(
+                    f"{path}: body.{key} = {value!r}: outside the scenario's folder {folder}; "
+                    "allowed: paths inside it, absolute paths, or --allow-outside"
+                )
         if body["bones"] and not body["skin"]:
             raise ConfigError(f"{path}: body.bones needs body.skin")
         if body["skin"] and body["edge_length_m"] <= 0:
