@@ -23,7 +23,7 @@ from decaysim.optics.appearance.skin import FIELDS
 from decaysim.optics.skin_optics import REFERENCE_WATER_FRACTION, SkinState
 
 # Field of SkinAppearance -> key in an output step's ``_nodes.npz``
-# (decaysim.pipeline.scenario.write_outputs).
+# (decaysim.io.run_folder.RunFolder.write_outputs).
 NODE_FIELD_KEYS = {
     "haemoglobin_saturation": "derived/haemoglobin_saturation",
     "oxygen_saturation": "derived/oxygen_saturation",
