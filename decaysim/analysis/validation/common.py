@@ -48,9 +48,18 @@ def claim(
     threshold,
     units: str,
     picture: str | None = None,
+    *,
+    control: float | None = None,
+    control_run: str | None = None,
     **details,
 ) -> dict:
-    """One validation record; ``passed`` is ``value`` checked against ``threshold``.
+    """One mechanism claim; it passes only where the mechanism makes it pass.
+
+    ``value`` is checked against ``threshold``. A claim about a mechanism also names the same
+    metric measured on a control run with that mechanism switched off (``control``, with
+    ``control_run`` describing the switch): the claim passes only if ``value`` meets the
+    threshold **and** ``control`` does not, so a metric that a body with nothing happening
+    would also satisfy cannot pass. The threshold carries the stated margin.
 
     Args:
         name: short identifier (``livor.dependent_side``).
@@ -60,21 +69,47 @@ def claim(
         threshold: ``(operator, limit)``, operator one of :data:`OPERATORS`.
         units: units of ``value`` and the limit.
         picture: file name of a PNG in the report folder, or None.
+        control: the metric on the control run (mechanism off), or None where the claim
+            compares two states of one run (then ``details`` say which).
+        control_run: what the control run switched off (``"no transport"``); required with
+            ``control``.
         details: further numbers for the report (plain floats, lists or strings).
     """
+    if (control is None) != (control_run is None):
+        raise ValueError(f"claim {name}: control and control_run go together")
     op, limit = threshold
     value = float(value)
     passed = bool(math.isfinite(value) and OPERATORS[op](value, limit))
+    control_passed = None
+    if control is not None:
+        control = float(control)
+        control_passed = bool(math.isfinite(control) and OPERATORS[op](control, limit))
+        passed = passed and not control_passed
     return {
         "name": name,
+        "kind": "claim",
         "claim": claim_text,
         "value": value,
         "threshold": threshold_text(threshold),
         "passed": passed,
         "units": units,
         "picture": picture,
+        "control": control,
+        "control_run": control_run,
+        "control_passed": control_passed,
         "details": details,
     }
+
+
+def invariant(name: str, text: str, value: float, threshold, units: str, **details) -> dict:
+    """A property true by construction (conservation, monotone oxygen, fixed bones).
+
+    Reported in its own section of the report, never counted as a thesis claim: it checks the
+    implementation, not the model. Same fields as :func:`claim`, ``kind = "invariant"``.
+    """
+    record = claim(name, text, value, threshold, units, **details)
+    record["kind"] = "invariant"
+    return record
 
 
 def load_scenario(name: str, scenario_dir: str | Path | None = None):

@@ -46,6 +46,7 @@ def run_all(out_dir, scenario_dir=None) -> dict:
         "forensic_table": table,
         "passed": passed,
         "failed": len(claims) - passed,
+        "failures": [c["name"] for c in claims if not c["passed"]],
         "seconds": time.perf_counter() - start,
     }
     (out / "report.json").write_text(json.dumps(result, indent=2, default=_plain))
@@ -64,23 +65,49 @@ def _number(value: float) -> str:
 
 def markdown(result: dict) -> str:
     """The report as Markdown: claims table, forensic table, pictures (relative paths)."""
+    mechanism = [c for c in result["claims"] if c.get("kind", "claim") == "claim"]
+    invariants = [c for c in result["claims"] if c.get("kind") == "invariant"]
+    failures = result.get("failures", [c["name"] for c in result["claims"] if not c["passed"]])
     lines = [
         "# decaysim validation report",
         "",
-        f"{result['passed']} of {len(result['claims'])} claims pass "
+        f"{sum(c['passed'] for c in mechanism)} of {len(mechanism)} claims and "
+        f"{sum(c['passed'] for c in invariants)} of {len(invariants)} invariants pass "
         f"({result['seconds']:.0f} s on the `test` presets). Thresholds are fixed in advance "
         "from the thesis' wording (F17 = Frerichs 2017) or the forensic literature; "
-        "colour differences are CIEDE2000 of the skin model's albedo (1 = just noticeable).",
+        "colour differences are CIEDE2000 of the skin model's albedo (1 = just noticeable). "
+        "A claim with a control run passes only if the control run (mechanism switched off) "
+        "fails the same threshold.",
         "",
-        "| claim | value | threshold | units | result |",
-        "|---|---|---|---|---|",
+        "Failures: " + (", ".join(f"`{name}`" for name in failures) if failures else "none"),
+        "",
+        "## Claims",
+        "",
+        "| claim | value | threshold | control run | units | result |",
+        "|---|---|---|---|---|---|",
     ]
-    for c in result["claims"]:
+    for c in mechanism:
         mark = "pass" if c["passed"] else "**FAIL**"
         text = c["claim"].replace("|", "/")
+        control = (
+            f"{_number(c['control'])} ({c['control_run']})" if c.get("control") is not None else "-"
+        )
         lines.append(
-            f"| `{c['name']}`: {text} | {_number(c['value'])} | {c['threshold']} | "
+            f"| `{c['name']}`: {text} | {_number(c['value'])} | {c['threshold']} | {control} | "
             f"{c['units']} | {mark} |"
+        )
+    lines += [
+        "",
+        "## Invariants (true by construction; they check the implementation)",
+        "",
+        "| invariant | value | threshold | units | result |",
+        "|---|---|---|---|---|",
+    ]
+    for c in invariants:
+        mark = "pass" if c["passed"] else "**FAIL**"
+        lines.append(
+            f"| `{c['name']}`: {c['claim'].replace('|', '/')} | {_number(c['value'])} | "
+            f"{c['threshold']} | {c['units']} | {mark} |"
         )
     lines += [
         "",
