@@ -205,3 +205,41 @@ def test_the_test_bodies_mesh_from_the_fixed_store(arm_asset):
     )
     stored = {p.stem for p in FIXED_MESHES.glob("*.npz")}
     assert {blob, arm} <= stored, "the test meshes changed: run scripts/freeze_test_meshes.py"
+
+
+def test_overlapping_boxes_are_exactly_the_brute_force_pairs():
+    """The size-class search finds every overlapping pair once, over three decades of box
+    sizes and with query chunks smaller than the classes."""
+    from decaysim.geometry.meshing import overlapping_boxes
+
+    rng = np.random.default_rng(7)
+    centre = rng.random((500, 3))
+    half = 10 ** rng.uniform(-3.0, -0.5, (500, 3))
+    lo, hi = centre - half, centre + half
+    found = np.concatenate(list(overlapping_boxes(lo, hi, chunk=37)))
+    i, j = np.triu_indices(len(lo), 1)
+    overlap = ((lo[i] <= hi[j]) & (lo[j] <= hi[i])).all(axis=1)
+    assert overlap.sum() > 100  # the control: the boxes do overlap in many pairs
+    assert len(found) == len(set(map(tuple, found)))
+    assert set(map(tuple, found)) == set(zip(i[overlap], j[overlap]))
+
+
+def test_self_intersection_between_tiny_and_huge_triangles():
+    """A fine sphere (about 2 mm triangles) against a coarse icosahedron (0.3 m triangles):
+    poking through one large face is found, lying inside or beside it is not."""
+    import pyvista as pv
+
+    from decaysim.geometry.meshing import find_self_intersection
+
+    ico = pv.Icosahedron(radius=0.3).triangulate().clean()
+    coarse = SurfaceMesh(np.asarray(ico.points), ico.faces.reshape(-1, 4)[:, 1:], name="coarse")
+    face = coarse.vertices[coarse.faces[0]]
+    centre, normal = face.mean(axis=0), np.cross(face[1] - face[0], face[2] - face[0])
+    normal = normal / np.linalg.norm(normal) * np.sign(normal @ centre)
+    for offset, intersects in ((0.0, True), (-0.05, False), (0.05, False)):
+        fine = ellipsoid((0.02, 0.02, 0.02), centre + offset * normal, resolution=60)
+        mesh = concatenate([coarse, fine])
+        hit = find_self_intersection(mesh.vertices, mesh.faces)
+        assert (hit is not None) == intersects, offset
+        if hit is not None:
+            assert min(hit) < len(coarse.faces) <= max(hit)  # one face of each part

@@ -194,33 +194,73 @@ def _segments_hit_triangles(p0, p1, a, b, c, eps=1e-12):
     return ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t >= 0) & (t <= 1)
 
 
+def _size_classes(half: np.ndarray) -> np.ndarray:
+    """(m,) size class of each box: ``floor(log2)`` of its largest half-extent relative to the
+    smallest positive one, so the boxes of one class differ in size by less than a factor 2."""
+    size = half.max(axis=1)
+    smallest = size[size > 0].min() if (size > 0).any() else 1.0
+    return np.floor(np.log2(np.maximum(size, smallest) / smallest)).astype(np.int64)
+
+
+def overlapping_boxes(lo: np.ndarray, hi: np.ndarray, *, chunk: int = 200_000):
+    """Yield ``(k, 2)`` index arrays ``i < j`` of the axis-aligned boxes ``[lo, hi]`` [m],
+    shape (m, 3) each, that overlap (closed boxes); every overlapping pair exactly once.
+
+    Boxes are grouped into size classes within a factor 2 (:func:`_size_classes`) with one
+    k-d tree over the box centres per class. Two boxes overlap only if their centres are
+    within the sum of their largest half-extents (Chebyshev distance), so a query between two
+    classes uses the sum of the two classes' largest half-extents and returns about as many
+    candidates as there are overlapping pairs, however mixed the sizes: O(n log n) time for a
+    surface mesh, memory bounded by ``chunk`` query boxes at a time.
+    """
+    centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    labels = _size_classes(half)
+    classes = [np.flatnonzero(labels == c) for c in np.unique(labels)]
+    trees = [cKDTree(centre[members]) for members in classes]
+    reach = [half[members].max() for members in classes]
+    for a, members_a in enumerate(classes):
+        for b in range(a, len(classes)):
+            members_b, radius = classes[b], reach[a] + reach[b]
+            for start in range(0, len(members_a), chunk):
+                part = members_a[start : start + chunk]
+                if a == b and start == 0 and len(part) == len(members_a):
+                    near = trees[a].query_pairs(radius, p=np.inf, output_type="ndarray")
+                else:
+                    near = cKDTree(centre[part]).sparse_distance_matrix(
+                        trees[b], radius, p=np.inf, output_type="ndarray"
+                    )
+                    near = np.stack([near["i"], near["j"]], axis=1)
+                i, j = part[near[:, 0]], members_b[near[:, 1]]
+                keep = ((lo[i] <= hi[j]) & (lo[j] <= hi[i])).all(axis=1)
+                if a == b:
+                    keep &= i < j  # a class against itself in chunks: each pair once
+                pairs = np.sort(np.stack([i[keep], j[keep]], axis=1), axis=1)
+                if len(pairs):
+                    yield pairs
+
+
 def find_self_intersection(V: np.ndarray, F: np.ndarray) -> tuple[int, int] | None:
     """Return one pair of intersecting faces that share no vertex, or None.
 
-    Candidate pairs come from a k-d tree over face centroids (radius: twice the largest
-    circumradius) and overlapping bounding boxes; each pair is tested edge-against-triangle
-    both ways.
+    ``V`` vertex positions [m], shape (n, 3); ``F`` faces, shape (m, 3). Candidate pairs are
+    the faces whose bounding boxes overlap (:func:`overlapping_boxes`, O(m log m) and bounded
+    memory for any mix of triangle sizes); each candidate is tested edge-against-triangle both
+    ways, vectorised over a chunk of candidates.
     """
     tri = V[F]
-    centroid = tri.mean(axis=1)
-    radius = np.linalg.norm(tri - centroid[:, None], axis=2).max()
-    pairs = cKDTree(centroid).query_pairs(2.0 * radius, output_type="ndarray")
-    if len(pairs) == 0:
-        return None
-    lo, hi = tri.min(axis=1), tri.max(axis=1)
-    i, j = pairs[:, 0], pairs[:, 1]
-    overlap = ((lo[i] <= hi[j]) & (lo[j] <= hi[i])).all(axis=1)
-    shares = (F[i][:, :, None] == F[j][:, None, :]).any(axis=(1, 2))
-    i, j = i[overlap & ~shares], j[overlap & ~shares]
-    if len(i) == 0:
-        return None
-    hit = np.zeros(len(i), dtype=bool)
-    for first, second in ((i, j), (j, i)):
-        a, b, c = (tri[second, k] for k in range(3))
-        for k in range(3):
-            hit |= _segments_hit_triangles(tri[first, k], tri[first, (k + 1) % 3], a, b, c)
-    where = np.flatnonzero(hit)
-    return (int(i[where[0]]), int(j[where[0]])) if where.size else None
+    for pairs in overlapping_boxes(tri.min(axis=1), tri.max(axis=1)):
+        i, j = pairs[:, 0], pairs[:, 1]
+        apart = ~(F[i][:, :, None] == F[j][:, None, :]).any(axis=(1, 2))
+        i, j = i[apart], j[apart]
+        hit = np.zeros(len(i), dtype=bool)
+        for first, second in ((i, j), (j, i)):
+            a, b, c = (tri[second, k] for k in range(3))
+            for k in range(3):
+                hit |= _segments_hit_triangles(tri[first, k], tri[first, (k + 1) % 3], a, b, c)
+        where = np.flatnonzero(hit)
+        if where.size:
+            return int(i[where[0]]), int(j[where[0]])
+    return None
 
 
 def concatenate(meshes: list[SurfaceMesh], name: str = "layers") -> SurfaceMesh:
