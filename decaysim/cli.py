@@ -298,9 +298,11 @@ def cmd_weather(args) -> int:
 def cmd_bench(args) -> int:
     from decaysim.core.body import LayeredBody
 
-    if args.what in ("weathering", "skin-bsdf"):
+    if args.what in ("weathering", "skin-bsdf", "meshing"):
         if args.what == "weathering":
             from decaysim.analysis.benchmarks.weathering import bench_weathering as bench
+        elif args.what == "meshing":
+            from decaysim.analysis.benchmarks.meshing import bench_meshing as bench
         else:
             from decaysim.analysis.benchmarks.skin_bsdf import bench_skin_bsdf as bench
         result = bench()
@@ -455,7 +457,7 @@ def make_parser() -> argparse.ArgumentParser:
     sweep.set_defaults(func=cmd_sweep)
 
     bench = commands.add_parser("bench", help="performance benchmarks")
-    bench.add_argument("what", choices=("livor", "mummify", "weathering", "skin-bsdf"))
+    bench.add_argument("what", choices=("livor", "mummify", "weathering", "skin-bsdf", "meshing"))
     _add_body_source(bench, with_user_meshes=False)
     bench.set_defaults(preset="thesis")
     bench.add_argument("--body", help="use this body file instead of building the asset")

@@ -243,3 +243,11 @@ def test_self_intersection_between_tiny_and_huge_triangles():
         assert (hit is not None) == intersects, offset
         if hit is not None:
             assert min(hit) < len(coarse.faces) <= max(hit)  # one face of each part
+
+
+def test_meshing_benchmark_reports_time_and_memory():
+    from decaysim.analysis.benchmarks.meshing import bench_meshing
+
+    result = bench_meshing(faces=2000, repeats=1)
+    assert 2000 <= result["faces"] < 2300 and result["triangle_size_ratio"] > 10
+    assert result["validate_s"] > 0 and result["peak_alloc_mb"] > 0
