@@ -1,5 +1,7 @@
 """Skin PBD (F17 6.6): collision with thickness, wrinkles, slippage, XPBD, damping."""
 
+import dataclasses
+
 import igl
 import numpy as np
 import pytest
@@ -10,7 +12,9 @@ from decaysim.core.units import DAY
 from decaysim.geometry.meshing import TetMesh
 from decaysim.geometry.surface import SurfaceMesh
 from decaysim.geometry.tets import boundary_faces, tet_signed_volumes
-from decaysim.solvers.moisture import MoistureSolver
+from decaysim.io.package_data import scene_path
+from decaysim.pipeline.scenario import Scenario
+from decaysim.solvers.moisture import MoistureSolver, TissueWater
 from decaysim.solvers.shrinkage import ShrinkageSolver
 from decaysim.solvers.skin import SkinParams, SkinSolver
 from decaysim.solvers.skin.constraints import dihedral_angle, skin_hinges
@@ -38,10 +42,10 @@ def penetration(body, state):
     return float(-signed.min())
 
 
-def run(body, params, days=DAYS):
+def run(body, params, days=DAYS, moisture_params=None, shrinkage_params=None):
     moisture, shrinkage, skin = (
-        MoistureSolver(body),
-        ShrinkageSolver(body),
+        MoistureSolver(body, params=moisture_params),
+        ShrinkageSolver(body, params=shrinkage_params),
         SkinSolver(body, params=params),
     )
     state = BodyState.at_rest(body)
@@ -65,6 +69,7 @@ def run(body, params, days=DAYS):
                 curvature_variance=mean_curvature(x, faces).var(),
                 strain=np.abs(skin.edge_strain(x)),
                 speed=np.linalg.norm(state.skin_vertex_velocity, axis=1).max(),
+                gap=np.linalg.norm(x - tracked, axis=1) - skin.rest_tracking_distance,
                 finite=bool(np.isfinite(x).all() and np.isfinite(state.skin_vertex_velocity).all()),
             )
         )
@@ -73,7 +78,8 @@ def run(body, params, days=DAYS):
 
 @pytest.fixture(scope="module")
 def wet_run(arm_body):
-    return run(arm_body, SkinParams())
+    # Slippage off (thresholds at zero free water): the skin stays attached and tracks the volume.
+    return run(arm_body, SkinParams(slip_start=0.0, slip_end=0.0))
 
 
 @pytest.fixture(scope="module")
@@ -124,6 +130,54 @@ def test_dry_skin_slips_and_holds_together(dry_run, arm_body):
         assert np.quantile(entry["strain"], 0.99) < 0.1
 
 
+def scene_mummification_params():
+    """(moisture, shrinkage, skin) parameters of the mummification phase of the default scene
+    ``scenes/arm_mummification.toml``."""
+    scenario = Scenario.load(scene_path("arm_mummification"))
+    phases = [p["process"] for p in scenario.config["phase"]]
+    return scenario.solver_params()[phases.index("mummification")][:3]
+
+
+def detachment(result, body):
+    """(n_skin,) how far each skin vertex has left its tracking point beyond the rest distance
+    [m] at the end of ``result``."""
+    state, skin = result["state"], result["skin"]
+    gap = np.linalg.norm(state.skin_vertex_position - skin.tracking_points(state), axis=1)
+    return gap - skin.rest_tracking_distance
+
+
+def test_epidermis_slips_first_where_it_dries_first(arm_body):
+    """With the default mummification scene's parameters, the fingers' skin loses its tracking
+    stiffness (6.134) before the forearm's and comes away from the shrinking volume there; the
+    control run has slippage switched off (thresholds at zero free water)."""
+    body = arm_body
+    moisture_params, shrinkage_params, skin_params = scene_mummification_params()
+    assert skin_params.equilibrium_moisture == moisture_params.equilibrium_moisture
+    days = 2  # 4 days of drying in 2-day steps
+    slip = run(body, skin_params, days, moisture_params, shrinkage_params)
+    control = run(
+        body,
+        dataclasses.replace(skin_params, slip_start=0.0, slip_end=0.0),
+        days,
+        moisture_params,
+        shrinkage_params,
+    )
+    x = body.skin.vertices[:, 0]
+    fingers, forearm = x > 0.375, x < 0.20
+    skin, state = slip["skin"], slip["state"]
+    k = skin.params.tracking_stiffness_at(skin.skin_moisture(state))
+    # 6.134: the fingers' tracking is (nearly) released, the forearm's mostly holds.
+    assert k[fingers].mean() < 0.1 * skin.params.tracking_stiffness, k[fingers].mean()
+    assert k[forearm].mean() > 0.5 * skin.params.tracking_stiffness, k[forearm].mean()
+    # Detached: the fingers' skin has moved farther from its tracking points than with slippage
+    # off, by more than half of r_max (the most a tracked skin may lift off, 6.132); the
+    # forearm's, still attached, by less than a tenth of it.
+    gain = slip["history"][-1]["gap"] - control["history"][-1]["gap"]
+    lift = skin.params.max_radius
+    assert gain[fingers].mean() > 0.5 * lift, gain[fingers].mean()
+    assert gain[forearm].mean() < 0.1 * lift, gain[forearm].mean()
+
+
 def test_contact_side_is_exact_at_sharp_edges():
     """The collision's inside/outside side (F17 6.6.2, 6.127-6.128) of points around a single
     tet, whose edges and corners are sharp (the normals of adjacent faces point apart, so a
@@ -161,9 +215,13 @@ def test_no_nans_and_bounded_velocities(wet_run, dry_run):
 
 
 def test_tracking_stiffness_follows_corrected_6_134():
-    p = SkinParams(tracking_stiffness=0.8, slip_start=0.4, slip_end=0.2)
+    p = SkinParams(tracking_stiffness=0.8, slip_start=0.4, slip_end=0.2, equilibrium_moisture=0.0)
     k = p.tracking_stiffness_at(np.array([0.1, 0.2, 0.3, 0.4, 0.9]))
     assert np.allclose(k, [0.0, 0.0, 0.4, 0.8, 0.8])
+    # The thresholds are free-water fractions: with phi_e = 0.2 the moisture 0.2 + 0.3 * 0.8
+    # is the middle of the ramp, and the equilibrium itself is fully slipped.
+    q = SkinParams(tracking_stiffness=0.8, slip_start=0.4, slip_end=0.2, equilibrium_moisture=0.2)
+    assert np.allclose(q.tracking_stiffness_at(np.array([0.2, 0.44, 1.0])), [0.0, 0.4, 0.8])
 
 
 def test_xpbd_stiffness_is_independent_of_iterations(arm_body):
@@ -193,6 +251,53 @@ def test_xpbd_stiffness_is_independent_of_iterations(arm_body):
     assert soft20 < 0.7 * initial  # it relaxed
     assert abs(soft10 - soft20) < 0.08 * soft20, (soft10, soft20)
     assert stiff < 0.5 * soft20, (stiff, soft20)
+
+
+def test_drying_stiffens_stretch_and_softens_bending(arm_body):
+    """F17 6.6.4: as the skin dries the stretch constraint gets stiffer (loss of elasticity) and
+    the bending constraint softer (thinning epidermis). A randomly perturbed free skin relaxes
+    to a smaller edge strain and a larger hinge-angle deviation when dry than when fresh; the
+    control, with equal fresh and dry compliances, relaxes the same either way."""
+    p = SkinParams()
+    u = np.linspace(0.0, 1.0, 11)
+    phi = p.equilibrium_moisture + u * (p.tissue.initial_moisture - p.equilibrium_moisture)
+    stretch = p.compliance_at(phi, p.stretch_compliance_wet, p.stretch_compliance_dry)
+    bend = p.compliance_at(phi, p.bend_compliance_wet, p.bend_compliance_dry)
+    assert np.all(np.diff(stretch) > 0) and np.all(np.diff(bend) < 0)  # drier: stiffer, softer
+    noise = np.random.default_rng(2).normal(scale=5e-4, size=arm_body.skin.vertices.shape)
+
+    def relaxed(params, moisture):
+        skin = SkinSolver(arm_body, params=params)
+        skin.set_conditions(Conditions(gravity_world=np.zeros(3)))
+        state = BodyState.at_rest(arm_body)
+        state.node_moisture = np.full(arm_body.n_nodes, moisture)
+        state.skin_vertex_position = arm_body.skin.vertices + noise
+        skin.step(state, 1.0)
+        x = state.skin_vertex_position
+        angle = dihedral_angle(x.T, skin.hinges) - skin.rest_angle
+        return np.abs(skin.edge_strain(x)).mean(), np.abs(angle).mean()
+
+    # Compliances at which one PBD step resolves the difference (against the vertex masses at
+    # time_step; the defaults are both nearly rigid there, as F17 6.6.4 found: "did not show any
+    # significant visual differences"), with the defaults' ratios of 100.
+    free = dataclasses.replace(
+        p,
+        tracking_stiffness=0.0,
+        stretch_compliance_wet=0.3,
+        stretch_compliance_dry=0.003,
+        bend_compliance_wet=1e4,
+        bend_compliance_dry=1e6,
+    )
+    wet = relaxed(free, p.tissue.initial_moisture)
+    dry = relaxed(free, p.equilibrium_moisture)
+    assert dry[0] < 0.5 * wet[0], (dry, wet)
+    assert dry[1] > 1.2 * wet[1], (dry, wet)
+    same = dataclasses.replace(
+        free,
+        stretch_compliance_dry=free.stretch_compliance_wet,
+        bend_compliance_dry=free.bend_compliance_wet,
+    )
+    assert relaxed(same, p.tissue.initial_moisture) == relaxed(same, p.equilibrium_moisture)
 
 
 def test_damping_keeps_rigid_motion_and_never_adds_energy(arm_body):
@@ -251,3 +356,46 @@ def test_params_are_validated():
         SkinParams(slip_start=0.1, slip_end=0.2)
     with pytest.raises(ValueError, match="iterations"):
         SkinParams(iterations=2.5)
+    with pytest.raises(ValueError, match=r"slip_end = 0.3 is outside the allowed range \[0, 0.1\]"):
+        SkinParams(slip_start=0.1, slip_end=0.3)
+    with pytest.raises(ValueError, match=r"bend_compliance_dry = -1.0 is outside .*\[0, 1e\+08\]"):
+        SkinParams(bend_compliance_dry=-1.0)
+    with pytest.raises(ValueError, match=r"tracking_stiffness = -0.5 is outside .*\[0, 1\]"):
+        SkinParams(tracking_stiffness=-0.5)
+    with pytest.raises(ValueError, match=r"equilibrium_moisture = 0.9 is outside .*\[0, 0.8\]"):
+        SkinParams(equilibrium_moisture=0.9, tissue=TissueWater(initial_moisture=0.8))
+
+
+def test_scenario_errors_name_the_key_and_range(tmp_path):
+    """Bad skin and moisture parameters in a scenario: one-line errors naming the key path, the
+    value and the allowed range."""
+    from decaysim.core.config import ConfigError
+
+    text = scene_path("arm_mummification").read_text()
+    cases = {
+        "[phase.params.skin]\nslip_start = 0.01\nslip_end = 0.02\n": (
+            r"phase\[1\]\.params\.skin: slip_end = 0.02 is outside the allowed range \[0, 0.01\]"
+        ),
+        "[phase.params.skin]\nstretch_compliance_dry = -1e-5\n": (
+            r"phase\[1\]\.params\.skin: stretch_compliance_dry = -1e-05 is outside"
+        ),
+        "[phase.params.shrinkage]\niterations = 4\n": None,
+        "initial_moisture = 0.04\n": (
+            r"phase\[1\]\.params\.moisture: equilibrium_moisture = 0.05 is outside the allowed "
+            r"range \[0, 0.04\]"
+        ),
+    }
+    for extra, message in cases.items():
+        path = tmp_path / "bad.toml"
+        if extra.startswith("["):  # a new table before the events
+            head, tail = text.split("[[event]]")
+            path.write_text(head + extra + "\n[[event]]" + tail)
+        else:  # a key of the tissue table
+            path.write_text(
+                text.replace("water_mass_fraction = 0.70", extra + "water_mass_fraction = 0.70")
+            )
+        if message is None:  # the edit itself is valid
+            Scenario.load(path)
+            continue
+        with pytest.raises(ConfigError, match=message):
+            Scenario.load(path)

@@ -51,6 +51,9 @@ PROCESSES = {
 }
 # Parameter tables shared by several solvers of a phase: key -> (module, class).
 SHARED_PARAMS = {"tissue": ("decaysim.solvers.moisture", "TissueWater")}
+# Single parameters one solver's table sets for the others of its phase that have a field of
+# that name and do not set it themselves: key -> the table that owns it.
+SHARED_KEYS = {"equilibrium_moisture": "moisture"}
 
 EVENT_SCHEMA = {
     "at_h": Option(float, REQUIRED, low=0.0, high=1e5, doc="event time after death [h]"),
@@ -222,6 +225,9 @@ class Scenario:
                     continue
                 names = {f.name for f in dataclasses.fields(cls)}
                 values.update({k: v for k, v in shared.items() if k in names})
+                for name, owner in SHARED_KEYS.items():
+                    if name in names and key != owner and name in params.get(owner, {}):
+                        values.setdefault(name, params[owner][name])
                 built.append(build_params(cls, values, where + (f".{key}" if key else "")))
             out.append(built)
         return out

@@ -1,14 +1,24 @@
 """Skin PBD parameters (F17 6.6, Tables 6.2-6.3) and their moisture laws (corrected 6.134,
-log-linear stiffening)."""
+F17 6.6.4: stretch stiffer and bending softer as the skin dries).
+
+Every moisture law here reads the skin's *free-water fraction*
+``u = (phi - phi_e)/(phi_0 - phi_e)`` in [0, 1]: 1 for fresh tissue (``phi_0``), 0 in
+equilibrium with the air (``phi_e``). Thresholds on ``u`` are reachable in every climate; absolute
+moisture thresholds are not (an equilibrium moisture above ``tau_n`` never lets the skin slip).
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import ClassVar
 
 import numpy as np
 
 from decaysim.core.config import check_range, validate_ranges
+from decaysim.solvers.moisture import MoistureParams, TissueWater
+
+EQUILIBRIUM_MOISTURE = MoistureParams.__dataclass_fields__["equilibrium_moisture"].default
+"""Default phi_e [1]: the moisture solver's, so a default skin and a default climate agree."""
 
 
 @dataclass(frozen=True)
@@ -22,9 +32,14 @@ class SkinParams:
         areal_density: skin mass per area [kg/m^2] (vertex mass: a third of the adjacent
             triangles' mass, F17 6.6.1); ~1.1 for 1 mm of skin.
         stretch_compliance_wet, stretch_compliance_dry: XPBD compliance of an edge's length
-            constraint at moisture 1 and 0 [m/N] (inverse membrane stiffness ``E t``).
+            constraint of fresh (``u = 1``) and dried (``u = 0``) skin [m/N] (inverse membrane
+            stiffness ``E t``); dry is stiffer (F17 6.6.4: loss of elasticity). Fresh skin
+            ``E ~ 0.5 MPa`` at ``t ~ 1.5 mm`` (the range reviewed by Joodaki and Panzer
+            2018), dried leathery skin ``E ~ 100 MPa`` at ``t ~ 0.5 mm``: ``1 / (E t)`` ~1e-3
+            and ~2e-5 m/N.
         bend_compliance_wet, bend_compliance_dry: XPBD compliance of a dihedral-angle constraint
-            at moisture 1 and 0 [1/(N m)] (rad^2/J).
+            of fresh and dried skin [1/(N m)] (rad^2/J); dry is softer (F17 6.6.4: the
+            epidermis thins, ``B ~ E t^3`` falls, folds get narrower).
         thickness: h, how far a skin vertex may sink into the volume boundary [m]; F17 uses
             the epidermis thickness, 0.1 mm.
         tracking_stiffness: k_t, tracking stiffness of moist skin [1] (6.132-6.134).
@@ -33,8 +48,17 @@ class SkinParams:
         pull_strength: kappa, pull acceleration per metre beyond the radius [1/s^2] (6.133);
             keep kappa time_step^2 below ~1 (explicit) and kappa r_max well above gravity.
         damping: k_damping of Mueller et al. (2007), F17 Alg. 4 [1]: 0 none, 1 rigid motion only.
-        slip_start: tau_d, moisture below which the tracking stiffness falls [1] (6.134).
-        slip_end: tau_n, moisture below which it is zero (the skin slips) [1] (6.134).
+        slip_start: tau_d, free-water fraction ``u`` below which the tracking stiffness falls
+            [1] (6.134).
+        slip_end: tau_n, free-water fraction below which it is zero (the skin slips) [1].
+            The defaults release the skin where its surface is within 5 % (1 %) of the drying
+            range from equilibrium: with the default climate the fingers of the test arm
+            within a week, the forearm within weeks; Papageorgopoulou et al. (2015, Table 1,
+            F17 Table 6.1) saw the stratum corneum separate on day 11 and the epidermis from
+            day 14. F17 gives no threshold values.
+        tissue: fresh-tissue water (``phi_0``), shared with the moisture solver.
+        equilibrium_moisture: phi_e of the climate [1], the moisture solver's (a scenario
+            copies it from its moisture table).
         self_distance: skin self-collision: vertices closer than this that are farther apart
             at rest are pushed apart [m]; 0 switches self-collision off.
         relaxation: Jacobi over-relaxation factor omega [1] (see the module notes).
@@ -46,17 +70,19 @@ class SkinParams:
     areal_density: float = 1.1
     stretch_compliance_wet: float = 1e-3
     stretch_compliance_dry: float = 1e-5
-    bend_compliance_wet: float = 1e3
-    bend_compliance_dry: float = 1e1
+    bend_compliance_wet: float = 1e1
+    bend_compliance_dry: float = 1e3
     thickness: float = 1e-4
     tracking_stiffness: float = 1.0
     max_radius: float = 1e-3
     pull_strength: float = 1e5
     damping: float = 0.1
-    slip_start: float = 0.04
-    slip_end: float = 0.02
+    slip_start: float = 0.05
+    slip_end: float = 0.01
     self_distance: float = 0.0
     relaxation: float = 1.5
+    tissue: TissueWater = field(default_factory=TissueWater)
+    equilibrium_moisture: float = EQUILIBRIUM_MOISTURE
 
     RANGES: ClassVar[dict] = {
         "iterations": (1, 1000, "iterations", True),
@@ -84,19 +110,40 @@ class SkinParams:
             if f.type in ("int", int) and int(getattr(self, f.name)) != getattr(self, f.name):
                 raise ValueError(f"{f.name} = {getattr(self, f.name)!r} must be an integer")
         check_range("slip_end", self.slip_end, 0.0, self.slip_start, "1 (at most slip_start)")
+        phi0 = self.tissue.initial_moisture
+        check_range(
+            "equilibrium_moisture",
+            self.equilibrium_moisture,
+            0.0,
+            phi0,
+            f"1 (below tissue.initial_moisture = {phi0:g})",
+        )
+        if self.equilibrium_moisture == phi0:
+            raise ValueError(
+                f"equilibrium_moisture = {self.equilibrium_moisture!r} must be below "
+                f"tissue.initial_moisture = {phi0!r}"
+            )
+
+    def free_water(self, moisture: np.ndarray) -> np.ndarray:
+        """u = (phi - phi_e)/(phi_0 - phi_e) [1], clipped to [0, 1], at moisture ``moisture``."""
+        phi_e = self.equilibrium_moisture
+        u = (np.asarray(moisture, dtype=np.float64) - phi_e) / (
+            self.tissue.initial_moisture - phi_e
+        )
+        return np.clip(u, 0.0, 1.0)
 
     def tracking_stiffness_at(self, moisture: np.ndarray) -> np.ndarray:
-        """k_j [1] at skin moisture ``moisture`` [1]: corrected 6.134 (DESIGN 3.2)."""
-        m = np.asarray(moisture, dtype=np.float64)
+        """k_j [1] at skin moisture ``moisture`` [1]: corrected 6.134 (DESIGN 3.2) on the
+        free-water fraction."""
+        m = self.free_water(moisture)
         span = self.slip_start - self.slip_end
         ramp = (m - self.slip_end) / span if span > 0 else (m >= self.slip_start).astype(np.float64)
         return self.tracking_stiffness * np.clip(ramp, 0.0, 1.0)
 
-    @staticmethod
-    def compliance_at(moisture: np.ndarray, wet: float, dry: float) -> np.ndarray:
-        """Compliance [units of ``wet``] at moisture [1]: log-linear from ``dry`` (moisture 0)
-        to ``wet`` (moisture 1)."""
-        m = np.clip(np.asarray(moisture, dtype=np.float64), 0.0, 1.0)
+    def compliance_at(self, moisture: np.ndarray, wet: float, dry: float) -> np.ndarray:
+        """Compliance [units of ``wet``] at moisture [1]: log-linear in the free-water fraction
+        from ``dry`` (``u = 0``) to ``wet`` (``u = 1``); F17 6.6.4 names the trend, no law."""
+        m = self.free_water(moisture)
         if wet <= 0.0 or dry <= 0.0:  # a rigid end: interpolate linearly instead
             return dry + (wet - dry) * m
         return dry * (wet / dry) ** m

@@ -46,10 +46,14 @@ Deviations from F17, each for a stated reason:
 * The pull force of 6.133 is a length; here it is an acceleration
   ``f = k_j kappa (|t - p| - r_j) (t - p)/|t - p|`` with ``kappa`` [1/s^2], added as
   ``v += dt f`` (Alg. 3 line 7), so it is dimensionally consistent and independent of ``dt``.
-* 6.134 corrected (DESIGN 3.2): ``k = k_t`` for ``m >= tau_d``,
-  ``k_t (m - tau_n)/(tau_d - tau_n)`` for ``tau_n <= m < tau_d``, 0 below ``tau_n``.
-* Stiffening: the stretch and bending compliances go log-linearly from their wet values
-  (moisture 1) to their dry values (moisture 0); F17 6.6.4 describes the effect but no law.
+* 6.134 corrected (DESIGN 3.2): ``k = k_t`` for ``u >= tau_d``,
+  ``k_t (u - tau_n)/(tau_d - tau_n)`` for ``tau_n <= u < tau_d``, 0 below ``tau_n``, on the
+  free-water fraction ``u = (m - phi_e)/(phi_0 - phi_e)`` instead of the moisture ``m``, so the
+  thresholds are reachable in every climate (:class:`SkinParams`).
+* Moisture-dependent stiffness (F17 6.6.4): as the skin dries the stretch compliance falls
+  (stiffer, loss of elasticity) and the bending compliance rises (softer, thinner epidermis,
+  narrower folds), each log-linearly in ``u`` between its fresh and its dry value; F17
+  describes the trends but gives no law.
 * Time: the skin is quasi-static over the days-long process step, so each :meth:`step` runs
   ``substeps`` PBD steps of the pseudo time step ``time_step`` (F17 runs one PBD step per
   process step as well); velocities are in that pseudo time.
