@@ -19,7 +19,7 @@ from decaysim.core.backend import LLVMNotFoundError
 
 def _build_body(args) -> LayeredBody:  # noqa: F821
     from decaysim.core.body import LayeredBody
-    from decaysim.geometry.meshing import MeshingParams, tetrahedralize_layers
+    from decaysim.geometry.meshing import MeshingParams, MeshSizeError, tetrahedralize_layers
     from decaysim.geometry.surface import load_obj
 
     if args.skin:
@@ -37,15 +37,20 @@ def _build_body(args) -> LayeredBody:  # noqa: F821
 
         asset = build_asset(args.asset, args.preset, seed=args.seed)
         skin, flesh, bones = asset.skin, asset.flesh, asset.bones
-        params = MeshingParams(
-            args.edge_length or asset.tet_edge_length, args.envelope or asset.tet_envelope
-        )
+        edge = args.edge_length or asset.tet_edge_length
+        fitting = min(asset.tet_envelope, edge / 20) if args.edge_length else asset.tet_envelope
+        params = MeshingParams(edge, args.envelope or fitting)
         name = f"{args.asset}-{args.preset}"
     _log(
         f"tetrahedralising {name}: {len(skin.faces)} skin triangles, {len(bones)} bones, "
         f"edge length {params.edge_length * 1e3:.1f} mm"
     )
-    tet = tetrahedralize_layers(skin, bones, params, flesh=flesh)
+    try:
+        tet = tetrahedralize_layers(skin, bones, params, flesh=flesh, force=args.force)
+    except MeshSizeError as exc:
+        option = "--edge-length" if args.edge_length else "--preset"
+        value = args.edge_length if args.edge_length else args.preset
+        raise ValueError(f"{option} {value}: {exc}") from None
     return LayeredBody.from_meshes(skin, tet, name=name)
 
 
@@ -192,7 +197,7 @@ def cmd_sweep(args) -> int:
 def cmd_run(args) -> int:
     from decaysim.pipeline.scenario import Scenario, run_scenario
 
-    scenario = Scenario.load(args.scene, allow_outside=args.allow_outside)
+    scenario = Scenario.load(args.scene, allow_outside=args.allow_outside, force=args.force)
     try:
         manifest = run_scenario(scenario, args.out, resume=args.resume, until_h=args.until)
     except KeyboardInterrupt:
@@ -339,6 +344,9 @@ def _add_body_source(parser: argparse.ArgumentParser, with_user_meshes: bool) ->
     parser.add_argument("--seed", type=int, default=0, help="asset variation seed")
     parser.add_argument("--edge-length", type=float, help="tet edge length [m] (default: preset)")
     parser.add_argument("--envelope", type=float, help="fTetWild envelope [m] (default: preset)")
+    parser.add_argument(
+        "--force", action="store_true", help="mesh even with an edge length unfit for the body"
+    )
     if with_user_meshes:
         parser.add_argument("--skin", help="skin surface OBJ (closed, outward, with UVs)")
         parser.add_argument("--flesh", help="optional separate flesh boundary OBJ inside the skin")
@@ -384,6 +392,9 @@ def make_parser() -> argparse.ArgumentParser:
         help="accept mesh paths that climb out of the scenario's folder (../)",
     )
     run.add_argument("--until", type=hours, help="stop at this simulated time [h]")
+    run.add_argument(
+        "--force", action="store_true", help="mesh even with an edge length unfit for the body"
+    )
     run.set_defaults(func=cmd_run)
 
     from decaysim.io.export import EXPORT_FORMATS

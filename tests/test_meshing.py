@@ -251,3 +251,49 @@ def test_meshing_benchmark_reports_time_and_memory():
     result = bench_meshing(faces=2000, repeats=1)
     assert 2000 <= result["faces"] < 2300 and result["triangle_size_ratio"] > 10
     assert result["validate_s"] > 0 and result["peak_alloc_mb"] > 0
+
+
+def test_bodies_of_any_size_mesh_like_a_ten_centimetre_one():
+    """fTetWild hung on a 1e-6 m sphere; scaled by a power of two into its size window, a
+    micrometre and a 100 m sphere mesh like a 0.1 m one (same relative edge and envelope)."""
+    from decaysim.geometry.meshing import tetrahedralize_layers
+    from decaysim.geometry.tets import tet_signed_volumes
+
+    counts = {}
+    for radius in (0.05, 5e-7, 50.0):
+        sphere = ellipsoid((radius,) * 3, resolution=20)
+        params = MeshingParams(0.3 * radius, 0.015 * radius)
+        mesh = tetrahedralize_layers(sphere, [], params, use_cache=False)
+        volumes = tet_signed_volumes(mesh.nodes, mesh.tets)
+        assert volumes.min() > 0, radius
+        # The boundary lies within the envelope: a shell of that thickness, 3 envelope / radius.
+        assert abs(volumes.sum() / sphere.enclosed_volume() - 1) < 3 * 0.015, radius
+        assert np.abs(mesh.nodes).max() < 1.01 * radius  # scaled back to the input's size
+        counts[radius] = len(mesh.tets)
+    assert 0.67 < counts[5e-7] / counts[0.05] < 1.5 and 0.67 < counts[50.0] / counts[0.05] < 1.5
+
+
+def test_ftetwild_scale_is_a_power_of_two_into_the_window():
+    from decaysim.geometry.meshing import FTETWILD_DIAGONAL, ftetwild_scale
+
+    low, high = FTETWILD_DIAGONAL
+    for diagonal in (1.7e-6, 0.01, low, 0.5, high, 173.0, 3e4):
+        scale = ftetwild_scale(diagonal)
+        assert np.log2(scale) == round(np.log2(scale))
+        assert low <= diagonal * scale < high, diagonal
+    assert ftetwild_scale(0.5) == 1.0  # bodies in the window mesh unscaled (stored meshes hold)
+
+
+def test_edge_lengths_unfit_for_the_body_are_refused_before_meshing():
+    from decaysim.geometry.meshing import MeshSizeError, tetrahedralize_layers
+
+    arm_like = ellipsoid((0.23, 0.06, 0.05), resolution=16, name="arm_like")  # 0.1 m thin
+    with pytest.raises(MeshSizeError, match=r"1 m gives 0.1 tet edges across arm_like .* at most"):
+        tetrahedralize_layers(arm_like, [], MeshingParams(1.0, 0.01), use_cache=False)
+    with pytest.raises(MeshSizeError, match=r"1e-05 m gives about .* tets for arm_like"):
+        tetrahedralize_layers(arm_like, [], MeshingParams(1e-5, 1e-6), use_cache=False)
+    coarse = MeshingParams(0.03, 0.003)  # 3.3 edges across: refused, meshed with force
+    with pytest.raises(MeshSizeError, match="edges across"):
+        tetrahedralize_layers(arm_like, [], coarse, use_cache=False)
+    mesh = tetrahedralize_layers(arm_like, [], coarse, use_cache=False, force=True)
+    assert len(mesh.tets) > 0

@@ -6,12 +6,19 @@ tets whose centroid lies inside a bone are labelled bone (F17 3.1: "bones are pa
 volume but do not take part in blood flow or drying"). Inputs are validated first, with errors
 that name the file, the element and the value. Results are cached by a hash of the inputs and
 parameters, since fTetWild's output varies from run to run (DESIGN section 6).
+
+Meshing is scale-independent: fTetWild has absolute tolerances (it hangs on a 1e-6 m sphere
+that it meshes in seconds at 0.1 m), so the inputs are scaled by a power of two, which is exact,
+into the size window :data:`FTETWILD_DIAGONAL` and the nodes scaled back. Before any work an
+edge length that does not suit the body is refused (:func:`check_edge_length`): fewer than
+:data:`MIN_EDGES_ACROSS` edges across the body, or more than :data:`MAX_TETS_ESTIMATE` tets.
 """
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
+import math
 import os
 import tempfile
 from dataclasses import dataclass
@@ -28,9 +35,22 @@ from decaysim.io.atomic import atomic_savez
 
 MESHING_CACHE_VERSION = 1
 
+FTETWILD_DIAGONAL = (0.125, 2.0)
+"""[m] bounding-box diagonals that fTetWild meshes as intended (its absolute tolerances suit
+bodies of this size); other inputs are scaled by a power of two into this window."""
+MIN_EDGES_ACROSS = 4.0
+"""[1] the fewest tet edges across the body's thinnest bounding-box side."""
+MAX_TETS_ESTIMATE = 2_000_000
+"""[1] the most tets a meshing may be estimated to make (enclosed volume over the volume of a
+regular tet of the edge length; fTetWild makes about 1.6 times as many)."""
+
 
 class MeshValidationError(ValueError):
     """An input surface cannot be used; the message names the mesh, the element and the value."""
+
+
+class MeshSizeError(ValueError):
+    """The tet edge length does not suit the body's size (callers prefix the option's name)."""
 
 
 @dataclass(frozen=True)
@@ -324,6 +344,41 @@ def _require_inside(inner: SurfaceMesh, outer: SurfaceMesh, outer_name: str) -> 
 # --------------------------------------------------------------------------- tetrahedralisation
 
 
+def check_edge_length(volume: SurfaceMesh, edge_length: float) -> None:
+    """Raise :class:`MeshSizeError` unless ``edge_length`` [m] suits the closed surface
+    ``volume``: at least :data:`MIN_EDGES_ACROSS` edges across its thinnest bounding-box side
+    and at most :data:`MAX_TETS_ESTIMATE` estimated tets (``force`` in
+    :func:`tetrahedralize_layers` skips this)."""
+    thinnest = float((volume.vertices.max(axis=0) - volume.vertices.min(axis=0)).min())
+    if thinnest < MIN_EDGES_ACROSS * edge_length:
+        raise MeshSizeError(
+            f"{edge_length:g} m gives {thinnest / edge_length:.2g} tet edges across "
+            f"{volume.name} ({thinnest:.3g} m at its thinnest); allowed: at most "
+            f"{thinnest / MIN_EDGES_ACROSS:.3g} m ({MIN_EDGES_ACROSS:g} edges across), "
+            "or --force"
+        )
+    enclosed = volume.enclosed_volume()
+    estimate = enclosed / (edge_length**3 / (6.0 * math.sqrt(2.0)))
+    if estimate > MAX_TETS_ESTIMATE:
+        smallest = (enclosed * 6.0 * math.sqrt(2.0) / MAX_TETS_ESTIMATE) ** (1.0 / 3.0)
+        raise MeshSizeError(
+            f"{edge_length:g} m gives about {estimate:.3g} tets for {volume.name} "
+            f"({enclosed:.3g} m^3); allowed: at least {smallest:.3g} m "
+            f"(at most {MAX_TETS_ESTIMATE:.0e} tets), or --force"
+        )
+
+
+def ftetwild_scale(diagonal: float) -> float:
+    """The power of two [1] that brings a bounding-box ``diagonal`` [m] into
+    :data:`FTETWILD_DIAGONAL` (1 inside it); multiplying by it is exact."""
+    low, high = FTETWILD_DIAGONAL
+    if diagonal < low:
+        return math.ldexp(1.0, math.ceil(math.log2(low / diagonal)))
+    if diagonal >= high:
+        return math.ldexp(1.0, -(math.floor(math.log2(diagonal / high)) + 1))
+    return 1.0
+
+
 def cache_dir() -> Path:
     """Folder of cached tet meshes: ``$DECAYSIM_CACHE_DIR`` or ``~/.cache/decaysim``."""
     root = os.environ.get("DECAYSIM_CACHE_DIR") or os.path.join(Path.home(), ".cache", "decaysim")
@@ -349,15 +404,19 @@ def tetrahedralize_layers(
     flesh: SurfaceMesh | None = None,
     use_cache: bool = True,
     validate: bool = True,
+    force: bool = False,
 ) -> TetMesh:
     """Tetrahedralise the flesh volume (``flesh`` or else ``skin``) with the bones embedded.
 
     Tets are positively oriented, unreferenced nodes removed and tets labelled bone when their
-    centroid's winding number w.r.t. the bone surfaces exceeds 1/2.
+    centroid's winding number w.r.t. the bone surfaces exceeds 1/2. :class:`MeshSizeError`
+    when the edge length does not suit the body (:func:`check_edge_length`) unless ``force``.
     """
     if validate:
         validate_layers(skin, bones, flesh)
     volume = flesh if flesh is not None else skin
+    if not force:
+        check_edge_length(volume, params.edge_length)
     path = cache_dir() / f"{_input_hash(volume, bones, params)}.npz"
     if use_cache and path.exists():
         with np.load(path) as data:
@@ -365,18 +424,19 @@ def tetrahedralize_layers(
     import pytetwild
 
     combined = concatenate([volume, *bones])
+    scale = ftetwild_scale(combined.bbox_diagonal())
     # fTetWild writes a scratch file (__tracked_surface.stl) into the working directory.
     with tempfile.TemporaryDirectory() as scratch, contextlib.chdir(scratch):
         nodes, tets = pytetwild.tetrahedralize(
-            combined.vertices,
+            combined.vertices * scale,
             combined.faces.astype(np.int32),
-            edge_length_abs=params.edge_length,
+            edge_length_abs=params.edge_length * scale,
             epsilon=params.envelope / combined.bbox_diagonal(),
             optimize=params.optimize,
             vtk_ordering=True,
             quiet=True,
         )
-    nodes = np.asarray(nodes, dtype=np.float64)
+    nodes = np.asarray(nodes, dtype=np.float64) / scale
     tets = np.asarray(tets, dtype=np.int64)
     negative = tet_signed_volumes(nodes, tets) < 0
     tets[negative] = tets[negative][:, [0, 2, 1, 3]]

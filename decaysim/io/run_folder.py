@@ -204,7 +204,9 @@ class RunFolder:
     def writing(self):
         """Hold the folder's write lock for a run (creates the folder) and clear what a killed
         writer left behind (``*.tmp``); :class:`RunFolderBusy` when another process writes
-        the run; ValueError when the folder cannot be created or written."""
+        the run; ValueError when the folder cannot be created or written. A folder this call
+        created is removed again when the run fails before writing anything into it."""
+        created = not self.path.exists()
         try:
             self.path.mkdir(parents=True, exist_ok=True)
             lock_file = open(self.path / LOCK, "a+")  # closed by the with block below
@@ -232,6 +234,11 @@ class RunFolder:
                     stale.unlink()
             try:
                 yield self
+            except BaseException:
+                if created and [p.name for p in self.path.iterdir()] == [LOCK]:
+                    (self.path / LOCK).unlink()
+                    self.path.rmdir()
+                raise
             finally:
                 fcntl.flock(lock, fcntl.LOCK_UN)
 

@@ -116,10 +116,16 @@ class Scenario:
     path: Path
     config: dict
     text_hash: str
+    force: bool = False  # mesh even when the edge length does not suit the body (--force)
 
     @classmethod
     def load(
-        cls, path: str | Path, *, overrides: dict | None = None, allow_outside: bool = False
+        cls,
+        path: str | Path,
+        *,
+        overrides: dict | None = None,
+        allow_outside: bool = False,
+        force: bool = False,
     ) -> Scenario:
         """Read and check the scenario file ``path``.
 
@@ -185,6 +191,7 @@ class Scenario:
             path,
             config,
             hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16],
+            force,
         )
         scenario.solver_params()  # validate the phase parameters now, before anything is written
         return scenario
@@ -235,7 +242,7 @@ class Scenario:
     def build_body(self):
         """The LayeredBody (tet mesh from the cache when the inputs are unchanged)."""
         from decaysim.core.body import LayeredBody
-        from decaysim.geometry.meshing import MeshingParams, tetrahedralize_layers
+        from decaysim.geometry.meshing import MeshingParams, MeshSizeError, tetrahedralize_layers
         from decaysim.geometry.surface import load_obj
 
         b = self.config["body"]
@@ -250,8 +257,15 @@ class Scenario:
 
             asset = build_asset(b["asset"], b["preset"], seed=b["seed"])
             skin, flesh, bones = asset.skin, asset.flesh, asset.bones
-            params = MeshingParams(b["edge_length_m"] or asset.tet_edge_length, asset.tet_envelope)
-        tet = tetrahedralize_layers(skin, bones, params, flesh=flesh)
+            # A user edge length brings an envelope that fits it (the preset's may not).
+            edge = b["edge_length_m"] or asset.tet_edge_length
+            envelope = min(asset.tet_envelope, edge / 20) if b["edge_length_m"] else None
+            params = MeshingParams(edge, envelope or asset.tet_envelope)
+        try:
+            tet = tetrahedralize_layers(skin, bones, params, flesh=flesh, force=self.force)
+        except MeshSizeError as exc:
+            key = "edge_length_m" if b["edge_length_m"] else "preset"
+            raise ConfigError(f"{self.path}: body.{key} = {b[key]!r}: {exc}") from None
         return LayeredBody.from_meshes(skin, tet, name=self.config["name"])
 
     def build_timeline(self, body) -> Timeline:
