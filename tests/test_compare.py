@@ -281,6 +281,6 @@ def test_bad_inputs_name_the_file_and_the_problem(synthetic, tmp_path):
     write_png(tmp_path / "empty_mask.png", np.zeros((HEIGHT, WIDTH), np.uint8))
     with pytest.raises(ValueError, match=r"empty_mask\.png: the mask has no pixel"):
         compare_images(photo, render, mask_path=tmp_path / "empty_mask.png", out_dir=tmp_path)
-    with pytest.raises(ValueError, match="colorchecker must be 'auto' or 'off'"):
+    with pytest.raises(ValueError, match="colorchecker must be one of 'auto', 'require', 'off'"):
         compare_images(photo, render, colorchecker="on", out_dir=tmp_path)
     assert not list(tmp_path.glob("*.json"))  # nothing is written for a failed comparison

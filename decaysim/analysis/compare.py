@@ -169,7 +169,8 @@ def fit_correction(measured: np.ndarray, reference: np.ndarray, method: str):
     ``measured`` and ``reference`` are (24, 3) [linear sRGB]; the patches :data:`HELD_OUT` are
     left out of the least-squares fit. Returns ``(correct, scores)``: a function mapping
     [linear sRGB] arrays of the photograph to corrected [linear sRGB], and the training and
-    held-out CIEDE2000 (mean, max).
+    held-out CIEDE2000 (mean, max) and the held-out relative RMS error [1] of each channel
+    (``held_out_relative_rms_rgb``, the correction's uncertainty in a corrected colour).
     """
     import colour
 
@@ -182,13 +183,74 @@ def fit_correction(measured: np.ndarray, reference: np.ndarray, method: str):
             rgb, measured[train], reference[train], method=method, **kwargs
         )
 
-    error = delta_e00(linear_srgb_to_lab(correct(measured)), linear_srgb_to_lab(reference))
+    corrected = correct(measured)
+    error = delta_e00(linear_srgb_to_lab(corrected), linear_srgb_to_lab(reference))
+    relative = (corrected[~train] - reference[~train]) / reference[~train]
     scores = {
         "training_dE00_mean": float(error[train].mean()),
         "held_out_dE00_mean": float(error[~train].mean()),
         "held_out_dE00_max": float(error[~train].max()),
+        "held_out_relative_rms_rgb": np.sqrt(np.mean(relative**2, axis=0)).tolist(),
     }
     return correct, scores
+
+
+COLORCHECKER_MODES = ("auto", "require", "off")
+"""``auto``: correct with a detected chart, or note that there is none; ``require``: no chart is
+an error; ``off``: no correction."""
+
+
+def check_correction_options(colorchecker: str, correction: str) -> None:
+    """ValueError naming the option when ``colorchecker`` or ``correction`` is not allowed."""
+    if colorchecker not in COLORCHECKER_MODES:
+        raise ValueError(
+            f"colorchecker must be one of {', '.join(map(repr, COLORCHECKER_MODES))}, "
+            f"not {colorchecker!r}"
+        )
+    if correction not in CORRECTION_METHODS:
+        raise ValueError(
+            f"correction must be one of {sorted(CORRECTION_METHODS)}, not {correction!r}"
+        )
+
+
+def correct_photograph(photo: np.ndarray, path, *, colorchecker: str, correction: str):
+    """ColorChecker correction of a [linear sRGB] photograph (read from ``path``).
+
+    Returns ``(corrected, checker, corners, notes)``: the corrected (H, W, 3) [linear sRGB]
+    image (the input when there is no correction), the ``colorchecker`` report (``None``
+    without correction; keys in :func:`compare_images`), the chart's (4, 2) corners [px] or
+    ``None``, and a list of notes. ``colorchecker`` is one of :data:`COLORCHECKER_MODES`;
+    ``"require"`` raises ``ValueError`` naming ``path`` when no chart is found.
+    """
+    check_correction_options(colorchecker, correction)
+    if colorchecker == "off":
+        return photo, None, None, []
+    found = detect_colorchecker(photo)
+    if found is None:
+        if colorchecker == "require":
+            raise ValueError(
+                f"{path}: no ColorChecker found in the photograph (colour correction was "
+                "required; pass colorchecker 'auto' or 'off' to go on without it)"
+            )
+        return photo, None, None, ["no ColorChecker found in the photograph: compared uncorrected"]
+    swatches, corners, count = found
+    names, reference = reference_colorchecker()
+    methods, corrected = {}, photo
+    for method in CORRECTION_METHODS:
+        correct, methods[method] = fit_correction(swatches, reference, method)
+        if method == correction:
+            corrected = correct(photo)
+    uncorrected = delta_e00(linear_srgb_to_lab(swatches), linear_srgb_to_lab(reference))[HELD_OUT]
+    checker = {
+        "reference": COLORCHECKER,
+        "method": correction,
+        "charts_found": count,
+        "quadrilateral_px": corners.tolist(),
+        "held_out_patches": names[HELD_OUT],
+        "held_out_dE00_uncorrected_mean": float(uncorrected.mean()),
+        "methods": methods,
+    }
+    return corrected, checker, corners, []
 
 
 def _resample_to(image: np.ndarray, shape: tuple[int, int], path, order: int) -> np.ndarray:
@@ -331,7 +393,9 @@ def compare_images(
     same way); the statistics cover the labels > 0, each label is a region. Without a mask the
     whole image is region ``"1"``.
     ``colorchecker``: ``"auto"`` corrects the photograph with a detected ColorChecker (noted, and
-    left uncorrected, when none is found); ``"off"`` compares the photograph as it is.
+    left uncorrected, when none is found); ``"require"`` does the same but a photograph without a
+    chart is a ``ValueError``; ``"off"`` compares the photograph as it is
+    (:func:`correct_photograph`).
     ``correction``: a key of :data:`CORRECTION_METHODS`; both methods are fitted and scored on
     the held-out patches, this one is applied.
 
@@ -344,19 +408,15 @@ def compare_images(
     Report keys: ``photo``, ``render``, ``mask`` (paths), ``size`` ([height, width] px),
     ``notes`` (list of str), ``colorchecker`` (``None`` or ``{"reference", "method",
     "charts_found", "quadrilateral_px", "held_out_patches", "held_out_dE00_uncorrected_mean",
-    "methods": {method: {"training_dE00_mean", "held_out_dE00_mean", "held_out_dE00_max"}}}``),
+    "methods": {method: {"training_dE00_mean", "held_out_dE00_mean", "held_out_dE00_max",
+    "held_out_relative_rms_rgb"}}}``),
     ``overall`` (``n_pixels``, ``dE00_mean``, ``dE00_median``, ``dE00_p95``, ``match``),
     ``match_threshold_dE00``, ``regions`` (label -> :func:`region_statistics`) and ``files``
     (name -> path).
     """
     from decaysim.io.files import write_exr
 
-    if colorchecker not in ("auto", "off"):
-        raise ValueError(f"colorchecker must be 'auto' or 'off', not {colorchecker!r}")
-    if correction not in CORRECTION_METHODS:
-        raise ValueError(
-            f"correction must be one of {sorted(CORRECTION_METHODS)}, not {correction!r}"
-        )
+    check_correction_options(colorchecker, correction)
     photo = read_linear_rgb(photo_path)
     render = read_linear_rgb(render_path)
     shape = photo.shape[:2]
@@ -377,32 +437,11 @@ def compare_images(
         if not np.any(labels > 0):
             raise ValueError(f"{mask_path}: the mask has no pixel with a label > 0")
 
-    report_checker = None
     photo_as_captured = photo
-    if colorchecker == "auto":
-        found = detect_colorchecker(photo)
-        if found is None:
-            notes.append("no ColorChecker found in the photograph: compared uncorrected")
-        else:
-            swatches, corners, count = found
-            names, reference = reference_colorchecker()
-            methods = {}
-            for method in CORRECTION_METHODS:
-                correct, methods[method] = fit_correction(swatches, reference, method)
-                if method == correction:
-                    photo = correct(photo)
-            uncorrected = delta_e00(linear_srgb_to_lab(swatches), linear_srgb_to_lab(reference))[
-                HELD_OUT
-            ]
-            report_checker = {
-                "reference": COLORCHECKER,
-                "method": correction,
-                "charts_found": count,
-                "quadrilateral_px": corners.tolist(),
-                "held_out_patches": names[HELD_OUT],
-                "held_out_dE00_uncorrected_mean": float(uncorrected.mean()),
-                "methods": methods,
-            }
+    photo, report_checker, corners, checker_notes = correct_photograph(
+        photo, photo_path, colorchecker=colorchecker, correction=correction
+    )
+    notes += checker_notes
 
     lab_photo, lab_render = linear_srgb_to_lab(photo), linear_srgb_to_lab(render)
     dE = delta_e00(lab_photo, lab_render)
