@@ -14,8 +14,9 @@ from decaysim.core.units import DAY
 from decaysim.geometry.surface import SurfaceMesh
 from decaysim.io.export import export_gltf, export_mitsuba_xml, export_run, export_usd
 from decaysim.io.files import read_exr
-from decaysim.optics.appearance.base_colour import DEFAULT_FIELDS
-from decaysim.optics.colour import srgb_encode
+from decaysim.io.images import read_png
+from decaysim.optics.appearance.skin import FIELDS, SkinAppearance
+from decaysim.optics.colour import delta_e00, linear_srgb_to_lab, srgb_encode
 from decaysim.pipeline.scenario import Scenario, run_scenario
 
 # scenes/arm_mummification.toml shortened: two livor steps, then two 4 h drying steps with the
@@ -151,20 +152,69 @@ def test_gltf_morph_targets_reproduce_the_stored_stages(run, body, tmp_path):
     up = 2 * np.array([x * z + w * y, y * z - w * x, 0.5 - x * x - y * y])
     assert np.allclose(up, [0, 1, 0])
 
-    # The default texture: the last step's first default field in viridis, EXR min to max.
-    material = gltf.materials[0]
-    assert material.pbrMetallicRoughness.baseColorTexture.index == 0
-    source = material.extras["baseColorTexture"]
-    textures = read_exr(run / f"step_{STEPS[-1]:06d}.exr")
-    assert source["field"] == next(f for f in DEFAULT_FIELDS if f in textures)
-    assert source["step"] == STEPS[-1]
-    decoded, _ = image(gltf.textures[0].source)
-    assert decoded.shape == (RESOLUTION, RESOLUTION, 3)
-    from matplotlib import colormaps
+    # One material per step, offered as KHR_materials_variants; the last step's by default.
+    names = [f"step_{s:06d}" for s in STEPS]
+    assert [m.name for m in gltf.materials] == names and primitive.material == len(STEPS) - 1
+    variants = gltf.extensions["KHR_materials_variants"]["variants"]
+    assert [v["name"] for v in variants] == names
+    mappings = primitive.extensions["KHR_materials_variants"]["mappings"]
+    assert [(m["material"], m["variants"]) for m in mappings] == [(k, [k]) for k in range(4)]
 
-    lo, hi = source["range"]
-    expected = colormaps["viridis"]((textures[source["field"]] - lo) / (hi - lo))[..., :3] * 255
-    assert np.abs(decoded - expected).max() <= 0.51 and decoded.std() > 0
+
+def rendered_colour(run, step, appearance):
+    """The sRGB-encoded albedo the renderer draws for a step (FrameRenderer._set_albedo)."""
+    return srgb_encode(np.clip(appearance.albedo(read_exr(run / f"step_{step:06d}.exr")), 0, 1))
+
+
+def lab_of_srgb(encoded):
+    """CIE Lab of sRGB-encoded colours (the IEC 61966-2-1 decoding)."""
+    import colour
+
+    return linear_srgb_to_lab(colour.cctf_decoding(encoded, function="sRGB"))
+
+
+def test_gltf_base_colour_changes_between_steps_as_the_render_does(run, tmp_path):
+    """The base colour of each step is the rendered skin albedo: between two steps it changes
+    as the rendered albedo does (within 2 dE00 per texel), which the false-colour bake of one
+    field (the control) does not."""
+    appearance = SkinAppearance()
+    first, last = STEPS[0], STEPS[-1]
+    rendered = {s: lab_of_srgb(rendered_colour(run, s, appearance)) for s in (first, last)}
+    change = delta_e00(rendered[first], rendered[last])
+    assert np.median(change) > 2.0  # drying visibly changes the skin colour
+
+    def exported_change(path):
+        gltf, _, image = load_glb(path)
+        lab = {}
+        for k, step in ((0, first), (-1, last)):
+            texture = gltf.materials[k].pbrMetallicRoughness.baseColorTexture.index
+            lab[step] = lab_of_srgb(image(gltf.textures[texture].source)[0] / 255.0)
+        return lab, delta_e00(lab[first], lab[last])
+
+    lab, exported = exported_change(export_gltf(run, tmp_path / "a.glb", steps=[first, last]))
+    for step in (first, last):
+        assert np.percentile(delta_e00(lab[step], rendered[step]), 99) < 1.0
+    assert np.abs(exported - change).max() < 2.0
+    _, control = exported_change(
+        export_gltf(run, tmp_path / "b.glb", steps=[first, last], field="haemoglobin_saturation")
+    )
+    assert np.median(np.abs(control - change)) > 2.0
+
+
+def test_gltf_carries_the_chromophore_fields_as_data_textures(run, tmp_path):
+    gltf, _, image = load_glb(export_gltf(run, tmp_path / "a.glb", steps=[2, 4]))
+    blob = gltf.binary_blob()
+    for material, step in zip(gltf.materials, [2, 4]):
+        fields = material.extras["decaysim"]["fields"]
+        textures = read_exr(run / f"step_{step:06d}.exr")
+        assert set(fields) == {f for f in FIELDS if f in textures}
+        assert "haemoglobin_saturation" in fields and ("moisture" in fields) == (step == 4)
+        for name, index in fields.items():
+            view = gltf.bufferViews[gltf.images[gltf.textures[index].source].bufferView]
+            png = tmp_path / f"{name}.png"
+            png.write_bytes(blob[view.byteOffset : view.byteOffset + view.byteLength])
+            expected = np.clip(textures[name], 0, 1)
+            assert np.abs(read_png(png) - expected).max() <= 0.51 / 65535 + 1e-7, name
 
 
 def test_gltf_uvs_sample_the_texture_where_the_vertex_is(run, body, tmp_path):
@@ -235,9 +285,36 @@ def test_usd_time_samples_points_and_field_primvars(run, body, tmp_path):
                 assert value is None, (step, name)  # blocked where the step lacks it
     material, _ = UsdShade.MaterialBindingAPI(mesh.GetPrim()).ComputeBoundMaterial()
     assert material.GetPath() == "/Body/Looks/Skin"
+    # The base colour's file is time-sampled: each step reads its own rendered skin albedo.
     texture = UsdShade.Shader(stage.GetPrimAtPath("/Body/Looks/Skin/BaseColour"))
-    asset = texture.GetInput("file").Get()
-    assert asset.resolvedPath and (tmp_path / "arm_basecolor.png").exists()
+    assert np.allclose(texture.GetInput("file").GetAttr().GetTimeSamples(), codes)
+    appearance = SkinAppearance()
+    for step, code in zip(STEPS, codes):
+        asset = texture.GetInput("file").Get(code)
+        assert asset.path == f"./arm_basecolor.{step:06d}.png" and asset.resolvedPath
+        decoded = read_png(asset.resolvedPath)
+        assert np.abs(decoded - rendered_colour(run, step, appearance)).max() <= 0.51 / 255 + 1e-9
+        moisture = UsdShade.Shader(stage.GetPrimAtPath("/Body/Looks/Skin/Field_moisture"))
+        data = moisture.GetInput("file").Get(code)
+        textures = read_exr(run / f"step_{step:06d}.exr")
+        assert (data is None) == ("moisture" not in textures)  # blocked in the livor steps
+        if data is not None:
+            expected = np.clip(textures["moisture"], 0, 1)
+            assert np.abs(read_png(data.resolvedPath) - expected).max() <= 0.51 / 65535 + 1e-7
+    assert texture.GetInput("sourceColorSpace").Get() == "sRGB"
+    assert moisture.GetInput("sourceColorSpace").Get() == "raw"
+    assert not usd_validation_errors(stage)
+
+
+def usd_validation_errors(stage):
+    """Errors of OpenUSD's own validators (UsdValidation, every registered validator)."""
+    from pxr import UsdValidation
+
+    validators = UsdValidation.ValidationRegistry().GetOrLoadAllValidators()
+    errors = UsdValidation.ValidationContext(validators).Validate(stage)
+    return [
+        e.GetMessage() for e in errors if e.GetType() == UsdValidation.ValidationErrorType.Error
+    ]
 
 
 # ------------------------------------------------------------------------------ Mitsuba
@@ -277,8 +354,14 @@ def test_clear_errors(run, tmp_path):
         export_gltf(run, tmp_path / "a.glb", steps=[1, 7])
     with pytest.raises(ValueError, match="no output steps given"):
         export_usd(run, tmp_path / "new" / "a.usda", steps=[])
-    with pytest.raises(ValueError, match="has no texture field 'colour'; it has: .*moisture"):
+    with pytest.raises(
+        ValueError, match="step 1 has no texture field 'colour'; it has: .*haemoglobin_saturation"
+    ):
         export_gltf(run, tmp_path / "a.glb", field="colour")
+    with pytest.raises(ValueError, match="step 1 has no texture field 'moisture'"):
+        export_gltf(run, tmp_path / "a.glb", field="moisture")  # the livor steps lack it
+    with pytest.raises(ValueError, match="--spp: not an option of --format gltf"):
+        export_run(run, "gltf", tmp_path / "a.glb", spp=4)
     with pytest.raises(ValueError, match=r"must end in \.glb"):
         export_gltf(run, tmp_path / "a.gltf")
     with pytest.raises(ValueError, match="exports one step, got 2"):
@@ -300,3 +383,51 @@ def test_run_without_uvs(run, body, tmp_path):
     attributes = gltf.meshes[0].primitives[0].attributes
     assert attributes.TEXCOORD_0 is None and not gltf.images
     assert len(array(attributes.POSITION)) == len(body.skin.vertices)
+
+
+# ------------------------------------------------------------------------------ weathering maps
+def grid_plane(n=8, size=0.2):
+    """A flat square [m] in the z = 0 plane, normal +z, UVs along x and y."""
+    t = np.linspace(0.0, 1.0, n + 1)
+    u, v = np.meshgrid(t, t)
+    index = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = index[:-1, :-1], index[:-1, 1:], index[1:, 1:], index[1:, :-1]
+    faces = np.concatenate(
+        [np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)]
+    )
+    vertices = np.stack([u * size, v * size, 0 * u], -1).reshape(-1, 3)
+    uvs = np.stack([u, v], -1).reshape(-1, 2) * 0.96 + 0.02
+    return SurfaceMesh(vertices, faces, uvs, faces.copy(), name="plane")
+
+
+def test_weathering_maps_are_opengl_data_pngs(tmp_path):
+    """normal_map.png decodes a flat surface to (0, 0, 1) within 1 degree (no sRGB curve on the
+    data) with green towards +v (OpenGL: a height rising towards +v tilts the normal to -v);
+    coverage.png holds the coverage as linear 16-bit data."""
+    from decaysim.core.atlas import MaterialAtlas
+    from decaysim.optics.appearance.weathering import weathering_maps
+    from decaysim.pipeline.weather import write_maps
+
+    atlas = MaterialAtlas.for_surface(grid_plane(), ["rust"], 32)
+    inside = atlas.texel_face >= 0
+
+    def decoded_normal(rust):
+        atlas.data[0] = rust
+        folder = tmp_path / str(len(list(tmp_path.iterdir())))
+        folder.mkdir()
+        maps = weathering_maps(atlas, {"height": {"rust": 0.01}})
+        paths = write_maps(maps, folder)
+        normal = read_png(paths["normal_map"]) * 2.0 - 1.0
+        return normal / np.linalg.norm(normal, axis=2, keepdims=True), maps, paths
+
+    flat, maps, paths = decoded_normal(np.zeros((32, 32)))
+    angle = np.degrees(np.arccos(np.clip(flat[inside] @ [0.0, 0.0, 1.0], -1, 1)))
+    assert angle.max() < 1.0
+    coverage = read_png(paths["coverage"])
+    assert coverage.shape == (32, 32)
+    assert np.abs(coverage - np.clip(maps["coverage"], 0, 1)).max() <= 0.51 / 65535 + 1e-9
+    rows = np.arange(32)[:, None] * np.ones((1, 32))
+    rising_up_the_image = (31 - rows) * 0.3  # row 0 is the top (v = 1): higher towards +v
+    sloped, _, _ = decoded_normal(rising_up_the_image)
+    core = inside & (np.abs(rows - 16) < 8)
+    assert (sloped[core][:, 1] < -0.1).all() and np.abs(sloped[core][:, 0]).max() < 0.05

@@ -19,7 +19,8 @@ from decaysim.core.backend import mitsuba
 from decaysim.core.conditions import DEFAULT_GRAVITY, Conditions
 from decaysim.core.config import ConfigError, Option, read_toml, validate
 from decaysim.geometry.surface import SurfaceMesh, load_obj
-from decaysim.optics.appearance.weathering import weathering_maps
+from decaysim.io.images import write_png
+from decaysim.optics.appearance.weathering import normal_map_data, weathering_maps
 from decaysim.render.scene import (
     BASE_TYPES,
     framing_camera,
@@ -79,8 +80,8 @@ def weather_mesh(mesh_path, texture_path, config_path, out_dir) -> dict:
 
     Runs ``[schedule].passes`` (default 4) tracing passes with the ageing rules over
     ``[schedule].dt`` [s] (default 3600) after each, under the ``[environment]`` gravity, then
-    writes to ``out_dir``: ``atlas.npz`` (channel -> density [kg/m^2]), ``weathered_colour.png``,
-    ``normal_map.png``, ``coverage.png`` and a small render ``render.png`` with the
+    writes to ``out_dir``: ``atlas.npz`` (channel -> density [kg/m^2]), the maps of
+    :func:`write_maps` and a small render ``render.png`` with the
     ``weathered`` BSDF (``[render].base``: default ``dielectric`` with a texture, else
     ``metal``). Returns a summary with the paths.
     """
@@ -111,27 +112,36 @@ def weather_mesh(mesh_path, texture_path, config_path, out_dir) -> dict:
     }
 
 
+def write_maps(maps: dict[str, np.ndarray], out) -> dict[str, str]:
+    """Write :func:`~decaysim.optics.appearance.weathering.weathering_maps` output as PNGs into
+    ``out``; returns their paths by name.
+
+    ``weathered_colour.png``: the albedo, a colour (sRGB-encoded, 8 bit). ``normal_map.png``:
+    tangent-space normals as data in the OpenGL convention (green up, +v;
+    :func:`~decaysim.optics.appearance.weathering.normal_map_data`), 8 bit, no transfer
+    function (read it as non-colour data). ``coverage.png``: the deposit coverage [1] as linear
+    16-bit grey data.
+    """
+    mi = mitsuba()
+    colour = mi.TensorXf(np.ascontiguousarray(maps["albedo"], dtype=np.float32))
+    paths = {"weathered_colour": write_image(colour, os.path.join(out, "weathered_colour.png"))}
+    paths["normal_map"] = write_png(
+        os.path.join(out, "normal_map.png"), normal_map_data(maps["normal"])
+    )
+    paths["coverage"] = write_png(os.path.join(out, "coverage.png"), maps["coverage"], bits=16)
+    return {name: str(path) for name, path in paths.items()}
+
+
 def render_weathered(
     surface: SurfaceMesh, atlas: MaterialAtlas, render: dict, out, colour=None, base: str = "metal"
 ) -> tuple[dict, np.ndarray]:
-    """Write the weathered colour/normal/coverage maps and a small render of ``surface`` to ``out``.
+    """Write the maps (:func:`write_maps`) and a small render of ``surface`` to ``out``.
 
     Returns (paths by name, the rendered (H, W, 3) linear image).
     """
     mi = mitsuba()
     maps = weathering_maps(atlas, render, colour)
-    paths = {}
-    for name, image in (
-        ("weathered_colour", maps["albedo"]),
-        ("normal_map", 0.5 * maps["normal"] + 0.5),
-        ("coverage", np.repeat(maps["coverage"][..., None], 3, axis=2)),
-    ):
-        paths[name] = str(
-            write_image(
-                mi.TensorXf(np.ascontiguousarray(image, dtype=np.float32)),
-                os.path.join(out, f"{name}.png"),
-            )
-        )
+    paths = write_maps(maps, out)
     lo, hi = surface.vertices.min(0), surface.vertices.max(0)
     size = (int(render.get("width", 160)), int(render.get("height_px", 160)))
     bsdf = weathered_bsdf(

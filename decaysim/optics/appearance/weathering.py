@@ -40,7 +40,8 @@ def weathering_maps(
     ``base_colour`` is an (R, R, 3) original colour map or an (3,) colour (default grey 0.5).
 
     Returns ``albedo`` (weathered colour, eq. 4.15), ``deposit`` (deposit colour, eq. 4.14),
-    ``coverage`` (1 - w_base), ``wetness`` in [0, 1] and ``normal`` (tangent-space unit normals).
+    ``coverage`` (1 - w_base), ``wetness`` in [0, 1] and ``normal`` (tangent-space unit normals
+    in the renderer's frame, see :func:`_normal_map`; files take :func:`normal_map_data`).
     """
     render = dict(render or {})
     R = atlas.resolution
@@ -88,9 +89,23 @@ def weathering_maps(
     }
 
 
+def normal_map_data(normal: np.ndarray) -> np.ndarray:
+    """The data values [1] in [0, 1], shape (R, R, 3), of a normal map file in the OpenGL
+    convention (glTF 2.0 spec 3.9.3, Blender, USD): ``0.5 n + 0.5`` with x along +u and y along
+    +v, i.e. towards the top of the image (green up), z out.
+
+    ``normal``: :func:`weathering_maps`' ``normal`` (unit normals [1], shape (R, R, 3), y down
+    the rows as Mitsuba's ``normalmap`` reads it); the y component flips. The values are data,
+    not colours: they are written without the sRGB transfer function.
+    """
+    normal = np.asarray(normal, dtype=np.float64)
+    return 0.5 * normal * np.array([1.0, -1.0, 1.0]) + 0.5
+
+
 def _normal_map(atlas: MaterialAtlas, height: np.ndarray) -> np.ndarray:
     """Tangent-space unit normals [1], shape (R, R, 3) (x along +u, y along -v i.e. down the
-    rows, z out), of a height field [m], shape (R, R)."""
+    rows, z out: the tangent frame of Mitsuba's ``normalmap`` on our (u, 1 - v) texture
+    coordinates), of a height field [m], shape (R, R)."""
     R = atlas.resolution
     inside = atlas.texel_face >= 0
     texel_size = np.sqrt(np.where(inside, atlas.texel_area, np.inf))  # world size of a texel [m]
