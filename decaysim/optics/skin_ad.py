@@ -8,9 +8,10 @@ carotene, pheomelanin ratio, water, no vessel packaging), the layers differ only
 absorption, so per wavelength the reflectance is a function of two numbers, the epidermal and
 the dermal ``mu_a`` [1/cm]. :class:`SkinColourModel` tabulates that function with
 :func:`~decaysim.optics.skin_optics.layered_rt` on a per-wavelength grid in ``log mu_a`` spanning
-the chromophore bounds, and looks it up bilinearly in Dr.Jit (``dr.gather`` is
-differentiable). The absorption itself is evaluated exactly: the epidermal ``mu_a`` is affine in
-the melanosome fraction, the dermal one multilinear in (blood fraction, oxygen saturation,
+the chromophore bounds, and looks it up by bicubic (Catmull-Rom) interpolation in Dr.Jit
+(``dr.gather`` is differentiable; bilinear lookups gave AD gradients 4 % off the model's).
+The absorption itself is evaluated exactly: the epidermal ``mu_a`` is affine in the
+melanosome fraction, the dermal one multilinear in (blood fraction, oxygen saturation,
 methaemoglobin fraction, bilirubin) (Jacques 2013; :func:`~decaysim.optics.skin_optics.
 skin_layers`), so both are interpolated from ``skin_layers`` at the corners of the bounds,
 without a second copy of the chromophore formulas. The colour is the reflectance integrated
@@ -141,26 +142,35 @@ class SkinColourModel:
         return [dr.block_sum(reflectance * spectrum(self.kernel[:, c]), count) for c in range(3)]
 
     def _lookup(self, dr, Float, UInt32, k, mu_e, mu_d):
-        """Bilinear table lookup in (log10 mu_a,e, log10 mu_a,d) per element's wavelength k."""
+        """Bicubic (Catmull-Rom, C1) table lookup in (log10 mu_a,e, log10 mu_a,d) at each
+        element's wavelength ``k``; indices are clamped at the table edges."""
         table = Float(np.ascontiguousarray(self.table, np.float32).ravel())
 
-        def coordinate(mu, bounds, nodes):
+        def taps(mu, bounds, nodes):
+            """Clamped node indices and Catmull-Rom weights of the 4 taps along one axis."""
             lo = dr.gather(Float, Float(bounds[0].astype(np.float32)), k)
             hi = dr.gather(Float, Float(bounds[1].astype(np.float32)), k)
             s = dr.clip((dr.log(mu) / np.log(10.0) - lo) / (hi - lo) * (nodes - 1), 0, nodes - 1)
             i = dr.minimum(UInt32(dr.floor(dr.detach(s))), nodes - 2)
-            return i, s - Float(i)
+            t = s - Float(i)
+            t2, t3 = t * t, t * t * t
+            weights = (
+                0.5 * (-t3 + 2 * t2 - t),
+                0.5 * (3 * t3 - 5 * t2 + 2),
+                0.5 * (-3 * t3 + 4 * t2 + t),
+                0.5 * (t3 - t2),
+            )
+            index = [UInt32(dr.clip(Float(i) + offset, 0, nodes - 1)) for offset in (-1, 0, 1, 2)]
+            return index, weights
 
-        i, a = coordinate(mu_e, self.log_e, EPIDERMIS_NODES)
-        j, b = coordinate(mu_d, self.log_d, DERMIS_NODES)
-        row = k * (EPIDERMIS_NODES * DERMIS_NODES) + i * DERMIS_NODES + j
-
-        def at(di, dj):
-            return dr.gather(Float, table, row + di * DERMIS_NODES + dj)
-
-        return (1 - a) * ((1 - b) * at(0, 0) + b * at(0, 1)) + a * (
-            (1 - b) * at(1, 0) + b * at(1, 1)
-        )
+        rows, row_weights = taps(mu_e, self.log_e, EPIDERMIS_NODES)
+        cols, col_weights = taps(mu_d, self.log_d, DERMIS_NODES)
+        base = k * (EPIDERMIS_NODES * DERMIS_NODES)
+        value = Float(0.0)
+        for i, wi in zip(rows, row_weights):
+            for j, wj in zip(cols, col_weights):
+                value = value + wi * wj * dr.gather(Float, table, base + i * DERMIS_NODES + j)
+        return value
 
 
 MAP_ITERATIONS = 40  # Levenberg-Marquardt iterations of :func:`fit_colours` [1]
