@@ -1,4 +1,5 @@
 """Command line: ``decaysim body build|info``, ``run``, ``render``, ``export``, ``compare``,
+``measure``, ``estimate``,
 ``weather``, ``validate``, ``sweep``, ``bench`` and ``demo`` (``decaysim --help``).
 
 Exit codes: 0 success, 2 usage and input errors (bad arguments, configs, meshes), 1 runtime
@@ -284,10 +285,71 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_measure(args) -> int:
+    from decaysim.analysis.photo.regions import compare_regions
+
+    report = compare_regions(
+        args.photo,
+        args.render,
+        photo_regions=args.mask,
+        render_regions=args.render_mask,
+        colorchecker=args.colorchecker,
+        correction=args.correction,
+        out_dir=args.out,
+    )
+    for note in report["notes"]:
+        _log(note)
+    print(json.dumps({"regions": report["regions"], "report": report["files"]["report.json"]}))
+    return 0
+
+
+def cmd_estimate(args) -> int:
+    from decaysim.analysis.photo.estimate import chromophore_maps, estimate_regions
+    from decaysim.optics.skin_fit import CHROMOPHORES, COLOUR_FREE, SMOOTH_SPECULAR
+
+    default_free = tuple(CHROMOPHORES) if args.maps else COLOUR_FREE
+    options = {
+        "colorchecker": args.colorchecker,
+        "correction": args.correction,
+        "free": tuple(args.free) if args.free else default_free,
+        "specular": SMOOTH_SPECULAR if args.specular is None else args.specular,
+    }
+    if args.maps:
+        report = chromophore_maps(
+            args.photo, args.mask, binning=args.binning, out_dir=args.out, **options
+        )
+        converged = report["converged_fraction"] > 0
+        summary = {"summary": report["summary"], "converged_fraction": report["converged_fraction"]}
+    else:
+        report = estimate_regions(args.photo, args.mask, out_dir=args.out, **options)
+        converged = all(r["converged"] for r in report["regions"].values())
+        summary = {
+            label: {k: r[k] for k in ("converged", "message", "estimate", "sd", "dE00") if k in r}
+            for label, r in report["regions"].items()
+        }
+    for note in report["notes"]:
+        _log(note)
+    print(json.dumps({**summary, "report": report["files"]["report.json"]}))
+    if not converged:
+        _log("the estimate did not converge (see the report's messages)")
+        return 1
+    return 0
+
+
 def cmd_export(args) -> int:
     from decaysim.io.export import export_run
 
-    path = export_run(args.run, args.format, args.out, args.steps)
+    options = {
+        "field": args.field,
+        "albedo": args.albedo,
+        "field_range": tuple(args.field_range) if args.field_range else None,
+        "seconds_per_day": args.seconds_per_day,
+        "time_codes_per_second": args.time_codes_per_second,
+        "bsdf": args.bsdf,
+        "resolution": args.res,
+        "spp": args.spp,
+    }
+    path = export_run(args.run, args.format, args.out, args.steps, **options)
     _log(f"wrote {path}")
     return 0
 
@@ -430,6 +492,56 @@ def make_parser() -> argparse.ArgumentParser:
     )
     compare.add_argument("--out", required=True, help="output folder")
     compare.set_defaults(func=cmd_compare)
+
+    def photo_options(parser, default_checker):
+        parser.add_argument(
+            "--photo", required=True, help="photograph (sRGB PNG/JPEG/TIFF or linear EXR)"
+        )
+        parser.add_argument(
+            "--colorchecker",
+            choices=("auto", "require", "off"),
+            default=default_checker,
+            help=f"ColorChecker correction of the photo (default {default_checker})",
+        )
+        parser.add_argument(
+            "--correction",
+            choices=("Cheung 2004", "Finlayson 2015"),
+            default="Finlayson 2015",
+            help="colour-correction method",
+        )
+        parser.add_argument("--out", required=True, help="output folder")
+
+    measure = commands.add_parser(
+        "measure", help="colour statistics of photo regions, optionally against render regions"
+    )
+    photo_options(measure, "auto")
+    measure.add_argument(
+        "--mask", required=True, help="photo regions: label image or polygon JSON"
+    )
+    measure.add_argument("--render", help="render to compare with (not pixel-aligned)")
+    measure.add_argument("--render-mask", help="render regions: label image or polygon JSON")
+    measure.set_defaults(func=cmd_measure)
+
+    estimate = commands.add_parser(
+        "estimate", help="chromophores of photographed skin through the skin model"
+    )
+    photo_options(estimate, "require")
+    estimate.add_argument("--mask", help="regions: label image or polygon JSON (default all)")
+    estimate.add_argument(
+        "--free",
+        nargs="+",
+        help="chromophores to fit: melanosome_fraction blood_fraction oxygen_saturation "
+        "methaemoglobin_fraction bilirubin (default: the first three; maps: all five)",
+    )
+    estimate.add_argument(
+        "--specular",
+        type=float,
+        help="neutral specular reflectance [1] in the photo (default: smooth skin's 0.0278; "
+        "0 for cross-polarised photos)",
+    )
+    estimate.add_argument("--maps", action="store_true", help="per-pixel maps (EXR + PNG)")
+    estimate.add_argument("--binning", type=int, default=1, help="map pixel = N x N photo pixels")
+    estimate.set_defaults(func=cmd_estimate)
 
     weather = commands.add_parser("weather", help="gamma-ton weathering of a UV-mapped OBJ")
     weather.add_argument("--mesh", required=True, help="surface OBJ with UVs")
