@@ -146,6 +146,9 @@ def cmd_render(args) -> int:
     folder = run.renders_path
     variant = args.variant or ("llvm_ad_spectral" if args.volumetric else "llvm_ad_rgb")
     volumetric = Volumetric(args.medium_voxels, args.max_depth) if args.volumetric else None
+    quality = args.quality or ("preview" if args.volumetric or "spectral" in variant else "film")
+    if args.denoise and args.executor == "dask":
+        raise ValueError("--denoise: not available with --executor dask (render locally)")
     if args.executor == "dask":
         from decaysim.pipeline.distributed import render_distributed
 
@@ -159,6 +162,7 @@ def cmd_render(args) -> int:
             scheduler=args.scheduler,
             workers=args.workers,
             volumetric=volumetric,
+            quality=quality,
         )
         pngs = [run.path / f["png"] for f in manifest["frames"]]
     else:
@@ -170,6 +174,8 @@ def cmd_render(args) -> int:
             frames=args.frames,
             variant=variant,
             volumetric=volumetric,
+            quality=quality,
+            denoise=args.denoise,
         )
     outputs = run.select(frames=args.frames)
     if len(pngs) > 1:
@@ -600,6 +606,18 @@ def make_parser() -> argparse.ArgumentParser:
         default=None,
         help="Mitsuba variant, e.g. llvm_ad_spectral (default llvm_ad_rgb; "
         "llvm_ad_spectral with --volumetric)",
+    )
+    render.add_argument(
+        "--quality",
+        choices=("film", "preview"),
+        help="film: light travels below the skin (subsurface, RGB variants; the default); "
+        "preview: the surface BSDF only (default with spectral variants or --volumetric)",
+    )
+    render.add_argument(
+        "--denoise",
+        action="store_true",
+        help="denoise with Intel Open Image Denoise (pyoidn), guided by the albedo and normal "
+        "AOVs; the noisy beauty stays in the EXR as noisy.R/G/B",
     )
     render.add_argument(
         "--volumetric",

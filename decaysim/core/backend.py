@@ -33,6 +33,7 @@ PLUGIN_MODULES: tuple[str, ...] = (
     "decaysim.mitsuba_plugins.epidermis",
     "decaysim.mitsuba_plugins.weathered_bsdf",
     "decaysim.mitsuba_plugins.skin_medium",
+    "decaysim.mitsuba_plugins.subsurface",
 )
 
 

@@ -31,6 +31,9 @@ basis_k        [-]          spectrum k < K (non-negative, as Mitsuba spectra mus
                             (:func:`~decaysim.render.scene.basis_albedo`)
 basis_shift_k  [-]          scalar offset of ``basis_k`` (default 0)
 coefficient_k  [-]          1-channel texture weighting ``basis_k``
+diffuse        bool         include the base lobe (default true); false leaves only the coat,
+                            for the film integrator (:mod:`~decaysim.mitsuba_plugins.subsurface`),
+                            which renders the light below the coat by subsurface transport
 =============  ===========  ========================================================
 
 The scalars are kept opaque so that changing them does not recompile kernels (DESIGN 6).
@@ -56,11 +59,12 @@ class SkinBSDF(mi.BSDF):
         self.basis_shift = [mi.Float(props.get(f"basis_shift_{k}", 0.0)) for k in range(count)]
         self.alpha = mi.Float(props.get("alpha", 0.3))
         self.eta = mi.Float(props.get("eta", TISSUE_INDEX))
+        self.diffuse = bool(props.get("diffuse", True))
         self.parameters_changed()
         glossy = mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.FrontSide
         diffuse = mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide
-        self.m_components = [glossy, diffuse]
-        self.m_flags = glossy | diffuse
+        self.m_components = [glossy, diffuse] if self.diffuse else [glossy]
+        self.m_flags = glossy | diffuse if self.diffuse else glossy
 
     def parameters_changed(self, keys=None):
         eta = float(dr.slice(self.eta))
@@ -86,6 +90,8 @@ class SkinBSDF(mi.BSDF):
         return dr.clip(value, 0.0, 1.0)
 
     def _spec_probability(self, cos_i):
+        if not self.diffuse:
+            return mi.Float(1.0)
         return dr.clip(mi.fresnel(cos_i, self.eta)[0], 0.2, 0.9)
 
     def eval_pdf(self, ctx, si, wo, active=True):
@@ -105,7 +111,9 @@ class SkinBSDF(mi.BSDF):
             * (1.0 - mi.fresnel(cos_o, self.eta)[0])
             / (dr.pi * (1.0 - self.f_avg))
         )
-        value = mi.Spectrum(spec) + self._albedo(si, active) * weight * cos_o
+        value = mi.Spectrum(spec)
+        if self.diffuse:
+            value += self._albedo(si, active) * weight * cos_o
         p = self._spec_probability(cos_i)
         pdf = (
             p * distr.pdf(si.wi, m) / (4.0 * dr.abs(dr.dot(wo, m))) + (1.0 - p) * cos_o * dr.inv_pi

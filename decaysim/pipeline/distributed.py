@@ -128,6 +128,7 @@ def _renderer(run: RunFolder, settings: dict):
         settings["lights"],
         tuple(settings["view"]),
         Volumetric(**settings["volumetric"]) if settings["volumetric"] else None,
+        quality=settings["quality"],
     )
     _RENDERER.update(key=key, renderer=renderer)
     return renderer, True
@@ -175,6 +176,7 @@ def render_distributed(
     chunk_size: int = 1,
     view=(0.35, -1.0, 0.45),
     volumetric=None,
+    quality: str = "film",
 ) -> dict:
     """Render stored output steps of a run as dask tasks, as :func:`render_run` renders them.
 
@@ -185,7 +187,8 @@ def render_distributed(
         spp: samples per pixel; resolution: (width, height) [pixels]; lights: ``studio`` or
             ``overcast``; variant: Mitsuba variant each worker selects; view: direction from the
             body to the camera, volumetric: :class:`~decaysim.render.Volumetric` settings or
-            None (as in :func:`decaysim.pipeline.pictures.render_run`).
+            None, quality: ``film`` or ``preview`` (as in
+            :func:`decaysim.pipeline.pictures.render_run`).
         scheduler: ``tcp://host:port`` of a running cluster; None: a LocalCluster of
             ``workers`` single-threaded processes for this call.
         retries: how often a failed task (exception) is re-run, each independently of the
@@ -216,6 +219,7 @@ def render_distributed(
         "variant": variant,
         "view": [float(v) for v in view],
         "volumetric": dataclasses.asdict(volumetric) if volumetric else None,
+        "quality": quality,
         "texture_size": run.texture_size(chosen[0]),
     }
     chunks = [chosen[i : i + chunk_size] for i in range(0, len(chosen), chunk_size)]

@@ -23,6 +23,8 @@ def render_run(
     view=(0.35, -1.0, 0.45),
     variant: str | None = None,
     volumetric=None,
+    quality: str = "film",
+    denoise: bool = False,
 ) -> list[Path]:
     """Render stored steps of a run with the spectral skin model (scene loaded once).
 
@@ -33,7 +35,9 @@ def render_run(
     camera in the body's rest frame (the renders show the body as meshed; z up); ``variant`` a
     Mitsuba variant (default: the session's, ``llvm_ad_rgb``; spectral variants render the skin
     spectrally); ``volumetric`` (:class:`~decaysim.render.Volumetric`) renders the dermis as a
-    chromophore medium (spectral variants).
+    chromophore medium (spectral variants); ``quality`` ``film`` (subsurface light, RGB variants)
+    or ``preview`` (the surface BSDF; spectral variants render only this); ``denoise`` writes the
+    Open Image Denoise result as the beauty with the noisy one beside it in the EXR.
     """
     from tqdm import tqdm
 
@@ -47,8 +51,10 @@ def render_run(
     out = Path(out) if out else run.renders_path
     size = run.texture_size(chosen[0])
     renderer = FrameRenderer(
-        run.body, SkinAppearance(), size, resolution, spp, lights, view, volumetric
+        run.body, SkinAppearance(), size, resolution, spp, lights, view, volumetric, quality=quality
     )
+    if denoise:
+        from decaysim.render.denoise import denoise as denoised
     pngs = []
     import sys
 
@@ -60,7 +66,8 @@ def render_run(
         mininterval=0.2 if sys.stderr.isatty() else 30,
     ):
         image = renderer.render(run.frame_inputs(output), seed=output["step"])
-        pngs.append(write_frame(image, out / step_name(output["step"]))[1])
+        clean = denoised(image) if denoise else None
+        pngs.append(write_frame(image, out / step_name(output["step"]), clean)[1])
     return pngs
 
 

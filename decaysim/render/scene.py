@@ -392,6 +392,10 @@ class Volumetric:
         check_range("volumetric max_depth", self.max_depth, 16, 100000, "events")
 
 
+QUALITIES = ("film", "preview")
+"""Skin render qualities: subsurface transport (``skin_subsurface``) or the surface BSDF."""
+
+
 @dataclass
 class Frame:
     """What one stored output step gives the renderer.
@@ -431,6 +435,10 @@ class FrameRenderer:
         view: direction from the body to the camera (world frame, z up).
         volumetric: :class:`Volumetric` settings to render the chromophore medium (spectral
             variants only), None for the skin BSDF.
+        quality: ``film`` renders light below the skin with the ``skin_subsurface`` integrator
+            (RGB variants; albedo and profile-radius textures from the same fields, pushed per
+            frame as ``integrator.albedo`` / ``integrator.radius``); ``preview`` the surface
+            BSDF alone.
     """
 
     def __init__(
@@ -443,12 +451,31 @@ class FrameRenderer:
         lights: str = "studio",
         view=(0.35, -1.0, 0.45),
         volumetric: Volumetric | None = None,
+        *,
+        quality: str = "preview",
     ):
         mi = mitsuba()
         self.body, self.appearance = body, appearance
         self.spectral = bool(mi.is_spectral)
         self.volumetric = volumetric
-        if volumetric is not None:
+        if quality not in QUALITIES:
+            raise ValueError(f"render quality {quality!r}; allowed: {', '.join(QUALITIES)}")
+        self.film = quality == "film" and volumetric is None
+        if self.film and self.spectral:
+            raise ValueError(
+                f"--quality film renders in RGB variants (llvm_ad_rgb), not {mi.variant()}; "
+                "use --quality preview for spectral variants"
+            )
+        if self.film:
+            skin = surface_mesh(body.skin, bsdf={"type": "skin", "diffuse": False})
+            blank = {"type": "bitmap", "bitmap": mi.Bitmap(np.full((2, 2, 3), 0.5, np.float32))}
+            integrator = {
+                "type": "skin_subsurface",
+                "albedo": {**blank, "raw": True},
+                "radius": {**blank, "raw": True},
+                "max_depth": 8,
+            }
+        elif volumetric is not None:
             if not self.spectral:
                 raise ValueError(
                     f"volumetric renders need a spectral variant (e.g. llvm_ad_spectral), "
@@ -461,14 +488,16 @@ class FrameRenderer:
             skin = surface_mesh(body.skin, bsdf=self._skin_bsdf(texture_resolution))
             integrator = {"type": "path", "max_depth": 8}
         lo, hi = body.skin.vertices.min(0), body.skin.vertices.max(0)
+        if not self.film:  # the film integrator writes the same AOVs itself
+            integrator = {
+                "type": "aov",
+                "aovs": "albedo:albedo,normal:sh_normal,depth:depth",
+                "integrator": integrator,
+            }
         self.scene = load_scene(
             {
                 "type": "scene",
-                "integrator": {
-                    "type": "aov",
-                    "aovs": "albedo:albedo,normal:sh_normal,depth:depth",
-                    "integrator": integrator,
-                },
+                "integrator": integrator,
                 "sensor": framing_camera(lo, hi, resolution=resolution, spp=spp, direction=view),
                 **scene_lights(lights, lo, hi),
                 "skin": skin,
@@ -522,7 +551,14 @@ class FrameRenderer:
 
     def _set_albedo(self, textures: dict) -> None:
         mi = mitsuba()
-        if self.spectral:
+        if self.film:
+            from decaysim.optics.appearance.medium import subsurface_radius
+
+            albedo = np.clip(self.appearance.albedo(textures), 0.0, 1.0).astype(np.float32)
+            radius = subsurface_radius(self.appearance, textures).astype(np.float32)
+            self.params["integrator.albedo.data"] = mi.TensorXf(albedo)
+            self.params["integrator.radius.data"] = mi.TensorXf(radius)
+        elif self.spectral:
             coefficients = self.appearance.spectral_albedo(textures, self.basis)["coefficients"]
             for k in range(coefficients.shape[-1]):
                 image = np.ascontiguousarray(coefficients[..., k : k + 1], dtype=np.float32)
@@ -562,15 +598,24 @@ class FrameRenderer:
         return np.asarray(mi.render(self.scene, seed=seed))
 
 
-def write_frame(image: np.ndarray, stem: str | os.PathLike) -> list[Path]:
-    """Write a :meth:`FrameRenderer.render` image as a multi-layer EXR (beauty + AOVs) and a PNG."""
+def write_frame(
+    image: np.ndarray, stem: str | os.PathLike, denoised: np.ndarray | None = None
+) -> list[Path]:
+    """Write a :meth:`FrameRenderer.render` image as a multi-layer EXR (beauty + AOVs) and a PNG.
+
+    With ``denoised`` (H, W, 3) the beauty channels (and the PNG) are the denoised image and the
+    noisy one stays beside it as ``noisy.R/G/B``.
+    """
     mi = mitsuba()
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     exr = stem.with_suffix(".exr")
-    bitmap = mi.Bitmap(
-        np.ascontiguousarray(image, dtype=np.float32), channel_names=["R", "G", "B", *AOV_CHANNELS]
-    )
-    bitmap.write(str(exr))
-    png = write_image(np.ascontiguousarray(image[..., :3]), stem.with_suffix(".png"))
+    names = ["R", "G", "B", *AOV_CHANNELS]
+    layers = [image]
+    if denoised is not None:
+        layers = [denoised, image]
+        names = ["R", "G", "B", "noisy.R", "noisy.G", "noisy.B", *AOV_CHANNELS]
+    data = np.ascontiguousarray(np.concatenate(layers, axis=-1), dtype=np.float32)
+    mi.Bitmap(data, channel_names=names).write(str(exr))
+    png = write_image(np.ascontiguousarray(data[..., :3]), stem.with_suffix(".png"))
     return [exr, png]

@@ -1,4 +1,9 @@
-"""The dermis of a body as a chromophore medium, from its tet-node fields (DESIGN 4).
+"""Subsurface optics of the film path: per-texel profile radii, and the volumetric dermis.
+
+:func:`subsurface_radius` gives the film integrator
+(:mod:`decaysim.mitsuba_plugins.subsurface`) the width of its diffusion profile per texel from
+the same chromophore state the albedo comes from. The rest of the module builds the chromophore
+medium of ``render --volumetric`` from the tet-node fields (DESIGN 4):
 
 The film-quality alternative to the skin BSDF: ``decaysim render --volumetric`` puts a
 ``skin_medium`` inside the skin mesh (an ``epidermis`` film on a rough dielectric surface) and
@@ -19,8 +24,15 @@ import numpy as np
 from scipy import ndimage
 
 from decaysim.optics import spectra
-from decaysim.optics.appearance.skin import FIELDS
-from decaysim.optics.skin_optics import REFERENCE_WATER_FRACTION, SkinState
+from decaysim.optics.appearance.skin import CHUNK_TEXELS, FIELDS, spectrum_to_rgb
+from decaysim.optics.skin_optics import (
+    REFERENCE_WATER_FRACTION,
+    SKIN_PARAMETERS,
+    TISSUE_INDEX,
+    SkinState,
+    fresnel,
+    skin_layers,
+)
 
 # Field of SkinAppearance -> key in an output step's ``_nodes.npz``
 # (decaysim.io.run_folder.RunFolder.write_outputs).
@@ -31,6 +43,46 @@ NODE_FIELD_KEYS = {
     "methaemoglobin_fraction": "node_methaemoglobin_fraction",
     "sulfhaemoglobin_fraction": "node_sulfhaemoglobin_fraction",
 }
+
+
+def burley_scaling(total) -> np.ndarray:
+    """Christensen & Burley (2015) shape scaling ``s = 1.85 - A + 7 |A - 0.8|^3`` [1] of their
+    profile for a searchlight parameterised by the diffuse mean free path, ``total`` = the
+    total diffuse reflectance ``A`` [1]."""
+    total = np.asarray(total, float)
+    return 1.85 - total + 7.0 * np.abs(total - 0.8) ** 3
+
+
+def subsurface_radius(appearance, textures: dict) -> np.ndarray:
+    """Burley shape parameter ``d`` [mm], shape (R, R, 3) per linear-sRGB channel, of field
+    textures (names of :data:`FIELDS`, see :meth:`SkinAppearance.states`).
+
+    Per wavelength ``d = l_d / s(A)`` with the dermis' diffuse mean free path ``l_d = 1 /
+    sqrt(3 mu_a (mu_a + mu_s'))`` (diffusion theory; mu_a, mu_s' of
+    :func:`~decaysim.optics.skin_optics.skin_layers`) and ``s`` of :func:`burley_scaling` at the
+    texel's diffuse reflectance ``A`` (the base albedo times ``1 - F(1)``); a channel's ``d`` is
+    the mean of ``d(lambda)`` weighted by the light the channel sees come back, ``A(lambda)``
+    times the channel's response (:func:`~decaysim.optics.appearance.skin.spectrum_to_rgb` of
+    a unit line at ``lambda``, its negative lobes clipped to 0).
+    """
+    states = appearance.states(textures)
+    wl = appearance.wavelengths
+    flat = SkinState(
+        **{n: np.broadcast_to(getattr(states, n), states.shape).ravel() for n in SKIN_PARAMETERS}
+    )
+    albedo = appearance.lookup(flat) * (1.0 - fresnel(1.0, 1.0, TISSUE_INDEX))
+    response = np.maximum(spectrum_to_rgb(np.eye(wl.size), wl), 0.0)  # (W, 3)
+    out = np.empty((flat.shape[0], 3))
+    for start in range(0, flat.shape[0], CHUNK_TEXELS):
+        part = slice(start, start + CHUNK_TEXELS)
+        chunk = SkinState(**{n: getattr(flat, n)[part] for n in SKIN_PARAMETERS})
+        dermis = skin_layers(chunk, wl)[1]
+        mu_a, mu_sr = dermis.mu_a, dermis.mu_s * (1.0 - dermis.g)  # [1/cm]
+        diffuse_mfp = 10.0 / np.sqrt(3.0 * mu_a * (mu_a + mu_sr))  # [mm]
+        total = albedo[part]
+        d = diffuse_mfp / burley_scaling(total)
+        out[part] = ((total * d) @ response) / np.maximum(total @ response, 1e-12)
+    return out.reshape(states.shape + (3,))
 
 
 # Chromophore -> absorption spectrum [1/cm] per unit weight, at wavelengths [nm].

@@ -1,0 +1,280 @@
+"""Mitsuba integrator ``skin_subsurface``: path tracing with subsurface light transport in the skin.
+
+Import after the variant is set (``decaysim.core.backend.mitsuba``); importing registers the plugin.
+The film path of the skin (DESIGN 4; :class:`decaysim.render.scene.FrameRenderer`, ``quality``
+``film``): a unidirectional path tracer (next-event estimation with multiple importance sampling,
+as Mitsuba's ``path``) in which light that crosses the coat of the skin shape travels sideways
+below it before it leaves. The skin shape's BSDF is the ``skin`` coat without its base lobe
+(``diffuse`` false); the base is replaced by a separable BSSRDF
+
+    S(p_o, w_o; p_i, w_i) = a (1 - F(mu_o)) P(|p_o - p_i|) (1 - F(mu_i)) / (pi (1 - F_avg)),
+
+the preview BSDF's base lobe (:mod:`~decaysim.mitsuba_plugins.skin_bsdf`) spread over the surface
+by a normalised radial profile ``P`` (integral over the plane = 1), so that on a flat,
+homogeneous skin the film path reflects exactly the preview's, i.e. the adding-doubling model's,
+diffuse albedo ``A`` (:func:`decaysim.optics.skin_optics.skin_rt`) and only moves it sideways.
+``P`` is the Christensen-Burley (2015) profile ``P(r) = (exp(-r/d) + exp(-r/(3 d))) / (8 pi d
+r)`` per colour channel, with the shape parameter ``d`` per texel from the chromophores
+(:func:`decaysim.optics.appearance.medium.subsurface_radius`: the dermis' diffuse mean free path
+over Burley's searchlight scaling ``s(A)``). ``a`` is the geometric mean of the base albedo at
+the two ends, ``sqrt(a(p_o) a(p_i))`` (reciprocal), so light that passes under a livor edge
+takes colour from both sides.
+
+Sampling (King, Kulla, Conty, Fajardo 2013, as in Cycles' and pbrt-v3's disk BSSRDFs): a colour
+channel (uniform), a projection axis (the shading normal with probability 1/2, each tangent 1/4)
+and a radius from that channel's profile (a mixture of two exponentials: sampled exactly) give a
+point on a disk around ``p_o``; a probe ray along the axis, a chord of the sphere of radius
+``R = 24 max_c d_c`` (the profile's mass beyond is below 3e-4), collects up to
+:data:`MAX_PROBE_HITS` skin hits and keeps one at random (weight: the number found). The
+entry point's density sums over the three axes and channels (one-sample MIS). Hits on the far
+side of thin parts (fingers, ears) are kept, which makes them glow when lit from behind. At the
+entry point the path makes a next-event estimate with the entry lobe
+``(1 - F(mu_i)) / (pi (1 - F_avg))`` and continues, with probability ``1 - p_spec``, by cosine
+sampling from there; with ``p_spec = clip(F(mu_o), 0.2, 0.9)`` it continues from ``p_o`` by the
+coat instead. RGB variants only (``radius`` per linear-sRGB channel).
+
+==============  =========  ================================================================
+Parameter       Unit       Meaning
+==============  =========  ================================================================
+albedo          [1]        texture of the base albedo ``a`` (RGB; the preview BSDF's)
+radius          [mm]       texture of the Burley shape parameter ``d`` per channel (RGB)
+unit_mm         [mm]       length of one scene unit (1000 for scenes in metres)
+skin            -          id of the skin shape (default ``skin``)
+max_depth       [1]        longest path (surface and subsurface events), default 8
+rr_depth        [1]        depth at which Russian roulette starts, default 5
+==============  =========  ================================================================
+
+AOVs: ``albedo`` (the base albedo on the skin, the BSDF's diffuse reflectance elsewhere), the
+shading ``normal`` and the ``depth`` (distance along the camera ray), as
+:data:`decaysim.render.scene.AOV_CHANNELS`.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+
+from decaysim.optics.skin_optics import TISSUE_INDEX, fresnel_average
+
+MAX_PROBE_HITS = 4  # skin surfaces a probe chord may cross (thin parts: front and back) [1]
+PROBE_RADIUS = 24.0  # probe sphere radius over the largest d [1]
+AXIS_PROBABILITY = (0.5, 0.25, 0.25)  # normal, tangent, bitangent (King et al. 2013)
+
+
+def _mis(a, b):
+    """Power heuristic weight of the strategy with density ``a`` against ``b``."""
+    a2 = dr.square(a)
+    return dr.detach(dr.select(a > 0, a2 / (a2 + dr.square(b)), 0.0))
+
+
+def _radial_pdf(r, d):
+    """Density [1/length] of the radius of Burley's profile, ``2 pi r P(r)``."""
+    return (dr.exp(-r / d) + dr.exp(-r / (3.0 * d))) / (4.0 * d)
+
+
+def _profile(r, d):
+    """Burley's normalised profile ``P(r)`` [1/area] (integral over the plane = 1)."""
+    return _radial_pdf(r, d) / (dr.two_pi * r)
+
+
+class SubsurfaceIntegrator(mi.SamplingIntegrator):
+    """Path tracer with a Christensen-Burley BSSRDF on the skin shape (module docstring)."""
+
+    def __init__(self, props):
+        super().__init__(props)
+        self.albedo = props.get_texture("albedo", 0.5)
+        self.radius = props.get_texture("radius", 1.0)
+        self.unit_mm = float(props.get("unit_mm", 1000.0))
+        self.skin_id = props.get("skin", "skin")
+        self.max_depth = int(props.get("max_depth", 8))
+        self.rr_depth = int(props.get("rr_depth", 5))
+        self.f_avg = fresnel_average(TISSUE_INDEX)
+
+    def traverse(self, callback):
+        callback.put("albedo", self.albedo, mi.ParamFlags.NonDifferentiable)
+        callback.put("radius", self.radius, mi.ParamFlags.NonDifferentiable)
+
+    def aov_names(self):
+        return ["albedo.R", "albedo.G", "albedo.B", "normal.X", "normal.Y", "normal.Z", "depth.Z"]
+
+    def _skin_shape(self, scene):
+        shapes = [s for s in scene.shapes() if s.id() == self.skin_id]
+        if len(shapes) != 1:
+            raise ValueError(
+                f"skin_subsurface: the scene needs one shape with id {self.skin_id!r}, "
+                f"found {len(shapes)}"
+            )
+        return mi.ShapePtr(shapes[0])
+
+    def _radius(self, si, active):
+        """Burley ``d`` per channel [scene units] at ``si``."""
+        return dr.maximum(self.radius.eval(si, active), 1e-4) / self.unit_mm
+
+    def _entry_pdf(self, d, frame, p_o, si_i):
+        """Area density of the entry point ``si_i`` summed over axes and channels."""
+        delta = si_i.p - p_o
+        n_i = si_i.sh_frame.n
+        far = PROBE_RADIUS * dr.max(d)
+        pdf = mi.Float(0.0)
+        for axis, prob in zip((frame.n, frame.s, frame.t), AXIS_PROBABILITY):
+            along = dr.dot(delta, axis)
+            r = dr.sqrt(dr.maximum(dr.squared_norm(delta) - dr.square(along), 0.0))
+            r = dr.maximum(r, 1e-6 * far)
+            cos = dr.abs(dr.dot(n_i, axis))
+            for c in range(3):
+                pdf += dr.select(
+                    r < far, prob / 3.0 * _radial_pdf(r, d[c]) / (dr.two_pi * r) * cos, 0.0
+                )
+        return pdf
+
+    @dr.syntax
+    def _probe(self, scene, sampler, skin, si, d, active):
+        """Sample an entry point around ``si``: (entry interaction, spectral weight
+        ``P / pdf`` times the hit count, found)."""
+        frame = si.sh_frame
+        far = PROBE_RADIUS * dr.max(d)
+        u_axis, u_channel = sampler.next_1d(active), sampler.next_1d(active)
+        u_radius, u_phi = sampler.next_1d(active), sampler.next_1d(active)
+        normal = u_axis < AXIS_PROBABILITY[0]
+        tangent = ~normal & (u_axis < AXIS_PROBABILITY[0] + AXIS_PROBABILITY[1])
+        axis = dr.select(normal, frame.n, dr.select(tangent, frame.s, frame.t))
+        side = dr.select(normal, frame.s, frame.n)
+        other = dr.select(tangent | normal, frame.t, frame.s)
+        d_c = dr.select(u_channel < 1 / 3, d[0], dr.select(u_channel < 2 / 3, d[1], d[2]))
+        slow = u_radius >= 0.25  # the exp(-r/(3d)) term carries 3/4 of the mass
+        u = dr.select(slow, (u_radius - 0.25) / 0.75, u_radius / 0.25)
+        r = -dr.select(slow, 3.0 * d_c, d_c) * dr.log(dr.maximum(1.0 - u, 1e-12))
+        active = mi.Bool(active & (r < far))
+        half = dr.sqrt(dr.maximum(dr.square(far) - dr.square(r), 0.0))
+        sin_phi, cos_phi = dr.sincos(dr.two_pi * u_phi)
+        origin = si.p + r * (cos_phi * side + sin_phi * other) + half * axis
+        probe = mi.Ray3f(origin, -axis)
+        probe.maxt = 2.0 * half
+        chosen = dr.zeros(mi.SurfaceInteraction3f)
+        count = mi.UInt32(0)
+        k = mi.UInt32(0)
+        while active & (k < MAX_PROBE_HITS):
+            hit = scene.ray_intersect(probe, active)
+            on_skin = active & hit.is_valid() & (hit.shape == skin)
+            count[on_skin] += 1
+            take = on_skin & (sampler.next_1d(active) * mi.Float(count) < 1.0)
+            chosen = dr.select(take, hit, chosen)
+            active &= hit.is_valid()
+            left = probe.maxt - hit.t
+            probe = hit.spawn_ray(probe.d)
+            probe.maxt = left
+            k += 1
+        found = count > 0
+        pdf = self._entry_pdf(d, frame, si.p, chosen)
+        dist = dr.maximum(dr.norm(chosen.p - si.p), 1e-6 * far)
+        profile = mi.Spectrum(_profile(dist, d[0]), _profile(dist, d[1]), _profile(dist, d[2]))
+        weight = dr.select(found & (pdf > 0), profile * mi.Float(count) / pdf, 0.0)
+        return chosen, weight, found
+
+    def _fresnel_in(self, cos):
+        """``1 - F(cos)`` [1] of the coat seen from outside."""
+        return 1.0 - mi.fresnel(dr.maximum(cos, 1e-6), TISSUE_INDEX)[0]
+
+    @dr.syntax
+    def sample(self, scene, sampler, ray, medium=None, active=True):
+        skin = self._skin_shape(scene)
+        ctx = mi.BSDFContext()
+        ray = mi.Ray3f(ray)
+        L = mi.Spectrum(0.0)
+        beta = mi.Spectrum(1.0)
+        depth = mi.UInt32(0)
+        active = mi.Bool(active)
+        prev_si = dr.zeros(mi.SurfaceInteraction3f)
+        prev_pdf = mi.Float(1.0)
+        prev_delta = mi.Bool(True)
+        aov_albedo = mi.Spectrum(0.0)
+        aov_normal = mi.Vector3f(0.0)
+        aov_depth = mi.Float(0.0)
+        valid = mi.Bool(False)
+
+        while active:
+            si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=depth == 0)
+
+            # Emission found by the previous sampled direction (MIS against light sampling).
+            ds = mi.DirectionSample3f(scene, si=si, ref=prev_si)
+            em_pdf = scene.pdf_emitter_direction(prev_si, ds, ~prev_delta)
+            L += beta * _mis(prev_pdf, em_pdf) * ds.emitter.eval(si)
+
+            active_next = (depth + 1 < self.max_depth) & si.is_valid()
+            bsdf = si.bsdf(ray)
+            cos_o = mi.Frame3f.cos_theta(si.wi)
+            on_skin = active_next & (si.shape == skin) & (cos_o > 0)
+            p_spec = dr.select(on_skin, dr.clip(mi.fresnel(cos_o, TISSUE_INDEX)[0], 0.2, 0.9), 1.0)
+            a_o = self.albedo.eval(si, on_skin)
+            if depth == 0:
+                valid = si.is_valid()
+                aov_albedo = dr.select(on_skin, a_o, bsdf.eval_diffuse_reflectance(si))
+                aov_normal = mi.Vector3f(si.sh_frame.n)
+                aov_depth = dr.select(valid, si.t, 0.0)
+
+            # Light sampling through the surface BSDF (the coat on the skin).
+            active_em = active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+            em_ds, em_weight = scene.sample_emitter_direction(
+                si, sampler.next_2d(), True, active_em
+            )
+            active_em &= em_ds.pdf != 0.0
+            value, pdf = bsdf.eval_pdf(ctx, si, si.to_local(em_ds.d), active_em)
+            mis = dr.select(em_ds.delta, 1.0, _mis(em_ds.pdf, p_spec * pdf))
+            L += dr.select(active_em, beta * mis * value * em_weight, 0.0)
+
+            # Subsurface: an entry point, light sampling there.
+            d = self._radius(si, on_skin)
+            si_i, weight, found = self._probe(scene, sampler, skin, si, d, on_skin)
+            a_i = self.albedo.eval(si_i, on_skin & found)
+            beta_i = beta * dr.sqrt(dr.maximum(a_o * a_i, 0.0)) * weight * self._fresnel_in(cos_o)
+            sss = on_skin & found
+            n_i = si_i.sh_frame.n
+            sss_ds, sss_weight = scene.sample_emitter_direction(si_i, sampler.next_2d(), True, sss)
+            cos_l = dr.dot(n_i, sss_ds.d)
+            sss_em = sss & (sss_ds.pdf != 0.0) & (cos_l > 0)
+            lobe = self._fresnel_in(cos_l) / (dr.pi * (1.0 - self.f_avg))
+            mis_i = dr.select(
+                sss_ds.delta, 1.0, _mis(sss_ds.pdf, (1.0 - p_spec) * cos_l * dr.inv_pi)
+            )
+            L += dr.select(sss_em, beta_i * mis_i * lobe * cos_l * sss_weight, 0.0)
+
+            # Continue: by the surface BSDF with probability p_spec, else from the entry point.
+            u_branch = sampler.next_1d()
+            bs, bs_weight = bsdf.sample(ctx, si, sampler.next_1d(), sampler.next_2d(), active_next)
+            wo_i = mi.warp.square_to_cosine_hemisphere(sampler.next_2d())
+            cos_i = mi.Frame3f.cos_theta(wo_i)
+            from_entry = on_skin & (u_branch >= p_spec)
+            beta = dr.select(
+                from_entry,
+                beta_i * self._fresnel_in(cos_i) / ((1.0 - self.f_avg) * (1.0 - p_spec)),
+                beta * bs_weight / p_spec,
+            )
+            active_next &= ~from_entry | found
+            ray = dr.select(
+                from_entry,
+                si_i.spawn_ray(si_i.sh_frame.to_world(wo_i)),
+                si.spawn_ray(si.to_world(bs.wo)),
+            )
+            prev_si = dr.detach(dr.select(from_entry, si_i, si), True)
+            prev_pdf = dr.select(from_entry, (1.0 - p_spec) * cos_i * dr.inv_pi, p_spec * bs.pdf)
+            prev_delta = ~from_entry & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
+
+            # Russian roulette.
+            beta_max = dr.max(beta)
+            active_next &= beta_max != 0
+            survive = dr.minimum(beta_max, 0.95)
+            roulette = depth >= self.rr_depth
+            beta[roulette] *= dr.rcp(survive)
+            active_next &= ~roulette | (sampler.next_1d() < survive)
+            depth[si.is_valid()] += 1
+            active = active_next
+
+        aovs = [aov_albedo[0], aov_albedo[1], aov_albedo[2]]
+        aovs += [aov_normal.x, aov_normal.y, aov_normal.z, aov_depth]
+        return L, valid, aovs
+
+    def to_string(self):
+        return f"SubsurfaceIntegrator[max_depth={self.max_depth}, skin={self.skin_id!r}]"
+
+
+mi.register_integrator("skin_subsurface", lambda props: SubsurfaceIntegrator(props))
