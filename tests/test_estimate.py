@@ -124,3 +124,29 @@ def test_failures_say_so_in_the_json_and_the_exit_code(tmp_path, chart_photo, ca
     bad = [*base, "--colorchecker", "off", "--free", "melanin", "--out", str(tmp_path / "b")]
     assert main(bad) == 2
     assert "free chromophores ['melanin'] not among" in capsys.readouterr().err
+
+
+def test_mitsuba_render_of_a_known_state_round_trip():
+    """A plate with the ``skin`` BSDF of state TRUE rendered in ``llvm_ad_spectral`` under a
+    uniform D65 environment (a white Lambertian plate renders as 1, so the render is a reflectance
+    factor); a second plate with a black base measures the rough coat's specular part."""
+    from decaysim.analysis.colorchecker import render_plates
+    from decaysim.core.backend import mitsuba
+    from decaysim.render.scene import albedo_texture
+
+    mi = mitsuba()
+    previous = mi.variant()
+    mitsuba("llvm_ad_spectral")
+    try:
+        skin = {"type": "skin", "albedo": albedo_texture(SkinState(**TRUE))}
+        black = {"type": "skin", "albedo": {"type": "uniform", "value": 0.0}}
+        rgb, coat = render_plates([skin, black], spp=256)
+    finally:
+        mitsuba(previous)
+    assert np.ptp(coat) < 0.02 * coat.mean()  # a neutral coat (spectral sampling noise aside)
+    result = fit_colour(rgb, sigma_rgb=0.005 * rgb, specular=float(coat.mean()))
+    assert result["converged"]
+    for name, value in TRUE.items():
+        assert result["estimate"][name] == pytest.approx(value, rel=0.1), name
+    truth = linear_srgb_to_lab(rgb)
+    assert delta_e00(linear_srgb_to_lab(np.array(result["model_rgb"])), truth) < 1
