@@ -297,3 +297,15 @@ def test_edge_lengths_unfit_for_the_body_are_refused_before_meshing():
         tetrahedralize_layers(arm_like, [], coarse, use_cache=False)
     mesh = tetrahedralize_layers(arm_like, [], coarse, use_cache=False, force=True)
     assert len(mesh.tets) > 0
+
+
+@pytest.mark.parametrize("high", [50, 2**22])  # packed keys, and rows too wide to pack
+def test_unique_rows_is_numpys_unique_over_rows(high):
+    from decaysim.geometry.tets import unique_rows
+
+    rows = np.random.default_rng(3).integers(0, high, (4000, 3))
+    rows[::7] = rows[1::7][: len(rows[::7])]  # repeated rows
+    unique, inverse, counts = np.unique(rows, axis=0, return_inverse=True, return_counts=True)
+    got = unique_rows(rows)
+    assert np.array_equal(got[0], unique) and np.array_equal(got[2], counts)
+    assert np.array_equal(got[1], inverse.ravel()) and counts.max() > 1

@@ -28,6 +28,7 @@ from decaysim.geometry.tets import (
     boundary_faces,
     dihedral_angles,
     tet_signed_volumes,
+    unique_rows,
 )
 from decaysim.io.atomic import atomic_savez
 
@@ -147,8 +148,7 @@ class LayeredBody:
     @cached_property
     def edges(self) -> np.ndarray:
         """(E, 2) unique undirected tet edges, ``edges[:, 0] < edges[:, 1]``, sorted."""
-        pairs = np.sort(self.tets[:, TET_EDGES].reshape(-1, 2), axis=1)
-        return np.unique(pairs, axis=0)
+        return unique_rows(np.sort(self.tets[:, TET_EDGES].reshape(-1, 2), axis=1))[0]
 
     @cached_property
     def node_adjacency(self) -> sp.csr_matrix:
@@ -162,8 +162,7 @@ class LayeredBody:
     def tet_neighbours(self) -> np.ndarray:
         """(m, 4) the tet across face ``TET_FACES[k]`` of each tet, -1 on the boundary."""
         keys = np.sort(self.tets[:, TET_FACES].reshape(-1, 3), axis=1)
-        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-        inverse = inverse.ravel()
+        _, inverse, counts = unique_rows(keys)
         order = np.argsort(inverse, kind="stable")
         neighbours = np.full(len(keys), -1, dtype=np.int64)
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -306,6 +305,9 @@ class BodyState:
         node_position: (n, 3) deformed tet node positions [m].
         node_haemoglobin: (n,) mobile haemoglobin h per node [capacity units, F17 5.1].
         node_fixed_haemoglobin: (n,) fixed haemoglobin f per node [capacity units, F17 5.11].
+        node_dermal_haemoglobin: (n,) mobile haemoglobin of the dermal compartment of each skin
+            node [capacity units] (physical livor model; 0 off the skin).
+        node_dermal_fixed_haemoglobin: (n,) fixed haemoglobin of the dermal compartment.
         node_oxygen_pressure: (n,) oxygen partial pressure [mmHg] (F17 5.6).
         node_moisture: (n,) moisture phi, fraction of saturation [1] (F17 6.4).
         node_moisture_rate: (n,) d phi/dt over the last step [1/s] (warm start of the solve).
@@ -323,6 +325,8 @@ class BodyState:
     node_position: np.ndarray | None = None
     node_haemoglobin: np.ndarray | None = None
     node_fixed_haemoglobin: np.ndarray | None = None
+    node_dermal_haemoglobin: np.ndarray | None = None
+    node_dermal_fixed_haemoglobin: np.ndarray | None = None
     node_oxygen_pressure: np.ndarray | None = None
     node_moisture: np.ndarray | None = None
     node_moisture_rate: np.ndarray | None = None

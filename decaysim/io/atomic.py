@@ -1,5 +1,10 @@
 """Atomic file writes: a file is always absent, the old version or complete (temp file beside
-it, fsync, rename). The one writer primitive of every stage that writes files."""
+it, fsync, rename). The one writer primitive of every stage that writes files.
+
+Fault testing: every write has two boundaries, its temporary complete but not yet renamed,
+and renamed. With ``$DECAYSIM_FAULT_AT`` = k the process dies at its k-th boundary as under
+SIGKILL (``os._exit``: no cleanup, temporaries stay), so tests can kill a run at each one.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +15,18 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+
+FAULT_ENV = "DECAYSIM_FAULT_AT"
+FAULT_EXIT = 137  # the exit status of a SIGKILLed process as a shell reports it
+_boundaries = 0  # write boundaries this process has passed
+
+
+def _write_boundary() -> None:
+    """Count one write boundary; die here if it is the one ``$DECAYSIM_FAULT_AT`` names."""
+    global _boundaries
+    _boundaries += 1
+    if os.environ.get(FAULT_ENV) == str(_boundaries):
+        os._exit(FAULT_EXIT)
 
 
 @contextlib.contextmanager
@@ -28,7 +45,9 @@ def atomic_file(path: str | os.PathLike, mode: str = "wb"):
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
+        _write_boundary()
         os.replace(tmp, path)
+        _write_boundary()
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
