@@ -139,3 +139,33 @@ def test_spectral_basis_texture_reproduces_texel_spectra(appearance, spectral_bs
         [np.interp(wl.ravel(), appearance.wavelengths, spectra[a, b]) for a, b in zip(i, j)]
     )
     np.testing.assert_allclose(albedo, expected, atol=2e-3)
+
+
+def test_epidermis_dries_with_the_moisture(appearance):
+    """F17 6.137-6.138: the epidermis thins with the water it loses and its melanin
+    concentrates (the same melanin per area in a thinner layer); this reaches the albedo: a
+    dried skin differs visibly from the control whose epidermis does not dry (water share 0),
+    and lets more dermal colour through (higher chroma)."""
+    from decaysim.optics.appearance.skin import EpidermisDrying
+    from decaysim.optics.colour import delta_e00
+    from decaysim.solvers.moisture import TissueWater
+
+    drying = appearance.epidermis
+    m = np.array([[1.0, 0.6, 0.2, 0.05]])
+    states = appearance.states({"moisture": m})
+    mu = drying.water.shrinkable_fraction
+    expected = BASE.epidermis_thickness * (1.0 - mu * (1.0 - m))  # F17 6.95, zero porosity
+    np.testing.assert_allclose(states.epidermis_thickness, expected, rtol=1e-12)
+    assert np.all(np.diff(states.epidermis_thickness[0]) < 0)  # thinner as it dries
+    melanin = states.melanosome_fraction * states.epidermis_thickness  # per area
+    np.testing.assert_allclose(melanin, BASE.melanosome_fraction * BASE.epidermis_thickness)
+    assert states.epidermis_thickness[0, 0] == BASE.epidermis_thickness  # fresh: the base
+
+    control = SkinAppearance(BASE, epidermis=EpidermisDrying(TissueWater(water_mass_fraction=0.0)))
+    dry = {"moisture": np.full((1, 1), 0.2)}
+    lab = reflectance_to_lab(appearance.spectra(dry), appearance.wavelengths)[0, 0]
+    lab_control = reflectance_to_lab(control.spectra(dry), control.wavelengths)[0, 0]
+    assert float(delta_e00(lab, lab_control)) > 1.0  # more than a just noticeable difference
+    assert np.hypot(*lab[1:]) > np.hypot(*lab_control[1:])
+    fresh = {"moisture": np.ones((1, 1))}
+    np.testing.assert_allclose(appearance.spectra(fresh), control.spectra(fresh), atol=1e-12)

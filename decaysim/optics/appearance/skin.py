@@ -1,17 +1,27 @@
 """Simulation fields -> skin BSDF albedo textures (the renderer-side bridge, issue 4, DESIGN 4).
 
-Per texel the livor and mummification outputs change only dermal chromophores: blood volume
+Per texel the livor and mummification outputs change the dermal chromophores: blood volume
 fraction (from livor's haemoglobin saturation), oxygen saturation, water fraction (moisture) and
-the degraded haemoglobin (methaemoglobin, sulfhaemoglobin). Scattering, the epidermis and the
-thicknesses are those of one base :class:`~decaysim.optics.skin_optics.SkinState`. The dermal fields
-enter the transport only through the dermal absorption coefficient ``mu_a,d(lambda)``
-(:func:`~decaysim.optics.skin_optics.skin_layers`), so the table is, per wavelength, the subsurface
-reflectance of the base skin as a function of that one number: adding-doubling
+the degraded haemoglobin (methaemoglobin, sulfhaemoglobin); and the moisture dries the
+epidermis (F17 6.137-6.138, :class:`EpidermisDrying`): it thins and its melanin concentrates.
+Scattering, the dermis thickness and the other epidermal fields are those of one base
+:class:`~decaysim.optics.skin_optics.SkinState`. The dermal fields enter the transport only
+through the dermal absorption coefficient ``mu_a,d(lambda)``
+(:func:`~decaysim.optics.skin_optics.skin_layers`), the drying epidermis only through the
+relative moisture ``m = phi/phi_0``, so the table is, per wavelength, the subsurface reflectance
+of the base skin as a function of those two numbers: adding-doubling
 (:func:`~decaysim.optics.skin_optics.layered_rt`) on :data:`TABLE_POINTS` log-spaced values of
-``mu_a,d`` in :data:`TABLE_MU_A` [1/cm], built once per base state, vectorised over the grid.
-Per texel, ``mu_a,d(lambda)`` is evaluated analytically from the chromophore spectra and the
-table is interpolated linearly in ``log mu_a,d``; this equals a multilinear table over the
-fields but with one interpolated dimension instead of five.
+``mu_a,d`` in :data:`TABLE_MU_A` [1/cm] times :data:`EPIDERMIS_POINTS` moistures in [0, 1], built
+once per base state, vectorised over the grid (the dermis' slab operators once per ``mu_a,d``,
+the epidermis' once per moisture). Per texel, ``mu_a,d(lambda)`` is evaluated analytically from
+the chromophore spectra and the table is interpolated bilinearly in ``log mu_a,d`` and ``m``.
+
+F17 6.137-6.138 blend screen-space layer colours with weights that move from the hydrated to
+hand-picked dehydrated values ("the thinning of the epidermis, which makes it more
+translucent") and interpolate the melanin absorption ``A_e`` the same way. In the layered
+transport the layer weights are not parameters: the epidermis' share of the reflectance follows
+from its thickness, which drying reduces, and its melanin from the melanosome fraction, which
+rises as the same melanin fills a thinner layer.
 
 Outputs: :meth:`SkinAppearance.albedo` gives the (R, R, 3) linear-sRGB base albedo for RGB
 variants (the spectra integrated under D65 with colour-science's CIE 1931 CMFs, as
@@ -32,6 +42,7 @@ import dataclasses
 import numpy as np
 
 from decaysim.optics.skin_optics import (
+    QUAD_POINTS,
     SKIN_PARAMETERS,
     TISSUE_INDEX,
     Layer,
@@ -42,11 +53,13 @@ from decaysim.optics.skin_optics import (
     skin_layers,
     skin_rt,
 )
+from decaysim.solvers.moisture import TissueWater
 
 TABLE_MU_A = (1e-2, 1e4)  # range of the dermal absorption table [1/cm]
 TABLE_POINTS = 121  # table nodes, log-spaced (20 per decade) [1]
-BASIS_SIZE = 6  # principal-component spectra of the spectral-variant albedo [1]
-STATE_BASIS_SIZE = 10  # fixed-basis size: <= 0.01 reflectance error over the state grid [1]
+EPIDERMIS_POINTS = 3  # table nodes in the epidermis' relative moisture, [0, 1] [1]
+BASIS_SIZE = 8  # principal-component spectra of the spectral-variant albedo [1]
+STATE_BASIS_SIZE = 12  # fixed-basis size: <= 0.01 reflectance error over the state grid [1]
 CHUNK_TEXELS = 16384  # texels per vectorised evaluation (memory bound) [1]
 LIVOR_REST_SATURATION = 0.45  # (h + f)/c at death: LivorParams.haematocrit default [1]
 
@@ -146,6 +159,49 @@ class BloodMapping:
         )
 
 
+@dataclasses.dataclass(frozen=True)
+class EpidermisDrying:
+    """The epidermis as it dries (F17 6.137-6.138): thickness and melanin follow the moisture.
+
+    The epidermis shrinks by the zero-porosity law of the flesh (F17 6.95,
+    :class:`~decaysim.solvers.moisture.TissueWater`) in thickness only (the dermis holds it
+    laterally): ``t/t_0 = S(m) = 1 - mu_e (1 - m)`` with ``m = phi/phi_0`` and
+    ``mu_e = rho_e/rho_w X_e``. Its melanin does not leave with the water, so the melanosome
+    volume fraction rises as ``f_mel/S(m)`` (melanin per skin area conserved). Its scattering
+    coefficient is kept, so a thinner epidermis reflects less and lets more dermal colour
+    through, the trend of F17's dehydrated weights ``psi_1``, ``psi_2``.
+
+    Attributes:
+        water: the epidermis' water law; ``water_mass_fraction`` of the fresh epidermis [1]:
+            about 0.7 in the viable epidermis, 0.15-0.35 in the stratum corneum (Warner, Myers
+            and Taylor 1988, J. Invest. Dermatol. 90), default 0.6 for the whole layer;
+            ``density_ratio`` 1.1 (keratinised tissue, ~1.1-1.3 g/cm^3).
+    """
+
+    water: TissueWater = TissueWater(water_mass_fraction=0.6, density_ratio=1.1)
+
+    def thickness_ratio(self, moisture) -> np.ndarray:
+        """t/t_0 = S(m) [1] at relative moisture ``moisture`` = phi/phi_0 [1], clipped to [0, 1]."""
+        return self.water.volume_ratio(np.clip(np.asarray(moisture, float), 0.0, 1.0))
+
+    def moisture_of(self, thickness_ratio) -> np.ndarray:
+        """The relative moisture m [1] of the epidermis thickness ratio ``thickness_ratio`` (the
+        inverse of :meth:`thickness_ratio`; 1 where the epidermis does not shrink)."""
+        ratio = np.asarray(thickness_ratio, float)
+        mu = self.water.shrinkable_fraction
+        return 1.0 - (1.0 - ratio) / mu if mu > 0 else np.ones_like(ratio)
+
+    def layer(self, base: SkinState, moisture) -> dict:
+        """``epidermis_thickness`` [mm] and ``melanosome_fraction`` [1] of the ``base`` epidermis
+        dried to ``moisture`` = phi/phi_0 [1] (arrays of its shape)."""
+        ratio = self.thickness_ratio(moisture)
+        _, _, high, _ = SKIN_PARAMETERS["melanosome_fraction"]
+        return {
+            "epidermis_thickness": base.epidermis_thickness * ratio,
+            "melanosome_fraction": np.minimum(base.melanosome_fraction / ratio, high),
+        }
+
+
 # Texture name -> SkinState field it sets (livor: haemoglobin_saturation, oxygen_saturation;
 # mummification: moisture phi/phi_0 [1] and the degraded haemoglobin fractions).
 FIELDS = (
@@ -168,6 +224,7 @@ class SkinAppearance:
             blood volume, its ``water_fraction`` the fresh hydration.
         mapping: livor saturation -> blood volume fraction.
         wavelengths: spectral grid [nm] of the table (default: the BSDF's 380-780 nm, 5 nm).
+        epidermis: how the epidermis dries with the moisture (:class:`EpidermisDrying`).
     """
 
     def __init__(
@@ -175,31 +232,44 @@ class SkinAppearance:
         base: SkinState = DEFAULT_BASE_STATE,
         mapping: BloodMapping = BloodMapping(),
         wavelengths=None,
+        *,
+        epidermis: EpidermisDrying = EpidermisDrying(),
     ):
         if base.shape != ():
             raise ValueError(f"base state must be scalar, got shape {base.shape}")
-        self.base, self.mapping = base, mapping
+        self.base, self.mapping, self.epidermis = base, mapping, epidermis
         self.wavelengths = (
             spectrum_grid() if wavelengths is None else np.asarray(wavelengths, float)
         )
         mapping.blood_fraction(0.0, float(base.blood_fraction))  # validates b_0 <= b_full
         self.log_mu = np.linspace(*np.log(TABLE_MU_A), TABLE_POINTS)
-        epidermis, dermis = skin_layers(base, self.wavelengths)
-        shape = (TABLE_POINTS, self.wavelengths.size)  # (table node, wavelength)
-        mu_a = np.broadcast_to(np.exp(self.log_mu)[:, None], shape)
-        layers = [
-            Layer(*(np.broadcast_to(v, shape) for v in epidermis)),
+        self.epidermis_moisture = np.linspace(0.0, 1.0, EPIDERMIS_POINTS)
+        dried = SkinState(
+            **{
+                **{n: getattr(base, n) for n in SKIN_PARAMETERS},
+                **epidermis.layer(base, self.epidermis_moisture),
+            }
+        )
+        epi = skin_layers(dried, self.wavelengths)[0]  # (E, W)
+        dermis = skin_layers(base, self.wavelengths)[1]
+        shape = (1, TABLE_POINTS, self.wavelengths.size)  # (-, table node, wavelength)
+        mu_a = np.broadcast_to(np.exp(self.log_mu)[None, :, None], shape)
+        layers = [  # broadcast: slab operators once per epidermis and once per dermis
+            Layer(*(np.broadcast_to(v, epi.mu_a.shape)[:, None] for v in epi)),
             Layer(mu_a, *(np.broadcast_to(v, shape) for v in dermis[1:])),
         ]
-        self.table = base_from_total(layered_rt(layers, n_tissue=TISSUE_INDEX).r_collimated).T
-        # self.table: (W, T) base albedo [1] per wavelength and table node
+        rt = layered_rt(layers, n_tissue=TISSUE_INDEX, n_points=QUAD_POINTS)
+        self.table = np.moveaxis(base_from_total(rt.r_collimated), -1, 0)
+        # self.table: (W, E, T) base albedo [1] per wavelength, epidermis and dermis node
 
     def states(self, textures: dict) -> SkinState:
         """Per-texel :class:`SkinState` (shape of the textures) from field textures [1].
 
         ``textures`` maps names in :data:`FIELDS` to equal-shape arrays; missing fields keep the
-        base value. ``moisture`` is phi/phi_0 [1] and scales the base ``water_fraction``
-        (clipped to its valid range); other names are ignored (e.g. livor's ``fixed_fraction``).
+        base value. ``moisture`` is phi/phi_0 [1]: it scales the base ``water_fraction``
+        (clipped to its valid range) and dries the epidermis (``epidermis_thickness``,
+        ``melanosome_fraction``, :class:`EpidermisDrying`); other names are ignored (e.g.
+        livor's ``fixed_fraction``).
         """
         shapes = {np.shape(textures[k]) for k in FIELDS if k in textures}
         if len(shapes) > 1:
@@ -214,6 +284,7 @@ class SkinAppearance:
             fields["water_fraction"] = np.clip(
                 self.base.water_fraction * np.asarray(textures["moisture"], float), low, high
             )
+            fields.update(self.epidermis.layer(self.base, textures["moisture"]))
         for name in ("oxygen_saturation", "methaemoglobin_fraction", "sulfhaemoglobin_fraction"):
             if name in textures:
                 fields[name] = np.clip(np.asarray(textures[name], float), 0.0, 1.0)
@@ -227,8 +298,9 @@ class SkinAppearance:
     def lookup(self, state: SkinState) -> np.ndarray:
         """Base albedo spectra [1] (state.shape + (W,)) of ``state`` from the table.
 
-        Only the dermal fields of ``state`` may differ from the base state (not checked per field:
-        the dermal mu_a carries every difference into the table).
+        Only the dermal fields of ``state`` and its drying epidermis (:meth:`states`) may differ
+        from the base state (not checked per field: the dermal mu_a and the epidermis thickness
+        carry every difference into the table).
         """
         flat = SkinState(
             **{n: np.broadcast_to(getattr(state, n), state.shape).ravel() for n in SKIN_PARAMETERS}
@@ -248,9 +320,20 @@ class SkinAppearance:
             )
             i = np.minimum(x.astype(int), TABLE_POINTS - 2)
             f = x - i
-            out[start : start + CHUNK_TEXELS] = (1.0 - f) * self.table[rows, i] + f * self.table[
-                rows, i + 1
-            ]
+            ratio = chunk.epidermis_thickness / self.base.epidermis_thickness
+            y = np.clip(self.epidermis.moisture_of(ratio) * (EPIDERMIS_POINTS - 1.0), 0.0, None)
+            y = np.minimum(y, EPIDERMIS_POINTS - 1.0)[:, None]
+            k = np.minimum(y.astype(int), EPIDERMIS_POINTS - 2)
+            g = y - k
+            out[start : start + CHUNK_TEXELS] = sum(
+                weight * self.table[rows, k + dk, i + di]
+                for weight, dk, di in (
+                    ((1.0 - g) * (1.0 - f), 0, 0),
+                    ((1.0 - g) * f, 0, 1),
+                    (g * (1.0 - f), 1, 0),
+                    (g * f, 1, 1),
+                )
+            )
         return out.reshape(state.shape + (self.wavelengths.size,))
 
     def spectra(self, textures: dict) -> np.ndarray:
