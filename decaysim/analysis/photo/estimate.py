@@ -82,6 +82,17 @@ def _corrected(photo_path, regions_path, colorchecker, correction):
     return photo, labels, checker, notes
 
 
+def _report_head(photo_path, regions_path, notes, checker, free) -> dict:
+    """The report keys shared by :func:`estimate_regions` and :func:`chromophore_maps`."""
+    return {
+        "photo": os.fspath(photo_path),
+        "regions_file": None if regions_path is None else os.fspath(regions_path),
+        "notes": notes,
+        "colorchecker": checker,
+        "free": list(free),
+    }
+
+
 def estimate_regions(
     photo_path,
     regions_path=None,
@@ -127,11 +138,7 @@ def estimate_regions(
     files = {name: str(out / name) for name in ("report.json", "estimate.png")}
     _plot_regions(files["estimate.png"], regions)
     report = {
-        "photo": os.fspath(photo_path),
-        "regions_file": None if regions_path is None else os.fspath(regions_path),
-        "notes": notes,
-        "colorchecker": checker,
-        "free": list(free),
+        **_report_head(photo_path, regions_path, notes, checker, free),
         "units": {name: UNITS[name] for name in free},
         "regions": regions,
         "files": files,
@@ -245,11 +252,7 @@ def chromophore_maps(
             f"(model-to-measurement dE00 > {CONVERGED_DE00}): NaN in the maps"
         )
     report = {
-        "photo": os.fspath(photo_path),
-        "regions_file": None if regions_path is None else os.fspath(regions_path),
-        "notes": notes,
-        "colorchecker": checker,
-        "free": list(free),
+        **_report_head(photo_path, regions_path, notes, checker, free),
         "size": list(inside.shape),
         "n_pixels": int(inside.sum()),
         "converged_fraction": float(converged.mean()),
@@ -261,22 +264,25 @@ def chromophore_maps(
 
 
 def _plot_maps(path, photo: np.ndarray, layers: dict) -> None:
+    """The corrected photograph and one map per chromophore, cropped to the selected pixels."""
     from matplotlib.figure import Figure
 
-    h, w = photo.shape[:2]
-    fig = Figure(figsize=(3.2 * 6, 3.2 * h / w + 0.8), layout="constrained")
+    rows, cols = np.nonzero(np.isfinite(layers["dE00"]))
+    crop = np.s_[rows.min() : rows.max() + 1, cols.min() : cols.max() + 1]
+    h, w = photo[crop].shape[:2]
+    fig = Figure(figsize=(3.0 * 6, 3.0 * h / w + 1.0), layout="constrained")
     ax = fig.add_subplot(1, 6, 1)
-    ax.imshow(srgb_encode(photo))
+    ax.imshow(srgb_encode(photo[crop]))
     ax.set_title("photo (corrected)", fontsize=9)
     ax.set_axis_off()
     for k, name in enumerate(CHROMOPHORES):
         ax = fig.add_subplot(1, 6, k + 2)
         _, _, low, high = CHROMOPHORES[name]
-        values = layers[name]
+        values = layers[name][crop]
         finite = values[np.isfinite(values)]
         top = float(np.percentile(finite, 99)) if finite.size else high
         image = ax.imshow(values, cmap="viridis", vmin=low, vmax=max(top, low + 1e-6))
-        fig.colorbar(image, ax=ax, shrink=0.8, label=f"[{UNITS[name]}]")
+        fig.colorbar(image, ax=ax, location="bottom", shrink=0.9, label=f"[{UNITS[name]}]")
         ax.set_title(name.replace("_", " "), fontsize=9)
         ax.set_axis_off()
     fig.savefig(path, dpi=110)
