@@ -10,9 +10,7 @@ from decaysim.solvers.weathering.deposit import (
     BUILTIN_SPLATS,
     Depositor,
     builtin_splat,
-    clip_polygons,
     load_splat,
-    polygon_area,
 )
 
 SIZE = 0.02  # depositing square edge [m]
@@ -98,53 +96,65 @@ def _seam_point(prop):
     raise AssertionError("no flat seam on the prop")
 
 
+def _charts(prop, atlas, fp):
+    """Charts holding the texels of a footprint."""
+    return np.unique(prop.face_chart[atlas.texel_face.ravel()[fp.texel]])
+
+
 def test_deposit_across_seam_matches_one_inside_a_chart(prop, atlas):
     mesh = prop.skin
     x_seam, f_seam = _seam_point(prop)
     bary_seam = np.linalg.lstsq(mesh.vertices[mesh.faces[f_seam]].T, x_seam, rcond=None)[0]
     rng = np.random.default_rng(3)
     x_in, f_in, b_in = _flat_points(mesh, 50, SIZE, rng)
-    charts_in = [
-        np.unique(
-            prop.face_chart[
-                Depositor(mesh, atlas, "square", ["square"], SIZE)
-                .square_polygons(x_in[i : i + 1], f_in[i : i + 1], np.array([SIZE]))
-                .face
-            ]
-        )
+    square = Depositor(mesh, atlas, "square", ["square"], SIZE)
+    inside = next(
+        i
         for i in range(len(x_in))
-    ]
-    inside = next(i for i, c in enumerate(charts_in) if len(c) == 1)
-    dep = Depositor(mesh, atlas, "square", ["round"], SIZE)
+        if len(_charts(prop, atlas, square.footprint(*_one(x_in, f_in, b_in, i)))) == 1
+    )
     results = []
     for x, f, b in ((x_seam, f_seam, bary_seam), (x_in[inside], f_in[inside], b_in[inside])):
+        event = (x[None], np.array([f]), b[None], np.array([SIZE]), np.array([0]))
         atlas.data[:] = 0.0
-        polys = dep.square_polygons(x[None], np.array([f]), np.array([SIZE]))
-        fp = dep.footprint(x[None], np.array([f]), b[None], np.array([SIZE]), np.array([0]))
-        dep.exchange(fp, np.array([[1e-6]]), np.zeros((1, 1)))
+        fp = Depositor(mesh, atlas, "square", ["round"], SIZE).footprint(*event)
+        square.exchange(fp, np.array([[1e-6]]), np.zeros((1, 1)))
         written = np.flatnonzero(atlas.flat[0] > 0)
-        charts = np.unique(prop.face_chart[polys.face])
+        charts = _charts(prop, atlas, fp)
         assert set(np.unique(prop.face_chart[atlas.texel_face.ravel()[written]])) <= set(charts)
-        results.append(
-            (atlas.totals()[0], _areas(fp, atlas, 1)[0], polys.world_area.sum(), len(charts))
-        )
-    (amount_s, area_s, poly_s, n_charts_s), (amount_i, area_i, poly_i, _) = results
+        results.append((atlas.totals()[0], _areas(fp, atlas, 1)[0], len(charts)))
+    (amount_s, area_s, n_charts_s), (amount_i, area_i, _) = results
     assert n_charts_s >= 2  # the square really straddles the seam
     assert amount_s == pytest.approx(amount_i, rel=0.02)
     assert area_s == pytest.approx(area_i, rel=0.05)
-    assert poly_s == pytest.approx(SIZE**2, rel=0.02) and poly_i == pytest.approx(SIZE**2, rel=0.02)
 
 
-def test_clip_polygons_square_over_triangle():
-    tri = np.array([[[0.0, 0.0], [2.0, 0.0], [0.0, 2.0]]])
-    poly = np.zeros((1, 8, 2))
-    poly[:, :3] = tri
-    count = np.array([3])
-    for normal in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-        poly, count = clip_polygons(poly, count, normal, np.array([0.75]))
-    # triangle x, y >= 0, x + y <= 2 intersected with |x|, |y| <= 0.75 is the square [0, 0.75]^2
-    assert count[0] == 4
-    assert polygon_area(poly, count)[0] == pytest.approx(0.75**2)
+def test_square_footprint_is_the_texels_under_the_square(prop, atlas):
+    """Brute force over every chart texel: on flat surface the kernel's footprint is exactly the
+    texels whose world point lies in the square's box (|a|, |b|, |h| <= d/2 in the (e, v, n)
+    frame of the hit face), seams included."""
+    mesh = prop.skin
+    x, face, bary = _flat_points(mesh, 40, SIZE, np.random.default_rng(11))
+    x_seam, f_seam = _seam_point(prop)
+    b_seam = np.linalg.lstsq(mesh.vertices[mesh.faces[f_seam]].T, x_seam, rcond=None)[0]
+    x, face, bary = np.vstack([x, x_seam]), np.append(face, f_seam), np.vstack([bary, b_seam])
+    size = np.random.default_rng(12).uniform(0.3, 1.0, len(x)) * SIZE
+    dep = Depositor(mesh, atlas, "square", ["square"], SIZE)
+    fp = dep.footprint(x, face, bary, size, np.zeros(len(x), int))
+    covered = np.flatnonzero(atlas.texel_face.ravel() >= 0)
+    p = atlas.texel_position.reshape(-1, 3)[covered]
+    for i in range(len(x)):
+        n, e = dep.normal[face[i]], dep.edge[face[i]]
+        abh = (p - x[i]) @ np.stack([e, np.cross(n, e), n], axis=1)
+        expected = covered[(np.abs(abh) <= 0.5 * size[i]).all(1)]
+        got = np.sort(fp.texel[fp.event == i])
+        assert len(expected) > 0
+        np.testing.assert_array_equal(got, expected)
+
+
+def _one(x, face, bary, i):
+    """Event ``i`` as a batch of one square of edge SIZE."""
+    return x[i : i + 1], face[i : i + 1], bary[i : i + 1], np.array([SIZE]), np.array([0])
 
 
 def test_splats_builtin_and_from_image(tmp_path):

@@ -189,6 +189,19 @@ class Wavefront:
         return self.state != DEAD
 
 
+@dataclass
+class _DepositEvents:
+    """Deposits booked by one kernel launch, at slot ``lane * stride + segment``."""
+
+    valid: object
+    face: object
+    bary: object
+    give: list
+    start: object
+    stride: object
+    lane: object
+
+
 # ============================================================================================
 # surface reactions (eqs. 4.1-4.4), shared by the kernel and the numpy entry point
 
@@ -279,6 +292,11 @@ class GammatonTracer:
         self.nearest_covered = mi.UInt32(nearest_covered.astype(np.uint32))
         self.scene = None
         self.escaped = dr.zeros(mi.Float64, len(params.channels))
+        #: contacts deposit in the kernel: nothing is picked up and the reflectance does not
+        #: depend on the atlas, so no contact needs the atlas' current state
+        self.records_deposits = not (
+            (np.asarray(params.pickup_factor) > 0).any() or np.asarray(params.delta_gain).any()
+        )
 
     # ---------------------------------------------------------------- inputs
     def set_geometry(
@@ -336,9 +354,25 @@ class GammatonTracer:
     # ---------------------------------------------------------------- tracing
     def run(self, wf: Wavefront, per_launch: int) -> Wavefront:
         """Advance every live, non-pending particle by up to ``per_launch`` segments (one
-        kernel)."""
+        kernel).
+
+        With :attr:`records_deposits` the kernel also books its deposits (see
+        :meth:`take_deposits`) instead of leaving them pending.
+        """
         mi, dr = _modules()
-        limit = dr.minimum(wf.steps + dr.opaque(mi.UInt32, per_launch), self.params.max_steps)
+        stride = dr.opaque(mi.UInt32, per_launch)
+        limit = dr.minimum(wf.steps + stride, self.params.max_steps)
+        if self.records_deposits:
+            cap = len(wf) * per_launch
+            self._events = _DepositEvents(
+                valid=dr.zeros(mi.UInt32, cap),
+                face=dr.empty(mi.UInt32, cap),
+                bary=dr.empty(mi.Vector2f, cap),
+                give=[dr.empty(mi.Float64, cap) for _ in self.params.channels],
+                start=wf.steps,
+                stride=stride,
+                lane=dr.arange(mi.UInt32, len(wf)),
+            )
 
         def cond(w, limit):
             return w.live() & ~w.pending & (w.steps < limit)
@@ -346,6 +380,29 @@ class GammatonTracer:
         wf, _ = dr.while_loop((wf, limit), cond, lambda w, limit: (self._segment(w), limit))
         dr.eval(wf, self.escaped)
         return wf
+
+    def take_deposits(self, wf: Wavefront) -> dict | None:
+        """The deposits the last :meth:`run` booked, as numpy arrays ordered by particle, then
+        segment: ``face`` (k,), ``bary`` (k, 3), ``size`` (k,) [m], ``splat`` (k,) and ``give``
+        (k, C) [kg]; None without :attr:`records_deposits` or deposits."""
+        mi, dr = _modules()
+        ev = self.__dict__.pop("_events", None)
+        if ev is None:
+            return None
+        dr.eval(ev.valid, ev.face, ev.bary, ev.give)
+        index = dr.compress(ev.valid != 0)
+        if dr.width(index) == 0:
+            return None
+        lane = index // ev.stride
+        b = np.asarray(dr.gather(mi.Vector2f, ev.bary, index).numpy(), np.float64)
+        b = b.reshape(2, -1).T
+        return {
+            "face": dr.gather(mi.UInt32, ev.face, index).numpy().astype(np.int64),
+            "bary": np.concatenate([1.0 - b.sum(1, keepdims=True), b], axis=1),
+            "size": dr.gather(mi.Float64, wf.size, lane).numpy(),
+            "splat": dr.gather(mi.UInt32, wf.splat, lane).numpy().astype(np.int64),
+            "give": np.stack([dr.gather(mi.Float64, g, index).numpy() for g in ev.give], 1),
+        }
 
     def _segment(self, w: Wavefront) -> Wavefront:
         """One segment and its contact for every particle of ``w`` (F17 4.2.1)."""
@@ -406,6 +463,9 @@ class GammatonTracer:
                 dr.select(react == FLOWING, mi.UInt32(FLOW), mi.UInt32(DEAD)),
             ),
         )
+        moves = hit & self._moves(s, react == SETTLE)
+        if self.records_deposits:
+            s = self._book_deposits(w, s, moves, react == SETTLE, pi)
         return Wavefront(
             p=dr.select(hit, dr.select(react == FLOWING, x, x + eps * n), pos),
             v=dr.select(hit, v_new, v),
@@ -420,7 +480,7 @@ class GammatonTracer:
             steps=w.steps + 1,
             contacts=w.contacts + dr.select(hit, mi.UInt32(1), mi.UInt32(0)),
             rng=w.rng,
-            pending=hit & self._moves(s, react == SETTLE),
+            pending=moves if not self.records_deposits else dr.zeros(mi.Bool, dr.width(moves)),
         )
 
     def _never_returns(self, pos, v, gravity):
@@ -448,6 +508,24 @@ class GammatonTracer:
         col = mi.UInt32(dr.clip(dr.floor(uv.x * R), 0, R - 1))
         row = mi.UInt32(dr.clip(dr.floor((1.0 - uv.y) * R), 0, R - 1))
         return dr.gather(mi.UInt32, self.nearest_covered, row * R + col, active)
+
+    def _book_deposits(self, w: Wavefront, s: list, moves, settle, pi) -> list:
+        """Deposit in the kernel (F17 4.2.2, no pick-up): give ``c_i s_i`` (everything when
+        settling) and book the event at slot (particle, segment of this launch); returns the
+        new loads."""
+        mi, dr = _modules()
+        ev = self._events
+        slot = ev.lane * ev.stride + (w.steps - ev.start)
+        dr.scatter(ev.valid, mi.UInt32(1), slot, moves)
+        dr.scatter(ev.face, pi.prim_index, slot, moves)
+        dr.scatter(ev.bary, mi.Vector2f(pi.prim_uv), slot, moves)
+        out = []
+        for c, load in enumerate(s):
+            give = dr.select(settle, load, load * float(self.params.deposit_factor[c]))
+            give = dr.select(moves, give, 0.0)
+            dr.scatter(ev.give[c], give, slot, moves)
+            out.append(load - give)
+        return out
 
     def _moves(self, s, settle):
         """Whether a contact exchanges material: settling with any load, else deposit or pick-up."""

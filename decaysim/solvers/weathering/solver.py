@@ -144,6 +144,11 @@ def emit(
     )
 
 
+def _contacts(g: Gammatons) -> dict:
+    """The contact fields of ``g`` that a deposit needs (see ``WeatheringSolver._deposit``)."""
+    return {"face": g.face, "bary": g.bary, "size": g.size, "splat": g.splat}
+
+
 def _air_state(k: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Motion state in the air by Russian roulette (eq. 4.1) restricted to straight/parabolic."""
     ks, kp = k[:, 0], k[:, 1]
@@ -342,6 +347,7 @@ class WeatheringSolver(Solver):
             escaped = self.tracer.take_escaped()
             self.ledger.escaped += escaped
             self.ledger.carried -= escaped
+            self._deposit_booked(wf, stats)
             self._exchange_pending(wf, stats)
             if on_step is not None:
                 on_step(self, wf.numpy())
@@ -355,7 +361,7 @@ class WeatheringSolver(Solver):
         g = wf.numpy()
         on_surface = g.state == FLOW
         settled = g.take(on_surface)
-        self._deposit(settled, settled.s, np.zeros_like(settled.s))
+        self._deposit(_contacts(settled), settled.s, np.zeros_like(settled.s))
         stats.deposits += len(settled)
         self._escape(g.s[~on_surface])
         stats.retire(wf)
@@ -389,24 +395,36 @@ class WeatheringSolver(Solver):
         settle = (g.state == DEAD)[:, None]
         give = np.where(settle, g.s, g.s * p.deposit_factor)
         take = np.where(settle, 0.0, p.pickup_factor)
-        s = g.s + self._deposit(g, give, take) - give
+        s = g.s + self._deposit(_contacts(g), give, take) - give
         for c in range(s.shape[1]):
             dr.scatter(wf.s[c], mi.Float64(s[:, c]), index)
         dr.scatter(wf.pending, False, index)
         stats.deposits += len(g)
         stats.seconds_deposit += time.perf_counter() - t0
 
-    def _deposit(self, g: Gammatons, give: np.ndarray, take: np.ndarray) -> np.ndarray:
-        """Deposit ``give`` (k, C) [kg] and pick up fractions ``take`` (k, C) at the contacts of
-        ``g``.
+    def _deposit_booked(self, wf: Wavefront, stats: PassStats) -> None:
+        """Record the deposits the tracing kernel booked in its last launch (no pick-up)."""
+        events = self.tracer.take_deposits(wf)
+        if events is None:
+            return
+        t0 = time.perf_counter()
+        give = events.pop("give")
+        self._deposit(events, give, np.zeros_like(give))
+        stats.deposits += len(give)
+        stats.seconds_deposit += time.perf_counter() - t0
+
+    def _deposit(self, contacts: dict, give: np.ndarray, take: np.ndarray) -> np.ndarray:
+        """Deposit ``give`` (k, C) [kg] and pick up fractions ``take`` (k, C) at ``contacts``
+        (``face`` (k,), ``bary`` (k, 3), ``size`` (k,) [m], ``splat`` (k,)).
 
         Books the ledger, refreshes the reflectance texture where the atlas changed, and
         returns the picked-up amounts (k, C) [kg].
         """
-        if len(g) == 0:
+        face, bary = contacts["face"], contacts["bary"]
+        if len(face) == 0:
             return np.zeros_like(give)
-        x = np.einsum("kc,kcd->kd", g.bary, self.depositor.tri[g.face])
-        fp = self.depositor.footprint(x, g.face, g.bary, g.size, g.splat)
+        x = np.einsum("kc,kcd->kd", bary, self.depositor.tri[face])
+        fp = self.depositor.footprint(x, face, bary, contacts["size"], contacts["splat"])
         picked = self.depositor.exchange(fp, give, take)
         net = give.sum(0) - picked.sum(0)
         self.ledger.deposited += net
