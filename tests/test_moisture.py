@@ -6,6 +6,7 @@ from conftest import ellipsoid
 from scipy.optimize import brentq
 
 from decaysim.core.body import BodyState, LayeredBody
+from decaysim.core.conditions import Conditions, SupportPlane
 from decaysim.core.units import DAY
 from decaysim.geometry.meshing import MeshingParams, tetrahedralize_layers
 from decaysim.solvers.moisture import MoistureParams, MoistureSolver, TissueWater
@@ -117,6 +118,39 @@ def test_fingers_dry_first(arm_body):
         phi[forearm].mean(),
         phi[fingers].mean(),
     )
+
+
+def test_supported_face_dries_slower_than_a_free_one():
+    """A sphere resting on a table (a support plane at its lowest point): its bottom loses less
+    water than its top, by more than a tenth of the fresh moisture, while without the support
+    (control) bottom and top lose the same; water stays balanced with the evaporated flux."""
+    skin = ellipsoid((0.02, 0.02, 0.02), resolution=48, name="sphere")  # the sphere_run mesh
+    body = LayeredBody.from_meshes(
+        skin, tetrahedralize_layers(skin, [], MeshingParams(0.002, 0.0001))
+    )
+    z = body.tet_nodes[:, 2]
+    surface = np.zeros(body.n_nodes, dtype=bool)
+    surface[body.boundary_faces.ravel()] = True
+    bottom, top = surface & (z < z.min() + 0.005), surface & (z > z.max() - 0.005)
+    loss = {}
+    for name, pressures in (("free", ()), ("supported", (SupportPlane(),))):
+        solver = MoistureSolver(body)
+        solver.set_conditions(Conditions(pressures=pressures))
+        state = BodyState.at_rest(body)
+        solver.initialise(state)
+        start, evaporated = solver.moisture_volume(state), 0.0
+        for _ in range(4):
+            solver.step(state, DAY / 2)
+            evaporated += solver.last_stats["evaporation"]
+        lost = start - solver.moisture_volume(state)
+        assert abs(lost - evaporated) <= 1e-6 * lost
+        loss[name] = (
+            1.0 - state.node_moisture[bottom].mean(),
+            1.0 - state.node_moisture[top].mean(),
+        )
+    assert abs(loss["free"][0] - loss["free"][1]) < 0.01, loss
+    assert loss["supported"][0] < loss["supported"][1] - 0.1, loss
+    assert abs(loss["supported"][1] - loss["free"][1]) < 0.01, loss  # the top is free either way
 
 
 @pytest.mark.parametrize(

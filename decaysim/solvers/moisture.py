@@ -23,6 +23,12 @@ Deviations from F17, each for a stated reason:
 * 6.43, ``w = w_0 exp(-phi_0/phi)``, gives ``w_0/e`` for fresh tissue; it is written as
   ``D(phi) = D_0 exp(beta (1 - phi_0/phi))`` so ``D_0`` is the fresh-tissue diffusivity,
   ``beta = 1`` is F17 and ``beta = 0`` a constant diffusivity (the analytic test case).
+* Contact (beyond F17, whose body evaporates through its whole surface): where the body lies on
+  a support or something presses on it (:attr:`Conditions.pressures`), the air cannot take the
+  water up, so each evaporating face's ``h_m`` is scaled by ``clip(d / falloff, 0, 1)``, ``d``
+  the distance of its centre from the object and ``falloff`` the object's own (the factor by
+  which livor lowers the capacity there, F17 5.9-5.10). A support without a height rests on
+  the body's lowest point (of the deformed positions), so the supported side dries slower.
 * Capacity and boundary matrices are lumped (row sums of 6.49/6.52). Tets with obtuse
   dihedral angles give positive off-diagonal stiffness entries, and with them over- and
   undershoots (seen: phi = 1.002 on a coarse mesh). When the consistent solution leaves
@@ -253,7 +259,8 @@ class MoistureSolver(Solver):
     """FEM moisture diffusion with evaporation (F17 6.4.2-6.4.3, eqs. 6.41-6.61).
 
     Reads and writes ``state.node_moisture`` [1, fraction of saturation; 0 on bone], shape (n,),
-    and ``state.node_moisture_rate`` [1/s], shape (n,) (warm start of the next solve). After
+    and ``state.node_moisture_rate`` [1/s], shape (n,) (warm start of the next solve); reads
+    ``state.node_position`` [m], shape (n, 3) (None: at rest), for the supports. After
     each :meth:`step`, :attr:`last_stats` holds ``evaporation``, the moisture that left through
     the surface in that step [m^3 of rest volume at saturation], and ``cg_iterations``.
 
@@ -262,7 +269,7 @@ class MoistureSolver(Solver):
         params: :class:`MoistureParams`.
     """
 
-    reads = ("node_moisture", "node_moisture_rate")
+    reads = ("node_moisture", "node_moisture_rate", "node_position")
     writes = ("node_moisture", "node_moisture_rate")
 
     def __init__(self, body, *, params: MoistureParams | None = None):
@@ -309,10 +316,31 @@ class MoistureSolver(Solver):
         """Total moisture of the flesh [m^3 of rest volume at saturation]: sum of M phi."""
         return float(self.capacity @ state.node_moisture[self.flesh_nodes])
 
-    def boundary_coefficient(self, phi: np.ndarray) -> np.ndarray:
-        """(n_flesh,) lumped H diagonal [m^3/s]: h_m times the shrunk face area shared by nodes."""
+    def contact_factor(self, positions: np.ndarray | None = None) -> np.ndarray:
+        """(n_faces,) share [1] of each evaporating face's ``h_m`` left free by the pressing
+        objects and supports of the conditions (module notes), at the node ``positions``
+        (n, 3) [m] (None: the rest positions)."""
+        factor = np.ones(len(self.faces))
+        pressures = self.conditions.pressures
+        if not pressures:
+            return factor
+        nodes = self.body.tet_nodes if positions is None else positions
+        centre = nodes[self.flesh_nodes][self.faces].mean(axis=1)
+        world = centre @ self.conditions.rotation.T
+        for obj in pressures:
+            d = obj.distance(world if obj.frame == "world" else centre)
+            factor = np.minimum(factor, np.clip(d / obj.falloff, 0.0, 1.0))
+        return factor
+
+    def boundary_coefficient(
+        self, phi: np.ndarray, contact: np.ndarray | None = None
+    ) -> np.ndarray:
+        """(n_flesh,) lumped H diagonal [m^3/s]: h_m times the shrunk face area shared by nodes,
+        times the faces' :meth:`contact_factor` ``contact`` (n_faces,) (None: 1)."""
         tissue = self.params.tissue
         face_ratio = tissue.volume_ratio(self.face_mean @ phi) ** (2.0 / 3.0)
+        if contact is not None:
+            face_ratio = face_ratio * contact
         return self.face_scatter @ (self.params.mass_transfer * self.face_areas * face_ratio)
 
     def step(self, state, dt: float) -> None:
@@ -324,7 +352,7 @@ class MoistureSolver(Solver):
         self._iterations = 0
         phi_tet = self.tet_mean @ phi
         coefficient = p.diffusion(phi_tet) * p.tissue.volume_ratio(phi_tet) ** (1.0 / 3.0)
-        h = self.boundary_coefficient(phi)
+        h = self.boundary_coefficient(phi, self.contact_factor(state.node_position))
         weights = self.assembly.edge_weights(coefficient)
         b = self.capacity * phi + dt * p.equilibrium_moisture * h
         # Warm start: extrapolate the last step's rate (the drying rate varies slowly).
