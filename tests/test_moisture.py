@@ -165,3 +165,79 @@ def test_supported_face_dries_slower_than_a_free_one():
 def test_params_are_validated(make, name):
     with pytest.raises(ValueError, match=name):
         make()
+
+
+COMBINED_SCENE = """
+name = "dry-and-weather"
+[body]
+asset = "arm"
+preset = "test"
+[[phase]]
+process = "mummification+weathering"
+duration_h = 48.0
+dt_s = 86400.0
+[phase.params.weathering.atlas]
+channels = ["water", "dirt"]
+resolution = 64
+[phase.params.weathering.transport]
+deposit = { water = 0.05, dirt = 0.3 }
+pickup = { dirt = 0.02 }
+[phase.params.weathering.tracing]
+max_steps = 100
+[[phase.params.weathering.source]]
+type = "environment"
+count = 500
+direction = [0.0, 0.0, -1.0]
+speed = 3.0
+carry = { water = 1e-5, dirt = 1e-6 }
+size = 0.008
+[[phase.params.weathering.rule]]
+product = "water"
+rate = -2e-5
+requires = ["water"]
+[[event]]
+at_h = 0.0
+action = "lay_on_surface"
+"""
+
+
+def test_drying_and_weathering_in_one_phase_conserve_water_and_material(tmp_path, arm_body):
+    """One phase steps the drying solvers and the weathering in a fixed order (the timeline runs
+    a phase's processes in order every step): the flesh water lost equals the evaporated flux,
+    the weathering's material is carried, on the skin or escaped (F17 4.2.2), and the gamma-tons
+    were traced on the skin as the drying left it."""
+    from decaysim.pipeline.scenario import Scenario
+
+    path = tmp_path / "combined.toml"
+    path.write_text(COMBINED_SCENE)
+    timeline = Scenario.load(path).build_timeline(arm_body)
+    moisture, *_, weathering = timeline.phases[0].processes
+    assert [type(p).__name__ for p in timeline.phases[0].processes] == [
+        "MoistureSolver",
+        "ShrinkageSolver",
+        "SkinSolver",
+        "DegradationSolver",
+        "WeatheringSolver",
+    ]
+    state = BodyState.at_rest(arm_body)
+    timeline.initialise(state, 0)
+    start, evaporated = moisture.moisture_volume(state), []
+
+    def on_step(step, s):
+        evaporated.append(moisture.last_stats["evaporation"])
+        assert np.array_equal(weathering.positions, s.skin_vertex_position)  # the dried skin
+
+    assert timeline.run(state, on_step=on_step) == 2
+    lost = start - moisture.moisture_volume(state)
+    assert lost > 0.01 * start
+    assert abs(lost - sum(evaporated)) <= 1e-6 * lost
+    ledger = weathering.ledger
+    assert ledger.emitted.sum() > 0 and ledger.deposited.sum() > 0
+    np.testing.assert_allclose(
+        ledger.emitted, ledger.carried + ledger.deposited + ledger.escaped, rtol=1e-9, atol=0
+    )
+    totals = weathering.atlas.totals()
+    np.testing.assert_allclose(
+        totals, ledger.initial + ledger.deposited + ledger.rules, rtol=1e-6, atol=1e-15
+    )
+    assert not np.array_equal(state.skin_vertex_position, arm_body.skin.vertices)

@@ -49,6 +49,12 @@ PROCESSES = {
     ],
     "weathering": [("decaysim.solvers.weathering", "WeatheringSolver", "WeatheringParams", None)],
 }
+# A body outdoors dries and weathers at once: one phase steps both, drying first, then the
+# weathering traces the skin the drying moved (its tables under params.weathering).
+PROCESSES["mummification+weathering"] = [
+    *PROCESSES["mummification"],
+    ("decaysim.solvers.weathering", "WeatheringSolver", "WeatheringParams", "weathering"),
+]
 # Parameter tables shared by several solvers of a phase: key -> (module, class).
 SHARED_PARAMS = {"tissue": ("decaysim.solvers.moisture", "TissueWater")}
 # Single parameters one solver's table sets for the others of its phase that have a field of
