@@ -1,0 +1,120 @@
+"""Time since death (and run parameters) from photographed region colours: a derivative-free
+grid search over a precomputed family of runs, with credible intervals.
+
+The family holds, for K runs that differ in their parameters (e.g. livor transport or oxygen
+rates, or drying time), the mean [CIE Lab D65] colour of one body region at T output times.
+For each run and each observation the colour is interpolated linearly in time on a fine grid of
+:data:`TIME_POINTS` times and compared with the observation by CIEDE2000; the likelihood is
+Gaussian in that distance, ``exp(-dE00^2 / (2 sigma^2))``, with ``sigma`` [dE00] the
+observation's uncertainty (chart residual, region spread and the model's own error, in
+quadrature). Priors: uniform over the runs and, per observation, uniform in time over the
+family's time span (or a known time). The observations share the run parameters and have their
+own times, so the posterior of run k is the product over the observations of each one's
+likelihood integrated over its time, and the posterior of an observation's time is the mixture
+over the runs. Every (run, time) pair is evaluated: the search is exhaustive on the grid, needs
+no gradients, and cannot end in a local optimum. Intervals are equal-tailed 95 % credible
+intervals of the time posteriors; an interval that reaches both ends of the family's span says
+that the colour does not tell the time.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from decaysim.optics.colour import delta_e00
+
+TIME_POINTS = 2001  # grid of the time posteriors [1]
+CREDIBLE = 0.95  # probability of the reported intervals [1]
+
+
+def _interpolate(times_h: np.ndarray, lab: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """(K, T, 3) colours at ``times_h`` -> (K, G, 3) on ``grid`` (linear in time)."""
+    return np.stack(
+        [np.stack([np.interp(grid, times_h, run[:, c]) for c in range(3)], axis=-1) for run in lab]
+    )
+
+
+def _quantile(grid: np.ndarray, density: np.ndarray, quantile: float) -> float:
+    """Quantile of a density on ``grid`` (linear interpolation of its cumulative sum)."""
+    cdf = np.cumsum(density)
+    return float(np.interp(quantile, cdf / cdf[-1], grid))
+
+
+def estimate_times(
+    observations: list[dict], *, times_h, lab, parameters: list[dict] | None = None
+) -> dict:
+    """Posterior times of observed region colours and posterior of the family's runs.
+
+    Args:
+        observations: one dict per photograph: ``lab`` (3,) [CIE Lab D65] region mean,
+            ``sigma_dE00`` [dE00] its uncertainty (> 0), optional ``time_h`` [h] when the time
+            is known.
+        times_h: (T,) increasing output times of the family [h].
+        lab: (K, T, 3) region mean colours [CIE Lab D65] of the K runs at those times.
+        parameters: K dicts describing each run (reported with the run posterior).
+
+    Returns ``runs`` (K dicts: ``parameters``, ``posterior``), ``best_run``, and
+    ``observations``: per observation ``time_h_map`` [h] (posterior mode), ``time_h_median``,
+    ``interval_95_h`` [low, high], ``interval_width_h``, ``informative`` (the interval does not
+    reach both ends of the span) and ``best_dE00`` (closest family colour); an observation
+    with a known time has ``time_h`` instead of the estimates.
+    """
+    times_h = np.asarray(times_h, float)
+    lab = np.asarray(lab, float)
+    if lab.ndim != 3 or lab.shape[1:] != (times_h.size, 3):
+        raise ValueError(f"lab must have shape (runs, {times_h.size}, 3), got {lab.shape}")
+    if times_h.size < 2 or np.any(np.diff(times_h) <= 0):
+        raise ValueError("times_h must hold at least two increasing times")
+    if not observations:
+        raise ValueError("no observations")
+    parameters = parameters or [{"run": k} for k in range(len(lab))]
+    grid = np.linspace(times_h[0], times_h[-1], TIME_POINTS)
+    family = _interpolate(times_h, lab, grid)  # (K, G, 3)
+    log_evidence = np.zeros(len(lab))
+    per_observation = []
+    for obs in observations:
+        sigma = float(obs["sigma_dE00"])
+        if not sigma > 0:
+            raise ValueError(f"sigma_dE00 must be > 0, got {obs['sigma_dE00']!r}")
+        if "time_h" in obs and not times_h[0] <= obs["time_h"] <= times_h[-1]:
+            raise ValueError(
+                f"time_h={obs['time_h']!r} outside the family's span "
+                f"[{times_h[0]}, {times_h[-1]}] h"
+            )
+        de = delta_e00(family, np.asarray(obs["lab"], float))  # (K, G)
+        log_like = -0.5 * (de / sigma) ** 2
+        if "time_h" in obs:
+            at = np.argmin(np.abs(grid - obs["time_h"]))
+            log_like = np.where(np.arange(grid.size) == at, log_like, -np.inf)
+        peak = log_like.max()
+        like = np.exp(log_like - peak)
+        log_evidence += peak + np.log(like.mean(axis=1) + 1e-300)
+        per_observation.append((obs, like, float(de.min())))
+    posterior = np.exp(log_evidence - log_evidence.max())
+    posterior /= posterior.sum()
+    results = []
+    for obs, like, best in per_observation:
+        if "time_h" in obs:
+            results.append({"time_h": float(obs["time_h"]), "best_dE00": best})
+            continue
+        density = posterior @ (like / like.sum(axis=1, keepdims=True).clip(1e-300))
+        tail = (1.0 - CREDIBLE) / 2
+        interval = [_quantile(grid, density, tail), _quantile(grid, density, 1.0 - tail)]
+        step = grid[1] - grid[0]
+        results.append(
+            {
+                "time_h_map": float(grid[np.argmax(density)]),
+                "time_h_median": _quantile(grid, density, 0.5),
+                "interval_95_h": interval,
+                "interval_width_h": interval[1] - interval[0],
+                "informative": not (
+                    interval[0] <= grid[0] + step and interval[1] >= grid[-1] - step
+                ),
+                "best_dE00": best,
+            }
+        )
+    return {
+        "runs": [{"parameters": p, "posterior": float(w)} for p, w in zip(parameters, posterior)],
+        "best_run": int(np.argmax(posterior)),
+        "observations": results,
+    }

@@ -1,0 +1,73 @@
+"""Time since death from region colours over a family of runs (``analysis.photo.inverse``): a
+synthetic livor family through the skin model, whose true run and times must be recovered."""
+
+import numpy as np
+import pytest
+
+from decaysim.analysis.photo.inverse import estimate_times
+from decaysim.optics.appearance.skin import spectrum_to_rgb
+from decaysim.optics.colour import linear_srgb_to_lab
+from decaysim.optics.skin_fit import colour_grid, observed_reflectance
+from decaysim.optics.skin_optics import SkinState
+
+TIMES_H = np.arange(0.0, 12.01, 0.5)
+TAUS_H = (1.0, 2.0, 3.0, 5.0)  # pooling time constants of the family's runs [h]
+
+
+def livor_lab(t_h, tau_h):
+    """Region colour of a livor-like trajectory: dermal blood pooling towards 0.15 with time
+    constant tau, oxygen saturation falling with 4 h; CIE Lab through the skin model."""
+    t = np.asarray(t_h, float)
+    state = SkinState(
+        melanosome_fraction=0.03,
+        blood_fraction=0.02 + 0.13 * (1 - np.exp(-t / tau_h)),
+        oxygen_saturation=0.75 * np.exp(-t / 4.0),
+    )
+    wl = colour_grid()
+    return linear_srgb_to_lab(spectrum_to_rgb(observed_reflectance(state, wl), wl))
+
+
+@pytest.fixture(scope="module")
+def family():
+    return np.stack([livor_lab(TIMES_H, tau) for tau in TAUS_H])
+
+
+def test_true_times_lie_in_the_intervals_and_the_true_run_wins(family):
+    rng = np.random.default_rng(6)
+    true_times = (1.0, 3.0, 8.0)
+    observations = [
+        {"lab": livor_lab(t, 2.0) + rng.normal(0, 0.2, 3), "sigma_dE00": 0.5} for t in true_times
+    ]
+    result = estimate_times(
+        observations, times_h=TIMES_H, lab=family, parameters=[{"tau_h": t} for t in TAUS_H]
+    )
+    assert result["runs"][result["best_run"]]["parameters"] == {"tau_h": 2.0}
+    for truth, estimate in zip(true_times, result["observations"]):
+        low, high = estimate["interval_95_h"]
+        assert low <= truth <= high, (truth, estimate)
+        assert estimate["interval_width_h"] == pytest.approx(high - low)
+    assert all(estimate["informative"] for estimate in result["observations"])
+    # the colour changes fast early and saturates: the later, the wider the interval
+    widths = [estimate["interval_width_h"] for estimate in result["observations"]]
+    assert widths[0] < widths[1] < widths[2]
+
+
+def test_a_known_time_constrains_the_run(family):
+    """Control: one observation at an unknown time cannot tell the runs apart as sharply as the
+    same observation with its time known."""
+    obs = {"lab": livor_lab(1.5, 3.0), "sigma_dE00": 0.5}
+    unknown = estimate_times([obs], times_h=TIMES_H, lab=family)
+    known = estimate_times([{**obs, "time_h": 1.5}], times_h=TIMES_H, lab=family)
+    assert known["best_run"] == 2
+    assert known["runs"][2]["posterior"] > unknown["runs"][2]["posterior"] + 0.2
+    assert known["observations"][0] == {"time_h": 1.5, "best_dE00": pytest.approx(0, abs=0.05)}
+
+
+def test_bad_family_or_observation_is_refused(family):
+    obs = [{"lab": [50.0, 20.0, 15.0], "sigma_dE00": 0.5}]
+    with pytest.raises(ValueError, match="lab must have shape"):
+        estimate_times(obs, times_h=TIMES_H, lab=family[:, :-1])
+    with pytest.raises(ValueError, match="sigma_dE00 must be > 0"):
+        estimate_times([{**obs[0], "sigma_dE00": 0}], times_h=TIMES_H, lab=family)
+    with pytest.raises(ValueError, match="outside the family's span"):
+        estimate_times([{**obs[0], "time_h": 20.0}], times_h=TIMES_H, lab=family)
