@@ -21,12 +21,14 @@ from decaysim.core.backend import LLVMNotFoundError
 def _build_body(args) -> LayeredBody:  # noqa: F821
     from decaysim.core.body import LayeredBody
     from decaysim.geometry.meshing import MeshingParams, MeshSizeError, tetrahedralize_layers
-    from decaysim.geometry.surface import load_obj
+    from decaysim.geometry.surface import load_user_meshes, repair_summary
 
     if args.skin:
-        skin = load_obj(args.skin)
-        flesh = load_obj(args.flesh) if args.flesh else None
-        bones = [load_obj(p) for p in args.bone]
+        skin, bones, flesh, args.repairs = load_user_meshes(
+            args.skin, args.bone, args.flesh, units=args.units, up=args.up, repair=args.repair
+        )
+        for report in args.repairs:
+            _log(repair_summary(report))
         if args.edge_length is None:
             raise ValueError(
                 "--edge-length [m] is required with --skin (e.g. 1/40 of the body size)"
@@ -63,7 +65,8 @@ def cmd_body_build(args) -> int:
     body = _build_body(args)
     body.save(args.out)
     _log(f"wrote {args.out}")
-    print(json.dumps(body.summary()))
+    repairs = {"repairs": args.repairs} if getattr(args, "repairs", None) else {}
+    print(json.dumps({**body.summary(), **repairs}))
     return 0
 
 
@@ -421,6 +424,19 @@ def _add_body_source(parser: argparse.ArgumentParser, with_user_meshes: bool) ->
         parser.add_argument(
             "--bone", action="append", default=[], help="bone surface OBJ (repeatable)"
         )
+        from decaysim.geometry.surface import UNITS, UP_AXES
+
+        parser.add_argument(
+            "--units", choices=tuple(UNITS), default="m", help="length unit of the meshes"
+        )
+        parser.add_argument(
+            "--up", choices=tuple(UP_AXES), default="+z", help="up axis of the meshes"
+        )
+        parser.add_argument(
+            "--repair",
+            action="store_true",
+            help="close holes and remove degenerate faces (MeshFix), reporting the changes",
+        )
 
 
 def hours(text: str) -> float:
@@ -432,6 +448,17 @@ def hours(text: str) -> float:
     if not (math.isfinite(value) and value >= 0):
         raise argparse.ArgumentTypeError(f"{text!r}: allowed: a finite time >= 0 [h]")
     return value
+
+
+def resolution(text: str) -> tuple[int, int]:
+    """An image size ``WIDTHxHEIGHT`` [pixels] from the command line, each in [1, 65536]."""
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: allowed: WIDTHxHEIGHT, e.g. 800x600") from None
+    if not (1 <= width <= 65536 and 1 <= height <= 65536):
+        raise argparse.ArgumentTypeError(f"{text!r}: allowed: sizes in [1, 65536] pixels")
+    return width, height
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -474,6 +501,31 @@ def make_parser() -> argparse.ArgumentParser:
     export.add_argument(
         "--steps", type=int, nargs="+", help="output steps (default all; mitsuba: one)"
     )
+    export.add_argument(
+        "--field",
+        help="base colour: this field texture in false colour (default: the rendered skin albedo)",
+    )
+    export.add_argument("--albedo", help="base colour: this PNG on every step")
+    export.add_argument(
+        "--field-range",
+        type=float,
+        nargs=2,
+        metavar=("LOW", "HIGH"),
+        help="--field: the values at the colour map's ends (default: min and max over the steps)",
+    )
+    export.add_argument(
+        "--seconds-per-day",
+        type=float,
+        help="gltf, usd: playback seconds per simulated day (default 1)",
+    )
+    export.add_argument(
+        "--time-codes-per-second", type=float, help="usd: time codes per second (default 24)"
+    )
+    export.add_argument("--bsdf", choices=("principled", "skin"), help="mitsuba: the skin BSDF")
+    export.add_argument(
+        "--res", type=resolution, help="mitsuba: WIDTHxHEIGHT [pixels] (default 640x480)"
+    )
+    export.add_argument("--spp", type=int, help="mitsuba: samples per pixel (default 64)")
     export.set_defaults(func=cmd_export)
 
     compare = commands.add_parser(

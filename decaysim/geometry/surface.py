@@ -4,14 +4,31 @@ A :class:`SurfaceMesh` keeps *simulation vertices* (welded positions, ``faces``)
 *render vertices* (one per distinct (position, UV) pair, split at UV seams). Mitsuba and OBJ
 loaders only know render vertices; the solvers only know simulation vertices. The explicit map
 between them is :meth:`SurfaceMesh.render_layout`.
+
+User meshes (:func:`load_mesh`: OBJ, or PLY through plyfile) arrive in their own units and up
+axis; :func:`to_body_frame` takes them to the body frame (metres, +z up), and
+:func:`repair_surface` closes small holes and removes degenerate faces with MeshFix
+(pymeshfix; Attene 2010), reporting what it changed.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+
+UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
+"""Length units of user meshes -> metres per unit [m]."""
+UP_AXES = {
+    "+z": np.eye(3),
+    # +90 degrees about x: +y (up) -> +z, +z (glTF/OBJ front) -> -y; a rotation, so outward
+    # faces stay outward (the same mapping as Blender's glTF importer).
+    "+y": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]),
+}
+"""Up axis of user meshes -> rotation [1] into the body frame (+z up), shape (3, 3)."""
+SNAP_M = 1e-9
+"""Grid [m] that user mesh positions snap to in the body frame (:func:`to_body_frame`)."""
 
 
 @dataclass(frozen=True)
@@ -179,3 +196,177 @@ def save_obj(mesh: SurfaceMesh, path: str | os.PathLike) -> None:
             np.savetxt(fh, corners, fmt="f %d/%d %d/%d %d/%d")
         else:
             np.savetxt(fh, mesh.faces + 1, fmt="f %d %d %d")
+
+
+def to_body_frame(mesh: SurfaceMesh, *, units: str = "m", up: str = "+z") -> SurfaceMesh:
+    """``mesh`` in the body frame: positions in ``units`` (:data:`UNITS`) with ``up`` (one of
+    :data:`UP_AXES`) up, scaled to metres, rotated to +z up and snapped to :data:`SNAP_M` (UVs
+    and faces unchanged).
+
+    The snap makes the conversion exact: the scaled positions carry rounding errors of about
+    1e-17 m, to which fTetWild's tet mesh is not stable, so without it a centimetre mesh and its
+    metre twin would mesh into different bodies. ValueError naming the option and the allowed
+    values for unknown units or axes.
+    """
+    if units not in UNITS:
+        raise ValueError(f"units = {units!r}; allowed: {', '.join(UNITS)}")
+    if up not in UP_AXES:
+        raise ValueError(f"up = {up!r}; allowed: {', '.join(UP_AXES)}")
+    vertices = (mesh.vertices @ UP_AXES[up].T) * UNITS[units]
+    return replace(mesh, vertices=np.round(vertices / SNAP_M) * SNAP_M)
+
+
+def load_mesh(
+    path: str | os.PathLike, *, units: str = "m", up: str = "+z", name: str | None = None
+) -> SurfaceMesh:
+    """A user surface mesh (``.obj`` with :func:`load_obj`, ``.ply`` with :func:`load_ply`) in
+    the body frame (:func:`to_body_frame`: ``units`` and ``up`` describe the file).
+
+    ValueError naming the file for other suffixes and malformed files."""
+    suffix = os.path.splitext(os.fspath(path))[1].lower()
+    readers = {".obj": load_obj, ".ply": load_ply}
+    if suffix not in readers:
+        raise ValueError(f"{path}: unknown mesh format {suffix!r}; allowed: .obj, .ply")
+    return to_body_frame(readers[suffix](path, name=name), units=units, up=up)
+
+
+# Per-vertex texture coordinate names in PLY files (Blender, MeshLab and others).
+PLY_UV_NAMES = (("u", "v"), ("s", "t"), ("texture_u", "texture_v"))
+
+
+def load_ply(path: str | os.PathLike, name: str | None = None) -> SurfaceMesh:
+    """Read a PLY triangle/polygon mesh (ASCII or binary, any property types) with plyfile.
+
+    Polygons are fan-triangulated; per-vertex UVs (``u, v``, ``s, t`` or ``texture_u,
+    texture_v``) become the UV layout. ValueError naming the file for unreadable files or
+    missing ``vertex``/``face`` elements."""
+    from plyfile import PlyData, PlyParseError
+
+    path = os.fspath(path)
+    try:
+        data = PlyData.read(path)
+        vertex, face = data["vertex"].data, data["face"].data
+    except (PlyParseError, KeyError, ValueError, OSError) as exc:
+        raise ValueError(f"{path}: not a readable PLY mesh ({exc})") from None
+    names = vertex.dtype.names
+    vertices = np.stack([vertex[k] for k in "xyz"], axis=1).astype(np.float64)
+    indices = face.dtype.names[0]
+    polygons = list(face[indices])
+    sizes = np.array([len(p) for p in polygons])
+    if sizes.size == 0 or sizes.min() < 3:
+        raise ValueError(f"{path}: no faces, or a face with fewer than 3 corners")
+    flat = np.concatenate(polygons).astype(np.int64)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    fan = np.repeat(np.arange(len(sizes)), sizes - 2)
+    k = np.arange(len(fan)) - np.repeat(np.cumsum(sizes - 2) - (sizes - 2), sizes - 2)
+    first = flat[starts[fan]]
+    faces = np.stack([first, flat[starts[fan] + k + 1], flat[starts[fan] + k + 2]], axis=1)
+    if faces.max() >= len(vertices) or faces.min() < 0:
+        raise ValueError(f"{path}: a face references a vertex outside 0..{len(vertices) - 1}")
+    uv_names = next((pair for pair in PLY_UV_NAMES if set(pair) <= set(names)), None)
+    uvs = None if uv_names is None else np.stack([vertex[n] for n in uv_names], axis=1)
+    return SurfaceMesh(
+        vertices,
+        faces,
+        uvs,
+        None if uvs is None else faces.copy(),
+        name=name or os.path.basename(path),
+    )
+
+
+def _defects(mesh: SurfaceMesh) -> dict[str, int]:
+    """Counts of what :func:`repair_surface` repairs: open and non-manifold edges, degenerate
+    faces (a repeated vertex or area <= 1e-12 of the squared bounding-box diagonal) and
+    connected components."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    F = mesh.faces
+    edges = np.sort(np.stack([F, np.roll(F, -1, axis=1)], axis=2).reshape(-1, 2), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
+    tiny = mesh.face_areas() <= 1e-12 * mesh.bbox_diagonal() ** 2
+    n = len(mesh.vertices)
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    used = np.zeros(n, bool)
+    used[F.ravel()] = True
+    labels = connected_components(graph, directed=False)[1]
+    return {
+        "open_edges": int((counts == 1).sum()),
+        "non_manifold_edges": int((counts > 2).sum()),
+        "degenerate_faces": int((repeated | tiny).sum()),
+        "components": int(np.unique(labels[used]).size),
+    }
+
+
+def repair_surface(mesh: SurfaceMesh) -> tuple[SurfaceMesh, dict]:
+    """Close holes, remove degenerate faces, non-manifold pieces, self-intersections and small
+    disconnected components with MeshFix (pymeshfix, Attene 2010); a mesh without open,
+    non-manifold edges and degenerate faces comes back unchanged.
+
+    MeshFix rebuilds the triangulation, so the UVs of a repaired mesh are rebuilt by the
+    automatic atlas (:func:`decaysim.geometry.uv_atlas.build_atlas`). Returns the mesh and a
+    JSON-ready report: ``mesh``, ``changed``, ``vertices``/``faces`` and each defect count of
+    :func:`_defects` as ``[before, after]``, and ``uvs`` (``kept``, ``rebuilt`` or ``none``).
+    """
+    import pymeshfix
+
+    before = _defects(mesh)
+    report = {"mesh": mesh.name, "changed": False}
+    if not any(before[k] for k in ("open_edges", "non_manifold_edges", "degenerate_faces")):
+        counts = {"vertices": len(mesh.vertices), "faces": len(mesh.faces), **before}
+        uvs = "kept" if mesh.has_uv else "none"
+        return mesh, {**report, **{k: [v, v] for k, v in counts.items()}, "uvs": uvs}
+    fix = pymeshfix.MeshFix(mesh.vertices, mesh.faces)
+    fix.repair()
+    repaired = SurfaceMesh(np.asarray(fix.points), np.asarray(fix.faces), name=mesh.name)
+    if repaired.enclosed_volume() < 0:
+        repaired = SurfaceMesh(repaired.vertices, repaired.faces[:, ::-1].copy(), name=mesh.name)
+    if mesh.has_uv:
+        from decaysim.geometry.uv_atlas import build_atlas
+
+        repaired.uvs, repaired.uv_faces, _ = build_atlas(repaired.vertices, repaired.faces)
+    after = _defects(repaired)
+    report.update(
+        changed=True,
+        vertices=[len(mesh.vertices), len(repaired.vertices)],
+        faces=[len(mesh.faces), len(repaired.faces)],
+        **{k: [before[k], after[k]] for k in before},
+        uvs="rebuilt" if mesh.has_uv else "none",
+    )
+    return repaired, report
+
+
+def load_user_meshes(
+    skin, bones=(), flesh=None, *, units: str = "m", up: str = "+z", repair: bool = False
+) -> tuple[SurfaceMesh, list[SurfaceMesh], SurfaceMesh | None, list[dict]]:
+    """The skin, bone and optional flesh meshes of the files ``skin``, ``bones``, ``flesh``
+    (:func:`load_mesh` in ``units`` with ``up`` up), each repaired (:func:`repair_surface`)
+    when ``repair``. Returns ``(skin, bones, flesh, reports)`` with one report per repaired
+    mesh (empty without ``repair``)."""
+    meshes = [load_mesh(p, units=units, up=up) for p in (skin, *bones, *([flesh] if flesh else []))]
+    reports = []
+    if repair:
+        meshes, reports = (list(x) for x in zip(*(repair_surface(m) for m in meshes)))
+    skin_mesh, rest = meshes[0], meshes[1:]
+    flesh_mesh = rest.pop() if flesh else None
+    return skin_mesh, rest, flesh_mesh, reports
+
+
+def repair_summary(report: dict) -> str:
+    """One line saying what :func:`repair_surface` changed (its ``report``)."""
+    if not report["changed"]:
+        return f"{report['mesh']}: nothing to repair"
+    changes = [
+        f"{label} {report[key][0]} -> {report[key][1]}"
+        for key, label in (
+            ("open_edges", "open edges"),
+            ("degenerate_faces", "degenerate faces"),
+            ("non_manifold_edges", "non-manifold edges"),
+            ("components", "components"),
+            ("vertices", "vertices"),
+            ("faces", "faces"),
+        )
+        if report[key][0] != report[key][1]
+    ]
+    return f"{report['mesh']}: repaired ({', '.join(changes)}; UVs {report['uvs']})"

@@ -4,6 +4,7 @@ half-written file behind."""
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -18,16 +19,21 @@ def write_tet_mesh(
     point_data: dict | None = None,
     cell_data: dict | None = None,
 ) -> Path:
-    """Write a tet mesh as VTK ``.vtu`` (ParaView, pyvista) with named point and cell fields."""
-    import pyvista as pv
+    """Write a tet mesh as VTK ``.vtu`` (ParaView) with named point and cell fields (meshio),
+    atomically."""
+    import meshio
 
-    cells = np.hstack([np.full((len(tets), 1), 4), tets]).ravel()
-    grid = pv.UnstructuredGrid(cells, np.full(len(tets), pv.CellType.TETRA, dtype=np.uint8), nodes)
-    for key, value in (point_data or {}).items():
-        grid.point_data[key] = value
-    for key, value in (cell_data or {}).items():
-        grid.cell_data[key] = value
-    grid.save(str(path))
+    mesh = meshio.Mesh(
+        np.asarray(nodes, dtype=np.float64),
+        [("tetra", np.asarray(tets, dtype=np.int64))],
+        point_data=dict(point_data or {}),
+        cell_data={key: [np.asarray(value)] for key, value in (cell_data or {}).items()},
+    )
+    with tempfile.TemporaryDirectory() as folder:  # meshio's VTU writer takes a file name
+        staged = Path(folder) / "mesh.vtu"
+        meshio.write(staged, mesh, file_format="vtu")
+        with atomic_file(path) as fh:
+            fh.write(staged.read_bytes())
     return Path(path)
 
 
@@ -154,26 +160,14 @@ def write_ply(
 
 
 def read_ply_vertices(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """Vertex properties of a binary little-endian PLY with float properties
-    (:func:`write_ply`): name -> (n,) float32."""
-    data = Path(path).read_bytes()
-    end = data.find(b"end_header\n")
-    header = data[:end].decode("ascii", "replace").splitlines() if end > 0 else []
-    if not header or header[0] != "ply" or "format binary_little_endian 1.0" not in header:
-        raise ValueError(f"{path}: not a binary little-endian PLY file")
-    names, count, element = [], 0, None
-    for line in header:
-        words = line.split()
-        if words[0] == "element":
-            element = words[1]
-            count = int(words[2]) if element == "vertex" else count
-        elif words[0] == "property" and element == "vertex":
-            if words[1] != "float":
-                raise ValueError(
-                    f"{path}: vertex property {words[-1]!r} is {words[1]}, expected float"
-                )
-            names.append(words[2])
-    vertex = np.frombuffer(
-        data, dtype=[(n, "<f4") for n in names], count=count, offset=end + len(b"end_header\n")
-    )
-    return {n: vertex[n].copy() for n in names}
+    """Vertex properties of a PLY file (any format and scalar property types, plyfile):
+    name -> (n,) array (float32 for the files of :func:`write_ply`). Faces are read as the
+    triangles :func:`write_ply` writes (plyfile's vectorised ``known_list_len`` path)."""
+    from plyfile import PlyData, PlyParseError
+
+    triangles = {"face": {"vertex_indices": 3}}
+    try:
+        vertex = PlyData.read(os.fspath(path), known_list_len=triangles)["vertex"].data
+    except (PlyParseError, KeyError, ValueError, OSError) as exc:
+        raise ValueError(f"{path}: not a readable PLY file with vertices ({exc})") from None
+    return {name: np.array(vertex[name]) for name in vertex.dtype.names}

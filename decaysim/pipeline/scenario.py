@@ -31,6 +31,7 @@ from decaysim.core.config import (
     validate,
 )
 from decaysim.core.units import HOUR
+from decaysim.geometry.surface import UNITS, UP_AXES
 from decaysim.pipeline.timeline import Event, Phase, Timeline
 
 LARGE_OUTPUT_BYTES = 256e6
@@ -85,9 +86,13 @@ SCENARIO_SCHEMA = {
         "asset": Option(str, "arm", choices=("arm", "head", "prop"), doc="built-in asset"),
         "preset": Option(str, "test", choices=("test", "preview", "thesis")),
         "seed": Option(int, 0, low=0, high=2**31 - 1, doc="asset variation seed"),
-        "skin": Option(str, "", doc="user skin OBJ (instead of the asset)"),
-        "flesh": Option(str, "", doc="optional separate flesh boundary OBJ"),
-        "bones": Option(list, [], item=str, doc="user bone OBJs"),
+        "file": Option(str, "", doc="prebuilt body (`decaysim body build --out`), not an asset"),
+        "skin": Option(str, "", doc="user skin OBJ/PLY (instead of the asset)"),
+        "flesh": Option(str, "", doc="optional separate flesh boundary OBJ/PLY"),
+        "bones": Option(list, [], item=str, doc="user bone OBJs/PLYs"),
+        "units": Option(str, "m", choices=tuple(UNITS), doc="length unit of the user meshes"),
+        "up": Option(str, "+z", choices=tuple(UP_AXES), doc="up axis of the user meshes"),
+        "repair": Option(bool, False, doc="repair the user meshes (MeshFix)"),
         "edge_length_m": Option(
             float, 0.0, low=0.0, high=1.0, doc="tet edge length [m], 0: preset"
         ),
@@ -149,7 +154,7 @@ class Scenario:
         except ConfigError as exc:
             raise ConfigError(f"{path}: {exc}") from None
         body = config["body"]
-        for key in ("skin", "flesh", *[f"bones[{i}]" for i in range(len(body["bones"]))]):
+        for key in ("file", "skin", "flesh", *[f"bones[{i}]" for i in range(len(body["bones"]))]):
             value = body["bones"][int(key[6:-1])] if key.startswith("bones") else body[key]
             if value and not (path.parent / value).exists():
                 raise ConfigError(f"{path}: body.{key} = {value!r}: no such file")
@@ -162,6 +167,14 @@ class Scenario:
                 raise ConfigError(
                     f"{path}: body.{key} = {value!r}: outside the scenario's folder {folder}; "
                     "allowed: paths inside it, absolute paths, or --allow-outside"
+                )
+        if body["file"] and body["skin"]:
+            raise ConfigError(f"{path}: body.file and body.skin: give one body source, not both")
+        mesh_options = {"units": "m", "up": "+z", "repair": False}
+        for key, default in mesh_options.items():
+            if body[key] != default and not body["skin"]:
+                raise ConfigError(
+                    f"{path}: body.{key} = {body[key]!r}: describes user meshes; needs body.skin"
                 )
         if body["bones"] and not body["skin"]:
             raise ConfigError(f"{path}: body.bones needs body.skin")
@@ -249,14 +262,23 @@ class Scenario:
         """The LayeredBody (tet mesh from the cache when the inputs are unchanged)."""
         from decaysim.core.body import LayeredBody
         from decaysim.geometry.meshing import MeshingParams, MeshSizeError, tetrahedralize_layers
-        from decaysim.geometry.surface import load_obj
+        from decaysim.geometry.surface import load_user_meshes, repair_summary
 
         b = self.config["body"]
+        root = self.path.parent
+        if b["file"]:
+            return LayeredBody.load(root / b["file"])
         if b["skin"]:
-            root = self.path.parent
-            skin = load_obj(root / b["skin"])
-            flesh = load_obj(root / b["flesh"]) if b["flesh"] else None
-            bones = [load_obj(root / p) for p in b["bones"]]
+            skin, bones, flesh, repairs = load_user_meshes(
+                root / b["skin"],
+                [root / p for p in b["bones"]],
+                root / b["flesh"] if b["flesh"] else None,
+                units=b["units"],
+                up=b["up"],
+                repair=b["repair"],
+            )
+            for report in repairs:
+                print(f"decaysim: {self.path}: {repair_summary(report)}", file=sys.stderr)
             params = MeshingParams(b["edge_length_m"], b["edge_length_m"] / 20)
         else:
             from decaysim.assets.build import build_asset
