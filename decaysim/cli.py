@@ -141,7 +141,7 @@ def cmd_demo(args) -> int:
 
 def cmd_render(args) -> int:
     from decaysim.io.run_folder import RunFolder
-    from decaysim.pipeline.pictures import contact_sheet, render_run, time_lapse
+    from decaysim.pipeline.pictures import contact_sheet, render_run, run_camera, time_lapse
     from decaysim.render.scene import Volumetric
 
     width, height = (int(v) for v in args.res.lower().split("x"))
@@ -150,8 +150,22 @@ def cmd_render(args) -> int:
     variant = args.variant or ("llvm_ad_spectral" if args.volumetric else "llvm_ad_rgb")
     volumetric = Volumetric(args.medium_voxels, args.max_depth) if args.volumetric else None
     quality = args.quality or ("preview" if args.volumetric or "spectral" in variant else "film")
-    if args.denoise and args.executor == "dask":
-        raise ValueError("--denoise: not available with --executor dask (render locally)")
+    camera = run_camera(
+        run,
+        {
+            "view": args.camera,
+            "position": args.camera_position,
+            "target": args.camera_target,
+            "fov": args.fov,
+            "aperture": args.aperture,
+            "focus": args.focus,
+            "turntable": args.turntable,
+        },
+    )
+    local_only = {"--denoise": args.denoise, "--camera options": camera, "--envmap": args.envmap}
+    for option, value in local_only.items():
+        if value and args.executor == "dask":
+            raise ValueError(f"{option}: not available with --executor dask (render locally)")
     if args.executor == "dask":
         from decaysim.pipeline.distributed import render_distributed
 
@@ -179,9 +193,11 @@ def cmd_render(args) -> int:
             volumetric=volumetric,
             quality=quality,
             denoise=args.denoise,
+            camera=camera,
+            envmap=args.envmap,
         )
     outputs = run.select(frames=args.frames)
-    if len(pngs) > 1:
+    if len(pngs) > 1 and len(pngs) == len(outputs):  # not for turntables
         contact_sheet(pngs, outputs, folder / "contact_sheet.png")
         time_lapse(pngs, folder / "time_lapse.gif")
     _log(f"{len(pngs)} frames in {folder}")
@@ -670,6 +686,35 @@ def make_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="denoise with Intel Open Image Denoise (pyoidn), guided by the albedo and normal "
         "AOVs; the noisy beauty stays in the EXR as noisy.R/G/B",
+    )
+    render.add_argument(
+        "--camera",
+        choices=("default", "front", "back", "side", "left", "top", "bottom", "dependent"),
+        help="named view (dependent: from the side gravity pulls toward; default: the "
+        "scenario's [camera] view)",
+    )
+    render.add_argument(
+        "--camera-position",
+        type=float,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        help="camera position, body rest frame [m] (instead of a named view)",
+    )
+    render.add_argument(
+        "--camera-target",
+        type=float,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        help="point looked at [m] (default: the body's centre)",
+    )
+    render.add_argument("--fov", type=float, help="horizontal field of view [deg], in (0, 180)")
+    render.add_argument("--aperture", type=float, help="thin-lens aperture radius [m] (0: pinhole)")
+    render.add_argument("--focus", type=float, help="focus distance [m] (default: the target's)")
+    render.add_argument(
+        "--turntable", type=int, help="frames of a camera orbit per step (step_N_turntable/)"
+    )
+    render.add_argument(
+        "--envmap", help="HDRI environment map (EXR/HDR, equirectangular, z up) instead of --lights"
     )
     render.add_argument(
         "--volumetric",

@@ -1,6 +1,7 @@
 """The skin in Mitsuba: it loads, renders non-black, and its UVs match the texture operator."""
 
 import numpy as np
+import pytest
 
 from decaysim.core.backend import mitsuba
 from decaysim.render.scene import body_scene, surface_mesh, write_image
@@ -118,3 +119,112 @@ def test_state_space_basis_reconstructs_simulated_spectra():
     projected = appearance.spectral_albedo(textures, basis)
     rebuilt = projected["mean"] + projected["coefficients"] @ projected["basis"]
     assert np.abs(rebuilt - appearance.spectra(textures)).max() <= 0.015
+
+
+def test_camera_views_and_bad_values():
+    """Named views frame the box along their direction; dependent looks from gravity's side;
+    the turntable keeps the distance; out-of-range values are errors naming the key."""
+    from decaysim.render.camera import Camera
+
+    lo, hi = np.array([-0.1, -0.05, -0.02]), np.array([0.3, 0.05, 0.02])
+    centre = 0.5 * (lo + hi)
+    top, _ = Camera(view="top").origin_target(lo, hi, resolution=(64, 48))
+    assert np.allclose((top - centre)[:2], 0) and top[2] > hi[2]
+    gravity = np.array([0.0, -9.81, 0.0])
+    dependent, _ = Camera(view="dependent").origin_target(
+        lo, hi, resolution=(64, 48), gravity=gravity
+    )
+    assert dependent[1] < lo[1] and np.allclose((dependent - centre)[[0, 2]], 0)
+    camera = Camera(view="side", turntable=4)
+    origin, target = camera.origin_target(lo, hi, resolution=(64, 48))
+    quarter = camera.orbit(origin, target, 1)
+    assert np.isclose(np.linalg.norm(quarter - target), np.linalg.norm(origin - target))
+    assert np.allclose(quarter - target, [0, np.linalg.norm(origin - target), 0], atol=1e-12)
+    for bad, key in (
+        ({"fov": 0.0}, "fov"),
+        ({"fov": 180.0}, "fov"),
+        ({"view": "above"}, "view"),
+        ({"aperture": -1e-3}, "aperture"),
+        ({"position": (0, 0)}, "position"),
+    ):
+        with pytest.raises(ValueError, match=f"camera {key}"):
+            Camera(**bad)
+    with pytest.raises(ValueError, match="dependent"):
+        Camera(view="dependent").origin_target(lo, hi, resolution=(64, 48))
+
+
+def test_camera_inside_the_body_is_refused(arm_body):
+    from decaysim.optics.appearance.skin import SkinAppearance
+    from decaysim.render.camera import Camera
+    from decaysim.render.scene import FrameRenderer
+
+    mitsuba("llvm_ad_rgb")
+    inside = arm_body.tet_nodes[len(arm_body.tet_nodes) // 2]  # a node of the flesh
+    with pytest.raises(ValueError, match="inside the body"):
+        FrameRenderer(arm_body, SkinAppearance(), 16, (8, 6), 1, camera=Camera(position=inside))
+
+
+def test_envmap_lights_the_skin_and_bad_files_are_refused(arm_body, tmp_path):
+    """A uniform HDRI lights the skin as Mitsuba's constant emitter of the same radiance does;
+    a file that is not an image, and a missing one, are errors naming --envmap."""
+    from decaysim.optics.appearance.skin import SkinAppearance
+    from decaysim.render.lights import environment_map
+    from decaysim.render.scene import Frame, FrameRenderer
+
+    mi = mitsuba("llvm_ad_rgb")
+    hdri = tmp_path / "sky.exr"
+    mi.Bitmap(np.full((16, 32, 3), 0.7, np.float32)).write(str(hdri))
+    renderer = FrameRenderer(
+        arm_body, SkinAppearance(), 16, (32, 24), 64, envmap=hdri, quality="preview"
+    )
+    image = renderer.render(Frame({"haemoglobin_saturation": np.full((16, 16), 0.45)}), seed=1)
+    hit = image[..., -1] > 0
+    assert hit.sum() > 50
+    assert np.allclose(image[~hit][:, :3], 0.7, atol=1e-3)  # the sky seen directly
+    assert image[hit][:, :3].mean() > 0.05  # and the skin lit by it
+    not_image = tmp_path / "sky.hdr"
+    not_image.write_text("not an image")
+    with pytest.raises(ValueError, match="--envmap .*not an image"):
+        environment_map(not_image)
+    with pytest.raises(ValueError, match="--envmap .*no such file"):
+        environment_map(tmp_path / "missing.exr")
+
+
+def test_film_frames_match_the_preview_colour_and_denoise_beats_the_noisy_frame(arm_body):
+    """The film path moves light sideways but keeps the skin's colour: its mean over the skin
+    is within 2 dE00 of the preview BSDF's for the same livor state; denoising a 4 spp film
+    frame brings it at least 3x closer (relMSE) to a 64 spp frame than the noisy one."""
+    from decaysim.optics.appearance.skin import SkinAppearance
+    from decaysim.optics.colour import delta_e00, linear_srgb_to_lab
+    from decaysim.render.denoise import denoise
+    from decaysim.render.scene import Frame, FrameRenderer
+
+    mitsuba("llvm_ad_rgb")
+    R = 64
+    ramp = np.linspace(0.0, 1.0, R)[None, :].repeat(R, 0)
+    frame = Frame({"haemoglobin_saturation": ramp, "oxygen_saturation": 1.0 - ramp})
+    images = {}
+    for quality, spp in (("film", 4), ("film", 64), ("preview", 64)):
+        renderer = FrameRenderer(arm_body, SkinAppearance(), R, (64, 48), spp, quality=quality)
+        images[quality, spp] = renderer.render(frame, seed=7)
+    hit = images["film", 64][..., -1] > 0
+    assert hit.sum() > 200
+    means = [images[k][hit][:, :3].mean(0) for k in (("film", 64), ("preview", 64))]
+    assert float(delta_e00(linear_srgb_to_lab(means[0]), linear_srgb_to_lab(means[1]))) <= 2.0
+    reference = images["film", 64][..., :3]
+
+    def relmse(image):
+        return float(np.mean((image - reference) ** 2 / (reference**2 + 1e-2)))
+
+    noisy = images["film", 4]
+    assert relmse(denoise(noisy)) * 3 <= relmse(noisy[..., :3])
+
+
+def test_denoise_without_the_binding_names_the_option(monkeypatch):
+    import sys
+
+    from decaysim.render.denoise import denoise
+
+    monkeypatch.setitem(sys.modules, "pyoidn", None)
+    with pytest.raises(ValueError, match="--denoise.*pyoidn"):
+        denoise(np.zeros((4, 4, 10), np.float32))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,8 @@ def render_run(
     volumetric=None,
     quality: str = "film",
     denoise: bool = False,
+    camera=None,
+    envmap=None,
 ) -> list[Path]:
     """Render stored steps of a run with the spectral skin model (scene loaded once).
 
@@ -37,7 +40,11 @@ def render_run(
     spectrally); ``volumetric`` (:class:`~decaysim.render.Volumetric`) renders the dermis as a
     chromophore medium (spectral variants); ``quality`` ``film`` (subsurface light, RGB variants)
     or ``preview`` (the surface BSDF; spectral variants render only this); ``denoise`` writes the
-    Open Image Denoise result as the beauty with the noisy one beside it in the EXR.
+    Open Image Denoise result as the beauty with the noisy one beside it in the EXR; ``camera``
+    (:class:`~decaysim.render.camera.Camera`) replaces ``view`` (its ``dependent`` view uses the
+    gravity of the run's scenario; with a turntable every step is rendered from
+    ``camera.turntable`` positions into ``step_NNNNNN_turntable/frame_KKKK``); ``envmap`` an HDRI
+    file lighting the scene instead of ``lights``.
     """
     from tqdm import tqdm
 
@@ -51,7 +58,18 @@ def render_run(
     out = Path(out) if out else run.renders_path
     size = run.texture_size(chosen[0])
     renderer = FrameRenderer(
-        run.body, SkinAppearance(), size, resolution, spp, lights, view, volumetric, quality=quality
+        run.body,
+        SkinAppearance(),
+        size,
+        resolution,
+        spp,
+        lights,
+        view,
+        volumetric,
+        quality=quality,
+        camera=camera,
+        envmap=envmap,
+        gravity=run_gravity(run) if camera is not None and camera.view == "dependent" else None,
     )
     if denoise:
         from decaysim.render.denoise import denoise as denoised
@@ -65,10 +83,69 @@ def render_run(
         disable=not progress,
         mininterval=0.2 if sys.stderr.isatty() else 30,
     ):
-        image = renderer.render(run.frame_inputs(output), seed=output["step"])
-        clean = denoised(image) if denoise else None
-        pngs.append(write_frame(image, out / step_name(output["step"]), clean)[1])
+        stem = out / step_name(output["step"])
+        turns = range(camera.turntable) if camera is not None and camera.turntable else [None]
+        for k in turns:
+            if k is not None:
+                renderer.turn(k)
+            image = renderer.render(run.frame_inputs(output), seed=output["step"])
+            clean = denoised(image) if denoise else None
+            path = stem if k is None else stem.parent / f"{stem.name}_turntable" / f"frame_{k:04d}"
+            pngs.append(write_frame(image, path, clean)[1])
     return pngs
+
+
+def run_gravity(run: RunFolder) -> np.ndarray:
+    """Gravity [m/s^2] in the body's rest frame at the start of a run, from its scenario file
+    (``ValueError`` naming the file where it cannot be read)."""
+    from decaysim.pipeline.scenario import Scenario
+
+    path = run.manifest.get("scenario")
+    try:
+        config = Scenario.load(path).config
+    except (OSError, TypeError, ValueError) as exc:
+        raise ValueError(
+            f"camera view 'dependent': the run's scenario {path!r} cannot be read ({exc})"
+        ) from None
+    from decaysim.core.conditions import Conditions, rotation_matrix
+
+    body = config["body"]
+    rotation = rotation_matrix(body["orientation_axis"], body["orientation_deg"])
+    return Conditions(rotation, np.asarray(config["environment"]["gravity"], float)).gravity_body
+
+
+CAMERA_KEYS = {  # [camera] key of a scenario -> Camera field
+    "view": "view",
+    "position": "position",
+    "target": "target",
+    "fov_deg": "fov",
+    "aperture_m": "aperture",
+    "focus_m": "focus",
+    "turntable_frames": "turntable",
+}
+
+
+def run_camera(run: RunFolder, overrides: dict | None = None):
+    """The :class:`~decaysim.render.camera.Camera` of a run: its scenario's ``[camera]`` block
+    (where the scenario file is still readable) with ``overrides`` (Camera field -> value, None
+    ignored) on top; None where neither sets anything (the renderer's default framing)."""
+    from decaysim.pipeline.scenario import Scenario
+    from decaysim.render.camera import Camera
+
+    fields = {}
+    try:
+        table = Scenario.load(run.manifest.get("scenario")).config.get("camera", {})
+    except (OSError, TypeError, ValueError):
+        table = {}
+    defaults = {f.name: f.default for f in dataclasses.fields(Camera)}
+    for key, name in CAMERA_KEYS.items():
+        value = table.get(key)
+        if isinstance(value, list) and not value or (name == "focus" and value == 0.0):
+            value = None  # empty vector / zero focus: unset
+        if value is not None and value != defaults[name]:
+            fields[name] = value
+    fields.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    return Camera(**fields) if fields else None
 
 
 def _label(output: dict) -> str:

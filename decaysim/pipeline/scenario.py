@@ -33,11 +33,13 @@ from decaysim.core.config import (
 from decaysim.core.units import HOUR
 from decaysim.geometry.surface import UNITS, UP_AXES
 from decaysim.pipeline.timeline import Event, Phase, Timeline
+from decaysim.render.camera import DEPENDENT, VIEWS
 
 LARGE_OUTPUT_BYTES = 256e6
 """Textures of one output step above this size [bytes] get a warning before the run starts."""
 
 VECTOR = dict(kind=list, length=3)
+CAMERA_VIEWS = (*VIEWS, DEPENDENT)
 
 # Process name -> the solvers it steps, in order: (module, class, params class, params key).
 PROCESSES = {
@@ -112,6 +114,15 @@ SCENARIO_SCHEMA = {
         min_items=1,
     ),
     "event": TableList(EVENT_SCHEMA),
+    "camera": {
+        "view": Option(str, "default", choices=CAMERA_VIEWS, doc="named view of the renders"),
+        "position": Option(list, [], doc="camera position, body rest frame [m]; [] = the view's"),
+        "target": Option(list, [], doc="point looked at, body rest frame [m]; [] = the centre"),
+        "fov_deg": Option(float, 30.0, low=0.0, high=180.0, low_open=True, doc="horizontal fov"),
+        "aperture_m": Option(float, 0.0, low=0.0, high=1.0, doc="thin-lens aperture radius [m]"),
+        "focus_m": Option(float, 0.0, low=0.0, high=1e4, doc="focus distance [m], 0: target's"),
+        "turntable_frames": Option(int, 0, low=0, high=3600, doc="frames of one orbit, 0: none"),
+    },
     "output": {
         "every_steps": Option(int, 30, low=1, high=10**9, doc="steps between outputs"),
         "checkpoint_every_steps": Option(int, 100, low=1, high=10**9),
@@ -206,10 +217,11 @@ class Scenario:
                     f"{path}: event[{i}].at_h = {event['at_h']}: after the last "
                     f"phase ends; allowed: [0, {total_h}] h"
                 )
+        simulated = {k: v for k, v in config.items() if k != "camera"}  # renders only
         scenario = cls(
             path,
             config,
-            hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16],
+            hashlib.sha256(json.dumps(simulated, sort_keys=True).encode()).hexdigest()[:16],
             force,
         )
         scenario.solver_params()  # validate the phase parameters now, before anything is written

@@ -26,6 +26,8 @@ from decaysim.optics.appearance.medium import CHROMOPHORES
 from decaysim.optics.appearance.skin import albedo_rgb, base_albedo, spectrum_grid
 from decaysim.optics.appearance.weathering import WET_DARKENING
 from decaysim.optics.skin_optics import SkinState
+from decaysim.render.camera import Camera, check_outside, framing_camera, look_at
+from decaysim.render.lights import scene_lights, studio_lights
 
 # A neutral, light skin tone as linear sRGB reflectance; the spectral skin BSDF replaces it.
 DEFAULT_SKIN_RGB = (0.62, 0.42, 0.33)
@@ -84,117 +86,6 @@ def _render_normals(faces: np.ndarray, to_sim: np.ndarray, positions: np.ndarray
     """Flat Mitsuba array of welded, deterministic vertex normals for the render vertices."""
     mi = mitsuba()
     return mi.Float(vertex_normals(positions, faces)[to_sim].astype(np.float32).ravel())
-
-
-def framing_camera(
-    bbox_min,
-    bbox_max,
-    *,
-    resolution=(640, 480),
-    spp=64,
-    direction=(0.35, -1.0, 0.45),
-    fov=30.0,
-    margin=1.08,
-) -> dict:
-    """A perspective sensor looking at the box centre from ``direction`` (z up), placed so that
-    the box's projection fills the frame (``margin`` > 1 leaves a border); ``fov`` [deg] is
-    horizontal. The box pixel filter puts each sample into exactly one pixel, so a render is
-    bitwise reproducible for a given seed (a wider filter splats with parallel atomics). Scenes
-    are loaded through :func:`load_scene` for the same reason."""
-    bbox_min, bbox_max = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
-    centre = 0.5 * (bbox_min + bbox_max)
-    back = np.asarray(direction, float) / np.linalg.norm(direction)
-    right = np.cross([0.0, 0.0, 1.0], back)
-    right /= np.linalg.norm(right)
-    up = np.cross(back, right)
-    corners = (
-        np.array(
-            [
-                [x, y, z]
-                for x in (bbox_min[0], bbox_max[0])
-                for y in (bbox_min[1], bbox_max[1])
-                for z in (bbox_min[2], bbox_max[2])
-            ]
-        )
-        - centre
-    )
-    aspect = resolution[0] / resolution[1]
-    tan_x = np.tan(np.radians(fov) / 2)
-    half_width, half_height = np.abs(corners @ right).max(), np.abs(corners @ up).max()
-    depth = np.abs(corners @ back).max()
-    distance = margin * max(half_width / tan_x, half_height * aspect / tan_x) + depth
-    mi = mitsuba()
-    return {
-        "type": "perspective",
-        "fov": fov,
-        "fov_axis": "x",
-        "to_world": mi.ScalarTransform4f().look_at(
-            origin=(centre + distance * back).tolist(), target=centre.tolist(), up=[0, 0, 1]
-        ),
-        "film": {
-            "type": "hdrfilm",
-            "width": int(resolution[0]),
-            "height": int(resolution[1]),
-            "rfilter": {"type": "box"},
-            "pixel_format": "rgb",
-        },
-        "sampler": {"type": "independent", "sample_count": int(spp)},
-    }
-
-
-LIGHT_PRESETS = ("studio", "overcast")
-
-
-def overcast_sky(resolution: int = 64) -> dict:
-    """An environment map of the CIE standard overcast sky, ``L(theta) = L_z (1 + 2 cos theta)/3``
-    (Moon & Spencer 1942) over a dark ground, z up; total scale as a bright overcast day."""
-    mi = mitsuba()
-    height, width = resolution, 2 * resolution
-    theta = (np.arange(height) + 0.5) / height * np.pi  # 0 at the zenith
-    cos = np.cos(theta)
-    radiance = np.where(cos > 0, (1 + 2 * cos) / 3, 0.05)[:, None] * np.ones((1, width))
-    image = np.repeat(radiance[..., None], 3, axis=2).astype(np.float32)
-    # Mitsuba's envmap has +y up: turn it so the zenith is +z.
-    return {
-        "type": "envmap",
-        "bitmap": mi.Bitmap(image),
-        "scale": 1.0,
-        "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], 90),
-    }
-
-
-def scene_lights(preset: str, bbox_min, bbox_max) -> dict:
-    """Emitters of a light preset (``studio`` or ``overcast``) for a scene of that size."""
-    if preset == "studio":
-        return studio_lights(bbox_min, bbox_max)
-    if preset == "overcast":
-        return {"sky": overcast_sky()}
-    raise ValueError(f"light preset {preset!r}; allowed: {', '.join(LIGHT_PRESETS)}")
-
-
-def studio_lights(bbox_min, bbox_max) -> dict:
-    """Key, fill and ambient light scaled to the scene size."""
-    bbox_min, bbox_max = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
-    centre = 0.5 * (bbox_min + bbox_max)
-    size = float(np.linalg.norm(bbox_max - bbox_min))
-    mi = mitsuba()
-
-    def area(offset, power):
-        position = centre + size * np.asarray(offset)
-        return {
-            "type": "rectangle",
-            "to_world": mi.ScalarTransform4f()
-            .look_at(origin=position.tolist(), target=centre.tolist(), up=[0, 0, 1])
-            .scale([0.4 * size] * 3),
-            "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [power] * 3}},
-        }
-
-    return {
-        "key": area((0.8, -1.2, 1.6), 14.0),
-        "fill": area((-1.6, -1.0, 0.3), 4.0),
-        "rim": area((-0.5, 1.5, 1.0), 6.0),
-        "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": [0.05] * 3}},
-    }
 
 
 def load_scene(description: dict):
@@ -435,6 +326,9 @@ class FrameRenderer:
         view: direction from the body to the camera (world frame, z up).
         volumetric: :class:`Volumetric` settings to render the chromophore medium (spectral
             variants only), None for the skin BSDF.
+        camera: a :class:`~decaysim.render.camera.Camera` (replaces ``view``; its position is
+            checked to lie outside the skin); envmap: an HDRI file lighting the scene instead of
+            ``lights``; gravity: [m/s^2] in the rest frame, for the ``dependent`` view.
         quality: ``film`` renders light below the skin with the ``skin_subsurface`` integrator
             (RGB variants; albedo and profile-radius textures from the same fields, pushed per
             frame as ``integrator.albedo`` / ``integrator.radius``); ``preview`` the surface
@@ -453,6 +347,9 @@ class FrameRenderer:
         volumetric: Volumetric | None = None,
         *,
         quality: str = "preview",
+        camera: Camera | None = None,
+        envmap=None,
+        gravity=None,
     ):
         mi = mitsuba()
         self.body, self.appearance = body, appearance
@@ -488,6 +385,16 @@ class FrameRenderer:
             skin = surface_mesh(body.skin, bsdf=self._skin_bsdf(texture_resolution))
             integrator = {"type": "path", "max_depth": 8}
         lo, hi = body.skin.vertices.min(0), body.skin.vertices.max(0)
+        self.camera = camera or Camera()
+        if camera is None:
+            self.origin, self.target = None, None
+            sensor = framing_camera(lo, hi, resolution=resolution, spp=spp, direction=view)
+        else:
+            self.origin, self.target = camera.origin_target(
+                lo, hi, resolution=resolution, gravity=gravity
+            )
+            check_outside(self.origin, body.skin)
+            sensor = camera.sensor(lo, hi, resolution=resolution, spp=spp, gravity=gravity)
         if not self.film:  # the film integrator writes the same AOVs itself
             integrator = {
                 "type": "aov",
@@ -498,12 +405,21 @@ class FrameRenderer:
             {
                 "type": "scene",
                 "integrator": integrator,
-                "sensor": framing_camera(lo, hi, resolution=resolution, spp=spp, direction=view),
-                **scene_lights(lights, lo, hi),
+                "sensor": sensor,
+                **scene_lights(lights, lo, hi, envmap=envmap),
                 "skin": skin,
             }
         )
         self.params = mi.traverse(self.scene)
+
+    def turn(self, k: int) -> None:
+        """Move the camera to turntable frame ``k`` of its :class:`Camera` (the body at rest;
+        raises ``ValueError`` where that position is inside the body)."""
+        if self.origin is None or not self.camera.turntable:
+            raise ValueError("turn(): the renderer has no turntable camera")
+        position = self.camera.orbit(self.origin, self.target, k)
+        check_outside(position, self.body.skin)
+        self.params["sensor.to_world"] = look_at(position, self.target)
 
     def _skin_bsdf(self, R: int) -> dict:
         """The ``skin`` BSDF dict with a blank albedo of R x R texels."""

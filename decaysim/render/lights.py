@@ -1,0 +1,86 @@
+"""Light of the renders: the ``studio`` and ``overcast`` presets and HDRI environment maps."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from decaysim.core.backend import mitsuba
+
+LIGHT_PRESETS = ("studio", "overcast")
+
+
+def _z_up():
+    """Mitsuba's envmap has +y up: turn it so that the zenith is the body frame's +z."""
+    return mitsuba().ScalarTransform4f().rotate([1, 0, 0], 90)
+
+
+def overcast_sky(resolution: int = 64) -> dict:
+    """An environment map of the CIE standard overcast sky, ``L(theta) = L_z (1 + 2 cos theta)/3``
+    (Moon & Spencer 1942) over a dark ground, z up; total scale as a bright overcast day."""
+    mi = mitsuba()
+    height, width = resolution, 2 * resolution
+    theta = (np.arange(height) + 0.5) / height * np.pi  # 0 at the zenith
+    cos = np.cos(theta)
+    radiance = np.where(cos > 0, (1 + 2 * cos) / 3, 0.05)[:, None] * np.ones((1, width))
+    image = np.repeat(radiance[..., None], 3, axis=2).astype(np.float32)
+    return {"type": "envmap", "bitmap": mi.Bitmap(image), "scale": 1.0, "to_world": _z_up()}
+
+
+def environment_map(path, *, scale: float = 1.0) -> dict:
+    """An HDRI environment (equirectangular EXR/HDR/PNG, linear for EXR/HDR) with its zenith on
+    +z. Raises ``ValueError`` naming ``--envmap`` and the file when it is missing or not an
+    image, or ``scale`` is not positive."""
+    mi = mitsuba()
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"--envmap {path}: no such file")
+    if not (np.isfinite(scale) and scale > 0):
+        raise ValueError(f"--envmap-scale = {scale!r}: allowed: > 0")
+    try:
+        bitmap = mi.Bitmap(str(path))
+    except RuntimeError as exc:
+        reason = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"--envmap {path}: not an image Mitsuba reads ({reason})") from None
+    width, height = bitmap.size()
+    if width < 2 or height < 1:
+        raise ValueError(f"--envmap {path}: {width}x{height} pixels is no environment map")
+    return {"type": "envmap", "filename": str(path), "scale": float(scale), "to_world": _z_up()}
+
+
+def scene_lights(preset: str, bbox_min, bbox_max, *, envmap=None) -> dict:
+    """Emitters of a light preset (``studio`` or ``overcast``) for a scene of that size, or only
+    the environment map at ``envmap`` (a path) when given."""
+    if envmap is not None:
+        return {"sky": environment_map(envmap)}
+    if preset == "studio":
+        return studio_lights(bbox_min, bbox_max)
+    if preset == "overcast":
+        return {"sky": overcast_sky()}
+    raise ValueError(f"light preset {preset!r}; allowed: {', '.join(LIGHT_PRESETS)}")
+
+
+def studio_lights(bbox_min, bbox_max) -> dict:
+    """Key, fill and ambient light scaled to the scene size."""
+    bbox_min, bbox_max = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
+    centre = 0.5 * (bbox_min + bbox_max)
+    size = float(np.linalg.norm(bbox_max - bbox_min))
+    mi = mitsuba()
+
+    def area(offset, power):
+        position = centre + size * np.asarray(offset)
+        return {
+            "type": "rectangle",
+            "to_world": mi.ScalarTransform4f()
+            .look_at(origin=position.tolist(), target=centre.tolist(), up=[0, 0, 1])
+            .scale([0.4 * size] * 3),
+            "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [power] * 3}},
+        }
+
+    return {
+        "key": area((0.8, -1.2, 1.6), 14.0),
+        "fill": area((-1.6, -1.0, 0.3), 4.0),
+        "rim": area((-0.5, 1.5, 1.0), 6.0),
+        "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": [0.05] * 3}},
+    }
