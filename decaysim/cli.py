@@ -3,15 +3,16 @@
 ``weather``, ``validate``, ``sweep``, ``bench`` and ``demo`` (``decaysim --help``).
 
 Exit codes: 0 success, 2 usage and input errors (bad arguments, configs, meshes), 1 runtime
-errors."""
+errors (a failed step, Mitsuba, the disk, a missing optional extra), 130 interrupted; expected
+errors print one line, no traceback. Every command takes -v/-q (logging) and --threads."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import sys
-import time
 from pathlib import Path
 
 from decaysim import __version__
@@ -57,8 +58,63 @@ def _build_body(args) -> LayeredBody:  # noqa: F821
     return LayeredBody.from_meshes(skin, tet, name=name)
 
 
+LOG = logging.getLogger("decaysim")
+
+
 def _log(message: str) -> None:
-    print(f"[decaysim {time.strftime('%H:%M:%S')}] {message}", file=sys.stderr, flush=True)
+    """Progress notes on stderr (``logging``, logger ``decaysim``; -q hides them)."""
+    LOG.info(message)
+
+
+def _add_common_options(parser: argparse.ArgumentParser) -> None:
+    """-v/-q and --threads on ``parser`` and, recursively, on each of its subcommands."""
+    subcommands = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if subcommands:
+        for sub in subcommands[0].choices.values():
+            _add_common_options(sub)
+        return
+    group = parser.add_argument_group("common options")
+    group.add_argument(
+        "-v", "--verbose", action="count", default=0, help="more messages (-vv: debug)"
+    )
+    group.add_argument("-q", "--quiet", action="store_true", help="errors and warnings only")
+    group.add_argument(
+        "--threads", type=threads, help="worker threads of Dr.Jit and the BLAS (default: all)"
+    )
+
+
+def threads(text: str) -> int:
+    """A thread count from the command line: an integer in [1, 1024]."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of threads") from None
+    if not 1 <= value <= 1024:
+        raise argparse.ArgumentTypeError(f"{text!r}: allowed: 1 to 1024 threads")
+    return value
+
+
+def _configure(args) -> None:
+    """Logging level (-v/-q) and thread counts (--threads) of this process."""
+    level = logging.WARNING if args.quiet else logging.DEBUG if args.verbose > 1 else logging.INFO
+    logging.basicConfig(
+        level=level,
+        format="[decaysim %(asctime)s] %(message)s",
+        datefmt="%H:%M:%S",
+        stream=sys.stderr,
+        force=True,
+    )
+    if args.verbose == 1:
+        LOG.setLevel(logging.DEBUG)
+    if args.threads:
+        import os
+
+        for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ[name] = str(args.threads)  # read when the libraries load
+        import drjit
+
+        drjit.set_thread_count(args.threads)
+
 
 
 def cmd_body_build(args) -> int:
@@ -146,7 +202,7 @@ def cmd_render(args) -> int:
 
     width, height = (int(v) for v in args.res.lower().split("x"))
     run = RunFolder.open(args.run)
-    folder = run.renders_path
+    folder = Path(args.out) if args.out else run.renders_path
     variant = args.variant or ("llvm_ad_spectral" if args.volumetric else "llvm_ad_rgb")
     volumetric = Volumetric(args.medium_voxels, args.max_depth) if args.volumetric else None
     quality = args.quality or ("preview" if args.volumetric or "spectral" in variant else "film")
@@ -162,7 +218,12 @@ def cmd_render(args) -> int:
             "turntable": args.turntable,
         },
     )
-    local_only = {"--denoise": args.denoise, "--camera options": camera, "--envmap": args.envmap}
+    local_only = {
+        "--denoise": args.denoise,
+        "--camera options": camera,
+        "--envmap": args.envmap,
+        "--out": args.out,
+    }
     for option, value in local_only.items():
         if value and args.executor == "dask":
             raise ValueError(f"{option}: not available with --executor dask (render locally)")
@@ -195,6 +256,7 @@ def cmd_render(args) -> int:
             denoise=args.denoise,
             camera=camera,
             envmap=args.envmap,
+            out=folder,
         )
     outputs = run.select(frames=args.frames)
     if len(pngs) > 1 and len(pngs) == len(outputs):  # not for turntables
@@ -225,7 +287,13 @@ def cmd_run(args) -> int:
 
     scenario = Scenario.load(args.scene, allow_outside=args.allow_outside, force=args.force)
     try:
-        manifest = run_scenario(scenario, args.out, resume=args.resume, until_h=args.until)
+        manifest = run_scenario(
+            scenario,
+            args.out,
+            resume=args.resume,
+            until_h=args.until,
+            show_progress=not args.quiet,
+        )
     except KeyboardInterrupt:
         from decaysim.io.run_folder import RunFolder
 
@@ -667,7 +735,12 @@ def make_parser() -> argparse.ArgumentParser:
     render.add_argument("--res", default="800x600", help="WIDTHxHEIGHT [pixels]")
     render.add_argument("--lights", choices=("studio", "overcast"), default="studio")
     render.add_argument(
-        "--frames", type=int, nargs="+", help="output steps to render (default all)"
+        "--steps", dest="frames", type=int, nargs="+", help="output steps to render (default all)"
+    )
+    # The former name of --steps (export and render now say the same), kept for scripts.
+    render.add_argument("--frames", dest="frames", type=int, nargs="+", help=argparse.SUPPRESS)
+    render.add_argument(
+        "--out", help="folder of the frames, contact sheet and time lapse (default: RUN/renders)"
     )
     render.add_argument(
         "--variant",
@@ -755,11 +828,35 @@ def make_parser() -> argparse.ArgumentParser:
         help="body resolution preset (default: the demo scene's, preview)",
     )
     demo.set_defaults(func=cmd_demo)
+    _add_common_options(parser)
     return parser
+
+
+OPTIONAL_MODULES = {
+    "pxr": "usd",
+    "dask": "dask",
+    "distributed": "dask",
+    "colour_checker_detection": "compare",
+    "cv2": "compare",
+    "OpenImageIO": "compare",
+    "pyvista": "bench",
+}
+"""Top-level module -> the optional extra of ``pyproject.toml`` that installs it."""
+
+
+def extra_help(extra: str) -> str:
+    """What the optional extra ``extra`` holds, for error messages."""
+    return {
+        "usd": "USD export, usd-core",
+        "dask": "distributed runs and renders, dask.distributed",
+        "compare": "photo comparison, OpenImageIO and colour-checker-detection",
+        "bench": "the meshing benchmark's test surfaces, pyvista",
+    }[extra]
 
 
 def main(argv: list[str] | None = None) -> int:
     args = make_parser().parse_args(argv)
+    _configure(args)
     try:
         return args.func(args)
     except (
@@ -769,13 +866,24 @@ def main(argv: list[str] | None = None) -> int:
     ) as exc:  # ConfigError, MeshValidationError too
         print(f"decaysim: error: {exc}", file=sys.stderr)
         return 2
-    except RuntimeError as exc:
-        from decaysim.pipeline.timeline import NonFiniteError
-
-        if not isinstance(exc, NonFiniteError):
+    except ModuleNotFoundError as exc:
+        extra = OPTIONAL_MODULES.get((exc.name or "").split(".")[0])
+        if extra is None:
             raise
-        print(f"decaysim: error: {exc}", file=sys.stderr)
+        print(
+            f"decaysim: error: `decaysim {args.command}` needs the optional extra [{extra}] "
+            f"({extra_help(extra)}; module {exc.name!r} is not installed): "
+            f"pip install 'decaysim[{extra}]'",
+            file=sys.stderr,
+        )
         return 1
+    except (RuntimeError, OSError, MemoryError) as exc:  # NonFiniteError, Mitsuba, disk
+        print(f"decaysim: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("decaysim: interrupted", file=sys.stderr)
+        return 130
+
 
 
 if __name__ == "__main__":

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Set up decaysim on Debian 12 / Ubuntu as root: libLLVM 19 for Dr.Jit's LLVM backend, Python,
 # and a virtual environment in .venv with the package installed (editable).
-# Usage: scripts/setup.sh            # runtime only
-#        scripts/setup.sh test       # runtime + test extra (pytest, iadpython)
+# Usage: scripts/setup.sh            # everything to run: the package with all its extras
+#        scripts/setup.sh test       # and the test tools (pytest, iadpython, pygltflib, ruff)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 extra="${1:-}"
@@ -27,5 +27,7 @@ fi
 
 [ -x .venv/bin/python ] || python3 -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e ".${extra:+[$extra]}"
+# [all]: the optional features too ([compare] OpenCV ColorChecker detection and OpenImageIO,
+# [usd] usd-core, [dask] dask.distributed, [bench] pyvista); [test] includes [all].
+.venv/bin/python -m pip install -q -e ".[${extra:-all}]"
 echo "setup: done (.venv/bin/decaysim)"

@@ -431,3 +431,60 @@ def test_weathering_maps_are_opengl_data_pngs(tmp_path):
     sloped, _, _ = decoded_normal(rising_up_the_image)
     core = inside & (np.abs(rows - 16) < 8)
     assert (sloped[core][:, 1] < -0.1).all() and np.abs(sloped[core][:, 0]).max() < 0.05
+
+
+# ------------------------------------------------------------------------------ command line
+def test_export_command_takes_the_exporters_options(run, tmp_path, capsys):
+    from decaysim.cli import main
+
+    out = tmp_path / "a.glb"
+    args = ["export", str(run), "--format", "gltf", "--out", str(out), "--steps", "3", "4"]
+    assert main([*args, "--field", "moisture", "--seconds-per-day", "30", "-q"]) == 0
+    assert capsys.readouterr().err == ""  # -q: no progress notes
+    gltf, array, _ = load_glb(out)
+    assert gltf.materials[0].extras["decaysim"]["base_colour"]["field"] == "moisture"
+    assert gltf.extras["decaysim"]["seconds_per_day"] == 30.0
+    assert main([*args, "--spp", "4"]) == 2
+    assert "--spp: not an option of --format gltf; it takes: --field" in capsys.readouterr().err
+
+
+def test_missing_optional_extra_names_it(run, tmp_path, capsys, monkeypatch):
+    """Without usd-core, ``export --format usd`` exits 1 naming the extra, no traceback."""
+    import sys
+
+    from decaysim.cli import main
+
+    monkeypatch.setitem(sys.modules, "pxr", None)  # import pxr fails as if not installed
+    assert main(["export", str(run), "--format", "usd", "--out", str(tmp_path / "a.usda")]) == 1
+    err = capsys.readouterr().err
+    assert "needs the optional extra [usd]" in err and "pip install 'decaysim[usd]'" in err
+    assert "Traceback" not in err
+
+
+def test_render_out_writes_there(run, tmp_path, capsys):
+    from decaysim.cli import main
+
+    out = tmp_path / "frames"
+    before = sorted((run / "renders").glob("*")) if (run / "renders").exists() else []
+    code = main(
+        [
+            "render",
+            str(run),
+            "--steps",
+            "1",
+            "4",
+            "--res",
+            "24x18",
+            "--spp",
+            "1",
+            "--quality",
+            "preview",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0
+    assert {p.name for p in out.glob("step_*")} >= {"step_000001.exr", "step_000004.png"}
+    assert (out / "contact_sheet.png").exists()
+    after = sorted((run / "renders").glob("*")) if (run / "renders").exists() else []
+    assert after == before
