@@ -1,17 +1,24 @@
-"""Gamma-ton tracing throughput against plain Embree ray casting (issue 6, F17 4.2).
+"""Gamma-ton tracing throughput against a replay of its own ray casts (issues 6, 17; F17 4.2).
 
-``gammaton_segments_per_s`` is the whole first pass without material recording (emission,
-segments, surface reactions, probability updates, transport bookkeeping) divided into the
-segments it traced. ``raw_ray_intersections_per_s`` casts the same number of rays, in the same
-wavefront sizes (the particles alive at each step of that pass), with a plain
-``scene.ray_intersect`` on the same scene in the same run; ``ratio`` is their quotient. Both are
-the best of ``repeats`` alternating runs after a warm-up (compiled kernels), so load from other
-processes on the machine hits them alike. Those rays are unbounded and ask for full surface
-interactions, while most gamma-ton segments are short preliminary queries, so the ratio can
-exceed 1; ``raw_segment_casts_per_s`` is the stricter floor (the same rays cut to the segment
-length, ``ray_intersect_preliminary``) and ``segment_ratio`` the quotient against it.
-``deposits_per_s`` times depositing squares (footprint + atlas update) on the contacts of a second,
-recording pass. The numbers are given for the procedural prop and for the prop subdivided to over
+One rain pass with deposits on (water is deposited at every contact and settles at the end) is
+traced three ways on the same surface, in one run:
+
+* recorded once: every segment the tracing kernels cast (origin, direction, length) is stored
+  per kernel launch, with the number each particle cast in that launch;
+* ``gammaton_segments_per_s``: the same pass (same seed, so the same particles, segments and
+  launches) run as the solver runs it, deposits on: emission, segments, surface reactions,
+  probability updates, transport bookkeeping and the depositing squares (rasterised into the
+  atlas), over the segments it traced;
+* ``replayed_segment_casts_per_s``: the recorded segments cast again with
+  ``scene.ray_intersect_preliminary`` on the Dr.Jit device, one kernel per recorded launch of
+  the same width, each particle casting its own recorded segments in order. This is the floor:
+  the ray casts alone, in the tracer's launch pattern.
+
+``replay_ratio`` is gamma-ton segments/s over replayed casts/s (the share of the floor the
+tracer reaches, 1 at best). ``deposits_per_s`` is the deposit events of the timed pass over the
+time spent recording them (footprint and atlas update). Timings are the best of ``repeats``
+alternating runs after a warm-up (compiled kernels), so load from other processes hits both
+sides alike. The numbers are given for the procedural prop and for the prop subdivided to over
 100k triangles (``fine_mesh``). The thesis gives no timing for this chapter.
 """
 
@@ -26,6 +33,8 @@ from decaysim.solvers.weathering import WeatheringParams, WeatheringSolver
 
 
 def _rain(count: int, resolution: int, deposit: bool) -> WeatheringParams:
+    """The benchmark's rain: environment gamma-tons that mostly flow (``deposit``: carrying
+    water and depositing 2 % of it per contact)."""
     return WeatheringParams.from_dict(
         {
             "atlas": {
@@ -73,79 +82,106 @@ def subdivide(surface: SurfaceMesh, levels: int = 1) -> SurfaceMesh:
     return SurfaceMesh(v, f, uv, uf, name=surface.name)
 
 
-def _raw_rays(
-    scene, sizes: np.ndarray, lo: np.ndarray, hi: np.ndarray, segment_length: float | None = None
-) -> float:
-    """Seconds for plain ``scene.ray_intersect`` on random rays in wavefronts of ``sizes``
-    (``segment_length`` [m]: ``ray_intersect_preliminary`` on rays of that length instead)."""
+def _replay(scene, launches: list) -> float:
+    """Seconds to cast the recorded ``launches`` (``GammatonTracer.segments``) again."""
+    import drjit as dr
+
+    dr.sync_thread()
+    start = time.perf_counter()
+    for launch in launches:
+        _replay_launch(scene, *launch)
+    dr.sync_thread()  # LLVM kernels run asynchronously: wait for the last one
+    return time.perf_counter() - start
+
+
+def replayed_hits(scene, launches: list) -> int:
+    """Surface hits of the recorded ``launches`` cast again (equals the pass's contacts)."""
+    return sum(int(_replay_launch(scene, *launch).numpy().sum()) for launch in launches)
+
+
+def _replay_launch(scene, o, d, maxt, count, stride: int):
+    """One kernel: particle i casts its ``count[i]`` segments at slots ``i * stride + j``;
+    returns the hits per particle (evaluated)."""
     from decaysim.core.backend import mitsuba
 
     mi = mitsuba()
     import drjit as dr
 
-    rng = np.random.default_rng(1)
-    o = rng.uniform(lo, hi, (int(max(sizes)), 3)).astype(np.float32)
-    d = rng.normal(size=(int(max(sizes)), 3)).astype(np.float32)
-    start = time.perf_counter()
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    for n in sizes:
-        ray = mi.Ray3f(
-            mi.Point3f(o[:n, 0], o[:n, 1], o[:n, 2]), mi.Vector3f(d[:n, 0], d[:n, 1], d[:n, 2])
-        )
-        if segment_length is None:
-            si = scene.ray_intersect(ray)
-        else:
-            ray.maxt = mi.Float(segment_length)
-            si = scene.ray_intersect_preliminary(ray)
-        dr.eval(si)
-        si.t.numpy()
-    return time.perf_counter() - start
+    n = dr.width(count)
+    lane, stride = dr.arange(mi.UInt32, n), dr.opaque(mi.UInt32, stride)
+
+    def cast(j, hits):
+        slot = lane * stride + j
+        ray = mi.Ray3f(mi.Point3f(dr.gather(mi.Vector3f, o, slot)), dr.gather(mi.Vector3f, d, slot))
+        ray.maxt = dr.gather(mi.Float, maxt, slot)
+        hit = scene.ray_intersect_preliminary(ray).is_valid()
+        return j + 1, hits + dr.select(hit, mi.UInt32(1), mi.UInt32(0))
+
+    _, hits = dr.while_loop(
+        (dr.zeros(mi.UInt32, n), dr.zeros(mi.UInt32, n)), lambda j, hits: j < count, cast
+    )
+    dr.eval(hits)
+    return hits
 
 
-def _throughput(
-    surface: SurfaceMesh, particles: int, deposit_particles: int, resolution: int, repeats: int
-) -> dict:
+def _throughput(surface: SurfaceMesh, particles: int, resolution: int, repeats: int) -> dict:
     """The benchmark numbers on one surface."""
-    solver = WeatheringSolver(surface, params=_rain(particles, resolution, deposit=False))
-    lo, hi = surface.vertices.min(0), surface.vertices.max(0)
-    stats = solver.trace_pass()  # warm-up: kernels compiled and cached
-    length = solver.params.segment_length
-    _raw_rays(solver.tracer.scene, stats.live_per_step[:2], lo, hi)
-    _raw_rays(solver.tracer.scene, stats.live_per_step[:2], lo, hi, length)
-    trace_s, raw_s, short_s = [], [], []
+    params = _rain(particles, resolution, deposit=True)
+    solver = WeatheringSolver(surface, params=params)
+
+    def same_pass():
+        solver.rng = np.random.default_rng(params.seed)
+        return solver.trace_pass()
+
+    same_pass()  # warm-up: kernels compiled and cached
+    solver.tracer.segments = []
+    recorded = same_pass()
+    launches, solver.tracer.segments = solver.tracer.segments, None
+    replayed = sum(int(count.numpy().astype(np.int64).sum()) for *_, count, _ in launches)
+    hits = replayed_hits(solver.tracer.scene, launches)  # also the warm-up
+    if (replayed, len(launches), hits) != (
+        recorded.segments,
+        recorded.launches,
+        recorded.contacts,
+    ):
+        raise RuntimeError(
+            f"weathering benchmark: the replay cast {replayed} segments in {len(launches)} "
+            f"launches with {hits} hits; the pass cast {recorded.segments} in "
+            f"{recorded.launches} with {recorded.contacts} contacts"
+        )
+    passes, replay_s = [], []
     for _ in range(repeats):
-        stats = solver.trace_pass()
-        trace_s.append(stats.seconds_total)
-        raw_s.append(_raw_rays(solver.tracer.scene, stats.live_per_step, lo, hi))
-        short_s.append(_raw_rays(solver.tracer.scene, stats.live_per_step, lo, hi, length))
-    segments = stats.segments / min(trace_s)
-    raw = stats.live_per_step.sum() / min(raw_s)
-    short = stats.live_per_step.sum() / min(short_s)
-    recording = WeatheringSolver(surface, params=_rain(deposit_particles, resolution, deposit=True))
-    recording.trace_pass()  # warm-up
-    rec = recording.trace_pass()
+        passes.append(same_pass())
+        replay_s.append(_replay(solver.tracer.scene, launches))
+    best = min(passes, key=lambda st: st.seconds_total)
+    if best.segments != recorded.segments or best.deposits != recorded.deposits:
+        raise RuntimeError("weathering benchmark: the timed pass differs from the recorded one")
+    segments = best.segments / best.seconds_total
+    floor = replayed / min(replay_s)
     return {
         "triangles": int(len(surface.faces)),
         "particles": int(particles),
-        "segments": int(stats.segments),
-        "steps": int(stats.steps),
-        "launches": int(stats.launches),
+        "segments": int(best.segments),
+        "steps": int(best.steps),
+        "launches": int(best.launches),
+        "contacts": int(best.contacts),
+        "replayed_hits": int(hits),
+        "deposits": int(best.deposits),
         "gammaton_segments_per_s": float(segments),
-        "raw_ray_intersections_per_s": float(raw),
-        "ratio": float(segments / raw),
-        "raw_segment_casts_per_s": float(short),
-        "segment_ratio": float(segments / short),
-        "deposits": int(rec.deposits),
-        "deposits_per_s": float(rec.deposits / max(rec.seconds_deposit, 1e-12)),
-        "recording_pass_s": float(rec.seconds_total),
+        "replayed_segment_casts_per_s": float(floor),
+        "replay_ratio": float(segments / floor),
+        "deposits_per_s": float(best.deposits / max(best.seconds_deposit, 1e-12)),
+        "pass_s": float(best.seconds_total),
+        "trace_s": float(best.seconds_trace),
+        "deposit_s": float(best.seconds_deposit),
+        "replay_s": float(min(replay_s)),
     }
 
 
 def bench_weathering(
     surface=None,
     *,
-    particles: int = 200_000,
-    deposit_particles: int = 20_000,
+    particles: int = 50_000,
     resolution: int = 512,
     repeats: int = 3,
     fine_levels: int = 2,
@@ -156,9 +192,9 @@ def bench_weathering(
         from decaysim.assets.build import build_asset
 
         surface = build_asset("prop", "test").skin
-    result = _throughput(surface, particles, deposit_particles, resolution, repeats)
+    result = _throughput(surface, particles, resolution, repeats)
     if fine_levels > 0:
         result["fine_mesh"] = _throughput(
-            subdivide(surface, fine_levels), particles, deposit_particles, resolution, repeats
+            subdivide(surface, fine_levels), particles, resolution, repeats
         )
     return result

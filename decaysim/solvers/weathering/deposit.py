@@ -1,17 +1,20 @@
-"""Recording material deposits in the atlas: depositing squares, seam-safe clipping, splatting.
+"""Recording material deposits in the atlas: depositing squares, seam-safe footprints, splatting.
 
 F17 4.3 (after Guenther et al. 2012 for the one-texel baseline):
 
 * 4.3.1 (eqs. 4.7-4.10): a square of world-space edge length ``d`` (the particle size [m]) is laid
   into the tangent plane of the hit triangle at the hit point ``x``, spanned by a triangle edge
   ``e`` and ``v = n x e``.
-* 4.3.2: the square is cut into per-triangle polygons (square clipped against every nearby
-  triangle, Sutherland-Hodgman), so no polygon crosses a UV seam. Nearby triangles come from a
-  uniform spatial hash (F17 3.3.1); when all four corners lie on the hit triangle the square is
-  the only polygon (the thesis' fast path).
-* 4.3.3 (eqs. 4.11-4.13): each polygon is rasterised into the atlas (texel centres inside its
-  UV triangle and inside the square), with the splat texture looked up at the square
-  coordinates of the texel's world point (the scalar projections 4.11-4.12).
+* 4.3.2: the square is split over the triangles it meets, so that no part crosses a UV seam.
+  Nearby triangles come from a uniform spatial hash (F17 3.3.1); when all four corners lie on
+  the hit triangle it is the only one (the thesis' fast path).
+* 4.3.3 (eqs. 4.11-4.13): each part is rasterised into the atlas (texel centres inside its UV
+  triangle and inside the square), with the splat texture looked up at the square coordinates
+  of the texel's world point (the scalar projections 4.11-4.12).
+
+The geometry runs as Dr.Jit kernels, one lane per event
+(:mod:`decaysim.solvers.weathering.square_kernel`); the texels of each part are found by walking
+a box that contains the clipped polygon and testing each texel, so no polygon is built.
 
 Deviation: eq. 4.13 writes the same density ``S * dm`` into every covered texel; here the deposit
 is normalised so that its world-space integral ``sum(m_t * A_t)`` equals the amount the particle

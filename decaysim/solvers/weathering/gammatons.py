@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from decaysim.core.backend import mitsuba
+from decaysim.solvers.jit_arrays import _aligned
 
 STRAIGHT, CURVED, FLOW, DEAD = 0, 1, 2, 3
 REFLECT, BOUNCE, FLOWING, SETTLE = 0, 1, 2, 3
@@ -128,23 +129,20 @@ class Wavefront:
         mi, dr = _modules()
         n = len(g)
 
-        def vec(a, kind):
-            return kind(*(np.ascontiguousarray(a[:, j]) for j in range(a.shape[1])))
+        def vec(a, kind, dtype):
+            return kind(*(_aligned(a[:, j], dtype) for j in range(a.shape[1])))
 
         return cls(
-            p=vec(g.p.astype(np.float32), mi.Vector3f),
-            v=vec(g.v.astype(np.float32), mi.Vector3f),
-            k=vec(g.k.astype(np.float64), mi.Vector3d),
-            s=[
-                mi.Float64(np.ascontiguousarray(g.s[:, c], dtype=np.float64))
-                for c in range(g.s.shape[1])
-            ],
-            size=mi.Float64(g.size.astype(np.float64)),
-            splat=mi.UInt32(g.splat.astype(np.uint32)),
-            state=mi.UInt32(g.state.astype(np.uint32)),
-            normal=vec(g.normal.astype(np.float32), mi.Vector3f),
-            face=mi.UInt32(np.maximum(g.face, 0).astype(np.uint32)),
-            bary=vec(g.bary[:, 1:].astype(np.float32), mi.Vector2f),
+            p=vec(g.p, mi.Vector3f, np.float32),
+            v=vec(g.v, mi.Vector3f, np.float32),
+            k=vec(g.k, mi.Vector3d, np.float64),
+            s=[mi.Float64(_aligned(g.s[:, c], np.float64)) for c in range(g.s.shape[1])],
+            size=mi.Float64(_aligned(g.size, np.float64)),
+            splat=mi.UInt32(_aligned(g.splat, np.uint32)),
+            state=mi.UInt32(_aligned(g.state, np.uint32)),
+            normal=vec(g.normal, mi.Vector3f, np.float32),
+            face=mi.UInt32(_aligned(np.maximum(g.face, 0), np.uint32)),
+            bary=vec(g.bary[:, 1:], mi.Vector2f, np.float32),
             steps=dr.zeros(mi.UInt32, n),
             contacts=dr.zeros(mi.UInt32, n),
             rng=mi.PCG32(n, mi.UInt64(seed), dr.arange(mi.UInt64, n)),
@@ -197,6 +195,18 @@ class _DepositEvents:
     face: object
     bary: object
     give: list
+    start: object
+    stride: object
+    lane: object
+
+
+@dataclass
+class _CastSegments:
+    """The rays one kernel launch cast (``GammatonTracer.segments``)."""
+
+    o: object
+    d: object
+    maxt: object
     start: object
     stride: object
     lane: object
@@ -294,6 +304,9 @@ class GammatonTracer:
         self.escaped = dr.zeros(mi.Float64, len(params.channels))
         #: contacts deposit in the kernel: nothing is picked up and the reflectance does not
         #: depend on the atlas, so no contact needs the atlas' current state
+        #: a list to record the segments of every launch in, as (o, d, maxt, count, stride):
+        #: segment j of particle i at slot ``i * stride + j`` (the weathering benchmark's replay)
+        self.segments = None
         self.records_deposits = not (
             (np.asarray(params.pickup_factor) > 0).any() or np.asarray(params.delta_gain).any()
         )
@@ -377,8 +390,24 @@ class GammatonTracer:
         def cond(w, limit):
             return w.live() & ~w.pending & (w.steps < limit)
 
+        if self.segments is not None:
+            cap = len(wf) * per_launch
+            self._cast = _CastSegments(
+                o=dr.empty(mi.Vector3f, cap),
+                d=dr.empty(mi.Vector3f, cap),
+                maxt=dr.empty(mi.Float, cap),
+                start=wf.steps,
+                stride=stride,
+                lane=dr.arange(mi.UInt32, len(wf)),
+            )
         wf, _ = dr.while_loop((wf, limit), cond, lambda w, limit: (self._segment(w), limit))
         dr.eval(wf, self.escaped)
+        if self.segments is not None:
+            cast = self.__dict__.pop("_cast")
+            dr.eval(cast.o, cast.d, cast.maxt)
+            count = wf.steps - cast.start
+            dr.eval(count)
+            self.segments.append((cast.o, cast.d, cast.maxt, count, per_launch))
         return wf
 
     def take_deposits(self, wf: Wavefront) -> dict | None:
@@ -425,6 +454,12 @@ class GammatonTracer:
         d = dr.select(flow, _unit(ray_w), d)
         ray = mi.Ray3f(mi.Point3f(o), d)
         ray.maxt = dr.select(w.state == STRAIGHT, dr.inf, dr.select(flow, 2 * dr.norm(ray_w), h))
+        if self.segments is not None:
+            cast = self._cast
+            slot = cast.lane * cast.stride + (w.steps - cast.start)
+            dr.scatter(cast.o, mi.Vector3f(ray.o), slot)
+            dr.scatter(cast.d, ray.d, slot)
+            dr.scatter(cast.maxt, ray.maxt, slot)
         pi = self.scene.ray_intersect_preliminary(ray)
         hit = pi.is_valid()
         # misses: parabolic ones move on, flowing ones fall off along gravity, straight ones leave

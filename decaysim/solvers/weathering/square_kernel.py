@@ -15,9 +15,10 @@ extent along e, v and n overlaps the square's.
 
 Texels are walked over the bounding box of (UV triangle) intersected with (square mapped into
 that triangle's texel plane): it contains the clipped polygon, and the per-texel tests (chart
-ownership, inside the square) decide membership, so no polygon is built. A first launch counts
-the texels per event, a second writes (event, texel, weight) at the prefix-summed offsets.
-Everything is in double precision, like the numpy atlas.
+ownership, inside the square) decide membership, so no polygon is built. The launches are
+staged so that each loop runs over one kind of item (events over grid listings, candidates over
+texels), with outputs written at prefix-summed slots and compacted. Everything is in double
+precision, like the numpy atlas; the texel sets equal those of polygon clipping.
 """
 
 from __future__ import annotations
@@ -79,6 +80,20 @@ def _device(kind, a, dtype):
     memory and compiles separate kernels for aligned and unaligned inputs
     (:mod:`decaysim.solvers.jit_arrays`), so aligned inputs let every call reuse one kernel."""
     return kind(_aligned(a, dtype))
+
+
+class _Events:
+    """A batch of deposit events on the device: centre ``x``, ``face``, square ``size``,
+    ``splat``, and the frame :meth:`SquareRasteriser._frame` adds."""
+
+    def __init__(self, x, face, size, splat):
+        self.x, self.face, self.size, self.splat = x, face, size, splat
+
+
+def _offsets(n: int, count: np.ndarray) -> tuple[np.ndarray, int]:
+    """Exclusive prefix sums of ``count`` (n,) and their total."""
+    count = np.asarray(count, np.int64).reshape(n)
+    return np.cumsum(count) - count, int(count.sum())
 
 
 def _vec3(mi, a: np.ndarray):
@@ -154,144 +169,216 @@ class SquareRasteriser:
 
     def pairs(self, x: np.ndarray, face: np.ndarray, size: np.ndarray, splat: np.ndarray):
         """(event, texel, weight) numpy arrays of the deposits at ``x`` (k, 3) [m] on ``face``
-        with square edge ``size`` (k,) [m] and splat index ``splat`` (k,), event-major."""
+        with square edge ``size`` (k,) [m] and splat index ``splat`` (k,), event-major.
+
+        Four launches: (1) per event an upper bound of its candidates (the grid listings of the
+        cells its box touches), (2) the candidate tests, writing the kept (event, triangle)
+        pairs, (3) per candidate its texel box, (4) the texel tests, writing the footprint.
+        """
         mi, dr = _modules()
-        args = (
+        ev = _Events(
             _vec3(mi, np.asarray(x, np.float64)),
             _device(mi.UInt32, face, np.uint32),
             _device(mi.Float64, size, np.float64),
             _device(mi.UInt32, splat, np.uint32),
         )
-        count = self._sweep(*args)
-        dr.eval(count)
-        count = count.numpy().astype(np.int64)
-        total = int(count.sum())
+        self._frame(ev)
+        bound = self._listings(ev)
+        dr.eval(bound)
+        offset, total = _offsets(dr.width(ev.face), bound.numpy())
         if total == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
-        out = (dr.zeros(mi.UInt32, total), dr.zeros(mi.UInt32, total), dr.zeros(mi.Float64, total))
-        offset = _device(mi.UInt32, np.cumsum(count) - count, np.uint32)
-        self._sweep(*args, out=(offset, *out))
+        slots = (dr.zeros(mi.UInt32, total), dr.empty(mi.UInt32, total), dr.empty(mi.UInt32, total))
+        self._candidates(ev, _device(mi.UInt32, offset, np.uint32), *slots)
+        dr.eval(slots)
+        kept = dr.compress(slots[0] != 0)
+        if dr.width(kept) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+        event, g = dr.gather(mi.UInt32, slots[1], kept), dr.gather(mi.UInt32, slots[2], kept)
+        box = self._texel_box(ev, event, g)
+        dr.eval(box)
+        offset, total = _offsets(dr.width(g), box[-1].numpy())
+        if total == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+        out = (
+            dr.zeros(mi.UInt32, total),
+            dr.empty(mi.UInt32, total),
+            dr.empty(mi.UInt32, total),
+            dr.empty(mi.Float64, total),
+        )
+        self._texels(ev, event, g, box, _device(mi.UInt32, offset, np.uint32), *out)
         dr.eval(out)
-        event, texel, weight = (a.numpy() for a in out)
+        hit = dr.compress(out[0] != 0)
+        event, texel, weight = (dr.gather(type(a), a, hit).numpy() for a in out[1:])
         return event.astype(np.int64), texel.astype(np.int64), weight.astype(np.float64)
 
-    # ---------------------------------------------------------------- the kernel
-    def _sweep(self, x, face, size, splat, out=None):
-        """Per event the number of footprint texels; with ``out`` = (offset, event, texel,
-        weight) buffers they are also written there."""
+    # ---------------------------------------------------------------- the kernels
+    def _frame(self, ev) -> None:
+        """The square frame (e, v, n), half edge, fast-path flag and grid box of each event."""
         mi, dr = _modules()
-        R = self.R
-        n = dr.gather(mi.Vector3d, self.normal, face)
-        e = dr.gather(mi.Vector3d, self.edge, face)
-        v = dr.cross(n, e)
-        half = 0.5 * size
-        t0, t1, t2 = (dr.gather(mi.Vector3d, t, face) for t in self.tri)
+        ev.n = dr.gather(mi.Vector3d, self.normal, ev.face)
+        ev.e = dr.gather(mi.Vector3d, self.edge, ev.face)
+        ev.v = dr.cross(ev.n, ev.e)
+        ev.half = 0.5 * ev.size
+        t0, t1, t2 = (dr.gather(mi.Vector3d, t, ev.face) for t in self.tri)
         single = mi.Bool(True)
         for su, sv in ((-1, 1), (1, 1), (-1, -1), (1, -1)):  # ul ur ll lr, 4.7-4.10
-            single &= _inside_triangle(x + half * (su * e + sv * v), t0, t1, t2)
-        ext = half * (dr.abs(e) + dr.abs(v) + dr.abs(n))
-        lo = [self._cell(x[j] - ext[j], j) for j in range(3)]
-        hi = [self._cell(x[j] + ext[j], j) for j in range(3)]
-        sx, sy, sz = (hi[j] - lo[j] + 1 for j in range(3))
-        n_cells = dr.select(single, 1, sx * sy * sz)
-        event = dr.arange(mi.UInt32, dr.width(face))
+            single &= _inside_triangle(ev.x + ev.half * (su * ev.e + sv * ev.v), t0, t1, t2)
+        ev.single = single
+        ext = ev.half * (dr.abs(ev.e) + dr.abs(ev.v) + dr.abs(ev.n))
+        ev.lo = [self._cell(ev.x[j] - ext[j], j) for j in range(3)]
+        ev.hi = [self._cell(ev.x[j] + ext[j], j) for j in range(3)]
+        box = [mi.UInt32(ev.hi[j] - ev.lo[j] + 1) for j in range(3)]
+        ev.n_cells = dr.select(single, mi.UInt32(1), box[0] * box[1] * box[2])
+        dr.eval(ev.n, ev.e, ev.v, ev.half, ev.single, ev.lo, ev.hi, ev.n_cells)
 
-        def texel_walk(g, sq, keep, count):
-            """Walk the texels of candidate ``g`` (corners ``sq`` in the square frame)."""
-            tt = [
-                (dr.gather(mi.Float64, a, g), dr.gather(mi.Float64, b, g))
-                for a, b in self.texel_tri
-            ]
-            to_square, usable = _affine(tt, sq)
-            to_texel, projects = _affine(sq, tt)
-            lo_xy, hi_xy = [], []
-            for j in range(2):
-                c = [p[j] for p in tt]
-                t_lo, t_hi = (
-                    dr.minimum(dr.minimum(c[0], c[1]), c[2]),
-                    dr.maximum(dr.maximum(c[0], c[1]), c[2]),
+    def _start(self, ev):
+        """Cursor (index, ix, iy, iz) on the first cell of each event's box."""
+        mi, dr = _modules()
+        return (dr.zeros(mi.UInt32, dr.width(ev.face)), *ev.lo)
+
+    def _advance(self, ev, cursor):
+        """The cursor on the next cell of the box, x fastest (adds and selects only)."""
+        _, dr = _modules()
+        ci, ix, iy, iz = cursor
+        ix = ix + 1
+        wrap = ix > ev.hi[0]
+        ix, iy = dr.select(wrap, ev.lo[0], ix), dr.select(wrap, iy + 1, iy)
+        wrap = iy > ev.hi[1]
+        iy, iz = dr.select(wrap, ev.lo[1], iy), dr.select(wrap, iz + 1, iz)
+        return ci + 1, ix, iy, iz
+
+    def _listing(self, ev, cursor):
+        """Range [start, end) of the cursor cell's triangle listing (the hit face alone:
+        [0, 1); past the last cell: empty)."""
+        mi, dr = _modules()
+        ci, ix, iy, iz = cursor
+        c = mi.UInt32(self._flat([ix, iy, iz]))
+        listed = ~ev.single & (ci < ev.n_cells)
+        j0 = dr.gather(mi.UInt32, self.cell_start, c, listed)
+        j1 = dr.gather(mi.UInt32, self.cell_start, c + 1, listed)
+        return dr.select(ev.single, 0, j0), dr.select(ev.single, 1, j1)
+
+    def _listings(self, ev):
+        """Per event the number of grid listings in its cells (1 on the fast path)."""
+        mi, dr = _modules()
+
+        def step(ci, ix, iy, iz, total):
+            j0, j1 = self._listing(ev, (ci, ix, iy, iz))
+            return (*self._advance(ev, (ci, ix, iy, iz)), total + (j1 - j0))
+
+        state = (*self._start(ev), dr.zeros(mi.UInt32, dr.width(ev.face)))
+        return dr.while_loop(state, lambda ci, *rest: ci < ev.n_cells, step)[-1]
+
+    def _candidates(self, ev, offset, valid, event_out, face_out) -> None:
+        """Test every listing of each event's cells (one loop over cells and listings) and
+        mark the kept (event, triangle) pairs at slots ``offset + listing``."""
+        mi, dr = _modules()
+        index = dr.arange(mi.UInt32, dr.width(ev.face))
+
+        def test(cursor, j, k):
+            g = dr.select(ev.single, ev.face, dr.gather(mi.UInt32, self.cell_faces, j, ~ev.single))
+            lo_g = [dr.maximum(dr.gather(mi.Int32, self.face_lo[a], g), ev.lo[a]) for a in range(3)]
+            first = self._flat(lo_g) == self._flat(cursor[1:])
+            d = dr.gather(mi.Vector3d, self.centroid, g) - ev.x
+            reach = dr.gather(mi.Float64, self.radius, g) + ev.half
+            near = first & (dr.squared_norm(d) <= 3 * reach * reach)
+            facing = dr.dot(dr.gather(mi.Vector3d, self.normal, g), ev.n)
+            keep = (ev.single | near) & (facing >= MIN_FACING)
+            corners = [dr.gather(mi.Vector3d, t, g) - ev.x for t in self.tri]
+            for axis in (ev.e, ev.v, ev.n):
+                h = [dr.dot(c, axis) for c in corners]
+                keep &= (dr.minimum(dr.minimum(h[0], h[1]), h[2]) <= ev.half) & (
+                    dr.maximum(dr.maximum(h[0], h[1]), h[2]) >= -ev.half
                 )
-                m0, m1, m2 = to_texel[3 * j : 3 * j + 3]
-                reach = half * (dr.abs(m0) + dr.abs(m1))  # the square's image: m2 +- reach
-                lo_xy.append(dr.select(projects, dr.maximum(t_lo, m2 - reach), t_lo))
-                hi_xy.append(dr.select(projects, dr.minimum(t_hi, m2 + reach), t_hi))
-            col0, row0 = (mi.Int32(dr.clip(dr.ceil(a - _EDGE_TOL), 0, R - 1)) for a in lo_xy)
-            col1, row1 = (mi.Int32(dr.clip(dr.floor(a + _EDGE_TOL), 0, R - 1)) for a in hi_xy)
-            width = dr.maximum(col1 - col0 + 1, 0)
-            n_tex = mi.UInt32(dr.select(keep & usable, width * dr.maximum(row1 - row0 + 1, 0), 0))
-            width = mi.UInt32(dr.maximum(width, 1))
-            m00, m01, m02, m10, m11, m12 = to_square
-            gi = mi.Int32(g)
+            slot = offset + k
+            dr.scatter(valid, mi.UInt32(1), slot, keep)
+            dr.scatter(event_out, index, slot, keep)
+            dr.scatter(face_out, g, slot, keep)
 
-            def step(t, count):
-                col = mi.UInt32(col0) + t % width
-                row = mi.UInt32(row0) + t // width
-                texel = row * R + col
-                cf, rf = mi.Float64(col), mi.Float64(row)
-                sa = m00 * cf + m01 * rf + m02
-                sb = m10 * cf + m11 * rf + m12
-                hit = (dr.gather(mi.Int32, self.texel_face, texel) == gi) & (
-                    (dr.abs(sa) <= half) & (dr.abs(sb) <= half)
-                )
-                if out is not None:
-                    offset, ev_out, tex_out, w_out = out
-                    slot = offset + count
-                    weight = self._splat(splat, (sa + half) / (2 * half), (half - sb) / (2 * half))
-                    dr.scatter(ev_out, event, slot, hit)
-                    dr.scatter(tex_out, texel, slot, hit)
-                    dr.scatter(w_out, weight, slot, hit)
-                return t + 1, count + dr.select(hit, mi.UInt32(1), mi.UInt32(0))
+        def settle(ci, ix, iy, iz, j, j1, k):
+            """Move the cursor past exhausted cells (listing range used up)."""
 
-            _, count = dr.while_loop((mi.UInt32(0), count), lambda t, c: t < n_tex, step)
-            return count
+            def adv(ci, ix, iy, iz, j, j1):
+                cursor = self._advance(ev, (ci, ix, iy, iz))
+                return (*cursor, *self._listing(ev, cursor))
 
-        def cell_step(ci, count):
-            ix = lo[0] + mi.Int32(mi.UInt32(ci) % mi.UInt32(sx))
-            iy = lo[1] + mi.Int32((mi.UInt32(ci) // mi.UInt32(sx)) % mi.UInt32(sy))
-            iz = lo[2] + mi.Int32(mi.UInt32(ci) // mi.UInt32(sx * sy))
-            cflat = (iz * self.dims[1] + iy) * self.dims[0] + ix
-            j0 = dr.select(
-                single, mi.UInt32(0), dr.gather(mi.UInt32, self.cell_start, mi.UInt32(cflat))
+            state = dr.while_loop(
+                (ci, ix, iy, iz, j, j1), lambda ci, *r: (ci < ev.n_cells) & (r[3] >= r[4]), adv
             )
-            j1 = dr.select(
-                single, mi.UInt32(1), dr.gather(mi.UInt32, self.cell_start, mi.UInt32(cflat) + 1)
-            )
+            return (*state, k)
 
-            def face_step(j, count):
-                g = dr.select(single, face, dr.gather(mi.UInt32, self.cell_faces, j, ~single))
-                ng = dr.gather(mi.Vector3d, self.normal, g)
-                facing = dr.dot(ng, n)
-                first = (
-                    self._flat(
-                        [
-                            dr.maximum(dr.gather(mi.Int32, self.face_lo[a], g), lo[a])
-                            for a in range(3)
-                        ]
-                    )
-                    == cflat
-                )
-                d = dr.gather(mi.Vector3d, self.centroid, g) - x
-                reach = dr.gather(mi.Float64, self.radius, g) + half
-                near = first & (dr.squared_norm(d) <= 3 * reach * reach)
-                keep = (single | near) & (facing >= MIN_FACING)
-                corners = [dr.gather(mi.Vector3d, t, g) - x for t in self.tri]
-                abh = [[dr.dot(c, axis) for c in corners] for axis in (e, v, n)]
-                for h in abh:
-                    keep &= (dr.minimum(dr.minimum(h[0], h[1]), h[2]) <= half) & (
-                        dr.maximum(dr.maximum(h[0], h[1]), h[2]) >= -half
-                    )
-                sq = [(abh[0][c], abh[1][c]) for c in range(3)]
-                return j + 1, texel_walk(g, sq, keep, count)
+        def step(ci, ix, iy, iz, j, j1, k):
+            test((ci, ix, iy, iz), j, k)
+            return settle(ci, ix, iy, iz, j + 1, j1, k + 1)
 
-            _, count = dr.while_loop((j0, count), lambda j, c: j < j1, face_step)
-            return ci + 1, count
+        cursor = self._start(ev)
+        state = settle(*cursor, *self._listing(ev, cursor), dr.zeros(mi.UInt32, dr.width(ev.face)))
+        dr.while_loop(state, lambda ci, *rest: ci < ev.n_cells, step)
 
-        _, count = dr.while_loop(
-            (mi.Int32(0), dr.zeros(mi.UInt32, dr.width(face))),
-            lambda ci, c: ci < n_cells,
-            cell_step,
+    def _texel_box(self, ev, event, g):
+        """Per candidate (event, triangle): the map from texel coordinates to the square frame
+        and the texel box of its polygon (col0, row0, width, count)."""
+        mi, dr = _modules()
+        R = self.R
+        x = dr.gather(mi.Vector3d, ev.x, event)
+        e, v = dr.gather(mi.Vector3d, ev.e, event), dr.gather(mi.Vector3d, ev.v, event)
+        half = dr.gather(mi.Float64, ev.half, event)
+        corners = [dr.gather(mi.Vector3d, t, g) - x for t in self.tri]
+        sq = [(dr.dot(c, e), dr.dot(c, v)) for c in corners]  # corners in the square frame
+        tt = [(dr.gather(mi.Float64, a, g), dr.gather(mi.Float64, b, g)) for a, b in self.texel_tri]
+        to_square, usable = _affine(tt, sq)
+        to_texel, projects = _affine(sq, tt)
+        lo_xy, hi_xy = [], []
+        for j in range(2):
+            c = [p[j] for p in tt]
+            t_lo = dr.minimum(dr.minimum(c[0], c[1]), c[2])
+            t_hi = dr.maximum(dr.maximum(c[0], c[1]), c[2])
+            m0, m1, m2 = to_texel[3 * j : 3 * j + 3]
+            reach = half * (dr.abs(m0) + dr.abs(m1))  # the square's image: m2 +- reach
+            lo_xy.append(dr.select(projects, dr.maximum(t_lo, m2 - reach), t_lo))
+            hi_xy.append(dr.select(projects, dr.minimum(t_hi, m2 + reach), t_hi))
+        col0, row0 = (mi.Int32(dr.clip(dr.ceil(a - _EDGE_TOL), 0, R - 1)) for a in lo_xy)
+        col1, row1 = (mi.Int32(dr.clip(dr.floor(a + _EDGE_TOL), 0, R - 1)) for a in hi_xy)
+        width = dr.maximum(col1 - col0 + 1, 0)
+        count = mi.UInt32(dr.select(usable, width * dr.maximum(row1 - row0 + 1, 0), 0))
+        return (
+            *to_square,
+            mi.UInt32(col0),
+            mi.UInt32(row0),
+            mi.UInt32(dr.maximum(width, 1)),
+            count,
         )
-        return count
+
+    def _texels(self, ev, event, g, box, offset, valid, ev_out, tex_out, w_out) -> None:
+        """Walk each candidate's texel box: chart ownership and inside-the-square tests, splat
+        weights (4.11-4.13), written at slots ``offset + t``."""
+        mi, dr = _modules()
+        R = self.R
+        m00, m01, m02, m10, m11, m12, col0, row0, width, count = box
+        half = dr.gather(mi.Float64, ev.half, event)
+        splat = dr.gather(mi.UInt32, ev.splat, event)
+        gi = mi.Int32(g)
+
+        def step(t):
+            col = col0 + t % width
+            row = row0 + t // width
+            texel = row * R + col
+            cf, rf = mi.Float64(col), mi.Float64(row)
+            sa = m00 * cf + m01 * rf + m02
+            sb = m10 * cf + m11 * rf + m12
+            hit = (dr.gather(mi.Int32, self.texel_face, texel) == gi) & (
+                (dr.abs(sa) <= half) & (dr.abs(sb) <= half)
+            )
+            slot = offset + t
+            weight = self._splat(splat, (sa + half) / (2 * half), (half - sb) / (2 * half))
+            dr.scatter(valid, mi.UInt32(1), slot, hit)
+            dr.scatter(ev_out, event, slot, hit)
+            dr.scatter(tex_out, texel, slot, hit)
+            dr.scatter(w_out, weight, slot, hit)
+            return (t + 1,)
+
+        dr.while_loop((dr.zeros(mi.UInt32, dr.width(g)),), lambda t: t < count, step)
 
     def _cell(self, p, axis):
         mi, dr = _modules()
