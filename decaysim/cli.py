@@ -200,7 +200,7 @@ def cmd_render(args) -> int:
     from decaysim.pipeline.pictures import contact_sheet, render_run, run_camera, time_lapse
     from decaysim.render.scene import Volumetric
 
-    width, height = (int(v) for v in args.res.lower().split("x"))
+    width, height = args.res
     run = RunFolder.open(args.run)
     folder = Path(args.out) if args.out else run.renders_path
     variant = args.variant or ("llvm_ad_spectral" if args.volumetric else "llvm_ad_rgb")
@@ -545,6 +545,17 @@ def resolution(text: str) -> tuple[int, int]:
     return width, height
 
 
+def samples(text: str) -> int:
+    """Samples per pixel from the command line: an integer in [1, 2^20]."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of samples") from None
+    if not 1 <= value <= 2**20:
+        raise argparse.ArgumentTypeError(f"{text!r}: allowed: 1 to {2**20} samples per pixel")
+    return value
+
+
 def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="decaysim", description=__doc__)
     parser.add_argument("--version", action="version", version=f"decaysim {__version__}")
@@ -731,8 +742,8 @@ def make_parser() -> argparse.ArgumentParser:
 
     render = commands.add_parser("render", help="render the stored steps of a run")
     render.add_argument("run", help="output folder of `decaysim run`")
-    render.add_argument("--spp", type=int, default=64, help="samples per pixel")
-    render.add_argument("--res", default="800x600", help="WIDTHxHEIGHT [pixels]")
+    render.add_argument("--spp", type=samples, default=64, help="samples per pixel")
+    render.add_argument("--res", type=resolution, default="800x600", help="WIDTHxHEIGHT [pixels]")
     render.add_argument("--lights", choices=("studio", "overcast"), default="studio")
     render.add_argument(
         "--steps", dest="frames", type=int, nargs="+", help="output steps to render (default all)"
@@ -862,8 +873,11 @@ def main(argv: list[str] | None = None) -> int:
     except (
         ValueError,
         FileNotFoundError,
+        IsADirectoryError,
+        NotADirectoryError,
+        PermissionError,
         LLVMNotFoundError,
-    ) as exc:  # ConfigError, MeshValidationError too
+    ) as exc:  # ConfigError, MeshValidationError too; OSErrors name their file
         print(f"decaysim: error: {exc}", file=sys.stderr)
         return 2
     except ModuleNotFoundError as exc:

@@ -117,12 +117,12 @@ def test_shipped_scenes_run_and_outputs_open(scene, tmp_path, arm_body):
     assert np.isfinite(positions).all()
     process = phases[-1]["process"]
     if process == "weathering":
-        atlas = read_exr(tmp_path / last["files"][-1])
+        atlas = read_exr(tmp_path / last["files"][-1], layer="atlas")
         assert set(atlas) == set(phases[-1]["params"]["atlas"]["channels"])
         assert all(np.isfinite(v).all() and v.min() >= 0 for v in atlas.values())
         assert sum(v.sum() for v in atlas.values()) > 0
         return
-    textures = read_exr(tmp_path / last["files"][2])
+    textures = read_exr(tmp_path / last["files"][2], layer="fields")
     expected = {
         "livor": {"haemoglobin_saturation", "oxygen_saturation", "fixed_fraction"},
         "mummification": {"moisture"},
@@ -352,3 +352,41 @@ def test_mesh_paths_outside_the_scenario_folder_need_allow_outside(tmp_path):
     assert Scenario.load(scene, allow_outside=True).config["body"]["skin"] == "../skin.obj"
     inside = write(tmp_path, text.replace("../skin.obj", "skin.obj"), name="inside.toml")
     assert Scenario.load(inside).config["body"]["skin"] == "skin.obj"  # the control
+
+
+@pytest.mark.parametrize("process", ["livor", "mummification"])
+def test_phase_steps_are_refused_where_the_solvers_refuse_them(process, tmp_path, blob_body):
+    """Scenario.load enforces each solver's own ``dt_range`` (the range its ``step`` checks),
+    naming phase[0].dt_s, before anything is built; the solvers refuse the same values."""
+    from decaysim.core.conditions import Conditions
+    from decaysim.pipeline.scenario import PROCESSES, dt_ranges
+
+    ranges = dt_ranges(process)
+    assert ranges  # both processes limit their steps
+    high = min(r[1] for r in ranges.values())
+    tightest = min(ranges, key=lambda name: ranges[name][1])
+    low = max(r[0] for r in ranges.values())
+
+    def text(dt):
+        steps = 4
+        return (
+            f'[body]\nasset = "arm"\n[[phase]]\nprocess = "{process}"\n'
+            f"duration_h = {steps * dt / 3600!r}\ndt_s = {dt!r}\n"
+        )
+
+    assert Scenario.load(write(tmp_path, text(high))).config["phase"][0]["dt_s"] == high
+    with pytest.raises(ConfigError, match=rf"phase\[0\].dt_s = {1.5 * high!r} is outside .*"
+                       rf"\(the step of {tightest}\)"):  # fmt: skip
+        Scenario.load(write(tmp_path, text(1.5 * high)))
+    if low > 0:
+        with pytest.raises(ConfigError, match=r"phase\[0\].dt_s = .* is outside"):
+            Scenario.load(write(tmp_path, text(0.5 * low)))
+    module, name, *_ = next(e for e in PROCESSES[process] if e[1] == tightest)
+    import importlib
+
+    solver = getattr(importlib.import_module(module), name)(blob_body)
+    solver.set_conditions(Conditions())
+    state = BodyState.at_rest(blob_body)
+    solver.initialise(state)
+    with pytest.raises(ValueError, match=r"dt = .* is outside"):  # the solver agrees
+        solver.step(state, 1.5 * high)

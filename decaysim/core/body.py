@@ -30,7 +30,7 @@ from decaysim.geometry.tets import (
     tet_signed_volumes,
     unique_rows,
 )
-from decaysim.io.atomic import atomic_savez
+from decaysim.io.atomic import atomic_savez, open_npz
 
 BODY_FORMAT_VERSION = 1
 
@@ -92,8 +92,8 @@ class LayeredBody:
     @classmethod
     def load(cls, path: str | os.PathLike) -> LayeredBody:
         """Read a body written by :meth:`save`; raises ValueError for foreign or newer files."""
+        data = open_npz(path)
         try:
-            data = np.load(path, allow_pickle=False)
             meta = json.loads(str(data["meta"]))
         except (OSError, KeyError, ValueError) as exc:
             raise ValueError(f"{path}: not a decaysim body file ({exc})") from None

@@ -9,6 +9,7 @@ what is allowed. Unknown keys are errors, so typos never pass silently.
 from __future__ import annotations
 
 import math
+import numbers
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -193,6 +194,13 @@ def read_toml(path: str | Path) -> dict:
         return tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a folder; allowed: a TOML file") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start}); "
+            "allowed: a UTF-8 TOML file"
+        ) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
 
@@ -209,13 +217,15 @@ def load_toml(path: str | Path, schema: dict) -> dict:
 def check_range(
     name: str, value: float, low: float, high: float, unit: str, low_inclusive: bool = True
 ) -> None:
-    """Raise ValueError unless ``low <= value <= high`` (``low < value`` if not inclusive)."""
+    """Raise ValueError unless ``value`` is a number with ``low <= value <= high``
+    (``low < value`` if not inclusive)."""
+    bracket = "[" if low_inclusive else "("
+    allowed = f"the allowed range {bracket}{low:g}, {high:g}] {unit}"
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} = {value!r} is not a number; allowed: a number in {allowed}")
     ok = math.isfinite(value) and value <= high and (value >= low if low_inclusive else value > low)
     if not ok:
-        bracket = "[" if low_inclusive else "("
-        raise ValueError(
-            f"{name} = {value!r} is outside the allowed range {bracket}{low:g}, {high:g}] {unit}"
-        )
+        raise ValueError(f"{name} = {value!r} is outside {allowed}")
 
 
 def validate_ranges(params) -> None:

@@ -412,11 +412,11 @@ def tetrahedralize_layers(
     centroid's winding number w.r.t. the bone surfaces exceeds 1/2. :class:`MeshSizeError`
     when the edge length does not suit the body (:func:`check_edge_length`) unless ``force``.
     """
+    volume = flesh if flesh is not None else skin
+    if not force:  # first: cheap, and a wrong edge length is refused before any work
+        check_edge_length(volume, params.edge_length)
     if validate:
         validate_layers(skin, bones, flesh)
-    volume = flesh if flesh is not None else skin
-    if not force:
-        check_edge_length(volume, params.edge_length)
     path = cache_dir() / f"{_input_hash(volume, bones, params)}.npz"
     if use_cache and path.exists():
         with np.load(path) as data:

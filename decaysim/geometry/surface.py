@@ -135,8 +135,12 @@ def load_obj(path: str | os.PathLike, name: str | None = None) -> SurfaceMesh:
             tag = parts[0]
             try:
                 if tag == "v":
+                    if len(parts) < 4:
+                        raise ValueError("a vertex needs three coordinates x y z")
                     vertices.append([float(x) for x in parts[1:4]])
                 elif tag == "vt":
+                    if len(parts) < 3:
+                        raise ValueError("a texture coordinate needs two values u v")
                     uvs.append([float(x) for x in parts[1:3]])
                 elif tag == "f":
                     corners = [c.split("/") for c in parts[1:]]

@@ -1,5 +1,6 @@
 """Atomic file writes: a file is always absent, the old version or complete (temp file beside
-it, fsync, rename). The one writer primitive of every stage that writes files.
+it, fsync, rename). The one writer primitive of every stage that writes files, and the reader
+of its ``.npz`` files (:func:`open_npz`: a truncated file is an error naming it).
 
 Fault testing: every write has two boundaries, its temporary complete but not yet renamed,
 and renamed. With ``$DECAYSIM_FAULT_AT`` = k the process dies at its k-th boundary as under
@@ -12,6 +13,7 @@ import contextlib
 import json
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -57,6 +59,18 @@ def atomic_savez(path: str | os.PathLike, arrays: dict, compressed: bool = True)
     """Write ``arrays`` to an ``.npz`` atomically (:func:`atomic_file`)."""
     with atomic_file(path) as fh:
         (np.savez_compressed if compressed else np.savez)(fh, **arrays)
+
+
+def open_npz(path: str | os.PathLike):
+    """Open an ``.npz`` that :func:`atomic_savez` wrote (an :class:`numpy.lib.npyio.NpzFile`;
+    use it as a context manager); ValueError naming the file when it is truncated or not an
+    npz (FileNotFoundError when it is missing)."""
+    try:
+        return np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
+        raise ValueError(f"{path}: truncated or not an .npz file ({exc})") from None
 
 
 def atomic_write_json(path: str | os.PathLike, data: dict) -> None:

@@ -73,8 +73,13 @@ def read_exr(path) -> dict[str, np.ndarray]:
     """Channels of an EXR file written by :func:`write_exr` (name -> (R, C) float32)."""
     import OpenEXR
 
-    with OpenEXR.File(str(path)) as exr:
-        return {name: np.array(ch.pixels) for name, ch in exr.channels().items()}
+    try:
+        with OpenEXR.File(str(path)) as exr:
+            return {name: np.array(ch.pixels) for name, ch in exr.channels().items()}
+    except FileNotFoundError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - OpenEXR raises bare RuntimeErrors
+        raise ValueError(f"{path}: truncated or not an EXR file ({exc})") from None
 
 
 CHECKPOINT_FORMAT = 1

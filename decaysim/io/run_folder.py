@@ -33,7 +33,7 @@ import numpy as np
 
 from decaysim.core.body import LayeredBody
 from decaysim.core.units import HOUR
-from decaysim.io.atomic import atomic_savez, atomic_write_json
+from decaysim.io.atomic import atomic_savez, atomic_write_json, open_npz
 from decaysim.io.files import (
     load_checkpoint,
     read_exr,
@@ -354,7 +354,7 @@ class RunFolder:
     def nodes(self, output: dict):
         """The node arrays of entry ``output`` (an open :class:`numpy.lib.npyio.NpzFile`; use
         it as a context manager)."""
-        return np.load(self.nodes_path(output["step"]))
+        return open_npz(self.nodes_path(output["step"]))
 
     def frame_inputs(self, output: dict):
         """The :class:`~decaysim.render.scene.Frame` of entry ``output`` (textures, skin

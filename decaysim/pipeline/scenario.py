@@ -27,6 +27,7 @@ from decaysim.core.config import (
     Option,
     TableList,
     build_params,
+    check_range,
     read_toml,
     validate,
 )
@@ -131,6 +132,13 @@ SCENARIO_SCHEMA = {
 }
 
 
+def dt_ranges(process: str) -> dict[str, tuple]:
+    """Solver class name -> the ``dt_range`` its ``step`` enforces, for the solvers of
+    ``process`` that limit their step."""
+    classes = [getattr(importlib.import_module(m), c) for m, c, _, _ in PROCESSES[process]]
+    return {cls.__name__: cls.dt_range for cls in classes if cls.dt_range is not None}
+
+
 @dataclass
 class Scenario:
     """A validated scenario file."""
@@ -169,6 +177,8 @@ class Scenario:
             value = body["bones"][int(key[6:-1])] if key.startswith("bones") else body[key]
             if value and not (path.parent / value).exists():
                 raise ConfigError(f"{path}: body.{key} = {value!r}: no such file")
+            if value and (path.parent / value).is_dir():
+                raise ConfigError(f"{path}: body.{key} = {value!r}: is a folder; allowed: a file")
             folder = path.parent.resolve()
             if value and not (
                 allow_outside
@@ -196,8 +206,18 @@ class Scenario:
                 f"{path}: body.orientation_axis = [0, 0, 0]: has no direction; "
                 "allowed: any non-zero vector"
             )
+        if not any(config["environment"]["gravity"]):
+            raise ConfigError(
+                f"{path}: environment.gravity = [0, 0, 0]: has no direction (blood pools and "
+                "water runs along it); allowed: any non-zero vector [m/s^2]"
+            )
         for i, phase in enumerate(config["phase"]):
             duration, dt = phase["duration_h"] * HOUR, phase["dt_s"]
+            for solver, dt_range in dt_ranges(phase["process"]).items():
+                try:
+                    check_range(f"phase[{i}].dt_s", dt, *dt_range)
+                except ValueError as exc:
+                    raise ConfigError(f"{path}: {exc} (the step of {solver})") from None
             steps = round(duration / dt)
             if steps < 1 or abs(steps * dt - duration) > 1e-9 * duration:
                 raise ConfigError(

@@ -62,9 +62,11 @@ def _load_colour_map(path: str, resolution: int) -> np.ndarray:
     mi = mitsuba()
     if not os.path.exists(path):
         raise FileNotFoundError(f"texture {path!r} does not exist")
-    bitmap = mi.Bitmap(path).convert(
-        mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32, srgb_gamma=False
-    )
+    try:
+        bitmap = mi.Bitmap(path)
+    except RuntimeError as exc:
+        raise ValueError(f"--texture {path}: not a readable image ({exc})") from None
+    bitmap = bitmap.convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32, srgb_gamma=False)
     image = np.asarray(bitmap, dtype=np.float64).reshape(bitmap.height(), bitmap.width(), 3)
     t = (np.arange(resolution) + 0.5) / resolution
     u, v = (a.ravel() for a in np.meshgrid(t, t))
@@ -90,17 +92,17 @@ def weather_mesh(mesh_path, texture_path, config_path, out_dir) -> dict:
     base = render.get("base", "dielectric" if texture_path else "metal")
     surface = load_obj(mesh_path)
     solver = WeatheringSolver(surface, params=params)
+    colour = (  # read before the simulation: a bad image is refused before any work
+        None
+        if texture_path is None
+        else _load_colour_map(os.fspath(texture_path), solver.atlas.resolution)
+    )
     solver.set_conditions(conditions)
     stats = run_schedule(solver, params.passes, params.dt)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     atlas = solver.atlas
     np.savez_compressed(out / "atlas.npz", **atlas.to_dict())
-    colour = (
-        None
-        if texture_path is None
-        else _load_colour_map(os.fspath(texture_path), atlas.resolution)
-    )
     paths, _ = render_weathered(surface, atlas, render, out, colour, base)
     return {
         "atlas": str(out / "atlas.npz"),

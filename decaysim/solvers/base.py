@@ -39,6 +39,9 @@ class Solver(abc.ABC):
 
     reads: ClassVar[tuple[str, ...]] = ()
     writes: ClassVar[tuple[str, ...]] = ()
+    dt_range: ClassVar[tuple | None] = None
+    """The steps ``dt`` [s] :meth:`step` accepts, as :func:`~decaysim.core.config.check_range`
+    arguments ``(low, high, unit, low_inclusive)``; None: any. Scenarios check it on load."""
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)

@@ -65,6 +65,7 @@ class DegradationSolver(Solver):
 
     reads = ("node_moisture", "node_methaemoglobin_fraction", "node_sulfhaemoglobin_fraction")
     writes = ("node_methaemoglobin_fraction", "node_sulfhaemoglobin_fraction")
+    dt_range = (0.0, 365 * DAY, "s", False)
 
     def __init__(self, body, *, params: DegradationParams | None = None):
         self.body = body
@@ -88,7 +89,7 @@ class DegradationSolver(Solver):
 
     def step(self, state, dt: float) -> None:
         """Advance the fractions by ``dt`` [s] (exact for the step's rates)."""
-        check_range("dt", dt, 0.0, 365 * DAY, "s", low_inclusive=False)
+        check_range("dt", dt, *self.dt_range)
         self.require(state, "node_methaemoglobin_fraction", "node_sulfhaemoglobin_fraction")
         moisture = (
             state.node_moisture

@@ -271,6 +271,7 @@ class MoistureSolver(Solver):
 
     reads = ("node_moisture", "node_moisture_rate", "node_position")
     writes = ("node_moisture", "node_moisture_rate")
+    dt_range = (0.0, 30 * DAY, "s", False)
 
     def __init__(self, body, *, params: MoistureParams | None = None):
         self.body = body
@@ -345,7 +346,7 @@ class MoistureSolver(Solver):
 
     def step(self, state, dt: float) -> None:
         """Advance the moisture by one implicit Euler step of ``dt`` [s] (6.58)."""
-        check_range("dt", dt, 0.0, 30 * DAY, "s", low_inclusive=False)
+        check_range("dt", dt, *self.dt_range)
         self.require(state, "node_moisture")
         p = self.params
         phi = state.node_moisture[self.flesh_nodes]

@@ -54,6 +54,7 @@ class LivorSolver(Solver):
 
     reads = ("time", "node_haemoglobin", "node_fixed_haemoglobin", "node_oxygen_pressure")
     writes = ("node_haemoglobin", "node_fixed_haemoglobin", "node_oxygen_pressure")
+    dt_range = LivorParams.RANGES["time_step"]
 
     def __init__(self, body, *, params: LivorParams | None = None, vessel_texture=None):
         self.body = body
@@ -200,7 +201,7 @@ class LivorSolver(Solver):
     def step(self, state, dt: float) -> None:
         """Advance ``state`` by ``dt`` [s] (F17 Table 5.1 range: 1e-4 to 1 min)."""
         p = self.params
-        check_range("dt", dt, *LivorParams.RANGES["time_step"])
+        check_range("dt", dt, *self.dt_range)
         self.require(state, *self.writes)
         self.update()
         limit, space, out, preference, *flow = self._work_buffers()
