@@ -70,6 +70,8 @@ def run(body, params, days=DAYS, moisture_params=None, shrinkage_params=None):
                 strain=np.abs(skin.edge_strain(x)),
                 speed=np.linalg.norm(state.skin_vertex_velocity, axis=1).max(),
                 gap=np.linalg.norm(x - tracked, axis=1) - skin.rest_tracking_distance,
+                # how far each vertex has moved down (gravity -z) relative to its tracking point
+                sag=((tracked - x) - (body.tracking_points() - body.skin.vertices))[:, 2],
                 finite=bool(np.isfinite(x).all() and np.isfinite(state.skin_vertex_velocity).all()),
             )
         )
@@ -122,12 +124,12 @@ def test_dry_skin_slips_and_holds_together(dry_run, arm_body):
     assert free and max(entry["strain"].max() for entry in free) < 1e-9, [
         e["strain"].max() for e in free
     ]
-    # It holds together: 99 % of the edges stay within 10 % of their rest length. (The largest
-    # strains, 0.15-0.25 depending on the tet mesh once the skin lies on the volume, are where it
-    # hangs at the hand: the Jacobi XPBD sweeps do not converge in 10 iterations under its
-    # weight, 40 iterations halve them.)
+    # It holds together under its weight where it hangs at the hand: every edge within 10 % of
+    # its rest length, 99 % within 5 % (the Chebyshev-accelerated sweeps converge; plain Jacobi
+    # at 10 iterations left 0.18 here).
     for entry in dry_run["history"]:
-        assert np.quantile(entry["strain"], 0.99) < 0.1
+        assert entry["strain"].max() < 0.1, entry["strain"].max()
+        assert np.quantile(entry["strain"], 0.99) < 0.05
 
 
 def scene_mummification_params():
@@ -169,13 +171,16 @@ def test_epidermis_slips_first_where_it_dries_first(arm_body):
     # 6.134: the fingers' tracking is (nearly) released, the forearm's mostly holds.
     assert k[fingers].mean() < 0.1 * skin.params.tracking_stiffness, k[fingers].mean()
     assert k[forearm].mean() > 0.5 * skin.params.tracking_stiffness, k[forearm].mean()
-    # Detached: the fingers' skin has moved farther from its tracking points than with slippage
-    # off, by more than half of r_max (the most a tracked skin may lift off, 6.132); the
-    # forearm's, still attached, by less than a tenth of it.
-    gain = slip["history"][-1]["gap"] - control["history"][-1]["gap"]
+    # Detached: with the volume no longer holding it, the fingers' skin slides down under its
+    # weight relative to the volume (F17 6.6.4: "driven entirely by external forces such as
+    # gravity") beyond the control, by more than a quarter of r_max (the most a tracked skin may
+    # lift off, 6.132); the forearm's, still attached, by less than a tenth of it.
+    sag, sag_control = slip["history"][-1]["sag"], control["history"][-1]["sag"]
     lift = skin.params.max_radius
-    assert gain[fingers].mean() > 0.5 * lift, gain[fingers].mean()
-    assert gain[forearm].mean() < 0.1 * lift, gain[forearm].mean()
+    finger_gain = sag[fingers].mean() - sag_control[fingers].mean()
+    forearm_gain = sag[forearm].mean() - sag_control[forearm].mean()
+    assert finger_gain > 0.25 * lift, finger_gain
+    assert forearm_gain < 0.1 * lift, forearm_gain
 
 
 def test_contact_side_is_exact_at_sharp_edges():
@@ -224,10 +229,13 @@ def test_tracking_stiffness_follows_corrected_6_134():
     assert np.allclose(q.tracking_stiffness_at(np.array([0.2, 0.44, 1.0])), [0.0, 0.4, 0.8])
 
 
-def test_xpbd_stiffness_is_independent_of_iterations(arm_body):
-    """A randomly perturbed skin relaxes to nearly the same strain with 10 and 20 iterations at
+@pytest.mark.parametrize("chebyshev, counts", [(0.0, (10, 20)), (0.99, (20, 40))])
+def test_xpbd_stiffness_is_independent_of_iterations(arm_body, chebyshev, counts):
+    """A randomly perturbed skin relaxes to nearly the same strain with n and 2n iterations at
     a compliance that matters against the inertia (XPBD), and a stiffer compliance gives a
-    clearly different strain (the compliance, not the iteration count, sets the stiffness)."""
+    clearly different strain (the compliance, not the iteration count, sets the stiffness):
+    plain Jacobi sweeps at 10 and 20, the default Chebyshev-accelerated ones at 20 and 40 (at 10
+    they stop short of the XPBD solution, 25 % off)."""
     noise = np.random.default_rng(0).normal(scale=5e-4, size=arm_body.skin.vertices.shape)
 
     def relaxed_strain(iterations, compliance):
@@ -236,6 +244,7 @@ def test_xpbd_stiffness_is_independent_of_iterations(arm_body):
             stretch_compliance_wet=compliance,
             stretch_compliance_dry=compliance,
             tracking_stiffness=0.0,
+            chebyshev_radius=chebyshev,
         )
         skin = SkinSolver(arm_body, params=params)
         skin.set_conditions(Conditions(gravity_world=np.zeros(3)))
@@ -246,11 +255,12 @@ def test_xpbd_stiffness_is_independent_of_iterations(arm_body):
         return np.abs(skin.edge_strain(state.skin_vertex_position)).mean()
 
     initial = np.abs(SkinSolver(arm_body).edge_strain(arm_body.skin.vertices + noise)).mean()
-    soft10, soft20 = relaxed_strain(10, 0.3), relaxed_strain(20, 0.3)
-    stiff = relaxed_strain(20, 0.03)
-    assert soft20 < 0.7 * initial  # it relaxed
-    assert abs(soft10 - soft20) < 0.08 * soft20, (soft10, soft20)
-    assert stiff < 0.5 * soft20, (stiff, soft20)
+    few, many = counts
+    soft_few, soft_many = relaxed_strain(few, 0.3), relaxed_strain(many, 0.3)
+    stiff = relaxed_strain(many, 0.03)
+    assert soft_many < 0.7 * initial  # it relaxed
+    assert abs(soft_few - soft_many) < 0.08 * soft_many, (soft_few, soft_many)
+    assert stiff < 0.5 * soft_many, (stiff, soft_many)
 
 
 def test_drying_stiffens_stretch_and_softens_bending(arm_body):

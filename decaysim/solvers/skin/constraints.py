@@ -235,6 +235,21 @@ class ConstraintKernels:
         dr.eval(q)
         return q, lam
 
+    def extrapolate(self, current, previous, omega):
+        """``omega (current - previous) + previous`` of (positions, stretch and bend multipliers),
+        the Chebyshev step of Wang (2015); positions and multipliers move together, so
+        ``x = p + W grad C^T lambda`` stays (to first order) consistent."""
+        dr = self.dr
+        q, lam_s, lam_b = current
+        q0, s0, b0 = previous
+        out = (
+            [omega * (a - b) + b for a, b in zip(q, q0)],
+            omega * (lam_s - s0) + s0,
+            omega * (lam_b - b0) + b0,
+        )
+        dr.eval(out)
+        return out
+
     def collide(self, q, contact, normal, thickness, evaluate=True):
         """Push vertices deeper than ``thickness`` below their contact plane back to it (6.127)."""
         dr = self.dr
