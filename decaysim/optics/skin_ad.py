@@ -174,26 +174,32 @@ class SkinColourModel:
 
 
 MAP_ITERATIONS = 40  # Levenberg-Marquardt iterations of :func:`fit_colours` [1]
+STOP_GAIN = 1e-7  # relative cost decrease below which a pixel's fit has converged [1]
+CHUNK_PIXELS = 16384  # pixels per Dr.Jit evaluation (x 41 wavelengths x 16 taps) [1]
 
 
 def colour_and_jacobian(model: SkinColourModel, theta: np.ndarray):
     """Linear sRGB (N, 3) and its Jacobian (N, 3, P) with respect to the chromophores of
     ``theta`` (N, P) (columns in the order of :data:`~decaysim.optics.skin_fit.CHROMOPHORES`),
     by reverse-mode AD through :meth:`SkinColourModel.rgb`: the pixels are independent, so one
-    backward pass per channel gives every pixel's row of the Jacobian."""
+    backward pass per channel gives every pixel's row of the Jacobian. Evaluated in chunks of
+    :data:`CHUNK_PIXELS` pixels (memory bound)."""
     dr, Float, _ = _types()
     names = list(CHROMOPHORES)
-    rgb, jacobian = None, np.empty(theta.shape[:1] + (3, len(names)))
-    for c in range(3):
-        params = {
-            n: Float(np.ascontiguousarray(theta[:, k], np.float32)) for k, n in enumerate(names)
-        }
-        dr.enable_grad(*params.values())
-        out = model.rgb(params)
-        if rgb is None:
-            rgb = np.stack([np.array(dr.detach(v), np.float64) for v in out], axis=-1)
-        dr.backward(out[c])
-        jacobian[:, c] = np.stack([np.array(dr.grad(params[n]), np.float64) for n in names], -1)
+    rgb, jacobian = np.empty((len(theta), 3)), np.empty((len(theta), 3, len(names)))
+    for start in range(0, len(theta), CHUNK_PIXELS):
+        chunk = np.s_[start : start + CHUNK_PIXELS]
+        for c in range(3):
+            params = {
+                n: Float(np.ascontiguousarray(theta[chunk, k], np.float32))
+                for k, n in enumerate(names)
+            }
+            dr.enable_grad(*params.values())
+            out = model.rgb(params)
+            if c == 0:
+                rgb[chunk] = np.stack([np.array(dr.detach(v), np.float64) for v in out], axis=-1)
+            dr.backward(out[c])
+            jacobian[chunk, c] = np.stack([np.array(dr.grad(params[n])) for n in names], -1)
     return rgb, jacobian
 
 
@@ -226,40 +232,46 @@ def fit_colours(
     theta = np.broadcast_to(np.clip(prior[:, 0], lower, upper), (n, len(prior))).copy()
     damping = np.full(n, 1e-2)
 
-    def residuals(theta):
+    def residuals(theta, rows):
         model_rgb, jacobian = colour_and_jacobian(model, theta)
         std = prior[columns, 1]
         r = np.concatenate(
-            [(model_rgb - rgb) / sigma, (theta[:, columns] - prior[columns, 0]) / std], 1
+            [(model_rgb - rgb[rows]) / sigma[rows], (theta[:, columns] - prior[columns, 0]) / std],
+            1,
         )
         j = np.concatenate(
             [
-                jacobian[..., columns] / sigma[..., None],
-                np.broadcast_to(np.diag(1 / std), (n, p, p)),
+                jacobian[..., columns] / sigma[rows, :, None],
+                np.broadcast_to(np.diag(1 / std), (len(theta), p, p)),
             ],
             1,
         )
         return r, j, model_rgb
 
-    r, j, model_rgb = residuals(theta)
+    r, j, model_rgb = residuals(theta, np.arange(n))
     cost = np.sum(r**2, axis=1)
+    active = np.ones(n, bool)  # pixels still improving
     for _ in range(MAP_ITERATIONS):
-        normal = np.einsum("nri,nrj->nij", j, j)
-        gradient = np.einsum("nri,nr->ni", j, r)
-        scaled = normal + damping[:, None, None] * normal * np.eye(p)
-        trial = theta.copy()
+        rows = np.flatnonzero(active)
+        if rows.size == 0:
+            break
+        normal = np.einsum("nri,nrj->nij", j[rows], j[rows])
+        gradient = np.einsum("nri,nr->ni", j[rows], r[rows])
+        scaled = normal + damping[rows, None, None] * normal * np.eye(p)
+        trial = theta[rows].copy()
         trial[:, columns] -= np.linalg.solve(scaled, gradient[..., None])[..., 0]
         trial = np.clip(trial, lower, upper)
-        r_new, j_new, rgb_new = residuals(trial)
+        r_new, j_new, rgb_new = residuals(trial, rows)
         cost_new = np.sum(r_new**2, axis=1)
-        better = cost_new < cost
-        theta[better], cost[better], model_rgb[better] = (
-            trial[better],
-            cost_new[better],
-            rgb_new[better],
-        )
-        r[better], j[better] = r_new[better], j_new[better]
-        damping = np.where(better, damping / 3, damping * 4)
+        better = cost_new < cost[rows]
+        # converged: an accepted step that gains less than STOP_GAIN of the cost, or a
+        # damping so large that no step is taken any more
+        gain = (cost[rows] - cost_new) / np.maximum(cost[rows], 1e-30)
+        kept = rows[better]
+        theta[kept], cost[kept], model_rgb[kept] = trial[better], cost_new[better], rgb_new[better]
+        r[kept], j[kept] = r_new[better], j_new[better]
+        damping[rows] = np.where(better, damping[rows] / 3, damping[rows] * 4)
+        active[rows[(better & (gain < STOP_GAIN)) | (damping[rows] > 1e8)]] = False
     sd = np.zeros_like(theta)
     sd[:, columns] = np.sqrt(np.diagonal(np.linalg.pinv(np.einsum("nri,nrj->nij", j, j)), 0, 1, 2))
     return {
