@@ -8,8 +8,12 @@ child of the test process (no interpreter start, no re-import), the resume in th
 
 import json
 import os
+import shutil
+import tempfile
+from pathlib import Path
 
 import numpy as np
+import pytest
 from conftest import SHORT_SCENARIO, ellipsoid
 
 from decaysim.io import atomic
@@ -28,6 +32,18 @@ TINY = (
     .replace("checkpoint_every_steps = 30", "checkpoint_every_steps = 3")
     .replace("texture_resolution = 64", "texture_resolution = 16")
 )
+
+
+@pytest.fixture
+def fast_tmp(tmp_path):
+    """A temporary folder in memory (/dev/shm) where there is one: each atomic write syncs to
+    disk (fsync, about 12 ms each on the CI disk), and these tests write hundreds of files."""
+    if not os.path.isdir("/dev/shm"):
+        yield tmp_path
+        return
+    folder = Path(tempfile.mkdtemp(prefix="decaysim-test-", dir="/dev/shm"))
+    yield folder
+    shutil.rmtree(folder, ignore_errors=True)
 
 
 def tiny_scene(folder, text: str = TINY):
@@ -89,7 +105,8 @@ def assert_same(a: dict, b: dict) -> None:
             assert value == b[name], name
 
 
-def test_a_kill_at_every_write_boundary_resumes_to_the_same_folder(tmp_path):
+def test_a_kill_at_every_write_boundary_resumes_to_the_same_folder(fast_tmp):
+    tmp_path = fast_tmp
     scene = tiny_scene(tmp_path)
     Scenario.load(scene).build_body()  # the tet mesh in the cache: no mesh writes below
     reference = tmp_path / "reference"
