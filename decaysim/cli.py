@@ -456,6 +456,19 @@ def cmd_weather(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    """``decaysim bench``; with ``--json`` a benchmark that cannot run still prints one JSON
+    object, ``{"benchmark", "error", "error_type"}``, before :func:`main` reports the error with
+    its exit code (2 bad input, 1 runtime)."""
+    try:
+        return _run_bench(args)
+    except Exception as exc:
+        if args.json:
+            error = {"error": str(exc), "error_type": type(exc).__name__}
+            print(json.dumps({"benchmark": args.what, **error}), flush=True)
+        raise
+
+
+def _run_bench(args) -> int:
     from decaysim.core.body import LayeredBody
 
     if args.what in ("weathering", "skin-bsdf", "meshing"):
