@@ -47,7 +47,7 @@ def _build_body(args) -> LayeredBody:  # noqa: F821
         name = f"{args.asset}-{args.preset}"
     _log(
         f"tetrahedralising {name}: {len(skin.faces)} skin triangles, {len(bones)} bones, "
-        f"edge length {params.edge_length * 1e3:.1f} mm"
+        f"edge length {params.edge_length:.3g} m"
     )
     try:
         tet = tetrahedralize_layers(skin, bones, params, flesh=flesh, force=args.force)
@@ -145,7 +145,7 @@ def cmd_body_info(args) -> int:
 
 def cmd_demo(args) -> int:
     from decaysim.core.backend import mitsuba
-    from decaysim.io.files import write_body_meshes
+    from decaysim.io.files import write_body_meshes, write_csv
     from decaysim.io.package_data import scene_path
     from decaysim.io.run_folder import RunFolder
     from decaysim.pipeline.pictures import (
@@ -187,7 +187,9 @@ def cmd_demo(args) -> int:
     paths += pngs
     paths.append(contact_sheet(pngs, stages, out / "contact_sheet.png", columns=3))
     paths.append(time_lapse(pngs, out / "time_lapse.gif"))
-    paths.append(plot_time_series(time_series(run.path), out / "time_series.png"))
+    series = time_series(run.path)
+    paths.append(plot_time_series(series, out / "time_series.png"))
+    paths.append(write_csv(out / "time_series.csv", series))
     print(json.dumps(body.summary()))
     print(f"demo output in {out.resolve()}:")
     for path in paths:
@@ -488,6 +490,10 @@ def _run_bench(args) -> int:
         from decaysim.analysis.benchmarks.livor import bench_livor
 
         result = bench_livor(body)
+    elif args.what == "render":
+        from decaysim.analysis.benchmarks.render import bench_render
+
+        result = bench_render(body)
     else:
         from decaysim.analysis.benchmarks.mummify import bench_mummify
 
@@ -746,7 +752,9 @@ def make_parser() -> argparse.ArgumentParser:
     sweep.set_defaults(func=cmd_sweep)
 
     bench = commands.add_parser("bench", help="performance benchmarks")
-    bench.add_argument("what", choices=("livor", "mummify", "weathering", "skin-bsdf", "meshing"))
+    bench.add_argument(
+        "what", choices=("livor", "mummify", "weathering", "skin-bsdf", "meshing", "render")
+    )
     _add_body_source(bench, with_user_meshes=False)
     bench.set_defaults(preset="thesis")
     bench.add_argument("--body", help="use this body file instead of building the asset")
@@ -910,7 +918,6 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("decaysim: interrupted", file=sys.stderr)
         return 130
-
 
 
 if __name__ == "__main__":

@@ -93,34 +93,64 @@ def test_film_slab_reflects_the_adding_doubling_albedo(name):
 
 
 def _edge_width_mm(profile, mm_per_pixel):
-    """10-90 % width [mm] of a monotone step profile (pixels across the edge)."""
-    lo, hi = profile[:4].mean(), profile[-4:].mean()
+    """10-90 % width [mm] of a step profile (pixels across the edge, left to right)."""
+    lo, hi = profile[:3].mean(), profile[-3:].mean()
     level = (profile - lo) / (hi - lo)
-    level = np.maximum.accumulate(level) if hi > lo else level
-    x = np.arange(len(profile)) * mm_per_pixel
-    return float(np.interp(0.9, level, x) - np.interp(0.1, level, x))
+    return float(((level > 0.1) & (level < 0.9)).sum() * mm_per_pixel)
 
 
-def test_livor_edge_is_soft_with_film_and_sharp_in_preview():
-    """A step from pale to pooled blood across the patch: the film path's edge (green, where
-    blood absorbs) is at least 1 mm wide (10-90 %), the preview BSDF's within two pixels."""
+def _far_side_mass(s_mm, d_mm):
+    """Share of Burley's profile (shape ``d``) beyond a line at distance ``s`` [mm]: the tail of
+    its 1-D marginal ``(K0(x/d) + K0(x/(3d))) / (4 pi d)``, integrated numerically."""
+    from scipy import integrate, special
+
+    def marginal(x):
+        return (special.k0(x / d_mm) + special.k0(x / (3 * d_mm))) / (4 * np.pi * d_mm)
+
+    return np.array([integrate.quad(marginal, abs(s), np.inf)[0] for s in np.ravel(s_mm)])
+
+
+def test_livor_edge_follows_the_profile_with_film_and_is_sharp_in_preview():
+    """A step from pale to pooled blood across a flat patch under a uniform sky: the light from
+    below the coat (render minus a black-base render) follows the BSSRDF's prediction
+    ``(1 - F(1)) [a(x) (1 - Q) + sqrt(a_L a_R) Q]`` (``Q`` the profile's mass across the edge,
+    from its Bessel-function marginal) within 0.01 in green, where blood absorbs; the preview
+    BSDF (the control) misses that prediction and keeps the edge within two pixels."""
     mi = mitsuba("llvm_ad_rgb")
     from decaysim.optics.appearance.medium import subsurface_radius
     from decaysim.optics.appearance.skin import SkinAppearance
 
     appearance = SkinAppearance()
     textures = {"haemoglobin_saturation": np.array([[0.45, 1.0]])}  # pale | livor
-    albedo = _texture(mi, np.clip(appearance.albedo(textures), 0, 1), "nearest")
-    radius = _texture(mi, subsurface_radius(appearance, textures), "nearest")
-    width, extent = 96, 0.004  # 8 mm across the edge at x = 0
+    base = np.clip(appearance.albedo(textures), 0, 1)[0]  # (2, 3)
+    d = subsurface_radius(appearance, textures)[0]  # (2, 3) [mm]
+    width, extent = 64, 0.002  # 4 mm across the edge at x = 0
     mm_per_pixel = 2 * extent * 1000 / width
-    widths = {}
+    below = {}
     for film in (True, False):
-        scene = _plane_scene(
-            mi, albedo, radius, film=film, width=width, height=4, extent=extent, spp=512
-        )
-        image = np.asarray(mi.render(scene, seed=5))[..., :3]
-        green = image[..., 1].mean(0)
-        widths[film] = _edge_width_mm(-green, mm_per_pixel)  # darker on the livor side
-    assert widths[True] >= 1.0, widths
-    assert widths[False] <= 2 * mm_per_pixel, widths
+        images = []
+        for albedo in (base, np.zeros_like(base)):
+            scene = _plane_scene(
+                mi,
+                _texture(mi, albedo[None], "nearest"),
+                _texture(mi, d[None], "nearest"),
+                film=film,
+                width=width,
+                height=16,
+                extent=extent,
+                spp=512,
+            )
+            images.append(np.asarray(mi.render(scene, seed=5))[..., 1].mean(0))
+        below[film] = images[0] - images[1]
+    # Prediction per pixel (8 sub-samples across it), d of the side the camera point is on.
+    x = ((np.arange(width * 8) + 0.5) / 8 - width / 2) * mm_per_pixel  # [mm]
+    side = (x > 0).astype(int)
+    mass = np.where(side, _far_side_mass(x, d[1, 1]), _far_side_mass(x, d[0, 1]))
+    a, a_cross = base[side, 1], np.sqrt(base[0, 1] * base[1, 1])
+    F1 = fresnel(1.0, 1.0, TISSUE_INDEX)
+    predicted = ((1 - F1) * (a * (1 - mass) + a_cross * mass)).reshape(width, 8).mean(1)
+    step = abs(base[0, 1] - base[1, 1]) * (1 - F1)
+    assert step > 0.05  # the blood makes a visible step in green
+    assert np.abs(below[True] - predicted).max() <= 0.01, np.abs(below[True] - predicted).max()
+    assert np.abs(below[False] - predicted).max() > 0.015  # the control misses the profile
+    assert _edge_width_mm(-below[False], mm_per_pixel) <= 2 * mm_per_pixel

@@ -21,13 +21,16 @@ the two ends, ``sqrt(a(p_o) a(p_i))`` (reciprocal), so light that passes under a
 takes colour from both sides.
 
 Sampling (King, Kulla, Conty, Fajardo 2013, as in Cycles' and pbrt-v3's disk BSSRDFs): a colour
-channel (uniform), a projection axis (the shading normal with probability 1/2, each tangent 1/4)
-and a radius from that channel's profile (a mixture of two exponentials: sampled exactly) give a
-point on a disk around ``p_o``; a probe ray along the axis, a chord of the sphere of radius
-``R = 24 max_c d_c`` (the profile's mass beyond is below 3e-4), collects up to
-:data:`MAX_PROBE_HITS` skin hits and keeps one at random (weight: the number found). The
-entry point's density sums over the three axes and channels (one-sample MIS). Hits on the far
-side of thin parts (fingers, ears) are kept, which makes them glow when lit from behind. At the
+channel (uniform), a projection axis (the shading normal with probability 7/8, each tangent
+1/16; King et al. use 1/2 and 1/4, which on the demo arm gave 1.8x the relMSE at 16 spp: most
+tangent probes miss a gently curved skin) and a radius from that channel's profile (a mixture
+of two exponentials: sampled exactly) give a point on a disk around ``p_o``; a probe ray
+along the axis, a chord of the sphere of radius ``R = 24 max_c d_c`` (the profile's mass
+beyond is below 3e-4), collects up to :data:`MAX_PROBE_HITS` skin hits and keeps one at random
+(weight: the number found). The entry point's density sums over the three axes and channels
+(one-sample MIS). Hits on the far side of thin parts are kept, but the profile widths of the
+dermis alone (``d`` <= ~1 mm in red) carry almost nothing through a finger: a weakly absorbing
+subcutis below the dermis, which would, is not modelled (issue 13, translucency). At the
 entry point the path makes a next-event estimate with the entry lobe
 ``(1 - F(mu_i)) / (pi (1 - F_avg))`` and continues, with probability ``1 - p_spec``, by cosine
 sampling from there; with ``p_spec = clip(F(mu_o), 0.2, 0.9)`` it continues from ``p_o`` by the
@@ -58,7 +61,7 @@ from decaysim.optics.skin_optics import TISSUE_INDEX, fresnel_average
 
 MAX_PROBE_HITS = 4  # skin surfaces a probe chord may cross (thin parts: front and back) [1]
 PROBE_RADIUS = 24.0  # probe sphere radius over the largest d [1]
-AXIS_PROBABILITY = (0.5, 0.25, 0.25)  # normal, tangent, bitangent (King et al. 2013)
+AXIS_PROBABILITY = (0.875, 0.0625, 0.0625)  # normal, tangent, bitangent (module docstring)
 
 
 def _mis(a, b):

@@ -109,7 +109,13 @@ SCENARIO_SCHEMA = {
         {
             "process": Option(str, REQUIRED, choices=tuple(PROCESSES)),
             "duration_h": Option(float, REQUIRED, low=1e-6, high=1e5, doc="phase length [h]"),
-            "dt_s": Option(float, REQUIRED, low=1e-3, high=1e7, doc="time step [s]"),
+            "dt_s": Option(
+                float,
+                REQUIRED,
+                low=1e-3,
+                high=1e7,
+                doc="time step [s]; also within the dt_range of the process's solvers",
+            ),
             "params": FreeTable(doc="parameters of the phase's solvers"),
         },
         min_items=1,
