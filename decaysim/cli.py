@@ -145,7 +145,7 @@ def cmd_body_info(args) -> int:
 
 def cmd_demo(args) -> int:
     from decaysim.core.backend import mitsuba
-    from decaysim.io.files import write_body_meshes, write_csv
+    from decaysim.io.files import write_body_meshes
     from decaysim.io.package_data import scene_path
     from decaysim.io.run_folder import RunFolder
     from decaysim.pipeline.pictures import (
@@ -187,9 +187,7 @@ def cmd_demo(args) -> int:
     paths += pngs
     paths.append(contact_sheet(pngs, stages, out / "contact_sheet.png", columns=3))
     paths.append(time_lapse(pngs, out / "time_lapse.gif"))
-    series = time_series(run.path)
-    paths.append(plot_time_series(series, out / "time_series.png"))
-    paths.append(write_csv(out / "time_series.csv", series))
+    paths.append(plot_time_series(time_series(run.path), out / "time_series.png"))
     print(json.dumps(body.summary()))
     print(f"demo output in {out.resolve()}:")
     for path in paths:
