@@ -72,3 +72,22 @@ def test_params_are_validated():
         ShrinkageParams(volume_weight=-1.0)
     with pytest.raises(ValueError, match="iterations"):
         ShrinkageParams(iterations=0)
+    with pytest.raises(ValueError, match="linear_solver = 'lu'; allowed: cholespy, superlu"):
+        ShrinkageParams(linear_solver="lu")
+
+
+def test_cholesky_and_superlu_steps_agree(arm_run, arm_body):
+    """The sparse Cholesky (cholespy) global step matches SuperLU's on a drying state."""
+    moist = arm_run["state"]
+    positions = {}
+    for name in ("cholespy", "superlu"):
+        solver = ShrinkageSolver(arm_body, params=ShrinkageParams(linear_solver=name))
+        state = BodyState(
+            node_moisture=moist.node_moisture.copy(), tet_rotation=moist.tet_rotation.copy()
+        )
+        solver.initialise(state)
+        solver.step(state, DAY)
+        positions[name] = state.node_position
+    scale = np.abs(arm_body.tet_nodes - positions["superlu"]).max()
+    assert scale > 1e-3  # the step moved the nodes by millimetres
+    assert np.abs(positions["cholespy"] - positions["superlu"]).max() < 1e-9 * scale + 1e-15

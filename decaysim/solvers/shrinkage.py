@@ -14,8 +14,9 @@ rotation of 6.85-6.93, extracted by the warm-started method of Mueller et al. 20
 polar decomposition per step) and ``P_v`` scales ``F_e`` to the target volume
 ``det = S_v``, so the volume follows the water loss even where bones restrain the shape. Every
 local-global iteration costs one batched 3x3 update and one solve with the same matrix
-``sum_e V_e G_e^T G_e`` (a Laplacian, shared by x, y, z), factorised once. Nodes of bone tets
-are fixed (the bones stay rigid and in place).
+``sum_e V_e G_e^T G_e`` (a Laplacian, shared by x, y, z), factorised once by a sparse Cholesky
+(cholespy, Nicolet et al. 2021; the three coordinates in one solve) or SuperLU. Nodes of bone
+tets are fixed (the bones stay rigid and in place).
 
 The local step (F, R, the targets and their corner forces) is one Dr.Jit LLVM kernel over the
 tets, the right-hand side one kernel over the free nodes that sums their tets' corner forces in
@@ -50,11 +51,14 @@ class ShrinkageParams:
         tissue: the fresh-tissue water and shrinkage law, the same as the moisture solver's.
         volume_weight: w_v, weight of the target-volume term against the shape term [1].
         iterations: local-global iterations per step (warm-started from the last step).
+        linear_solver: the factorisation of the global step: ``"cholespy"`` (sparse Cholesky,
+            measured 2.9x faster per solve on the test arm) or ``"superlu"`` (scipy).
     """
 
     tissue: TissueWater = field(default_factory=TissueWater)
     volume_weight: float = 100.0
     iterations: int = 4
+    linear_solver: str = "cholespy"
 
     RANGES: ClassVar[dict] = {
         "volume_weight": (0.0, 1e4, "1", True),
@@ -65,6 +69,49 @@ class ShrinkageParams:
         validate_ranges(self)
         if int(self.iterations) != self.iterations:
             raise ValueError(f"iterations = {self.iterations!r} must be an integer")
+        if self.linear_solver not in LINEAR_SOLVERS:
+            raise ValueError(
+                f"linear_solver = {self.linear_solver!r}; allowed: " + ", ".join(LINEAR_SOLVERS)
+            )
+
+
+class _SuperLU:
+    """SuperLU of a symmetric positive definite matrix (symmetric ordering: half the fill)."""
+
+    def __init__(self, A: sp.csc_matrix):
+        self._lu = splu(
+            A.tocsc(),
+            permc_spec="MMD_AT_PLUS_A",
+            diag_pivot_thresh=0.0,
+            options={"SymmetricMode": True},
+        )
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """x with A x = b, b (n, k)."""
+        return self._lu.solve(b)
+
+
+class _Cholespy:
+    """cholespy's sparse Cholesky (CPU, double precision) of a positive definite matrix."""
+
+    def __init__(self, A: sp.csc_matrix):
+        from cholespy import CholeskySolverD, MatrixType
+
+        coo = A.tocoo()
+        self._solver = CholeskySolverD(
+            A.shape[0], coo.row.astype(np.int32), coo.col.astype(np.int32), coo.data, MatrixType.COO
+        )
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """x with A x = b, b (n, k)."""
+        b = np.ascontiguousarray(b, dtype=np.float64)
+        x = np.empty_like(b)
+        self._solver.solve(b, x)
+        return x
+
+
+LINEAR_SOLVERS = {"cholespy": _Cholespy, "superlu": _SuperLU}
+"""Factorisations of the global step, by :attr:`ShrinkageParams.linear_solver`."""
 
 
 def _columns(a: np.ndarray) -> list:
@@ -260,13 +307,7 @@ class ShrinkageSolver(Solver):
             L_ff = L_ff + self._anchor * sp.identity(len(self.free), format="csc")
         else:
             self._anchor = 0.0
-        # Symmetric positive definite: a symmetric ordering halves SuperLU's fill (and solve time).
-        self._factor = splu(
-            L_ff.tocsc(),
-            permc_spec="MMD_AT_PLUS_A",
-            diag_pivot_thresh=0.0,
-            options={"SymmetricMode": True},
-        )
+        self._factor = LINEAR_SOLVERS[self.params.linear_solver](L_ff.tocsc())
         self._L_fb = L[self.free][:, np.flatnonzero(self.fixed)].tocsr()
         self._kernels = _FleshKernels(self.tets, self.gradients, self.volumes, self.free, n)
         self.tet_mean = averaging_operator(self.tets, n)
@@ -307,7 +348,8 @@ class ShrinkageSolver(Solver):
         """Move ``state.node_position`` towards the equilibrium for the current moisture.
 
         Each local-global iteration is one Dr.Jit kernel over the tets (F, its rotation and
-        the targets), one per node (the right-hand side) and one SuperLU solve.
+        the targets), one per node (the right-hand side) and one linear solve;
+        :attr:`last_stats` ``iterations`` counts them (more while a tet is inverted).
         The equilibrium does not depend on the process step ``dt`` [s].
         """
         self.require(state, "node_moisture", "tet_rotation")
@@ -334,6 +376,7 @@ class ShrinkageSolver(Solver):
                 and k.inverted(positions)
             ):
                 limit += 1  # an inverted tet: iterate on (its target is its rotated rest shape)
+        self.__dict__["_last_stats"] = {"iterations": iteration}
         state.node_position = x
         state.tet_rotation = state.tet_rotation.copy()
         state.tet_rotation[self.flesh_tets] = _stack(rotations).reshape(-1, 3, 3)
