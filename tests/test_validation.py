@@ -45,7 +45,15 @@ THRESHOLDS = {
     "shading.pooled_darker": ">= 1",  # L*
     # weathering, F17 4.5 (Figs. 15-19)
     "weathering.uniform_deposit_size": "<= 0.05",  # CoV of the world area per deposit
-    "weathering.rust_below_top": "< 0.5",  # rust centroid height / prop height
+    "weathering.rust_below_top": ">= 0.05",  # rust centroid below even rust / prop height
+}
+
+# Claims that fail on the current model, with the measured figure: each must keep failing
+# (fix the model, then move the claim back) rather than pass unnoticed or be dropped.
+KNOWN_FAILURES = {
+    # issue 17: the flowing rain spreads rust almost evenly over the heights (centroid 0.019 of
+    # the height below even rust; rust density below mid-height / above it: 0.92)
+    "weathering.rust_below_top": 0.05,
 }
 
 
@@ -60,11 +68,30 @@ def claims(report):
     return {c["name"]: c for c in report[1]["claims"]}
 
 
-@pytest.mark.parametrize("name", sorted(THRESHOLDS))
+@pytest.mark.parametrize("name", sorted(set(THRESHOLDS) - set(KNOWN_FAILURES)))
 def test_claim_meets_its_threshold(claims, name):
     c = claims[name]
     assert c["threshold"] == THRESHOLDS[name]
     assert c["passed"], (name, c["value"], c["threshold"], c["units"], c["details"])
+
+
+@pytest.mark.parametrize("name", sorted(KNOWN_FAILURES))
+def test_known_failures_still_fail(claims, name):
+    c = claims[name]
+    assert c["threshold"] == THRESHOLDS[name]
+    assert not c["passed"] and c["value"] < KNOWN_FAILURES[name], (name, c["value"])
+
+
+def test_rust_below_top_fails_on_its_control_runs(claims):
+    """Rain alone (flow off) and evenly spread rust both fail the claim, whatever the rain."""
+    from decaysim.analysis.validation.weathering import rust_claim
+
+    c = claims["weathering.rust_below_top"]
+    assert c["control_passed"] is False
+    even = c["details"]["even_rust"]
+    assert even == pytest.approx(0.0, abs=1e-12) and c["details"]["even_rust_passes"] is False
+    for value in (c["control"], even):  # the claim measured on each control
+        assert not rust_claim(value, c["control"])["passed"]
 
 
 def test_blanching_during_fixation_is_partial(claims):

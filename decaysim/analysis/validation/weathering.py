@@ -5,14 +5,19 @@
   4x apart in texel density); the world area each deposit writes should not depend on the
   atlas, unlike Guenther et al.'s (2012) one-texel deposits (the baseline).
 * Rust below the top (Figs. 16-19): the scenario ``validation/weathering_rain_rust.toml``
-  rains on the prop; the water flows down and settles, so the rust it makes lies low.
+  rains on the prop; the water flows down and settles, so the rust it makes should lie low:
+  its centroid below that of evenly spread rust by :data:`RUST_DROP` of the prop's height. Two
+  controls fail by construction or by run: evenly spread rust (drop 0) and rain alone (the
+  same rain with flow switched off, so drops settle where they land).
 """
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
-from decaysim.analysis.validation.common import claim, figure, load_scenario, save_figure
+from decaysim.analysis.validation.common import OPERATORS, claim, figure, load_scenario, save_figure
 
 DEPOSIT_SIZE = 0.02
 """Edge of the depositing square [m]."""
@@ -26,6 +31,15 @@ DEPOSIT_POINTS = 400
 FLAT_COSINE = 0.95
 """Least normal cosine between a deposit's face and every face within DEPOSIT_SIZE [1]: the
 claim concerns flat surface (F17 4.5.4: squares bend over curvature)."""
+
+
+RUST_DROP = 0.05
+"""Least drop [1] of the rust centroid below the centroid of evenly spread rust, as a share of
+the prop's height: "below the top" means lower than rust with no preference for any height (a
+twentieth of the height, 3 cm on the 0.64 m prop, well above the run-to-run scatter of a
+centroid over thousands of deposits)."""
+
+RUST_THRESHOLD = (">=", RUST_DROP)
 
 
 def _prop(scenario):
@@ -95,29 +109,69 @@ def uniform_deposit_size(prop, out_dir=None) -> dict:
     )
 
 
+def rust_drop(atlas, z: np.ndarray) -> float:
+    """Height [1] of the centroid of evenly spread rust minus that of the atlas' rust, over
+    the prop's height ``z`` (vertex heights [m]): 0 for uniform rust, > 0 for rust lying low."""
+    w = atlas.texel_area.ravel()
+    even = (atlas.texel_position.reshape(-1, 3)[:, 2] * w).sum() / w.sum()
+    return float((even - atlas.centroid("rust")[2]) / np.ptp(z))
+
+
+def rain_alone(params):
+    """The weathering parameters with flow switched off: every source's k_f = 0 (its drops
+    reflect, bounce or settle where they land; nothing flows)."""
+    params = copy.deepcopy(params)
+    for source in params.sources:
+        source.motion = source.motion * np.array([1.0, 1.0, 0.0])
+    return params
+
+
+def rust_claim(value: float, control: float, picture=None, **details) -> dict:
+    """The ``weathering.rust_below_top`` record for drops ``value`` (rain that flows) and
+    ``control`` (rain alone) from :func:`rust_drop`."""
+    return claim(
+        "weathering.rust_below_top",
+        "rain water flows down the surface and settles; rust grows where metal and water "
+        "meet (F17 4.2, 4.16-4.18, Figs. 16-19): the rust lies lower than evenly spread rust",
+        value,
+        RUST_THRESHOLD,
+        "1 (centroid of even rust - centroid of rust, / prop height)",
+        picture,
+        control=control,
+        control_run="rain alone: flow off (k_f = 0), drops settle where they land",
+        **details,
+    )
+
+
 def rust_below_top(scenario, prop, out_dir=None) -> dict:
-    """Height of the rust centroid as a share of the prop's height [1] after the rain passes."""
+    """Rust centroid below that of evenly spread rust [1 of the prop's height] after the rain,
+    against the same rain with flow off, and against evenly spread rust."""
     from decaysim.solvers.weathering import WeatheringSolver, run_schedule
 
     phase = scenario.config["phase"][0]
     (params,) = scenario.solver_params()[0]
-    solver = WeatheringSolver(prop.skin, params=params)
-    run_schedule(solver, int(round(phase["duration_h"] * 3600.0 / phase["dt_s"])), phase["dt_s"])
+    steps = int(round(phase["duration_h"] * 3600.0 / phase["dt_s"]))
     z = prop.skin.vertices[:, 2]
-    height = float((solver.atlas.centroid("rust")[2] - z.min()) / np.ptp(z))
-    fig, axes = figure(size=(3.4, 3.2))
-    axes[0, 0].imshow(solver.atlas["rust"], origin="lower", cmap="copper")
-    axes[0, 0].set_title("rust atlas")
-    axes[0, 0].axis("off")
+    atlases = {}
+    for name, p in (("rain", params), ("rain_alone", rain_alone(params))):
+        solver = WeatheringSolver(prop.skin, params=p)
+        run_schedule(solver, steps, phase["dt_s"])
+        atlases[name] = solver.atlas
+    even = copy.deepcopy(atlases["rain"])
+    even.fill("rust", 1.0)
+    fig, axes = figure(1, 2, size=(3.4, 3.2))
+    for ax, name in zip(axes[0], atlases):
+        ax.imshow(atlases[name]["rust"], origin="lower", cmap="copper")
+        ax.set_title(f"rust: {name.replace('_', ' ')}")
+        ax.axis("off")
     picture = save_figure(fig, out_dir, "weathering_rust_atlas.png")
-    return claim(
-        "weathering.rust_below_top",
-        "rain water flows down the surface and settles; rust grows where metal and water "
-        "meet (F17 4.2, 4.16-4.18, Figs. 16-19)",
-        height,
-        ("<", 0.5),
-        "1 (rust centroid height / prop height)",
+    return rust_claim(
+        rust_drop(atlases["rain"], z),
+        rust_drop(atlases["rain_alone"], z),
         picture,
+        even_rust=rust_drop(even, z),
+        even_rust_passes=bool(OPERATORS[RUST_THRESHOLD[0]](rust_drop(even, z), RUST_DROP)),
+        rust_centroid_height=float((atlases["rain"].centroid("rust")[2] - z.min()) / np.ptp(z)),
     )
 
 
