@@ -116,7 +116,6 @@ def _configure(args) -> None:
         drjit.set_thread_count(args.threads)
 
 
-
 def cmd_body_build(args) -> int:
     body = _build_body(args)
     body.save(args.out)
@@ -145,7 +144,7 @@ def cmd_body_info(args) -> int:
 
 def cmd_demo(args) -> int:
     from decaysim.core.backend import mitsuba
-    from decaysim.io.files import write_body_meshes
+    from decaysim.io.files import write_body_meshes, write_csv
     from decaysim.io.package_data import scene_path
     from decaysim.io.run_folder import RunFolder
     from decaysim.pipeline.pictures import (
@@ -187,7 +186,9 @@ def cmd_demo(args) -> int:
     paths += pngs
     paths.append(contact_sheet(pngs, stages, out / "contact_sheet.png", columns=3))
     paths.append(time_lapse(pngs, out / "time_lapse.gif"))
-    paths.append(plot_time_series(time_series(run.path), out / "time_series.png"))
+    series = time_series(run.path)
+    paths.append(plot_time_series(series, out / "time_series.png"))
+    paths.append(write_csv(out / "time_series.csv", series))
     print(json.dumps(body.summary()))
     print(f"demo output in {out.resolve()}:")
     for path in paths:

@@ -163,7 +163,9 @@ def test_gltf_morph_targets_reproduce_the_stored_stages(run, body, tmp_path):
 
 def rendered_colour(run, step, appearance):
     """The sRGB-encoded albedo the renderer draws for a step (FrameRenderer._set_albedo)."""
-    return srgb_encode(np.clip(appearance.albedo(read_exr(run / f"step_{step:06d}.exr")), 0, 1))
+    return srgb_encode(
+        np.clip(appearance.albedo(read_exr(run / f"step_{step:06d}.exr", layer="fields")), 0, 1)
+    )
 
 
 def lab_of_srgb(encoded):
@@ -206,7 +208,7 @@ def test_gltf_carries_the_chromophore_fields_as_data_textures(run, tmp_path):
     blob = gltf.binary_blob()
     for material, step in zip(gltf.materials, [2, 4]):
         fields = material.extras["decaysim"]["fields"]
-        textures = read_exr(run / f"step_{step:06d}.exr")
+        textures = read_exr(run / f"step_{step:06d}.exr", layer="fields")
         assert set(fields) == {f for f in FIELDS if f in textures}
         assert "haemoglobin_saturation" in fields and ("moisture" in fields) == (step == 4)
         for name, index in fields.items():
@@ -222,7 +224,7 @@ def test_gltf_uvs_sample_the_texture_where_the_vertex_is(run, body, tmp_path):
     vertex's own field value; the un-flipped convention does not."""
     gltf, array, _ = load_glb(export_gltf(run, tmp_path / "arm.glb", steps=[2]))
     uv = array(gltf.meshes[0].primitives[0].attributes.TEXCOORD_0).astype(np.float64)
-    texture = read_exr(run / "step_000002.exr")["haemoglobin"]
+    texture = read_exr(run / "step_000002.exr", layer="fields")["haemoglobin"]
     field = ply(run, 2)[1]["haemoglobin"][body.render_layout.to_sim]
     column = np.clip((uv[:, 0] * RESOLUTION).astype(int), 0, RESOLUTION - 1)
 
@@ -296,7 +298,7 @@ def test_usd_time_samples_points_and_field_primvars(run, body, tmp_path):
         assert np.abs(decoded - rendered_colour(run, step, appearance)).max() <= 0.51 / 255 + 1e-9
         moisture = UsdShade.Shader(stage.GetPrimAtPath("/Body/Looks/Skin/Field_moisture"))
         data = moisture.GetInput("file").Get(code)
-        textures = read_exr(run / f"step_{step:06d}.exr")
+        textures = read_exr(run / f"step_{step:06d}.exr", layer="fields")
         assert (data is None) == ("moisture" not in textures)  # blocked in the livor steps
         if data is not None:
             expected = np.clip(textures["moisture"], 0, 1)
@@ -488,3 +490,36 @@ def test_render_out_writes_there(run, tmp_path, capsys):
     assert (out / "contact_sheet.png").exists()
     after = sorted((run / "renders").glob("*")) if (run / "renders").exists() else []
     assert after == before
+
+
+# ------------------------------------------------------------------------------ EXR conventions
+def test_step_exr_channels_and_metadata(run):
+    """Step textures are the ``fields`` layer, and the header says when, which scenario and in
+    what units (read with OpenImageIO, as compositors do)."""
+    import OpenImageIO as oiio
+
+    manifest = json.loads((run / "manifest.json").read_text())
+    for output in manifest["outputs"]:
+        exr = oiio.ImageInput.open(str(run / f"step_{output['step']:06d}.exr"))
+        spec = exr.spec()
+        exr.close()
+        names = list(spec.channelnames)
+        assert names and all(n.startswith("fields.") for n in names)
+        assert "fields.haemoglobin_saturation" in names
+        assert spec.getattribute("decaysim:time_after_death_s") == pytest.approx(output["time_s"])
+        assert spec.getattribute("decaysim:scenario_hash") == manifest["scenario_hash"]
+        units = json.loads(spec.getattribute("decaysim:units"))
+        assert set(units) == set(names) and units["fields.haemoglobin_saturation"] == "1"
+
+
+def test_time_series_csv(run, tmp_path):
+    from decaysim.io.files import write_csv
+    from decaysim.pipeline.pictures import time_series
+
+    series = time_series(run)
+    path = write_csv(tmp_path / "series.csv", series)
+    header = path.read_text().splitlines()[0].split(",")
+    table = np.genfromtxt(path, delimiter=",", skip_header=1)
+    assert header == list(series) and table.shape == (len(STEPS), len(series))
+    for k, name in enumerate(header):
+        assert np.allclose(table[:, k], series[name], rtol=1e-8, equal_nan=True), name

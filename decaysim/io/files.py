@@ -58,28 +58,52 @@ def write_body_meshes(body, folder: str | os.PathLike) -> list[Path]:
     return [skin_path, volume_path]
 
 
-def write_exr(path, channels: dict[str, np.ndarray]) -> None:
+def write_exr(path, channels: dict[str, np.ndarray], header: dict | None = None) -> None:
     """Write (R, C) images as float32 channels of one scanline EXR (ZIP compressed), atomically
-    (:func:`atomic_file`)."""
+    (:func:`atomic_file`). ``header``: extra attributes (str, int or float values), e.g. the
+    ``decaysim:*`` metadata of :class:`~decaysim.io.run_folder.RunFolder`."""
     import OpenEXR
 
     data = {name: np.ascontiguousarray(image, dtype=np.float32) for name, image in channels.items()}
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    attributes = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     with atomic_file(path) as fh:
-        OpenEXR.File(header, data).write(fh)
+        OpenEXR.File({**attributes, **(header or {})}, data).write(fh)
 
 
-def read_exr(path) -> dict[str, np.ndarray]:
-    """Channels of an EXR file written by :func:`write_exr` (name -> (R, C) float32)."""
+def read_exr(path, layer: str | None = None) -> dict[str, np.ndarray]:
+    """Channels of an EXR file (name -> (R, C) float32); with ``layer``, only the channels
+    ``<layer>.<name>``, keyed by ``name``."""
     import OpenEXR
 
     try:
         with OpenEXR.File(str(path)) as exr:
-            return {name: np.array(ch.pixels) for name, ch in exr.channels().items()}
+            channels = {name: np.array(ch.pixels) for name, ch in exr.channels().items()}
     except FileNotFoundError:
         raise
     except Exception as exc:  # noqa: BLE001 - OpenEXR raises bare RuntimeErrors
         raise ValueError(f"{path}: truncated or not an EXR file ({exc})") from None
+    if layer is None:
+        return channels
+    prefix = f"{layer}."
+    return {k[len(prefix) :]: v for k, v in channels.items() if k.startswith(prefix)}
+
+
+def read_exr_header(path) -> dict:
+    """The header attributes of an EXR file (name -> value)."""
+    import OpenEXR
+
+    with OpenEXR.File(str(path), header_only=True) as exr:
+        return dict(exr.header())
+
+
+def write_csv(path: str | os.PathLike, columns: dict[str, np.ndarray]) -> Path:
+    """Write equal-length columns (name -> (n,) numbers) as a CSV table with a header row,
+    atomically; NaN stays ``nan``."""
+    names = list(columns)
+    table = np.column_stack([np.asarray(columns[n], dtype=np.float64) for n in names])
+    with atomic_file(path, "w") as fh:
+        np.savetxt(fh, table, delimiter=",", header=",".join(names), comments="", fmt="%.9g")
+    return Path(path)
 
 
 CHECKPOINT_FORMAT = 1

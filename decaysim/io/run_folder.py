@@ -9,7 +9,7 @@ partial) holds:
 * ``checkpoint.npz``: the state after the latest checkpointed step (``--resume``);
 * per output step ``step_NNNNNN`` (:func:`step_name`): ``.ply`` (skin positions [m] with the
   per-vertex fields), ``_nodes.npz`` (time [s], derived node fields as ``derived/NAME``, state
-  arrays), ``.exr`` (UV textures, skins with UVs) and ``_atlas.exr`` (atlas material channels,
+  arrays), ``.exr`` (UV textures, skins with UVs) and ``atlas_NNNNNN.exr`` (atlas material channels,
   states that carry them);
 * ``renders/``: rendered frames ``step_NNNNNN.exr`` / ``.png`` and, from distributed renders,
   ``manifest.json``;
@@ -56,6 +56,41 @@ class RunFolderBusy(ValueError):
     """Another process holds the run folder's write lock."""
 
 
+FIELDS_LAYER = "fields"
+"""EXR layer of the step textures: channels ``fields.<name>``."""
+ATLAS_LAYER = "atlas"
+"""EXR layer of the atlas material: channels ``atlas.<channel>`` [kg/m^2]."""
+TEXTURE_UNITS = {
+    "haemoglobin": "capacity units (F17 5.1)",
+    "fixed_haemoglobin": "capacity units (F17 5.11)",
+    "dermal_haemoglobin": "capacity units",
+    "dermal_fixed_haemoglobin": "capacity units",
+    "oxygen_pressure": "mmHg",
+    "moisture_rate": "1/s",
+}
+"""Units of step texture fields other than the fractions [1] (the state's node fields,
+:class:`~decaysim.core.body.BodyState`)."""
+
+
+def exr_metadata(time_s: float, units: dict, extra: dict | None = None) -> dict:
+    """The ``decaysim:*`` header attributes of a run folder's EXR: time after death [s] (and
+    [h]), units of the channels (JSON, channel -> unit) and ``extra`` (e.g. the scenario
+    hash), names prefixed with ``decaysim:``."""
+    header = {
+        "decaysim:time_after_death_s": float(time_s),
+        "decaysim:time_after_death_h": float(time_s) / HOUR,
+        "decaysim:units": json.dumps(units, sort_keys=True),
+    }
+    header.update({f"decaysim:{k}": v for k, v in (extra or {}).items()})
+    return header
+
+
+def read_step_textures(path) -> dict[str, np.ndarray]:
+    """The field textures of a step EXR: name -> (R, R) float32, from the ``fields.<name>``
+    channels (the bare names of run folders written before the layer)."""
+    return read_exr(path, layer=FIELDS_LAYER) or read_exr(path)
+
+
 def step_name(step: int) -> str:
     """``step_NNNNNN``: the stem of the files of output step ``step`` (and of its exports)."""
     return f"step_{step:06d}"
@@ -81,7 +116,7 @@ class Stage:
 
     def textures(self) -> dict[str, np.ndarray]:
         """The step's UV textures: name -> (R, R) float32 image ({} without)."""
-        return read_exr(self.texture_path) if self.texture_path else {}
+        return read_step_textures(self.texture_path) if self.texture_path else {}
 
 
 class RunFolder:
@@ -145,7 +180,7 @@ class RunFolder:
         return self.path / f"{step_name(step)}.exr"
 
     def atlas_path(self, step: int) -> Path:
-        return self.path / f"{step_name(step)}_atlas.exr"
+        return self.path / f"atlas_{step:06d}.exr"  # a frame sequence: the digits last
 
     def render_stem(self, step: int) -> Path:
         """The rendered frame of ``step`` without suffix (``renders/step_NNNNNN``)."""
@@ -268,13 +303,17 @@ class RunFolder:
         return load_checkpoint(self.checkpoint_path, scenario_hash)
 
     # -------------------------------------------------------------------------- output steps
-    def write_outputs(self, step: int, state, *, body, timeline, resolution: int) -> dict:
+    def write_outputs(
+        self, step: int, state, *, body, timeline, resolution: int, metadata: dict | None = None
+    ) -> dict:
         """Write one output step: skin PLY with fields, node fields (npz), textures (EXR).
 
         Fields are every scalar node field of the state (``node_haemoglobin``,
         ``node_moisture``, ...) plus the derived fields of the processes of the current phase
         (``node_fields``), carried to the skin through the tracking points and rasterised into
-        the UV atlas of ``resolution`` [texels]. Returns the step's manifest entry.
+        the UV atlas of ``resolution`` [texels], as EXR channels ``fields.<name>``. The EXR
+        headers carry :func:`exr_metadata` (time after death, units, and ``metadata`` such as
+        the scenario hash). Returns the step's manifest entry.
         """
         from decaysim.optics.appearance.livor import solver_textures
 
@@ -315,10 +354,17 @@ class RunFolder:
         )
         files = [ply.name, nodes.name]
         if textures:
-            write_exr(self.textures_path(step), textures)
+            units = {f"{FIELDS_LAYER}.{k}": TEXTURE_UNITS.get(k, "1") for k in textures}
+            write_exr(
+                self.textures_path(step),
+                {f"{FIELDS_LAYER}.{k}": v for k, v in textures.items()},
+                exr_metadata(state.time, units, metadata),
+            )
             files.append(self.textures_path(step).name)
         if state.atlas_material:
-            write_exr(self.atlas_path(step), state.atlas_material)
+            atlas = {f"{ATLAS_LAYER}.{k}": v for k, v in state.atlas_material.items()}
+            units = dict.fromkeys(atlas, "kg/m^2")
+            write_exr(self.atlas_path(step), atlas, exr_metadata(state.time, units, metadata))
             files.append(self.atlas_path(step).name)
         return {"step": step, "time_s": state.time, "phase": phase.name, "files": files}
 
@@ -349,7 +395,7 @@ class RunFolder:
     def textures(self, output: dict) -> dict[str, np.ndarray]:
         """The UV textures of entry ``output``: name -> (R, R) float32 image ({} without)."""
         path = self._texture_file(output)
-        return read_exr(path) if path else {}
+        return read_step_textures(path) if path else {}
 
     def nodes(self, output: dict):
         """The node arrays of entry ``output`` (an open :class:`numpy.lib.npyio.NpzFile`; use

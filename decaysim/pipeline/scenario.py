@@ -456,7 +456,14 @@ def _run(scenario: Scenario, run, *, resume: bool, until_h, show_progress: bool)
         if k % every == 0 or k == stop:
             manifest["outputs"] = [o for o in manifest["outputs"] if o["step"] != k]
             manifest["outputs"].append(
-                run.write_outputs(k, s, body=body, timeline=timeline, resolution=resolution)
+                run.write_outputs(
+                    k,
+                    s,
+                    body=body,
+                    timeline=timeline,
+                    resolution=resolution,
+                    metadata={"scenario_hash": scenario.text_hash, "run": scenario.config["name"]},
+                )
             )
         if k % ckpt_every == 0 or k == stop:
             # The manifest first: a kill between the two leaves an older checkpoint, whose
