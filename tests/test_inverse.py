@@ -71,3 +71,70 @@ def test_bad_family_or_observation_is_refused(family):
         estimate_times([{**obs[0], "sigma_dE00": 0}], times_h=TIMES_H, lab=family)
     with pytest.raises(ValueError, match="outside the family's span"):
         estimate_times([{**obs[0], "time_h": 20.0}], times_h=TIMES_H, lab=family)
+
+
+LIVOR_TOML = """
+name = "livor-family"
+[body]
+asset = "arm"
+preset = "test"
+orientation_axis = [1.0, 0.0, 0.0]
+orientation_deg = 180.0
+[environment]
+gravity = [0.0, 0.0, -9.81]
+[[phase]]
+process = "livor"
+duration_h = 9.0
+dt_s = 60.0
+[phase.params]
+sedimentation_velocity = {velocity}
+[[event]]
+at_h = 0.0
+action = "lay_on_surface"
+[output]
+every_steps = 60
+checkpoint_every_steps = 540
+texture_resolution = 32
+"""
+
+
+@pytest.fixture(scope="module")
+def livor_runs(tmp_path_factory):
+    """Livor runs of the supine arm (test preset) at three sedimentation velocities [m/s]."""
+    from decaysim.pipeline.scenario import Scenario, run_scenario
+
+    folder = tmp_path_factory.mktemp("livor_family")
+    runs = {}
+    for velocity in (1.5e-7, 3e-7, 6e-7):
+        scene = folder / f"v{velocity}.toml"
+        scene.write_text(LIVOR_TOML.format(velocity=velocity))
+        run_scenario(Scenario.load(scene), folder / f"v{velocity}", show_progress=False)
+        runs[velocity] = folder / f"v{velocity}"
+    return runs
+
+
+def test_livor_runs_give_time_intervals_that_contain_the_true_times(livor_runs):
+    """Family: the runs at 1.5e-7 and 6e-7 m/s; observed: the run at 3e-7 m/s (not in the
+    family) at 1, 3 and 8 h, its livid region's colour with 0.2 Lab-unit noise."""
+    from decaysim.analysis.photo.inverse import family_from_runs
+    from decaysim.io.run_folder import RunFolder
+
+    truth_run = RunFolder.open(livor_runs[3e-7])
+    final = truth_run.textures(truth_run.outputs[-1])["haemoglobin_saturation"]
+    region = final > np.percentile(final[final > 0], 75)  # where the livor shows at 9 h
+    runs = family_from_runs([livor_runs[v] for v in (1.5e-7, 6e-7, 3e-7)], uv_region=region)
+    family, truth = runs["lab"][:2], runs["lab"][2]
+    assert np.allclose(runs["times_h"], np.arange(1.0, 9.01, 1.0))
+    rng = np.random.default_rng(1)
+    true_times = (1.0, 3.0, 8.0)
+    observations = [
+        {"lab": truth[int(t) - 1] + rng.normal(0, 0.2, 3), "sigma_dE00": 0.5} for t in true_times
+    ]
+    result = estimate_times(observations, times_h=runs["times_h"], lab=family)
+    for t, estimate in zip(true_times, result["observations"]):
+        low, high = estimate["interval_95_h"]
+        assert low <= t <= high, (t, estimate)
+    widths = [estimate["interval_width_h"] for estimate in result["observations"]]
+    assert widths[0] < widths[1] < widths[2]
+    with pytest.raises(ValueError, match="do not match the UV region"):
+        family_from_runs([livor_runs[3e-7]], uv_region=np.ones((16, 16), bool))

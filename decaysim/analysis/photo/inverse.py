@@ -15,6 +15,9 @@ over the runs. Every (run, time) pair is evaluated: the search is exhaustive on 
 no gradients, and cannot end in a local optimum. Intervals are equal-tailed 95 % credible
 intervals of the time posteriors; an interval that reaches both ends of the family's span says
 that the colour does not tell the time.
+
+:func:`family_from_runs` builds the family from run folders and a UV-space region: the
+region's mean albedo colour (what the renderer shows under white light) at every output.
 """
 
 from __future__ import annotations
@@ -118,3 +121,47 @@ def estimate_times(
         "best_run": int(np.argmax(posterior)),
         "observations": results,
     }
+
+
+def family_from_runs(run_dirs, *, uv_region: np.ndarray, parameters: list[dict] | None = None):
+    """The region colour of each run at each output step, as the family of
+    :func:`estimate_times`.
+
+    Each output's field textures go through :class:`~decaysim.optics.appearance.skin.
+    SkinAppearance` (the renderer's albedo, :meth:`~decaysim.optics.appearance.skin.
+    SkinAppearance.albedo`), the texels where ``uv_region`` (R, R) is true are averaged in
+    [linear sRGB] and converted to [CIE Lab D65]: the colour a chart-corrected photograph of
+    the region shows when it is lit like the chart. All runs must have the same output times.
+    Returns ``times_h`` (T,), ``lab`` (K, T, 3) and ``parameters`` (K dicts; default the run
+    folder names).
+    """
+    from decaysim.io.run_folder import RunFolder
+    from decaysim.optics.appearance.skin import SkinAppearance
+    from decaysim.optics.colour import linear_srgb_to_lab
+
+    appearance = None  # built at the first step that passes the checks (a table, seconds)
+    uv_region = np.asarray(uv_region, bool)
+    if not uv_region.any():
+        raise ValueError("the UV region selects no texel")
+    times, colours = None, []
+    for path in run_dirs:
+        run = RunFolder.open(path)
+        outputs = run.outputs
+        run_times = np.array([o["time_s"] for o in outputs]) / 3600.0
+        if times is not None and not np.allclose(run_times, times):
+            raise ValueError(f"{path}: output times differ from those of {run_dirs[0]}")
+        times = run_times
+        rgb = []
+        for output in outputs:
+            textures = run.textures(output)
+            shape = next(iter(textures.values())).shape if textures else None
+            if shape != uv_region.shape:
+                raise ValueError(
+                    f"{path}: step {output['step']} textures {shape} do not match the UV region "
+                    f"{uv_region.shape}"
+                )
+            appearance = appearance or SkinAppearance()
+            rgb.append(appearance.albedo(textures)[uv_region].mean(axis=0))
+        colours.append(linear_srgb_to_lab(np.array(rgb)))
+    names = parameters or [{"run": str(path)} for path in run_dirs]
+    return {"times_h": times, "lab": np.stack(colours), "parameters": names}
