@@ -1,11 +1,21 @@
-"""Mummification step timings against F17 table 6.4 (DESIGN 5)."""
+"""Mummification step timings against F17 table 6.4 (DESIGN 5), fresh and late in the drying.
+
+The cost of a step changes as the body dries (stiffer, slower diffusion; a shrunken, folded
+volume and a loose skin), so the benchmark times the coupled steps twice: on a fresh state
+(after ``warmup_days`` of drying) and on a late one (after ``late_days``). Side by side in the
+same run: the volume step with SuperLU instead of the default sparse Cholesky, and the moisture
+step right after a skin step with Dr.Jit's thread pool at its default size and at one thread
+(its idle pool threads compete with the numpy work on a machine with few cores).
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
 
+from decaysim.core.backend import drjit
 from decaysim.core.body import BodyState
 from decaysim.core.units import DAY
 from decaysim.solvers.moisture import MoistureSolver
@@ -13,41 +23,113 @@ from decaysim.solvers.shrinkage import ShrinkageSolver
 from decaysim.solvers.skin.solver import SkinSolver
 
 THESIS_MS = {"moisture": 372.0, "volume": 2563.0, "skin": 173.0}
+LATE_DT = 5 * DAY
+"""Moisture step used to dry the state to ``late_days`` before the late timings [s]."""
+SETTLE_STEPS = 5
+"""Volume and skin steps that let the late state settle after the long drying [1]."""
 
 
-def _timed_ms(call) -> float:
+def _timed_ms(call, *args) -> float:
+    """Wall time [ms] of ``call(*args)``."""
     start = time.perf_counter()
-    call()
+    call(*args)
     return 1e3 * (time.perf_counter() - start)
 
 
-def bench_mummify(body, *, steps: int = 20, dt: float = DAY / 6, warmup_days: float = 10.0) -> dict:
-    """Median step times [ms] of the moisture, volume and skin solvers on ``body``.
+def _copy(state: BodyState) -> BodyState:
+    return BodyState.from_arrays(
+        {"time": state.time, **{k: v.copy() for k, v in state.arrays().items()}}
+    )
 
-    The state is first dried for ``warmup_days`` (so the coefficients vary, as in a run), then
-    ``steps`` coupled steps of ``dt`` [s] (F17: 1/6 day) are timed. The skin step is the default
-    :class:`~decaysim.solvers.skin.SkinParams`: 10 iterations with boundary collisions.
-    """
-    if steps < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}")
-    moisture, shrinkage, skin = MoistureSolver(body), ShrinkageSolver(body), SkinSolver(body)
-    state = BodyState.at_rest(body)
-    moisture.initialise(state)
-    shrinkage.initialise(state)
-    skin.initialise(state)
-    for _ in range(int(round(warmup_days * DAY / dt))):
-        moisture.step(state, dt)
-    shrinkage.step(state, dt)
+
+def _coupled(solvers, state, steps: int, dt: float) -> dict:
+    """Median step times [ms] and the last statistics of ``steps`` coupled steps."""
+    moisture, shrinkage, skin = solvers
     timings = np.array(
         [
             (
-                _timed_ms(lambda: moisture.step(state, dt)),
-                _timed_ms(lambda: shrinkage.step(state, dt)),
-                _timed_ms(lambda: skin.step(state, dt)),
+                _timed_ms(moisture.step, state, dt),
+                _timed_ms(shrinkage.step, state, dt),
+                _timed_ms(skin.step, state, dt),
             )
             for _ in range(steps)
         ]
     )
+    return {
+        "moisture_step_ms": float(np.median(timings[:, 0])),
+        "moisture_cg_iterations": int(moisture.last_stats["cg_iterations"]),
+        "volume_step_ms": float(np.median(timings[:, 1])),
+        "volume_iterations_actual": int(shrinkage.last_stats["iterations"]),
+        "skin_step_ms": float(np.median(timings[:, 2])),
+        "skin_iterations_actual": int(skin.last_stats["iterations"]),
+    }
+
+
+def _side_by_side(body, solvers, state, steps: int, dt: float) -> dict:
+    """SuperLU's volume step and the moisture step after a skin step at 1 and all Dr.Jit
+    threads, on copies of ``state``."""
+    dr = drjit()
+    moisture, shrinkage, skin = solvers
+    superlu = ShrinkageSolver(
+        body, params=dataclasses.replace(shrinkage.params, linear_solver="superlu")
+    )
+    out = {}
+    for name, solver in (("cholespy", shrinkage), ("superlu", superlu)):
+        copy = _copy(state)
+        solver.step(copy, dt)
+        out[f"volume_step_ms_{name}"] = float(
+            np.median([_timed_ms(solver.step, copy, dt) for _ in range(steps)])
+        )
+    threads = dr.thread_count()
+    for count in (threads, 1):
+        dr.set_thread_count(count)
+        copy = _copy(state)
+        after = []
+        for _ in range(steps):
+            skin.step(copy, dt)
+            after.append(_timed_ms(moisture.step, copy, dt))
+        out[f"moisture_after_skin_ms_threads_{count}"] = float(np.median(after))
+    dr.set_thread_count(threads)
+    out["drjit_threads"] = int(threads)
+    return out
+
+
+def bench_mummify(
+    body,
+    *,
+    steps: int = 20,
+    dt: float = DAY / 6,
+    warmup_days: float = 10.0,
+    late_days: float = 300.0,
+) -> dict:
+    """Median step times [ms] of the moisture, volume and skin solvers on ``body``, fresh and
+    late (``late_``-prefixed keys), with the side-by-side figures of the module docstring.
+
+    The state is first dried for ``warmup_days`` (so the coefficients vary, as in a run), then
+    ``steps`` coupled steps of ``dt`` [s] (F17: 1/6 day) are timed; then it dries on to
+    ``late_days`` (moisture steps of :data:`LATE_DT`, then :data:`SETTLE_STEPS` volume and skin
+    steps) and ``steps`` coupled steps are timed again. The skin step is the default
+    :class:`~decaysim.solvers.skin.SkinParams`, with boundary collisions.
+    """
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    if not 0.0 <= warmup_days < late_days:
+        raise ValueError(f"need 0 <= warmup_days < late_days, got {warmup_days}, {late_days}")
+    solvers = MoistureSolver(body), ShrinkageSolver(body), SkinSolver(body)
+    moisture, shrinkage, skin = solvers
+    state = BodyState.at_rest(body)
+    for solver in solvers:
+        solver.initialise(state)
+    for _ in range(int(round(warmup_days * DAY / dt))):
+        moisture.step(state, dt)
+    shrinkage.step(state, dt)
+    fresh = _coupled(solvers, state, steps, dt)
+    for _ in range(int(round((late_days - warmup_days) * DAY / LATE_DT))):
+        moisture.step(state, LATE_DT)
+    for _ in range(SETTLE_STEPS):
+        shrinkage.step(state, dt)
+        skin.step(state, dt)
+    late = _coupled(solvers, state, steps, dt)
     return {
         "body": body.name,
         "tet_nodes": int(body.n_nodes),
@@ -55,11 +137,11 @@ def bench_mummify(body, *, steps: int = 20, dt: float = DAY / 6, warmup_days: fl
         "flesh_tets": int((~body.tet_is_bone).sum()),
         "skin_triangles": int(len(body.skin.faces)),
         "steps": int(steps),
-        "moisture_step_ms": float(np.median(timings[:, 0])),
-        "moisture_cg_iterations": int(moisture.last_stats["cg_iterations"]),
-        "volume_step_ms": float(np.median(timings[:, 1])),
-        "volume_iterations": int(shrinkage.params.iterations),
-        "skin_step_ms": float(np.median(timings[:, 2])),
+        **fresh,
+        "late_days": float(late_days),
+        **{f"late_{k}": v for k, v in late.items()},
+        **_side_by_side(body, solvers, state, steps, dt),
+        "linear_solver": shrinkage.params.linear_solver,
         "skin_iterations": int(skin.params.iterations),
         "thesis_ms": dict(THESIS_MS),
     }

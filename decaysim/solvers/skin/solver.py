@@ -263,6 +263,10 @@ class SkinSolver(Solver):
             touching = np.einsum("ij,ij->i", q - contact, normal) <= -p.thickness * (1.0 - 1e-9)
             v -= np.where(touching & (inward < 0.0), inward, 0.0)[:, None] * normal  # line 23
             x = q
+        self.__dict__["_last_stats"] = {
+            "iterations": int(p.iterations) * int(p.substeps),
+            "self_contacts": int(len(pairs)),
+        }
         state.skin_vertex_position = np.ascontiguousarray(x)
         state.skin_vertex_velocity = np.ascontiguousarray(v)
 
