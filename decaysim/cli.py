@@ -401,6 +401,26 @@ def cmd_estimate(args) -> int:
     from decaysim.analysis.photo.estimate import chromophore_maps, estimate_regions
     from decaysim.optics.skin_fit import CHROMOPHORES, COLOUR_FREE, SMOOTH_SPECULAR
 
+    if args.runs:
+        from decaysim.analysis.photo.inverse import estimate_time_from_photo
+
+        if not args.uv_region:
+            raise ValueError("--runs needs --uv-region (the region in the runs' texture space)")
+        report = estimate_time_from_photo(
+            args.photo,
+            args.mask,
+            runs=args.runs,
+            uv_region_path=args.uv_region,
+            colorchecker=args.colorchecker,
+            correction=args.correction,
+            sigma_dE00=args.sigma_de,
+            out_dir=args.out,
+        )
+        for note in report["notes"]:
+            _log(note)
+        summary = {k: report[k] for k in ("observations", "runs", "best_run")}
+        print(json.dumps({**summary, "report": report["files"]["report.json"]}))
+        return 0
     default_free = tuple(CHROMOPHORES) if args.maps else COLOUR_FREE
     options = {
         "colorchecker": args.colorchecker,
@@ -712,6 +732,15 @@ def make_parser() -> argparse.ArgumentParser:
     )
     estimate.add_argument("--maps", action="store_true", help="per-pixel maps (EXR + PNG)")
     estimate.add_argument("--binning", type=int, default=1, help="map pixel = N x N photo pixels")
+    estimate.add_argument(
+        "--runs", nargs="+", help="run folders of a family: estimate the time since death"
+    )
+    estimate.add_argument(
+        "--uv-region", help="with --runs: label image of the region in the runs' texture space"
+    )
+    estimate.add_argument(
+        "--sigma-de", type=float, help="with --runs: colour uncertainty [dE00] (default: chart's)"
+    )
     estimate.set_defaults(func=cmd_estimate)
 
     weather = commands.add_parser("weather", help="gamma-ton weathering of a UV-mapped OBJ")

@@ -1,6 +1,8 @@
 """Time since death from region colours over a family of runs (``analysis.photo.inverse``): a
 synthetic livor family through the skin model, whose true run and times must be recovered."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -138,3 +140,33 @@ def test_livor_runs_give_time_intervals_that_contain_the_true_times(livor_runs):
     assert widths[0] < widths[1] < widths[2]
     with pytest.raises(ValueError, match="do not match the UV region"):
         family_from_runs([livor_runs[3e-7]], uv_region=np.ones((16, 16), bool))
+
+
+def test_estimate_cli_gives_the_time_of_a_photographed_region(livor_runs, tmp_path, capsys):
+    """A linear 'photograph' of the 3e-7 m/s run's region colour at 3 h (uncorrected, as a
+    render), against the family of the two other runs, through ``decaysim estimate --runs``."""
+    import colour
+    from test_compare import write_png, write_rgb_exr
+
+    from decaysim.analysis.photo.inverse import family_from_runs
+    from decaysim.cli import main
+    from decaysim.io.run_folder import RunFolder
+
+    run = RunFolder.open(livor_runs[3e-7])
+    final = run.textures(run.outputs[-1])["haemoglobin_saturation"]
+    region = final > np.percentile(final[final > 0], 75)
+    write_png(tmp_path / "uv.png", region.astype(np.uint8))
+    lab = family_from_runs([livor_runs[3e-7]], uv_region=region)["lab"][0, 2]  # 3 h
+    white = colour.CCS_ILLUMINANTS["CIE 1931 2 Degree Standard Observer"]["D65"]
+    rgb = colour.XYZ_to_RGB(colour.Lab_to_XYZ(lab, white), "sRGB", apply_cctf_encoding=False)
+    write_rgb_exr(tmp_path / "photo.exr", np.broadcast_to(rgb, (16, 16, 3)))
+    args = ["estimate", "--photo", str(tmp_path / "photo.exr"), "--colorchecker", "off"]
+    runs = ["--runs", str(livor_runs[1.5e-7]), str(livor_runs[6e-7])]
+    common = [*args, *runs, "--uv-region", str(tmp_path / "uv.png"), "--out", str(tmp_path / "t")]
+    assert main(common) == 2  # no chart: the uncertainty must be given
+    assert "give the colour uncertainty" in capsys.readouterr().err
+    assert main([*common, "--sigma-de", "0.5"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    low, high = printed["observations"][0]["interval_95_h"]
+    assert low <= 3.0 <= high
+    assert (tmp_path / "t" / "time.png").stat().st_size > 1000

@@ -67,7 +67,9 @@ def measurement_sigma(pixels: np.ndarray, checker: dict | None) -> np.ndarray:
     return np.sqrt((np.maximum(relative, RELATIVE_NOISE_FLOOR) * mean) ** 2 + standard_error**2)
 
 
-def _corrected(photo_path, regions_path, colorchecker, correction):
+def read_corrected(photo_path, regions_path, colorchecker: str, correction: str):
+    """The ColorChecker-corrected photograph (H, W, 3) [linear sRGB], its (H, W) region labels
+    (all 1 without ``regions_path``), the chart report (or ``None``) and the notes."""
     photo = read_linear_rgb(photo_path)
     labels = (
         np.ones(photo.shape[:2], np.int64)
@@ -118,7 +120,9 @@ def estimate_regions(
     a fit that does not converge has ``estimate``, ``sd`` and ``interval_95`` ``None`` and says
     why in ``message``), ``files``.
     """
-    photo, labels, checker, notes = _corrected(photo_path, regions_path, colorchecker, correction)
+    photo, labels, checker, notes = read_corrected(
+        photo_path, regions_path, colorchecker, correction
+    )
     regions = {}
     for label in np.unique(labels[labels > 0]):
         pixels = photo[labels == label]
@@ -200,7 +204,9 @@ def chromophore_maps(
 
     if not (isinstance(binning, int) and binning >= 1):
         raise ValueError(f"binning must be an integer >= 1, got {binning!r}")
-    photo, labels, checker, notes = _corrected(photo_path, regions_path, colorchecker, correction)
+    photo, labels, checker, notes = read_corrected(
+        photo_path, regions_path, colorchecker, correction
+    )
     h, w = (np.array(photo.shape[:2]) // binning) * binning
     if h == 0 or w == 0:
         raise ValueError(

@@ -22,6 +22,10 @@ region's mean albedo colour (what the renderer shows under white light) at every
 
 from __future__ import annotations
 
+import json
+import os
+from pathlib import Path
+
 import numpy as np
 
 from decaysim.optics.colour import delta_e00
@@ -165,3 +169,79 @@ def family_from_runs(run_dirs, *, uv_region: np.ndarray, parameters: list[dict] 
         colours.append(linear_srgb_to_lab(np.array(rgb)))
     names = parameters or [{"run": str(path)} for path in run_dirs]
     return {"times_h": times, "lab": np.stack(colours), "parameters": names}
+
+
+def estimate_time_from_photo(
+    photo_path,
+    regions_path=None,
+    *,
+    runs,
+    uv_region_path,
+    colorchecker: str = "require",
+    correction: str = "Finlayson 2015",
+    sigma_dE00: float | None = None,
+    out_dir="estimate_time",
+) -> dict:
+    """Time since death of a photographed region against a family of runs.
+
+    The photograph is corrected as in :func:`~decaysim.analysis.photo.estimate.
+    estimate_regions`; the pixels of all labels > 0 of ``regions_path`` (default all) form one
+    observation, the [CIE Lab D65] of their mean [linear sRGB]. ``runs``: run folders of the
+    family; ``uv_region_path``: a label image at the runs' texture size whose labels > 0 are
+    the same body region in UV space (:func:`family_from_runs`). ``sigma_dE00`` [dE00]: the
+    observation's uncertainty; default the chart's held-out CIEDE2000 mean (required without a
+    chart). Writes ``report.json`` (``photo``, ``notes``, ``colorchecker``, ``lab``,
+    ``sigma_dE00``, ``times_h``, :func:`estimate_times`' keys, ``files``) and ``time.png`` (the
+    runs' L*, a*, b* against time with the observation) to ``out_dir``.
+    """
+    from decaysim.analysis.compare import read_label_mask
+    from decaysim.analysis.photo.estimate import read_corrected
+    from decaysim.optics.colour import linear_srgb_to_lab
+
+    photo, labels, checker, notes = read_corrected(
+        photo_path, regions_path, colorchecker, correction
+    )
+    if sigma_dE00 is None:
+        if checker is None:
+            raise ValueError(f"{photo_path}: without a ColorChecker, give the colour uncertainty")
+        sigma_dE00 = checker["methods"][correction]["held_out_dE00_mean"]
+    lab = linear_srgb_to_lab(photo[labels > 0].mean(axis=0))
+    family = family_from_runs(list(runs), uv_region=read_label_mask(uv_region_path) > 0)
+    result = estimate_times(
+        [{"lab": lab, "sigma_dE00": sigma_dE00}],
+        times_h=family["times_h"],
+        lab=family["lab"],
+        parameters=family["parameters"],
+    )
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    files = {name: str(out / name) for name in ("report.json", "time.png")}
+    _plot_family(files["time.png"], family, lab, result["observations"][0])
+    report = {
+        "photo": os.fspath(photo_path),
+        "notes": notes,
+        "colorchecker": checker,
+        "lab": lab.tolist(),
+        "sigma_dE00": float(sigma_dE00),
+        "times_h": family["times_h"].tolist(),
+        **result,
+        "files": files,
+    }
+    Path(files["report.json"]).write_text(json.dumps(report, indent=2))
+    return report
+
+
+def _plot_family(path, family: dict, lab: np.ndarray, estimate: dict) -> None:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(12, 3.8), layout="constrained")
+    for c, name in enumerate(("L*", "a*", "b*")):
+        ax = fig.add_subplot(1, 3, c + 1)
+        for run, parameters in zip(family["lab"], family["parameters"]):
+            ax.plot(family["times_h"], run[:, c], label=", ".join(map(str, parameters.values())))
+        ax.axhline(lab[c], color="black", lw=1, ls="--", label="photo")
+        ax.axvspan(*estimate["interval_95_h"], color="0.5", alpha=0.25, label="95 % interval")
+        ax.set(xlabel="time since death [h]", ylabel=name, title=f"region {name} of the runs")
+        ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.savefig(path, dpi=110)
