@@ -171,9 +171,11 @@ class SquareRasteriser:
         """(event, texel, weight) numpy arrays of the deposits at ``x`` (k, 3) [m] on ``face``
         with square edge ``size`` (k,) [m] and splat index ``splat`` (k,), event-major.
 
-        Four launches: (1) per event an upper bound of its candidates (the grid listings of the
-        cells its box touches), (2) the candidate tests, writing the kept (event, triangle)
-        pairs, (3) per candidate its texel box, (4) the texel tests, writing the footprint.
+        Five launches, each followed by compaction: (1) per event an upper bound of its
+        candidates (the grid listings of the cells its box touches), (2) the grid walk, writing
+        the (event, triangle) pairs listed first in their cell and near, (3) per pair the
+        facing and extent tests, (4) per kept pair its texel box, (5) the texel tests, writing
+        the footprint.
         """
         mi, dr = _modules()
         ev = _Events(
@@ -195,6 +197,10 @@ class SquareRasteriser:
         if dr.width(kept) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
         event, g = dr.gather(mi.UInt32, slots[1], kept), dr.gather(mi.UInt32, slots[2], kept)
+        kept = dr.compress(self._kept(ev, event, g))
+        if dr.width(kept) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+        event, g = dr.gather(mi.UInt32, event, kept), dr.gather(mi.UInt32, g, kept)
         box = self._texel_box(ev, event, g)
         dr.eval(box)
         offset, total = _offsets(dr.width(g), box[-1].numpy())
@@ -271,8 +277,9 @@ class SquareRasteriser:
         return dr.while_loop(state, lambda ci, *rest: ci < ev.n_cells, step)[-1]
 
     def _candidates(self, ev, offset, valid, event_out, face_out) -> None:
-        """Test every listing of each event's cells (one loop over cells and listings) and
-        mark the kept (event, triangle) pairs at slots ``offset + listing``."""
+        """Walk every listing of each event's cells (one loop over cells and listings) and mark
+        the (event, triangle) pairs listed first in this cell whose bounding sphere is near, at
+        slots ``offset + listing`` (the facing and extent tests follow in :meth:`_kept`)."""
         mi, dr = _modules()
         index = dr.arange(mi.UInt32, dr.width(ev.face))
 
@@ -282,15 +289,7 @@ class SquareRasteriser:
             first = self._flat(lo_g) == self._flat(cursor[1:])
             d = dr.gather(mi.Vector3d, self.centroid, g) - ev.x
             reach = dr.gather(mi.Float64, self.radius, g) + ev.half
-            near = first & (dr.squared_norm(d) <= 3 * reach * reach)
-            facing = dr.dot(dr.gather(mi.Vector3d, self.normal, g), ev.n)
-            keep = (ev.single | near) & (facing >= MIN_FACING)
-            corners = [dr.gather(mi.Vector3d, t, g) - ev.x for t in self.tri]
-            for axis in (ev.e, ev.v, ev.n):
-                h = [dr.dot(c, axis) for c in corners]
-                keep &= (dr.minimum(dr.minimum(h[0], h[1]), h[2]) <= ev.half) & (
-                    dr.maximum(dr.maximum(h[0], h[1]), h[2]) >= -ev.half
-                )
+            keep = ev.single | (first & (dr.squared_norm(d) <= 3 * reach * reach))
             slot = offset + k
             dr.scatter(valid, mi.UInt32(1), slot, keep)
             dr.scatter(event_out, index, slot, keep)
@@ -315,6 +314,22 @@ class SquareRasteriser:
         cursor = self._start(ev)
         state = settle(*cursor, *self._listing(ev, cursor), dr.zeros(mi.UInt32, dr.width(ev.face)))
         dr.while_loop(state, lambda ci, *rest: ci < ev.n_cells, step)
+
+    def _kept(self, ev, event, g):
+        """Whether triangle ``g`` faces event ``event``'s square (cosine >= MIN_FACING) and its
+        extent along e, v and n overlaps the square's."""
+        mi, dr = _modules()
+        x = dr.gather(mi.Vector3d, ev.x, event)
+        half = dr.gather(mi.Float64, ev.half, event)
+        n = dr.gather(mi.Vector3d, ev.n, event)
+        keep = dr.dot(dr.gather(mi.Vector3d, self.normal, g), n) >= MIN_FACING
+        corners = [dr.gather(mi.Vector3d, t, g) - x for t in self.tri]
+        for axis in (dr.gather(mi.Vector3d, ev.e, event), dr.gather(mi.Vector3d, ev.v, event), n):
+            h = [dr.dot(c, axis) for c in corners]
+            keep &= (dr.minimum(dr.minimum(h[0], h[1]), h[2]) <= half) & (
+                dr.maximum(dr.maximum(h[0], h[1]), h[2]) >= -half
+            )
+        return keep
 
     def _texel_box(self, ev, event, g):
         """Per candidate (event, triangle): the map from texel coordinates to the square frame
