@@ -361,7 +361,9 @@ class WeatheringSolver(Solver):
         g = wf.numpy()
         on_surface = g.state == FLOW
         settled = g.take(on_surface)
+        t1 = time.perf_counter()
         self._deposit(_contacts(settled), settled.s, np.zeros_like(settled.s))
+        stats.seconds_deposit += time.perf_counter() - t1
         stats.deposits += len(settled)
         self._escape(g.s[~on_surface])
         stats.retire(wf)
