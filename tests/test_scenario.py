@@ -117,12 +117,12 @@ def test_shipped_scenes_run_and_outputs_open(scene, tmp_path, arm_body):
     assert np.isfinite(positions).all()
     process = phases[-1]["process"]
     if process == "weathering":
-        atlas = read_exr(tmp_path / last["files"][-1])
+        atlas = read_exr(tmp_path / last["files"][-1], layer="atlas")
         assert set(atlas) == set(phases[-1]["params"]["atlas"]["channels"])
         assert all(np.isfinite(v).all() and v.min() >= 0 for v in atlas.values())
         assert sum(v.sum() for v in atlas.values()) > 0
         return
-    textures = read_exr(tmp_path / last["files"][2])
+    textures = read_exr(tmp_path / last["files"][2], layer="fields")
     expected = {
         "livor": {"haemoglobin_saturation", "oxygen_saturation", "fixed_fraction"},
         "mummification": {"moisture"},
