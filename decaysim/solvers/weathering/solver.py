@@ -342,6 +342,7 @@ class WeatheringSolver(Solver):
         while True:
             t1 = time.perf_counter()
             wf = self.tracer.run(wf, 1 if on_step is not None else launch_steps(stats.launches))
+            dr.sync_thread()  # LLVM kernels run asynchronously: time the launch itself
             stats.seconds_trace += time.perf_counter() - t1
             stats.launches += 1
             escaped = self.tracer.take_escaped()
