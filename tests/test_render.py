@@ -228,3 +228,39 @@ def test_denoise_without_the_binding_names_the_option(monkeypatch):
     monkeypatch.setitem(sys.modules, "pyoidn", None)
     with pytest.raises(ValueError, match="--denoise.*pyoidn"):
         denoise(np.zeros((4, 4, 10), np.float32))
+
+
+def test_render_cli_film_denoise_camera_and_bad_options(tmp_path, capsys):
+    """``render`` defaults to the film path; --denoise keeps the noisy beauty beside the
+    denoised one; --camera/--turntable write an orbit; film in a spectral variant, an fov out
+    of range and an envmap that is not an image are usage errors naming the option."""
+    from conftest import SHORT_SCENARIO
+
+    from decaysim.cli import main
+    from decaysim.io.files import read_exr
+    from decaysim.pipeline.scenario import Scenario, run_scenario
+
+    scene = tmp_path / "short.toml"
+    scene.write_text(SHORT_SCENARIO)
+    run = tmp_path / "run"
+    run_scenario(Scenario.load(scene), run, show_progress=False, until_h=1 / 3)
+    small = ["--spp", "2", "--res", "16x12", "--frames", "60"]
+    assert main(["render", str(run), *small, "--denoise"]) == 0
+    image = read_exr(run / "renders" / "step_000060.exr")
+    assert {"RGB", "noisy", "albedo", "depth.Z"} <= set(image)  # layers grouped by OpenEXR
+    assert image["noisy"].shape == image["RGB"].shape
+    assert not np.array_equal(image["noisy"], image["RGB"])  # the beauty is the denoised one
+    assert main(["render", str(run), *small, "--camera", "top", "--turntable", "2"]) == 0
+    orbit = run / "renders" / "step_000060_turntable"
+    assert sorted(p.name for p in orbit.glob("*.png")) == ["frame_0000.png", "frame_0001.png"]
+    capsys.readouterr()
+    try:
+        for options, message in (
+            (["--quality", "film", "--variant", "llvm_ad_spectral"], "film"),
+            (["--fov", "180"], "fov"),
+            (["--envmap", str(scene)], "--envmap"),
+        ):
+            assert main(["render", str(run), *small, *options]) == 2, options
+            assert message in capsys.readouterr().err
+    finally:
+        mitsuba("llvm_ad_rgb")

@@ -71,8 +71,8 @@ def bench_render(
     *,
     resolution=(640, 360),
     spp: int = 16,
-    reference_spp: int = 256,
-    max_spp: int = 64,
+    reference_spp: int = 1024,
+    max_spp: int = 128,
     texture_size: int = 256,
     repeats: int = 3,
 ) -> dict:
