@@ -32,6 +32,7 @@ MIN_FACING = 0.2
 """Triangles whose normal makes a cosine below this with the square's normal get no texels."""
 _EDGE_TOL = 1e-9  # texel-centre inclusion tolerance of the box walk (as texels_in_boxes)
 _CORNER_TOL = 1e-12  # barycentric tolerance of the fast path
+_SLACK = 1e-12  # [m] rounding allowance of the bounding-sphere prefilter
 
 
 def _modules():
@@ -289,7 +290,12 @@ class SquareRasteriser:
             first = self._flat(lo_g) == self._flat(cursor[1:])
             d = dr.gather(mi.Vector3d, self.centroid, g) - ev.x
             reach = dr.gather(mi.Float64, self.radius, g) + ev.half
-            keep = ev.single | (first & (dr.squared_norm(d) <= 3 * reach * reach))
+            near = first & (dr.squared_norm(d) <= 3 * reach * reach)
+            # implied by the extent test of _kept (corners lie within the radius of the
+            # centroid), so it drops no triangle that test keeps: compacts before the gathers
+            for axis in (ev.e, ev.v, ev.n):
+                near &= dr.abs(dr.dot(d, axis)) <= reach + _SLACK
+            keep = ev.single | near
             slot = offset + k
             dr.scatter(valid, mi.UInt32(1), slot, keep)
             dr.scatter(event_out, index, slot, keep)
