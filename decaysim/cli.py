@@ -516,7 +516,7 @@ def _run_bench(args) -> int:
     else:
         from decaysim.analysis.benchmarks.mummify import bench_mummify
 
-        result = bench_mummify(body)
+        result = bench_mummify(body, newton=True)  # newton_skin_step_ms: None without newton
     print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
     return 0
 

@@ -5,7 +5,8 @@ volume and a loose skin), so the benchmark times the coupled steps twice: on a f
 (after ``warmup_days`` of drying) and on a late one (after ``late_days``). Side by side in the
 same run: the volume step with SuperLU instead of the default sparse Cholesky, and the moisture
 step right after a skin step with Dr.Jit's thread pool at its default size and at one thread
-(its idle pool threads compete with the numpy work on a machine with few cores).
+(its idle pool threads compete with the numpy work on a machine with few cores); optionally
+Newton's XPBD cloth solver on the same skin mesh (:func:`newton_skin_step_ms`).
 """
 
 from __future__ import annotations
@@ -94,6 +95,51 @@ def _side_by_side(body, solvers, state, steps: int, dt: float) -> dict:
     return out
 
 
+def newton_skin_step_ms(body, skin: SkinSolver, steps: int) -> float | None:
+    """Median step time [ms] of Newton's XPBD solver (``newton.solvers.SolverXPBD``, CPU device)
+    on the same skin mesh with as many iterations and the same pseudo time step, or None when
+    the optional ``newton`` package is missing.
+
+    Newton's cloth has a spring per edge (stretch) plus one across each hinge and a bending
+    constraint per hinge, and no boundary collisions or tracking: more constraints per
+    iteration than the skin solve, fewer per step. Its kernels compile on first use (cached by
+    warp afterwards), which is not timed.
+    """
+    try:
+        import newton
+        import warp as wp
+    except ImportError:
+        return None
+    wp.config.quiet = True
+    with wp.ScopedDevice("cpu"):
+        builder = newton.ModelBuilder()
+        builder.add_cloth_mesh(
+            pos=wp.vec3(0.0, 0.0, 0.0),
+            rot=wp.quat_identity(),
+            scale=1.0,
+            vel=wp.vec3(0.0, 0.0, 0.0),
+            vertices=[wp.vec3(*v) for v in body.skin.vertices],
+            indices=body.skin.faces.ravel().tolist(),
+            density=skin.params.areal_density,
+            add_springs=True,
+        )
+        model = builder.finalize(device="cpu")
+        solver = newton.solvers.SolverXPBD(
+            model, iterations=int(skin.params.iterations) * int(skin.params.substeps)
+        )
+        current, following, control = model.state(), model.state(), model.control()
+        h = skin.params.time_step
+        times = []
+        for k in range(steps + 1):
+            start = time.perf_counter()
+            solver.step(current, following, control, None, h)
+            wp.synchronize()
+            if k:  # the first step compiles
+                times.append(1e3 * (time.perf_counter() - start))
+            current, following = following, current
+    return float(np.median(times))
+
+
 def bench_mummify(
     body,
     *,
@@ -101,6 +147,7 @@ def bench_mummify(
     dt: float = DAY / 6,
     warmup_days: float = 10.0,
     late_days: float = 300.0,
+    newton: bool = False,
 ) -> dict:
     """Median step times [ms] of the moisture, volume and skin solvers on ``body``, fresh and
     late (``late_``-prefixed keys), with the side-by-side figures of the module docstring.
@@ -109,7 +156,8 @@ def bench_mummify(
     ``steps`` coupled steps of ``dt`` [s] (F17: 1/6 day) are timed; then it dries on to
     ``late_days`` (moisture steps of :data:`LATE_DT`, then :data:`SETTLE_STEPS` volume and skin
     steps) and ``steps`` coupled steps are timed again. The skin step is the default
-    :class:`~decaysim.solvers.skin.SkinParams`, with boundary collisions.
+    :class:`~decaysim.solvers.skin.SkinParams`, with boundary collisions. With ``newton``,
+    also :func:`newton_skin_step_ms` (``newton_skin_step_ms``, None without the package).
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
@@ -141,6 +189,7 @@ def bench_mummify(
         "late_days": float(late_days),
         **{f"late_{k}": v for k, v in late.items()},
         **_side_by_side(body, solvers, state, steps, dt),
+        **({"newton_skin_step_ms": newton_skin_step_ms(body, skin, steps)} if newton else {}),
         "linear_solver": shrinkage.params.linear_solver,
         "skin_iterations": int(skin.params.iterations),
         "thesis_ms": dict(THESIS_MS),
