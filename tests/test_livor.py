@@ -19,10 +19,10 @@ GRAVITY = (-1.0, 0.0, 0.0)  # the blob lies on its side: blood pools at x < 0
 DT = LivorParams().time_step
 TURN = Rotation.from_euler("z", 180, degrees=True).as_matrix()  # about the blob's long axis
 SNAPSHOTS = {"2h": 2 * HOUR, "8h": 8 * HOUR, "12.5h": 12.5 * HOUR}
-# F17 Table 5.1's lambda_h (0.08/min): blood pools within the first hour, as in the thesis'
-# figures, so the turning and pressure tests see developed livor at the thesis' times (Fig. 34).
-# The package default is slower, calibrated to the forensic onset (visible after 20 min).
-THESIS = LivorParams(transport_rate=0.08 / MINUTE)
+# The thesis' own model (F17 5.3-5.14) with Table 5.1's lambda_h (0.08/min) and no vessel
+# texture: the tests of its mechanisms (per-edge pooling, fixation onset, blanching). The
+# physical model (the default) has its own tests below and the validation suite's claims.
+THESIS = LivorParams(model="f17", vessel_texture=False)
 
 
 def livor(body, gravity=GRAVITY, **options) -> LivorSolver:
@@ -42,7 +42,8 @@ def with_changes(solver, **changes) -> Conditions:
 
 
 def total(state):
-    return (state.node_haemoglobin + state.node_fixed_haemoglobin).sum()
+    """All haemoglobin of the state: mobile, fixed and the dermal compartments [ml]."""
+    return sum(getattr(state, name).sum() for name in LivorSolver.writes[:-1])
 
 
 def centroid(body, state):
@@ -104,10 +105,20 @@ def test_capacity_initialisation(blob_body):
     solver = LivorSolver(blob_body, params=params)
     state = BodyState.at_rest(blob_body)
     solver.initialise(state)
-    assert solver.capacity.sum() == pytest.approx(params.total_blood, rel=1e-12)  # 5.1
+    # The capacity of the nodes and their dermal compartments holds the body's blood (5.1);
+    # per volume of tissue it is the same everywhere (the physical model's density).
+    total_capacity = solver.capacity.sum() + solver.dermis.capacity.sum()
+    assert total_capacity == pytest.approx(params.total_blood, rel=1e-12)
     assert np.all(solver.capacity[blob_body.node_is_bone] == 0)
     assert np.all(solver.capacity[~blob_body.node_is_bone] > 0)
     np.testing.assert_allclose(state.node_haemoglobin, 0.45 * solver.capacity)  # 5.2
+    flesh = ~blob_body.tet_is_bone
+    volume = blob_body.tet_volumes[flesh].sum()
+    assert total_capacity / volume == pytest.approx(solver.dermis.capacity.max() / (
+        solver.dermis.areas.max() * params.dermis_thickness), rel=1e-12)
+    f17 = LivorSolver(blob_body, params=THESIS)
+    assert f17.capacity.sum() == pytest.approx(params.total_blood, rel=1e-12)  # F17 5.1
+    assert not f17.dermis.capacity.any()
 
 
 def test_conservation_bounds_and_bones(blob_run):
@@ -119,6 +130,118 @@ def test_conservation_bounds_and_bones(blob_run):
     assert worst["bone"] == 0.0
 
 
+@pytest.fixture(scope="module")
+def physical_run(blob_body):
+    """The physical model (package defaults) on the blob to 3 h, invariants at every step."""
+    solver = livor(blob_body)
+    state = BodyState.at_rest(blob_body)
+    solver.initialise(state)
+    start, inner = total(state), ~solver.is_boundary
+    worst = {"drift": 0.0, "negative": 0.0, "overfill": 0.0, "dermal_overfill": 0.0}
+    worst["inner_oxygen_rise"] = -np.inf
+    snaps = {0.0: copy.deepcopy(state)}
+    while state.time < 3 * HOUR - 1e-6:
+        oxygen = state.node_oxygen_pressure[inner].copy()
+        solver.step(state, DT)
+        state.time += DT
+        h, f = state.node_haemoglobin, state.node_fixed_haemoglobin
+        h_d, f_d = state.node_dermal_haemoglobin, state.node_dermal_fixed_haemoglobin
+        worst["drift"] = max(worst["drift"], abs(total(state) - start) / start)
+        worst["negative"] = min(worst["negative"], h.min(), f.min(), h_d.min(), f_d.min())
+        worst["overfill"] = max(worst["overfill"], ((h + f - solver.capacity) / start).max())
+        worst["dermal_overfill"] = max(
+            worst["dermal_overfill"], ((h_d + f_d - solver.dermis.capacity) / start).max()
+        )
+        worst["inner_oxygen_rise"] = max(
+            worst["inner_oxygen_rise"], (state.node_oxygen_pressure[inner] - oxygen).max()
+        )
+        if abs(state.time - HOUR) < DT / 2:
+            snaps[1.0] = copy.deepcopy(state)
+    snaps[3.0] = state
+    return solver, snaps, worst
+
+
+def test_physical_model_conserves_blood_and_respects_capacities(blob_body, physical_run):
+    solver, snaps, worst = physical_run
+    assert worst["drift"] < 1e-12
+    assert worst["negative"] >= 0.0
+    assert worst["overfill"] <= 1e-12 and worst["dermal_overfill"] <= 1e-12
+    assert worst["inner_oxygen_rise"] <= 0.0  # consumption only inside the body
+    bone = blob_body.node_is_bone
+    for s in snaps.values():
+        assert not s.node_haemoglobin[bone].any() and not s.node_dermal_haemoglobin[bone].any()
+    # The dermal compartments exist on the skin nodes only and start at the haematocrit.
+    assert np.all((solver.dermis.capacity > 0) == solver.is_boundary & ~bone)
+    np.testing.assert_allclose(
+        snaps[0.0].node_dermal_haemoglobin, 0.45 * solver.dermis.capacity, rtol=1e-12
+    )
+
+
+def test_physical_dermis_fills_below_and_drains_above(blob_body, physical_run):
+    """The skin facing down gains blood, the skin facing up loses it (F17 5.5.1), by the
+    capillary sedimentation into and out of the dermis."""
+    solver, snaps, _ = physical_run
+    x = blob_body.tet_nodes[:, 0]
+    skin = solver.is_boundary
+    low, high = skin & (x < x.min() + 0.01), skin & (x > x.max() - 0.01)
+    fill = {t: solver.diagnostics(s)["haemoglobin_saturation"] for t, s in snaps.items()}
+    assert fill[3.0][low].mean() > fill[1.0][low].mean() > fill[0.0][low].mean() + 0.02
+    assert fill[3.0][high].mean() < fill[1.0][high].mean() < fill[0.0][high].mean() - 0.02
+
+
+def test_dual_face_vectors_close_every_inner_cell(blob_body):
+    """The median-dual faces of a tet mesh close each inner node's cell (sum_j S_ij = 0) and
+    S_ji = -S_ij: the finite-volume flux of a uniform flow has no divergence inside."""
+    from decaysim.solvers.livor.transfer import dual_face_vectors
+
+    src, dst, S = dual_face_vectors(blob_body.tet_nodes, blob_body.tets)
+    n = blob_body.n_nodes
+    closing = np.stack([np.bincount(src, S[:, k], n) for k in range(3)], axis=1)
+    inner = np.ones(n, dtype=bool)
+    inner[blob_body.boundary_nodes] = False
+    scale = np.linalg.norm(S, axis=1).mean()
+    assert np.abs(closing[inner]).max() < 1e-12 * scale
+    # On the boundary the missing part is the node's share of the boundary: a third of the
+    # incident boundary faces' outward area vectors.
+    x, faces = blob_body.tet_nodes, blob_body.boundary_faces
+    area = np.cross(x[faces[:, 1]] - x[faces[:, 0]], x[faces[:, 2]] - x[faces[:, 0]]) / 2
+    share = np.stack([np.bincount(faces.ravel(), np.repeat(area[:, k], 3), n) for k in range(3)], 1)
+    np.testing.assert_allclose(closing + share / 3, 0.0, atol=1e-12 * scale)
+    order = np.lexsort((src, dst))  # (dst, src) pairs in the order of (src, dst)
+    np.testing.assert_array_equal(dst[order], src)
+    np.testing.assert_allclose(S[order], -S, atol=1e-15 * scale)
+
+
+def test_physical_flux_leaves_a_uniform_interior_unchanged(blob_body):
+    """Finite-volume sedimentation: blood at the same fill everywhere flows through the inner
+    nodes without changing them (F17's per-edge transport empties or fills nodes by their
+    edge counts); only nodes next to the skin change in the first step."""
+    solver = livor(blob_body, params=LivorParams(vessel_texture=False))
+    state = BodyState.at_rest(blob_body)
+    solver.initialise(state)
+    before = total_per_node(state)
+    solver.step(state, DT)
+    adjacency = blob_body.node_adjacency
+    near_skin = (adjacency @ solver.is_boundary.astype(float)) > 0
+    on_bone = np.zeros(blob_body.n_nodes, dtype=bool)  # nodes of bone tets (the interface)
+    on_bone[blob_body.tets[blob_body.tet_is_bone].ravel()] = True
+    near_bone = (adjacency @ on_bone.astype(float)) > 0
+    deep = ~solver.is_boundary & ~near_skin & ~on_bone & ~near_bone
+    assert deep.sum() > 50
+    change = np.abs(total_per_node(state) - before)[deep] / solver.capacity[deep]
+    assert change.max() < 1e-12
+    f17 = livor(blob_body, params=THESIS)
+    other = BodyState.at_rest(blob_body)
+    f17.initialise(other)
+    start = total_per_node(other)
+    f17.step(other, DT)
+    assert (np.abs(total_per_node(other) - start)[deep] / f17.capacity[deep]).max() > 1e-4
+
+
+def total_per_node(state):
+    return state.node_haemoglobin + state.node_fixed_haemoglobin
+
+
 def test_blood_sinks_along_gravity(blob_body, blob_run):
     _, initial, snaps, _ = blob_run
     shift = centroid(blob_body, snaps["2h"]) - centroid(blob_body, initial)
@@ -128,12 +251,14 @@ def test_blood_sinks_along_gravity(blob_body, blob_run):
 
 
 def test_early_livor_is_patchy(blob_body):
-    """The dependent third of the skin is blotchy at 30 min and evenly livid at 6 h (F17 5.5.2).
+    """F17 model: the dependent third of the skin is blotchy at 30 min and evenly livid at 6 h
+    (F17 5.5.2).
 
     The blob's 12 mm tets are three times coarser than the thesis' arm, and transport is per edge
     hop, so a transport rate of 0.01/min (within Table 5.1) gives the arm's pooling time.
     """
-    solver = livor(blob_body, params=LivorParams(transport_rate=0.01 / MINUTE))
+    params = LivorParams(model="f17", transport_rate=0.01 / MINUTE, vessel_texture=False)
+    solver = livor(blob_body, params=params)
     state = BodyState.at_rest(blob_body)
     solver.initialise(state)
     x = blob_body.tet_nodes[solver.is_boundary, 0]
@@ -276,6 +401,109 @@ def test_kelman_matches_literature():
 def test_parameter_validation(field, value):
     with pytest.raises(ValueError, match=f"{field} = .* outside the allowed range"):
         LivorParams(**{field: value})
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"ambient_temperature": -5.0}, r"ambient_temperature = -5.0 is outside .*\(0, 40\] degC"),
+        ({"ambient_temperature": float("nan")}, "ambient_temperature = nan is outside"),
+        ({"ambient_temperature": float("inf")}, "ambient_temperature = inf is outside"),
+        ({"sedimentation_velocity": -1e-6}, r"sedimentation_velocity = .* \[1e-09, 0.001\] m/s"),
+        ({"capillary_velocity": float("nan")}, "capillary_velocity = nan is outside"),
+        ({"initial_oxygen_saturation": 1.5}, r"initial_oxygen_saturation = 1.5 .* \[0, 1\] 1"),
+        ({"q10": 0.5}, "q10 = 0.5 is outside"),
+        (
+            {"ambient_temperature": 38.0, "body_temperature": 37.0},
+            "cooling curve would heat the body",
+        ),
+        ({"model": "newton"}, "model = 'newton' is not one of physical, f17"),
+        ({"body_mass": 0.05}, r"body_mass = 0.05 kg: use 0 .* \[0.1, 300\] kg"),
+        ({"vessel_texture": 1}, "vessel_texture = 1 must be true or false"),
+    ],
+)
+def test_physical_parameter_errors_name_the_key_and_range(changes, message):
+    with pytest.raises(ValueError, match=message):
+        LivorParams(**changes)
+
+
+def test_henssge_cooling_and_equivalent_time():
+    """Henssge's two-exponential law (Henssge 1988) and the Q10 clock against quadrature."""
+    from scipy import integrate
+
+    from decaysim.solvers.livor.thermal import CoolingBody
+
+    body = CoolingBody(ambient=20.0, at_death=37.2, mass=70.0, q10=2.5)
+    b = (-1.2815 * 70.0**-0.625 + 0.0284) / HOUR
+    for t in (0.0, 3 * HOUR, 10 * HOUR):
+        q = 1.25 * np.exp(b * t) - 0.25 * np.exp(5 * b * t)
+        assert body.temperature(t) == pytest.approx(20.0 + q * 17.2, abs=1e-12)
+    # Rectal temperature of a 70 kg body after 10 h at 20 degC: about 31.4 degC (nomogram).
+    assert 30.5 < body.temperature(10 * HOUR) < 32.5
+    warm = CoolingBody(ambient=30.0, at_death=37.2, mass=70.0, q10=2.5)  # A = 1.11 above 23.2
+    q = 1.11 * np.exp(b * HOUR) - 0.11 * np.exp(1.11 / 0.11 * b * HOUR)
+    assert warm.temperature(HOUR) == pytest.approx(30.0 + q * 7.2, abs=1e-12)
+    for t in (37.0, 4321.0, 11.5 * HOUR):
+        exact, _ = integrate.quad(lambda u: float(body.rate_factor(u)), 0.0, t, limit=200)
+        assert body.equivalent_time(t) == pytest.approx(exact, rel=1e-6)
+    flat = CoolingBody(ambient=20.0, at_death=37.2, mass=70.0, q10=1.0)
+    assert flat.equivalent_time(5 * HOUR) == pytest.approx(5 * HOUR, rel=1e-12)
+    # The clock at a time does not depend on how far it was read before (resume).
+    fresh = CoolingBody(ambient=20.0, at_death=37.2, mass=70.0, q10=2.5)
+    assert fresh.equivalent_time(2 * HOUR) == body.equivalent_time(2 * HOUR)
+
+
+def test_lysed_fraction_is_depletion_then_lysis(blob_body):
+    """The lysed share equals the convolution of the normal glucose-depletion times with the
+    exponential lysis (computed here by quadrature), on the cooling body's clock. The normal
+    law's tail below zero (Phi(-mu / sigma) = 3e-6 for the defaults) is part of the model."""
+    from scipy import integrate, stats
+
+    solver = livor(blob_body)
+    p = solver.params
+    for hours in (2.0, 6.0, 10.0):
+        tau = solver.cooling.equivalent_time(hours * HOUR)
+        density = stats.norm(p.glucose_depletion_time, p.glucose_depletion_spread).pdf
+        exact, _ = integrate.quad(
+            lambda u: density(u) * -np.expm1(-p.haemolysis_rate * (tau - u)),
+            p.glucose_depletion_time - 12 * p.glucose_depletion_spread,
+            tau,
+        )
+        assert solver.lysed_fraction(hours * HOUR) == pytest.approx(exact, abs=1e-7)
+    assert solver.lysed_fraction(0.0) < 1e-6
+
+
+def test_physical_livor_converges_with_the_mesh():
+    """The same scenario on the ``test`` (about 20 mm tets) and ``preview`` (13 mm) arms:
+    the time when livor becomes visible and the dependent skin's blood fill at 6 h agree
+    within 10 % (the physical model; F17's per-edge transport pools at v ~ 1 / tet size)."""
+    from decaysim.analysis.validation import forensic
+    from decaysim.analysis.validation.livor import LivorExperiment
+    from decaysim.io.package_data import scene_path
+    from decaysim.optics.colour import delta_e00
+    from decaysim.pipeline.scenario import Scenario
+
+    results = {}
+    for preset in ("test", "preview"):
+        scenario = Scenario.load(
+            scene_path("livor_lying", folder="validation"),
+            overrides={
+                "body": {"preset": preset},
+                "phase": [{"process": "livor", "duration_h": 6.0, "dt_s": 60.0}],
+                "output": {"every_steps": 2},
+            },
+        )
+        exp = LivorExperiment(scenario).run()
+        early = [s for s in exp.snapshots if s.time <= 1.5 * HOUR]
+        lab = exp.region_lab(early)
+        contrast = delta_e00(lab["dependent"], lab["upper"])
+        visible = forensic.first_time_above([s.time for s in early], contrast, 3.0)
+        fill = exp.skin_fields([exp.at(6.0)])["haemoglobin_saturation"][0]
+        results[preset] = (visible, fill[exp.regions["dependent"]].mean(), exp.body.n_nodes)
+    (v1, f1, n1), (v2, f2, n2) = results["test"], results["preview"]
+    assert n2 > 1.3 * n1  # two different resolutions
+    assert np.isfinite(v1) and abs(v1 - v2) < 0.1 * min(v1, v2)
+    assert abs(f1 - f2) < 0.1 * min(f1, f2)
 
 
 def test_event_validation(blob_body):

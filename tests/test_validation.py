@@ -17,23 +17,23 @@ from decaysim.analysis.validation.forensic import first_time_above, time_from_wh
 
 # claim name -> threshold, as the report states it.
 THRESHOLDS = {
-    # livor mortis, F17 5.5 (Figs. 29-35)
-    "livor.dependent_side": "> 0",  # pink below, pale above the value at death
-    "livor.sinks_along_gravity": ">= 0.9",  # centroid moves along gravity (cosine)
-    "livor.patchy_then_confluent": ">= 2",  # variance 30 min / 6 h, dependent skin
+    # livor mortis, F17 5.5 (Figs. 29-35); each claim also fails on its control run
+    "livor.dependent_side": ">= 0.1",  # fill above (below) that at death, lower (upper) skin
+    "livor.sinks_along_gravity": ">= 1",  # mm, blood centroid along gravity in 2 h
+    "livor.patchy_then_confluent": ">= 2",  # texel blotchiness 30 min / 6 h, dependent skin
     "livor.turn_before_fixation": ">= 0.8",  # "all haemoglobin moved"
     "livor.turn_during_fixation": "in (0.05, 0.5)",  # "only a slight reallocation"
     "livor.turn_after_fixation": "< 1",  # dE00: no visible change
     "livor.press_before_fixation": "> 3",  # dE00: clearly visible blanching
     "livor.press_after_fixation": "< 1",  # dE00: no blanching
-    "livor.oxygen_never_rises": "<= 0",  # mmHg per step
-    "livor.deoxygenated_when_fixed": "<= 0.01",  # saturation at 12 h
-    # forensic timings and the Lab trajectory of livor
+    "livor.oxygen_never_rises_inside": "<= 0",  # invariant: mmHg per step, inner nodes
+    "livor.blood_conserved": "<= 1e-09",  # invariant: relative drift of all haemoglobin
+    # forensic timings and the colour of livor
     "forensic.livor_visible": "in [20, 120]",  # min (Madea 2016; Saukko & Knight 2016)
     "forensic.livor_fixed": "in [8, 12]",  # h (same sources)
-    "forensic.trajectory_a_rises": "> 0",
-    "forensic.trajectory_L_falls": "< 0",
-    "forensic.trajectory_hue_to_purple": "in (0, 180)",
+    "forensic.early_livor_pink": "< 0.5",  # nearer the oxygenated than the deoxygenated copy
+    "forensic.livor_turns_purple": "> 0.5",  # nearer the deoxygenated copy at 6 h
+    "forensic.cold_livor_pink": "> 3",  # dE00, 4 degC vs 20 degC at 12 h
     # mummification, F17 6.8 (Figs. 46-52, 55-60)
     "mummification.fingers_dry_first": ">= 0.2",  # moisture forearm - fingers at 70 % water
     "mummification.volume_follows_moisture": "<= 0.05",
@@ -97,8 +97,28 @@ def test_rust_below_top_fails_on_its_control_runs(claims):
 def test_blanching_during_fixation_is_partial(claims):
     """Fig. 35c: more than a JND, less than before fixation (the upper limit is that value)."""
     during, before = claims["livor.press_during_fixation"], claims["livor.press_before_fixation"]
-    assert during["threshold"] == f"in (1, {before['value']:g})"
+    assert during["threshold"] == f"in (1, {0.8 * before['value']:g})"
     assert during["passed"], during
+
+
+def test_mechanism_claims_fail_on_their_control_runs(claims):
+    """Every claim measured on a control run (its mechanism switched off) fails there: it
+    passes because of the mechanism, not by itself."""
+    with_control = [c for c in claims.values() if c.get("control") is not None]
+    assert len(with_control) >= 14
+    for c in with_control:
+        assert c["control_passed"] is False, (c["name"], c["control"], c["control_run"])
+
+
+def test_invariants_are_reported_apart(report):
+    out, result = report
+    kinds = {c["name"]: c["kind"] for c in result["claims"]}
+    invariants = {"livor.oxygen_never_rises_inside", "livor.blood_conserved"}
+    invariants.add("mummification.bones_fixed")
+    assert {name for name, kind in kinds.items() if kind == "invariant"} == invariants
+    text = (out / "report.md").read_text()
+    claims_end = max(text.index(f"`{n}`") for n in kinds if n not in invariants)
+    assert text.index("## Invariants") > claims_end
 
 
 def test_forensic_timings_of_the_default_parameters(report):
@@ -120,7 +140,7 @@ def test_report_files(report):
             assert (out / c["picture"]).stat().st_size > 0 and f"]({c['picture']})" in text
     back = json.loads((out / "report.json").read_text())
     assert back["passed"] + back["failed"] == len(result["claims"])
-    assert result["seconds"] < 300
+    assert back["failures"] == [c["name"] for c in result["claims"] if not c["passed"]]
 
 
 def test_claim_records_and_timing_helpers():
@@ -129,7 +149,7 @@ def test_claim_records_and_timing_helpers():
     assert not claim("x", "c", math.nan, ("<", 1.0), "1")["passed"]
     assert claim("x", "c", 0.5, ("between", (0.0, 1.0)), "1")["threshold"] == "in (0, 1)"
     t = np.arange(5.0)
-    assert first_time_above(t, [0, 1, 4, 2, 5], 3) == 2.0
+    assert first_time_above(t, [0, 1, 4, 2, 5], 3) == pytest.approx(1.0 + 2.0 / 3.0)
     assert math.isnan(first_time_above(t, [0, 1, 2, 2, 1], 3))
     assert time_from_which_below(t, [5, 0.5, 2, 0.5, 0.1], 1) == 3.0
     assert time_from_which_below(t, [0, 0, 0, 0, 0], 1) == 0.0

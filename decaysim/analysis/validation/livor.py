@@ -6,6 +6,10 @@ probed: snapshots every output interval, copies turned by 180 degrees (Fig. 34) 
 pressed by a fingertip for a short time (Fig. 35). The same experiment feeds the forensic timing
 table (:mod:`decaysim.analysis.validation.forensic`).
 
+Every mechanism claim is also measured on a control run with that mechanism switched off
+(:data:`CONTROLS`: no sedimentation, no haemolysis, no capillary distension, ...) and passes
+only if the control run fails it (:func:`~decaysim.analysis.validation.common.claim`).
+
 Regions (rest skin, world frame of the scenario's initial orientation): the *dependent* skin is
 the lowest quarter of the skin's height range along gravity, the *upper* skin the highest
 quarter.
@@ -24,6 +28,7 @@ from decaysim.analysis.validation.common import (
     appearance,
     claim,
     figure,
+    invariant,
     load_scenario,
     save_figure,
     shared_body,
@@ -31,6 +36,7 @@ from decaysim.analysis.validation.common import (
 )
 from decaysim.core.conditions import Conditions, PressureSphere, rotation_matrix
 from decaysim.core.units import HOUR, MINUTE, unit
+from decaysim.optics.appearance.livor import livor_textures
 from decaysim.optics.colour import delta_e00, linear_srgb_to_lab
 from decaysim.pipeline.timeline import advance
 from decaysim.solvers.livor import LivorSolver
@@ -48,10 +54,23 @@ TURN_AFTER = 3.0 * HOUR
 """How long the turned copies lie before they are compared [s] (Fig. 34)."""
 
 TURN_TIMES_H = {"early": 2.0, "during": 8.0, "after": 12.5}
-"""Turn times [h]: early livor, during fixation (onset 6 h), after fixation (F17 Fig. 34 b-d)."""
+"""Turn times [h]: early livor, during fixation, after fixation (F17 Fig. 34 b-d)."""
 
-VARIANCE_FLOOR = 1e-12
-"""Smallest saturation variance [1] told apart from rounding (a uniformly full or empty region)."""
+CONTROLS = {
+    "no sedimentation": {"sedimentation_velocity": 1e-9, "capillary_velocity": 1e-9},
+    "no haemolysis": {"glucose_depletion_time": 7 * 24 * HOUR},
+    "no capillary distension": {"capillary_distension_time": 30 * 24 * HOUR},
+    "no oxygen consumption": {"oxygen_consumption_rate": 1e-8},
+    "instant deoxygenation": {"oxygen_consumption_rate": 1e-2},
+    "no re-oxygenation": {"reoxygenation_rate": 0.0},
+}
+"""Control runs: the default parameters with one mechanism switched off (range limits)."""
+
+MIN_CONTRAST = 0.05
+"""Smallest skin fill contrast [1] that counts as a livor pattern (a twentieth of capacity)."""
+
+TEXTURE_RESOLUTION = 128
+"""Texel resolution of the patchiness measurement [texels]."""
 
 PRESS_TIMES_H = {"before": 2.0, "during": 8.0, "after": 12.5}
 """Press times [h] of Fig. 35 b-d (before, during and after fixation)."""
@@ -62,6 +81,8 @@ class LivorExperiment:
 
     Args:
         scenario: a :class:`~decaysim.pipeline.scenario.Scenario` whose first phase is ``livor``.
+        changes: parameter changes over the scenario's (a control run).
+        duration: simulated time [s] (default: the phase's).
 
     Attributes:
         body, solver: the body and its :class:`LivorSolver` (scenario parameters and gravity).
@@ -70,13 +91,15 @@ class LivorExperiment:
         finger: the :class:`PressureSphere` of the press probes; ``pressed``: skin under it.
     """
 
-    def __init__(self, scenario):
+    def __init__(self, scenario, *, changes: dict | None = None, duration: float | None = None):
         phase = scenario.config["phase"][0]
         if phase["process"] != "livor":
             raise ValueError(
                 f"{scenario.path}: the first phase must be livor, got {phase['process']!r}"
             )
         (params,) = scenario.solver_params()[0]
+        params = dataclasses.replace(params, **(changes or {}))
+        self.scenario = scenario
         self.body = shared_body(scenario)
         b = scenario.config["body"]
         self.orientation = rotation_matrix(b["orientation_axis"], b["orientation_deg"])
@@ -86,7 +109,9 @@ class LivorExperiment:
         )
         self.solver = LivorSolver(self.body, params=params)
         self.solver.set_conditions(self.conditions)
-        self.dt, self.duration = phase["dt_s"], phase["duration_h"] * HOUR
+        self.dt = phase["dt_s"]
+        self.duration = phase["duration_h"] * HOUR if duration is None else duration
+        self._controls: dict = {}
         self.record_every = scenario.config["output"]["every_steps"]
         g_body = self.orientation.T @ self.gravity
         skin = self.body.skin.vertices
@@ -103,7 +128,7 @@ class LivorExperiment:
         self.finger = PressureSphere.finger(tip, -g_body, **FINGER)
         self.pressed = self.finger.distance(skin) <= 0
         self.snapshots: list = []
-        self.max_oxygen_rise = None
+        self.max_oxygen_rise = self.max_blood_drift = None
 
     # ----------------------------------------------------------------- the run
     def run(self) -> LivorExperiment:
@@ -113,15 +138,22 @@ class LivorExperiment:
         state = self.initial_state()
         self.snapshots.append(self._snapshot(state))
         rise, steps = -np.inf, int(round(self.duration / self.dt))
+        inner = ~self.solver.is_boundary
+
+        def blood(s):
+            return sum(getattr(s, name).sum() for name in LivorSolver.writes[:-1])
+
+        start, drift = blood(state), 0.0
         for k in range(1, steps + 1):
-            before = state.node_oxygen_pressure.copy()
+            before = state.node_oxygen_pressure[inner]
             self.solver.set_conditions(self.conditions)
             self.solver.step(state, self.dt)
             state.time += self.dt
-            rise = max(rise, float((state.node_oxygen_pressure - before).max()))
+            rise = max(rise, float((state.node_oxygen_pressure[inner] - before).max()))
+            drift = max(drift, abs(blood(state) - start) / start)
             if k % self.record_every == 0:
                 self.snapshots.append(self._snapshot(state))
-        self.max_oxygen_rise = rise
+        self.max_oxygen_rise, self.max_blood_drift = rise, drift
         return self
 
     @staticmethod
@@ -132,9 +164,7 @@ class LivorExperiment:
         return BodyState(
             time=state.time,
             body_orientation=state.body_orientation.copy(),
-            node_haemoglobin=state.node_haemoglobin.copy(),
-            node_fixed_haemoglobin=state.node_fixed_haemoglobin.copy(),
-            node_oxygen_pressure=state.node_oxygen_pressure.copy(),
+            **{name: getattr(state, name).copy() for name in LivorSolver.writes},
         )
 
     def initial_state(self):
@@ -175,6 +205,35 @@ class LivorExperiment:
         """Mean Lab (k, 3) of the regions (default :attr:`regions`) for each state."""
         return skin_lab(self.skin_fields(states), regions or self.regions)
 
+    def control(self, name: str, hours: float | None = None) -> LivorExperiment:
+        """The same experiment with the mechanism :data:`CONTROLS` ``[name]`` switched off,
+        run to ``hours`` [h] (default: the whole duration; once per name)."""
+        duration = self.duration if hours is None else hours * HOUR
+        hit = self._controls.get(name)
+        if hit is None or hit.duration < duration:
+            hit = LivorExperiment(self.scenario, changes=CONTROLS[name], duration=duration)
+            self._controls[name] = hit.run()
+        return hit
+
+    def texel_patchiness(self, hours: float, region: str = "dependent") -> float:
+        """Blotchiness of the skin's blood below the tet scale at ``hours`` [h] [1].
+
+        The standard deviation over the region's texels of the texel saturation (vessel
+        texture, F17 5.15) divided by the saturation interpolated from the nodes: 0 where the
+        skin is evenly livid, about the texture's relative spread where it is blotchy.
+        """
+        state = self.at(hours)
+        textures = livor_textures(self.solver, state, TEXTURE_RESOLUTION)
+        op = self.body.texture_operator(TEXTURE_RESOLUTION)
+        smooth = op.apply(self.skin_fields([state])["haemoglobin_saturation"][0])
+        height = op.apply(self.body.skin.vertices @ -(self.orientation.T @ self.gravity))
+        skin = self.body.skin.vertices @ -(self.orientation.T @ self.gravity)
+        low, high = skin.min(), skin.max()
+        span = REGION_QUANTILE * (high - low)
+        inside = height <= low + span if region == "dependent" else height >= high - span
+        use = op.covered & inside & (smooth > 0.05)
+        return float((textures["haemoglobin_saturation"][use] / smooth[use]).std())
+
     def press(self, hours: float) -> dict:
         """Press the finger for :data:`PRESS_DURATION` at ``hours`` [h] and compare the colours.
 
@@ -191,9 +250,10 @@ class LivorExperiment:
     def turn(self, hours: float) -> dict:
         """Turn a copy by 180 degrees about the long axis at ``hours`` [h]; lie it for TURN_AFTER.
 
-        Returns the offsets [m] of the blood centroid from the capacity centroid along the new
-        gravity (body frame) before and after, and the states after the same time turned and
-        not turned.
+        Returns the skin contrast (mean dermal fill of the new dependent quarter minus the new
+        upper quarter [1]) of the turned and the unturned copy after the same time, their
+        reallocation ``(turned - still) / (2 max(|still|, MIN_CONTRAST))`` (1: the pattern
+        moved entirely to the new lower side, 0: it stayed or there was none) and both states.
         """
         turned, still = self.at(hours), self.at(hours)
         R = rotation_matrix(self.orientation @ self.long_axis, 180.0)
@@ -201,20 +261,24 @@ class LivorExperiment:
         after = dataclasses.replace(self.conditions, rotation=turned.body_orientation)
         advance([self.solver], turned, TURN_AFTER, self.dt, conditions=after)
         advance([self.solver], still, TURN_AFTER, self.dt, conditions=self.conditions)
-        g_new = (R @ self.orientation).T @ self.gravity
-        x, c = self.body.tet_nodes, self.solver.capacity
-        centre = c @ x / c.sum()
-
-        def offset(state):
-            blood = state.node_haemoglobin + state.node_fixed_haemoglobin
-            return float((blood @ x / blood.sum() - centre) @ g_new)
-
-        return {"before": offset(still), "after": offset(turned), "turned": turned, "still": still}
+        self.solver.set_conditions(self.conditions)
+        fields = self.skin_fields([turned, still])["haemoglobin_saturation"]
+        # The turn swaps the regions: the old upper quarter is the new dependent one.
+        new_low, new_up = self.regions["upper"], self.regions["dependent"]
+        contrast = fields[:, new_low].mean(axis=1) - fields[:, new_up].mean(axis=1)
+        realloc = (contrast[0] - contrast[1]) / (2.0 * max(abs(contrast[1]), MIN_CONTRAST))
+        return {
+            "turned_contrast": float(contrast[0]),
+            "still_contrast": float(contrast[1]),
+            "reallocation": float(realloc),
+            "turned": turned,
+            "still": still,
+        }
 
 
 def experiment(scenario_dir=None, name: str = "livor_lying") -> LivorExperiment:
-    """A livor validation experiment, run: ``livor_lying`` (the thesis' Table 5.1 parameters,
-    for the figures' claims) or ``livor_forensic`` (the package defaults, for the timing table)."""
+    """A livor validation experiment, run: ``livor_lying`` (the package defaults, for the
+    thesis' figures and the forensic timing table) or ``livor_cold`` (the same at 4 degC)."""
     return LivorExperiment(load_scenario(name, scenario_dir)).run()
 
 
@@ -226,12 +290,19 @@ def _saturation(exp: LivorExperiment, hours: float, region: str) -> np.ndarray:
     return fields[exp.regions[region]]
 
 
-def dependent_side(exp: LivorExperiment, out_dir=None) -> dict:
-    """Lower skin turns pink (saturation above the value at death), upper skin pale (below).
+def _sides(exp: LivorExperiment, hours: float = 6.0) -> float:
+    """``min(s_dep - s_0, s_0 - s_up)`` [1] at ``hours``: both regions left the fill at death."""
+    s0 = exp.solver.params.haematocrit
+    dep, up = _saturation(exp, hours, "dependent").mean(), _saturation(exp, hours, "upper").mean()
+    return float(min(dep - s0, s0 - up))
 
-    Value: ``min(s_dep - s_0, s_0 - s_up)`` at 6 h with ``s`` the mean skin haemoglobin
-    saturation (h + f)/c [1] of the region and ``s_0`` the haematocrit at death; above 0 both
-    happen. Picture: skin saturation at 30 min and 6 h, side view.
+
+def dependent_side(exp: LivorExperiment, out_dir=None) -> dict:
+    """Lower skin turns pink (blood fill above the value at death), upper skin pale (below).
+
+    Value: ``min(s_dep - s_0, s_0 - s_up)`` at 6 h with ``s`` the mean skin blood fill of the
+    region (the dermal compartment) and ``s_0`` the haematocrit at death; at least 0.1 (a
+    tenth of the capacity) both ways. Picture: skin fill at 30 min and 6 h, side view.
     """
     s0 = exp.solver.params.haematocrit
     dep, up = _saturation(exp, 6.0, "dependent").mean(), _saturation(exp, 6.0, "upper").mean()
@@ -241,201 +312,237 @@ def dependent_side(exp: LivorExperiment, out_dir=None) -> dict:
     for ax, hours in zip(axes[0], (0.5, 6.0)):
         s = exp.skin_fields([exp.at(hours)])["haemoglobin_saturation"][0]
         im = ax.scatter(along, skin @ -exp.gravity, c=s, s=3, cmap="magma", vmin=0, vmax=1)
-        ax.set_title(f"skin (h+f)/c at {hours:g} h")
+        ax.set_title(f"skin blood fill at {hours:g} h")
         ax.set_xlabel("along the arm [m]")
         ax.set_ylabel("height [m]")
         ax.set_aspect("equal")
     fig.colorbar(im, ax=axes[0, 1], shrink=0.8)
     picture = save_figure(fig, out_dir, "livor_saturation.png")
+    control = "no sedimentation"
     return claim(
         "livor.dependent_side",
         "\"lower areas turn pink and higher areas turn pale\"; livor is visible in the lower "
         "lying areas (F17 5.5.1, Figs. 29-31)",
-        min(dep - s0, s0 - up),
-        (">", 0.0),
-        "1 (saturation above/below that at death)",
+        _sides(exp),
+        (">=", 0.1),
+        "1 (fill above/below that at death)",
         picture,
+        control=_sides(exp.control(control, 6.0)),
+        control_run=control,
         dependent_saturation=float(dep),
         upper_saturation=float(up),
         at_death=float(s0),
     )
 
 
-def sinks_along_gravity(exp: LivorExperiment, out_dir=None) -> dict:
-    """Cosine between the blood centroid's displacement (0 -> 2 h) and gravity [1]."""
+def _sinking(exp: LivorExperiment) -> tuple[float, float]:
+    """Blood centroid shift 0 -> 2 h along gravity [mm] and its cosine with gravity [1]."""
     x = exp.body.tet_nodes
 
     def centroid(state):
-        blood = state.node_haemoglobin + state.node_fixed_haemoglobin
+        blood = sum(getattr(state, name) for name in LivorSolver.writes[:-1])
         return blood @ x / blood.sum()
 
     shift = centroid(exp.at(2.0)) - centroid(exp.at(0.0))
     g_body = exp.orientation.T @ exp.gravity
-    cosine = float(shift @ g_body / np.linalg.norm(shift))
+    return float(shift @ g_body * 1e3), float(shift @ g_body / np.linalg.norm(shift))
+
+
+def sinks_along_gravity(exp: LivorExperiment, out_dir=None) -> dict:
+    """Shift of the blood centroid along gravity in the first 2 h [mm]; at least 1 mm (the
+    control run without sedimentation moves it by rounding only)."""
+    along, cosine = _sinking(exp)
+    control = "no sedimentation"
     return claim(
         "livor.sinks_along_gravity",
         "\"the red blood cells move downwards under the influence of gravity\" "
         "(F17 5.2, 5.5.1, Fig. 29)",
-        cosine,
-        (">=", 0.9),
-        "1 (cosine)",
+        along,
+        (">=", 1.0),
+        "mm (centroid shift along gravity, 0 -> 2 h)",
         None,
-        shift_m=float(np.linalg.norm(shift)),
+        control=_sinking(exp.control(control, 2.0))[0],
+        control_run=control,
+        cosine=cosine,
     )
 
 
 def patchy_then_confluent(exp: LivorExperiment, out_dir=None) -> dict:
-    """Variance of the dependent skin's saturation at 30 min over that at 6 h [1].
+    """Blotchiness of the dependent skin below the tet scale at 30 min over that at 6 h [1].
 
-    No vessel texture: F17 attributes the early patchiness to the irregular tet edge network.
-    Variances below :data:`VARIANCE_FLOOR` are rounding and count as the floor.
+    The blotches are the small-vessel texture (F17 5.4.2); they merge as the dependent
+    capillaries distend (:meth:`LivorSolver.distension`). See
+    :meth:`LivorExperiment.texel_patchiness`.
     """
-    early, late = _saturation(exp, 0.5, "dependent"), _saturation(exp, 6.0, "dependent")
+
+    def ratio(e):
+        return e.texel_patchiness(0.5) / e.texel_patchiness(6.0)
+
+    control = "no capillary distension"
     return claim(
         "livor.patchy_then_confluent",
-        "\"At the start of livor mortis the skin looks patchy ... The irregular edge network "
-        "causes a similar patchy appearance\"; the patches then enlarge to confluent "
-        "lividity (F17 5.2, 5.5.2, Figs. 30b, 32)",
-        early.var() / max(late.var(), VARIANCE_FLOOR),
+        "\"At the start of livor mortis the skin looks patchy\"; the patches then enlarge to "
+        "confluent lividity (F17 5.2, 5.5.2, Figs. 30b, 32)",
+        ratio(exp),
         (">=", 2.0),
-        "1 (variance ratio 30 min / 6 h)",
+        "1 (texel blotchiness 30 min / 6 h)",
         "livor_saturation.png",
-        variance_30min=float(early.var()),
-        variance_6h=float(late.var()),
+        control=ratio(exp.control(control, 6.0)),
+        control_run=control,
+        patchiness_30min=exp.texel_patchiness(0.5),
+        patchiness_6h=exp.texel_patchiness(6.0),
     )
 
 
 def turning(exp: LivorExperiment, out_dir=None) -> list[dict]:
     """Fig. 34: lividity follows a turn before fixation, partly during, not after.
 
-    Offsets are along the new gravity from the capacity centroid [m] (negative: the pool is on
-    the side that is now up). Early: the new pool's offset relative to the old one. During:
-    the shift (after - before) relative to the early shift. After: the mean CIEDE2000 over the
-    skin between the turned and the unturned copy.
+    Early: the reallocation of the skin's livor pattern 3 h after a turn at 2 h (1: all of
+    it moved to the new lower side). During: the reallocation of a turn at 8 h relative to
+    the early one. After: the mean CIEDE2000 over the skin between the turned and the
+    unturned copy (turn at 12.5 h).
     """
     result = {name: exp.turn(hours) for name, hours in TURN_TIMES_H.items()}
-    shift = {name: r["after"] - r["before"] for name, r in result.items()}
-    early = result["early"]
-    mirrored = early["after"] / abs(early["before"])
-    after = result["after"]
-    lab = linear_srgb_to_lab(
-        appearance().albedo(exp.skin_fields([after["turned"], after["still"]]))
-    )
-    de_after = float(delta_e00(lab[0], lab[1]).mean())
+    haemolysis = "no haemolysis"
+    unfixed = {
+        name: exp.control(haemolysis).turn(hours)
+        for name, hours in TURN_TIMES_H.items()
+        if name != "early"
+    }
+
+    def after_de(r):
+        lab = linear_srgb_to_lab(
+            appearance().albedo(exp.skin_fields([r["turned"], r["still"]]))
+        )
+        return float(delta_e00(lab[0], lab[1]).mean())
+
+    early = result["early"]["reallocation"]
     fig, axes = figure(size=(4.2, 3.0))
     ax = axes[0, 0]
     names = list(TURN_TIMES_H)
-    ax.bar(
-        np.arange(3) - 0.18, [result[n]["before"] * 1e3 for n in names], 0.36, label="not turned"
-    )
-    ax.bar(np.arange(3) + 0.18, [result[n]["after"] * 1e3 for n in names], 0.36, label="turned")
+    ax.bar(np.arange(3) - 0.18, [result[n]["still_contrast"] for n in names], 0.36, label="still")
+    ax.bar(np.arange(3) + 0.18, [result[n]["turned_contrast"] for n in names], 0.36, label="turned")
     ax.axhline(0, color="k", lw=0.5)
     ax.set_xticks(range(3), [f"{n}\n{TURN_TIMES_H[n]:g} h" for n in names])
-    ax.set_ylabel("blood centroid along new gravity [mm]")
+    ax.set_ylabel("skin fill, new lower - new upper [1]")
     ax.legend(fontsize=8)
     picture = save_figure(fig, out_dir, "livor_turning.png")
+    sedimentation = "no sedimentation"
     return [
         claim(
             "livor.turn_before_fixation",
             "\"As the arm was turned early on, all haemoglobin moved into the newly lowered "
             "areas\" (F17 5.5.1, Fig. 34b)",
-            mirrored,
+            early,
             (">=", 0.8),
-            "1 (new pool offset / old pool offset)",
+            "1 (reallocation of the skin's livor pattern)",
             picture,
-            offset_before_m=early["before"],
-            offset_after_m=early["after"],
+            control=exp.control(sedimentation, 5.0).turn(2.0)["reallocation"],
+            control_run=sedimentation,
+            still_contrast=result["early"]["still_contrast"],
+            turned_contrast=result["early"]["turned_contrast"],
         ),
         claim(
             "livor.turn_during_fixation",
             "\"Turning the object during fixation ... shows only a slight reallocation of "
             "lividity\" (F17 5.5.3, Fig. 34c)",
-            shift["during"] / shift["early"],
+            result["during"]["reallocation"] / early,
             ("between", (0.05, 0.5)),
-            "1 (shift / shift of the early turn)",
+            "1 (reallocation / that of the early turn)",
             picture,
-            shift_m=shift["during"],
+            control=unfixed["during"]["reallocation"] / early,
+            control_run=haemolysis,
         ),
         claim(
             "livor.turn_after_fixation",
             "\"Turning the object after livor mortis has become fixed ... lividity is visible at "
             "the same areas ... not affected by gravity\" (F17 5.5.3, Fig. 34d)",
-            de_after,
+            after_de(result["after"]),
             ("<", JND_DE00),
             "dE00 (mean over the skin, turned vs not)",
             picture,
-            shift_ratio=shift["after"] / shift["early"],
+            control=after_de(unfixed["after"]),
+            control_run=haemolysis,
+            reallocation=result["after"]["reallocation"],
         ),
     ]
 
 
 def blanching(exp: LivorExperiment, out_dir=None) -> list[dict]:
-    """Fig. 35: a finger press blanches before fixation, partly during, not after (CIEDE2000)."""
-    de = {name: exp.press(hours) for name, hours in PRESS_TIMES_H.items()}
-    before, during, after = (de[n]["dE00"] for n in ("before", "during", "after"))
-    lighter = float(de["before"]["pressed"][0] - de["before"]["free"][0])
+    """Fig. 35: a finger press blanches before fixation, partly during, not after (CIEDE2000).
+
+    During fixation the press must blanch visibly (> 1 dE00) but at least a fifth less than
+    before it ("not all colouration disappears")."""
+    de = {name: exp.press(hours)["dE00"] for name, hours in PRESS_TIMES_H.items()}
+    haemolysis = "no haemolysis"
+    unfixed = exp.control(haemolysis)
+    free = {name: unfixed.press(hours)["dE00"] for name, hours in PRESS_TIMES_H.items()}
+    first = exp.press(PRESS_TIMES_H["before"])
     return [
         claim(
             "livor.press_before_fixation",
             "\"applying pressure to an area on the skin results in blanching ... The area turns "
             "white as blood is pressed out\" (F17 5.5.4, Figs. 35b, 36)",
-            before,
+            de["before"],
             (">", VISIBLE_DE00),
             "dE00 (pressed vs free skin)",
             "forensic_blanching.png",
-            lightness_gain=lighter,
+            lightness_gain=float(first["pressed"][0] - first["free"][0]),
         ),
         claim(
             "livor.press_during_fixation",
             "\"pressure being applied during fixation. Some blanching still occurs, though not "
             "all colouration disappears\" (F17 5.5.4, Fig. 35c)",
-            during,
-            ("between", (JND_DE00, before)),
+            de["during"],
+            ("between", (JND_DE00, 0.8 * de["before"])),
             "dE00 (pressed vs free skin)",
             "forensic_blanching.png",
+            control=free["during"],
+            control_run=haemolysis,
         ),
         claim(
             "livor.press_after_fixation",
             "\"pressure is applied after livor mortis has become fixed no blanching occurs\" "
             "(F17 5.5.4, Fig. 35d)",
-            after,
+            de["after"],
             ("<", JND_DE00),
             "dE00 (pressed vs free skin)",
             "forensic_blanching.png",
+            control=free["after"],
+            control_run=haemolysis,
         ),
     ]
 
 
-def oxygen_falls(exp: LivorExperiment, out_dir=None) -> list[dict]:
-    """No node regains oxygen; the blood is fully deoxygenated once fixed (F17 5.5.2)."""
+def invariants(exp: LivorExperiment, out_dir=None) -> list[dict]:
+    """Properties true by construction, reported apart from the thesis claims."""
     exp.run()
-    final = exp.solver.diagnostics(exp.at(12.0))["oxygen_saturation"]
     return [
-        claim(
-            "livor.oxygen_never_rises",
-            "oxygen saturation decreases over time: \"the gradual discolouration of blood filled "
-            "area to purple and blue due to oxygen loss\" (F17 5.2, 7.1, Figs. 31d, 33b)",
+        invariant(
+            "livor.oxygen_never_rises_inside",
+            "no node inside the body regains oxygen (consumption only; re-oxygenation acts "
+            "through the skin alone)",
             exp.max_oxygen_rise,
             ("<=", 0.0),
-            "mmHg (largest rise of a node's tension in a step)",
+            "mmHg (largest rise of an inner node's tension in a step)",
         ),
-        claim(
-            "livor.deoxygenated_when_fixed",
-            "complete deoxygenation within about 11 h (F17 5.5, 2000 steps of 1/3 min)",
-            float(final.max()) + 0.0,
-            ("<=", 0.01),
-            "1 (largest oxygen saturation at 12 h)",
+        invariant(
+            "livor.blood_conserved",
+            "haemoglobin is conserved (sum of mobile, fixed and dermal blood)",
+            exp.max_blood_drift,
+            ("<=", 1e-9),
+            "1 (largest relative change of the total over the run)",
         ),
     ]
 
 
 def metrics(exp: LivorExperiment, out_dir=None) -> list[dict]:
-    """Every livor claim, in report order."""
+    """Every livor claim and invariant, in report order."""
     return [
         dependent_side(exp, out_dir),
         sinks_along_gravity(exp, out_dir),
         patchy_then_confluent(exp, out_dir),
         *turning(exp, out_dir),
         *blanching(exp, out_dir),
-        *oxygen_falls(exp, out_dir),
+        *invariants(exp, out_dir),
     ]

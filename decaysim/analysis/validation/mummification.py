@@ -21,6 +21,7 @@ from decaysim.analysis.validation.common import (
     claim,
     figure,
     hue_angle,
+    invariant,
     lab_to_display,
     load_scenario,
     save_figure,
@@ -222,10 +223,11 @@ def skin_wrinkles(exp: MummificationExperiment, out_dir=None) -> dict:
 
 
 def bones_fixed(exp: MummificationExperiment, out_dir=None) -> dict:
-    """Largest bone node displacement over the run relative to the body diagonal [1]."""
+    """Largest bone node displacement over the run relative to the body diagonal [1]: an
+    invariant (the shrinkage solve holds bone nodes fixed), reported apart from the claims."""
     diagonal = np.linalg.norm(np.ptp(exp.body.tet_nodes, axis=0))
     worst = max(r["bone_shift"] for r in exp.run().records)
-    return claim(
+    return invariant(
         "mummification.bones_fixed",
         "bones stay rigid; \"the bone can be seen underneath the skin\" as the flesh shrinks "
         "onto it (F17 6.5, 6.8.2, Fig. 51b)",

@@ -25,7 +25,7 @@ def run_all(out_dir, scenario_dir=None) -> dict:
     start = time.perf_counter()
     livor_run = livor.experiment(scenario_dir)
     timing_claims, table = forensic.timing_table(
-        livor.experiment(scenario_dir, "livor_forensic"), out
+        livor_run, out, cold=livor.experiment(scenario_dir, "livor_cold")
     )
     claims = [*livor.metrics(livor_run, out), *timing_claims]
     drying = mummification.experiment(scenario_dir)

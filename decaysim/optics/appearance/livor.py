@@ -39,19 +39,16 @@ def livor_textures(livor, state, resolution: int) -> dict[str, np.ndarray]:
     (the pressure mask); ``state`` the blood fields.
     """
     livor.update()
+    livor.set_time(state.time)
     body = livor.body
     op = body.texture_operator(resolution)
     to_skin = body.node_to_skin
-    h, f = state.node_haemoglobin, state.node_fixed_haemoglobin
-    resolved = livor.texture_capacity
-    vessel_capacity = livor.capacity * livor.vessel
-    resolved_ok = resolved > 1e-12 * livor.capacity.max()
-    mobile = np.clip(np.divide(h, resolved, out=np.zeros_like(h), where=resolved_ok), 0, 1)
-    fixed = np.divide(f, vessel_capacity, out=np.zeros_like(f), where=vessel_capacity > 0)
+    mobile, fixed = livor.texel_blood(state)
     m = np.ones((resolution, resolution))
     if livor.vessel_texture is not None:
         pos = texel_positions(body, resolution)
         m = np.where(op.padded, livor.vessel_texture(pos.reshape(-1, 3)).reshape(m.shape), 1.0)
+        m += (1.0 - m) * livor.distension(state.time)  # capillaries distend (physical model)
     free = 1.0 - _mask_at(livor.pressure_mask, resolution)
     saturation = m * (free * op.apply(to_skin @ mobile) + op.apply(to_skin @ fixed))
     fields = {name: to_skin @ value for name, value in livor.diagnostics(state).items()}

@@ -77,3 +77,41 @@ def pair_matrix(rows, cols, weights, n) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     keep = weights != 0
     W = sp.csr_matrix((weights[keep], (rows[keep], cols[keep])), shape=(n, n))
     return W, W.T.tocsr()
+
+
+# The six edges (a, b) of a tetrahedron, by local node index.
+_TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
+
+
+def dual_face_vectors(nodes: np.ndarray, tets: np.ndarray):
+    """Area vectors of the median-dual faces between the nodes of a tet mesh.
+
+    In a tet of volume V with barycentric gradients g_k, the dual face between nodes a and b
+    (through the edge midpoint, the two face centroids and the centroid) has the area vector
+    S_ab = V (g_b - g_a) / 4, pointing from a's cell into b's; summed over the tets around an
+    edge it closes every interior node's cell (sum_b S_ab = 0), so a uniform flow has no
+    divergence (the finite-volume form of the lumped P1 advection operator).
+
+    Args:
+        nodes: node positions [m], shape (n, 3).
+        tets: node indices of the tets, shape (m, 4).
+
+    Returns:
+        ``(src, dst, S)``: both directions of every edge, shapes (k,), (k,) and (k, 3) [m^2],
+        ``S[dst->src] = -S[src->dst]``, sorted by (src, dst).
+    """
+    x = nodes[tets]
+    D = np.stack([x[:, 1] - x[:, 0], x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]], axis=2)
+    inverse = np.linalg.inv(D)  # rows: gradients of barycentric coordinates 1..3
+    grads = np.concatenate([-inverse.sum(axis=1, keepdims=True), inverse], axis=1)
+    volume = np.abs(np.linalg.det(D)) / 6.0
+    a, b = _TET_EDGES[:, 0], _TET_EDGES[:, 1]
+    vec = (volume[:, None, None] / 4.0) * (grads[:, b] - grads[:, a])  # (m, 6, 3)
+    src = np.concatenate([tets[:, a].ravel(), tets[:, b].ravel()])
+    dst = np.concatenate([tets[:, b].ravel(), tets[:, a].ravel()])
+    vec = np.concatenate([vec.reshape(-1, 3), -vec.reshape(-1, 3)])
+    n = len(nodes)
+    key = src.astype(np.int64) * n + dst
+    unique, inverse_key = np.unique(key, return_inverse=True)
+    summed = np.stack([np.bincount(inverse_key, vec[:, k], len(unique)) for k in range(3)], 1)
+    return unique // n, unique % n, summed
