@@ -19,6 +19,11 @@ ldconfig -p 2>/dev/null | grep -q libGL.so.1 || need_apt+=(libgl1)
 ldconfig -p 2>/dev/null | grep -q libglib-2.0.so.0 || need_apt+=(libglib2.0-0)
 command -v python3 >/dev/null || need_apt+=(python3)
 python3 -c "import ensurepip, venv" >/dev/null 2>&1 || need_apt+=(python3-venv)
+# The tests check the glTF exports with the Khronos glTF-Validator (a Node.js package).
+if [ "$extra" = test ]; then
+  command -v node >/dev/null || need_apt+=(nodejs)
+  command -v npm >/dev/null || need_apt+=(npm)
+fi
 if [ ${#need_apt[@]} -gt 0 ]; then
   echo "setup: apt-get install ${need_apt[*]}"
   apt-get update -qq
@@ -30,4 +35,8 @@ fi
 # [all]: the optional features too ([compare] OpenCV ColorChecker detection and OpenImageIO,
 # [usd] usd-core, [dask] dask.distributed, [bench] pyvista); [test] includes [all].
 .venv/bin/python -m pip install -q -e ".[${extra:-all}]"
+if [ "$extra" = test ] && [ ! -d .venv/gltf-validator/node_modules/gltf-validator ]; then
+  npm install --silent --no-audit --no-fund --prefix .venv/gltf-validator \
+    gltf-validator@2.0.0-dev.3.10
+fi
 echo "setup: done (.venv/bin/decaysim)"

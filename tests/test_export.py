@@ -4,6 +4,7 @@
 import dataclasses
 import io
 import json
+import os
 import shutil
 
 import numpy as np
@@ -523,3 +524,25 @@ def test_time_series_csv(run, tmp_path):
     assert header == list(series) and table.shape == (len(STEPS), len(series))
     for k, name in enumerate(header):
         assert np.allclose(table[:, k], series[name], rtol=1e-8, equal_nan=True), name
+
+
+def test_gltf_passes_the_khronos_validator(run, tmp_path):
+    """The Khronos glTF-Validator (installed by ``scripts/setup.sh test``) reports no errors and
+    no warnings for the per-step materials, variants, data textures and morph animation (the
+    unused data textures are infos)."""
+    import subprocess
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    validator = root / ".venv" / "gltf-validator" / "node_modules" / "gltf-validator"
+    path = export_gltf(run, tmp_path / "a.glb")
+    result = subprocess.run(
+        ["node", str(root / "scripts" / "gltf_validate.js"), str(path)],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={**os.environ, "GLTF_VALIDATOR": str(validator)},
+    )
+    issues = json.loads(result.stdout)["issues"]
+    assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"][:5]
+    assert {m["code"] for m in issues["messages"]} <= {"UNUSED_OBJECT"}

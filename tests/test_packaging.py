@@ -1,5 +1,6 @@
 """The wheel carries what the package needs at run time: installed into a fresh virtual
-environment outside the repository, ``decaysim demo --preset test`` runs there."""
+environment outside the repository, ``decaysim demo --preset test`` runs there; with an
+optional extra's modules missing, the commands that need it name the extra."""
 
 import os
 import subprocess
@@ -8,10 +9,16 @@ import sysconfig
 import zipfile
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_wheel_installs_and_runs_the_demo_outside_the_repository(tmp_path):
+@pytest.fixture(scope="module")
+def installed(tmp_path_factory):
+    """(venv, work folder, environment) of the wheel installed outside the repository, after
+    ``decaysim demo --preset test`` ran there (checked)."""
+    tmp_path = tmp_path_factory.mktemp("wheel")
     wheels = tmp_path / "wheels"
     subprocess.run(
         [
@@ -100,8 +107,50 @@ def test_wheel_installs_and_runs_the_demo_outside_the_repository(tmp_path):
         timeout=900,
     )
     assert demo.returncode == 0, demo.stderr[-3000:]
+    return venv, work, env
+
+
+def test_wheel_installs_and_runs_the_demo_outside_the_repository(installed):
+    _, work, _ = installed
     assert (work / "demo" / "contact_sheet.png").stat().st_size > 0
     assert (work / "demo" / "run" / "manifest.json").exists()
+    csv = (work / "demo" / "time_series.csv").read_text().splitlines()
+    assert csv[0].startswith("time_h,") and len(csv) > 2
+
+
+# Per optional extra: the modules it installs, and a command that needs them.
+EXTRAS = {
+    "usd": (["pxr"], ["export", "demo/run", "--format", "usd", "--out", "x.usda"]),
+    "dask": (["dask", "distributed"], ["sweep", "s.toml", "--param", "a=1", "--out", "sw"]),
+    "compare": (
+        ["OpenImageIO", "colour_checker_detection", "cv2"],
+        ["compare", "--photo", "demo/arm.png", "--render", "demo/arm.png", "--out", "cmp"],
+    ),
+}
+
+
+@pytest.mark.parametrize("extra", sorted(EXTRAS))
+def test_a_missing_extra_is_named(installed, extra, tmp_path):
+    """The installed package with one extra's modules missing (stubs that fail to import, first
+    on the path): the command exits 1 with one line naming the extra, no traceback."""
+    venv, work, env = installed
+    modules, command = EXTRAS[extra]
+    for module in modules:
+        (tmp_path / f"{module}.py").write_text(
+            f"raise ModuleNotFoundError({f'No module named {module!r}'!r}, name={module!r})\n"
+        )
+    result = subprocess.run(
+        [str(venv / "bin" / "decaysim"), *command],
+        capture_output=True,
+        text=True,
+        cwd=work,
+        env={**env, "PYTHONPATH": str(tmp_path)},
+        timeout=600,
+    )
+    assert result.returncode == 1, result.stderr[-2000:]
+    assert f"needs the optional extra [{extra}]" in result.stderr
+    assert f"pip install 'decaysim[{extra}]'" in result.stderr
+    assert "Traceback" not in result.stderr
 
 
 def test_the_public_api_resolves():
