@@ -16,8 +16,12 @@ def test_mummify_benchmark_runs_every_solver(arm_body):
 
 
 def test_livor_benchmark_times_the_step_and_its_floor(arm_body):
+    """The step is timed on the state after 6 h; the floor replays the sparse products the
+    step performs: the sedimentation's Courant number and its two-product transfer."""
     result = bench_livor(arm_body, steps=50)
     assert result["nodes"] == arm_body.n_nodes
+    assert result["state_time_h"] >= 6.0
+    assert result["sparse_products"] >= 3
     assert result["step_ms"] > 0 and result["floor_ms"] > 0
     assert result["ratio_to_floor"] == result["step_ms"] / result["floor_ms"]
 

@@ -1,10 +1,12 @@
-"""Livor mortis step timing against a memory-streaming floor (DESIGN section 5, F17 Table 5.3).
+"""Livor mortis step timing against the step's own sparse products (DESIGN section 5).
 
-The floor is one streaming pass over the same arrays a step works on: gather a node field along
-the edges, weight it and scatter it back to the nodes (``bincount(dst, h[src] * w)``). A step
-needs a few such passes (capacity-limited transfers along gravity and, during fixation, along
-all edges), so ``ratio_to_floor`` says how close the step is to the memory-bound minimum on
-this machine, independent of its speed.
+The step is timed on a realistic state: the body lying on its side after ``hours`` (default
+6 h) of livor with the package defaults, when sedimentation, the dermal exchange, haemolysis
+and the oxygen chemistry are all active. The floor is a replay of the sparse matrix-vector
+products that one such step performs (recorded while it runs: the same matrices, the same
+vectors, as many products), timed interleaved with the step. ``ratio_to_floor`` is what the
+rest of the step (element-wise updates, capacity limits, clocks) costs on top of the products
+that no implementation of this scheme can avoid.
 """
 
 from __future__ import annotations
@@ -15,13 +17,12 @@ import numpy as np
 
 from decaysim.core.body import BodyState
 from decaysim.core.conditions import Conditions
+from decaysim.core.units import HOUR
 from decaysim.solvers.livor import LivorParams, LivorSolver
+from decaysim.solvers.livor import solver as solver_module
+from decaysim.solvers.livor import transfer as transfer_module
 
 THESIS_STEP_MS = 59.0  # F17 Table 5.3, arm model (29k nodes), i7 3.4 GHz + GTX 760
-
-
-def _median_ms(fn, repeats: int) -> float:
-    return _interleaved_median_ms([fn], repeats)[0]
 
 
 def _interleaved_median_ms(fns, repeats: int) -> list[float]:
@@ -36,45 +37,67 @@ def _interleaved_median_ms(fns, repeats: int) -> list[float]:
     return [float(v) for v in np.median(times, axis=0) * 1e3]
 
 
-def bench_livor(body, steps: int = 60, params: LivorParams | None = None) -> dict:
-    """Median step time [ms] of :class:`LivorSolver` on ``body`` and of the streaming floor.
+def _recorded_products(solver, state, dt: float) -> list:
+    """The (matrix, vector) pairs of the sparse products that one step performs."""
+    products, original = [], transfer_module.matvec
 
-    The step is timed during fixation (gravity transport, press-out check, leak and oxygen all
-    active: the most expensive phase); ``step_ms_before_fixation`` times the pooling phase.
-    Returns ``nodes, tets, edges, step_ms, step_ms_before_fixation, floor_ms, ratio_to_floor,
-    thesis_step_ms``.
+    def recording(A, x, y):
+        products.append((A, np.array(x)))
+        return original(A, x, y)
+
+    transfer_module.matvec = solver_module.matvec = recording
+    try:
+        solver.step(state, dt)
+    finally:
+        transfer_module.matvec = solver_module.matvec = original
+    state.time += dt
+    return products
+
+
+def bench_livor(body, *, steps: int = 60, hours: float = 6.0, params=None) -> dict:
+    """Median step time [ms] of :class:`LivorSolver` on ``body`` at ``hours`` after death and
+    of the replay of its sparse products.
+
+    Returns ``nodes, tets, edges, state_time_h, step_ms, step_ms_fresh, floor_ms,
+    sparse_products, ratio_to_floor, thesis_step_ms``.
     """
     if steps < 50:
         raise ValueError(f"steps must be >= 50 for a stable median, got {steps}")
+    if not 0.0 < hours <= 48.0:
+        raise ValueError(f"hours = {hours} is outside the allowed range (0, 48] h")
     params = params if params is not None else LivorParams()
     solver = LivorSolver(body, params=params)
-    solver.set_conditions(Conditions(gravity_world=(-1.0, 0.0, 0.0)))
+    extent = np.ptp(body.tet_nodes, axis=0)
+    down = -np.eye(3)[np.argsort(extent)[1]]  # lying on its side: gravity across the body
+    solver.set_conditions(Conditions(gravity_world=down))
     state = BodyState.at_rest(body)
     solver.initialise(state)
     dt = params.time_step
 
     def step():
         solver.step(state, dt)
+        state.time += dt
 
-    solver.step(state, dt)  # builds the gravity matrices
-    before = _median_ms(step, steps)
-    state.time = max(state.time, params.fixation_onset + dt)
+    fresh = _interleaved_median_ms([step], steps)[0]
+    while state.time < hours * HOUR:
+        step()
+    products = _recorded_products(solver, state, dt)
+    outputs = [np.empty(A.shape[0]) for A, _ in products]
 
-    edges = body.edges
-    src, dst = edges[:, 0].copy(), edges[:, 1].copy()
-    weight = np.linalg.norm(body.tet_nodes[dst] - body.tet_nodes[src], axis=1)
-    field = np.array(state.node_haemoglobin)
-    n = body.n_nodes
-    during, floor = _interleaved_median_ms(
-        [step, lambda: np.bincount(dst, field[src] * weight, n)], steps
-    )
+    def replay():
+        for (A, x), y in zip(products, outputs):
+            transfer_module.matvec(A, x, y)
+
+    during, floor = _interleaved_median_ms([step, replay], steps)
     return {
-        "nodes": int(n),
+        "nodes": int(body.n_nodes),
         "tets": int(len(body.tets)),
-        "edges": int(len(edges)),
+        "edges": int(len(body.edges)),
+        "state_time_h": state.time / HOUR,
         "step_ms": during,
-        "step_ms_before_fixation": before,
+        "step_ms_fresh": fresh,
         "floor_ms": floor,
+        "sparse_products": len(products),
         "ratio_to_floor": during / floor,
         "thesis_step_ms": THESIS_STEP_MS,
     }
