@@ -39,23 +39,28 @@ def kelman_saturation(pressure) -> np.ndarray:
 def kelman_pressure(saturation) -> np.ndarray:
     """Oxygen partial pressure [mmHg] at which Kelman's curve gives ``saturation`` [1].
 
-    Inverse of :func:`kelman_saturation` on its rising branch (tabulated every 0.01 mmHg up to
-    200 mmHg; saturation 0 maps to the pressure where the clamped curve leaves 0).
+    Inverse of :func:`kelman_saturation` on its rising branch, tabulated on a uniform grid of
+    2^14 saturations (linear interpolation; the pressure's error is below 1e-4 mmHg up to a
+    saturation of 0.99, and the table ends at 200 mmHg). Saturation 0 maps to the pressure
+    where the clamped curve leaves 0.
     """
-    table = _KELMAN_TABLE
-    return np.interp(np.asarray(saturation, dtype=np.float64), table[1], table[0])
+    s = np.clip(np.asarray(saturation, dtype=np.float64), 0.0, 1.0) * (_GRID_SIZE - 1)
+    index = np.minimum(s.astype(np.intp), _GRID_SIZE - 2)
+    s -= index
+    low = _PRESSURE_GRID[index]
+    return low + s * (_PRESSURE_GRID[index + 1] - low)
 
 
-def _kelman_table() -> np.ndarray:
-    p = np.arange(0.0, 200.0, 0.01)
+def _pressure_grid(size: int) -> np.ndarray:
+    """Kelman pressures [mmHg] at ``size`` uniform saturations in [0, 1] (table inversion)."""
+    p = np.arange(0.0, 200.0, 0.001)
     s = kelman_saturation(p)
-    rising = np.concatenate([[True], np.diff(s) > 0])
-    first = np.flatnonzero(s > 0)[0] - 1
-    keep = rising & (np.arange(len(p)) >= first)
-    return np.stack([p[keep], s[keep]])
+    keep = np.concatenate([[True], np.diff(s) > 0]) & (np.arange(len(p)) >= np.argmax(s > 0) - 1)
+    return np.interp(np.linspace(0.0, 1.0, size), s[keep], p[keep])
 
 
-_KELMAN_TABLE = _kelman_table()
+_GRID_SIZE = 2**14
+_PRESSURE_GRID = _pressure_grid(_GRID_SIZE)
 
 MODELS = ("physical", "f17")
 """Transport and chemistry models of :class:`LivorParams`: ``physical`` (default: finite-volume
