@@ -14,9 +14,9 @@ time (the spp the preview's time buys) and, rendering doubling spp until it hold
 relMSE <= 0.01 with and without Open Image Denoise (render plus denoise). Monte Carlo error
 falls as 1/spp, so where the doubling stops at ``max_spp`` without reaching 0.01 the time is
 extrapolated from the last measurement and marked so (``*_extrapolated``). The 1920x1080 frame
-time is the measured per-pixel cost at the denoised convergence spp times the pixel count
-(``film_1080p_frame_s_extrapolated`` true). Cycles (``bpy``) is not installed here: its keys
-are null with the reason.
+is rendered and denoised at the spp the denoised 0.01 needed (``film_1080p_spp``; the same
+samples per pixel give the same per-pixel noise) and timed. Cycles (``bpy``) is not installed
+here: its keys are null with the reason.
 """
 
 from __future__ import annotations
@@ -137,7 +137,11 @@ def bench_render(
 
     plain_s, plain_spp, plain_err, plain_extra = converge(False)
     dn_s, dn_spp, dn_err, dn_extra = converge(True)
-    pixels = resolution[0] * resolution[1]
+    hd = FrameRenderer(body, appearance, texture_size, (1920, 1080), dn_spp, quality="film")
+    hd.render(frame, seed=0)  # textures set, kernels compiled
+    start = time.perf_counter()
+    denoise(np.asarray(mi.render(hd.scene, seed=1, spp=dn_spp)))
+    hd_s = time.perf_counter() - start
     return {
         "resolution": list(resolution),
         "spp": spp,
@@ -158,8 +162,8 @@ def bench_render(
         "film_time_to_relmse_0_01_denoised_spp": dn_spp,
         "film_time_to_relmse_0_01_denoised_extrapolated": dn_extra,
         "film_relmse_denoised_at_that_spp": dn_err,
-        "film_1080p_frame_s": dn_s * 1920 * 1080 / pixels,
-        "film_1080p_frame_s_extrapolated": True,
+        "film_1080p_frame_s": hd_s,
+        "film_1080p_spp": dn_spp,
         "cycles_diffuse_s_per_frame": None,
         "cycles_sss_s_per_frame": None,
         "cycles": "bpy not installed (optional benchmark extra)",
