@@ -231,19 +231,32 @@ def test_denoise_without_the_binding_names_the_option(monkeypatch):
 
 
 def test_render_cli_film_denoise_camera_and_bad_options(tmp_path, capsys):
-    """``render`` defaults to the film path; --denoise keeps the noisy beauty beside the
-    denoised one; --camera/--turntable write an orbit; film in a spectral variant, an fov out
-    of range and an envmap that is not an image are usage errors naming the option."""
+    """``render`` defaults to the film path and the scenario's ``[camera]`` (here the dependent
+    view, from gravity's side); --denoise keeps the noisy beauty beside the denoised one;
+    --camera/--turntable write an orbit; film in a spectral variant, an fov out of range and an
+    envmap that is not an image are usage errors naming the option."""
     from conftest import SHORT_SCENARIO
 
     from decaysim.cli import main
+    from decaysim.core.config import ConfigError
     from decaysim.io.files import read_exr
+    from decaysim.io.run_folder import RunFolder
+    from decaysim.pipeline.pictures import run_camera, run_gravity
     from decaysim.pipeline.scenario import Scenario, run_scenario
+    from decaysim.render.camera import Camera
 
     scene = tmp_path / "short.toml"
-    scene.write_text(SHORT_SCENARIO)
+    camera = '[camera]\nview = "dependent"\nfov_deg = 40.0\n'
+    scene.write_text(SHORT_SCENARIO + camera.replace("40.0", "0.0"))
+    with pytest.raises(ConfigError, match="camera.fov_deg"):
+        Scenario.load(scene)
+    scene.write_text(SHORT_SCENARIO + camera)
     run = tmp_path / "run"
     run_scenario(Scenario.load(scene), run, show_progress=False, until_h=1 / 3)
+    folder = RunFolder.open(run)
+    assert run_camera(folder) == Camera(view="dependent", fov=40.0)
+    assert np.allclose(run_gravity(folder), [0.0, 0.0, -9.81])  # no initial orientation
+    assert run_camera(folder, {"view": "top"}).view == "top"
     small = ["--spp", "2", "--res", "16x12", "--frames", "60"]
     assert main(["render", str(run), *small, "--denoise"]) == 0
     image = read_exr(run / "renders" / "step_000060.exr")
