@@ -771,7 +771,8 @@ def make_parser() -> argparse.ArgumentParser:
         "--param",
         action="append",
         required=True,
-        help="KEY=V1,V2,... with a dotted key path, e.g. phase.0.params.transport_rate=1e-5,2e-5",
+        help="KEY=V1,V2,... with a dotted key path, e.g. "
+        "phase.0.params.sedimentation_velocity=2e-5,5e-5",
     )
     sweep.add_argument("--out", required=True, help="output folder (one run folder per variant)")
     sweep.add_argument("--until", type=hours, help="stop each run at this simulated time [h]")

@@ -16,7 +16,7 @@ from decaysim.pipeline.distributed import parse_param, render_distributed, sweep
 from decaysim.pipeline.scenario import Scenario, run_scenario  # noqa: E402
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
-RATE = "phase.0.params.transport_rate"
+RATE = "phase.0.params.sedimentation_velocity"
 
 
 @pytest.fixture(scope="module")
@@ -115,11 +115,15 @@ def haemoglobin_centroid_drop(folder: Path, step: int) -> float:
     """How far the haemoglobin-weighted centroid of the tet nodes has sunk along gravity [m]
     (the body is not turned before 0.5 h, so gravity is -z of the body frame)."""
     from decaysim.core.body import BodyState, LayeredBody
+    from decaysim.solvers.livor import LivorSolver
 
     body = LayeredBody.load(folder / "body.npz")
-    rest = BodyState.at_rest(body).node_haemoglobin
+    blood = LivorSolver.writes[:-1]  # mobile, fixed and dermal haemoglobin
+    at_death = BodyState.at_rest(body)
+    LivorSolver(body).initialise(at_death)
+    rest = sum(getattr(at_death, name) for name in blood)
     with np.load(folder / f"step_{step:06d}_nodes.npz") as data:
-        now = data["node_haemoglobin"]
+        now = sum(data[name] for name in blood)
     z = body.tet_nodes[:, 2]
     return float(np.average(z, weights=rest) - np.average(z, weights=now))
 
@@ -129,7 +133,7 @@ def test_sweep_runs_every_variant_on_a_cluster_by_address(scene, run_dir, tmp_pa
 
     monkeypatch.setenv("DRJIT_CACHE_DIR", str(tmp_path / "drjit"))
     out = tmp_path / "sweep"
-    key, values = parse_param(f"{RATE}=2e-4,2e-3")
+    key, values = parse_param(f"{RATE}=2e-6,2e-5")
     with LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
     ) as cluster:
@@ -145,13 +149,13 @@ def test_sweep_runs_every_variant_on_a_cluster_by_address(scene, run_dir, tmp_pa
     assert summary == json.loads((out / "sweep.json").read_text())
     variants = summary["variants"]
     assert [(v["variant"], v["folder"], v["params"]) for v in variants] == [
-        (0, "variant_000", {RATE: 2e-4}),
-        (1, "variant_001", {RATE: 2e-3}),
+        (0, "variant_000", {RATE: 2e-6}),
+        (1, "variant_001", {RATE: 2e-5}),
     ]
     for v in variants:
         assert v["completed_steps"] == 72 and v["total_steps"] == 180 and v["outputs"] == 2
         written = tomllib.loads((out / v["folder"] / "scenario.toml").read_text())
-        assert written["phase"][0]["params"]["transport_rate"] == v["params"][RATE]
+        assert written["phase"][0]["params"]["sedimentation_velocity"] == v["params"][RATE]
         assert (
             json.loads((out / v["folder"] / "manifest.json").read_text())["completed_steps"] == 72
         )
@@ -163,8 +167,9 @@ def test_sweep_runs_every_variant_on_a_cluster_by_address(scene, run_dir, tmp_pa
     "param, message",
     [
         (
-            f"{RATE}=1e-3,5.0",
-            rf"variant 1 \({RATE}=5.0\): phase\[0\].params: transport_rate = 5.0 is outside",
+            f"{RATE}=1e-5,5.0",
+            rf"variant 1 \({RATE}=5.0\): phase\[0\].params: "
+            r"sedimentation_velocity = 5.0 is outside",
         ),
         ("phase.0.params.speed=1", r"phase\[0\].params.speed: unknown parameter of LivorParams"),
         ("body.colour=red", r"body.colour: unknown key"),

@@ -316,7 +316,7 @@ def parse_param(text: str) -> tuple[str, list]:
     if not sep or not key or not rest.strip():
         raise ConfigError(
             f"--param {text!r}: expected KEY=V1,V2,... (e.g. "
-            "phase.0.params.transport_rate=1e-3,2e-3)"
+            "phase.0.params.sedimentation_velocity=2e-5,5e-5)"
         )
     values, depth, quote, start = [], 0, "", 0
     for i, ch in enumerate(rest + ","):
