@@ -461,11 +461,11 @@ def test_lysed_fraction_is_depletion_then_lysis(blob_body):
 
     solver = livor(blob_body)
     p = solver.params
+    density = stats.norm(p.glucose_depletion_time, p.glucose_depletion_spread).pdf
     for hours in (2.0, 6.0, 10.0):
         tau = solver.cooling.equivalent_time(hours * HOUR)
-        density = stats.norm(p.glucose_depletion_time, p.glucose_depletion_spread).pdf
         exact, _ = integrate.quad(
-            lambda u: density(u) * -np.expm1(-p.haemolysis_rate * (tau - u)),
+            lambda u, tau=tau: density(u) * -np.expm1(-p.haemolysis_rate * (tau - u)),
             p.glucose_depletion_time - 12 * p.glucose_depletion_spread,
             tau,
         )
