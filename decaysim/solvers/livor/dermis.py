@@ -57,18 +57,29 @@ class Dermis:
         ``x / (1 + x)`` keep each share below the sender's content.
         """
         into, out_of = rates
-        space_d = np.maximum(available - h_d, 0.0)
-        x = into * (space_d / self._capacity_safe)
-        down = np.minimum(h * (x / (1.0 + x)), space_d)
-        y = out_of * node_fill_space
-        up = np.minimum(h_d * (y / (1.0 + y)), node_space)
-        moved = down - up
+        space_d = np.subtract(available, h_d)
+        np.maximum(space_d, 0.0, out=space_d)
+        x = np.divide(space_d, self._capacity_safe)
+        x *= into
+        share = np.add(x, 1.0)
+        np.divide(x, share, out=share)
+        share *= h
+        moved = np.minimum(share, space_d, out=share)  # down into the dermis
+        y = np.multiply(out_of, node_fill_space, out=x)
+        up = np.add(y, 1.0, out=space_d)
+        np.divide(y, up, out=up)
+        up *= h_d
+        np.minimum(up, node_space, out=up)
+        moved -= up
         return h - moved, h_d + moved
 
     def press_out(self, h, h_d, available):
         """Dermal blood above ``available`` is pressed back into the node behind (the skin
         blanches; the node passes it on with its own press-out). Returns ``(h, h_d)``."""
-        excess = np.maximum(h_d - available, 0.0)
+        excess = h_d - available
+        if not (excess > 0).any():
+            return h, h_d
+        np.maximum(excess, 0.0, out=excess)
         return h + excess, h_d - excess
 
     def saturation(self, h_d, f_d) -> np.ndarray:

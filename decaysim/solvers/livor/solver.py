@@ -104,6 +104,7 @@ class LivorSolver(Solver):
         density = self.params.total_blood / (weight.sum() + dermal_volume.sum())
         self.capacity = weight * density
         self._capacity_safe = np.where(self.capacity > 0, self.capacity, 1.0)
+        self._has_blood = (self.capacity > 0).astype(np.float64)
         self._flesh_volume = np.where(weight > 0, weight, 1.0)
         self.dermis = Dermis(
             capacity_density=density,
@@ -307,12 +308,19 @@ class LivorSolver(Solver):
             return
         free = 1.0 - self._mask_nodes
         if self.physical:  # the texture and the skin's pressure act on the dermis
-            self.texture_capacity = self.capacity * free
-            self.dermal_capacity = self.dermis.capacity * self.vessel_at(time) * free
+            if self._capacity_time is None:  # time-independent parts, once per configuration
+                self.texture_capacity = self.capacity * free
+                self.available = self.texture_capacity * self._pressure_factor
+                open_part = self.dermis.capacity * free
+                self._dermal_closed = open_part * self.vessel
+                self._dermal_opening = open_part - self._dermal_closed
+            # c_d (m + (1 - m) d) (1 - mask): vessel_at(time) without recomputing m.
+            self.dermal_capacity = self._dermal_opening * self.distension(time)
+            self.dermal_capacity += self._dermal_closed
             self.dermal_available = self.dermal_capacity * self._pressure_factor
         else:
             self.texture_capacity = self.capacity * self.vessel_at(time) * free
-        self.available = self.texture_capacity * self._pressure_factor
+            self.available = self.texture_capacity * self._pressure_factor
         self._capacity_time = time
 
     # ----------------------------------------------------------------- stepping
@@ -482,7 +490,7 @@ class LivorSolver(Solver):
             s *= np.exp(-rate * dt)
             s += target
             tension = kelman_pressure(s)
-            tension *= self.capacity > 0
+            tension *= self._has_blood
             return tension
         rho = max(p.initial_oxygen_tension - p.oxygen_decline_rate * t, 0.0)
         tension = np.add(h, f)
