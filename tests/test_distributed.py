@@ -118,7 +118,7 @@ def haemoglobin_centroid_drop(folder: Path, step: int) -> float:
     from decaysim.solvers.livor import LivorSolver
 
     body = LayeredBody.load(folder / "body.npz")
-    blood = LivorSolver.writes[:-1]  # mobile, fixed and dermal haemoglobin
+    blood = LivorSolver.blood_fields  # mobile, fixed and dermal haemoglobin
     at_death = BodyState.at_rest(body)
     LivorSolver(body).initialise(at_death)
     rest = sum(getattr(at_death, name) for name in blood)

@@ -43,7 +43,7 @@ def with_changes(solver, **changes) -> Conditions:
 
 def total(state):
     """All haemoglobin of the state: mobile, fixed and the dermal compartments [ml]."""
-    return sum(getattr(state, name).sum() for name in LivorSolver.writes[:-1])
+    return sum(getattr(state, name).sum() for name in LivorSolver.blood_fields)
 
 
 def centroid(body, state):

@@ -141,7 +141,7 @@ class LivorExperiment:
         inner = ~self.solver.is_boundary
 
         def blood(s):
-            return sum(getattr(s, name).sum() for name in LivorSolver.writes[:-1])
+            return sum(getattr(s, name).sum() for name in LivorSolver.blood_fields)
 
         start, drift = blood(state), 0.0
         for k in range(1, steps + 1):
@@ -226,8 +226,8 @@ class LivorExperiment:
         textures = livor_textures(self.solver, state, TEXTURE_RESOLUTION)
         op = self.body.texture_operator(TEXTURE_RESOLUTION)
         smooth = op.apply(self.skin_fields([state])["haemoglobin_saturation"][0])
-        height = op.apply(self.body.skin.vertices @ -(self.orientation.T @ self.gravity))
-        skin = self.body.skin.vertices @ -(self.orientation.T @ self.gravity)
+        skin = self.body.skin.vertices @ -(self.orientation.T @ self.gravity)  # height [m]
+        height = op.apply(skin)
         low, high = skin.min(), skin.max()
         span = REGION_QUANTILE * (high - low)
         inside = height <= low + span if region == "dependent" else height >= high - span
@@ -340,7 +340,7 @@ def _sinking(exp: LivorExperiment) -> tuple[float, float]:
     x = exp.body.tet_nodes
 
     def centroid(state):
-        blood = sum(getattr(state, name) for name in LivorSolver.writes[:-1])
+        blood = sum(getattr(state, name) for name in LivorSolver.blood_fields)
         return blood @ x / blood.sum()
 
     shift = centroid(exp.at(2.0)) - centroid(exp.at(0.0))

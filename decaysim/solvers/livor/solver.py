@@ -66,15 +66,15 @@ class LivorSolver(Solver):
             (and, in :mod:`decaysim.optics.appearance.livor`, the texel saturation; F17 5.4.2).
     """
 
-    reads = (
-        "time",
+    blood_fields = (
         "node_haemoglobin",
         "node_fixed_haemoglobin",
         "node_dermal_haemoglobin",
         "node_dermal_fixed_haemoglobin",
-        "node_oxygen_pressure",
     )
-    writes = reads[1:]
+    """The fields that hold haemoglobin (their sum over nodes is conserved) [ml]."""
+    writes = (*blood_fields, "node_oxygen_pressure")
+    reads = ("time", *writes)
     dt_range = LivorParams.RANGES["time_step"]
 
     def __init__(self, body, *, params: LivorParams | None = None, vessel_texture=None):
@@ -369,18 +369,18 @@ class LivorSolver(Solver):
             )
             share = self._lysed_share(state.time, dt)
             if share > 0:
+                # Lysed haemoglobin stains the tissue where it is: it diffuses less than a
+                # millimetre in hours (D ~ 1e-11 m^2/s), far below the tet size.
                 f_d = f_d + h_d * share
                 h_d = h_d * (1.0 - share)
+                leak = np.multiply(h, share, out=out)
+                f = f + leak
+                h -= leak
         else:
             h = self._f17_transport(h, space, dt, out, flow)
-        leak = self._leak_amount(h, state.time, dt, out)
-        if leak is not None and self.physical:
-            # Lysed haemoglobin stains the tissue where it is: it diffuses less than a
-            # millimetre in hours (D ~ 1e-11 m^2/s), far below the tet size.
-            f = f + leak
-            h -= leak
-        elif leak is not None:
-            f = self._fix(h, f, leak, limit, [space, preference, *flow])  # h in place
+            leak = self._f17_leak(h, state.time, dt, out)
+            if leak is not None:
+                f = self._fix(h, f, leak, limit, [space, preference, *flow])  # h in place
         state.node_oxygen_pressure = self._oxygen(state, dt, h, f)
         state.node_haemoglobin, state.node_fixed_haemoglobin = h, f
         state.node_dermal_haemoglobin, state.node_dermal_fixed_haemoglobin = h_d, f_d
@@ -447,16 +447,10 @@ class LivorSolver(Solver):
             return 0.0
         return (after - before) / (1.0 - before)
 
-    def _leak_amount(self, h, time: float, dt: float, out) -> np.ndarray | None:
-        """Mobile haemoglobin that becomes fixed over the step, per node, or None.
-
-        Physical model: the share of the still unlysed cells that lyse between t and t + dt.
-        F17: L = min(dt lambda_f c, h) once fixation has begun (5.12-5.13).
-        """
+    def _f17_leak(self, h, time: float, dt: float, out) -> np.ndarray | None:
+        """F17 5.12-5.13: mobile haemoglobin L = min(dt lambda_f c, h) leaves the vessels per
+        node once fixation has begun (None before)."""
         p = self.params
-        if self.physical:
-            share = self._lysed_share(time, dt)
-            return np.multiply(h, share, out=out) if share > 0 else None
         leak_time = min(dt, time + dt - p.fixation_onset)
         if leak_time <= 0:
             return None
