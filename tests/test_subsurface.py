@@ -113,9 +113,11 @@ def _far_side_mass(s_mm, d_mm):
 def test_livor_edge_follows_the_profile_with_film_and_is_sharp_in_preview():
     """A step from pale to pooled blood across a flat patch under a uniform sky: the light from
     below the coat (render minus a black-base render) follows the BSSRDF's prediction
-    ``(1 - F(1)) [a(x) (1 - Q) + sqrt(a_L a_R) Q]`` (``Q`` the profile's mass across the edge,
-    from its Bessel-function marginal) within 0.01 in green, where blood absorbs; the preview
-    BSDF (the control) misses that prediction and keeps the edge within two pixels."""
+    ``(1 - F(1)) [a(x) (1 - Q) + a(other side) Q]`` (colour taken where the light entered, ``Q``
+    the exit point's profile mass across the edge, from its Bessel-function marginal) within
+    0.01 in every channel. Its 10-90 % width is at least 1 mm in red, where the light travels
+    furthest; the preview BSDF (the control) misses the prediction and keeps the edge within two
+    pixels. (Green stays narrower, ~0.4 mm: pooled blood absorbs green within 0.1 mm.)"""
     mi = mitsuba("llvm_ad_rgb")
     from decaysim.optics.appearance.medium import subsurface_radius
     from decaysim.optics.appearance.skin import SkinAppearance
@@ -140,17 +142,103 @@ def test_livor_edge_follows_the_profile_with_film_and_is_sharp_in_preview():
                 extent=extent,
                 spp=512,
             )
-            images.append(np.asarray(mi.render(scene, seed=5))[..., 1].mean(0))
-        below[film] = images[0] - images[1]
+            images.append(np.asarray(mi.render(scene, seed=5))[..., :3].mean(0))
+        below[film] = images[0] - images[1]  # (width, 3)
     # Prediction per pixel (8 sub-samples across it), d of the side the camera point is on.
     x = ((np.arange(width * 8) + 0.5) / 8 - width / 2) * mm_per_pixel  # [mm]
     side = (x > 0).astype(int)
-    mass = np.where(side, _far_side_mass(x, d[1, 1]), _far_side_mass(x, d[0, 1]))
-    a, a_cross = base[side, 1], np.sqrt(base[0, 1] * base[1, 1])
     F1 = fresnel(1.0, 1.0, TISSUE_INDEX)
-    predicted = ((1 - F1) * (a * (1 - mass) + a_cross * mass)).reshape(width, 8).mean(1)
-    step = abs(base[0, 1] - base[1, 1]) * (1 - F1)
-    assert step > 0.05  # the blood makes a visible step in green
-    assert np.abs(below[True] - predicted).max() <= 0.01, np.abs(below[True] - predicted).max()
-    assert np.abs(below[False] - predicted).max() > 0.015  # the control misses the profile
-    assert _edge_width_mm(-below[False], mm_per_pixel) <= 2 * mm_per_pixel
+    for c in range(3):
+        mass = np.where(side, _far_side_mass(x, d[1, c]), _far_side_mass(x, d[0, c]))
+        a, a_other = base[side, c], base[1 - side, c]
+        predicted = ((1 - F1) * (a * (1 - mass) + a_other * mass)).reshape(width, 8).mean(1)
+        error = np.abs(below[True][:, c] - predicted).max()
+        assert error <= 0.01, (c, error)
+        if c < 2:  # the control misses it (blue's profile is too narrow to tell)
+            assert np.abs(below[False][:, c] - predicted).max() > 0.015
+    step = np.abs(base[0] - base[1]) * (1 - F1)
+    assert step[0] > 0.05 and step[1] > 0.05  # the blood makes a visible step in red and green
+    width_mm = _edge_width_mm(below[True][:, 0], mm_per_pixel)
+    assert width_mm >= 1.0, width_mm
+    for c in (0, 1):
+        assert _edge_width_mm(below[False][:, c], mm_per_pixel) <= 2 * mm_per_pixel
+
+
+def _cylinder_scene(mi, film, spp=64):
+    """A 15 mm skin cylinder (axis y) lit only from behind (a directional light towards the
+    camera), seen orthographically from the front; pale base skin, the film path with the flesh
+    below the dermis (:class:`~decaysim.optics.appearance.medium.Flesh`) or the preview BSDF."""
+    from decaysim.optics.appearance.medium import Flesh, subsurface_radius
+    from decaysim.optics.appearance.skin import SkinAppearance
+
+    appearance = SkinAppearance()
+    textures = {"haemoglobin_saturation": np.array([[0.45]])}
+
+    def rgb(values):
+        return {"type": "rgb", "value": [float(v) for v in np.ravel(values)]}
+
+    albedo = np.clip(appearance.albedo(textures), 0, 1)
+    if film:
+        mu_a, mu_sr = Flesh().rgb(appearance.wavelengths)
+        integrator = {
+            "type": "skin_subsurface",
+            "albedo": rgb(albedo),
+            "radius": rgb(subsurface_radius(appearance, textures)),
+            "transmittance": rgb(np.clip(appearance.transmittance(textures), 0, 1)),
+            "translucent": True,
+            "flesh_absorption": mi.ScalarColor3f(*mu_a),
+            "flesh_scattering": mi.ScalarColor3f(*mu_sr),
+            "skin_depth": float(
+                appearance.base.epidermis_thickness + appearance.base.dermis_thickness
+            ),
+        }
+        bsdf = {"type": "skin", "diffuse": False}
+    else:
+        integrator = {"type": "path", "max_depth": 8}
+        bsdf = {"type": "skin", "albedo": rgb(albedo)}
+    view = mi.ScalarTransform4f().look_at(origin=[0, 0, 0.1], target=[0, 0, 0], up=[0, 1, 0])
+    return mi.load_dict(
+        {
+            "type": "scene",
+            "integrator": integrator,
+            "sensor": {
+                "type": "orthographic",
+                "to_world": view.scale([0.01, 0.005, 1]),
+                "film": {"type": "hdrfilm", "width": 32, "height": 16, "rfilter": {"type": "box"}},
+                "sampler": {"type": "independent", "sample_count": spp},
+            },
+            "skin": {
+                "type": "cylinder",
+                "p0": [0, -0.05, 0],
+                "p1": [0, 0.05, 0],
+                "radius": 0.0075,
+                "bsdf": bsdf,
+            },
+            "sun": {"type": "directional", "direction": [0, 0, 1], "irradiance": rgb([1, 1, 1])},
+        }
+    )
+
+
+def test_backlit_finger_glows_red_with_film_and_not_in_preview():
+    """A 15 mm finger-like cylinder lit only from behind: on its front (the middle third, which
+    no light reaches directly) the film path shows light that crossed the flesh, red over green
+    above 2 in linear RGB (blood and the flesh absorb green); the surface BSDF (the control)
+    shows none."""
+    mi = mitsuba("llvm_ad_rgb")
+    front = {}
+    for film in (True, False):
+        image = np.asarray(mi.render(_cylinder_scene(mi, film), seed=1))[..., :3]
+        front[film] = image[:, 11:21].mean((0, 1))
+    red, green, _ = front[True]
+    assert red > 1e-4, front[True]  # a visible glow: 1e-4 of the irradiance as radiance
+    assert red > 2 * green, front[True]
+    assert np.all(front[False] == 0.0), front[False]
+
+
+def test_flesh_parameters_are_range_checked():
+    from decaysim.optics.appearance.medium import Flesh
+
+    with pytest.raises(ValueError, match=r"flesh blood_fraction=0\.5 \[-\] outside"):
+        Flesh(blood_fraction=0.5)
+    with pytest.raises(ValueError, match="max_thickness"):
+        Flesh(max_thickness=0.1)

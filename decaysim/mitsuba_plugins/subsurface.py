@@ -62,6 +62,8 @@ from decaysim.optics.skin_optics import TISSUE_INDEX, fresnel_average
 MAX_PROBE_HITS = 4  # skin surfaces a probe chord may cross (thin parts: front and back) [1]
 PROBE_RADIUS = 24.0  # probe sphere radius over the largest d [1]
 AXIS_PROBABILITY = (0.875, 0.0625, 0.0625)  # normal, tangent, bitangent (module docstring)
+DEEP_PROBABILITY = 0.125  # probes drawn at the flesh's scale when transmission is on [1]
+IMAGE_PAIRS = 2  # dipole image pairs on each side in the slab transmittance [1]
 
 
 def _mis(a, b):
@@ -80,6 +82,31 @@ def _profile(r, d):
     return _radial_pdf(r, d) / (dr.two_pi * r)
 
 
+def _slab_transmittance(rho, thickness, mu_a, mu_sr):
+    """Diffusion pencil-beam transmittance [1/area] of a slab at lateral offset ``rho``.
+
+    ``thickness`` and ``rho`` [length], ``mu_a``, ``mu_sr`` (absorption, reduced scattering)
+    [1/length] as :class:`mi.Color3f`; the isotropic source sits ``min(1/mu_s', L/2)`` below the
+    entry side, zero fluence on extrapolated boundaries ``2 D`` outside both sides, dipole images
+    ``m = -IMAGE_PAIRS .. IMAGE_PAIRS`` (Contini, Martelli, Zaccanti 1997, Appl. Opt. 36:4587,
+    eq. 36, steady state); the flux through the far side (Fick's law). Integrates over the plane
+    to the 1-D diffusion slab transmittance.
+    """
+    D = 1.0 / (3.0 * (mu_a + mu_sr))
+    mu_eff = dr.sqrt(mu_a / D)
+    z0 = dr.minimum(1.0 / mu_sr, 0.5 * thickness)
+    ze = 2.0 * D
+    out = mi.Color3f(0.0)
+    for m in range(-IMAGE_PAIRS, IMAGE_PAIRS + 1):
+        for z, sign in (
+            ((1 - 2 * m) * thickness - 4 * m * ze - z0, 1.0),
+            ((1 - 2 * m) * thickness - (4 * m - 2) * ze + z0, -1.0),
+        ):
+            r = dr.sqrt(dr.square(rho) + dr.square(z))
+            out += sign * z * dr.exp(-mu_eff * r) * (mu_eff + dr.rcp(r)) / dr.square(r)
+    return dr.maximum(out / (4.0 * dr.pi), 0.0)
+
+
 class SubsurfaceIntegrator(mi.SamplingIntegrator):
     """Path tracer with a Christensen-Burley BSSRDF on the skin shape (module docstring)."""
 
@@ -87,15 +114,32 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
         super().__init__(props)
         self.albedo = props.get_texture("albedo", 0.5)
         self.radius = props.get_texture("radius", 1.0)
+        self.transmittance = props.get_texture("transmittance", 0.0)
         self.unit_mm = float(props.get("unit_mm", 1000.0))
+        to_scene = self.unit_mm / 10.0  # [1/cm] -> [1/scene unit]
+        self.flesh_mu_a = (
+            mi.Color3f(props.get("flesh_absorption", mi.ScalarColor3f(1.0))) / to_scene
+        )
+        self.flesh_mu_sr = (
+            mi.Color3f(props.get("flesh_scattering", mi.ScalarColor3f(15.0))) / to_scene
+        )
+        self.skin_depth = float(props.get("skin_depth", 1.6)) / self.unit_mm
+        self.max_thickness = float(props.get("max_thickness", 30.0)) / self.unit_mm
+        self.translucent = bool(props.get("translucent", False))
+        self.p_deep = DEEP_PROBABILITY if self.translucent else 0.0
+        mu_eff = dr.sqrt(3.0 * self.flesh_mu_a * (self.flesh_mu_a + self.flesh_mu_sr))
+        self.deep_d = float(1.0 / dr.min(mu_eff)[0]) if self.translucent else 0.0
         self.skin_id = props.get("skin", "skin")
         self.max_depth = int(props.get("max_depth", 8))
         self.rr_depth = int(props.get("rr_depth", 5))
         self.f_avg = fresnel_average(TISSUE_INDEX)
+        # flux from the flesh out through the skin: reciprocity, T_out = T_in / n^2
+        self.exit_scale = 1.0 / (TISSUE_INDEX**2 * (1.0 - self.f_avg))
 
     def traverse(self, callback):
         callback.put("albedo", self.albedo, mi.ParamFlags.NonDifferentiable)
         callback.put("radius", self.radius, mi.ParamFlags.NonDifferentiable)
+        callback.put("transmittance", self.transmittance, mi.ParamFlags.NonDifferentiable)
 
     def aov_names(self):
         return ["albedo.R", "albedo.G", "albedo.B", "normal.X", "normal.Y", "normal.Z", "depth.Z"]
@@ -113,29 +157,50 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
         """Burley ``d`` per channel [scene units] at ``si``."""
         return dr.maximum(self.radius.eval(si, active), 1e-4) / self.unit_mm
 
+    def _far(self, d):
+        """Probe sphere radius [scene units]: the profile's reach, or the thickest part light
+        crosses (``max_thickness``) when transmission is on."""
+        far = PROBE_RADIUS * dr.max(d)
+        return dr.maximum(far, self.max_thickness) if self.translucent else far
+
     def _entry_pdf(self, d, frame, p_o, si_i):
         """Area density of the entry point ``si_i`` summed over axes and channels."""
         delta = si_i.p - p_o
         n_i = si_i.sh_frame.n
-        far = PROBE_RADIUS * dr.max(d)
+        far = self._far(d)
         pdf = mi.Float(0.0)
         for axis, prob in zip((frame.n, frame.s, frame.t), AXIS_PROBABILITY):
             along = dr.dot(delta, axis)
             r = dr.sqrt(dr.maximum(dr.squared_norm(delta) - dr.square(along), 0.0))
             r = dr.maximum(r, 1e-6 * far)
-            cos = dr.abs(dr.dot(n_i, axis))
+            radial = mi.Float(0.0)
             for c in range(3):
-                pdf += dr.select(
-                    r < far, prob / 3.0 * _radial_pdf(r, d[c]) / (dr.two_pi * r) * cos, 0.0
-                )
+                radial += (1.0 - self.p_deep) / 3.0 * _radial_pdf(r, d[c])
+            if self.translucent:
+                radial += self.p_deep * _radial_pdf(r, self.deep_d)
+            cos = dr.abs(dr.dot(n_i, axis))
+            pdf += dr.select(r < far, prob * radial / (dr.two_pi * r) * cos, 0.0)
         return pdf
+
+    def _through(self, si, si_i):
+        """Light crossing the flesh from ``si_i`` to ``si`` [1/area]: the slab transmittance of
+        :func:`_slab_transmittance` over the depth of ``si_i`` below ``si``'s tangent plane,
+        less the two skins (``skin_depth``); 0 unless the two normals face apart."""
+        delta = si_i.p - si.p
+        n_o = si.sh_frame.n
+        depth = -dr.dot(delta, n_o)
+        rho = dr.sqrt(dr.maximum(dr.squared_norm(delta) - dr.square(depth), 0.0))
+        flesh = dr.maximum(depth - 2.0 * self.skin_depth, 1e-3 / self.unit_mm)
+        apart = (dr.dot(si_i.sh_frame.n, n_o) < 0.0) & (depth > 0.0)
+        g = _slab_transmittance(rho, flesh, self.flesh_mu_a, self.flesh_mu_sr)
+        return dr.select(apart, g, 0.0)
 
     @dr.syntax
     def _probe(self, scene, sampler, skin, si, d, active):
-        """Sample an entry point around ``si``: (entry interaction, spectral weight
-        ``P / pdf`` times the hit count, found)."""
+        """Sample an entry point around ``si``: (entry interaction, reflection weight ``P /
+        pdf`` and transmission weight ``G / pdf`` (spectra) times the hit count, found)."""
         frame = si.sh_frame
-        far = PROBE_RADIUS * dr.max(d)
+        far = self._far(d)
         u_axis, u_channel = sampler.next_1d(active), sampler.next_1d(active)
         u_radius, u_phi = sampler.next_1d(active), sampler.next_1d(active)
         normal = u_axis < AXIS_PROBABILITY[0]
@@ -143,7 +208,10 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
         axis = dr.select(normal, frame.n, dr.select(tangent, frame.s, frame.t))
         side = dr.select(normal, frame.s, frame.n)
         other = dr.select(tangent | normal, frame.t, frame.s)
-        d_c = dr.select(u_channel < 1 / 3, d[0], dr.select(u_channel < 2 / 3, d[1], d[2]))
+        deep = u_channel < self.p_deep
+        u_c = (u_channel - self.p_deep) / (1.0 - self.p_deep)
+        d_c = dr.select(u_c < 1 / 3, d[0], dr.select(u_c < 2 / 3, d[1], d[2]))
+        d_c = dr.select(deep, self.deep_d, d_c)
         slow = u_radius >= 0.25  # the exp(-r/(3d)) term carries 3/4 of the mass
         u = dr.select(slow, (u_radius - 0.25) / 0.75, u_radius / 0.25)
         r = -dr.select(slow, 3.0 * d_c, d_c) * dr.log(dr.maximum(1.0 - u, 1e-12))
@@ -171,8 +239,11 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
         pdf = self._entry_pdf(d, frame, si.p, chosen)
         dist = dr.maximum(dr.norm(chosen.p - si.p), 1e-6 * far)
         profile = mi.Spectrum(_profile(dist, d[0]), _profile(dist, d[1]), _profile(dist, d[2]))
-        weight = dr.select(found & (pdf > 0), profile * mi.Float(count) / pdf, 0.0)
-        return chosen, weight, found
+        scale = dr.select(found & (pdf > 0), mi.Float(count) / pdf, 0.0)
+        through = mi.Spectrum(0.0)
+        if self.translucent:
+            through = self._through(si, chosen) * scale
+        return chosen, profile * scale, through, found
 
     def _fresnel_in(self, cos):
         """``1 - F(cos)`` [1] of the coat seen from outside."""
@@ -227,10 +298,14 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
 
             # Subsurface: an entry point, light sampling there.
             d = self._radius(si, on_skin)
-            si_i, weight, found = self._probe(scene, sampler, skin, si, d, on_skin)
-            a_i = self.albedo.eval(si_i, on_skin & found)
-            beta_i = beta * dr.sqrt(dr.maximum(a_o * a_i, 0.0)) * weight * self._fresnel_in(cos_o)
+            si_i, weight, through, found = self._probe(scene, sampler, skin, si, d, on_skin)
             sss = on_skin & found
+            a_i = self.albedo.eval(si_i, sss)
+            spread = dr.maximum(a_i, 0.0) * weight
+            if self.translucent:
+                t_oi = self.transmittance.eval(si, sss) * self.transmittance.eval(si_i, sss)
+                spread += t_oi * through * self.exit_scale
+            beta_i = beta * spread * self._fresnel_in(cos_o)
             n_i = si_i.sh_frame.n
             sss_ds, sss_weight = scene.sample_emitter_direction(si_i, sampler.next_2d(), True, sss)
             cos_l = dr.dot(n_i, sss_ds.d)

@@ -85,6 +85,82 @@ def subsurface_radius(appearance, textures: dict) -> np.ndarray:
     return out.reshape(states.shape + (3,))
 
 
+FLESH_PARAMETERS = {
+    "blood_fraction": (0.01, 0.0, 0.2, "-"),
+    "oxygen_saturation": (0.75, 0.0, 1.0, "-"),
+    "water_fraction": (0.25, 0.05, 0.9, "-"),
+    "scattering_a": (18.4, 5.0, 60.0, "1/cm"),
+    "scattering_b": (0.672, 0.2, 2.5, "-"),
+    "max_thickness": (30.0, 1.0, 200.0, "mm"),
+}
+"""name: (default, low, high, unit) of :class:`Flesh`."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Flesh:
+    """The subcutis and flesh below the dermis, which carries light through thin parts.
+
+    Weakly absorbing adipose tissue: ``blood_fraction`` [1] of volume (whole blood, Prahl's
+    spectra; about 0.5-2 % in subcutaneous fat and breast, Jacques 2013, Phys. Med. Biol. 58
+    R37, Table 3), at ``oxygen_saturation`` [1]; ``water_fraction`` [1] (10-30 % in adipose
+    tissue, Bashkatov, Genina, Tuchin 2011, J. Innov. Opt. Health Sci. 4:9); the rest absorbs as
+    bloodless tissue (:func:`~decaysim.optics.spectra.skin_baseline`). Reduced scattering
+    ``mu_s' = a (lambda/500 nm)^-b`` with ``scattering_a`` [1/cm] and ``scattering_b`` [1]
+    (Jacques 2013, Table 2, fatty tissue). ``max_thickness`` [mm]: the thickest part through
+    which the film path gathers transmitted light (its probe reach; a 15 mm finger, an ear, the
+    nose are well inside). The flesh fills the body below both skins: across a part of
+    thickness ``h`` light crosses ``h - 2 (t_e + t_d)`` of it. Out-of-range values raise
+    ``ValueError`` naming the parameter, the value and the range.
+    """
+
+    blood_fraction: float = FLESH_PARAMETERS["blood_fraction"][0]
+    oxygen_saturation: float = FLESH_PARAMETERS["oxygen_saturation"][0]
+    water_fraction: float = FLESH_PARAMETERS["water_fraction"][0]
+    scattering_a: float = FLESH_PARAMETERS["scattering_a"][0]
+    scattering_b: float = FLESH_PARAMETERS["scattering_b"][0]
+    max_thickness: float = FLESH_PARAMETERS["max_thickness"][0]
+
+    def __post_init__(self):
+        for name, (_, low, high, unit) in FLESH_PARAMETERS.items():
+            value = getattr(self, name)
+            if not low <= float(value) <= high:
+                raise ValueError(
+                    f"flesh {name}={value!r} [{unit}] outside the valid range [{low}, {high}]"
+                )
+
+    def coefficients(self, wl) -> tuple[np.ndarray, np.ndarray]:
+        """(mu_a, mu_s') [1/cm] at ``wl`` [nm]."""
+        wl = np.asarray(wl, float)
+        b, s = self.blood_fraction, self.oxygen_saturation
+        blood = s * spectra.oxyhaemoglobin_blood(wl) + (1 - s) * spectra.deoxyhaemoglobin_blood(wl)
+        mu_a = (
+            b * blood
+            + (1 - b) * spectra.skin_baseline(wl)
+            + self.water_fraction * spectra.water(wl)
+        )
+        mu_sr = self.scattering_a * (wl / 500.0) ** -self.scattering_b
+        return mu_a, mu_sr
+
+    def rgb(self, wl, reference_mm: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+        """(mu_a, mu_s') [1/cm] per linear-sRGB channel, shape (3,) each, over ``wl`` [nm].
+
+        mu_s' is the channel's response-weighted mean (the response as in
+        :func:`subsurface_radius`); mu_a is chosen so that the diffusion attenuation
+        ``exp(-mu_eff L)`` over ``reference_mm`` equals the channel's weighted mean of the
+        spectral attenuations (the light that crosses a part is dominated by the least absorbed
+        wavelengths of a channel)."""
+        wl = np.asarray(wl, float)
+        mu_a, mu_sr = self.coefficients(wl)
+        response = np.maximum(spectrum_to_rgb(np.eye(wl.size), wl), 0.0)  # (W, 3)
+        weight = response / response.sum(0)
+        sr = mu_sr @ weight
+        mu_eff = np.sqrt(3.0 * mu_a * (mu_a + mu_sr))
+        length = reference_mm / 10.0
+        eff = -np.log(np.exp(-mu_eff * length) @ weight) / length
+        a = 0.5 * (-sr + np.sqrt(sr**2 + 4.0 * eff**2 / 3.0))
+        return a, sr
+
+
 # Chromophore -> absorption spectrum [1/cm] per unit weight, at wavelengths [nm].
 CHROMOPHORES = {
     "oxyhaemoglobin": spectra.oxyhaemoglobin_blood,

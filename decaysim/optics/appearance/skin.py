@@ -261,6 +261,8 @@ class SkinAppearance:
         rt = layered_rt(layers, n_tissue=TISSUE_INDEX, n_points=QUAD_POINTS)
         self.table = np.moveaxis(base_from_total(rt.r_collimated), -1, 0)
         # self.table: (W, E, T) base albedo [1] per wavelength, epidermis and dermis node
+        self.transmittance_table = np.moveaxis(rt.t_diffuse, -1, 0)
+        # (W, E, T) diffuse transmittance [1] of epidermis and dermis into the flesh below
 
     def states(self, textures: dict) -> SkinState:
         """Per-texel :class:`SkinState` (shape of the textures) from field textures [1].
@@ -295,8 +297,9 @@ class SkinAppearance:
         fields["sulfhaemoglobin_fraction"] = fields["sulfhaemoglobin_fraction"] / excess
         return SkinState(**fields)
 
-    def lookup(self, state: SkinState) -> np.ndarray:
-        """Base albedo spectra [1] (state.shape + (W,)) of ``state`` from the table.
+    def lookup(self, state: SkinState, table: np.ndarray | None = None) -> np.ndarray:
+        """Base albedo spectra [1] (state.shape + (W,)) of ``state`` from the table (or from
+        ``table``, e.g. :attr:`transmittance_table`, on the same nodes).
 
         Only the dermal fields of ``state`` and its drying epidermis (:meth:`states`) may differ
         from the base state (not checked per field: the dermal mu_a and the epidermis thickness
@@ -305,6 +308,7 @@ class SkinAppearance:
         flat = SkinState(
             **{n: np.broadcast_to(getattr(state, n), state.shape).ravel() for n in SKIN_PARAMETERS}
         )
+        table = self.table if table is None else table
         out = np.empty((flat.shape[0], self.wavelengths.size))
         step = self.log_mu[1] - self.log_mu[0]
         rows = np.arange(self.wavelengths.size)
@@ -326,7 +330,7 @@ class SkinAppearance:
             k = np.minimum(y.astype(int), EPIDERMIS_POINTS - 2)
             g = y - k
             out[start : start + CHUNK_TEXELS] = sum(
-                weight * self.table[rows, k + dk, i + di]
+                weight * table[rows, k + dk, i + di]
                 for weight, dk, di in (
                     ((1.0 - g) * (1.0 - f), 0, 0),
                     ((1.0 - g) * f, 0, 1),
@@ -343,6 +347,13 @@ class SkinAppearance:
     def albedo(self, textures: dict) -> np.ndarray:
         """(R, R, 3) linear-sRGB base albedo [1] of field textures (RGB variants)."""
         return spectrum_to_rgb(self.spectra(textures), self.wavelengths)
+
+    def transmittance(self, textures: dict) -> np.ndarray:
+        """(R, R, 3) linear-sRGB diffuse transmittance [1] of epidermis and dermis into the
+        flesh below (adding-doubling, diffuse incidence from air, matched flesh) of field
+        textures (the film path's light through thin parts)."""
+        spectra = self.lookup(self.states(textures), self.transmittance_table)
+        return spectrum_to_rgb(spectra, self.wavelengths)
 
     def spectral_albedo(self, textures: dict, basis: dict | None = None) -> dict:
         """BSDF albedo arguments for spectral variants: mean + principal-component spectra.
