@@ -7,7 +7,7 @@ as Mitsuba's ``path``) in which light that crosses the coat of the skin shape tr
 below it before it leaves. The skin shape's BSDF is the ``skin`` coat without its base lobe
 (``diffuse`` false); the base is replaced by a separable BSSRDF
 
-    S(p_o, w_o; p_i, w_i) = a (1 - F(mu_o)) P(|p_o - p_i|) (1 - F(mu_i)) / (pi (1 - F_avg)),
+    S(p_o, w_o; p_i, w_i) = a(p_i) (1 - F(mu_o)) P(|p_o - p_i|) (1 - F(mu_i)) / (pi (1 - F_avg)),
 
 the preview BSDF's base lobe (:mod:`~decaysim.mitsuba_plugins.skin_bsdf`) spread over the surface
 by a normalised radial profile ``P`` (integral over the plane = 1), so that on a flat,
@@ -16,9 +16,25 @@ diffuse albedo ``A`` (:func:`decaysim.optics.skin_optics.skin_rt`) and only move
 ``P`` is the Christensen-Burley (2015) profile ``P(r) = (exp(-r/d) + exp(-r/(3 d))) / (8 pi d
 r)`` per colour channel, with the shape parameter ``d`` per texel from the chromophores
 (:func:`decaysim.optics.appearance.medium.subsurface_radius`: the dermis' diffuse mean free path
-over Burley's searchlight scaling ``s(A)``). ``a`` is the geometric mean of the base albedo at
-the two ends, ``sqrt(a(p_o) a(p_i))`` (reciprocal), so light that passes under a livor edge
-takes colour from both sides.
+over Burley's searchlight scaling ``s(A)``). ``a`` is the base albedo at the entry point
+``p_i``: the colour is spread by the profile over the entry points, so a step in the
+chromophores (a livor edge) is blurred by the transport on both sides (a colour taken at the
+exit point, alone or in a geometric mean with the entry's, keeps a texel-sharp step there; the
+price is reciprocity, as in Cycles' and Arnold's BSSRDFs).
+
+Thin parts (issue 13, translucency): below the dermis lies the flesh
+(:class:`decaysim.optics.appearance.medium.Flesh`, weakly absorbing subcutis). A probe hit on
+the far side of a part (its normal facing away from ``n_o`` and below the tangent plane of
+``p_o`` by a depth ``h``) adds the light that crossed it,
+
+    S_T = t(p_o) t(p_i) G(rho; h - 2 t_s) (1 - F(mu_o)) (1 - F(mu_i)) / (pi n^2 (1 - F_avg)^2),
+
+``t`` the diffuse transmittance of epidermis and dermis into the flesh (adding-doubling,
+:meth:`~decaysim.optics.appearance.skin.SkinAppearance.transmittance`; ``1/n^2`` its reverse
+direction by reciprocity), ``t_s`` the depth of the two skin layers, ``G`` the diffusion
+pencil-beam transmittance of a flesh slab of that thickness at the lateral offset ``rho``
+(:func:`_slab_transmittance`). A flat or thick surface has no such hits within the probe reach
+(``max_thickness``), so its reflectance is unchanged.
 
 Sampling (King, Kulla, Conty, Fajardo 2013, as in Cycles' and pbrt-v3's disk BSSRDFs): a colour
 channel (uniform), a projection axis (the shading normal with probability 7/8, each tangent
@@ -28,10 +44,10 @@ of two exponentials: sampled exactly) give a point on a disk around ``p_o``; a p
 along the axis, a chord of the sphere of radius ``R = 24 max_c d_c`` (the profile's mass
 beyond is below 3e-4), collects up to :data:`MAX_PROBE_HITS` skin hits and keeps one at random
 (weight: the number found). The entry point's density sums over the three axes and channels
-(one-sample MIS). Hits on the far side of thin parts are kept, but the profile widths of the
-dermis alone (``d`` <= ~1 mm in red) carry almost nothing through a finger: a weakly absorbing
-subcutis below the dermis, which would, is not modelled (issue 13, translucency). At the
-entry point the path makes a next-event estimate with the entry lobe
+(one-sample MIS); with transmission on, a share :data:`DEEP_PROBABILITY` of the radii comes
+from a fourth profile at the flesh's diffusion length ``1/mu_eff`` (red), which reaches the far
+side of thin parts with a useful spread. At the entry point the path makes a next-event
+estimate with the entry lobe
 ``(1 - F(mu_i)) / (pi (1 - F_avg))`` and continues, with probability ``1 - p_spec``, by cosine
 sampling from there; with ``p_spec = clip(F(mu_o), 0.2, 0.9)`` it continues from ``p_o`` by the
 coat instead. RGB variants only (``radius`` per linear-sRGB channel).
@@ -41,6 +57,12 @@ Parameter       Unit       Meaning
 ==============  =========  ================================================================
 albedo          [1]        texture of the base albedo ``a`` (RGB; the preview BSDF's)
 radius          [mm]       texture of the Burley shape parameter ``d`` per channel (RGB)
+transmittance   [1]        texture of ``t``, epidermis+dermis into the flesh (RGB), default 0
+translucent     -          gather light through thin parts (default false)
+flesh_absorp.   [1/cm]     ``flesh_absorption``: the flesh's mu_a per channel (RGB)
+flesh_scatt.    [1/cm]     ``flesh_scattering``: the flesh's mu_s' per channel (RGB)
+skin_depth      [mm]       epidermis + dermis thickness ``t_s`` (default 1.6)
+max_thickness   [mm]       thickest part light is gathered through (probe reach, default 30)
 unit_mm         [mm]       length of one scene unit (1000 for scenes in metres)
 skin            -          id of the skin shape (default ``skin``)
 max_depth       [1]        longest path (surface and subsurface events), default 8
