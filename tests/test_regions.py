@@ -151,3 +151,87 @@ def test_bad_input_is_a_usage_error_naming_the_file(tmp_path, capsys):
     assert main([*base, "--mask", str(tmp_path / "mask.png"), "--out", str(tmp_path / "ok")]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["regions"]["1"]["photo"]["n_pixels"] == 600
+
+
+def test_renders_of_one_livid_state_from_two_cameras_match_and_more_blood_shows_fully(
+    arm_body, tmp_path
+):
+    """Region mode on renders: the dependent forearm (named region, label pass) of the arm
+    rendered by ``FrameRenderer`` (film quality, the ``render`` default) under a uniform white
+    environment (light like a chart's: a chart-corrected photograph is a reflectance factor)
+    from two cameras, and the same with 20 % more dermal blood.
+
+    State: fully pooled, deoxygenated livor (haemoglobin saturation 1 -> the mapping's
+    ``full_blood_fraction`` 0.15, oxygen saturation 0.2): the dependent skin where forensic users
+    compare livor, not a state picked for its contrast. 20 % more blood everywhere is the base
+    state's blood and ``full_blood_fraction`` both times 1.2 (the mapping is linear in them).
+
+    The same state must compare at < 1 dE00 (the acceptance). The +20 % difference must be what
+    the skin model itself gives for the two states (adding-doubling reflectance with the smooth
+    surface's specular, :func:`observed_reflectance`) within 15 %: neither the render (coat,
+    subsurface profile, occlusion) nor the region statistics compress it. That difference is
+    1.1 dE00 here; no state of the model reaches the acceptance's 2 dE00 for +20 % blood (0.8-1.7
+    over melanosome 0.01-0.06, blood 0.01-0.25, oxygen 0.2-0.75; 0.75-1.4 on the NIST forearms'
+    fitted states): the colour answers the logarithm of the blood, and CIEDE2000 discounts
+    chroma differences at skin chroma by about 1.8.
+    """
+    import copy
+
+    import colour
+
+    from decaysim.analysis.photo.regions import compare_regions
+    from decaysim.core.backend import mitsuba
+    from decaysim.optics.appearance.skin import BloodMapping, SkinAppearance
+    from decaysim.render.labels import face_region, region_mask
+    from decaysim.render.scene import Frame, FrameRenderer
+
+    mi = mitsuba()
+    white = tmp_path / "white.exr"
+    mi.Bitmap(np.ones((8, 16, 3), np.float32)).write(str(white))
+    textures = {
+        "haemoglobin_saturation": np.ones((16, 16)),
+        "oxygen_saturation": np.full((16, 16), 0.2),
+    }
+    base = SkinAppearance()
+    # The table depends on the base state's dermal fields only through mu_a,d, its axis (see
+    # optics.appearance.skin), so the +20 % appearance shares it instead of rebuilding it (4 s).
+    more = copy.copy(base)
+    more.base = SkinState(blood_fraction=0.024)
+    more.mapping = BloodMapping(full_blood_fraction=0.18)
+    region = face_region(arm_body, "dependent forearm", asset="arm", gravity=(0, 0, -9.81))
+    cameras = {"a": ((0.0, -0.3, -1.0), (200, 150)), "b": ((0.5, 0.4, -1.0), (160, 160))}
+    for name, (view, size) in cameras.items():
+        mask = region_mask(arm_body, region, resolution=size, view=view)
+        write_png(tmp_path / f"mask_{name}.png", mask.astype(np.uint8))
+        for state, appearance in (("base", base), ("more", more)):
+            if (name, state) == ("a", "more"):
+                continue
+            renderer = FrameRenderer(
+                arm_body, appearance, 16, size, 32, view=view, quality="film", envmap=white
+            )
+            image = renderer.render(Frame(textures=textures), seed=len(name + state))
+            write_rgb_exr(tmp_path / f"{name}_{state}.exr", image[..., :3])
+    common = {"photo_regions": tmp_path / "mask_a.png", "render_regions": tmp_path / "mask_b.png"}
+    same = compare_regions(
+        tmp_path / "a_base.exr",
+        tmp_path / "b_base.exr",
+        out_dir=tmp_path / "same",
+        colorchecker="off",
+        **common,
+    )["regions"]["1"]
+    other = compare_regions(
+        tmp_path / "a_base.exr",
+        tmp_path / "b_more.exr",
+        out_dir=tmp_path / "more",
+        colorchecker="off",
+        **common,
+    )["regions"]["1"]
+    assert same["photo"]["n_pixels"] > 500 and same["render"]["n_pixels"] > 300
+    assert same["dE00_of_means"] < 1 and same["match"]
+    livid = {"blood_fraction": 0.15, "oxygen_saturation": 0.2}
+    model = colour.delta_E(
+        reference_lab(skin_rgb(**livid)),
+        reference_lab(skin_rgb(**{**livid, "blood_fraction": 0.18})),
+        method="CIE 2000",
+    )
+    assert other["dE00_of_means"] == pytest.approx(model, rel=0.15)

@@ -15,14 +15,16 @@ come from different cameras, distances and angles:
   [1] of the joint L*a*b* histograms on the fixed bins :data:`HISTOGRAM_BINS` (0 identical, 1
   disjoint).
 
-Named body regions (e.g. "dependent forearm") cannot be resolved on a render yet: the renders
-carry albedo, normal and depth AOVs but no body-label AOV, so both sides take masks or polygons.
+A render's regions may instead be named body regions (e.g. "dependent forearm",
+:func:`body_region_labels`): they are resolved on the render by a label pass of the run's body
+from the render's camera (:mod:`decaysim.render.labels`), so no mask needs drawing on the render.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -91,6 +93,49 @@ def read_regions(path, shape: tuple[int, int]) -> np.ndarray:
             )
     if not np.any(labels > 0):
         raise ValueError(f"{path}: the region file selects no pixel (no label > 0)")
+    return labels
+
+
+def body_region_labels(run_dir, names, *, shape, step=None, view=None) -> np.ndarray:
+    """(H, W) int64 labels of a render of run ``run_dir``: label k + 1 on the pixels that show
+    only body region ``names[k]`` (:func:`~decaysim.render.labels.face_region`), 0 elsewhere.
+
+    The render is taken to come from ``decaysim render`` of that run at output step ``step``
+    (the skin positions of that step; None: the rest shape) with the run's camera (its
+    scenario's ``[camera]`` block) or the named ``view`` (a :data:`~decaysim.render.camera.VIEWS`
+    name or ``dependent``), at ``shape`` (H, W) pixels. The body's parts come from the
+    scenario's asset and seed, the dependent side from its gravity at the start.
+    """
+    from decaysim.io.run_folder import RunFolder
+    from decaysim.pipeline.pictures import run_camera, run_gravity
+    from decaysim.pipeline.scenario import Scenario
+    from decaysim.render.labels import face_region, region_mask
+
+    run = RunFolder.open(run_dir)
+    gravity = run_gravity(run)  # ValueError naming the scenario where it cannot be read
+    body_table = Scenario.load(run.manifest["scenario"]).config["body"]
+    asset = None if body_table["file"] or body_table["skin"] else body_table["asset"]
+    camera = run_camera(run, {"view": view})
+    positions = None
+    if step is not None:
+        positions = run.frame_inputs(run.select(frames=[step])[0]).skin_positions
+    labels = np.zeros(shape, np.int64)
+    for k, name in enumerate(names):
+        faces = face_region(run.body, name, asset=asset, seed=body_table["seed"], gravity=gravity)
+        mask = region_mask(
+            run.body,
+            faces,
+            resolution=(shape[1], shape[0]),
+            camera=camera,
+            gravity=gravity,
+            positions=positions,
+        )
+        if not mask.any():
+            raise ValueError(
+                f"body region {name!r} is not visible in the render from this camera "
+                f"({'view ' + view if view else 'the run camera'}, step {step})"
+            )
+        labels[mask] = k + 1
     return labels
 
 
@@ -177,6 +222,7 @@ def compare_regions(
     *,
     photo_regions,
     render_regions=None,
+    body_regions: dict | None = None,
     colorchecker: str = "auto",
     correction: str = "Finlayson 2015",
     out_dir="compare_regions",
@@ -185,24 +231,47 @@ def compare_regions(
     """Compare the regions of a photograph and a render by colour statistics (module docstring).
 
     ``photo_regions`` / ``render_regions``: region files of each image (:func:`read_regions`);
-    both must hold the same labels. Without a render (``render_path`` ``None``) the photograph's
-    regions are only measured: each region then holds ``photo`` (:func:`colour_statistics`).
-    ``colorchecker`` and ``correction`` as in
+    both must hold the same labels. Instead of ``render_regions``, ``body_regions`` names body
+    regions of the render: ``run`` (the run folder it was rendered from), ``names`` (label k + 1
+    is ``names[k]``), optional ``step`` (default: from a render named ``step_NNNNNN``, else the
+    rest shape) and ``view`` (:func:`body_region_labels`). Without a
+    render (``render_path`` ``None``) the photograph's regions are only measured: each region
+    then holds ``photo`` (:func:`colour_statistics`). ``colorchecker`` and ``correction`` as in
     :func:`~decaysim.analysis.compare.correct_photograph` (the render is never corrected).
 
     Writes ``report.json`` (the returned dict) and ``regions.png`` (both images with the regions
     outlined and the mean colours side by side) to ``out_dir``. Report keys: ``photo``,
-    ``render``, ``photo_regions``, ``render_regions`` (paths), ``notes``, ``colorchecker``,
-    ``match_threshold_dE00``, ``regions`` (label -> :func:`compare_region_pixels`), ``files``.
+    ``render``, ``photo_regions``, ``render_regions`` (paths, or the body regions' names),
+    ``notes``, ``colorchecker``, ``match_threshold_dE00``, ``regions`` (label ->
+    :func:`compare_region_pixels`), ``files``.
     """
     photo = read_linear_rgb(photo_path)
     photo_labels = read_regions(photo_regions, photo.shape[:2])
     in_photo = set(np.unique(photo_labels)) - {0}
     if render_path is not None:
-        if render_regions is None:
-            raise ValueError(f"{render_path}: a render needs its own region file")
+        if (render_regions is None) == (body_regions is None):
+            raise ValueError(
+                f"{render_path}: a render needs its own region file or named body regions "
+                "(one of the two)"
+            )
         render = read_linear_rgb(render_path)
-        render_labels = read_regions(render_regions, render.shape[:2])
+        if body_regions is None:
+            render_labels = read_regions(render_regions, render.shape[:2])
+        else:
+            step = body_regions.get("step")
+            named = re.fullmatch(r"step_(\d+)", Path(render_path).stem)
+            if step is None and named:  # the name decaysim render gives a step's frame
+                step = int(named.group(1))
+            render_labels = body_region_labels(
+                body_regions["run"],
+                body_regions["names"],
+                shape=render.shape[:2],
+                step=step,
+                view=body_regions.get("view"),
+            )
+            render_regions = "body regions " + ", ".join(
+                f"{k + 1}: {name}" for k, name in enumerate(body_regions["names"])
+            )
         in_render = set(np.unique(render_labels)) - {0}
         if in_photo != in_render:
             raise ValueError(
@@ -232,7 +301,11 @@ def compare_regions(
         "photo": os.fspath(photo_path),
         "render": None if render_path is None else os.fspath(render_path),
         "photo_regions": os.fspath(photo_regions),
-        "render_regions": None if render_regions is None else os.fspath(render_regions),
+        "render_regions": None
+        if render_regions is None
+        else render_regions
+        if isinstance(render_regions, str)
+        else os.fspath(render_regions),
         "notes": notes,
         "colorchecker": checker,
         "match_threshold_dE00": match_threshold,
