@@ -260,9 +260,9 @@ def test_render_cli_film_denoise_camera_and_bad_options(tmp_path, capsys):
     small = ["--spp", "2", "--res", "16x12", "--frames", "60"]
     assert main(["render", str(run), *small, "--denoise"]) == 0
     image = read_exr(run / "renders" / "step_000060.exr")
-    assert {"RGB", "noisy", "albedo", "depth.Z"} <= set(image)  # layers grouped by OpenEXR
-    assert image["noisy"].shape == image["RGB"].shape
-    assert not np.array_equal(image["noisy"], image["RGB"])  # the beauty is the denoised one
+    assert {"RGBA", "noisy", "albedo", "depth.Z"} <= set(image)  # layers grouped by OpenEXR
+    assert image["noisy"].shape == image["RGBA"][..., :3].shape
+    assert not np.array_equal(image["noisy"], image["RGBA"][..., :3])  # the denoised beauty
     assert main(["render", str(run), *small, "--camera", "top", "--turntable", "2"]) == 0
     orbit = run / "renders" / "step_000060_turntable"
     assert sorted(p.name for p in orbit.glob("*.png")) == ["frame_0000.png", "frame_0001.png"]

@@ -153,7 +153,7 @@ def test_render_cli_volumetric_writes_frames(tmp_path, arm_body, capsys):
     finally:
         mitsuba("llvm_ad_rgb")
     image = read_exr(run / "renders" / "step_000060.exr")
-    assert {"RGB", "albedo", "normal.X", "depth.Z"} <= set(image)
+    assert {"RGBA", "albedo", "normal.X", "depth.Z"} <= set(image)
     hit = image["depth.Z"] > 0
-    assert hit.sum() > 10 and np.isfinite(image["RGB"]).all() and image["RGB"][hit].mean() > 0
+    assert hit.sum() > 10 and np.isfinite(image["RGBA"]).all() and image["RGBA"][hit].mean() > 0
     assert (run / "renders" / "step_000060.png").is_file()
