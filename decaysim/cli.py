@@ -224,6 +224,7 @@ def cmd_render(args) -> int:
         "--camera options": camera,
         "--envmap": args.envmap,
         "--out": args.out,
+        "--seed": args.seed,
     }
     for option, value in local_only.items():
         if value and args.executor == "dask":
@@ -258,6 +259,7 @@ def cmd_render(args) -> int:
             camera=camera,
             envmap=args.envmap,
             out=folder,
+            seed=args.seed,
         )
     outputs = run.select(frames=args.frames)
     if len(pngs) > 1 and len(pngs) == len(outputs):  # not for turntables
@@ -286,7 +288,10 @@ def cmd_sweep(args) -> int:
 def cmd_run(args) -> int:
     from decaysim.pipeline.scenario import Scenario, run_scenario
 
-    scenario = Scenario.load(args.scene, allow_outside=args.allow_outside, force=args.force)
+    overrides = _seed_overrides(args.scene, args.seed) if args.seed is not None else None
+    scenario = Scenario.load(
+        args.scene, overrides=overrides, allow_outside=args.allow_outside, force=args.force
+    )
     try:
         manifest = run_scenario(
             scenario,
@@ -583,6 +588,41 @@ def resolution(text: str) -> tuple[int, int]:
     return width, height
 
 
+def seed_value(text: str) -> int:
+    """A random seed from the command line: an integer in [0, 2^32 - 1]."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"{text!r}: allowed: 0 to {2**32 - 1}")
+    return value
+
+
+def _seed_overrides(scene: str | Path, seed: int) -> dict:
+    """Scenario overrides that seed every gamma-ton tracing of ``scene`` with ``seed``
+    (``run --seed``; the weathering phases' ``tracing.seed``, part of the run's hash); empty,
+    with a warning, where no phase samples."""
+    from decaysim.core.config import read_toml
+
+    phases = read_toml(scene).get("phase", [])
+    seeded = 0
+    for phase in phases if isinstance(phases, list) else []:
+        if not isinstance(phase, dict):
+            continue
+        params = phase.setdefault("params", {})
+        if phase.get("process") == "mummification+weathering":
+            params = params.setdefault("weathering", {})
+        elif phase.get("process") != "weathering":
+            continue
+        params.setdefault("tracing", {})["seed"] = seed
+        seeded += 1
+    if not seeded:
+        LOG.warning("--seed %d: no phase of %s samples (weathering does); ignored", seed, scene)
+        return {}
+    return {"phase": phases}
+
+
 def samples(text: str) -> int:
     """Samples per pixel from the command line: an integer in [1, 2^20]."""
     try:
@@ -620,6 +660,11 @@ def make_parser() -> argparse.ArgumentParser:
         help="accept mesh paths that climb out of the scenario's folder (../)",
     )
     run.add_argument("--until", type=hours, help="stop at this simulated time [h]")
+    run.add_argument(
+        "--seed",
+        type=seed_value,
+        help="seed of the gamma-ton tracing (weathering phases; default: the scenario's)",
+    )
     run.add_argument(
         "--force", action="store_true", help="mesh even with an edge length unfit for the body"
     )
@@ -795,6 +840,12 @@ def make_parser() -> argparse.ArgumentParser:
     render.add_argument("--spp", type=samples, default=64, help="samples per pixel")
     render.add_argument("--res", type=resolution, default="800x600", help="WIDTHxHEIGHT [pixels]")
     render.add_argument("--lights", choices=("studio", "overcast"), default="studio")
+    render.add_argument(
+        "--seed",
+        type=seed_value,
+        default=0,
+        help="sampler seed (default 0): the same seed renders the same frames bit for bit",
+    )
     render.add_argument(
         "--steps", dest="frames", type=int, nargs="+", help="output steps to render (default all)"
     )

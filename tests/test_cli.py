@@ -234,3 +234,26 @@ def test_scenario_mesh_options_are_checked(tmp_path, capsys):
         ValueError, match="body.units = 'ft'.* allowed: one of 'm', 'cm', 'mm', 'in'"
     ):
         Scenario.load(tmp_path / "scene.toml")
+
+
+def test_run_seed_reaches_every_gamma_ton_tracing_and_the_run_hash(tmp_path):
+    """``run --seed`` sets ``tracing.seed`` of each weathering phase (alone or with
+    mummification) and so changes the run's hash; a scenario without sampling is left as is."""
+    from decaysim.cli import _seed_overrides
+    from decaysim.io.package_data import scene_path
+    from decaysim.pipeline.scenario import Scenario
+
+    for name in ("prop_rain_rust", "body_outdoors_moss"):
+        scene = scene_path(name)
+        seeded = Scenario.load(scene, overrides=_seed_overrides(scene, 12345))
+        plain = Scenario.load(scene)
+        tables = []
+        for phase in seeded.config["phase"]:
+            params = phase["params"]
+            if phase["process"] == "mummification+weathering":
+                params = params["weathering"]
+            if "weathering" in phase["process"]:
+                tables.append(params["tracing"]["seed"])
+        assert tables and all(seed == 12345 for seed in tables)
+        assert seeded.text_hash != plain.text_hash
+    assert _seed_overrides(scene_path("demo"), 3) == {}

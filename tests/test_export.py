@@ -464,33 +464,43 @@ def test_missing_optional_extra_names_it(run, tmp_path, capsys, monkeypatch):
     assert "Traceback" not in err
 
 
-def test_render_out_writes_there(run, tmp_path, capsys):
+def test_render_out_writes_there_and_the_seed_fixes_the_noise(run, tmp_path, capsys):
+    """``render --out`` writes there (not into the run); the EXR carries alpha and planar and
+    ray depth, the PNG alpha; ``--seed`` renders the same frames bit for bit, another seed
+    other noise."""
+    import OpenEXR
+    from PIL import Image
+
     from decaysim.cli import main
 
-    out = tmp_path / "frames"
     before = sorted((run / "renders").glob("*")) if (run / "renders").exists() else []
-    code = main(
-        [
-            "render",
-            str(run),
-            "--steps",
-            "1",
-            "4",
-            "--res",
-            "24x18",
-            "--spp",
-            "1",
-            "--quality",
-            "preview",
-            "--out",
-            str(out),
-        ]
-    )
-    assert code == 0
+    small = ["--res", "24x18", "--spp", "1", "--quality", "preview"]
+    for name, seed in (("frames", "5"), ("again", "5"), ("other", "6")):
+        code = main(
+            ["render", str(run), "--steps", "1", "4", *small, "--seed", seed]
+            + ["--out", str(tmp_path / name)]
+        )
+        assert code == 0
+    out = tmp_path / "frames"
     assert {p.name for p in out.glob("step_*")} >= {"step_000001.exr", "step_000004.png"}
     assert (out / "contact_sheet.png").exists()
     after = sorted((run / "renders").glob("*")) if (run / "renders").exists() else []
     assert after == before
+
+    def channels(folder):
+        with OpenEXR.File(str(folder / "step_000004.exr"), separate_channels=True) as exr:
+            return {k: np.array(v.pixels) for k, v in exr.channels().items()}
+
+    frame, again, other = (channels(tmp_path / n) for n in ("frames", "again", "other"))
+    assert {"A", "depth.Z", "depth.T", "R", "albedo.R", "normal.Z"} <= set(frame)
+    assert all(np.array_equal(frame[k], again[k]) for k in frame)
+    assert not np.array_equal(frame["R"], other["R"])
+    hit = frame["A"] > 0
+    assert hit.any() and not hit.all()
+    assert np.all(frame["depth.Z"][hit] <= frame["depth.T"][hit] + 1e-6)
+    png = np.asarray(Image.open(out / "step_000004.png"))
+    assert png.shape == (18, 24, 4)
+    assert np.array_equal(png[..., 3] > 0, hit)
 
 
 # ------------------------------------------------------------------------------ EXR conventions

@@ -28,6 +28,7 @@ def render_run(
     denoise: bool = False,
     camera=None,
     envmap=None,
+    seed: int = 0,
 ) -> list[Path]:
     """Render stored steps of a run with the spectral skin model (scene loaded once).
 
@@ -44,13 +45,15 @@ def render_run(
     (:class:`~decaysim.render.camera.Camera`) replaces ``view`` (its ``dependent`` view uses the
     gravity of the run's scenario; with a turntable every step is rendered from
     ``camera.turntable`` positions into ``step_NNNNNN_turntable/frame_KKKK``); ``envmap`` an HDRI
-    file lighting the scene instead of ``lights``.
+    file lighting the scene instead of ``lights``; ``seed`` the sampler seed of the frames
+    (:func:`~decaysim.render.scene.frame_seed`: the same seed renders the same frames bit for
+    bit).
     """
     from tqdm import tqdm
 
     from decaysim.core.backend import mitsuba
     from decaysim.optics.appearance.skin import SkinAppearance
-    from decaysim.render.scene import FrameRenderer, write_frame
+    from decaysim.render.scene import FrameRenderer, frame_seed, write_frame
 
     mitsuba(variant)
     run = RunFolder.open(run_dir)
@@ -88,7 +91,7 @@ def render_run(
         for k in turns:
             if k is not None:
                 renderer.turn(k)
-            image = renderer.render(run.frame_inputs(output), seed=output["step"])
+            image = renderer.render(run.frame_inputs(output), seed=frame_seed(seed, output["step"]))
             clean = denoised(image) if denoise else None
             path = stem if k is None else stem.parent / f"{stem.name}_turntable" / f"frame_{k:04d}"
             pngs.append(write_frame(image, path, clean)[1])

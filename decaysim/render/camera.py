@@ -29,6 +29,9 @@ VIEWS = {
     "bottom": (0.0, 0.0, -1.0),
 }
 DEPENDENT = "dependent"  # the view from the side gravity pulls toward
+NEAR_CLIP = 0.01
+"""Distance [m] of the near clipping plane (Mitsuba's default): camera rays start on it, so the
+ray distances that Mitsuba's ``depth`` AOVs report are counted from there, not from the eye."""
 
 
 def _up_for(back: np.ndarray) -> np.ndarray:
@@ -95,6 +98,7 @@ def _look_at(origin, target, *, fov, resolution, spp, aperture=0.0, focus=None) 
         "type": "perspective",
         "fov": float(fov),
         "fov_axis": "x",
+        "near_clip": NEAR_CLIP,
         "to_world": look_at(origin, target),
         "film": film,
         "sampler": sampler,
@@ -227,3 +231,27 @@ def check_outside(camera_position, surface) -> None:
             f"camera position {np.round(point[0], 4).tolist()} [m] is inside the body "
             f"{surface.name!r}: move it out (or use a named view)"
         )
+
+
+def camera_depths(sensor: dict, ray_distance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Planar depth and distance along the ray [m] from the eye, shapes (H, W), of the ray
+    distances ``ray_distance`` [m], shape (H, W), that Mitsuba reports for a
+    :func:`framing_camera` / :meth:`Camera.sensor` dict (``fov`` horizontal): counted from
+    the near plane (:data:`NEAR_CLIP`); 0 stays 0 (nothing hit).
+
+    Planar depth is the distance along the camera axis: the distance along the pixel-centre
+    ray times the cosine of its angle to the axis. For a thin lens the rays through one pixel
+    leave from points of the lens plane, which is normal to the axis, so the same relation
+    holds up to the spread of their directions over the pixel (relative error about
+    ``(aperture / focus)^2 / 2``).
+    """
+    film = sensor["film"]
+    width, height = int(film["width"]), int(film["height"])
+    tan_x = np.tan(np.radians(float(sensor["fov"])) / 2.0)
+    x = (2.0 * (np.arange(width) + 0.5) / width - 1.0) * tan_x
+    y = (2.0 * (np.arange(height) + 0.5) / height - 1.0) * tan_x * height / width
+    cosine = 1.0 / np.sqrt(1.0 + x[None, :] ** 2 + y[:, None] ** 2)
+    near = float(sensor.get("near_clip", NEAR_CLIP))
+    hit = ray_distance > 0
+    along = np.where(hit, ray_distance + near / cosine, 0.0)
+    return along * cosine, along

@@ -26,7 +26,13 @@ from decaysim.optics.appearance.medium import CHROMOPHORES
 from decaysim.optics.appearance.skin import albedo_rgb, base_albedo, spectrum_grid
 from decaysim.optics.appearance.weathering import WET_DARKENING
 from decaysim.optics.skin_optics import SkinState
-from decaysim.render.camera import Camera, check_outside, framing_camera, look_at
+from decaysim.render.camera import (
+    Camera,
+    camera_depths,
+    check_outside,
+    framing_camera,
+    look_at,
+)
 from decaysim.render.lights import scene_lights, studio_lights
 
 # A neutral, light skin tone as linear sRGB reflectance; the spectral skin BSDF replaces it.
@@ -114,17 +120,20 @@ def body_scene(body: LayeredBody, *, resolution=(640, 480), spp=64, bsdf: dict |
 
 
 def write_image(image, path: str | os.PathLike) -> Path:
-    """Write a rendered image as EXR (linear, float) or PNG (sRGB, 8 bit), synchronously."""
+    """Write a rendered image as EXR (linear, float) or PNG (sRGB, 8 bit), synchronously.
+
+    An (H, W, 4) image keeps its alpha (linear in the PNG too); the colour is written as
+    rendered, i.e. over the scene's background where a pixel is partly covered."""
     mi = mitsuba()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    bitmap = mi.Bitmap(image)
+    rgba = np.ndim(image) == 3 and np.shape(image)[2] == 4
+    bitmap = mi.Bitmap(np.asarray(image, np.float32)) if rgba else mi.Bitmap(image)
     if path.suffix.lower() == ".exr":
         bitmap.write(str(path))
     else:
-        bitmap.convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.UInt8, srgb_gamma=True).write(
-            str(path)
-        )
+        pixel_format = mi.Bitmap.PixelFormat.RGBA if rgba else mi.Bitmap.PixelFormat.RGB
+        bitmap.convert(pixel_format, mi.Struct.Type.UInt8, srgb_gamma=True).write(str(path))
     return path
 
 
@@ -259,7 +268,25 @@ def weathered_bsdf(
 
 # --------------------------------------------------------------------------- frames
 
-AOV_CHANNELS = ("albedo.R", "albedo.G", "albedo.B", "normal.X", "normal.Y", "normal.Z", "depth.Z")
+AOV_CHANNELS = (
+    "albedo.R",
+    "albedo.G",
+    "albedo.B",
+    "normal.X",
+    "normal.Y",
+    "normal.Z",
+    "depth.Z",
+    "depth.T",
+)
+"""AOVs of a rendered frame, after the beauty ``R, G, B``: albedo [1] and shading normal [1]
+(averaged over the pixel's samples, 0 for samples that hit nothing), ``depth.Z`` the planar
+depth (distance along the camera axis, what compositors expect) and ``depth.T`` the distance
+along the ray, both [m] and unassociated (the mean over the samples that hit something, 0
+where none did)."""
+
+ALPHA = "A"
+"""Coverage channel [1], last in a frame: the share of a pixel's samples whose camera ray hits
+the scene's geometry (0 on the background, environment or not; 1 on the body)."""
 
 
 @dataclass(frozen=True)
@@ -395,11 +422,25 @@ class FrameRenderer:
             )
             check_outside(self.origin, body.skin)
             sensor = camera.sensor(lo, hi, resolution=resolution, spp=spp, gravity=gravity)
-        if not self.film:  # the film integrator writes the same AOVs itself
+        sensor["film"]["pixel_format"] = "rgba"
+        self.sensor = sensor
+        if self.film:  # the film integrator writes the same AOVs itself, alpha: its camera hits
+            self._layout = {"beauty": [0, 1, 2], "aovs": [4, 5, 6, 7, 8, 9], "t": 10, "alpha": 3}
+        else:
+            # Mitsuba's path tracers count a visible environment as a hit in their alpha; the
+            # ``mask`` (camera rays only, emitters hidden) gives the coverage of the geometry.
             integrator = {
                 "type": "aov",
                 "aovs": "albedo:albedo,normal:sh_normal,depth:depth",
                 "integrator": integrator,
+                "mask": {"type": "path", "max_depth": 1, "hide_emitters": True},
+            }
+            # channels: beauty RGBA, mask RGBA, albedo, normal, ray distance
+            self._layout = {
+                "beauty": [0, 1, 2],
+                "aovs": [8, 9, 10, 11, 12, 13],
+                "t": 14,
+                "alpha": 7,
             }
         self.scene = load_scene(
             {
@@ -491,7 +532,9 @@ class FrameRenderer:
             self.params[f"skin.interior_medium.weight_{k}.data"] = mi.TensorXf(data)
 
     def render(self, frame: Frame, seed: int = 0):
-        """(H, W, 3 + 7) image: linear sRGB beauty then :data:`AOV_CHANNELS`."""
+        """(H, W, 3 + 8 + 1) image: linear sRGB beauty, :data:`AOV_CHANNELS`, :data:`ALPHA`.
+
+        ``seed`` seeds the sampler: the same seed gives the same image bit for bit."""
         mi = mitsuba()
         if self.volumetric is not None:
             self._set_medium(frame)
@@ -511,7 +554,28 @@ class FrameRenderer:
                 self.body.skin.faces, layout.to_sim, positions
             )
         self.params.update()
-        return np.asarray(mi.render(self.scene, seed=seed))
+        return self._frame_channels(np.asarray(mi.render(self.scene, seed=int(seed))))
+
+    def _frame_channels(self, raw: np.ndarray) -> np.ndarray:
+        """The film's channels (``self._layout``) in the order of :meth:`render`."""
+        layout = self._layout
+        if raw.shape[-1] != layout["t"] + 1:
+            raise RuntimeError(
+                f"render: {raw.shape[-1]} channels from the integrator, expected {layout['t'] + 1}"
+            )
+        alpha = raw[..., layout["alpha"]]
+        covered = np.where(alpha > 0, alpha, 1.0)
+        planar, ray = camera_depths(self.sensor, raw[..., layout["t"]] / covered)
+        channels = [raw[..., layout["beauty"]], raw[..., layout["aovs"]]]
+        channels += [planar[..., None], ray[..., None], alpha[..., None]]
+        return np.concatenate(channels, axis=-1).astype(np.float32)
+
+
+def frame_seed(seed: int, step: int) -> int:
+    """Sampler seed in [0, 2^32) of output step ``step`` under a run-wide ``seed`` (``render
+    --seed``): the step itself for seed 0; at one step, distinct seeds give distinct sampler
+    seeds (an odd multiplier modulo 2^32 is a bijection)."""
+    return (int(step) + int(seed) * 0x9E3779B1) % 2**32
 
 
 def write_frame(
@@ -526,12 +590,13 @@ def write_frame(
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     exr = stem.with_suffix(".exr")
-    names = ["R", "G", "B", *AOV_CHANNELS]
+    names = ["R", "G", "B", *AOV_CHANNELS, ALPHA]
     layers = [image]
     if denoised is not None:
         layers = [denoised, image]
-        names = ["R", "G", "B", "noisy.R", "noisy.G", "noisy.B", *AOV_CHANNELS]
+        names = ["R", "G", "B", "noisy.R", "noisy.G", "noisy.B", *AOV_CHANNELS, ALPHA]
     data = np.ascontiguousarray(np.concatenate(layers, axis=-1), dtype=np.float32)
     mi.Bitmap(data, channel_names=names).write(str(exr))
-    png = write_image(np.ascontiguousarray(data[..., :3]), stem.with_suffix(".png"))
+    rgba = np.concatenate([data[..., :3], image[..., -1:]], axis=-1)
+    png = write_image(np.ascontiguousarray(rgba), stem.with_suffix(".png"))
     return [exr, png]
