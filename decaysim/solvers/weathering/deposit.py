@@ -5,16 +5,16 @@ F17 4.3 (after Guenther et al. 2012 for the one-texel baseline):
 * 4.3.1 (eqs. 4.7-4.10): a square of world-space edge length ``d`` (the particle size [m]) is laid
   into the tangent plane of the hit triangle at the hit point ``x``, spanned by a triangle edge
   ``e`` and ``v = n x e``.
-* 4.3.2: the square is split over the triangles it meets, so that no part crosses a UV seam.
-  Nearby triangles come from a uniform spatial hash (F17 3.3.1); when all four corners lie on
-  the hit triangle it is the only one (the thesis' fast path).
-* 4.3.3 (eqs. 4.11-4.13): each part is rasterised into the atlas (texel centres inside its UV
-  triangle and inside the square), with the splat texture looked up at the square coordinates
-  of the texel's world point (the scalar projections 4.11-4.12).
+* 4.3.2: the square is split over the charts it meets, so that no part crosses a UV seam: its
+  footprint is every chart texel whose world point lies in the square's box (|a|, |b|, |h| <=
+  d/2 in the frame of the hit triangle) and whose triangle faces it, on whichever chart.
+  Texels near the square come from a uniform spatial hash of the texel centres (F17 3.3.1 hashes
+  triangles; over texels the work per deposit does not grow with the mesh resolution).
+* 4.3.3 (eqs. 4.11-4.13): each texel gets the splat texture's value at its square coordinates
+  (the scalar projections 4.11-4.12).
 
 The geometry runs as Dr.Jit kernels, one lane per event
-(:mod:`decaysim.solvers.weathering.square_kernel`); the texels of each part are found by walking
-a box that contains the clipped polygon and testing each texel, so no polygon is built.
+(:mod:`decaysim.solvers.weathering.square_kernel`).
 
 Deviation: eq. 4.13 writes the same density ``S * dm`` into every covered texel; here the deposit
 is normalised so that its world-space integral ``sum(m_t * A_t)`` equals the amount the particle
@@ -32,8 +32,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from decaysim.core.atlas import MaterialAtlas
+from decaysim.geometry.raster import rasterize_uv
 from decaysim.geometry.surface import SurfaceMesh
-from decaysim.solvers.weathering.square_kernel import SquareRasteriser, TriangleGrid
+from decaysim.solvers.weathering.square_kernel import SquareRasteriser
 
 SPLAT_SIZE = 64
 """Side of the splat textures [texels]; loaded images are resampled to it."""
@@ -159,7 +160,11 @@ class Depositor:
         self.splats = np.stack([load_splat(s) for s in splats])
         self.uv_tri = surface.uvs[surface.uv_faces]
         self.max_size = float(max_size)
-        self.rasteriser = SquareRasteriser(atlas.texel_face, self.uv_tri, self.splats)
+        texel, face, bary = rasterize_uv(surface.uvs, surface.uv_faces, atlas.resolution)
+        self.rasteriser = SquareRasteriser(texel, face, bary, self.splats)
+        area = atlas.texel_area.ravel()[texel]
+        #: texel grid cell [m]: half the largest square, at least two texels
+        self.cell = max(0.5 * self.max_size, 2.0 * float(np.sqrt(np.median(area))))
         self.set_vertices(surface.vertices)
 
     def set_vertices(self, vertices: np.ndarray) -> None:
@@ -170,17 +175,7 @@ class Depositor:
         cross = np.cross(edge, self.tri[:, 2] - self.tri[:, 0])
         self.normal = cross / np.maximum(np.linalg.norm(cross, axis=1, keepdims=True), 1e-300)
         self.edge = edge / np.maximum(np.linalg.norm(edge, axis=1, keepdims=True), 1e-300)
-        mean_edge = float(np.linalg.norm(edge, axis=1).mean())
-        self.grid = TriangleGrid(vertices, f, max(2.0 * mean_edge, 0.5 * self.max_size))
-        self.centroid = self.tri.mean(1)
-        self.radius = np.sqrt(
-            np.einsum(
-                "fjd,fjd->fj", self.tri - self.centroid[:, None], self.tri - self.centroid[:, None]
-            ).max(1)
-        )
-        self.rasteriser.set_geometry(
-            self.tri, self.normal, self.edge, self.centroid, self.radius, self.grid
-        )
+        self.rasteriser.set_geometry(self.tri, self.normal, self.edge, self.cell)
 
     def footprint(
         self, x: np.ndarray, face: np.ndarray, bary: np.ndarray, size: np.ndarray, splat: np.ndarray
