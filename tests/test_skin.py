@@ -213,6 +213,38 @@ def test_contact_side_is_exact_at_sharp_edges():
         assert np.allclose(signed, exact, rtol=0.0, atol=1e-12), np.abs(signed - exact).max()
 
 
+def test_certified_closest_points_stay_exact(arm_body):
+    """The closest-point query of moving skin vertices on a shrinking, twisting volume: every
+    answer is the exact signed distance (libigl's brute-force pseudonormal distance) although
+    later queries search only around each point's last closest face wherever its certificate
+    holds (conservative advancement), and a fresh query (no history) gives the same contacts."""
+    skin = SkinSolver(arm_body)
+    rest, centre = arm_body.tet_nodes, arm_body.tet_nodes.mean(axis=0)
+    rng = np.random.default_rng(3)
+    points = arm_body.skin.vertices + rng.normal(scale=2e-3, size=arm_body.skin.vertices.shape)
+    drift = rng.normal(scale=5e-5, size=points.shape)
+    exact_counts = []
+    for k in range(8):  # small steps, then a jump of the points, then one of the mesh
+        shrink = 1.0 - 0.001 * k - 0.05 * (k == 7)
+        angle = 0.002 * k
+        c, s = np.cos(angle), np.sin(angle)
+        twist = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+        nodes = centre + shrink * (rest - centre) @ twist.T
+        points = points + (drift if k != 6 else 20.0 * drift)
+        closest, normal = skin.closest_boundary(points, nodes)
+        exact_counts.append(skin._boundary_query.last_exact)
+        signed = np.einsum("ij,ij->i", points - closest, normal)
+        expected, *_ = igl.signed_distance(
+            points, nodes, arm_body.boundary_faces, sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL
+        )
+        assert np.allclose(signed, expected, rtol=0.0, atol=1e-12), np.abs(signed - expected).max()
+    again, again_normal = SkinSolver(arm_body).closest_boundary(points, nodes)
+    assert np.array_equal(again, closest) and np.array_equal(again_normal, normal)
+    n = len(points)
+    assert exact_counts[0] == n  # no history: all exact
+    assert max(exact_counts[1:6]) < 0.5 * n, exact_counts  # the certificates carry most points
+
+
 def test_no_nans_and_bounded_velocities(wet_run, dry_run):
     for result in (wet_run, dry_run):
         assert all(entry["finite"] for entry in result["history"])

@@ -1,20 +1,19 @@
 """Closest points on a deforming closed triangle mesh, with the exact inside/outside side.
 
-:class:`ClosestPointQuery` answers, for a fixed set of query points that each stay near a known
-*seed face* (a skin vertex near its tracking face), the closest point on the deformed mesh and
-the contact normal whose sign is exact for a closed surface (angle-weighted pseudonormals,
-Baerentzen and Aanaes 2005). The search runs as Dr.Jit LLVM kernels in double precision, one
-kernel per query: a local search over the faces around each seed face, and an exact search over
-a bounding-box hierarchy only for the points whose local answer may be wrong. The caller hands
-over its Dr.Jit module and its numpy -> Dr.Jit conversions, so query points and results stay
-Dr.Jit arrays of the caller's kernels.
+:class:`ClosestPointQuery` answers, for a fixed set of query points that move a little from one
+query to the next (the skin vertices), the closest point on the deformed mesh and the contact
+normal whose sign is exact for a closed surface (angle-weighted pseudonormals, Baerentzen and
+Aanaes 2005). The search runs as Dr.Jit LLVM kernels in double precision: a local search over
+the faces around each point's last closest face, and an exact search over a bounding-box
+hierarchy only for the points whose local answer the last exact one no longer certifies. The
+caller hands over its Dr.Jit module and its numpy -> Dr.Jit conversions, so query points and
+results stay Dr.Jit arrays of the caller's kernels.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.spatial import cKDTree
 
 
 def csr_groups(rows: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -44,44 +43,55 @@ class ClosestPointQuery:
     """Closest points on a deforming closed triangle mesh, one Dr.Jit kernel per query.
 
     The mesh is ``faces`` over nodes with fixed connectivity; its node positions change from
-    step to step (:meth:`prepare`). The query points are a fixed set too, point ``i`` expected
-    near ``seed_point[i]`` on face ``seed_face[i]`` (a skin vertex near its tracking point).
+    step to step (:meth:`prepare`). The query points are a fixed set too (the skin vertices),
+    each moving a little from one query to the next.
 
-    Local search first: each query point tests the faces around its seed face (those sharing
-    a vertex with it, precomputed). Its best point is accepted when it lies inside that patch
-    (not on its outer rim, so it is a local minimum of the distance over the whole surface) and
-    closer than half the rest separation ``sep`` of the seed point from the rest of the mesh
-    outside its 3-ring (so no other sheet of the surface can be closer). All other points run
-    the exact search: the faces are sorted along a Morton curve of their rest centroids and
-    grouped into clusters of ``CLUSTER`` faces and groups of ``GROUP`` clusters whose bounding
-    boxes (and each face's) are recomputed per step; a group, cluster or face is only examined
-    where its box is closer than the best distance so far (closest point on a triangle:
-    Ericson 2005).
+    Every answer is the exact closest point (the minimum of the squared distance over all
+    faces, ties to the lower face index), found cheaply where the last exact answer certifies it
+    (conservative advancement). Each point keeps a *seed face* (its last exact closest face;
+    initially ``seed_face``), the point's position and the mesh's accumulated travel at that
+    answer, and a lower bound on its distance then to every face outside the seed's *patch* (the
+    faces sharing a vertex with the seed). A query first searches the patch (local). The
+    distance to a triangle changes by at most the point's displacement plus the largest
+    displacement of a mesh vertex (a triangle point is a convex combination of its corners), so
+    where the old bound, less the point's travel and the mesh's travel since, still exceeds the
+    local best distance, no face outside the patch can be closer and the local answer is the
+    exact one. The other points run the exact search and get a new seed and bound: the faces
+    are sorted along a Morton curve of their rest centroids and grouped into clusters of
+    ``CLUSTER`` faces and groups of ``GROUP`` clusters whose bounding boxes (and each face's)
+    are recomputed per step; a group, cluster or face is only examined where its box is not
+    farther than the best distance so far (closest point on a triangle: Ericson 2005). The bound
+    is the same search over the faces outside the new patch, capped at the best distance plus
+    ``horizon`` (farther faces need not be found). The answers do not depend on the history of
+    queries, so a resumed solver finds the same contacts as an uninterrupted one.
 
     Args:
         faces: closed, outward-oriented triangles, node indices, shape (m, 3).
         rest_nodes: rest node positions [m], shape (n, 3) (faces index them; nodes outside
             the faces are ignored).
-        seed_face: index into ``faces`` of each query point's seed face, shape (q,).
-        seed_point: rest position [m] of each query point's seed, on its seed face,
-            shape (q, 3).
+        seed_face: index into ``faces`` of each query point's first seed face, shape (q,)
+            (for a skin vertex its tracking face).
         dr: the ``drjit`` module; the kernels use its LLVM ``Float64`` and ``UInt32`` arrays.
         floats: numpy array -> Dr.Jit LLVM ``Float64`` array (flattened).
         uints: numpy array (non-negative) -> Dr.Jit LLVM ``UInt32`` array (flattened).
+        horizon: how far beyond a point's exact distance its bound looks [m] (default: twice
+            the median rest edge length): a larger one lasts longer and costs more to find.
     """
 
     CLUSTER, GROUP = 8, 16
+    SLACK = 1e-9
+    """Relative margin [1] of the certificate and of the box tests (rounding of distances)."""
 
     def __init__(
         self,
         faces: np.ndarray,
         rest_nodes: np.ndarray,
         seed_face: np.ndarray,
-        seed_point: np.ndarray,
         *,
         dr,
         floats,
         uints,
+        horizon: float | None = None,
     ):
         self.dr, self.Float, self.UInt = dr, dr.llvm.Float64, dr.llvm.UInt32
         self._floats = floats
@@ -121,72 +131,57 @@ class ClosestPointQuery:
         self.feature_start, self.feature_end = uints(f_offsets[:-1]), uints(f_offsets[1:])
         self.cluster_starts = np.arange(0, self.n_faces, self.CLUSTER)
         self.group_starts = np.arange(0, self.n_clusters, self.GROUP)
-        # First candidates of each query point: the faces around its seed face.
-        v_order, v_offsets = csr_groups(self.faces.ravel(), len(self.nodes))
-        ring_faces = v_order // 3  # vertex -> incident faces
-        corners = self.faces[rank[seed_face]]  # (q, 3) local vertices
-        counts = (v_offsets[1:] - v_offsets[:-1])[corners]  # (q, 3)
-        owner = np.repeat(np.repeat(np.arange(len(corners)), 3), counts.ravel())
-        first = v_offsets[:-1][corners].ravel()
-        within = np.arange(counts.sum()) - np.repeat(
-            np.cumsum(counts.ravel()) - counts.ravel(), counts.ravel()
+        # The patch of each face: the faces sharing a vertex with it (itself included), CSR.
+        by_vertex = sp.csr_matrix(
+            (
+                np.ones(3 * self.n_faces),
+                (np.repeat(np.arange(self.n_faces), 3), self.faces.ravel()),
+            ),
+            shape=(self.n_faces, self.n_vertices),
         )
-        key = np.unique(
-            owner * self.n_faces + ring_faces[np.repeat(first, counts.ravel()) + within]
-        )
-        cand_owner, cand = key // self.n_faces, key % self.n_faces
-        offsets = np.concatenate([[0], np.cumsum(np.bincount(cand_owner, minlength=len(corners)))])
-        self.candidates = uints(cand)
-        self.cand_start, self.cand_end = uints(offsets[:-1]), uints(offsets[1:])
-        # Which corners of each candidate are seed-face corners (the patch's inner vertices).
-        inner = (self.faces[cand][:, :, None] == corners[cand_owner][:, None, :]).any(axis=2)
-        self.cand_inner = [floats(inner[:, i]) for i in range(3)]
-        self.separation = floats(self._separation(rest_nodes, seed_point, corners))
-
-    def _separation(
-        self, rest_nodes: np.ndarray, seed_point: np.ndarray, corners: np.ndarray
-    ) -> np.ndarray:
-        """Lower bound [m], shape (q,), on the rest distance of each seed point to the faces
-        outside the 3-ring of its seed face (``corners``, shape (q, 3): its local vertices)."""
-        n_faces, n_nodes, n = self.n_faces, len(self.nodes), len(corners)
-        incidence = sp.csr_matrix(
-            (np.ones(3 * n_faces), (np.repeat(np.arange(n_faces), 3), self.faces.ravel())),
-            shape=(n_faces, n_nodes),
-        )
-        adjacency = (incidence.T @ incidence).astype(bool).astype(np.float64)
-        seeds = sp.csr_matrix(
-            (np.ones(3 * n), (np.repeat(np.arange(n), 3), corners.ravel())), shape=(n, n_nodes)
-        )
-        ring = (
-            ((seeds @ adjacency).astype(bool).astype(np.float64) @ adjacency)
-            .astype(bool)
-            .astype(np.float64)
-        )
-        near = (ring @ incidence.T).tocsr()
-        near.sort_indices()
-        rest = rest_nodes[self.nodes][self.faces]
-        centroid = rest.mean(axis=1)
-        reach = np.linalg.norm(rest - centroid[:, None], axis=2).max()
-        k = min(128, n_faces)
-        distance, neighbour = cKDTree(centroid).query(seed_point, k=k)
-        distance, neighbour = distance.reshape(n, k), neighbour.reshape(n, k)
-        keys = np.repeat(np.arange(n), np.diff(near.indptr)) * n_faces + near.indices
-        member = np.isin(np.arange(n)[:, None] * n_faces + neighbour, keys)
-        bound = np.where(member, np.inf, distance).min(axis=1)
-        return np.maximum(np.minimum(bound, distance[:, -1]) - reach, 0.0)
+        patch = (by_vertex @ by_vertex.T).tocsr()
+        patch.sort_indices()
+        self.patch = uints(patch.indices)
+        self.patch_start, self.patch_end = uints(patch.indptr[:-1]), uints(patch.indptr[1:])
+        if horizon is None:
+            rest = rest_nodes[self.nodes][self.faces]
+            edge = np.linalg.norm(rest - np.roll(rest, 1, axis=1), axis=2)
+            horizon = 2.0 * float(np.median(edge))
+        if not horizon > 0.0:
+            raise ValueError(f"horizon = {horizon!r} must be > 0 m")
+        self.horizon = float(horizon)
+        # Per query point: its seed face and the certificate of its last exact answer (none).
+        self.n_points = len(seed_face)
+        self._seed = uints(rank[np.asarray(seed_face)])
+        self._anchor = [floats(np.zeros(self.n_points)) for _ in range(3)]
+        self._bound = floats(np.full(self.n_points, -np.inf))
+        self._anchor_travel = floats(np.zeros(self.n_points))
+        self._last_vertices: np.ndarray | None = None
+        self._travel = 0.0
+        self.last_exact = 0
+        """How many points of the last :meth:`query` ran the exact search [1]."""
 
     def prepare(self, nodes: np.ndarray) -> list:
         """Per-step data of the deformed mesh from all node positions [m], shape (n, 3): the
-        mesh vertices and the face, cluster and group boxes, as Dr.Jit component arrays."""
+        mesh vertices and the face, cluster and group boxes, as Dr.Jit component arrays, and
+        the mesh's travel [m], the sum over the prepared meshes so far of the largest vertex
+        displacement from the previous one (so the travel between any two prepared meshes
+        bounds every vertex's displacement between them)."""
         floats = self._floats
         v = np.ascontiguousarray(nodes[self.nodes], dtype=np.float64)
+        if self._last_vertices is not None:
+            self._travel += float(np.sqrt(np.square(v - self._last_vertices).sum(axis=1).max()))
+        self._last_vertices = v
         a, b, c = (v[self.faces[:, k]] for k in range(3))
         lo, hi = np.minimum(np.minimum(a, b), c), np.maximum(np.maximum(a, b), c)
         clo = np.minimum.reduceat(lo, self.cluster_starts)
         chi = np.maximum.reduceat(hi, self.cluster_starts)
         glo = np.minimum.reduceat(clo, self.group_starts)
         ghi = np.maximum.reduceat(chi, self.group_starts)
-        return [[floats(a[:, axis]) for axis in range(3)] for a in (v, lo, hi, clo, chi, glo, ghi)]
+        arrays = [
+            [floats(a[:, axis]) for axis in range(3)] for a in (v, lo, hi, clo, chi, glo, ghi)
+        ]
+        return [*arrays, self._travel]
 
     def _corners(self, vertex, f):
         """Corner positions (3 corners x 3 components) of the faces ``f`` (lazy)."""
@@ -230,16 +225,20 @@ class ClosestPointQuery:
         o = [p[i] - x[i] for i in range(3)]
         return dot(o, o), x, (1.0 - v - w, v, w)
 
-    def _local(self, p, vertex):
-        """Best point among each query point's candidate faces: (d2, x0, x1, x2, face) and
-        whether it stands (inside the patch and closer than half the separation), evaluated."""
+    def _better(self, d2, f, best, face):
+        """Whether face ``f`` at squared distance ``d2`` beats ``face`` at ``best`` (the lower
+        distance, ties to the lower face index: the same answer whichever faces came first)."""
+        return (d2 < best) | ((d2 == best) & (f < face))
+
+    def _local(self, p, vertex, seed):
+        """Best point among the faces of each query point's patch (the faces around its seed
+        face ``seed``): (d2, x0, x1, x2, face), evaluated."""
         dr, F, U = self.dr, self.Float, self.UInt
 
-        def body(i, best, x0, x1, x2, face, rim):
-            f = dr.gather(U, self.candidates, i)
-            d2, x, bary = self._closest(p, vertex, f)
-            inner = sum(dr.gather(F, m, i) * b for m, b in zip(self.cand_inner, bary))
-            better = d2 < best
+        def body(i, best, x0, x1, x2, face):
+            f = dr.gather(U, self.patch, i)
+            d2, x, _ = self._closest(p, vertex, f)
+            better = self._better(d2, f, best, face)
             return (
                 i + 1,
                 dr.select(better, d2, best),
@@ -247,7 +246,6 @@ class ClosestPointQuery:
                 dr.select(better, x[1], x1),
                 dr.select(better, x[2], x2),
                 dr.select(better, f, face),
-                dr.select(better, inner <= 1e-9, rim),
             )
 
         width = dr.width(p[0])
@@ -256,23 +254,32 @@ class ClosestPointQuery:
             dr.zeros(F, width),
             dr.zeros(F, width),
             dr.zeros(F, width),
-            dr.zeros(U, width),
-            dr.full(dr.llvm.Bool, True, width),
+            dr.full(U, self.n_faces, width),
         )
-        *state, rim = dr.while_loop(
-            (U(self.cand_start), *state), lambda i, *_: i < self.cand_end, body
-        )[1:]
-        local = ~rim & (state[0] <= dr.square(0.5 * self.separation))
-        dr.eval(state, local)
-        return state, local
+        start, end = dr.gather(U, self.patch_start, seed), dr.gather(U, self.patch_end, seed)
+        state = dr.while_loop((start, *state), lambda i, *_: i < end, body)[1:]
+        dr.eval(state)
+        return list(state)
 
-    def _exact(self, p, prepared, state):
+    def _exact(self, p, prepared, state, outside=None):
         """Improve ``state`` (d2, x0, x1, x2, face) of the points ``p`` by the exact search over
-        the group, cluster and face boxes (lazy)."""
+        the group, cluster and face boxes (lazy); with ``outside`` (a face per point) only over
+        the faces that share no vertex with it."""
         dr, F, U = self.dr, self.Float, self.UInt
-        vertex, flo, fhi, clo, chi, glo, ghi = prepared
+        vertex, flo, fhi, clo, chi, glo, ghi = prepared[:7]
         n_faces, n_clusters = self.n_faces, self.n_clusters
         cluster, group = self.CLUSTER, self.GROUP
+        reach = 1.0 + self.SLACK
+        if outside is not None:
+            excluded = [dr.gather(U, idx, outside) for idx in self.face_index]
+
+            def allowed(j):
+                ok = dr.full(dr.llvm.Bool, True, dr.width(j))
+                for idx in self.face_index:
+                    corner = dr.gather(U, idx, j)
+                    for e in excluded:
+                        ok &= corner != e
+                return ok
 
         def box2(lo, hi, index):
             total = F(0.0)
@@ -289,7 +296,7 @@ class ClosestPointQuery:
 
         def test(f, best, x0, x1, x2, face):
             d2, x, _ = self._closest(p, vertex, f)
-            better = d2 < best
+            better = self._better(d2, f, best, face)
             return (
                 dr.select(better, d2, best),
                 dr.select(better, x[0], x0),
@@ -300,7 +307,9 @@ class ClosestPointQuery:
 
         def faces(j, end, *state):
             def body(j, *state):
-                hit = box2(flo, fhi, j) < state[0]
+                hit = box2(flo, fhi, j) <= reach * state[0]
+                if outside is not None:
+                    hit &= allowed(j)
                 state = dr.if_stmt((j, *state), hit, lambda j, *s: test(j, *s), lambda j, *s: s)
                 return (j + 1, *state)
 
@@ -310,7 +319,7 @@ class ClosestPointQuery:
             def body(c, *state):
                 start = c * cluster
                 stop = dr.minimum(start + cluster, n_faces)
-                j = dr.select(box2(clo, chi, c) < state[0], start, stop)
+                j = dr.select(box2(clo, chi, c) <= reach * state[0], start, stop)
                 return (c + 1, *faces(j, stop, *state))
 
             return dr.while_loop((c, *state), lambda c, *_: c < end, body)[1:]
@@ -318,7 +327,7 @@ class ClosestPointQuery:
         def groups(g, *state):
             start = g * group
             stop = dr.minimum(start + group, n_clusters)
-            c = dr.select(box2(glo, ghi, g) < state[0], start, stop)
+            c = dr.select(box2(glo, ghi, g) <= reach * state[0], start, stop)
             return (g + 1, *clusters(c, stop, *state))
 
         return dr.while_loop((U(0), *state), lambda g, *_: g < self.n_groups, groups)[1:]
@@ -382,20 +391,43 @@ class ClosestPointQuery:
         flipped to the outside by the angle-weighted pseudonormal of the closest point's face,
         edge or vertex, so the distance along it is the exact signed distance (positive
         outside); the face normal where the point lies on the surface. The exact search runs
-        only on the points whose local answer does not stand, compacted (so they share SIMD
-        packets instead of each holding up its own)."""
-        dr, F = self.dr, self.Float
-        vertex = prepared[0]
-        state, local = self._local(p, vertex)
-        far = dr.compress(~local)
-        if dr.width(far) > 0:
-            exact = self._exact(
-                [dr.gather(F, c, far) for c in p],
+        only on the points whose certificate has run out (class notes), compacted (so they
+        share SIMD packets instead of each holding up its own); :attr:`last_exact` counts them.
+        Queries must come in the order their meshes were prepared (the certificates follow
+        the mesh's travel) and always for all ``q`` points."""
+        dr, F, U = self.dr, self.Float, self.UInt
+        if dr.width(p[0]) != self.n_points:
+            raise ValueError(f"query: {dr.width(p[0])} points, this query has {self.n_points}")
+        # Opaque: as a literal, every new travel value would compile new kernels.
+        vertex, travel = prepared[0], dr.opaque(F, prepared[7])
+        state = self._local(p, vertex, self._seed)
+        # The certificate of each point's last exact answer, advanced to now.
+        moved = dr.sqrt(sum(dr.square(a - b) for a, b in zip(p, self._anchor)))
+        lower = self._bound - moved - dr.abs(travel - self._anchor_travel)
+        certain = lower > (1.0 + self.SLACK) * dr.sqrt(state[0]) + 1e-12
+        far = dr.compress(~certain)
+        self.last_exact = dr.width(far)
+        if self.last_exact > 0:
+            points = [dr.gather(F, c, far) for c in p]
+            exact = self._exact(points, prepared, [dr.gather(type(s), s, far) for s in state])
+            dr.eval(exact)
+            face = exact[4]
+            cap = dr.square(dr.sqrt(exact[0]) + self.horizon)
+            width = dr.width(far)
+            others = self._exact(
+                points,
                 prepared,
-                [dr.gather(type(s), s, far) for s in state],
-            )
+                [cap, dr.zeros(F, width), dr.zeros(F, width), dr.zeros(F, width), U(face)],
+                outside=face,
+            )[0]
             for target, value in zip(state, exact):
                 dr.scatter(target, value, far)
+            dr.scatter(self._seed, face, far)
+            dr.scatter(self._bound, dr.sqrt(dr.minimum(others, cap)), far)
+            dr.scatter(self._anchor_travel, travel, far)
+            for target, value in zip(self._anchor, points):
+                dr.scatter(target, value, far)
+            dr.eval(state, self._seed, self._bound, self._anchor_travel, self._anchor)
         best, x0, x1, x2, face = state
         a, b, c = self._corners(vertex, face)
         ab = [b[i] - a[i] for i in range(3)]

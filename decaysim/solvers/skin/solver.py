@@ -157,7 +157,6 @@ class SkinSolver(Solver):
             self.body.boundary_faces,
             self.body.tet_nodes,
             self.body.skin_tracking_face[perm],
-            self.body.tracking_points()[perm],
             dr=self._kernels.dr,
             floats=floats,
             uints=uints,
