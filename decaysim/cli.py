@@ -387,11 +387,22 @@ def cmd_compare(args) -> int:
 def cmd_measure(args) -> int:
     from decaysim.analysis.photo.regions import compare_regions
 
+    body_regions = None
+    if args.render_region:
+        if not args.run:
+            raise ValueError("--render-region needs --run (the run folder the render shows)")
+        body_regions = {
+            "run": args.run,
+            "names": args.render_region,
+            "step": args.render_step,
+            "camera": args.render_camera,
+        }
     report = compare_regions(
         args.photo,
         args.render,
         photo_regions=args.mask,
         render_regions=args.render_mask,
+        body_regions=body_regions,
         colorchecker=args.colorchecker,
         correction=args.correction,
         out_dir=args.out,
@@ -409,16 +420,21 @@ def cmd_estimate(args) -> int:
     if args.runs:
         from decaysim.analysis.photo.inverse import estimate_time_from_photo
 
-        if not args.uv_region:
-            raise ValueError("--runs needs --uv-region (the region in the runs' texture space)")
+        if not (args.uv_region or args.body_region):
+            raise ValueError(
+                "--runs needs --uv-region (the region in the runs' texture space) or "
+                '--body-region (its name, e.g. "dependent forearm")'
+            )
         report = estimate_time_from_photo(
             args.photo,
             args.mask,
             runs=args.runs,
             uv_region_path=args.uv_region,
+            body_region=args.body_region,
             colorchecker=args.colorchecker,
             correction=args.correction,
             sigma_dE00=args.sigma_de,
+            specular=SMOOTH_SPECULAR if args.specular is None else args.specular,
             out_dir=args.out,
         )
         for note in report["notes"]:
@@ -756,6 +772,19 @@ def make_parser() -> argparse.ArgumentParser:
     )
     measure.add_argument("--render", help="render to compare with (not pixel-aligned)")
     measure.add_argument("--render-mask", help="render regions: label image or polygon JSON")
+    measure.add_argument(
+        "--render-region",
+        nargs="+",
+        help='named body regions of the render instead of --render-mask, e.g. "dependent '
+        'forearm" (label k = the k-th name); needs --run',
+    )
+    measure.add_argument("--run", help="with --render-region: the run folder the render shows")
+    measure.add_argument(
+        "--render-step", type=int, help="with --render-region: the output step rendered"
+    )
+    measure.add_argument(
+        "--render-camera", help="with --render-region: the render's named view (default: run's)"
+    )
     measure.set_defaults(func=cmd_measure)
 
     estimate = commands.add_parser(
@@ -782,6 +811,9 @@ def make_parser() -> argparse.ArgumentParser:
     )
     estimate.add_argument(
         "--uv-region", help="with --runs: label image of the region in the runs' texture space"
+    )
+    estimate.add_argument(
+        "--body-region", help='with --runs: the region by name, e.g. "dependent forearm"'
     )
     estimate.add_argument(
         "--sigma-de", type=float, help="with --runs: colour uncertainty [dE00] (default: chart's)"

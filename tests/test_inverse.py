@@ -115,57 +115,136 @@ def livor_runs(tmp_path_factory):
     return runs
 
 
-def test_livor_runs_give_time_intervals_that_contain_the_true_times(livor_runs):
-    """Family: the runs at 1.5e-7 and 6e-7 m/s; observed: the run at 3e-7 m/s (not in the
-    family) at 1, 3 and 8 h, its livid region's colour with 0.2 Lab-unit noise."""
-    from decaysim.analysis.photo.inverse import family_from_runs
-    from decaysim.io.run_folder import RunFolder
+REGION = "dependent forearm"
+SECOND = {"position": (0.12, -0.1, 0.5), "fov": 40.0}  # a second camera [m], rest frame
 
-    truth_run = RunFolder.open(livor_runs[3e-7])
-    final = truth_run.textures(truth_run.outputs[-1])["haemoglobin_saturation"]
-    region = final > np.percentile(final[final > 0], 75)  # where the livor shows at 9 h
-    runs = family_from_runs([livor_runs[v] for v in (1.5e-7, 6e-7, 3e-7)], uv_region=region)
-    family, truth = runs["lab"][:2], runs["lab"][2]
-    assert np.allclose(runs["times_h"], np.arange(1.0, 9.01, 1.0))
-    rng = np.random.default_rng(1)
+
+@pytest.fixture(scope="module")
+def truth_renders(livor_runs, tmp_path_factory):
+    """Film renders (the ``render`` default) of the 3e-7 m/s run at 1, 3 and 8 h from the
+    dependent view, and at 3 h from a second camera (another position, distance and field of
+    view), under a uniform white environment (light like a chart's, so the linear render is what
+    a chart-corrected photograph shows); each with the mask of the dependent forearm from the
+    label pass."""
+    from test_compare import write_png
+
+    from decaysim.analysis.photo.regions import body_region_labels
+    from decaysim.core.backend import mitsuba
+    from decaysim.io.run_folder import RunFolder
+    from decaysim.pipeline.pictures import render_run
+    from decaysim.render.camera import Camera
+
+    folder = tmp_path_factory.mktemp("truth_renders")
+    white = folder / "white.exr"
+    mitsuba().Bitmap(np.ones((8, 16, 3), np.float32)).write(str(white))
+    run = RunFolder.open(livor_runs[3e-7])
+    renders = {}
+    for name, camera, times in (
+        ("dependent", Camera(view="dependent"), (1.0, 3.0, 8.0)),
+        ("second", Camera(**SECOND), (3.0,)),
+    ):
+        out = folder / name
+        render_run(
+            run.path,
+            spp=16,
+            resolution=(120, 90),
+            times_h=list(times),
+            camera=camera,
+            envmap=white,
+            out=out,
+            progress=False,
+        )
+        labels = body_region_labels(run.path, [REGION], shape=(90, 120), camera=camera)
+        write_png(folder / f"{name}_mask.png", labels.astype(np.uint8))
+        for t, output in zip(times, run.select(times_h=list(times))):
+            renders[name, t] = out / f"step_{output['step']:06d}.exr"
+        renders[name, "mask"] = folder / f"{name}_mask.png"
+    return renders
+
+
+def test_renders_of_a_livor_run_give_time_intervals_that_contain_the_true_times(
+    livor_runs, truth_renders
+):
+    """Family: the region colours of the runs at 1.5e-7 and 6e-7 m/s (field textures through
+    the skin model, as a chart-corrected photograph shows them). Observed: film renders of the
+    3e-7 m/s run (not in the family) at 1, 3 and 8 h from the dependent view, the dependent
+    forearm found on them by the label pass (not pixel-aligned with anything)."""
+    from decaysim.analysis.compare import read_label_mask, read_linear_rgb
+    from decaysim.analysis.photo.inverse import family_from_runs
+    from decaysim.optics.colour import linear_srgb_to_lab
+
+    family = family_from_runs([livor_runs[v] for v in (1.5e-7, 6e-7)], body_region=REGION)
+    assert np.allclose(family["times_h"], np.arange(1.0, 9.01, 1.0))
+    mask = read_label_mask(truth_renders["dependent", "mask"]) > 0
     true_times = (1.0, 3.0, 8.0)
     observations = [
-        {"lab": truth[int(t) - 1] + rng.normal(0, 0.2, 3), "sigma_dE00": 0.5} for t in true_times
+        {
+            "lab": linear_srgb_to_lab(read_linear_rgb(truth_renders["dependent", t])[mask].mean(0)),
+            "sigma_dE00": 0.5,
+        }
+        for t in true_times
     ]
-    result = estimate_times(observations, times_h=runs["times_h"], lab=family)
+    result = estimate_times(observations, times_h=family["times_h"], lab=family["lab"])
     for t, estimate in zip(true_times, result["observations"]):
         low, high = estimate["interval_95_h"]
         assert low <= t <= high, (t, estimate)
-    widths = [estimate["interval_width_h"] for estimate in result["observations"]]
-    assert widths[0] < widths[1] < widths[2]
+        assert estimate["informative"]
     with pytest.raises(ValueError, match="do not match the UV region"):
         family_from_runs([livor_runs[3e-7]], uv_region=np.ones((16, 16), bool))
 
 
-def test_estimate_cli_gives_the_time_of_a_photographed_region(livor_runs, tmp_path, capsys):
-    """A linear 'photograph' of the 3e-7 m/s run's region colour at 3 h (uncorrected, as a
-    render), against the family of the two other runs, through ``decaysim estimate --runs``."""
-    import colour
-    from test_compare import write_png, write_rgb_exr
-
-    from decaysim.analysis.photo.inverse import family_from_runs
+def test_measure_and_estimate_clis_resolve_the_named_region_on_renders(
+    livor_runs, truth_renders, tmp_path, capsys
+):
+    """``decaysim measure --render-region``: the 3 h renders from two cameras compare at
+    < 1 dE00 with the region found on the render by name; ``decaysim estimate --runs
+    --body-region``: the second camera's 3 h render as the photograph gives an interval that
+    holds 3 h."""
     from decaysim.cli import main
-    from decaysim.io.run_folder import RunFolder
 
-    run = RunFolder.open(livor_runs[3e-7])
-    final = run.textures(run.outputs[-1])["haemoglobin_saturation"]
-    region = final > np.percentile(final[final > 0], 75)
-    write_png(tmp_path / "uv.png", region.astype(np.uint8))
-    lab = family_from_runs([livor_runs[3e-7]], uv_region=region)["lab"][0, 2]  # 3 h
-    white = colour.CCS_ILLUMINANTS["CIE 1931 2 Degree Standard Observer"]["D65"]
-    rgb = colour.XYZ_to_RGB(colour.Lab_to_XYZ(lab, white), "sRGB", apply_cctf_encoding=False)
-    write_rgb_exr(tmp_path / "photo.exr", np.broadcast_to(rgb, (16, 16, 3)))
-    args = ["estimate", "--photo", str(tmp_path / "photo.exr"), "--colorchecker", "off"]
-    runs = ["--runs", str(livor_runs[1.5e-7]), str(livor_runs[6e-7])]
-    common = [*args, *runs, "--uv-region", str(tmp_path / "uv.png"), "--out", str(tmp_path / "t")]
-    assert main(common) == 2  # no chart: the uncertainty must be given
+    run = str(livor_runs[3e-7])
+    measure = [
+        "measure",
+        "--photo",
+        str(truth_renders["second", 3.0]),
+        "--mask",
+        str(truth_renders["second", "mask"]),
+        "--colorchecker",
+        "off",
+        "--render",
+        str(truth_renders["dependent", 3.0]),
+        "--render-region",
+        REGION,
+    ]
+    assert main([*measure, "--out", str(tmp_path / "m")]) == 2  # no --run
+    assert "--render-region needs --run" in capsys.readouterr().err
+    assert (
+        main([*measure, "--run", run, "--render-camera", "dependent", "--out", str(tmp_path / "m")])
+        == 0
+    )
+    region = json.loads(capsys.readouterr().out)["regions"]["1"]
+    assert region["dE00_of_means"] < 1 and region["render"]["n_pixels"] > 100
+    bad = [*measure[:-1], "elbow", "--run", run, "--out", str(tmp_path / "b")]
+    assert main(bad) == 2 and "body region 'elbow': allowed" in capsys.readouterr().err
+    args = [
+        "estimate",
+        "--photo",
+        str(truth_renders["second", 3.0]),
+        "--mask",
+        str(truth_renders["second", "mask"]),
+        "--colorchecker",
+        "off",
+        "--runs",
+        str(livor_runs[1.5e-7]),
+        str(livor_runs[6e-7]),
+        "--out",
+        str(tmp_path / "t"),
+    ]
+    assert main([*args, "--sigma-de", "0.5"]) == 2  # no region of the runs
+    assert "--runs needs --uv-region" in capsys.readouterr().err
+    assert main([*args, "--body-region", REGION]) == 2  # no chart: the uncertainty must be given
     assert "give the colour uncertainty" in capsys.readouterr().err
-    assert main([*common, "--sigma-de", "0.5"]) == 0
+    assert main([*args, "--body-region", REGION, "--sigma-de", "0.5"]) == 0
     printed = json.loads(capsys.readouterr().out)
     low, high = printed["observations"][0]["interval_95_h"]
     assert low <= 3.0 <= high

@@ -163,3 +163,11 @@ def region_mask(
     finally:
         mitsuba(previous)
     return image[..., 0] >= 1.0 - 1e-4
+
+
+def uv_region(body: LayeredBody, faces: np.ndarray, resolution: int) -> np.ndarray:
+    """(R, R) bool: the texels of an R x R field texture whose centre lies in one of the skin
+    ``faces`` (n_faces,) bool (the texture layout of
+    :meth:`~decaysim.core.body.LayeredBody.texture_operator`; seam padding left out)."""
+    texel_face = body.texture_operator(resolution).texel_face
+    return (texel_face >= 0) & np.asarray(faces, bool)[np.maximum(texel_face, 0)]

@@ -12,12 +12,15 @@ family's time span (or a known time). The observations share the run parameters 
 own times, so the posterior of run k is the product over the observations of each one's
 likelihood integrated over its time, and the posterior of an observation's time is the mixture
 over the runs. Every (run, time) pair is evaluated: the search is exhaustive on the grid, needs
-no gradients, and cannot end in a local optimum. Intervals are equal-tailed 95 % credible
-intervals of the time posteriors; an interval that reaches both ends of the family's span says
-that the colour does not tell the time.
+no gradients, and cannot end in a local optimum. Intervals are 95 % highest-density credible
+intervals of the time posteriors (the hull of the most probable grid times that hold 95 % of
+the probability: it always holds the posterior mode, also where the posterior piles up at an
+end of the span, which an equal-tailed interval cuts off); an interval that reaches both ends
+of the family's span says that the colour does not tell the time.
 
-:func:`family_from_runs` builds the family from run folders and a UV-space region: the
-region's mean albedo colour (what the renderer shows under white light) at every output.
+:func:`family_from_runs` builds the family from run folders and a region (in UV space, or a
+named body region): the region's mean colour as a chart-corrected photograph of the skin
+shows it, at every output.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from decaysim.optics.colour import delta_e00
+from decaysim.optics.skin_fit import SMOOTH_SPECULAR
 
 TIME_POINTS = 2001  # grid of the time posteriors [1]
 CREDIBLE = 0.95  # probability of the reported intervals [1]
@@ -39,6 +43,15 @@ def _interpolate(times_h: np.ndarray, lab: np.ndarray, grid: np.ndarray) -> np.n
     return np.stack(
         [np.stack([np.interp(grid, times_h, run[:, c]) for c in range(3)], axis=-1) for run in lab]
     )
+
+
+def _highest_density(grid: np.ndarray, density: np.ndarray, mass: float) -> list[float]:
+    """[low, high]: the hull of the grid points of highest density that together hold ``mass``
+    of the (unnormalised) ``density`` on ``grid``."""
+    order = np.argsort(density)[::-1]
+    cumulative = np.cumsum(density[order]) / density.sum()
+    kept = order[: int(np.searchsorted(cumulative, mass)) + 1]
+    return [float(grid[kept].min()), float(grid[kept].max())]
 
 
 def _quantile(grid: np.ndarray, density: np.ndarray, quantile: float) -> float:
@@ -105,8 +118,7 @@ def estimate_times(
             results.append({"time_h": float(obs["time_h"]), "best_dE00": best})
             continue
         density = posterior @ (like / like.sum(axis=1, keepdims=True).clip(1e-300))
-        tail = (1.0 - CREDIBLE) / 2
-        interval = [_quantile(grid, density, tail), _quantile(grid, density, 1.0 - tail)]
+        interval = _highest_density(grid, density, CREDIBLE)
         step = grid[1] - grid[0]
         results.append(
             {
@@ -127,30 +139,50 @@ def estimate_times(
     }
 
 
-def family_from_runs(run_dirs, *, uv_region: np.ndarray, parameters: list[dict] | None = None):
+def family_from_runs(
+    run_dirs,
+    *,
+    uv_region: np.ndarray | None = None,
+    body_region: str | None = None,
+    parameters: list[dict] | None = None,
+    specular: float = SMOOTH_SPECULAR,
+):
     """The region colour of each run at each output step, as the family of
     :func:`estimate_times`.
 
+    The region is ``uv_region`` (R, R) bool in the runs' texture space, or the named
+    ``body_region`` (e.g. "dependent forearm", :func:`~decaysim.analysis.photo.regions.
+    run_face_region` of the first run, rasterised by :func:`~decaysim.render.labels.uv_region`).
     Each output's field textures go through :class:`~decaysim.optics.appearance.skin.
-    SkinAppearance` (the renderer's albedo, :meth:`~decaysim.optics.appearance.skin.
-    SkinAppearance.albedo`), the texels where ``uv_region`` (R, R) is true are averaged in
-    [linear sRGB] and converted to [CIE Lab D65]: the colour a chart-corrected photograph of
-    the region shows when it is lit like the chart. All runs must have the same output times.
-    Returns ``times_h`` (T,), ``lab`` (K, T, 3) and ``parameters`` (K dicts; default the run
-    folder names).
+    SkinAppearance` (the renderer's base albedo ``a``, :meth:`~decaysim.optics.appearance.skin.
+    SkinAppearance.spectra`); the region's texels are averaged as the reflectance a
+    chart-corrected photograph sees, ``a (1 - F(1)) + specular`` (the subsurface part plus a
+    neutral ``specular`` [1], as :func:`~decaysim.optics.skin_fit.observed_reflectance`; default
+    a smooth surface's F(1); 0 for cross-polarised photographs), integrated to [linear sRGB]
+    under D65 and converted to [CIE Lab D65]. All runs must have the same output times.
+    Returns ``times_h`` (T,), ``lab`` (K, T, 3), ``parameters`` (K dicts; default the run
+    folder names) and ``uv_region``.
     """
     from decaysim.io.run_folder import RunFolder
-    from decaysim.optics.appearance.skin import SkinAppearance
+    from decaysim.optics.appearance.skin import SkinAppearance, spectrum_to_rgb
     from decaysim.optics.colour import linear_srgb_to_lab
 
+    if (uv_region is None) == (body_region is None):
+        raise ValueError("give the family's region as a UV region or a body region (one)")
     appearance = None  # built at the first step that passes the checks (a table, seconds)
-    uv_region = np.asarray(uv_region, bool)
-    if not uv_region.any():
-        raise ValueError("the UV region selects no texel")
     times, colours = None, []
     for path in run_dirs:
         run = RunFolder.open(path)
         outputs = run.outputs
+        if uv_region is None:
+            from decaysim.analysis.photo.regions import run_face_region
+            from decaysim.render.labels import uv_region as rasterise
+
+            faces = run_face_region(run, body_region)
+            uv_region = rasterise(run.body, faces, run.texture_size(outputs[0]))
+        uv_region = np.asarray(uv_region, bool)
+        if not uv_region.any():
+            raise ValueError("the UV region selects no texel")
         run_times = np.array([o["time_s"] for o in outputs]) / 3600.0
         if times is not None and not np.allclose(run_times, times):
             raise ValueError(f"{path}: output times differ from those of {run_dirs[0]}")
@@ -165,10 +197,12 @@ def family_from_runs(run_dirs, *, uv_region: np.ndarray, parameters: list[dict] 
                     f"{uv_region.shape}"
                 )
             appearance = appearance or SkinAppearance()
-            rgb.append(appearance.albedo(textures)[uv_region].mean(axis=0))
+            albedo = appearance.spectra(textures)[uv_region].mean(axis=0)
+            observed = albedo * (1.0 - SMOOTH_SPECULAR) + specular
+            rgb.append(spectrum_to_rgb(observed, appearance.wavelengths))
         colours.append(linear_srgb_to_lab(np.array(rgb)))
     names = parameters or [{"run": str(path)} for path in run_dirs]
-    return {"times_h": times, "lab": np.stack(colours), "parameters": names}
+    return {"times_h": times, "lab": np.stack(colours), "parameters": names, "uv_region": uv_region}
 
 
 def estimate_time_from_photo(
@@ -176,10 +210,12 @@ def estimate_time_from_photo(
     regions_path=None,
     *,
     runs,
-    uv_region_path,
+    uv_region_path=None,
+    body_region: str | None = None,
     colorchecker: str = "require",
     correction: str = "Finlayson 2015",
     sigma_dE00: float | None = None,
+    specular: float = SMOOTH_SPECULAR,
     out_dir="estimate_time",
 ) -> dict:
     """Time since death of a photographed region against a family of runs.
@@ -188,7 +224,8 @@ def estimate_time_from_photo(
     estimate_regions`; the pixels of all labels > 0 of ``regions_path`` (default all) form one
     observation, the [CIE Lab D65] of their mean [linear sRGB]. ``runs``: run folders of the
     family; ``uv_region_path``: a label image at the runs' texture size whose labels > 0 are
-    the same body region in UV space (:func:`family_from_runs`). ``sigma_dE00`` [dE00]: the
+    the same body region in UV space, or ``body_region`` its name (:func:`family_from_runs`,
+    with ``specular``). ``sigma_dE00`` [dE00]: the
     observation's uncertainty; default the chart's held-out CIEDE2000 mean (required without a
     chart). Writes ``report.json`` (``photo``, ``notes``, ``colorchecker``, ``lab``,
     ``sigma_dE00``, ``times_h``, :func:`estimate_times`' keys, ``files``) and ``time.png`` (the
@@ -206,7 +243,12 @@ def estimate_time_from_photo(
             raise ValueError(f"{photo_path}: without a ColorChecker, give the colour uncertainty")
         sigma_dE00 = checker["methods"][correction]["held_out_dE00_mean"]
     lab = linear_srgb_to_lab(photo[labels > 0].mean(axis=0))
-    family = family_from_runs(list(runs), uv_region=read_label_mask(uv_region_path) > 0)
+    if (uv_region_path is None) == (body_region is None):
+        raise ValueError("the runs' region: give a UV region file or a body region (one)")
+    uv_region = None if uv_region_path is None else read_label_mask(uv_region_path) > 0
+    family = family_from_runs(
+        list(runs), uv_region=uv_region, body_region=body_region, specular=specular
+    )
     result = estimate_times(
         [{"lab": lab, "sigma_dE00": sigma_dE00}],
         times_h=family["times_h"],

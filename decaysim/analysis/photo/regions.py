@@ -96,44 +96,54 @@ def read_regions(path, shape: tuple[int, int]) -> np.ndarray:
     return labels
 
 
-def body_region_labels(run_dir, names, *, shape, step=None, view=None) -> np.ndarray:
-    """(H, W) int64 labels of a render of run ``run_dir``: label k + 1 on the pixels that show
-    only body region ``names[k]`` (:func:`~decaysim.render.labels.face_region`), 0 elsewhere.
-
-    The render is taken to come from ``decaysim render`` of that run at output step ``step``
-    (the skin positions of that step; None: the rest shape) with the run's camera (its
-    scenario's ``[camera]`` block) or the named ``view`` (a :data:`~decaysim.render.camera.VIEWS`
-    name or ``dependent``), at ``shape`` (H, W) pixels. The body's parts come from the
-    scenario's asset and seed, the dependent side from its gravity at the start.
-    """
-    from decaysim.io.run_folder import RunFolder
-    from decaysim.pipeline.pictures import run_camera, run_gravity
+def run_face_region(run, name: str) -> np.ndarray:
+    """(n_faces,) bool: the skin faces of body region ``name`` of a
+    :class:`~decaysim.io.run_folder.RunFolder` (:func:`~decaysim.render.labels.face_region`):
+    parts from its scenario's asset and seed, the sides from its gravity at the start."""
+    from decaysim.pipeline.pictures import run_gravity
     from decaysim.pipeline.scenario import Scenario
-    from decaysim.render.labels import face_region, region_mask
+    from decaysim.render.labels import face_region
 
-    run = RunFolder.open(run_dir)
     gravity = run_gravity(run)  # ValueError naming the scenario where it cannot be read
     body_table = Scenario.load(run.manifest["scenario"]).config["body"]
     asset = None if body_table["file"] or body_table["skin"] else body_table["asset"]
-    camera = run_camera(run, {"view": view})
+    return face_region(run.body, name, asset=asset, seed=body_table["seed"], gravity=gravity)
+
+
+def body_region_labels(run_dir, names, *, shape, step=None, camera=None) -> np.ndarray:
+    """(H, W) int64 labels of a render of run ``run_dir``: label k + 1 on the pixels that show
+    only body region ``names[k]`` (:func:`run_face_region`), 0 elsewhere.
+
+    The render is taken to come from ``decaysim render`` of that run at output step ``step``
+    (the skin positions of that step; None: the rest shape), at ``shape`` (H, W) pixels, with
+    the run's camera (its scenario's ``[camera]`` block), or ``camera``: a view name
+    (:data:`~decaysim.render.camera.VIEWS` or ``dependent``) or a
+    :class:`~decaysim.render.camera.Camera`.
+    """
+    from decaysim.io.run_folder import RunFolder
+    from decaysim.pipeline.pictures import run_camera, run_gravity
+    from decaysim.render.labels import region_mask
+
+    run = RunFolder.open(run_dir)
+    if camera is None or isinstance(camera, str):
+        camera = run_camera(run, {"view": camera})
     positions = None
     if step is not None:
         positions = run.frame_inputs(run.select(frames=[step])[0]).skin_positions
     labels = np.zeros(shape, np.int64)
     for k, name in enumerate(names):
-        faces = face_region(run.body, name, asset=asset, seed=body_table["seed"], gravity=gravity)
         mask = region_mask(
             run.body,
-            faces,
+            run_face_region(run, name),
             resolution=(shape[1], shape[0]),
             camera=camera,
-            gravity=gravity,
+            gravity=run_gravity(run),
             positions=positions,
         )
         if not mask.any():
             raise ValueError(
                 f"body region {name!r} is not visible in the render from this camera "
-                f"({'view ' + view if view else 'the run camera'}, step {step})"
+                f"({camera or 'default framing'}, step {step})"
             )
         labels[mask] = k + 1
     return labels
@@ -234,7 +244,7 @@ def compare_regions(
     both must hold the same labels. Instead of ``render_regions``, ``body_regions`` names body
     regions of the render: ``run`` (the run folder it was rendered from), ``names`` (label k + 1
     is ``names[k]``), optional ``step`` (default: from a render named ``step_NNNNNN``, else the
-    rest shape) and ``view`` (:func:`body_region_labels`). Without a
+    rest shape) and ``camera`` (:func:`body_region_labels`). Without a
     render (``render_path`` ``None``) the photograph's regions are only measured: each region
     then holds ``photo`` (:func:`colour_statistics`). ``colorchecker`` and ``correction`` as in
     :func:`~decaysim.analysis.compare.correct_photograph` (the render is never corrected).
@@ -267,7 +277,7 @@ def compare_regions(
                 body_regions["names"],
                 shape=render.shape[:2],
                 step=step,
-                view=body_regions.get("view"),
+                camera=body_regions.get("camera"),
             )
             render_regions = "body regions " + ", ".join(
                 f"{k + 1}: {name}" for k, name in enumerate(body_regions["names"])
