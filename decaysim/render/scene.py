@@ -358,8 +358,10 @@ class FrameRenderer:
             ``lights``; gravity: [m/s^2] in the rest frame, for the ``dependent`` view.
         quality: ``film`` renders light below the skin with the ``skin_subsurface`` integrator
             (RGB variants; albedo and profile-radius textures from the same fields, pushed per
-            frame as ``integrator.albedo`` / ``integrator.radius``); ``preview`` the surface
-            BSDF alone.
+            frame as ``integrator.albedo`` / ``integrator.radius`` / ``integrator.transmittance``,
+            light crossing thin parts through ``flesh``); ``preview`` the surface BSDF alone.
+        flesh: the :class:`~decaysim.optics.appearance.medium.Flesh` below the dermis (film
+            quality; default its literature values).
     """
 
     def __init__(
@@ -377,6 +379,7 @@ class FrameRenderer:
         camera: Camera | None = None,
         envmap=None,
         gravity=None,
+        flesh=None,
     ):
         mi = mitsuba()
         self.body, self.appearance = body, appearance
@@ -397,6 +400,7 @@ class FrameRenderer:
                 "type": "skin_subsurface",
                 "albedo": {**blank, "raw": True},
                 "radius": {**blank, "raw": True},
+                **self._flesh_args(flesh),
                 "max_depth": 8,
             }
         elif volumetric is not None:
@@ -452,6 +456,27 @@ class FrameRenderer:
             }
         )
         self.params = mi.traverse(self.scene)
+
+    def _flesh_args(self, flesh) -> dict:
+        """``skin_subsurface`` arguments of the light through thin parts: the skin layers'
+        transmittance texture (blank, pushed per frame), the flesh's coefficients per channel
+        (:class:`~decaysim.optics.appearance.medium.Flesh`, default literature values) and the
+        two skin layers' depth [mm] of the base state."""
+        from decaysim.optics.appearance.medium import Flesh
+
+        mi = mitsuba()
+        flesh = Flesh() if flesh is None else flesh
+        mu_a, mu_sr = flesh.rgb(self.appearance.wavelengths)
+        base = self.appearance.base
+        blank = mi.Bitmap(np.zeros((2, 2, 3), np.float32))
+        return {
+            "transmittance": {"type": "bitmap", "bitmap": blank, "raw": True},
+            "translucent": True,
+            "flesh_absorption": mi.ScalarColor3f(*(float(v) for v in mu_a)),
+            "flesh_scattering": mi.ScalarColor3f(*(float(v) for v in mu_sr)),
+            "skin_depth": float(base.epidermis_thickness + base.dermis_thickness),
+            "max_thickness": float(flesh.max_thickness),
+        }
 
     def turn(self, k: int) -> None:
         """Move the camera to turntable frame ``k`` of its :class:`Camera` (the body at rest;
@@ -513,6 +538,8 @@ class FrameRenderer:
 
             albedo = np.clip(self.appearance.albedo(textures), 0.0, 1.0).astype(np.float32)
             radius = subsurface_radius(self.appearance, textures).astype(np.float32)
+            through = np.clip(self.appearance.transmittance(textures), 0.0, 1.0)
+            self.params["integrator.transmittance.data"] = mi.TensorXf(through.astype(np.float32))
             self.params["integrator.albedo.data"] = mi.TensorXf(albedo)
             self.params["integrator.radius.data"] = mi.TensorXf(radius)
         elif self.spectral:
