@@ -417,10 +417,18 @@ def cmd_estimate(args) -> int:
     from decaysim.analysis.photo.estimate import chromophore_maps, estimate_regions
     from decaysim.optics.skin_fit import CHROMOPHORES, COLOUR_FREE, SMOOTH_SPECULAR
 
-    if args.runs:
+    family = None  # a precomputed family (--drying)
+    if args.drying:
+        from decaysim.analysis.photo.drying import scenario_drying_family
+
+        if not args.body_region:
+            raise ValueError('--drying needs --body-region (e.g. "upper forearm")')
+        specular = SMOOTH_SPECULAR if args.specular is None else args.specular
+        family = scenario_drying_family(args.drying, args.body_region, specular=specular)
+    if args.runs or args.drying:
         from decaysim.analysis.photo.inverse import estimate_time_from_photo
 
-        if not (args.uv_region or args.body_region):
+        if args.runs and not (args.uv_region or args.body_region):
             raise ValueError(
                 "--runs needs --uv-region (the region in the runs' texture space) or "
                 '--body-region (its name, e.g. "dependent forearm")'
@@ -429,6 +437,7 @@ def cmd_estimate(args) -> int:
             args.photo,
             args.mask,
             runs=args.runs,
+            family=family,
             uv_region_path=args.uv_region,
             body_region=args.body_region,
             colorchecker=args.colorchecker,
@@ -814,6 +823,11 @@ def make_parser() -> argparse.ArgumentParser:
     )
     estimate.add_argument(
         "--body-region", help='with --runs: the region by name, e.g. "dependent forearm"'
+    )
+    estimate.add_argument(
+        "--drying",
+        help="a mummification scenario: estimate the drying time (family over the air's drying "
+        "power; with --body-region)",
     )
     estimate.add_argument(
         "--sigma-de", type=float, help="with --runs: colour uncertainty [dE00] (default: chart's)"

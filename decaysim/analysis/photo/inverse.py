@@ -209,7 +209,8 @@ def estimate_time_from_photo(
     photo_path,
     regions_path=None,
     *,
-    runs,
+    runs=None,
+    family: dict | None = None,
     uv_region_path=None,
     body_region: str | None = None,
     colorchecker: str = "require",
@@ -223,10 +224,12 @@ def estimate_time_from_photo(
     The photograph is corrected as in :func:`~decaysim.analysis.photo.estimate.
     estimate_regions`; the pixels of all labels > 0 of ``regions_path`` (default all) form one
     observation, the [CIE Lab D65] of their mean [linear sRGB]. ``runs``: run folders of the
-    family; ``uv_region_path``: a label image at the runs' texture size whose labels > 0 are
-    the same body region in UV space, or ``body_region`` its name (:func:`family_from_runs`,
-    with ``specular``). ``sigma_dE00`` [dE00]: the
-    observation's uncertainty; default the chart's held-out CIEDE2000 mean (required without a
+    family, or ``family`` a precomputed one (``times_h``, ``lab``, ``parameters``, e.g.
+    :func:`~decaysim.analysis.photo.drying.scenario_drying_family`); ``uv_region_path``: a
+    label image at the runs' texture size whose labels > 0 are the same body region in UV
+    space, or ``body_region`` its name (:func:`family_from_runs`, with ``specular``).
+    ``sigma_dE00`` [dE00]: the observation's uncertainty; default the chart's held-out
+    CIEDE2000 mean (required without a
     chart). Writes ``report.json`` (``photo``, ``notes``, ``colorchecker``, ``lab``,
     ``sigma_dE00``, ``times_h``, :func:`estimate_times`' keys, ``files``) and ``time.png`` (the
     runs' L*, a*, b* against time with the observation) to ``out_dir``.
@@ -243,12 +246,13 @@ def estimate_time_from_photo(
             raise ValueError(f"{photo_path}: without a ColorChecker, give the colour uncertainty")
         sigma_dE00 = checker["methods"][correction]["held_out_dE00_mean"]
     lab = linear_srgb_to_lab(photo[labels > 0].mean(axis=0))
-    if (uv_region_path is None) == (body_region is None):
-        raise ValueError("the runs' region: give a UV region file or a body region (one)")
-    uv_region = None if uv_region_path is None else read_label_mask(uv_region_path) > 0
-    family = family_from_runs(
-        list(runs), uv_region=uv_region, body_region=body_region, specular=specular
-    )
+    if family is None:
+        if (uv_region_path is None) == (body_region is None):
+            raise ValueError("the runs' region: give a UV region file or a body region (one)")
+        uv_region = None if uv_region_path is None else read_label_mask(uv_region_path) > 0
+        family = family_from_runs(
+            list(runs), uv_region=uv_region, body_region=body_region, specular=specular
+        )
     result = estimate_times(
         [{"lab": lab, "sigma_dE00": sigma_dE00}],
         times_h=family["times_h"],
@@ -265,7 +269,7 @@ def estimate_time_from_photo(
         "colorchecker": checker,
         "lab": lab.tolist(),
         "sigma_dE00": float(sigma_dE00),
-        "times_h": family["times_h"].tolist(),
+        "times_h": np.asarray(family["times_h"]).tolist(),
         **result,
         "files": files,
     }
