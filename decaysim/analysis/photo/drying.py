@@ -12,7 +12,9 @@ family for the colour steps the moisture and degradation only, on the rest mesh 
 supports: about 20 ms a step on the test arm instead of about 0.5 s with the shrinkage and skin
 solves (``decaysim bench mummify``). This holds for regions away from a support (where the
 shrunken body's contact would change the evaporation); the drying under a support is not what
-this family models.
+this family models. The blood is the base skin's: a livor phase before the drying is not
+replayed (its pooling sets the dependent skin's blood), so the family suits regions off the
+dependent side, such as the upper forearm.
 
 The family's runs differ in the evaporation coefficient ``mass_transfer`` (the air's drying
 power, rarely known at a scene): the scenario's value times :data:`MASS_TRANSFER_FACTORS`. The
