@@ -23,10 +23,11 @@ def arm_run(arm_body):
     shrinkage.initialise(state)
     diagonal = np.linalg.norm(np.ptp(arm_body.tet_nodes, axis=0))
     bone = arm_body.node_is_bone
-    worst_bone, worst_det = 0.0, np.inf
+    worst_bone, worst_det, iterations = 0.0, np.inf, set()
     for _ in range(30):
         moisture.step(state, 2 * DAY)
         shrinkage.step(state, 2 * DAY)
+        iterations.add(shrinkage.last_stats["iterations"])
         worst_bone = max(
             worst_bone, np.abs(state.node_position[bone] - arm_body.tet_nodes[bone]).max()
         )
@@ -34,7 +35,11 @@ def arm_run(arm_body):
             worst_det, determinant(shrinkage.deformation_gradients(state.node_position)).min()
         )
     return dict(
-        state=state, shrinkage=shrinkage, worst_bone=worst_bone / diagonal, worst_det=worst_det
+        state=state,
+        shrinkage=shrinkage,
+        worst_bone=worst_bone / diagonal,
+        worst_det=worst_det,
+        iterations=iterations,
     )
 
 
@@ -45,6 +50,13 @@ def test_bones_never_move(arm_run):
 def test_no_tet_inverts(arm_run, arm_body):
     assert arm_run["worst_det"] > 0.0
     assert tet_signed_volumes(arm_run["state"].node_position, arm_body.tets).min() > 0.0
+
+
+def test_slivers_need_no_untangling_iterations(arm_run):
+    """Nearly degenerate tets take their rotated rest shape as volume target
+    (DEGENERATE_VOLUME), so no step of the drying arm needs the extra iterations of an inverted
+    tet (with uniform scaling down to det F = 0, two of these 30 steps did)."""
+    assert arm_run["iterations"] == {ShrinkageParams().iterations}
 
 
 def test_volume_follows_moisture_loss(arm_run):

@@ -42,6 +42,15 @@ from decaysim.solvers.moisture import TetLaplacianAssembly, TissueWater, averagi
 UNTANGLE_ITERATIONS = 32
 """Extra local-global iterations a step may take while some tet is inverted [1]."""
 
+DEGENERATE_VOLUME = 0.3
+"""Volume ratio ``det F / S_v`` [1] below which a tet's volume target is its rotated, shrunk rest
+shape ``s R`` instead of ``F`` scaled uniformly to the target volume. The uniform scaling
+``F (S_v / det F)^(1/3)`` is far from the nearest matrix of that volume when ``F`` is nearly
+singular (it blows up the healthy directions too), and the targets of slivers then jump
+between that and ``s R`` as they flip: on the 300-day thesis arm a few slivers flipped in and
+out every step, so most steps ran all :data:`UNTANGLE_ITERATIONS` (measured 4-36 iterations
+per step; with this threshold 4, the same volume error)."""
+
 
 @dataclass(frozen=True)
 class ShrinkageParams:
@@ -333,12 +342,12 @@ class ShrinkageSolver(Solver):
     def targets(self, F: list, R: list, ratio, scale) -> list:
         """Per-tet projection targets ``P = (s R + w_v P_v(F)) / (1 + w_v)`` [1] (lazy, 9 row-major
         Dr.Jit components) for deformation gradients ``F``, rotations ``R``, target volume
-        ratios ``ratio`` = S_v and ``scale`` = s = S_v^(1/3); an inverted tet's volume target is
-        its rotated rest shape too."""
+        ratios ``ratio`` = S_v and ``scale`` = s = S_v^(1/3); the volume target of an inverted or
+        nearly degenerate tet (``det F < DEGENERATE_VOLUME S_v``) is its rotated rest shape too."""
         dr = drjit()
         w_v = self.params.volume_weight
         det = _det(F)
-        upright = det > 0.0
+        upright = det > DEGENERATE_VOLUME * ratio
         shrink = dr.cbrt(ratio / dr.maximum(det, 1e-300))
         shape = [scale * r for r in R]
         volume = [dr.select(upright, f * shrink, s) for f, s in zip(F, shape)]
