@@ -46,11 +46,15 @@ NODE_FIELD_KEYS = {
 
 
 def burley_scaling(total) -> np.ndarray:
-    """Christensen & Burley (2015) shape scaling ``s = 1.85 - A + 7 |A - 0.8|^3`` [1] of their
-    profile for a searchlight parameterised by the diffuse mean free path, ``total`` = the
-    total diffuse reflectance ``A`` [1]."""
+    """Christensen & Burley (2015) shape scaling ``s = 3.5 + 100 (A - 0.33)^4`` [1] of their
+    profile, ``d = l_d / s``, for a searchlight parameterised by the *diffuse* mean free path
+    ``l_d`` (their eq. 8; eq. 5, ``1.85 - A + 7 |A - 0.8|^3``, is the fit for the mean free path
+    ``1/mu_t'`` and made ``d`` 1.3-1.8x too wide with ``l_d``); ``total`` = the total diffuse
+    reflectance ``A`` [1]. Against a photon Monte Carlo of a thick dermis (650 nm, HG g = 0.85,
+    n = 1.4, tests/mc_slab.py) the profile ``A P(r)`` is 0.79-1.06 of the radial reflectance at
+    0.5-4 mm (eq. 5: 0.52-2.7)."""
     total = np.asarray(total, float)
-    return 1.85 - total + 7.0 * np.abs(total - 0.8) ** 3
+    return 3.5 + 100.0 * (total - 0.33) ** 4
 
 
 def subsurface_radius(appearance, textures: dict) -> np.ndarray:
