@@ -51,8 +51,11 @@ THRESHOLDS = {
 # Claims that fail on the current model, with the measured figure: each must keep failing
 # (fix the model, then move the claim back) rather than pass unnoticed or be dropped.
 KNOWN_FAILURES = {
-    # issue 17: the flowing rain spreads rust almost evenly over the heights (centroid 0.019 of
-    # the height below even rust; rust density below mid-height / above it: 0.92)
+    # issue 17: vertical rain wets the upward faces (dome, nozzles, ring, flange top) and the
+    # films now run round convex edges and drip off overhangs, so the wet, high dome and
+    # nozzles keep their rust: the centroid lies 0.071 of the height ABOVE even rust (which
+    # counts faces no vertical rain reaches: flange underside, the body below the ring), 0.125
+    # below that of rain alone (flow off)
     "weathering.rust_below_top": 0.05,
 }
 

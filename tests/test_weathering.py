@@ -187,6 +187,61 @@ def test_water_flows_down_an_incline_and_settles_below_release():
     assert abs(centroid[0]) < 0.01  # straight down the slope
 
 
+def tube(radius=0.015, length=0.12, n_around=48, n_along=12):
+    """A horizontal open tube [m] along x, axis at z = 0; UV = (angle, x) with the seam at
+    the bottom (the angle from the top runs from -pi to pi)."""
+    t = np.linspace(-np.pi, np.pi, n_around + 1)
+    x = np.linspace(-0.5, 0.5, n_along + 1) * length
+    theta, xx = np.meshgrid(t, x)
+    verts = np.stack([xx, radius * np.sin(theta), radius * np.cos(theta)], -1).reshape(-1, 3)
+    idx = np.arange(theta.size).reshape(theta.shape)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]
+    faces = np.concatenate(
+        [np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)]
+    )
+    uv = np.stack([(theta + np.pi) / (2 * np.pi), xx / length + 0.5], -1).reshape(-1, 2)
+    return SurfaceMesh(verts, faces, uv * 0.98 + 0.01, faces.copy(), name="tube")
+
+
+def test_water_runs_round_a_pipe_and_drips_off_its_underside():
+    """A film on a pipe of radius 1.5 cm (tighter than the flow ray alone can follow,
+    h^2 / (2 eps) = 2 cm) runs round its side and drips where the surface faces down
+    (``gammatons.DRIP_COSINE``): water lies below the equator down to the drip line, none on the
+    underside past it, and what dripped left the scene."""
+    cfg = {
+        "atlas": {"channels": ["water"], "resolution": 256},
+        "transport": {"deposit": {"water": 0.02}},
+        "surface": {"delta": [0.0, 0.4, 0.001]},
+        "tracing": {"segment_length": 0.004, "max_steps": 400},
+        "source": [
+            {
+                "type": "point",
+                "position": [0.0, 0.004, 0.05],
+                "count": 300,
+                "velocity": "fixed",
+                "direction": [0, 0, -1],
+                "speed": 0.5,
+                "motion": [0.0, 0.0, 1.0],
+                "carry": {"water": 1e-6},
+                "size": 0.004,
+            }
+        ],
+    }
+    solver = WeatheringSolver(tube(), params=WeatheringParams.from_dict(cfg))
+    solver.trace_pass()
+    atlas = solver.atlas
+    p = atlas.texel_position.reshape(-1, 3)
+    angle = np.degrees(np.abs(np.arctan2(p[:, 1], p[:, 2])))  # from the top
+    water = atlas["water"].ravel() * atlas.texel_area.ravel()
+    share = water / water.sum()
+    # below the equator down to the drip line (101.5 deg, plus the 2 mm half square): falling
+    # off the surface instead (a vertical fall from a point on the upper half lands on the
+    # pipe again, so that could wet only the upper half) leaves this dry
+    assert share[(angle > 95) & (angle < 125)].sum() > 0.1
+    assert share[angle > 135].sum() < 1e-3  # the underside past the drip line stays dry
+    assert solver.ledger.escaped[0] > 0.5 * solver.ledger.emitted[0]  # it dripped off
+
+
 def test_config_errors_name_key_and_range(tmp_path):
     with pytest.raises(
         ConfigError,
@@ -226,13 +281,20 @@ def test_config_errors_name_key_and_range(tmp_path):
         load_config(bad)
 
 
-def test_rain_and_rust_on_the_prop_renders_with_rust_below_centre(prop, tmp_path):
+def test_rain_and_rust_on_the_prop_renders_with_rust_below_rain_alone(prop, tmp_path):
+    """Flow carries the water, and the rust it makes, down: the rust centroid lies lower than
+    with the same rain and flow off (drops settle where they land) by a twentieth of the
+    prop's height."""
+    from decaysim.analysis.validation.weathering import rain_alone
+
     params = WeatheringParams.from_dict(RAIN)
-    solver = WeatheringSolver(prop.skin, params=params)
-    run_schedule(solver, 2, 3600.0)
-    rust = solver.atlas.centroid("rust")
-    lo, hi = prop.skin.vertices.min(0), prop.skin.vertices.max(0)
-    assert rust[2] < 0.5 * (lo[2] + hi[2])
+    rust = {}
+    for name, p in (("rain_alone", rain_alone(params)), ("rain", params)):
+        solver = WeatheringSolver(prop.skin, params=p)
+        run_schedule(solver, 2, 3600.0)
+        rust[name] = solver.atlas.centroid("rust")[2]
+    z = prop.skin.vertices[:, 2]
+    assert rust["rain_alone"] - rust["rain"] > 0.05 * np.ptp(z)
     paths, image = render_weathered(prop.skin, solver.atlas, params.render, tmp_path)
     assert image.shape == (48, 48, 3) and np.isfinite(image).all() and image.mean() > 0.005
     for key in ("weathered_colour", "normal_map", "coverage", "render"):

@@ -3,15 +3,17 @@
 One rain pass with deposits on (water is deposited at every contact and settles at the end) is
 traced three ways on the same surface, in one run:
 
-* recorded once: every segment the tracing kernels cast (origin, direction, length) is stored
-  per kernel launch, with the number each particle cast in that launch;
+* recorded once: every segment the tracing kernels cast (origin, direction, length of its
+  first ray, and of the wrap ray where a flowing particle lost the surface) is stored per kernel
+  launch, with the number each particle cast in that launch;
 * ``gammaton_segments_per_s``: the same pass (same seed, so the same particles, segments and
   launches) run as the solver runs it, deposits on: emission, segments, surface reactions,
   probability updates, transport bookkeeping and the depositing squares (rasterised into the
   atlas), over the segments it traced;
 * ``replayed_segment_casts_per_s``: the recorded segments cast again with
   ``scene.ray_intersect_preliminary`` on the Dr.Jit device, one kernel per recorded launch of
-  the same width, each particle casting its own recorded segments in order. This is the floor:
+  the same width, each particle casting its own recorded segments in order (both rays, masked
+  as the tracer masks them). This is the floor:
   the ray casts alone, in the tracer's launch pattern.
 
 ``replay_ratio`` is gamma-ton segments/s over replayed casts/s (the share of the floor the
@@ -99,9 +101,10 @@ def replayed_hits(scene, launches: list) -> int:
     return sum(int(_replay_launch(scene, *launch).numpy().sum()) for launch in launches)
 
 
-def _replay_launch(scene, o, d, maxt, count, stride: int):
-    """One kernel: particle i casts its ``count[i]`` segments at slots ``i * stride + j``;
-    returns the hits per particle (evaluated)."""
+def _replay_launch(scene, first, wrap, count, stride: int):
+    """One kernel: particle i casts its ``count[i]`` segments at slots ``i * stride + j``, each
+    its first ray and, where one was cast (maxt > 0), its wrap ray; returns the segments with a
+    hit per particle (evaluated)."""
     from decaysim.core.backend import mitsuba
 
     mi = mitsuba()
@@ -110,11 +113,18 @@ def _replay_launch(scene, o, d, maxt, count, stride: int):
     n = dr.width(count)
     lane, stride = dr.arange(mi.UInt32, n), dr.opaque(mi.UInt32, stride)
 
+    def ray(rays, slot):
+        o, d, maxt = rays
+        r = mi.Ray3f(mi.Point3f(dr.gather(mi.Vector3f, o, slot)), dr.gather(mi.Vector3f, d, slot))
+        r.maxt = dr.gather(mi.Float, maxt, slot)
+        return r
+
     def cast(j, hits):
         slot = lane * stride + j
-        ray = mi.Ray3f(mi.Point3f(dr.gather(mi.Vector3f, o, slot)), dr.gather(mi.Vector3f, d, slot))
-        ray.maxt = dr.gather(mi.Float, maxt, slot)
-        hit = scene.ray_intersect_preliminary(ray).is_valid()
+        r1, r2 = ray(first, slot), ray(wrap, slot)
+        c1, c2 = r1.maxt > 0, r2.maxt > 0
+        hit = c1 & scene.ray_intersect_preliminary(r1, active=c1).is_valid()
+        hit |= c2 & scene.ray_intersect_preliminary(r2, active=c2).is_valid()
         return j + 1, hits + dr.select(hit, mi.UInt32(1), mi.UInt32(0))
 
     _, hits = dr.while_loop(

@@ -3,7 +3,8 @@
 * Uniform deposit size (Fig. 15): depositing squares of one world-space size are dropped at
   random flat points of the prop, whose UV atlas is deliberately non-uniform (charts at least
   4x apart in texel density); the world area each deposit writes should not depend on the
-  atlas, unlike Guenther et al.'s (2012) one-texel deposits (the baseline).
+  atlas, unlike Guenther et al.'s (2012) one-texel deposits (the control run: the same points
+  without the depositing square).
 * Rust below the top (Figs. 16-19): the scenario ``validation/weathering_rain_rust.toml``
   rains on the prop; the water flows down and settles, so the rust it makes should lie low:
   its centroid below that of evenly spread rust by :data:`RUST_DROP` of the prop's height. Two
@@ -104,7 +105,8 @@ def uniform_deposit_size(prop, out_dir=None) -> dict:
         ("<=", 0.05),
         "1 (coefficient of variation of deposit area)",
         picture,
-        texel_baseline_cov=cov["texel"],
+        control=cov["texel"],
+        control_run="one texel per deposit (Guenther et al. 2012): no depositing square",
         mean_area_over_size2=float(square.mean() / DEPOSIT_SIZE**2),
     )
 
@@ -165,10 +167,12 @@ def rust_below_top(scenario, prop, out_dir=None) -> dict:
         ax.set_title(f"rust: {name.replace('_', ' ')}")
         ax.axis("off")
     picture = save_figure(fig, out_dir, "weathering_rust_atlas.png")
+    value, control = rust_drop(atlases["rain"], z), rust_drop(atlases["rain_alone"], z)
     return rust_claim(
-        rust_drop(atlases["rain"], z),
-        rust_drop(atlases["rain_alone"], z),
+        value,
+        control,
         picture,
+        below_rain_alone=value - control,
         even_rust=rust_drop(even, z),
         even_rust_passes=bool(OPERATORS[RUST_THRESHOLD[0]](rust_drop(even, z), RUST_DROP)),
         rust_centroid_height=float((atlases["rain"].centroid("rust")[2] - z.min()) / np.ptp(z)),

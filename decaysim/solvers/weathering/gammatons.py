@@ -2,8 +2,9 @@
 
 A wavefront of gamma-tons lives on the Dr.Jit device as a :class:`Wavefront` (struct of arrays)
 for a whole pass. :meth:`GammatonTracer.run` advances it in one symbolic ``dr.while_loop``: each
-iteration casts one segment per particle (``scene.ray_intersect_preliminary``, Embree on the CPU)
-and applies the surface reaction in the same kernel: reflectance lookup (eqs. 4.2-4.4), Russian
+iteration casts one segment per particle (``scene.ray_intersect_preliminary``, Embree on the
+CPU; a flowing particle that lost the surface casts a second, wrap ray round the edge) and
+applies the surface reaction in the same kernel: reflectance lookup (eqs. 4.2-4.4), Russian
 roulette (eq. 4.1, per-particle PCG32 streams), new velocity and motion state, and the booking of
 escaped material (``dr.scatter_reduce``). A particle leaves the loop when it is finished, runs
 out of steps, or has material to exchange with the surface (``pending``): that exchange is done
@@ -25,6 +26,10 @@ from decaysim.solvers.jit_arrays import _aligned
 
 STRAIGHT, CURVED, FLOW, DEAD = 0, 1, 2, 3
 REFLECT, BOUNCE, FLOWING, SETTLE = 0, 1, 2, 3
+DRIP_COSINE = 0.2
+"""A flowing particle drips off (falls) where its surface faces down, the cosine between the
+surface normal and gravity above this [1] (about 12 degrees past vertical: vertical walls and
+their bumps hold the film, the underside of an overhang does not)."""
 COMPACT_BELOW = 0.9
 """Between launches, finished particles are dropped once fewer than this share is still going."""
 
@@ -202,11 +207,11 @@ class _DepositEvents:
 
 @dataclass
 class _CastSegments:
-    """The rays one kernel launch cast (``GammatonTracer.segments``)."""
+    """The rays one kernel launch cast (``GammatonTracer.segments``): per segment the first ray
+    and the wrap ray (maxt 0 where none was cast), each as (origin, direction, maxt)."""
 
-    o: object
-    d: object
-    maxt: object
+    first: tuple
+    wrap: tuple
     start: object
     stride: object
     lane: object
@@ -304,8 +309,9 @@ class GammatonTracer:
         self.escaped = dr.zeros(mi.Float64, len(params.channels))
         #: contacts deposit in the kernel: nothing is picked up and the reflectance does not
         #: depend on the atlas, so no contact needs the atlas' current state
-        #: a list to record the segments of every launch in, as (o, d, maxt, count, stride):
-        #: segment j of particle i at slot ``i * stride + j`` (the weathering benchmark's replay)
+        #: a list to record the segments of every launch in, as (first, wrap, count, stride),
+        #: first and wrap rays each (o, d, maxt) (wrap maxt 0: none cast): segment j of
+        #: particle i at slot ``i * stride + j`` (the weathering benchmark's replay)
         self.segments = None
         self.records_deposits = not (
             (np.asarray(params.pickup_factor) > 0).any() or np.asarray(params.delta_gain).any()
@@ -393,9 +399,16 @@ class GammatonTracer:
         if self.segments is not None:
             cap = len(wf) * per_launch
             self._cast = _CastSegments(
-                o=dr.empty(mi.Vector3f, cap),
-                d=dr.empty(mi.Vector3f, cap),
-                maxt=dr.empty(mi.Float, cap),
+                first=(
+                    dr.empty(mi.Vector3f, cap),
+                    dr.empty(mi.Vector3f, cap),
+                    dr.empty(mi.Float, cap),
+                ),
+                wrap=(
+                    dr.empty(mi.Vector3f, cap),
+                    dr.empty(mi.Vector3f, cap),
+                    dr.empty(mi.Float, cap),
+                ),
                 start=wf.steps,
                 stride=stride,
                 lane=dr.arange(mi.UInt32, len(wf)),
@@ -404,10 +417,10 @@ class GammatonTracer:
         dr.eval(wf, self.escaped)
         if self.segments is not None:
             cast = self.__dict__.pop("_cast")
-            dr.eval(cast.o, cast.d, cast.maxt)
+            dr.eval(cast.first, cast.wrap)
             count = wf.steps - cast.start
             dr.eval(count)
-            self.segments.append((cast.o, cast.d, cast.maxt, count, per_launch))
+            self.segments.append((cast.first, cast.wrap, count, per_launch))
         return wf
 
     def take_deposits(self, wf: Wavefront) -> dict | None:
@@ -446,28 +459,50 @@ class GammatonTracer:
         # flowing: velocity plus gravity projected into the tangent plane, the ray along
         # h t - 2 eps n from x + eps n (see the module notes of decaysim.solvers.weathering)
         flow = w.state == FLOW
+        # a film on a surface that faces down drips off (no flow ray: it falls below)
+        drip = flow & (dr.dot(w.normal, gdir) > DRIP_COSINE)
         vf = w.v + dt * gravity
         vt = vf - dr.dot(vf, w.normal) * w.normal
         v = dr.select(flow, vt, w.v)
-        ray_w = h * _unit(vt) - 2 * eps * w.normal
+        t = _unit(vt)
+        ray_w = h * t - 2 * eps * w.normal
         o = dr.select(flow, w.p + eps * w.normal, w.p)
         d = dr.select(flow, _unit(ray_w), d)
         ray = mi.Ray3f(mi.Point3f(o), d)
-        ray.maxt = dr.select(w.state == STRAIGHT, dr.inf, dr.select(flow, 2 * dr.norm(ray_w), h))
+        ray.maxt = dr.select(
+            w.state == STRAIGHT,
+            dr.inf,
+            dr.select(flow, dr.select(drip, 0.0, 2 * dr.norm(ray_w)), h),
+        )
+        cast = ray.maxt > 0
+        pi = self.scene.ray_intersect_preliminary(ray, active=cast)
+        hit = cast & pi.is_valid()  # (the record of a lane not cast is undefined)
+        # a flowing film that the flow ray lost (the surface curves away faster than the ray
+        # descends, e.g. round an edge) looks back from the tip of the step, across the corner
+        wrap = flow & ~drip & ~hit
+        o2 = o + h * t
+        d2 = _unit(-(w.normal + t))
+        ray2 = mi.Ray3f(mi.Point3f(o2), d2)
+        ray2.maxt = dr.select(wrap, 2 * h, 0.0)
         if self.segments is not None:
-            cast = self._cast
-            slot = cast.lane * cast.stride + (w.steps - cast.start)
-            dr.scatter(cast.o, mi.Vector3f(ray.o), slot)
-            dr.scatter(cast.d, ray.d, slot)
-            dr.scatter(cast.maxt, ray.maxt, slot)
-        pi = self.scene.ray_intersect_preliminary(ray)
-        hit = pi.is_valid()
+            log = self._cast
+            slot = log.lane * log.stride + (w.steps - log.start)
+            for (o_rec, d_rec, t_rec), r in ((log.first, ray), (log.wrap, ray2)):
+                dr.scatter(o_rec, mi.Vector3f(r.o), slot)
+                dr.scatter(d_rec, r.d, slot)
+                dr.scatter(t_rec, r.maxt, slot)
+        pi2 = self.scene.ray_intersect_preliminary(ray2, active=wrap)
+        wrapped = wrap & pi2.is_valid()
+        pi = dr.select(wrapped, pi2, pi)
+        o, d = dr.select(wrapped, o2, o), dr.select(wrapped, d2, d)
+        off_origin = w.p + eps * w.normal
+        hit = hit | wrapped
         # misses: parabolic ones move on, flowing ones fall off along gravity, straight ones leave
         curved = (w.state == CURVED) & ~hit
         pos = dr.select(curved, w.p + h * d, w.p)
         v = dr.select(curved, v + dt * gravity, v)
         off = flow & ~hit
-        pos = dr.select(off, o, pos)
+        pos = dr.select(off, off_origin, pos)
         v = dr.select(off, gdir * dr.maximum(dr.norm(v), self.v_floor), v)
         state = dr.select(off, mi.UInt32(CURVED), w.state)
         gone = ((w.state == STRAIGHT) & ~hit) | (curved & self._never_returns(pos, v, gravity))

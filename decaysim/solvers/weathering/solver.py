@@ -31,8 +31,14 @@ Deviations from F17, and why:
   the roulette there picks straight with probability k_s / (k_s + k_p), else parabolic.
 * The flow ray starts at ``x + eps n`` and points along ``h t - 2 eps n`` (t: the tangential
   direction of velocity plus gravity), so on a plane it lands about h/2 ahead; the printed
-  ``w = v - h n`` lands only ``eps`` ahead. A surface that curves away by more than ~3 eps over a
-  step is left, and the particle falls with velocity along gravity (as in F17).
+  ``w = v - h n`` lands only ``eps`` ahead. That ray meets a convex surface only where its
+  radius of curvature exceeds ``h^2 / (2 eps)`` (5 h at the default eps = h / 10): round a
+  tighter bend (a pipe, a rounded edge) the film would be shed. Where the flow ray misses, a
+  second ray from the tip of the step ``x + eps n + h t`` looks back across the corner along
+  ``-(n + t)`` (length 2 h), so the film runs round convex edges; only if that misses too does
+  the particle fall with velocity along gravity (as in F17). A film on a surface that faces
+  down (normal . gravity direction > ``DRIP_COSINE`` = 0.2, the underside of an overhang)
+  drips: it falls from there without a flow ray.
 * The surface reflectance can depend on the material present (F17 4.5: "as the surface gets
   more saturated with water, the flow probability is increased"): Delta = clip(Delta_0 +
   sum_c gain_c m_c, 0, 1).
