@@ -245,6 +245,40 @@ def test_certified_closest_points_stay_exact(arm_body):
     assert max(exact_counts[1:6]) < 0.5 * n, exact_counts  # the certificates carry most points
 
 
+def test_self_contact_sweep_separates_pairs_and_keeps_their_centre(arm_body):
+    """One self-contact sweep (the Dr.Jit kernel) on isolated pairs of skin vertices pushed
+    closer than self_distance: each pair ends exactly self_distance apart along its offset and
+    its mass-weighted centre stays (a projection of the distance constraint, Mueller et al.
+    2007); pairs already farther apart do not move."""
+    skin = SkinSolver(arm_body)
+    r = skin.params.self_distance
+    assert r > 0.0  # on by default
+    k = skin._kernels
+    rng = np.random.default_rng(5)
+    ends = rng.permutation(len(arm_body.skin.vertices))[:200].reshape(-1, 2)
+    x = arm_body.skin.vertices.copy()
+    offset = rng.normal(size=(len(ends), 3))
+    offset /= np.linalg.norm(offset, axis=1)[:, None]
+    gap = np.where(np.arange(len(ends)) % 2 == 0, 0.4 * r, 1.5 * r)  # half of them apart
+    x[ends[:, 1]] = x[ends[:, 0]] + gap[:, None] * offset
+    dr_x = k.to_dr(x)
+    q = k.to_numpy(
+        k.separate(
+            dr_x, k.pairs(ends), r, dr_x, k.to_dr(np.tile([0.0, 0.0, 1.0], (len(x), 1))), 1.0
+        )
+    )
+    m = skin.mass[ends]
+    length = np.linalg.norm(q[ends[:, 1]] - q[ends[:, 0]], axis=1)
+    assert np.allclose(length, np.maximum(gap, r), rtol=1e-12)
+
+    def centre(y):
+        return (m[:, :1] * y[ends[:, 0]] + m[:, 1:] * y[ends[:, 1]]) / m.sum(axis=1)[:, None]
+
+    assert np.allclose(centre(q), centre(x), rtol=0.0, atol=1e-15)
+    untouched = np.setdiff1d(np.arange(len(x)), ends[gap < r].ravel())
+    assert np.array_equal(q[untouched], x[untouched])
+
+
 def test_no_nans_and_bounded_velocities(wet_run, dry_run):
     for result in (wet_run, dry_run):
         assert all(entry["finite"] for entry in result["history"])

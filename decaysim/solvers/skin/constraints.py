@@ -250,6 +250,40 @@ class ConstraintKernels:
         dr.eval(out)
         return out
 
+    def pairs(self, pairs: np.ndarray):
+        """Dr.Jit data of self-contact vertex ``pairs`` (k, 2) (mesh vertex order): the internal
+        end indices, their slot incidences and each end's share ``1 / c_i`` [1] (``c_i`` the
+        number of pairs at that vertex: Jacobi averaging)."""
+        internal = self.inverse[pairs]
+        count = np.bincount(internal.ravel(), minlength=self.n)
+        return (
+            [uints(internal[:, k]) for k in range(2)],
+            self._incidences(internal),
+            [floats(1.0 / count[internal[:, k]]) for k in range(2)],
+        )
+
+    def separate(self, q, data, distance, contact, normal, thickness):
+        """One Jacobi sweep pushing the self-contact pairs ``data`` (:meth:`pairs`) apart to
+        ``distance`` [m], then the collision projection (6.127) fused into the vertex update:
+        q updated. Each pair moves its ends along their offset in proportion to their inverse
+        masses, each end's move divided by its number of pairs."""
+        dr, F = self.dr, self.Float
+        ends, incidences, share = data
+        d = [dr.gather(F, c, ends[0]) - dr.gather(F, c, ends[1]) for c in q]
+        length = dr.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        w0, w1 = (dr.gather(F, self.inv_mass, e) for e in ends)
+        s = dr.minimum(length - distance, 0.0) / ((w0 + w1) * dr.maximum(length, 1e-300))
+        impulse = (
+            [-c * s * share[0] for c in d],
+            [c * s * share[1] for c in d],
+        )
+        buffers = self._store(incidences, impulse)
+        dr.eval(buffers)
+        q = self._apply(q, incidences, buffers)
+        q = self.collide(q, contact, normal, thickness, evaluate=False)
+        dr.eval(q)
+        return q
+
     def collide(self, q, contact, normal, thickness, evaluate=True):
         """Push vertices deeper than ``thickness`` below their contact plane back to it (6.127)."""
         dr = self.dr

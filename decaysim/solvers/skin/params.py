@@ -61,7 +61,9 @@ class SkinParams:
         equilibrium_moisture: phi_e of the climate [1], the moisture solver's (a scenario
             copies it from its moisture table).
         self_distance: skin self-collision: vertices closer than this that are farther apart
-            at rest are pushed apart [m]; 0 switches self-collision off.
+            at rest are pushed apart [m] (F17 6.6.2 collides the skin with itself too); 0
+            switches self-collision off. Default 1 mm: the mid-surfaces of two skin sheets in
+            contact lie one skin thickness apart (fresh ~1.5 mm, dried ~0.5 mm, as above).
         relaxation: Jacobi over-relaxation factor omega [1] (see the module notes).
         chebyshev_radius: rho, the spectral-radius estimate of the Chebyshev acceleration of the
             sweeps (Wang 2015) [1]; 0 switches it off (plain Jacobi).
@@ -82,7 +84,7 @@ class SkinParams:
     damping: float = 0.1
     slip_start: float = 0.05
     slip_end: float = 0.01
-    self_distance: float = 0.0
+    self_distance: float = 1e-3
     relaxation: float = 1.5
     chebyshev_radius: float = 0.99
     tissue: TissueWater = field(default_factory=TissueWater)

@@ -79,7 +79,6 @@ from decaysim.solvers.jit_arrays import floats, uints
 from decaysim.solvers.skin.constraints import (
     ConstraintKernels,
     dihedral_angle,
-    dot3,
     skin_hinges,
 )
 from decaysim.solvers.skin.params import SkinParams
@@ -235,6 +234,7 @@ class SkinSolver(Solver):
             q = k.to_dr(predicted)
             contact, normal = query.query(q, boundary)  # line 14
             pairs = self.self_contacts(predicted)
+            pair_data = k.pairs(pairs) if len(pairs) else None
             lam_s, lam_b = dr.zeros(k.Float, len(self.edges)), dr.zeros(k.Float, len(self.hinges))
             previous, omega = None, 1.0
             for iteration in range(int(p.iterations)):  # line 16
@@ -242,11 +242,9 @@ class SkinSolver(Solver):
                 q, lam_s = k.stretch(q, lam_s, stretch_alpha)
                 if len(pairs) == 0:  # bending and collision in one vertex update
                     q, lam_b = k.bending(q, lam_b, bend_alpha, contact, normal, p.thickness)
-                else:
+                else:  # bending, then self-contacts and collision in one vertex update
                     q, lam_b = k.bending(q, lam_b, bend_alpha)
-                    qn = k.to_numpy(q).T.copy()
-                    self._project_self(qn, pairs)
-                    q = k.collide(k.to_dr(qn.T), contact, normal, p.thickness)
+                    q = k.separate(q, pair_data, p.self_distance, contact, normal, p.thickness)
                 if p.chebyshev_radius > 0.0 and iteration >= CHEBYSHEV_DELAY:
                     omega = chebyshev_weight(omega, p.chebyshev_radius, iteration - CHEBYSHEV_DELAY)
                     if previous is not None:
@@ -313,25 +311,6 @@ class SkinSolver(Solver):
         rest = self.body.skin.vertices
         far = np.linalg.norm(rest[pairs[:, 0]] - rest[pairs[:, 1]], axis=1) > 2.0 * r
         return pairs[far]
-
-    def _project_self(self, q: np.ndarray, pairs: np.ndarray) -> None:
-        """Separate self-contact pairs to ``self_distance`` (Jacobi, averaged per vertex)."""
-        if len(pairs) == 0:
-            return
-        n = q.shape[1]
-        d = q[:, pairs[:, 0]] - q[:, pairs[:, 1]]
-        length = np.sqrt(dot3(d, d))
-        w = self.inv_mass[pairs]
-        s = np.minimum(length - self.params.self_distance, 0.0) / (
-            w.sum(axis=1) * np.maximum(length, 1e-300)
-        )
-        count = np.maximum(np.bincount(pairs.ravel(), minlength=n), 1)
-        step = d * s
-        for axis in range(3):
-            q[axis] += (
-                np.bincount(pairs[:, 1], w[:, 1] * step[axis], n)
-                - np.bincount(pairs[:, 0], w[:, 0] * step[axis], n)
-            ) / count
 
     # ----------------------------------------------------------------- measures
     def edge_strain(self, positions: np.ndarray) -> np.ndarray:
