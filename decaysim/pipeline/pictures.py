@@ -151,6 +151,90 @@ def run_camera(run: RunFolder, overrides: dict | None = None):
     return Camera(**fields) if fields else None
 
 
+def fill_camera(points, direction, resolution, *, fov: float = 30.0, margin: float = 1.04):
+    """A :class:`~decaysim.render.camera.Camera` looking along ``-direction`` (z up) whose frame
+    the ``points`` (n, 3) [m] fill: the target is the middle of their extent across the view,
+    the distance the least at which every point lies inside the frame times ``margin`` [1]
+    (``fov`` [deg] horizontal, ``resolution`` (width, height)). Frames a body more tightly than
+    its bounding box (:func:`~decaysim.render.camera.framing_camera`) when seen obliquely."""
+    from decaysim.render.camera import Camera
+
+    points = np.asarray(points, float)
+    back = np.asarray(direction, float) / np.linalg.norm(direction)
+    up = np.array([0.0, 1.0, 0.0]) if abs(back[2]) > 0.99 else np.array([0.0, 0.0, 1.0])
+    right = np.cross(up, back)
+    right /= np.linalg.norm(right)
+    up = np.cross(back, right)
+    centre = points.mean(0)
+    x, y = (points - centre) @ right, (points - centre) @ up
+    target = centre + right * 0.5 * (x.max() + x.min()) + up * 0.5 * (y.max() + y.min())
+    p = points - target
+    x, y, z = np.abs(p @ right), np.abs(p @ up), p @ back
+    tan_x = np.tan(np.radians(fov) / 2)
+    tan_y = tan_x * resolution[1] / resolution[0]
+    distance = float(np.max(z + margin * np.maximum(x / tan_x, y / tan_y)))
+    position = target + distance * back
+    return Camera(position=tuple(position.tolist()), target=tuple(target.tolist()), fov=fov)
+
+
+def hand_points(vertices, share: float = 0.22):
+    """The skin vertices (m, 3) [m] of a limb's hand (or foot) and the hand's flat normal (3,):
+    of the two ends of the limb (``share`` of its length along the main axis), the flatter one
+    (smallest extent across); the normal is that end's thinnest axis, turned towards +z."""
+    vertices = np.asarray(vertices, float)
+    centred = vertices - vertices.mean(0)
+    axis = np.linalg.svd(centred, full_matrices=False)[2][0]
+    s = centred @ axis
+    length = s.max() - s.min()
+    ends = [vertices[s < s.min() + share * length], vertices[s > s.max() - share * length]]
+    spans = [np.linalg.svd(e - e.mean(0), full_matrices=False)[1][-1] for e in ends]
+    hand = ends[int(np.argmin(spans))]
+    normal = np.linalg.svd(hand - hand.mean(0), full_matrices=False)[2][-1]
+    return hand, normal if normal[2] >= 0 else -normal
+
+
+def hand_closeup(
+    run_dir: str | Path,
+    path: str | Path,
+    *,
+    time_h: float = 0.5,
+    resolution=(480, 360),
+    spp: int = 32,
+    denoise: bool = True,
+) -> Path:
+    """A backlit close-up of the hand at the output step closest to ``time_h`` [h], film
+    quality: seen from above its back (or palm) over a light table (``backlit`` light preset),
+    so that only the light that crossed the fingers and the web between them lights the skin
+    towards the camera. Returns the PNG path (an EXR with the AOVs beside it)."""
+    from decaysim.core.backend import mitsuba
+    from decaysim.optics.appearance.skin import SkinAppearance
+    from decaysim.render.scene import FrameRenderer, write_frame
+
+    mitsuba("llvm_ad_rgb")
+    run = RunFolder.open(run_dir)
+    output = run.select(times_h=[time_h])[0]
+    hand, normal = hand_points(run.body.skin.vertices)
+    view = normal + np.array([0.15, -0.2, 0.0])  # a little oblique: the fingers' sides show
+    camera = fill_camera(hand, view, resolution, fov=30.0, margin=1.08)
+    renderer = FrameRenderer(
+        run.body,
+        SkinAppearance(),
+        run.texture_size(output),
+        resolution,
+        spp,
+        "backlit",
+        quality="film",
+        camera=camera,
+    )
+    image = renderer.render(run.frame_inputs(output), seed=output["step"])
+    clean = None
+    if denoise:
+        from decaysim.render.denoise import denoise as denoised
+
+        clean = denoised(image)
+    return write_frame(image, Path(path).with_suffix(""), clean)[1]
+
+
 def _label(output: dict) -> str:
     t = output["time_s"]
     return f"{t / 3600:.1f} h" if t < 2 * DAY else f"{t / DAY:.0f} d"

@@ -1,4 +1,5 @@
-"""Light of the renders: the ``studio`` and ``overcast`` presets and HDRI environment maps."""
+"""Light of the renders: the ``studio``, ``overcast`` and ``backlit`` presets and HDRI
+environment maps."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import numpy as np
 
 from decaysim.core.backend import mitsuba
 
-LIGHT_PRESETS = ("studio", "overcast")
+LIGHT_PRESETS = ("studio", "overcast", "backlit")
 
 
 def _z_up():
@@ -50,14 +51,16 @@ def environment_map(path, *, scale: float = 1.0) -> dict:
 
 
 def scene_lights(preset: str, bbox_min, bbox_max, *, envmap=None) -> dict:
-    """Emitters of a light preset (``studio`` or ``overcast``) for a scene of that size, or only
-    the environment map at ``envmap`` (a path) when given."""
+    """Emitters of a light preset (``studio``, ``overcast`` or ``backlit``) for a scene of that
+    size, or only the environment map at ``envmap`` (a path) when given."""
     if envmap is not None:
         return {"sky": environment_map(envmap)}
     if preset == "studio":
         return studio_lights(bbox_min, bbox_max)
     if preset == "overcast":
         return {"sky": overcast_sky()}
+    if preset == "backlit":
+        return backlit_lights(bbox_min, bbox_max)
     raise ValueError(f"light preset {preset!r}; allowed: {', '.join(LIGHT_PRESETS)}")
 
 
@@ -83,4 +86,24 @@ def studio_lights(bbox_min, bbox_max) -> dict:
         "fill": area((-1.6, -1.0, 0.3), 4.0),
         "rim": area((-0.5, 1.5, 1.0), 6.0),
         "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": [0.05] * 3}},
+    }
+
+
+def backlit_lights(bbox_min, bbox_max, radiance: float = 100.0) -> dict:
+    """A light table: a bright emitting rectangle below the body (facing +z, 1.5 times the
+    scene's diagonal wide) and a faint ambient sky, for views from above that show the light
+    crossing thin parts (fingers, ears). ``radiance`` [W/(m^2 sr)] of the table (the glow
+    through a finger is about 1e-3 of it)."""
+    bbox_min, bbox_max = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
+    centre = 0.5 * (bbox_min + bbox_max)
+    size = float(np.linalg.norm(bbox_max - bbox_min))
+    mi = mitsuba()
+    below = [float(centre[0]), float(centre[1]), float(bbox_min[2] - 0.25 * size)]
+    return {
+        "table": {
+            "type": "rectangle",
+            "to_world": mi.ScalarTransform4f().translate(below).scale([0.75 * size] * 3),
+            "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [radiance] * 3}},
+        },
+        "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": [0.01] * 3}},
     }

@@ -1,0 +1,49 @@
+"""Demo framing helpers: the filling camera and the hand finder (pure geometry, no render)."""
+
+import numpy as np
+
+from decaysim.pipeline.pictures import fill_camera, hand_points
+
+
+def _project(camera, points, resolution):
+    """Image-plane coordinates in units of the half width / half height of the frame."""
+    position, target = np.asarray(camera.position), np.asarray(camera.target)
+    back = (position - target) / np.linalg.norm(position - target)
+    right = np.cross([0.0, 0.0, 1.0], back)
+    right /= np.linalg.norm(right)
+    up = np.cross(back, right)
+    p = points - position
+    depth = -(p @ back)
+    tan_x = np.tan(np.radians(camera.fov) / 2)
+    tan_y = tan_x * resolution[1] / resolution[0]
+    return (p @ right) / depth / tan_x, (p @ up) / depth / tan_y
+
+
+def test_fill_camera_keeps_every_point_inside_and_fills_the_frame():
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(2000, 3)) * [0.3, 0.04, 0.05] + [0.1, 0.2, 0.0]  # an arm along x
+    resolution = (640, 360)
+    camera = fill_camera(points, (0.25, -1.0, 0.6), resolution, margin=1.04)
+    x, y = _project(camera, points, resolution)
+    extent = max(np.abs(x).max(), np.abs(y).max())
+    assert extent <= 1.0  # nothing outside the frame
+    assert extent >= 0.9  # the body fills it (the margin is 4 %)
+
+
+def test_hand_points_find_the_flat_end_and_its_normal():
+    """A round 'arm' (radius 40 mm) ending in a flat 'hand' (100 x 20 mm across, normal z)."""
+    rng = np.random.default_rng(1)
+    s = rng.uniform(0, 0.5, 4000)
+    phi = rng.uniform(0, 2 * np.pi, 4000)
+    arm = np.stack([s, 0.04 * np.cos(phi), 0.04 * np.sin(phi)], 1)
+    hand = np.stack(
+        [
+            rng.uniform(0.5, 0.7, 1500),
+            rng.uniform(-0.05, 0.05, 1500),
+            rng.uniform(-0.01, 0.01, 1500),
+        ],
+        1,
+    )
+    found, normal = hand_points(np.vstack([arm, hand]))
+    assert found[:, 0].min() > 0.45  # the flat end, not the round one
+    assert abs(normal[2]) > 0.95 and normal[2] > 0
