@@ -49,10 +49,15 @@ class TexelGrid:
         self.cell = cell
         # floor + 1: no point lies on the far side of the last cell (none is clipped into it)
         self.dims = np.floor(extent / cell).astype(np.int64) + 1
-        ijk = np.floor((position - self.origin) / cell).astype(np.int64)
-        cells = (ijk[:, 2] * self.dims[1] + ijk[:, 1]) * self.dims[0] + ijk[:, 0]
+        cells = self.flat_cell(position)
         self.order = np.argsort(cells, kind="stable")
         self.start = np.searchsorted(cells[self.order], np.arange(int(np.prod(self.dims)) + 1))
+
+    def flat_cell(self, p: np.ndarray) -> np.ndarray:
+        """(k,) flat index of the cell holding each point ``p`` (k, 3) [m] (clipped to the
+        grid)."""
+        ijk = np.clip(np.floor((p - self.origin) / self.cell).astype(np.int64), 0, self.dims - 1)
+        return (ijk[:, 2] * self.dims[1] + ijk[:, 1]) * self.dims[0] + ijk[:, 0]
 
 
 def _device(kind, a, dtype):
@@ -97,7 +102,7 @@ class SquareRasteriser:
         ``edge`` (m, 3); the texel grid gets cells of ``cell`` [m]."""
         mi, dr = _modules()
         position = np.einsum("kc,kcd->kd", self.texel_bary, tri[self.texel_face])
-        grid = TexelGrid(position, cell)
+        grid = self._grid = TexelGrid(position, cell)
         order = grid.order
         self.normal, self.edge = _vec3(mi, normal), _vec3(mi, edge)
         self.position = _vec3(mi, position[order])
@@ -110,14 +115,18 @@ class SquareRasteriser:
 
     def pairs(self, x: np.ndarray, face: np.ndarray, size: np.ndarray, splat: np.ndarray):
         """(event, texel, weight) numpy arrays of the deposits at ``x`` (k, 3) [m] on ``face``
-        with square edge ``size`` (k,) [m] and splat index ``splat`` (k,), event-major."""
+        with square edge ``size`` (k,) [m] and splat index ``splat`` (k,), grouped by event
+        (the events in the order of their grid cells)."""
         mi, dr = _modules()
         none = np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+        # events in grid-cell order: the lanes of a packet walk nearby cells (cache locality)
+        x = np.asarray(x, np.float64)
+        order = np.argsort(self._grid.flat_cell(x), kind="stable")
         ev = _Events(
-            _vec3(mi, np.asarray(x, np.float64)),
-            _device(mi.UInt32, face, np.uint32),
-            _device(mi.Float64, size, np.float64),
-            _device(mi.UInt32, splat, np.uint32),
+            _vec3(mi, x[order]),
+            _device(mi.UInt32, face[order], np.uint32),
+            _device(mi.Float64, size[order], np.float64),
+            _device(mi.UInt32, splat[order], np.uint32),
         )
         self._frame(ev)
         bound = self._listings(ev)
@@ -140,7 +149,7 @@ class SquareRasteriser:
         weight = dr.gather(mi.Float64, weight, hit)
         dr.eval(event, texel, weight)
         return (
-            event.numpy().astype(np.int64),
+            order[event.numpy()],
             texel.numpy().astype(np.int64),
             weight.numpy().astype(np.float64),
         )
