@@ -149,6 +149,8 @@ def cmd_demo(args) -> int:
     from decaysim.io.run_folder import RunFolder
     from decaysim.pipeline.pictures import (
         contact_sheet,
+        fill_camera,
+        hand_closeup,
         plot_time_series,
         render_run,
         time_lapse,
@@ -174,16 +176,24 @@ def cmd_demo(args) -> int:
     _log(f"rendering the stages at {args.width}x{args.height}, {args.spp} spp")
     stages = run.select(times_h=[0.5, 2.0, 6.0, 12.0, 24.0 * 30, 24.0 * 60])
     # The arm lies palm up (turned 180 degrees about x): in its rest frame the dependent, lower
-    # side faces +z. Look at it from the side and a little from that side to see the lividity.
+    # side faces +z. Look at it from the side and a little from that side to see the lividity;
+    # film quality (light below the skin), denoised, the arm filling the frame.
+    resolution = (args.width, args.height)
     pngs = render_run(
         run.path,
         spp=args.spp,
-        resolution=(args.width, args.height),
+        resolution=resolution,
         frames=[o["step"] for o in stages],
         out=out / "renders",
-        view=(0.25, -1.0, 0.6),
+        camera=fill_camera(body.skin.vertices, (0.25, -1.0, 0.6), resolution),
+        quality="film",
+        denoise=True,
     )
     paths += pngs
+    _log("rendering the backlit close-up of the hand")
+    closeup = (max(32, 3 * args.width // 4), max(24, 3 * args.height // 4))
+    spp = max(4, args.spp // 2)
+    paths.append(hand_closeup(run.path, out / "hand_backlit.png", resolution=closeup, spp=spp))
     paths.append(contact_sheet(pngs, stages, out / "contact_sheet.png", columns=3))
     paths.append(time_lapse(pngs, out / "time_lapse.gif"))
     series = time_series(run.path)
