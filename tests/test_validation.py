@@ -38,9 +38,10 @@ THRESHOLDS = {
     "mummification.fingers_dry_first": ">= 0.2",  # moisture forearm - fingers at 70 % water
     "mummification.volume_follows_moisture": "<= 0.05",
     "mummification.skin_wrinkles": ">= 0.05",  # skin / volume surface area ratio rise
+    "mummification.skin_folds": ">= 1.2",  # skin mean-curvature variance, end / start
     "mummification.bones_fixed": "< 1e-09",
     "shading.darkens": "<= -3",  # L* of blood-deprived skin
-    "shading.browns": "in [30, 90]",  # hue angle of the brown sector [deg]
+    "shading.browns": ">= 3",  # dE00 of hue and chroma from death, upper skin, L* held
     "shading.fingers_first": "> 1",
     "shading.pooled_darker": ">= 1",  # L*
     # weathering, F17 4.5 (Figs. 15-19)
@@ -57,6 +58,12 @@ KNOWN_FAILURES = {
     # counts faces no vertical rain reaches: flange underside, the body below the ring), 0.125
     # below that of rain alone (flow off)
     "weathering.rust_below_top": 0.05,
+    # issue 15: the blood-deprived skin holds no blood after livor, so only the drying
+    # epidermis changes its hue and chroma (1.64 dE00 with L* held; drying off: 0.84)
+    "shading.browns": 3.0,
+    # issue 15: the spare skin lifts off the shrunken volume instead of folding (curvature
+    # variance 0.98 of the undried skin's; drying off: 0.99)
+    "mummification.skin_folds": 1.2,
 }
 
 

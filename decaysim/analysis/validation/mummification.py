@@ -14,6 +14,8 @@ x = 0.262 m, knuckles at x ~ 0.356 m): fingers beyond :data:`FINGERS_X`, forearm
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from decaysim.analysis.validation.common import (
@@ -45,6 +47,10 @@ PARTIAL_WATER_LEFT = 0.7
 BROWN_HUE_DEG = (30.0, 90.0)
 """CIELAB hue angles [deg] of browns (e.g. sRGB brown #964B00: h_ab ~ 62 deg; red ~ 40 deg)."""
 
+FOLD_VARIANCE_RISE = 0.2
+"""Rise of the skin's mean-curvature variance over the undried state [1] that counts as folds
+(a fifth: the stated margin; F17 Figs. 55-56 show visible folds, no number)."""
+
 
 class MummificationExperiment:
     """Livor then drying of the validation scenario; per-step records of the drying phase.
@@ -67,15 +73,37 @@ class MummificationExperiment:
         self.moisture, self.shrinkage, self.skin, _ = drying.processes
         self.records: list[dict] = []
         self.livor_fields = None
+        self.livor_state = None
+        self._control = None
 
-    def run(self) -> MummificationExperiment:
-        """Run the whole timeline once, recording every drying step."""
+    def control(self) -> MummificationExperiment:
+        """The control run, drying off: the same timeline from the same state at the end of
+        livor, with the body sealed (``mass_transfer = 0``: no water leaves, so nothing dries,
+        shrinks or folds; haemoglobin degrades as in the run), run once."""
+        if self._control is None:
+            control = MummificationExperiment(self.scenario)
+            control.moisture.params = dataclasses.replace(
+                control.moisture.params, mass_transfer=0.0
+            )
+            self.run()
+            control.run(livor_state=self.livor_state, livor_fields=self.livor_fields)
+            self._control = control
+        return self._control
+
+    def run(self, *, livor_state=None, livor_fields=None) -> MummificationExperiment:
+        """Run the whole timeline once, recording every drying step (from ``livor_state``, a
+        state at the end of the livor phase with its skin ``livor_fields``, if given)."""
         if self.records:
             return self
-        state = self.livor.initial_state()
         livor_steps = int(self.timeline.starts[1])
-        self.timeline.run(state, stop_step=livor_steps)
-        self.livor_fields = self.livor.skin_fields([state])
+        if livor_state is None:
+            state = self.livor.initial_state()
+            self.timeline.run(state, stop_step=livor_steps)
+            self.livor_fields = self.livor.skin_fields([state])
+        else:
+            state = _copy_state(livor_state)
+            self.livor_fields = livor_fields
+        self.livor_state = _copy_state(state)
         self.timeline.initialise(state, 1)
         self.start_volume = self.moisture.moisture_volume(state)
         self._record(state)
@@ -137,6 +165,24 @@ class MummificationExperiment:
         )
 
 
+def _copy_state(state: BodyState) -> BodyState:
+    return BodyState.from_arrays(
+        {"time": state.time, **{k: v.copy() for k, v in state.arrays().items()}}
+    )
+
+
+def curvature_variance(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Variance over the vertices of the discrete mean curvature [1/m^2] of a triangle mesh
+    (cotangent Laplacian over the Voronoi areas, signed by the vertex normals): 0 for a plane,
+    1/R^2 spread for folds of radius R, so it rises as a surface wrinkles."""
+    import igl
+
+    L = igl.cotmatrix(vertices, faces)
+    M = igl.massmatrix(vertices, faces, igl.MASSMATRIX_TYPE_VORONOI)
+    hn = -(L @ vertices) / (2.0 * M.diagonal()[:, None])
+    return float(np.einsum("ij,ij->i", hn, igl.per_vertex_normals(vertices, faces)).var())
+
+
 def experiment(scenario_dir=None) -> MummificationExperiment:
     """The mummification validation experiment of ``validation/mummification.toml``, run."""
     return MummificationExperiment(load_scenario("mummification", scenario_dir)).run()
@@ -195,11 +241,23 @@ def volume_follows_moisture(exp: MummificationExperiment, out_dir=None) -> dict:
     )
 
 
-def skin_wrinkles(exp: MummificationExperiment, out_dir=None) -> dict:
-    """Rise of the skin-to-volume area ratio from rest to the end of the run [1] (Figs. 55-56)."""
+def skin_wrinkles(exp: MummificationExperiment, out_dir=None) -> list[dict]:
+    """Skin folds as the volume shrinks (Figs. 55-56), both relative to the undried state and
+    each against the control run with drying off: the skin-to-volume area ratio rises (the
+    skin has area to spare) and the variance of the skin's mean curvature rises by
+    :data:`FOLD_VARIANCE_RISE` (the spare area goes into folds, not into a smooth skin lifted
+    off the volume)."""
     records = exp.run().records
+    control = exp.control().records
     ratios = np.array([exp.area_ratio(r) for r in records])
     volume = np.array([exp.shrinkage.flesh_volume(r["position"]) for r in records])
+    faces = exp.body.skin.faces
+
+    def fold_ratio(run):
+        start, end = (curvature_variance(r["skin"], faces) for r in (run[0], run[-1]))
+        return end / start, start, end
+
+    folds, fold_start, fold_end = fold_ratio(records)
     fig, axes = figure(1, 2, size=(3.6, 2.8))
     days = (np.array([r["time_s"] for r in records]) - records[0]["time_s"]) / DAY
     axes[0, 0].plot(days, volume / exp.shrinkage.volumes.sum(), marker=".")
@@ -209,17 +267,37 @@ def skin_wrinkles(exp: MummificationExperiment, out_dir=None) -> dict:
     for ax in axes[0]:
         ax.set_xlabel("days of drying")
     picture = save_figure(fig, out_dir, "mummification_shape.png")
-    return claim(
-        "mummification.skin_wrinkles",
-        "\"The skin dynamics are applied ... This results in a more wrinkled look\"; skin "
-        "folds as the volume under it shrinks (F17 6.8.3, Figs. 55-56)",
-        ratios[-1] - ratios[0],
-        (">=", 0.05),
-        "1 (area ratio, end - start)",
-        picture,
-        start=float(ratios[0]),
-        end=float(ratios[-1]),
-    )
+    sealed = "drying off (sealed body: mass_transfer = 0)"
+    return [
+        claim(
+            "mummification.skin_wrinkles",
+            "\"The skin dynamics are applied ... This results in a more wrinkled look\"; skin "
+            "folds as the volume under it shrinks (F17 6.8.3, Figs. 55-56): the skin has area "
+            "to spare over the shrunken volume",
+            ratios[-1] - ratios[0],
+            (">=", 0.05),
+            "1 (area ratio, end - start)",
+            picture,
+            control=exp.area_ratio(control[-1]) - exp.area_ratio(control[0]),
+            control_run=sealed,
+            start=float(ratios[0]),
+            end=float(ratios[-1]),
+        ),
+        claim(
+            "mummification.skin_folds",
+            "\"a more wrinkled look\" (F17 6.8.3, Figs. 55-56): the spare skin folds, the "
+            f"variance of its mean curvature rising by {FOLD_VARIANCE_RISE:.0%} from the "
+            "undried state",
+            folds,
+            (">=", 1.0 + FOLD_VARIANCE_RISE),
+            "1 (curvature variance, end / start)",
+            picture,
+            control=fold_ratio(control)[0],
+            control_run=sealed,
+            start_per_m2=fold_start,
+            end_per_m2=fold_end,
+        ),
+    ]
 
 
 def bones_fixed(exp: MummificationExperiment, out_dir=None) -> dict:
@@ -244,6 +322,8 @@ def shading(exp: MummificationExperiment, out_dir=None) -> list[dict]:
     """Figs. 58-60: blood-deprived skin browns and darkens, fingers first, pooled skin darker."""
     first, partial, last = exp.run().records[0], exp.partial, exp.records[-1]
     lab = exp.lab([first, partial, last])
+    control = exp.control()
+    sealed = control.lab([control.records[0], control.records[-1]])
     upper, dependent = lab["upper"], lab["dependent"]
     finger_change = float(delta_e00(lab["fingers"][1], lab["fingers"][0]))
     forearm_change = float(delta_e00(lab["forearm"][1], lab["forearm"][0]))
@@ -263,13 +343,19 @@ def shading(exp: MummificationExperiment, out_dir=None) -> list[dict]:
         claim(
             "shading.browns",
             "\"brown colouration on the fingers that spreads to the rest of the arm\"; "
-            "\"the brown areas are the blood deprived areas\" (F17 6.8.4, Figs. 58-59): "
-            "hue in the brown sector",
-            float(hue_angle(upper[2])),
-            ("in", BROWN_HUE_DEG),
-            "deg (hue angle h_ab, upper skin)",
+            "\"the brown areas are the blood deprived areas\" (F17 6.8.4, Figs. 58-59): the "
+            "hue and chroma of blood-deprived skin change visibly from the state at death "
+            "(dE00 with L* held, so darkening alone does not count), toward the brown sector",
+            browning(upper[0], upper[2]),
+            (">=", VISIBLE_DE00),
+            "dE00 (hue and chroma, upper skin, end vs start of drying)",
             picture,
+            control=browning(sealed["upper"][0], sealed["upper"][1]),
+            control_run="drying off (sealed body: mass_transfer = 0)",
             start_hue=float(hue_angle(upper[0])),
+            end_hue=float(hue_angle(upper[2])),
+            start_lab=[float(v) for v in upper[0]],
+            end_lab=[float(v) for v in upper[2]],
         ),
         claim(
             "shading.fingers_first",
@@ -292,6 +378,18 @@ def shading(exp: MummificationExperiment, out_dir=None) -> list[dict]:
             picture,
         ),
     ]
+
+
+def browning(start, end) -> float:
+    """Hue and chroma part [CIEDE2000] of the change from Lab ``start`` to Lab ``end``: their
+    dE00 with the lightness held at the start's, or 0 where the end hue lies outside
+    :data:`BROWN_HUE_DEG` (a change away from brown is no browning)."""
+    end = np.array(end, dtype=np.float64)
+    if not BROWN_HUE_DEG[0] <= hue_angle(end) <= BROWN_HUE_DEG[1]:
+        return 0.0
+    held = end.copy()
+    held[0] = start[0]
+    return float(delta_e00(held, np.asarray(start, dtype=np.float64)))
 
 
 def _plot_swatches(exp, out_dir):

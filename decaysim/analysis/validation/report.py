@@ -32,7 +32,7 @@ def run_all(out_dir, scenario_dir=None) -> dict:
     claims += [
         mummification.fingers_dry_first(drying, out),
         mummification.volume_follows_moisture(drying, out),
-        mummification.skin_wrinkles(drying, out),
+        *mummification.skin_wrinkles(drying, out),
         mummification.bones_fixed(drying, out),
         *mummification.shading(drying, out),
     ]
