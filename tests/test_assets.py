@@ -7,10 +7,11 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from decaysim.assets.build import ASSET_NAMES, PRESETS, build_asset
+from decaysim.geometry.raster import rasterize_uv
 from decaysim.geometry.sdf import triangle_min_angles
 from decaysim.geometry.uv_atlas import chart_density, chart_overlaps, face_neighbours
 
-GUTTER = 4.0 / 1024
+GUTTER_TEXELS = 4  # build_atlas' default gutter at its default resolution 1024
 
 
 @pytest.fixture(scope="module", params=ASSET_NAMES)
@@ -128,14 +129,20 @@ def test_uv_atlas_valid(asset):
     assert np.all(signed > 0), "flipped or degenerate UV triangles"
     n_cross, self_overlapping = chart_overlaps(s.uvs, s.uv_faces, asset.face_chart, 512)
     assert n_cross == 0 and len(self_overlapping) == 0
-    # chart rectangles are separated by the gutter
-    n = asset.face_chart.max() + 1
-    lo, hi = np.full((n, 2), np.inf), np.full((n, 2), -np.inf)
-    np.minimum.at(lo, asset.face_chart, t.min(axis=1))
-    np.maximum.at(hi, asset.face_chart, t.max(axis=1))
-    gap = np.maximum(lo[:, None] - hi[None], lo[None] - hi[:, None]).max(axis=2)
-    np.fill_diagonal(gap, np.inf)
-    assert gap.min() >= GUTTER * 0.999
+    # charts are separated by the gutter: at 1024^2, no texel of one chart (centre inside it)
+    # lies within GUTTER_TEXELS (Chebyshev) of a texel of another
+    R = 1024
+    pixel, face, _ = rasterize_uv(s.uvs, s.uv_faces, R, strict=False, every=True)
+    label = np.full(R * R, -1)
+    label[pixel] = asset.face_chart[face]
+    label = np.pad(label.reshape(R, R), GUTTER_TEXELS, constant_values=-1)
+    inner = label[GUTTER_TEXELS:-GUTTER_TEXELS, GUTTER_TEXELS:-GUTTER_TEXELS]
+    for dy in range(-GUTTER_TEXELS, GUTTER_TEXELS + 1):
+        for dx in range(-GUTTER_TEXELS, GUTTER_TEXELS + 1):
+            near = label[GUTTER_TEXELS + dy : R + GUTTER_TEXELS + dy][
+                :, GUTTER_TEXELS + dx : R + GUTTER_TEXELS + dx
+            ]
+            assert not np.any((inner >= 0) & (near >= 0) & (inner != near)), (dx, dy)
     # UVs are continuous inside a chart: faces sharing an edge in one chart share its UV corners
     nb = face_neighbours(s.faces)
     same = asset.face_chart[nb] == asset.face_chart[:, None]

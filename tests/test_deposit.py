@@ -123,10 +123,23 @@ def test_deposit_across_seam_matches_one_inside_a_chart(prop, atlas):
         charts = _charts(prop, atlas, fp)
         assert set(np.unique(prop.face_chart[atlas.texel_face.ravel()[written]])) <= set(charts)
         results.append((atlas.totals()[0], _areas(fp, atlas, 1)[0], len(charts)))
-    (amount_s, area_s, n_charts_s), (amount_i, area_i, _) = results
+    (amount_s, _, n_charts_s), (amount_i, _, _) = results
     assert n_charts_s >= 2  # the square really straddles the seam
     assert amount_s == pytest.approx(amount_i, rel=0.02)
-    assert area_s == pytest.approx(area_i, rel=0.05)
+    # Footprint areas: one pair differs by the texel sampling of the disc's rim (2 % sd at
+    # 1024^2); over 300 flat points the footprints that straddle seams and those inside one
+    # chart cover the same mean area within 1 %.
+    x, f, b = _flat_points(mesh, 300, SIZE, np.random.default_rng(5))
+    k = len(x)
+    fp = Depositor(mesh, atlas, "square", ["round"], SIZE).footprint(
+        x, f, b, np.full(k, SIZE), np.zeros(k, int)
+    )
+    area = _areas(fp, atlas, k)
+    chart = prop.face_chart[atlas.texel_face.ravel()[fp.texel]]
+    pairs = np.unique(np.stack([fp.event, chart], 1), axis=0)
+    straddles = np.bincount(pairs[:, 0], minlength=k) >= 2
+    assert straddles.sum() >= 20 and (~straddles).sum() >= 20
+    assert area[straddles].mean() == pytest.approx(area[~straddles].mean(), rel=0.01)
 
 
 def test_square_footprint_is_the_texels_under_the_square(prop, atlas):

@@ -2,7 +2,7 @@
 
 * :mod:`.surface`: :class:`~.surface.SurfaceMesh` (OBJ-style UV layout), render layout.
 * :mod:`.meshing`: input validation, fTetWild tetrahedralisation with embedded bones, cache.
-* :mod:`.uv_atlas`: automatic UV atlas (box-projection charts, shelf packing), overlap checks.
+* :mod:`.uv_atlas`: automatic UV atlas (xatlas charts and packing), overlap checks.
 * :mod:`.raster`: texel enumeration and the UV triangle rasteriser.
 * :mod:`.tets`: tet face and edge tables, signed volumes, boundary faces, dihedral angles.
 * :mod:`.closest_point`: closest points and exact sides on a deforming triangle mesh (Dr.Jit).

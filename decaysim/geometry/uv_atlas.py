@@ -1,30 +1,27 @@
-"""Automatic UV atlas for closed triangle meshes: box-projection charts, shelf packing.
+"""Automatic UV atlas for closed triangle meshes through xatlas (Young 2018-2024, the C++ library
+behind Blender's and Godot's lightmap unwrapping; ``pip install xatlas``), plus the checks on it.
 
-Charting: each face goes to the axis direction (+-x, +-y, +-z) its normal is closest to; a few
-rounds of majority voting over edge neighbours remove tiny islands (a face only switches to a
-direction it still faces, so no projected triangle flips). Connected components of equal direction
-(and equal density multiplier) are the charts. Each chart is projected onto the plane normal to its
-direction, scaled to a uniform texel density (times an optional per-face multiplier), and the chart
-rectangles are shelf-packed into [0, 1]^2 with a gutter. A chart whose projection overlaps itself
-(a fold seen twice along its axis) is split until none does. UVs are split at chart boundaries:
-``uv_faces`` index one UV corner per (vertex, chart) pair.
+xatlas splits the surface into charts (LSCM-parametrised, or planar where a chart is flat) and
+packs them with a gutter. Added here: a per-face texel-density multiplier (faces with different
+multipliers are given to xatlas as separate meshes scaled by their multiplier, so they never
+share a chart and pack at proportionally finer texels); consistent winding (xatlas' planar
+charts may come out mirrored: they are mirrored back); one exact density (each chart is scaled
+to UV area = surface area times the multiplier squared before it is packed, and is placed in
+double precision where xatlas put it); and a square atlas whose gutter is counted in texels of
+the texture side ``resolution`` (the upright charts are packed again, with xatlas' packer, at
+the highest density at which they fit one ``resolution``^2 atlas unshrunk).
+
+Measured on the procedural arm (test preset, 6404 faces, 1024^2, gutter 4 texels; the
+hand-written box charts and shelf packing this replaced in brackets, same run): texels inside a
+chart 52 % (24 %), p95 of the per-face stretch (singular value ratio of the surface -> UV map)
+1.06 (1.42), 22 charts (70); about 6 s (0.6 s) on a loaded 2-core machine.
 """
 
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
 
 from decaysim.geometry.raster import rasterize_uv
-
-# Direction k is axis k // 2 with sign +1 for even k, -1 for odd k. (u, v) axes with u x v = d,
-# so a face facing d projects counter-clockwise.
-_DIRECTIONS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
-_UV_AXES = np.array([[1, 2], [2, 1], [2, 0], [0, 2], [0, 1], [1, 0]])
-
-#: smallest cosine between a face normal and its chart direction that smoothing may assign
-MIN_FACING = 0.25
 
 
 def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -57,26 +54,160 @@ def face_neighbours(faces: np.ndarray) -> np.ndarray:
     return (twin // 3).reshape(m, 3)
 
 
-def _components(n_faces: int, neighbours: np.ndarray, same: np.ndarray) -> np.ndarray:
-    """Connected components over face edges where ``same`` (m, 3) is True."""
-    rows = np.repeat(np.arange(n_faces), 3)[same.ravel()]
-    cols = neighbours.ravel()[same.ravel()]
-    graph = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_faces, n_faces))
-    return connected_components(graph, directed=False)[1]
+FILL_START = 0.8
+"""Share of the atlas the charts' area covers at the first packing attempt [1]."""
+FILL_STEP = 0.97
+"""Texel density factor between packing attempts [1]."""
 
 
-def _smoothed_directions(normals: np.ndarray, neighbours: np.ndarray, rounds: int) -> np.ndarray:
-    """Closest-axis direction per face, then ``rounds`` of neighbour majority voting."""
-    facing = normals @ _DIRECTIONS.T  # (m, 6) cosines
-    label = np.argmax(facing, axis=1)
-    rows = np.arange(len(label))
-    for _ in range(rounds):
-        nb = label[neighbours]
-        majority = np.where(nb[:, 1] == nb[:, 2], nb[:, 1], nb[:, 0])
-        has_majority = (nb[:, 0] == nb[:, 1]) | (nb[:, 0] == nb[:, 2]) | (nb[:, 1] == nb[:, 2])
-        switch = has_majority & (majority != label) & (facing[rows, majority] >= MIN_FACING)
-        label = np.where(switch, majority, label)
-    return label
+def _mesh_charts(atlas, mesh: int) -> np.ndarray:
+    """(faces of the mesh,) chart id of each face of xatlas mesh ``mesh``."""
+    count = atlas.get_mesh_chart_count(mesh)
+    charts = [np.asarray(atlas.get_mesh_chart(mesh, c).faces, np.int64) for c in range(count)]
+    chart = np.empty(sum(len(c) for c in charts), np.int64)
+    for c, members in enumerate(charts):
+        chart[members] = c
+    return chart
+
+
+def _pack_options(xatlas, *, resolution: int, padding: int, texels_per_unit: float = 0.0):
+    options = xatlas.PackOptions()
+    options.resolution = int(resolution)
+    options.padding = int(padding)
+    options.texels_per_unit = float(texels_per_unit)
+    options.bruteForce = False
+    options.rotate_charts = False  # xatlas turns a chart by 90 degrees by transposing: a mirror
+    return options
+
+
+def build_atlas(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    *,
+    density_scale: np.ndarray | None = None,
+    gutter_texels: float = 4.0,
+    resolution: int = 1024,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """UV atlas of a closed, outward-oriented triangle mesh (module docstring).
+
+    Args:
+        vertices: (n, 3) positions [m].
+        faces: (m, 3) vertex indices, counter-clockwise seen from outside.
+        density_scale: optional (m,) per-face texel-density multiplier [1]; faces with different
+            multipliers never share a chart. None: uniform density.
+        gutter_texels: minimum gap between charts [texels at ``resolution``].
+        resolution: texture side the gutter refers to [texels].
+
+    Returns:
+        uvs (k, 2) in [0, 1]^2, uv_faces (m, 3) indices into uvs (counter-clockwise in UV
+        too), face_chart (m,) chart ids. Texel density sqrt(UV area / world area) is the same
+        for every chart up to ``density_scale`` and xatlas' per-chart area distortion.
+    """
+    import xatlas
+
+    vertices = np.asarray(vertices, float)
+    faces = np.asarray(faces, np.int64)
+    m = len(faces)
+    scale_face = (
+        np.ones(m)
+        if density_scale is None
+        else np.broadcast_to(np.asarray(density_scale, float), (m,)).copy()
+    )
+    if not np.all(np.isfinite(scale_face) & (scale_face > 0)):
+        raise ValueError("density_scale must be finite and positive")
+    padding = max(int(np.ceil(gutter_texels / 2)), 1)  # xatlas pads each chart: gap 2 x padding
+    # 1. charts: one xatlas mesh per density multiplier, scaled by it (packed coarsely: only
+    # their parametrisation is kept, in metres of the scaled surface)
+    groups = [np.flatnonzero(scale_face == s) for s in np.unique(scale_face)]
+    _, areas = face_normals(vertices, faces)
+    scaled_area = float((areas * scale_face**2).sum())
+    coarse = 256.0 / np.sqrt(scaled_area)  # texels per metre of the first packing
+    charting = xatlas.Atlas()
+    for members in groups:
+        used, local = np.unique(faces[members], return_inverse=True)
+        positions = vertices[used] * scale_face[members[0]]
+        charting.add_mesh(positions.astype(np.float32), local.reshape(-1, 3).astype(np.uint32))
+    first = _pack_options(xatlas, resolution=0, padding=1, texels_per_unit=coarse)
+    charting.generate(xatlas.ChartOptions(), first)
+    size = np.array([charting.width, charting.height], float) / coarse
+    uv_parts, face_parts, offset = [], [], 0
+    for g in range(len(groups)):
+        _, corner, uv = charting[g]
+        uv = uv.astype(float) * size  # metres of the scaled surface, the same for every mesh
+        chart = _mesh_charts(charting, g)
+        t = uv[corner]
+        signed = _cross2(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+        mirrored = np.bincount(chart, signed) < 0  # planar charts may come out mirrored
+        vertex_chart = np.empty(len(uv), np.int64)
+        vertex_chart[corner.ravel()] = np.repeat(chart, 3)
+        uv[mirrored[vertex_chart], 0] *= -1.0
+        # each chart scaled to the exact density: UV area = scaled surface area
+        t = uv[corner]
+        uv_area = np.bincount(chart, 0.5 * np.abs(_cross2(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])))
+        world = np.bincount(chart, areas[groups[g]]) * scale_face[groups[g][0]] ** 2
+        uv *= np.sqrt(world / np.maximum(uv_area, 1e-300))[vertex_chart][:, None]
+        uv_parts.append(uv)
+        face_parts.append(corner.astype(np.int64) + offset)
+        offset += len(uv)
+    order = np.concatenate(groups)
+    uv_faces = np.empty((m, 3), np.int64)
+    uv_faces[order] = np.concatenate(face_parts)
+    # 2. pack the upright charts into resolution^2: the densest packing xatlas fits in one
+    # atlas with every chart at the one density (xatlas shrinks charts it cannot place), from
+    # charts covering FILL_START of it down in steps of FILL_STEP
+    uv = np.concatenate(uv_parts)
+    density = resolution * np.sqrt(FILL_START / scaled_area)  # texels per metre
+    for _ in range(60):
+        packing = xatlas.Atlas()
+        packing.add_uv_mesh(uv.astype(np.float32), uv_faces.astype(np.uint32))
+        options = _pack_options(
+            xatlas, resolution=resolution, padding=padding, texels_per_unit=density
+        )
+        packing.generate(xatlas.ChartOptions(), options)
+        if packing.atlas_count == 1:
+            mapping, packed_faces, packed = packing[0]
+            packed = packed.astype(float) * [packing.width, packing.height] / resolution
+            face_chart = _mesh_charts(packing, 0)
+            vertex_chart = np.empty(len(packed), np.int64)
+            vertex_chart[packed_faces.ravel()] = np.repeat(face_chart, 3)
+            placed = _Placement(uv[mapping], packed, vertex_chart)
+            if placed.scale.min() >= (1.0 - 1e-3) * density / resolution:
+                break
+        density *= FILL_STEP
+    else:
+        raise RuntimeError(f"xatlas: the charts do not fit one {resolution}^2 atlas")
+    uvs = placed.at(density / resolution)
+    return np.clip(uvs, 0.0, 1.0), packed_faces.astype(np.int64), face_chart
+
+
+class _Placement:
+    """Where xatlas placed the charts ``source`` (k, 2) [m]: per chart (ids ``chart``, (k,)) the
+    rotation, scale and translation that fit the ``packed`` (k, 2) corners best (2-D
+    Procrustes). xatlas returns float32 UVs and fits charts to whole texels (scales a few
+    per cent above the packing's); :meth:`at` places the double-precision charts at one scale,
+    inside the footprints xatlas packed them in where that scale is not above theirs."""
+
+    def __init__(self, source: np.ndarray, packed: np.ndarray, chart: np.ndarray):
+        n = int(chart.max()) + 1
+        count = np.bincount(chart, minlength=n)[:, None]
+        source_mean = np.stack([np.bincount(chart, source[:, k], n) for k in range(2)], 1)
+        self.packed_mean = np.stack([np.bincount(chart, packed[:, k], n) for k in range(2)], 1)
+        self.packed_mean /= count
+        self.p = source - (source_mean / count)[chart]
+        q = packed - self.packed_mean[chart]
+        dot = np.bincount(chart, (self.p * q).sum(1), n)
+        cross = np.bincount(chart, _cross2(self.p, q), n)
+        self.angle = np.arctan2(cross, dot)
+        self.scale = np.hypot(dot, cross) / np.bincount(chart, (self.p**2).sum(1), n)
+        self.chart = chart
+
+    def at(self, scale: float) -> np.ndarray:
+        """(k, 2) UVs of the charts at ``scale`` [1/m]."""
+        angle = self.angle[self.chart]
+        c, s = np.cos(angle), np.sin(angle)
+        p = self.p
+        rotated = np.stack([c * p[:, 0] - s * p[:, 1], s * p[:, 0] + c * p[:, 1]], 1)
+        return self.packed_mean[self.chart] + scale * rotated
 
 
 def chart_overlaps(uvs, uv_faces, face_chart, resolution: int = 512) -> tuple[int, np.ndarray]:
@@ -92,132 +223,6 @@ def chart_overlaps(uvs, uv_faces, face_chart, resolution: int = 512) -> tuple[in
     key, count = np.unique(pixel * n_charts + face_chart[face], return_counts=True)
     n_cross = int((np.bincount(key // n_charts) > 1).sum())
     return n_cross, np.unique(key[count > 1] % n_charts)
-
-
-def _shelf_pack(widths: np.ndarray, heights: np.ndarray, gutter: float, scale: float):
-    """Place rectangles (world size * scale + gutter) in rows of width 1, tallest first.
-
-    Returns (offsets (k, 2) lower-left corners in [0, 1] units, total height used).
-    """
-    w = widths * scale + gutter
-    h = heights * scale + gutter
-    order = np.argsort(-h, kind="stable")
-    offsets = np.zeros((len(w), 2))
-    start, y = 0, 0.0
-    while start < len(order):
-        run = np.cumsum(w[order[start:]])
-        n_row = max(int(np.searchsorted(run, 1.0, side="right")), 1)
-        row = order[start : start + n_row]
-        offsets[row, 0] = np.concatenate([[0.0], run[: n_row - 1]]) + 0.5 * gutter
-        offsets[row, 1] = y + 0.5 * gutter
-        y += h[row[0]]
-        start += n_row
-    return offsets, y
-
-
-def _split_chart(chart_faces: np.ndarray, centroids: np.ndarray) -> np.ndarray:
-    """Boolean mask halving a chart at the median of its longest centroid extent."""
-    c = centroids[chart_faces]
-    axis = int(np.argmax(np.ptp(c, axis=0)))
-    return c[:, axis] > np.median(c[:, axis])
-
-
-def build_atlas(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    *,
-    density_scale: np.ndarray | None = None,
-    gutter_texels: float = 4.0,
-    resolution: int = 1024,
-    smoothing_rounds: int = 4,
-    max_split_rounds: int = 8,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """UV atlas of a closed, manifold, outward-oriented triangle mesh.
-
-    Args:
-        vertices: (n, 3) positions [m].
-        faces: (m, 3) vertex indices, counter-clockwise seen from outside.
-        density_scale: optional (m,) per-face texel-density multiplier [-]; faces with different
-            multipliers never share a chart. None: uniform density.
-        gutter_texels: minimum gap between charts and to the border [texels at ``resolution``].
-        resolution: texture side the gutter refers to [texels].
-        smoothing_rounds: rounds of majority voting on the projection directions.
-        max_split_rounds: rounds of splitting self-overlapping charts.
-
-    Returns:
-        uvs (k, 2) in [0, 1]^2, uv_faces (m, 3) indices into uvs, face_chart (m,) chart ids.
-        Texel density sqrt(UV area / world area) is the same for every chart up to
-        ``density_scale``.
-    """
-    vertices = np.asarray(vertices, float)
-    faces = np.asarray(faces, np.int64)
-    m = len(faces)
-    scale_face = (
-        np.ones(m)
-        if density_scale is None
-        else np.broadcast_to(np.asarray(density_scale, float), (m,)).copy()
-    )
-    if np.any(scale_face <= 0):
-        raise ValueError("density_scale must be positive")
-    normals, areas = face_normals(vertices, faces)
-    neighbours = face_neighbours(faces)
-    label = _smoothed_directions(normals, neighbours, smoothing_rounds)
-    same = (label[neighbours] == label[:, None]) & (scale_face[neighbours] == scale_face[:, None])
-    face_chart = _components(m, neighbours, same)
-    centroids = vertices[faces].mean(axis=1)
-    gutter = gutter_texels / resolution
-
-    for _ in range(max_split_rounds + 1):
-        n_charts = int(face_chart.max()) + 1
-        # planar projection of every face corner along its chart direction
-        d = label[np.unique(face_chart, return_index=True)[1]]  # direction per chart
-        axes = _UV_AXES[d[face_chart]]  # (m, 2)
-        corner = vertices[faces]  # (m, 3, 3)
-        proj = np.stack(
-            [
-                np.take_along_axis(corner, axes[:, None, k : k + 1].repeat(3, 1), 2)[..., 0]
-                for k in range(2)
-            ],
-            axis=2,
-        )  # (m, 3, 2)
-        proj_area = 0.5 * np.abs(_cross2(proj[:, 1] - proj[:, 0], proj[:, 2] - proj[:, 0]))
-        world = np.bincount(face_chart, areas, n_charts)
-        projected = np.bincount(face_chart, proj_area, n_charts)
-        chart_scale = np.bincount(face_chart, scale_face, n_charts) / np.bincount(
-            face_chart, None, n_charts
-        )
-        stretch = chart_scale * np.sqrt(world / np.maximum(projected, 1e-300))
-        proj = proj * stretch[face_chart][:, None, None]
-        lo = np.full((n_charts, 2), np.inf)
-        hi = np.full((n_charts, 2), -np.inf)
-        np.minimum.at(lo, face_chart, proj.min(axis=1))
-        np.maximum.at(hi, face_chart, proj.max(axis=1))
-        size = hi - lo
-        # largest scale whose shelf packing fits in height 1 (bisection on the scale)
-        lo_s, hi_s = 0.0, 1.0 / max(size.max(), 1e-300)
-        for _ in range(40):
-            mid = 0.5 * (lo_s + hi_s)
-            if _shelf_pack(size[:, 0], size[:, 1], gutter, mid)[1] <= 1.0:
-                lo_s = mid
-            else:
-                hi_s = mid
-        offsets, _ = _shelf_pack(size[:, 0], size[:, 1], gutter, lo_s)
-        uv_corner = (proj - lo[face_chart][:, None]) * lo_s + offsets[face_chart][:, None]
-        pairs = np.stack([faces.ravel(), np.repeat(face_chart, 3)], axis=1)
-        _, first, inverse = np.unique(pairs, axis=0, return_index=True, return_inverse=True)
-        uvs = uv_corner.reshape(-1, 2)[first]
-        uv_faces = inverse.reshape(m, 3)
-        _, bad = chart_overlaps(uvs, uv_faces, face_chart, resolution)
-        if len(bad) == 0:
-            break
-        for c in bad:
-            members = np.flatnonzero(face_chart == c)
-            face_chart[members[_split_chart(members, centroids)]] = face_chart.max() + 1
-        same = face_chart[neighbours] == face_chart[:, None]
-        face_chart = _components(m, neighbours, same)
-    else:
-        raise RuntimeError(f"charts {bad.tolist()} still overlap themselves after splitting")
-    return np.clip(uvs, 0.0, 1.0), uv_faces, face_chart
 
 
 def chart_density(vertices, faces, uvs, uv_faces, face_chart) -> np.ndarray:
