@@ -502,6 +502,7 @@ def cmd_export(args) -> int:
         "bsdf": args.bsdf,
         "resolution": args.res,
         "spp": args.spp,
+        "voxels": args.voxels,
     }
     path = export_run(args.run, args.format, args.out, args.steps, **options)
     _log(f"wrote {path}")
@@ -707,10 +708,14 @@ def make_parser() -> argparse.ArgumentParser:
 
     from decaysim.io.export import EXPORT_FORMATS
 
-    export = commands.add_parser("export", help="export a run to glTF, USD or Mitsuba XML")
+    export = commands.add_parser(
+        "export", help="export a run to glTF, USD, Mitsuba XML or Mitsuba .vol volumes"
+    )
     export.add_argument("run", help="output folder of `decaysim run`")
     export.add_argument("--format", required=True, choices=EXPORT_FORMATS)
-    export.add_argument("--out", required=True, help="file (.glb, .usda/.usdc) or folder (mitsuba)")
+    export.add_argument(
+        "--out", required=True, help="file (.glb, .usda/.usdc) or folder (mitsuba, vol)"
+    )
     export.add_argument(
         "--steps", type=int, nargs="+", help="output steps (default all; mitsuba: one)"
     )
@@ -739,6 +744,9 @@ def make_parser() -> argparse.ArgumentParser:
         "--res", type=resolution, help="mitsuba: WIDTHxHEIGHT [pixels] (default 640x480)"
     )
     export.add_argument("--spp", type=int, help="mitsuba: samples per pixel (default 64)")
+    export.add_argument(
+        "--voxels", type=int, help="vol: voxels along the body's longest side (default 96)"
+    )
     export.set_defaults(func=cmd_export)
 
     compare = commands.add_parser(

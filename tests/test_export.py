@@ -556,3 +556,46 @@ def test_gltf_passes_the_khronos_validator(run, tmp_path):
     issues = json.loads(result.stdout)["issues"]
     assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"][:5]
     assert {m["code"] for m in issues["messages"]} <= {"UNUSED_OBJECT"}
+
+
+# ------------------------------------------------------------------------------ volumes
+def test_volume_export_reads_back_in_mitsuba(run, tmp_path):
+    """``export --format vol``: per step one ``.vol`` per chromophore whose header (shape, box)
+    and data read back as the medium grid the volumetric render uses, which Mitsuba's own
+    ``gridvolume`` loads (through the index's ``to_world``) with the same box and maximum; the
+    water grid follows the drying."""
+    from decaysim.core.backend import mitsuba
+    from decaysim.io.run_folder import RunFolder
+    from decaysim.io.volumes import read_vol
+    from decaysim.optics.appearance.medium import CHROMOPHORES, MediumGrid
+
+    out = tmp_path / "volumes"
+    index_path = export_run(run, "vol", out, steps=[1, 4], voxels=12)
+    index = json.loads(index_path.read_text())
+    assert index["steps"] == [1, 4] and set(index["files"]) == set(CHROMOPHORES)
+    assert index["units"]["bilirubin"] == "umol/L" and index["units"]["water"] == "1"
+    folder = RunFolder.open(run)
+    grid = MediumGrid(folder.body, 12)
+    mi = mitsuba()
+    water = {}
+    for k, output in enumerate(folder.select(frames=[1, 4])):
+        frame = folder.frame_inputs(output)
+        expected = grid.weights(SkinAppearance(), frame.node_fields, frame.node_positions)
+        for name in CHROMOPHORES:
+            path = out / index["files"][name][k]
+            assert path.name == f"{name}_{output['step']:06d}.vol"
+            data, lo, hi = read_vol(path)
+            assert data.shape == (*grid.shape, 1) and list(grid.shape) == index["shape_zyx"]
+            assert np.allclose(lo, grid.bbox_min, atol=1e-6) and np.allclose(hi, grid.bbox_max)
+            assert np.allclose(data[..., 0], expected[name], rtol=1e-6, atol=1e-7)
+        water_file = str(out / index["files"]["water"][k])
+        placed = mi.ScalarTransform4f(np.array(index["to_world"]))
+        volume = mi.load_dict({"type": "gridvolume", "filename": water_file, "to_world": placed})
+        box = volume.bbox()
+        assert np.allclose([box.min, box.max], [grid.bbox_min, grid.bbox_max], atol=1e-6)
+        assert volume.max() == pytest.approx(float(expected["water"].max()), rel=1e-6)
+        water[output["step"]] = read_vol(water_file)[0]
+    assert water[4].mean() < water[1].mean()  # the body dried between steps 1 and 4
+    (out / "bad.vol").write_bytes(b"VOX" + bytes(60))
+    with pytest.raises(ValueError, match="bad.vol: not a float32 Mitsuba .vol"):
+        read_vol(out / "bad.vol")

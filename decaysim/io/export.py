@@ -1,5 +1,6 @@
 """Exports of a run folder for other tools: glTF 2.0 (``.glb``, :mod:`decaysim.io.gltf`), USD
-(:mod:`decaysim.io.usd`) and Mitsuba scene XML (here); :func:`export_run` dispatches.
+(:mod:`decaysim.io.usd`), Mitsuba scene XML (here) and the chromophore volumes as Mitsuba
+``.vol`` grids (:mod:`decaysim.io.volumes`); :func:`export_run` dispatches.
 
 The exports read a run folder (:class:`decaysim.io.run_folder.RunFolder`, finished or
 partial): its body, manifest and, per output step, the skin PLY (positions [m] + per-vertex
@@ -177,12 +178,13 @@ def export_mitsuba_xml(
 
 
 # ------------------------------------------------------------------------------ CLI entry
-EXPORT_FORMATS = ("gltf", "usd", "mitsuba")
+EXPORT_FORMATS = ("gltf", "usd", "mitsuba", "vol")
 COMMON_OPTIONS = ("field", "albedo", "field_range")
 FORMAT_OPTIONS = {
     "gltf": (*COMMON_OPTIONS, "seconds_per_day"),
     "usd": (*COMMON_OPTIONS, "seconds_per_day", "time_codes_per_second"),
     "mitsuba": (*COMMON_OPTIONS, "bsdf", "resolution", "spp"),
+    "vol": ("voxels",),
 }
 """The options each exporter takes (keyword names; the CLI spells them ``--field-range``...)."""
 
@@ -191,7 +193,8 @@ def export_run(run_dir, fmt: str, out, steps=None, **options) -> Path:
     """``decaysim export RUN_DIR --format FMT --out OUT [--steps ...] [options]``: dispatch to
     the exporter with ``options`` (those of :data:`FORMAT_OPTIONS`; None values are left out).
 
-    ``mitsuba`` takes at most one step and ``out`` is a folder; the others take a file path.
+    ``mitsuba`` takes at most one step and ``out`` is a folder, ``vol`` (the chromophore grids,
+    :mod:`decaysim.io.volumes`) a folder; the others take a file path.
     ValueError for an unknown format or an option the format does not take.
     """
     if fmt not in EXPORT_FORMATS:
@@ -207,6 +210,10 @@ def export_run(run_dir, fmt: str, out, steps=None, **options) -> Path:
         return export_gltf(run_dir, out, steps=steps, **options)
     if fmt == "usd":
         return export_usd(run_dir, out, steps=steps, **options)
+    if fmt == "vol":
+        from decaysim.io.volumes import export_volumes
+
+        return export_volumes(run_dir, out, steps=steps, **options)
     if steps is not None and len(steps) != 1:
         raise ValueError(f"--format mitsuba exports one step, got {len(steps)}")
     return export_mitsuba_xml(run_dir, out, step=None if steps is None else steps[0], **options)
