@@ -154,6 +154,18 @@ def averaging_operator(cells: np.ndarray, n: int) -> sp.csr_matrix:
     )
 
 
+def dot(a: np.ndarray, b: np.ndarray) -> float:
+    """Dot product of two 1-D arrays, shape (k,) each, on the calling thread.
+
+    numpy's ``a @ b`` calls OpenBLAS, which splits dot products over 10k entries across its own
+    threads; on a machine with few cores those contend with Dr.Jit's pool threads, which are
+    still awake right after the skin's and the shrinkage's kernels. Measured on the thesis arm
+    (25.7k flesh nodes, 7 CG iterations, right after a skin step, 2 shared cores): the
+    moisture step took 421 ms wall / 153 ms CPU with BLAS dots, 76 / 23 ms with these.
+    """
+    return float(np.einsum("i,i->", a, b))
+
+
 def conjugate_gradient(
     A: sp.csr_matrix,
     b: np.ndarray,
@@ -164,23 +176,25 @@ def conjugate_gradient(
 ) -> tuple[np.ndarray, int]:
     """Jacobi-preconditioned CG from ``x`` until ``|b - A x| <= rtol |b|``; (x, iterations).
 
+    Its dot products run on the calling thread (:func:`dot`).
+
     Raises RuntimeError when it does not converge within ``max_iterations``.
     """
     x = x.copy()
     r = b - A @ x
     z = inverse_diagonal * r
     p = z.copy()
-    rz = r @ z
-    stop = (rtol * np.linalg.norm(b)) ** 2
+    rz = dot(r, z)
+    stop = rtol * rtol * dot(b, b)
     for k in range(max_iterations):
-        if r @ r <= stop:
+        if dot(r, r) <= stop:
             return x, k
         Ap = A @ p
-        alpha = rz / (p @ Ap)
+        alpha = rz / dot(p, Ap)
         x += alpha * p
         r -= alpha * Ap
         z = inverse_diagonal * r
-        rz, rz_old = r @ z, rz
+        rz, rz_old = dot(r, z), rz
         p = z + (rz / rz_old) * p
     raise RuntimeError(f"CG did not reach rtol={rtol} in {max_iterations} iterations")
 
@@ -315,7 +329,7 @@ class MoistureSolver(Solver):
 
     def moisture_volume(self, state) -> float:
         """Total moisture of the flesh [m^3 of rest volume at saturation]: sum of M phi."""
-        return float(self.capacity @ state.node_moisture[self.flesh_nodes])
+        return dot(self.capacity, state.node_moisture[self.flesh_nodes])
 
     def contact_factor(self, positions: np.ndarray | None = None) -> np.ndarray:
         """(n_faces,) share [1] of each evaporating face's ``h_m`` left free by the pressing
@@ -365,7 +379,7 @@ class MoistureSolver(Solver):
             low = self._solve(np.minimum(weights, 0.0), h, b, dt, new)
             new = self._flux_correct(low, new, weights, dt)
         self.__dict__["_last_stats"] = {
-            "evaporation": float(dt * (h @ (low - p.equilibrium_moisture))),
+            "evaporation": dt * dot(h, low - p.equilibrium_moisture),
             "cg_iterations": self._iterations,
         }
         state.node_moisture = state.node_moisture.copy()

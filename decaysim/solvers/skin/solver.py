@@ -285,19 +285,20 @@ class SkinSolver(Solver):
         (Mueller et al. 2007, F17 Alg. 4)."""
         m = self.mass
         total = m.sum()
-        x_cm = m @ x / total
-        v_cm = m @ v / total
+        # einsum, not BLAS: OpenBLAS threads contend with Dr.Jit's pool (moisture.dot).
+        x_cm = np.einsum("i,ij->j", m, x) / total
+        v_cm = np.einsum("i,ij->j", m, v) / total
         r = x - x_cm
         mr = r * m[:, None]
-        moment = mr.T @ v  # sum_i m_i r_i v_i^T
+        moment = np.einsum("ij,ik->jk", mr, v)  # sum_i m_i r_i v_i^T
         angular = np.array(
             [moment[1, 2] - moment[2, 1], moment[2, 0] - moment[0, 2], moment[0, 1] - moment[1, 0]]
         )  # sum_i m_i r_i x v_i
-        second = mr.T @ r  # sum_i m_i r_i r_i^T
+        second = np.einsum("ij,ik->jk", mr, r)  # sum_i m_i r_i r_i^T
         inertia = np.trace(second) * np.eye(3) - second
         wx, wy, wz = np.linalg.lstsq(inertia, angular, rcond=None)[0]
         spin = np.array([[0.0, wz, -wy], [-wz, 0.0, wx], [wy, -wx, 0.0]])  # r @ spin = omega x r
-        return v + self.params.damping * (v_cm + r @ spin - v)
+        return v + self.params.damping * (v_cm + np.einsum("ij,jk->ik", r, spin) - v)
 
     # ----------------------------------------------------------------- constraints
     # ----------------------------------------------------------------- self-collision
