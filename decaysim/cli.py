@@ -424,17 +424,29 @@ def cmd_measure(args) -> int:
 
 
 def cmd_estimate(args) -> int:
+    import functools
+
     from decaysim.analysis.photo.estimate import chromophore_maps, estimate_regions
     from decaysim.optics.skin_fit import CHROMOPHORES, COLOUR_FREE, SMOOTH_SPECULAR
 
-    family = None  # a precomputed family (--drying)
+    family = None  # a family built from a scenario or from renders, after the photo's checks
     if args.drying:
         from decaysim.analysis.photo.drying import scenario_drying_family
 
         if not args.body_region:
             raise ValueError('--drying needs --body-region (e.g. "upper forearm")')
         specular = SMOOTH_SPECULAR if args.specular is None else args.specular
-        family = scenario_drying_family(args.drying, args.body_region, specular=specular)
+        family = functools.partial(
+            scenario_drying_family, args.drying, args.body_region, specular=specular
+        )
+    if args.family_view and args.runs:
+        from decaysim.analysis.photo.inverse import render_family
+
+        if not args.body_region:
+            raise ValueError("--family-view needs --body-region (the region found on renders)")
+        family = functools.partial(
+            render_family, args.runs, body_region=args.body_region, camera=args.family_view
+        )
     if args.runs or args.drying:
         from decaysim.analysis.photo.inverse import estimate_time_from_photo
 
@@ -841,6 +853,11 @@ def make_parser() -> argparse.ArgumentParser:
     )
     estimate.add_argument(
         "--body-region", help='with --runs: the region by name, e.g. "dependent forearm"'
+    )
+    estimate.add_argument(
+        "--family-view",
+        help="with --runs and --body-region: the family's colours from renders of the runs from "
+        "this named view (film, uniform white light) instead of their textures",
     )
     estimate.add_argument(
         "--drying",

@@ -121,11 +121,11 @@ SECOND = {"position": (0.12, -0.1, 0.5), "fov": 40.0}  # a second camera [m], re
 
 @pytest.fixture(scope="module")
 def truth_renders(livor_runs, tmp_path_factory):
-    """Film renders (the ``render`` default) of the 3e-7 m/s run at 1, 3 and 8 h from the
-    dependent view, and at 3 h from a second camera (another position, distance and field of
-    view), under a uniform white environment (light like a chart's, so the linear render is what
-    a chart-corrected photograph shows); each with the mask of the dependent forearm from the
-    label pass."""
+    """Film renders (the ``render`` default) of the 3e-7 m/s run at 1, 3 and 8 h from a second
+    camera (another position, distance and field of view than the family's dependent view), and
+    at 3 h from the dependent view, under a uniform white environment (light like a chart's, so
+    the linear render is what a chart-corrected photograph shows); each with the mask of the
+    dependent forearm from the label pass."""
     from test_compare import write_png
 
     from decaysim.analysis.photo.regions import body_region_labels
@@ -140,8 +140,8 @@ def truth_renders(livor_runs, tmp_path_factory):
     run = RunFolder.open(livor_runs[3e-7])
     renders = {}
     for name, camera, times in (
-        ("dependent", Camera(view="dependent"), (1.0, 3.0, 8.0)),
-        ("second", Camera(**SECOND), (3.0,)),
+        ("second", Camera(**SECOND), (1.0, 3.0, 8.0)),
+        ("dependent", Camera(view="dependent"), (3.0,)),
     ):
         out = folder / name
         render_run(
@@ -162,24 +162,38 @@ def truth_renders(livor_runs, tmp_path_factory):
     return renders
 
 
+@pytest.fixture(scope="module")
+def reference_family(livor_runs):
+    """The family from reference renders: the runs at 1.5e-7 and 6e-7 m/s, every output from
+    the dependent view (:func:`render_family`)."""
+    from decaysim.analysis.photo.inverse import render_family
+
+    return render_family(
+        [livor_runs[v] for v in (1.5e-7, 6e-7)], body_region=REGION, camera="dependent"
+    )
+
+
 def test_renders_of_a_livor_run_give_time_intervals_that_contain_the_true_times(
-    livor_runs, truth_renders
+    livor_runs, truth_renders, reference_family
 ):
-    """Family: the region colours of the runs at 1.5e-7 and 6e-7 m/s (field textures through
-    the skin model, as a chart-corrected photograph shows them). Observed: film renders of the
-    3e-7 m/s run (not in the family) at 1, 3 and 8 h from the dependent view, the dependent
-    forearm found on them by the label pass (not pixel-aligned with anything)."""
+    """Family: reference renders of the runs at 1.5e-7 and 6e-7 m/s from the dependent view.
+    Observed: film renders of the 3e-7 m/s run (not in the family) at 1, 3 and 8 h from a second
+    camera, the dependent forearm found on both by the label pass (not pixel-aligned).
+
+    Control: the same observations against the family of the runs' field textures (the per-texel
+    layered model, no light between neighbouring skin) fit worse: the film's subsurface light
+    and the texture filtering lighten the patchy livid region by 1-2 dE00."""
     from decaysim.analysis.compare import read_label_mask, read_linear_rgb
     from decaysim.analysis.photo.inverse import family_from_runs
     from decaysim.optics.colour import linear_srgb_to_lab
 
-    family = family_from_runs([livor_runs[v] for v in (1.5e-7, 6e-7)], body_region=REGION)
+    family = reference_family
     assert np.allclose(family["times_h"], np.arange(1.0, 9.01, 1.0))
-    mask = read_label_mask(truth_renders["dependent", "mask"]) > 0
+    mask = read_label_mask(truth_renders["second", "mask"]) > 0
     true_times = (1.0, 3.0, 8.0)
     observations = [
         {
-            "lab": linear_srgb_to_lab(read_linear_rgb(truth_renders["dependent", t])[mask].mean(0)),
+            "lab": linear_srgb_to_lab(read_linear_rgb(truth_renders["second", t])[mask].mean(0)),
             "sigma_dE00": 0.5,
         }
         for t in true_times
@@ -189,6 +203,10 @@ def test_renders_of_a_livor_run_give_time_intervals_that_contain_the_true_times(
         low, high = estimate["interval_95_h"]
         assert low <= t <= high, (t, estimate)
         assert estimate["informative"]
+    textures = family_from_runs([livor_runs[v] for v in (1.5e-7, 6e-7)], body_region=REGION)
+    control = estimate_times(observations, times_h=textures["times_h"], lab=textures["lab"])
+    fits = [[o["best_dE00"] for o in r["observations"]] for r in (result, control)]
+    assert np.mean(fits[0]) < np.mean(fits[1])
     with pytest.raises(ValueError, match="do not match the UV region"):
         family_from_runs([livor_runs[3e-7]], uv_region=np.ones((16, 16), bool))
 
@@ -198,19 +216,22 @@ def test_measure_and_estimate_clis_resolve_the_named_region_on_renders(
 ):
     """``decaysim measure --render-region``: the 3 h renders from two cameras compare at
     < 1 dE00 with the region found on the render by name; ``decaysim estimate --runs
-    --body-region``: the second camera's 3 h render as the photograph gives an interval that
-    holds 3 h."""
+    --body-region --family-view``: the second camera's 3 h render as the photograph against
+    the family rendered from the dependent view gives an interval that holds 3 h."""
     from decaysim.cli import main
 
     run = str(livor_runs[3e-7])
-    measure = [
-        "measure",
+    photo = [
         "--photo",
         str(truth_renders["second", 3.0]),
         "--mask",
         str(truth_renders["second", "mask"]),
         "--colorchecker",
         "off",
+    ]
+    measure = [
+        "measure",
+        *photo,
         "--render",
         str(truth_renders["dependent", 3.0]),
         "--render-region",
@@ -228,12 +249,7 @@ def test_measure_and_estimate_clis_resolve_the_named_region_on_renders(
     assert main(bad) == 2 and "body region 'elbow': allowed" in capsys.readouterr().err
     args = [
         "estimate",
-        "--photo",
-        str(truth_renders["second", 3.0]),
-        "--mask",
-        str(truth_renders["second", "mask"]),
-        "--colorchecker",
-        "off",
+        *photo,
         "--runs",
         str(livor_runs[1.5e-7]),
         str(livor_runs[6e-7]),
@@ -242,9 +258,10 @@ def test_measure_and_estimate_clis_resolve_the_named_region_on_renders(
     ]
     assert main([*args, "--sigma-de", "0.5"]) == 2  # no region of the runs
     assert "--runs needs --uv-region" in capsys.readouterr().err
-    assert main([*args, "--body-region", REGION]) == 2  # no chart: the uncertainty must be given
+    assert main([*args, "--body-region", REGION, "--family-view", "dependent"]) == 2  # no sigma
     assert "give the colour uncertainty" in capsys.readouterr().err
-    assert main([*args, "--body-region", REGION, "--sigma-de", "0.5"]) == 0
+    rendered = [*args, "--body-region", REGION, "--family-view", "dependent"]
+    assert main([*rendered, "--sigma-de", "0.5"]) == 0
     printed = json.loads(capsys.readouterr().out)
     low, high = printed["observations"][0]["interval_95_h"]
     assert low <= 3.0 <= high

@@ -205,12 +205,87 @@ def family_from_runs(
     return {"times_h": times, "lab": np.stack(colours), "parameters": names, "uv_region": uv_region}
 
 
+def render_family(
+    run_dirs,
+    *,
+    body_region: str,
+    camera=None,
+    resolution=(120, 90),
+    spp: int = 16,
+    parameters: list[dict] | None = None,
+) -> dict:
+    """The region colour of each run at each output step from renders, as the family of
+    :func:`estimate_times`: what :func:`family_from_runs` gives, with the light that crosses
+    between neighbouring skin (the film path's subsurface profile) and the texture filtering
+    of a render, which blur a patchy livor field (1-2 dE00 between the livid dependent forearm's
+    texel mean and its render on the test arm at 3-8 h).
+
+    Every output of each run is rendered (:func:`~decaysim.pipeline.pictures.render_run`, film
+    quality, ``resolution`` (width, height) [pixels], ``spp``) from ``camera`` (a
+    :class:`~decaysim.render.camera.Camera`, a view name, or None: the run's) under a uniform
+    white environment (light like a chart's: the linear render is what a chart-corrected
+    photograph shows); the named ``body_region`` is found on each frame by the label pass
+    (:func:`~decaysim.analysis.photo.regions.body_region_labels`) and its pixels' mean [linear
+    sRGB] converted to [CIE Lab D65]. Returns ``times_h`` (T,), ``lab`` (K, T, 3) and
+    ``parameters``.
+    """
+    import hashlib
+    import tempfile
+
+    from decaysim.analysis.compare import read_linear_rgb
+    from decaysim.analysis.photo.regions import body_region_labels
+    from decaysim.core.backend import mitsuba
+    from decaysim.io.run_folder import RunFolder
+    from decaysim.optics.colour import linear_srgb_to_lab
+    from decaysim.pipeline.pictures import render_run, run_camera
+
+    times, colours = None, []
+    with tempfile.TemporaryDirectory(prefix="decaysim-family-") as folder:
+        white = Path(folder) / "white.exr"
+        mitsuba().Bitmap(np.ones((8, 16, 3), np.float32)).write(str(white))
+        for k, path in enumerate(run_dirs):
+            run = RunFolder.open(path)
+            view = run_camera(run, {"view": camera}) if isinstance(camera, str) else camera
+            view = view if view is not None else run_camera(run)
+            run_times = np.array([o["time_s"] for o in run.outputs]) / 3600.0
+            if times is not None and not np.allclose(run_times, times):
+                raise ValueError(f"{path}: output times differ from those of {run_dirs[0]}")
+            times = run_times
+            out = Path(folder) / f"run_{k}"
+            render_run(
+                run.path,
+                spp=spp,
+                resolution=resolution,
+                camera=view,
+                envmap=white,
+                out=out,
+                progress=False,
+            )
+            rgb, masks = [], {}  # one label pass per skin shape (livor never moves the skin)
+            for output in run.outputs:
+                image = read_linear_rgb(out / f"step_{output['step']:06d}.exr")
+                positions = run.frame_inputs(output).skin_positions
+                key = None if positions is None else hashlib.sha1(positions.tobytes()).digest()
+                if key not in masks:
+                    masks[key] = body_region_labels(
+                        run.path,
+                        [body_region],
+                        shape=image.shape[:2],
+                        step=output["step"],
+                        camera=view,
+                    )
+                rgb.append(image[masks[key] == 1].mean(axis=0))
+            colours.append(linear_srgb_to_lab(np.array(rgb)))
+    names = parameters or [{"run": str(path)} for path in run_dirs]
+    return {"times_h": times, "lab": np.stack(colours), "parameters": names}
+
+
 def estimate_time_from_photo(
     photo_path,
     regions_path=None,
     *,
     runs=None,
-    family: dict | None = None,
+    family=None,
     uv_region_path=None,
     body_region: str | None = None,
     colorchecker: str = "require",
@@ -225,7 +300,8 @@ def estimate_time_from_photo(
     estimate_regions`; the pixels of all labels > 0 of ``regions_path`` (default all) form one
     observation, the [CIE Lab D65] of their mean [linear sRGB]. ``runs``: run folders of the
     family, or ``family`` a precomputed one (``times_h``, ``lab``, ``parameters``, e.g.
-    :func:`~decaysim.analysis.photo.drying.scenario_drying_family`); ``uv_region_path``: a
+    :func:`~decaysim.analysis.photo.drying.scenario_drying_family`, or a function that returns
+    it, called once the photograph has passed its checks); ``uv_region_path``: a
     label image at the runs' texture size whose labels > 0 are the same body region in UV
     space, or ``body_region`` its name (:func:`family_from_runs`, with ``specular``).
     ``sigma_dE00`` [dE00]: the observation's uncertainty; default the chart's held-out
@@ -246,6 +322,8 @@ def estimate_time_from_photo(
             raise ValueError(f"{photo_path}: without a ColorChecker, give the colour uncertainty")
         sigma_dE00 = checker["methods"][correction]["held_out_dE00_mean"]
     lab = linear_srgb_to_lab(photo[labels > 0].mean(axis=0))
+    if callable(family):  # built only now that the photograph and its uncertainty passed
+        family = family()
     if family is None:
         if (uv_region_path is None) == (body_region is None):
             raise ValueError("the runs' region: give a UV region file or a body region (one)")
