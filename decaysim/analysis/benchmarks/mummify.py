@@ -12,6 +12,7 @@ Newton's XPBD cloth solver on the same skin mesh (:func:`newton_skin_step_ms`).
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 
 import numpy as np
@@ -37,6 +38,15 @@ def _timed_ms(call, *args) -> float:
     return 1e3 * (time.perf_counter() - start)
 
 
+def _timed_both_ms(call, *args) -> tuple[float, float]:
+    """Wall time and CPU time of this process (all its threads) [ms] of ``call(*args)``; on a
+    shared machine the CPU time is the steadier figure (it counts Dr.Jit's and the BLAS's
+    threads, spinning ones too, but not the time other processes hold the cores)."""
+    start, cpu = time.perf_counter(), time.process_time()
+    call(*args)
+    return 1e3 * (time.perf_counter() - start), 1e3 * (time.process_time() - cpu)
+
+
 def _copy(state: BodyState) -> BodyState:
     return BodyState.from_arrays(
         {"time": state.time, **{k: v.copy() for k, v in state.arrays().items()}}
@@ -44,25 +54,30 @@ def _copy(state: BodyState) -> BodyState:
 
 
 def _coupled(solvers, state, steps: int, dt: float) -> dict:
-    """Median step times [ms] and the last statistics of ``steps`` coupled steps."""
+    """Median step times [ms] (wall and CPU) and the last statistics of ``steps`` coupled steps;
+    ``skin_exact_closest_points``: the mean number of skin vertices per step's last query that
+    ran the exact closest-point search (the others were certified locally)."""
     moisture, shrinkage, skin = solvers
-    timings = np.array(
-        [
-            (
-                _timed_ms(moisture.step, state, dt),
-                _timed_ms(shrinkage.step, state, dt),
-                _timed_ms(skin.step, state, dt),
-            )
-            for _ in range(steps)
-        ]
-    )
+    timings, exact = [], []
+    for _ in range(steps):
+        row = []
+        for solver in solvers:
+            row.extend(_timed_both_ms(solver.step, state, dt))
+        timings.append(row)
+        exact.append(skin._boundary_query.last_exact)
+    median = np.median(np.array(timings), axis=0)
     return {
-        "moisture_step_ms": float(np.median(timings[:, 0])),
+        "moisture_step_ms": float(median[0]),
+        "moisture_step_cpu_ms": float(median[1]),
         "moisture_cg_iterations": int(moisture.last_stats["cg_iterations"]),
-        "volume_step_ms": float(np.median(timings[:, 1])),
+        "volume_step_ms": float(median[2]),
+        "volume_step_cpu_ms": float(median[3]),
         "volume_iterations_actual": int(shrinkage.last_stats["iterations"]),
-        "skin_step_ms": float(np.median(timings[:, 2])),
+        "skin_step_ms": float(median[4]),
+        "skin_step_cpu_ms": float(median[5]),
         "skin_iterations_actual": int(skin.last_stats["iterations"]),
+        "skin_self_contacts": int(skin.last_stats["self_contacts"]),
+        "skin_exact_closest_points": float(np.mean(exact)),
     }
 
 
@@ -158,6 +173,8 @@ def bench_mummify(
     steps) and ``steps`` coupled steps are timed again. The skin step is the default
     :class:`~decaysim.solvers.skin.SkinParams`, with boundary collisions. With ``newton``,
     also :func:`newton_skin_step_ms` (``newton_skin_step_ms``, None without the package).
+    Each step time also as process CPU time (``*_cpu_ms``); ``load_average`` is the machine's
+    1, 5 and 15 minute load at the end (timings under load are only comparable within a run).
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
@@ -179,6 +196,7 @@ def bench_mummify(
         skin.step(state, dt)
     late = _coupled(solvers, state, steps, dt)
     return {
+        "load_average": [float(v) for v in os.getloadavg()],
         "body": body.name,
         "tet_nodes": int(body.n_nodes),
         "tets": int(len(body.tets)),
