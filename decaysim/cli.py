@@ -515,6 +515,7 @@ def cmd_export(args) -> int:
         "resolution": args.res,
         "spp": args.spp,
         "voxels": args.voxels,
+        "blender": args.blender,
     }
     path = export_run(args.run, args.format, args.out, args.steps, **options)
     _log(f"wrote {path}")
@@ -758,6 +759,12 @@ def make_parser() -> argparse.ArgumentParser:
     export.add_argument("--spp", type=int, help="mitsuba: samples per pixel (default 64)")
     export.add_argument(
         "--voxels", type=int, help="vol: voxels along the body's longest side (default 96)"
+    )
+    export.add_argument(
+        "--blender",
+        action="store_const",
+        const=True,
+        help="gltf: also write <stem>_blender.py, a Blender script that loads the run",
     )
     export.set_defaults(func=cmd_export)
 

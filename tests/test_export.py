@@ -309,6 +309,30 @@ def test_usd_time_samples_points_and_field_primvars(run, body, tmp_path):
     assert not usd_validation_errors(stage)
 
 
+def test_usd_subsurface_inputs_follow_the_skin_model(run, tmp_path):
+    """The UsdPreviewSurface carries MaterialX standard_surface subsurface inputs: colour from
+    the base-colour texture, a radius per step that is widest in red and narrowest in blue (red
+    light travels furthest in skin: Jensen et al. 2001, table 2, diffuse mean free paths 3.67 /
+    1.37 / 0.68 mm) and of sub-millimetre to millimetre scale; USD validation stays clean."""
+    from pxr import Usd, UsdShade
+
+    path = export_usd(run, tmp_path / "arm.usda", steps=[1, 4])
+    stage = Usd.Stage.Open(str(path))
+    surface = UsdShade.Shader(stage.GetPrimAtPath("/Body/Looks/Skin/Surface"))
+    assert surface.GetInput("subsurface").Get() == 1.0
+    assert surface.GetInput("specular_IOR").Get() > 1.3
+    source = surface.GetInput("subsurface_color").GetConnectedSources()[0][0].source
+    assert source.GetPath() == "/Body/Looks/Skin/BaseColour"
+    radius, scale = surface.GetInput("subsurface_radius"), surface.GetInput("subsurface_scale")
+    codes = radius.GetAttr().GetTimeSamples()
+    assert len(codes) == 2 and scale.GetAttr().GetTimeSamples() == codes
+    for code in codes:
+        r = np.array(radius.Get(code)) * scale.Get(code)
+        assert r[0] > r[1] > r[2] > 0 and np.isclose(max(radius.Get(code)), 1.0)
+        assert 1e-4 < scale.Get(code) < 1e-2  # [m]
+    assert not usd_validation_errors(stage)
+
+
 def usd_validation_errors(stage):
     """Errors of OpenUSD's own validators (UsdValidation, every registered validator)."""
     from pxr import UsdValidation
@@ -599,3 +623,40 @@ def test_volume_export_reads_back_in_mitsuba(run, tmp_path):
     (out / "bad.vol").write_bytes(b"VOX" + bytes(60))
     with pytest.raises(ValueError, match="bad.vol: not a float32 Mitsuba .vol"):
         read_vol(out / "bad.vol")
+
+
+# ------------------------------------------------------------------------------ Blender
+def test_blender_script_reads_the_gltf_it_is_written_for(run, tmp_path, monkeypatch):
+    """``export --format gltf --blender`` writes ``<stem>_blender.py`` beside the ``.glb``: it
+    compiles, names that file, and its readers (run here with a stand-in ``bpy``; Blender's own
+    importer reads the rest, which the glTF-Validator test checks) find a material with a
+    base-colour texture for every step, a frame per step in time order, and the skin model's
+    subsurface radius per step (red widest)."""
+    import importlib.util
+    import sys
+    import types
+
+    from decaysim.cli import main
+
+    glb = tmp_path / "arm.glb"
+    assert main(["export", str(run), "--format", "gltf", "--out", str(glb), "--blender"]) == 0
+    script = tmp_path / "arm_blender.py"
+    compile(script.read_text(), str(script), "exec")
+    monkeypatch.setitem(sys.modules, "bpy", types.ModuleType("bpy"))
+    spec = importlib.util.spec_from_file_location("arm_blender", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.GLB == glb.resolve()
+    document = module.glb_document(module.GLB)
+    info = document["extras"]["decaysim"]
+    assert info["steps"] == STEPS
+    frames = module.step_frames(info, 24.0)
+    assert frames == sorted(frames) and frames[0] == 1
+    materials = {m["name"]: m for m in document["materials"]}
+    for step in info["steps"]:
+        assert "baseColorTexture" in materials[f"step_{step:06d}"]["pbrMetallicRoughness"]
+    radii = np.array(info["subsurface_radius_m"])
+    assert radii.shape == (len(STEPS), 3) and np.all(radii[:, 0] > radii[:, 2])
+    (tmp_path / "bad.glb").write_bytes(b"glTX" + bytes(16))
+    with pytest.raises(ValueError, match="not a binary glTF 2.0 file"):
+        module.glb_document(tmp_path / "bad.glb")

@@ -181,7 +181,7 @@ def export_mitsuba_xml(
 EXPORT_FORMATS = ("gltf", "usd", "mitsuba", "vol")
 COMMON_OPTIONS = ("field", "albedo", "field_range")
 FORMAT_OPTIONS = {
-    "gltf": (*COMMON_OPTIONS, "seconds_per_day"),
+    "gltf": (*COMMON_OPTIONS, "seconds_per_day", "blender"),
     "usd": (*COMMON_OPTIONS, "seconds_per_day", "time_codes_per_second"),
     "mitsuba": (*COMMON_OPTIONS, "bsdf", "resolution", "spp"),
     "vol": ("voxels",),
@@ -194,7 +194,9 @@ def export_run(run_dir, fmt: str, out, steps=None, **options) -> Path:
     the exporter with ``options`` (those of :data:`FORMAT_OPTIONS`; None values are left out).
 
     ``mitsuba`` takes at most one step and ``out`` is a folder, ``vol`` (the chromophore grids,
-    :mod:`decaysim.io.volumes`) a folder; the others take a file path.
+    :mod:`decaysim.io.volumes`) a folder; the others take a file path. ``gltf`` with
+    ``blender`` true also writes ``<stem>_blender.py`` beside the ``.glb``
+    (:mod:`decaysim.io.blender`).
     ValueError for an unknown format or an option the format does not take.
     """
     if fmt not in EXPORT_FORMATS:
@@ -207,7 +209,13 @@ def export_run(run_dir, fmt: str, out, steps=None, **options) -> Path:
             + ", ".join(f"--{o.replace('_', '-')}" for o in FORMAT_OPTIONS[fmt])
         )
     if fmt == "gltf":
-        return export_gltf(run_dir, out, steps=steps, **options)
+        blender = options.pop("blender", False)
+        path = export_gltf(run_dir, out, steps=steps, **options)
+        if blender:
+            from decaysim.io.blender import write_blender_script
+
+            write_blender_script(path)
+        return path
     if fmt == "usd":
         return export_usd(run_dir, out, steps=steps, **options)
     if fmt == "vol":

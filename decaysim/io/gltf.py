@@ -14,7 +14,9 @@ material reads, so each step has its own material (``step_NNNNNN``) with its bas
 (sRGB, spec 3.9.2), offered as a ``KHR_materials_variants`` variant of the same name; the
 primitive's default material is the last step's. The chromophore fields of each step are data
 textures (linear 16-bit grey PNG) listed in that material's ``extras.decaysim.fields``
-(name -> texture index).
+(name -> texture index). ``extras.decaysim`` lists the steps, their times [s], phases and the
+skin model's subsurface radius per step (:func:`decaysim.io.looks.subsurface_radius_m`, RGB
+[m]).
 """
 
 from __future__ import annotations
@@ -28,8 +30,15 @@ import numpy as np
 
 from decaysim.geometry.surface import vertex_normals
 from decaysim.io.atomic import atomic_file
-from decaysim.io.looks import SKIN_ROUGHNESS, output_path, playback_time, step_looks
+from decaysim.io.looks import (
+    SKIN_ROUGHNESS,
+    output_path,
+    playback_time,
+    step_looks,
+    subsurface_radius_m,
+)
 from decaysim.io.run_folder import RunFolder, step_name
+from decaysim.optics.appearance.skin import SkinAppearance
 from decaysim.render.scene import DEFAULT_SKIN_RGB
 
 FLOAT, UNSIGNED_INT = 5126, 5125  # accessor componentType (spec 5.1.3)
@@ -171,6 +180,7 @@ def export_gltf(
     times = playback_time([s.time_s for s in stages], seconds_per_day)
     body, layout = run.body, run.body.render_layout
     looks = step_looks(run, stages, field=field, albedo=albedo, field_range=field_range)
+    appearance = SkinAppearance()
 
     rest = body.skin.vertices
     rest_normals = vertex_normals(rest, body.skin.faces)
@@ -244,6 +254,9 @@ def export_gltf(
                 "time_s": [s.time_s for s in stages],
                 "phase": [s.phase for s in stages],
                 "seconds_per_day": seconds_per_day,
+                "subsurface_radius_m": [
+                    subsurface_radius_m(s, appearance).tolist() for s in stages
+                ],
                 "frame": "body frame, z up, metres; node rotated to glTF y up",
                 "materials": "one per step, KHR_materials_variants named like the targets",
             }

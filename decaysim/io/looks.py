@@ -143,3 +143,24 @@ def _skin_colours(textures: list[dict]) -> list:
     base = srgb_encode(np.clip(appearance.albedo({}), 0.0, 1.0))
     shape = next(iter(shapes))
     return [png_bytes(np.broadcast_to(base, shape) if c is None else c) for c in colours]
+
+
+def subsurface_radius_m(stage: Stage, appearance) -> np.ndarray:
+    """Subsurface radius [m] per linear-sRGB channel, shape (3,), of a step's skin for DCC
+    materials (UsdPreviewSurface's ``subsurface_*`` inputs, Blender's Principled BSDF).
+
+    Renderers with a Christensen-Burley profile (Cycles, MaterialX ``standard_surface``
+    conventions) take a mean-free-path "radius" ``r`` and set the profile width ``d = r /
+    (1.85 - A + 7 |A - 0.8|^3)`` (Christensen & Burley 2015, eq. 5) from the colour ``A``; the
+    radius here is the one that gives the skin model's own ``d``
+    (:func:`decaysim.optics.appearance.medium.subsurface_radius`, the film render's) at the
+    step's albedo ``A`` (``appearance``: a :class:`~decaysim.optics.appearance.skin.
+    SkinAppearance`), averaged over the texture (the base skin without textures).
+    """
+    from decaysim.optics.appearance.medium import subsurface_radius
+
+    textures = stage.textures()
+    d = np.asarray(subsurface_radius(appearance, textures), float).reshape(-1, 3)  # [mm]
+    albedo = np.clip(np.asarray(appearance.albedo(textures), float), 0.0, 1.0).reshape(-1, 3)
+    scaling = 1.85 - albedo + 7.0 * np.abs(albedo - 0.8) ** 3
+    return (d * scaling).mean(axis=0) * 1e-3

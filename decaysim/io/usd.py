@@ -11,6 +11,15 @@ Colour per step (:func:`decaysim.io.looks.step_looks`): the ``file`` of the base
 sequence beside the layer, sRGB); the chromophore fields are ``UsdUVTexture`` shaders
 ``Field_<name>`` (``sourceColorSpace = raw``) with time-sampled ``<stem>_<name>.NNNNNN.png``
 data files, for shading networks to connect.
+
+Subsurface scattering (UsdPreviewSurface has none; usd-core has no MaterialX shader registry, so
+a MaterialX ``standard_surface`` shader would not validate): the UsdPreviewSurface carries the
+inputs of MaterialX ``standard_surface`` as extra inputs that renderers without them ignore and
+pipeline scripts (``decaysim export --blender``) read: ``subsurface`` (weight 1),
+``subsurface_color`` (connected to the base colour), ``subsurface_radius`` (colour, the radius
+per channel over its largest) and ``subsurface_scale`` [scene units = m] (the largest), both
+time-sampled per step from the skin model (:func:`decaysim.io.looks.subsurface_radius_m`), and
+``specular_IOR`` (the tissue's refractive index).
 """
 
 from __future__ import annotations
@@ -22,7 +31,13 @@ import numpy as np
 
 from decaysim.geometry.surface import vertex_normals
 from decaysim.io.atomic import atomic_file
-from decaysim.io.looks import SKIN_ROUGHNESS, output_path, playback_time, step_looks
+from decaysim.io.looks import (
+    SKIN_ROUGHNESS,
+    output_path,
+    playback_time,
+    step_looks,
+    subsurface_radius_m,
+)
 from decaysim.io.run_folder import RunFolder
 from decaysim.render.scene import DEFAULT_SKIN_RGB
 
@@ -57,6 +72,28 @@ def _texture_sequence(stage, out_path: Path, name: str, stem: str, files: dict, 
         image.CreateInput(wrap, Sdf.ValueTypeNames.Token).Set("clamp")
     image.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.GetOutput("result"))
     return image
+
+
+def _subsurface_inputs(surface, run, stages, codes) -> None:
+    """The MaterialX ``standard_surface`` subsurface inputs on the UsdPreviewSurface
+    ``surface`` (module docstring), time-sampled at ``codes``."""
+    from pxr import Gf, Sdf
+
+    from decaysim.optics.appearance.skin import SkinAppearance
+    from decaysim.optics.skin_optics import TISSUE_INDEX
+
+    appearance = SkinAppearance()
+    surface.CreateInput("subsurface", Sdf.ValueTypeNames.Float).Set(1.0)
+    surface.CreateInput("subsurface_color", Sdf.ValueTypeNames.Color3f).Set(
+        Gf.Vec3f(*DEFAULT_SKIN_RGB)
+    )
+    surface.CreateInput("specular_IOR", Sdf.ValueTypeNames.Float).Set(float(TISSUE_INDEX))
+    radius = surface.CreateInput("subsurface_radius", Sdf.ValueTypeNames.Color3f)
+    scale = surface.CreateInput("subsurface_scale", Sdf.ValueTypeNames.Float)
+    for code, s in zip(codes, stages):
+        r = subsurface_radius_m(s, appearance)
+        radius.Set(Gf.Vec3f(*(r / r.max()).tolist()), code)
+        scale.Set(float(r.max()), code)
 
 
 def export_usd(
@@ -148,12 +185,15 @@ def export_usd(
     surface.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(0.0)
     colour = surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f)
     colour.Set(Gf.Vec3f(*DEFAULT_SKIN_RGB))
+    _subsurface_inputs(surface, run, stages, codes)
     if looks is not None:
         keys = list(zip(codes, chosen))
         if looks.has_base_colour:
             colours = {key: look.base_colour for key, look in zip(keys, looks.steps)}
             image = _texture_sequence(stage, out_path, "BaseColour", "basecolor", colours, "sRGB")
-            colour.ConnectToSource(image.CreateOutput("rgb", Sdf.ValueTypeNames.Float3))
+            rgb = image.CreateOutput("rgb", Sdf.ValueTypeNames.Float3)
+            colour.ConnectToSource(rgb)
+            surface.GetInput("subsurface_color").ConnectToSource(rgb)
             image.GetPrim().SetCustomDataByKey("decaysim:source", json.dumps(looks.source))
         for name in dict.fromkeys(f for look in looks.steps for f in look.fields):
             data = {key: look.fields.get(name) for key, look in zip(keys, looks.steps)}
