@@ -101,7 +101,7 @@ def build_atlas(
     Returns:
         uvs (k, 2) in [0, 1]^2, uv_faces (m, 3) indices into uvs (counter-clockwise in UV
         too), face_chart (m,) chart ids. Texel density sqrt(UV area / world area) is the same
-        for every chart up to ``density_scale`` and xatlas' per-chart area distortion.
+        for every chart up to ``density_scale`` (to rounding: each chart is scaled to it).
     """
     import xatlas
 
