@@ -84,8 +84,9 @@ from decaysim.optics.skin_optics import TISSUE_INDEX, fresnel_average
 MAX_PROBE_HITS = 4  # skin surfaces a probe chord may cross (thin parts: front and back) [1]
 PROBE_RADIUS = 24.0  # probe sphere radius over the largest d [1]
 AXIS_PROBABILITY = (0.875, 0.0625, 0.0625)  # normal, tangent, bitangent (module docstring)
-DEEP_PROBABILITY = 0.125  # probes drawn at the flesh's scale when transmission is on [1]
+DEEP_PROBABILITY = 0.0625  # probes drawn at the flesh's scale when transmission is on [1]
 IMAGE_PAIRS = 2  # dipole image pairs on each side in the slab transmittance [1]
+MIN_FLESH_MM = 1.0  # least flesh thickness of the kernel: thinner parts (webs) as 1 mm [mm]
 
 
 def _mis(a, b):
@@ -212,7 +213,7 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
         n_o = si.sh_frame.n
         depth = -dr.dot(delta, n_o)
         rho = dr.sqrt(dr.maximum(dr.squared_norm(delta) - dr.square(depth), 0.0))
-        flesh = dr.maximum(depth - 2.0 * self.skin_depth, 1e-3 / self.unit_mm)
+        flesh = dr.maximum(depth - 2.0 * self.skin_depth, MIN_FLESH_MM / self.unit_mm)
         apart = (dr.dot(si_i.sh_frame.n, n_o) < 0.0) & (depth > 0.0)
         g = _slab_transmittance(rho, flesh, self.flesh_mu_a, self.flesh_mu_sr)
         return dr.select(apart, g, 0.0)

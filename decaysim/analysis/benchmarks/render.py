@@ -56,11 +56,17 @@ def _textures(body, size: int) -> dict:
 
 
 def _cache_path(body, settings: dict) -> Path:
+    import decaysim.mitsuba_plugins.skin_bsdf as bsdf
+    import decaysim.mitsuba_plugins.subsurface as subsurface
+    import decaysim.optics.appearance.medium as medium
+    import decaysim.optics.appearance.skin as skin
     from decaysim import __version__
 
+    code = b"".join(Path(m.__file__).read_bytes() for m in (subsurface, bsdf, medium, skin))
     key = hashlib.sha256(
         json.dumps({"settings": settings, "version": __version__}, sort_keys=True).encode()
         + np.ascontiguousarray(body.skin.vertices).tobytes()
+        + code  # the reference is the film path's own: a changed integrator renders it anew
     ).hexdigest()[:16]
     root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "decaysim"
     return root / f"bench-render-reference-{key}.npy"
@@ -86,18 +92,20 @@ def bench_render(
     mi = mitsuba("llvm_ad_rgb")
     frame = Frame(_textures(body, texture_size))
     appearance = SkinAppearance()
-    scenes = {}
+    renderers = {}
     for quality in ("preview", "film"):  # textures set once, kernels compiled
         renderer = FrameRenderer(body, appearance, texture_size, resolution, spp, quality=quality)
         renderer.render(frame, seed=0)
-        scenes[quality] = renderer.scene
+        renderers[quality] = renderer
 
     def timed(quality: str, n: int, seed: int = 1):
+        """(frame channels of FrameRenderer.render, seconds of mi.render alone)."""
         start = time.perf_counter()
-        image = mi.render(scenes[quality], seed=seed, spp=n)
+        image = mi.render(renderers[quality].scene, seed=seed, spp=n)
         dr.eval(image)
         dr.sync_thread()
-        return np.asarray(image), time.perf_counter() - start
+        seconds = time.perf_counter() - start
+        return renderers[quality]._frame_channels(np.asarray(image)), seconds
 
     times = {"preview": [], "film": []}
     for k in range(repeats):  # alternating, so that load from elsewhere hits both alike
@@ -114,7 +122,7 @@ def bench_render(
         reference = timed("film", reference_spp, seed=12345)[0]
         cache.parent.mkdir(parents=True, exist_ok=True)
         np.save(cache, reference)
-    skin = reference[..., -1] > 0  # depth AOV: pixels that see the skin
+    skin = reference[..., -1] > 0  # alpha: pixels that see the skin
     equal_spp = relmse(film_image, reference, skin)
     equal_time_spp = max(1, int(round(spp * preview_s / film_s)))
     equal_time = relmse(timed("film", equal_time_spp)[0], reference, skin)
@@ -140,7 +148,7 @@ def bench_render(
     hd = FrameRenderer(body, appearance, texture_size, (1920, 1080), dn_spp, quality="film")
     hd.render(frame, seed=0)  # textures set, kernels compiled
     start = time.perf_counter()
-    denoise(np.asarray(mi.render(hd.scene, seed=1, spp=dn_spp)))
+    denoise(hd._frame_channels(np.asarray(mi.render(hd.scene, seed=1, spp=dn_spp))))
     hd_s = time.perf_counter() - start
     return {
         "resolution": list(resolution),
