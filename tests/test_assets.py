@@ -56,8 +56,8 @@ def test_invalid_arguments():
 
 
 def test_deterministic_for_seed():
-    a, b = build_asset("arm", seed=3, resolution=0.02), build_asset("arm", seed=3, resolution=0.02)
-    c = build_asset("arm", seed=4, resolution=0.02)
+    a, b = (build_asset("arm", seed=3, resolution=0.02, use_cache=False) for _ in range(2))
+    c = build_asset("arm", seed=4, resolution=0.02, use_cache=False)
     for x, y in [
         (a.skin.vertices, b.skin.vertices),
         (a.skin.faces, b.skin.faces),
@@ -70,6 +70,31 @@ def test_deterministic_for_seed():
         a.skin.vertices, c.skin.vertices
     )
     assert not np.isclose(a.skin.enclosed_volume(), c.skin.enclosed_volume(), rtol=1e-6)
+
+
+def test_a_second_build_loads_the_same_meshes_from_the_cache(tmp_path, monkeypatch):
+    """The cache returns bitwise the meshes a fresh build makes; another seed is another entry;
+    a truncated entry is built again (and replaced), not trusted."""
+    monkeypatch.setenv("DECAYSIM_CACHE_DIR", str(tmp_path))
+    fresh = build_asset("arm", seed=5, resolution=0.02, use_cache=False)
+    first = build_asset("arm", seed=5, resolution=0.02)
+    (entry,) = (tmp_path / "assets").glob("arm-*.npz")
+    cached = build_asset("arm", seed=5, resolution=0.02)
+    for built in (first, cached):
+        for key in ("vertices", "faces", "uvs", "uv_faces"):
+            np.testing.assert_array_equal(getattr(built.skin, key), getattr(fresh.skin, key))
+        np.testing.assert_array_equal(built.face_chart, fresh.face_chart)
+        assert [b.name for b in built.bones] == [b.name for b in fresh.bones]
+        for b, f in zip(built.bones, fresh.bones, strict=True):
+            np.testing.assert_array_equal(b.vertices, f.vertices)
+            np.testing.assert_array_equal(b.faces, f.faces)
+    assert cached.skin.name == "arm_skin" and cached.skin_sdf is not None
+    build_asset("arm", seed=6, resolution=0.02)
+    assert len(list((tmp_path / "assets").glob("arm-*.npz"))) == 2
+    entry.write_bytes(entry.read_bytes()[:100])
+    again = build_asset("arm", seed=5, resolution=0.02)
+    np.testing.assert_array_equal(again.skin.vertices, fresh.skin.vertices)
+    assert entry.stat().st_size > 1000
 
 
 def test_resolution_override_changes_skin_size():

@@ -13,16 +13,23 @@ Everything is deterministic for a given (name, preset, seed, resolution).
 
 from __future__ import annotations
 
+import hashlib
+import logging
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from decaysim.assets.arm import arm_parts
 from decaysim.assets.head import head_parts
 from decaysim.assets.prop import prop_parts
+from decaysim.geometry.meshing import cache_dir
 from decaysim.geometry.sdf import Sdf, mesh_sdf, smooth_intersect, smooth_union
 from decaysim.geometry.surface import SurfaceMesh
 from decaysim.geometry.uv_atlas import build_atlas
+from decaysim.io.atomic import atomic_savez, open_npz
+
+log = logging.getLogger(__name__)
 
 PRESETS = ("test", "preview", "thesis")
 ASSET_NAMES = ("arm", "head", "prop")
@@ -119,16 +126,89 @@ _BOXES = {
 }
 
 
+ASSET_CACHE_VERSION = 1
+"""Bump when the stored meshes change meaning (the sources below are hashed anyway)."""
+
+_SOURCES = ("arm", "head", "prop", "build")
+"""Modules of this package whose source text is part of the cache key, with
+:mod:`decaysim.geometry.sdf` and :mod:`decaysim.geometry.uv_atlas`."""
+
+
+def _cache_path(name: str, seed: int, skin_edge: float, bone_edge: float) -> Path:
+    """Cache file of the meshes of one asset build: named by a hash of everything they depend
+    on (the arguments, the source text of the modules that make them, numpy and xatlas)."""
+    import xatlas
+
+    from decaysim.geometry import sdf, uv_atlas
+
+    h = hashlib.sha256()
+    key = (ASSET_CACHE_VERSION, name, int(seed), float(skin_edge), float(bone_edge))
+    h.update(repr((key, np.__version__, getattr(xatlas, "__version__", "?"))).encode())
+    here = Path(__file__).resolve().parent
+    sources = [here / f"{m}.py" for m in _SOURCES] + [Path(sdf.__file__), Path(uv_atlas.__file__)]
+    for source in sources:
+        h.update(source.read_bytes())
+    return cache_dir().parent / "assets" / f"{name}-{h.hexdigest()[:24]}.npz"
+
+
+def _load_meshes(path: Path, name: str, bone_names: list[str]):
+    """(skin, bones, face_chart) stored at ``path``, or None when it is missing or unreadable
+    (a truncated file is rebuilt, not trusted)."""
+    if not path.exists():
+        return None
+    try:
+        with open_npz(path) as data:
+            skin = SurfaceMesh(
+                data["skin_vertices"],
+                data["skin_faces"],
+                data["skin_uvs"],
+                data["skin_uv_faces"],
+                name=f"{name}_skin",
+            )
+            bones = [
+                SurfaceMesh(data[f"bone{k}_vertices"], data[f"bone{k}_faces"], name=bone)
+                for k, bone in enumerate(bone_names)
+            ]
+            return skin, bones, np.asarray(data["face_chart"])
+    except (ValueError, KeyError) as exc:
+        log.warning("asset cache %s unreadable (%s): building again", path, exc)
+        return None
+
+
+def _save_meshes(path: Path, skin: SurfaceMesh, bones: list[SurfaceMesh], face_chart) -> None:
+    arrays = {
+        "skin_vertices": skin.vertices,
+        "skin_faces": skin.faces,
+        "skin_uvs": skin.uvs,
+        "skin_uv_faces": skin.uv_faces,
+        "face_chart": face_chart,
+    }
+    for k, bone in enumerate(bones):
+        arrays[f"bone{k}_vertices"], arrays[f"bone{k}_faces"] = bone.vertices, bone.faces
+    atomic_savez(path, arrays)
+
+
 def build_asset(
-    name: str, preset: str = "test", *, seed: int = 0, resolution: float | None = None
+    name: str,
+    preset: str = "test",
+    *,
+    seed: int = 0,
+    resolution: float | None = None,
+    use_cache: bool = True,
 ) -> LayeredAsset:
     """Build a procedural asset.
+
+    The meshes (skin with its UV atlas, bones) are stored in the cache folder
+    (``$DECAYSIM_CACHE_DIR/assets``) under a hash of everything they depend on, so a second
+    build of the same asset loads them (bitwise the same) instead of meshing the SDFs and
+    unwrapping the skin again (about 2-5 s for the test preset, 10-20 s for the others).
 
     Args:
         name: one of ASSET_NAMES.
         preset: one of PRESETS (mesh and tet sizes).
         seed: variation seed (finger lengths, proportions, surface bumps).
         resolution: optional skin edge length override [m]; bones scale with it.
+        use_cache: load and store the meshes in the cache folder.
 
     Raises:
         ValueError: unknown name or preset, or a non-positive resolution.
@@ -143,6 +223,28 @@ def build_asset(
     skin_edge = cfg.skin_edge if resolution is None else float(resolution)
     bone_edge = cfg.bone_edge * skin_edge / cfg.skin_edge
     skin_sdf, bone_parts, density = _BUILDERS[name](seed)
+    clipped = [_clip_to_flesh(part.sdf, skin_sdf) for part in bone_parts]
+    path = _cache_path(name, seed, skin_edge, bone_edge)
+    meshes = _load_meshes(path, name, [p.name for p in bone_parts]) if use_cache else None
+    if meshes is None:
+        meshes = _mesh_asset(name, skin_sdf, bone_parts, clipped, density, skin_edge, bone_edge)
+        if use_cache:
+            _save_meshes(path, *meshes)
+    skin, bones, face_chart = meshes
+    return LayeredAsset(
+        name=name,
+        skin=skin,
+        bones=bones,
+        tet_edge_length=cfg.tet_edge,
+        tet_envelope=cfg.tet_envelope,
+        skin_sdf=skin_sdf,
+        bone_sdf=smooth_union(clipped, 0.0) if bone_parts else None,
+        face_chart=face_chart,
+    )
+
+
+def _mesh_asset(name, skin_sdf, bone_parts, clipped, density, skin_edge, bone_edge):
+    """(skin with UV atlas, bones, face_chart) meshed from the SDFs (module docstring)."""
     lo, hi = _bounds(skin_sdf, _grid(*_BOXES[name], 0.01), 0.01)
     skin = mesh_sdf(skin_sdf, lo, hi, skin_edge, name=f"{name}_skin")
     scale = None if density is None else density(skin.vertices[skin.faces].mean(axis=1))
@@ -153,23 +255,8 @@ def build_asset(
     pad = 0.004
     flesh_points = _grid(lo, hi, pad)
     flesh_points = flesh_points[skin_sdf(flesh_points) < 0]
-    for part in bone_parts:
+    for part, sdf in zip(bone_parts, clipped, strict=True):
         blo, bhi = _bounds(part.sdf, flesh_points, pad)
         spacing = min(bone_edge, ((bhi - blo).min() - 2 * pad) / BONE_CELLS_ACROSS)
-        bones.append(
-            mesh_sdf(_clip_to_flesh(part.sdf, skin_sdf), blo, bhi, spacing, name=part.name)
-        )
-    bone_sdf = None
-    if bone_parts:
-        clipped_all = [_clip_to_flesh(part.sdf, skin_sdf) for part in bone_parts]
-        bone_sdf = smooth_union(clipped_all, 0.0)
-    return LayeredAsset(
-        name=name,
-        skin=skin,
-        bones=bones,
-        tet_edge_length=cfg.tet_edge,
-        tet_envelope=cfg.tet_envelope,
-        skin_sdf=skin_sdf,
-        bone_sdf=bone_sdf,
-        face_chart=face_chart,
-    )
+        bones.append(mesh_sdf(sdf, blo, bhi, spacing, name=part.name))
+    return skin, bones, face_chart
