@@ -29,6 +29,23 @@ shutil.copytree(FIXED_MESHES, Path(_CACHE) / "tetmesh", dirs_exist_ok=True)
 os.environ["DECAYSIM_CACHE_DIR"] = _CACHE
 
 
+# The suite runs on two workers (pytest-xdist, ``-n auto --dist loadfile`` in pyproject.toml:
+# each file on one worker, so its module fixtures are built once). Files that take minutes are
+# handed out first, so that no long file starts last and keeps one core busy alone.
+LONG_FILES = (
+    "test_validation.py",
+    "test_scenario.py",
+    "test_packaging.py",
+    "test_inverse.py",
+    "test_export.py",
+    "test_render.py",
+)
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: k for k, name in enumerate(LONG_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FILES)))
+
 # A short scenario: the arm at the test preset, livor 1 h with a turn at 0.5 h; outputs at
 # steps 60, 120, 180, checkpoints every 30 steps.
 SHORT_SCENARIO = """
