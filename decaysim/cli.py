@@ -927,7 +927,9 @@ def make_parser() -> argparse.ArgumentParser:
     render.add_argument("run", help="output folder of `decaysim run`")
     render.add_argument("--spp", type=samples, default=64, help="samples per pixel")
     render.add_argument("--res", type=resolution, default="800x600", help="WIDTHxHEIGHT [pixels]")
-    render.add_argument("--lights", choices=("studio", "overcast"), default="studio")
+    from decaysim.render.lights import LIGHT_PRESETS
+
+    render.add_argument("--lights", choices=LIGHT_PRESETS, default="studio")
     render.add_argument(
         "--seed",
         type=seed_value,
