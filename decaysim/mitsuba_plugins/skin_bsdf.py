@@ -34,7 +34,16 @@ coefficient_k  [-]          1-channel texture weighting ``basis_k``
 diffuse        bool         include the base lobe (default true); false leaves only the coat,
                             for the film integrator (:mod:`~decaysim.mitsuba_plugins.subsurface`),
                             which renders the light below the coat by subsurface transport
+micro_scale    [mm]         line spacing of the procedural micro-normal (default 0.4)
+micro_strength [rad]        its mean tilt of the shading normal (default 0: off)
+micro_seed     [-]          its pattern
+uv_scale       [1/unit]     UV units per scene unit of the rest skin (default 1)
 =============  ===========  ========================================================
+
+Micro-normal (:mod:`decaysim.optics.appearance.micro_normal`): with ``micro_strength`` > 0 both
+lobes are evaluated in the perturbed shading frame (:func:`micro_frame`; as Mitsuba's
+``normalmap``: directions below the geometric shading frame are 0), so that the coat's highlight
+on a geometrically flat part spreads over the fine lines and pores.
 
 The scalars are kept opaque so that changing them does not recompile kernels (DESIGN 6).
 """
@@ -44,7 +53,45 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from decaysim.optics.appearance.micro_normal import MicroNormal, slopes
 from decaysim.optics.skin_optics import TISSUE_INDEX, fresnel_average
+
+
+def micro_from_props(props):
+    """The :class:`MicroNormal` of a plugin's ``micro_*`` properties (None where off) and the
+    ``uv_scale`` [UV units per scene unit]."""
+    micro = MicroNormal(
+        scale=float(props.get("micro_scale", 0.4)),
+        strength=float(props.get("micro_strength", 0.0)),
+        seed=int(props.get("micro_seed", 0)),
+    )
+    scale = float(props.get("uv_scale", 1.0))
+    if not scale > 0:
+        raise ValueError(f"uv_scale = {scale!r}: must be positive (UV units per scene unit)")
+    return (micro if micro.enabled else None), scale
+
+
+def micro_frame(si, micro, uv_scale, unit_mm=1000.0):
+    """Shading frame of ``si`` tilted by the micro-normal (``mi.Frame3f``, world space).
+
+    The relief is evaluated at the texture coordinate in mm (``si.uv / uv_scale * unit_mm``);
+    its slopes tilt the normal along the tangents of u (``si.dp_du`` made orthogonal to the
+    shading normal; the shading frame's ``s`` where that is degenerate) and ``t = n x s``. Where
+    the perturbed normal would turn the incident direction below it, the frame is unchanged.
+    """
+    n = si.sh_frame.n
+    du = si.dp_du - n * dr.dot(n, si.dp_du)
+    ok = dr.squared_norm(du) > 1e-20
+    s = dr.select(ok, dr.normalize(du), si.sh_frame.s)
+    t = dr.cross(n, s)
+    to_mm = unit_mm / uv_scale
+    g_u, g_v = slopes(micro, si.uv.x * to_mm, si.uv.y * to_mm, xp=dr)
+    n_p = dr.normalize(n - g_u * s - g_v * t)
+    wi = si.to_world(si.wi)
+    keep = dr.dot(n_p, wi) > 1e-4
+    n_p = dr.select(keep, n_p, n)
+    s_p = dr.normalize(s - n_p * dr.dot(n_p, s))
+    return mi.Frame3f(s_p, dr.cross(n_p, s_p), n_p)
 
 
 class SkinBSDF(mi.BSDF):
@@ -60,6 +107,7 @@ class SkinBSDF(mi.BSDF):
         self.alpha = mi.Float(props.get("alpha", 0.3))
         self.eta = mi.Float(props.get("eta", TISSUE_INDEX))
         self.diffuse = bool(props.get("diffuse", True))
+        self.micro, self.uv_scale = micro_from_props(props)
         self.parameters_changed()
         glossy = mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.FrontSide
         diffuse = mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide
@@ -94,7 +142,26 @@ class SkinBSDF(mi.BSDF):
             return mi.Float(1.0)
         return dr.clip(mi.fresnel(cos_i, self.eta)[0], 0.2, 0.9)
 
+    def _perturbed(self, si):
+        """(si in the micro-normal's shading frame, its frame); ``si`` itself where off."""
+        if self.micro is None:
+            return si, None
+        frame = micro_frame(si, self.micro, self.uv_scale)
+        si_p = mi.SurfaceInteraction3f(si)
+        si_p.wi = frame.to_local(si.to_world(si.wi))
+        si_p.sh_frame = frame
+        return si_p, frame
+
     def eval_pdf(self, ctx, si, wo, active=True):
+        si_p, frame = self._perturbed(si)
+        if frame is None:
+            return self._eval_pdf(ctx, si, wo, active)
+        wo_p = frame.to_local(si.to_world(wo))
+        active = active & (mi.Frame3f.cos_theta(wo) > 0)
+        value, pdf = self._eval_pdf(ctx, si_p, wo_p, active)
+        return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
+
+    def _eval_pdf(self, ctx, si, wo, active=True):
         cos_i = mi.Frame3f.cos_theta(si.wi)
         cos_o = mi.Frame3f.cos_theta(wo)
         active = active & (cos_i > 0) & (cos_o > 0)
@@ -127,6 +194,16 @@ class SkinBSDF(mi.BSDF):
         return self.eval_pdf(ctx, si, wo, active)[1]
 
     def sample(self, ctx, si, sample1, sample2, active=True):
+        si_p, frame = self._perturbed(si)
+        if frame is None:
+            return self._sample(ctx, si, sample1, sample2, active)
+        bs, weight = self._sample(ctx, si_p, sample1, sample2, active)
+        bs.wo = si.to_local(frame.to_world(bs.wo))
+        below = mi.Frame3f.cos_theta(bs.wo) <= 0
+        bs.pdf = dr.select(below, 0.0, bs.pdf)
+        return bs, dr.select(below, 0.0, weight)
+
+    def _sample(self, ctx, si, sample1, sample2, active=True):
         cos_i = mi.Frame3f.cos_theta(si.wi)
         active = active & (cos_i > 0)
         pick_spec = sample1 < self._spec_probability(cos_i)
@@ -144,7 +221,7 @@ class SkinBSDF(mi.BSDF):
             mi.UInt32(+mi.BSDFFlags.GlossyReflection),
             mi.UInt32(+mi.BSDFFlags.DiffuseReflection),
         )
-        value, pdf = self.eval_pdf(ctx, si, wo, active)
+        value, pdf = self._eval_pdf(ctx, si, wo, active)
         bs.pdf = pdf
         active = active & (pdf > 0)
         return bs, dr.select(active, value / pdf, 0.0)

@@ -64,10 +64,21 @@ flesh_scatt.    [1/cm]     ``flesh_scattering``: the flesh's mu_s' per channel (
 skin_depth      [mm]       epidermis + dermis thickness ``t_s`` (default 1.6)
 max_thickness   [mm]       thickest part light is gathered through (probe reach, default 30)
 unit_mm         [mm]       length of one scene unit (1000 for scenes in metres)
+micro_scale     [mm]       line spacing of the procedural micro-normal (default 0.4)
+micro_strength  [rad]      its mean tilt (default 0: off)
+micro_seed      [1]        its pattern
+uv_scale        [1/unit]   UV units per scene unit of the rest skin (default 1)
 skin            -          id of the skin shape (default ``skin``)
 max_depth       [1]        longest path (surface and subsurface events), default 8
 rr_depth        [1]        depth at which Russian roulette starts, default 5
 ==============  =========  ================================================================
+
+Micro-normal (:mod:`decaysim.optics.appearance.micro_normal`): with ``micro_strength`` > 0 the
+shading frame of every camera-side skin hit is tilted by the relief
+(:func:`~decaysim.mitsuba_plugins.skin_bsdf.micro_frame`) before the coat, the exit Fresnel and
+the choice of the next direction see it (the skin's BSDF then has its own micro-normal off);
+light and directions below the geometric surface are cut, as Mitsuba's ``normalmap`` does. The
+entry points keep the smooth normal (their light is spread by the profile).
 
 AOVs: ``albedo`` (the base albedo on the skin, the BSDF's diffuse reflectance elsewhere), the
 shading ``normal`` and the ``depth`` (distance along the camera ray), as
@@ -79,6 +90,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from decaysim.mitsuba_plugins.skin_bsdf import micro_frame, micro_from_props
 from decaysim.optics.skin_optics import TISSUE_INDEX, fresnel_average
 
 MAX_PROBE_HITS = 4  # skin surfaces a probe chord may cross (thin parts: front and back) [1]
@@ -155,6 +167,7 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
         self.skin_id = props.get("skin", "skin")
         self.max_depth = int(props.get("max_depth", 8))
         self.rr_depth = int(props.get("rr_depth", 5))
+        self.micro, self.uv_scale = micro_from_props(props)
         self.f_avg = fresnel_average(TISSUE_INDEX)
         # flux from the flesh out through the skin: reciprocity, T_out = T_in / n^2
         self.exit_scale = 1.0 / (TISSUE_INDEX**2 * (1.0 - self.f_avg))
@@ -299,6 +312,17 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
 
             active_next = (depth + 1 < self.max_depth) & si.is_valid()
             bsdf = si.bsdf(ray)
+            n_smooth = mi.Vector3f(si.sh_frame.n)
+            if self.micro is not None:
+                tilt = si.is_valid() & (si.shape == skin) & (mi.Frame3f.cos_theta(si.wi) > 0)
+                frame = micro_frame(si, self.micro, self.uv_scale, self.unit_mm)
+                wi_world = si.to_world(si.wi)
+                si.sh_frame = mi.Frame3f(
+                    dr.select(tilt, frame.s, si.sh_frame.s),
+                    dr.select(tilt, frame.t, si.sh_frame.t),
+                    dr.select(tilt, frame.n, si.sh_frame.n),
+                )
+                si.wi = si.to_local(wi_world)
             cos_o = mi.Frame3f.cos_theta(si.wi)
             on_skin = active_next & (si.shape == skin) & (cos_o > 0)
             p_spec = dr.select(on_skin, dr.clip(mi.fresnel(cos_o, TISSUE_INDEX)[0], 0.2, 0.9), 1.0)
@@ -306,7 +330,7 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
             if depth == 0:
                 valid = si.is_valid()
                 aov_albedo = dr.select(on_skin, a_o, bsdf.eval_diffuse_reflectance(si))
-                aov_normal = mi.Vector3f(si.sh_frame.n)
+                aov_normal = n_smooth
                 aov_depth = dr.select(valid, si.t, 0.0)
 
             # Light sampling through the surface BSDF (the coat on the skin).
@@ -315,6 +339,8 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
                 si, sampler.next_2d(), True, active_em
             )
             active_em &= em_ds.pdf != 0.0
+            if self.micro is not None:  # light below the smooth surface: cut
+                active_em &= dr.dot(em_ds.d, n_smooth) > 0
             value, pdf = bsdf.eval_pdf(ctx, si, si.to_local(em_ds.d), active_em)
             mis = dr.select(em_ds.delta, 1.0, _mis(em_ds.pdf, p_spec * pdf))
             L += dr.select(active_em, beta * mis * value * em_weight, 0.0)
@@ -351,6 +377,10 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
                 beta * bs_weight / p_spec,
             )
             active_next &= ~from_entry | found
+            if self.micro is not None:  # a coat direction below the surface: cut
+                wo_world = si.to_world(bs.wo)
+                above = dr.dot(wo_world, n_smooth) > 0
+                active_next &= from_entry | above
             ray = dr.select(
                 from_entry,
                 si_i.spawn_ray(si_i.sh_frame.to_world(wo_i)),

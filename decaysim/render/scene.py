@@ -23,6 +23,7 @@ from decaysim.core.body import LayeredBody
 from decaysim.geometry.surface import SurfaceMesh, vertex_normals
 from decaysim.optics import spectra
 from decaysim.optics.appearance.medium import CHROMOPHORES
+from decaysim.optics.appearance.micro_normal import MicroNormal, uv_scale
 from decaysim.optics.appearance.skin import albedo_rgb, base_albedo, spectrum_grid
 from decaysim.optics.appearance.weathering import WET_DARKENING
 from decaysim.optics.skin_optics import SkinState
@@ -34,6 +35,9 @@ from decaysim.render.camera import (
     look_at,
 )
 from decaysim.render.lights import scene_lights, studio_lights
+
+DEFAULT_MICRO = MicroNormal()
+"""The skin's micro-normal in :class:`FrameRenderer` unless told otherwise."""
 
 # A neutral, light skin tone as linear sRGB reflectance; the spectral skin BSDF replaces it.
 DEFAULT_SKIN_RGB = (0.62, 0.42, 0.33)
@@ -362,6 +366,9 @@ class FrameRenderer:
             light crossing thin parts through ``flesh``); ``preview`` the surface BSDF alone.
         flesh: the :class:`~decaysim.optics.appearance.medium.Flesh` below the dermis (film
             quality; default its literature values).
+        micro_normal: the procedural micro-normal of the skin
+            (:class:`~decaysim.optics.appearance.micro_normal.MicroNormal`, on by default; None
+            or strength 0: the smooth normal), in the film integrator and the preview BSDF.
     """
 
     def __init__(
@@ -380,9 +387,15 @@ class FrameRenderer:
         envmap=None,
         gravity=None,
         flesh=None,
+        micro_normal=DEFAULT_MICRO,
     ):
         mi = mitsuba()
         self.body, self.appearance = body, appearance
+        micro = {}
+        if micro_normal is not None and micro_normal.enabled:
+            layout = body.render_layout
+            rest = body.skin.vertices[layout.to_sim]
+            micro = micro_normal.plugin_args(uv_scale(rest, layout.faces, layout.uv))
         self.spectral = bool(mi.is_spectral)
         self.volumetric = volumetric
         if quality not in QUALITIES:
@@ -401,6 +414,7 @@ class FrameRenderer:
                 "albedo": {**blank, "raw": True},
                 "radius": {**blank, "raw": True},
                 **self._flesh_args(flesh),
+                **micro,
                 "max_depth": 8,
             }
         elif volumetric is not None:
@@ -413,7 +427,7 @@ class FrameRenderer:
             depth = int(volumetric.max_depth)
             integrator = {"type": "volpathmis", "max_depth": depth, "rr_depth": depth}
         else:
-            skin = surface_mesh(body.skin, bsdf=self._skin_bsdf(texture_resolution))
+            skin = surface_mesh(body.skin, bsdf={**self._skin_bsdf(texture_resolution), **micro})
             integrator = {"type": "path", "max_depth": 8}
         lo, hi = body.skin.vertices.min(0), body.skin.vertices.max(0)
         self.camera = camera or Camera()
