@@ -68,3 +68,81 @@ def test_bench_json_reports_a_benchmark_that_cannot_run(tmp_path, capsys, monkey
         "error": "Embree failed",
         "error_type": "RuntimeError",
     }
+
+
+def test_cycles_keys_are_null_naming_the_extra_without_bpy(arm_body, tmp_path, monkeypatch):
+    """Where ``bpy`` cannot be imported (a stub first on the child's path that raises as a
+    missing module does) the Cycles keys of ``bench render`` are null and ``cycles_skipped``
+    names the extra; the extra stays out of ``all`` (the test install must not pull Blender)."""
+    import os
+    import tomllib
+    from pathlib import Path
+
+    from decaysim.analysis.benchmarks.cycles import KEYS, bench_cycles
+    from decaysim.analysis.benchmarks.render import _textures
+    from decaysim.optics.appearance.skin import SkinAppearance
+    from decaysim.render.scene import FrameRenderer
+
+    (tmp_path / "bpy.py").write_text(
+        "raise ModuleNotFoundError(\"No module named 'bpy'\", name='bpy')\n"
+    )
+    path = os.pathsep.join(p for p in (str(tmp_path), os.environ.get("PYTHONPATH")) if p)
+    monkeypatch.setenv("PYTHONPATH", path)
+    monkeypatch.delenv("DECAYSIM_BPY_PYTHON", raising=False)
+    textures = _textures(arm_body, 16)
+    renderer = FrameRenderer(arm_body, SkinAppearance(), 16, (32, 18), 1, quality="film")
+    result = bench_cycles(renderer, textures, spp=1, threads=1, film_cost_ratio=1.5)
+    assert set(KEYS) <= set(result)
+    assert all(result[key] is None for key in KEYS)
+    assert "[cycles]" in result["cycles_skipped"] and "bpy" in result["cycles_skipped"]
+
+    project = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
+    extras = project["project"]["optional-dependencies"]
+    assert any(d.startswith("bpy") for d in extras["cycles"])
+    assert "cycles" not in extras["all"][0] and "cycles" not in " ".join(extras["test"])
+
+
+def test_mitsuba_camera_and_lights_map_to_blender():
+    """A Blender camera built from the Mitsuba sensor (x and z axes negated, horizontal fov)
+    sees the points along Mitsuba's camera rays at the film positions those rays were sampled
+    for; it looks at the target; the studio's area lights face the scene centre with Mitsuba's
+    rectangle sides."""
+    import numpy as np
+
+    from decaysim.analysis.benchmarks.cycles import (
+        blender_camera_matrix,
+        blender_lights,
+        blender_project,
+    )
+    from decaysim.core.backend import mitsuba
+    from decaysim.render.camera import framing_camera
+    from decaysim.render.lights import studio_lights
+
+    mi = mitsuba()
+    lo, hi = np.array([-0.1, -0.05, 0.0]), np.array([0.3, 0.05, 0.08])
+    resolution = (64, 36)
+    sensor_dict = framing_camera(lo, hi, resolution=resolution, spp=1, fov=35.0)
+    sensor = mi.load_dict(sensor_dict)
+    rng = np.random.default_rng(3)
+    film = rng.uniform(0.02, 0.98, (50, 2))
+    rays, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f(film[:, 0], film[:, 1]), mi.Point2f(0.5))
+    origin, direction = np.asarray(rays.o).T, np.asarray(rays.d).T
+    points = origin + rng.uniform(0.1, 2.0, (50, 1)) * direction
+    matrix = blender_camera_matrix(np.array(sensor_dict["to_world"].matrix))
+    seen = blender_project(matrix, 35.0, resolution, points)
+    assert np.abs(seen - film).max() < 1e-4
+    centre = 0.5 * (lo + hi)
+    view = (centre - matrix[:3, 3]) / np.linalg.norm(centre - matrix[:3, 3])
+    assert np.allclose(-matrix[:3, 2], view, atol=1e-6)  # Blender cameras look along -z
+    assert np.allclose(matrix[:3, :3].T @ matrix[:3, :3], np.eye(3), atol=1e-6)
+    assert np.linalg.det(matrix[:3, :3]) > 0  # a rotation, no mirror
+
+    lights = blender_lights(studio_lights(lo, hi))
+    size = np.linalg.norm(hi - lo)
+    assert [a["name"] for a in lights["areas"]] == ["key", "fill", "rim"]
+    assert np.allclose(lights["world"], 0.05)
+    for area in lights["areas"]:
+        light = np.asarray(area["matrix"])
+        towards = (centre - light[:3, 3]) / np.linalg.norm(centre - light[:3, 3])
+        assert np.allclose(-light[:3, 2], towards, atol=1e-6)  # area lights emit along -z
+        assert np.isclose(area["size_x"], 0.8 * size) and np.isclose(area["size_y"], 0.8 * size)

@@ -15,8 +15,13 @@ relMSE <= 0.01 with and without Open Image Denoise (render plus denoise). Monte 
 falls as 1/spp, so where the doubling stops at ``max_spp`` without reaching 0.01 the time is
 extrapolated from the last measurement and marked so (``*_extrapolated``). The 1920x1080 frame
 is rendered and denoised at the spp the denoised 0.01 needed (``film_1080p_spp``; the same
-samples per pixel give the same per-pixel noise) and timed. Cycles (``bpy``) is not installed
-here: its keys are null with the reason.
+samples per pixel give the same per-pixel noise) and timed. With the optional extra ``cycles``
+(``bpy``) the same run renders the same mesh, camera, lights, resolution, spp and thread count
+with Cycles on the CPU, diffuse and with its random-walk skin subsurface
+(:mod:`decaysim.analysis.benchmarks.cycles`): ``cycles_diffuse_s_per_frame``,
+``cycles_sss_s_per_frame``, their ratio ``cycles_sss_over_diffuse`` and
+``film_cost_ratio_within_cycles`` (``film_cost_ratio <= cycles_sss_over_diffuse``); without
+``bpy`` those keys are null and ``cycles_skipped`` names the extra.
 """
 
 from __future__ import annotations
@@ -150,6 +155,17 @@ def bench_render(
     start = time.perf_counter()
     denoise(hd._frame_channels(np.asarray(mi.render(hd.scene, seed=1, spp=dn_spp))))
     hd_s = time.perf_counter() - start
+    from decaysim.analysis.benchmarks.cycles import bench_cycles
+
+    cycles = bench_cycles(
+        renderers["film"],
+        frame.textures,
+        spp=spp,
+        threads=dr.thread_count(),
+        repeats=repeats,
+        film_cost_ratio=film_s / preview_s,
+        skin_mask=skin,
+    )
     return {
         "resolution": list(resolution),
         "spp": spp,
@@ -172,8 +188,7 @@ def bench_render(
         "film_relmse_denoised_at_that_spp": dn_err,
         "film_1080p_frame_s": hd_s,
         "film_1080p_spp": dn_spp,
-        "cycles_diffuse_s_per_frame": None,
-        "cycles_sss_s_per_frame": None,
-        "cycles": "bpy not installed (optional benchmark extra)",
+        "threads": dr.thread_count(),
+        **cycles,
         "reference_cache": str(cache),
     }
