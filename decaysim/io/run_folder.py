@@ -404,11 +404,13 @@ class RunFolder:
 
     def frame_inputs(self, output: dict):
         """The :class:`~decaysim.render.scene.Frame` of entry ``output`` (textures, skin
-        positions, node fields and positions)."""
+        positions, node fields and positions, the weathering atlas where the step has one)."""
         from decaysim.optics.appearance.medium import NODE_FIELD_KEYS
         from decaysim.render.scene import Frame
 
         textures = self.textures(output)
+        atlas = self.atlas_path(output["step"])
+        weathering = read_exr(atlas, layer=ATLAS_LAYER) if atlas.exists() else {}
         with self.nodes(output) as data:
             stored = set(data.files)
             return Frame(
@@ -420,6 +422,7 @@ class RunFolder:
                     name: data[key] for name, key in NODE_FIELD_KEYS.items() if key in stored
                 },
                 node_positions=data["node_position"] if "node_position" in stored else None,
+                weathering=weathering,
             )
 
     def texture_size(self, output: dict) -> int:

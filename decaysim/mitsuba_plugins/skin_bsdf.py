@@ -23,6 +23,9 @@ Parameter      Unit         Meaning (all exposed by ``traverse``)
 =============  ===========  ========================================================
 albedo         [-], [0, 1]  base albedo texture ``a`` (spectral or RGB), differentiable
 alpha          [-]          GGX roughness of the sebum coat (about 0.2-0.5 for skin)
+alpha_map      [-]          optional 1-channel texture of the roughness, replacing ``alpha``
+                            (a wet skin's smoother coat,
+                            :func:`~decaysim.optics.appearance.weathering.skin_weathering`)
 eta            [-]          refractive index of the coat (sebum/oil 1.4-1.55)
 basis_count    [-]          optional number K of basis spectra (default 0)
 basis_k        [-]          spectrum k < K (non-negative, as Mitsuba spectra must be); the
@@ -105,6 +108,7 @@ class SkinBSDF(mi.BSDF):
         self.coefficients = [props.get_texture(f"coefficient_{k}") for k in range(count)]
         self.basis_shift = [mi.Float(props.get(f"basis_shift_{k}", 0.0)) for k in range(count)]
         self.alpha = mi.Float(props.get("alpha", 0.3))
+        self.alpha_map = props.get_texture("alpha_map") if "alpha_map" in props else None
         self.eta = mi.Float(props.get("eta", TISSUE_INDEX))
         self.diffuse = bool(props.get("diffuse", True))
         self.micro, self.uv_scale = micro_from_props(props)
@@ -126,6 +130,8 @@ class SkinBSDF(mi.BSDF):
             callback.put(f"coefficient_{k}", coefficient, mi.ParamFlags.Differentiable)
             callback.put(f"basis_shift_{k}", self.basis_shift[k], mi.ParamFlags.NonDifferentiable)
         callback.put("alpha", self.alpha, mi.ParamFlags.NonDifferentiable)
+        if self.alpha_map is not None:
+            callback.put("alpha_map", self.alpha_map, mi.ParamFlags.NonDifferentiable)
         callback.put("eta", self.eta, mi.ParamFlags.NonDifferentiable)
 
     def _albedo(self, si, active):
@@ -136,6 +142,12 @@ class SkinBSDF(mi.BSDF):
         for basis, shift, coefficient in zip(self.basis, self.basis_shift, self.coefficients):
             value += coefficient.eval_1(si, active) * (basis.eval(si, active) - shift)
         return dr.clip(value, 0.0, 1.0)
+
+    def _alpha(self, si, active):
+        """GGX roughness [-] at ``si``: ``alpha_map`` where given, else ``alpha``."""
+        if self.alpha_map is None:
+            return self.alpha
+        return dr.maximum(self.alpha_map.eval_1(si, active), 1e-3)
 
     def _spec_probability(self, cos_i):
         if not self.diffuse:
@@ -165,7 +177,7 @@ class SkinBSDF(mi.BSDF):
         cos_i = mi.Frame3f.cos_theta(si.wi)
         cos_o = mi.Frame3f.cos_theta(wo)
         active = active & (cos_i > 0) & (cos_o > 0)
-        distr = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self.alpha, True)
+        distr = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self._alpha(si, active), True)
         m = dr.normalize(si.wi + wo)
         spec = (
             mi.fresnel(dr.dot(si.wi, m), self.eta)[0]
@@ -207,7 +219,7 @@ class SkinBSDF(mi.BSDF):
         cos_i = mi.Frame3f.cos_theta(si.wi)
         active = active & (cos_i > 0)
         pick_spec = sample1 < self._spec_probability(cos_i)
-        distr = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self.alpha, True)
+        distr = mi.MicrofacetDistribution(mi.MicrofacetType.GGX, self._alpha(si, active), True)
         m = distr.sample(si.wi, sample2)[0]
         wo = dr.select(
             pick_spec, mi.reflect(si.wi, m), mi.warp.square_to_cosine_hemisphere(sample2)

@@ -25,7 +25,7 @@ from decaysim.optics import spectra
 from decaysim.optics.appearance.medium import CHROMOPHORES
 from decaysim.optics.appearance.micro_normal import MicroNormal, uv_scale
 from decaysim.optics.appearance.skin import albedo_rgb, base_albedo, spectrum_grid
-from decaysim.optics.appearance.weathering import WET_DARKENING
+from decaysim.optics.appearance.weathering import skin_weathering, wet_albedo
 from decaysim.optics.skin_optics import SkinState
 from decaysim.render.camera import (
     Camera,
@@ -35,6 +35,9 @@ from decaysim.render.camera import (
     look_at,
 )
 from decaysim.render.lights import scene_lights, studio_lights
+
+SKIN_ALPHA = 0.3
+"""GGX roughness [1] of the dry skin's sebum coat (the ``skin`` BSDF's default)."""
 
 DEFAULT_MICRO = MicroNormal()
 """The skin's micro-normal in :class:`FrameRenderer` unless told otherwise."""
@@ -252,7 +255,7 @@ def weathered_bsdf(
         if np.ndim(base_colour) == 3
         else {"type": "rgb", "value": [float(c) for c in base_colour]}
     )
-    wet_colour = maps["albedo"] * (1.0 - (1.0 - WET_DARKENING) * maps["wetness"][..., None])
+    wet_colour = wet_albedo(maps["albedo"], maps["wetness"])
     surface = {
         "type": "weathered",
         "base": base,
@@ -325,13 +328,16 @@ class Frame:
     ``textures``: field textures (R, R) [-] by name
     (:data:`decaysim.optics.appearance.skin.FIELDS`); ``skin_positions``: (n_skin, 3) [m] or None
     (rest); ``node_fields``: (n_nodes,) [-] by the same names (for the volumetric medium);
-    ``node_positions``: (n_nodes, 3) [m] or None (rest).
+    ``node_positions``: (n_nodes, 3) [m] or None (rest); ``weathering``: the run's weathering
+    atlas, channel -> (Ra, Ra) density [kg/m^2] ({} without a weathering phase), rendered on the
+    skin (:func:`~decaysim.optics.appearance.weathering.skin_weathering`).
     """
 
     textures: dict
     skin_positions: np.ndarray | None = None
     node_fields: dict = field(default_factory=dict)
     node_positions: np.ndarray | None = None
+    weathering: dict = field(default_factory=dict)
 
 
 class FrameRenderer:
@@ -406,8 +412,10 @@ class FrameRenderer:
                 f"--quality film renders in RGB variants (llvm_ad_rgb), not {mi.variant()}; "
                 "use --quality preview for spectral variants"
             )
+        self.texture_resolution = int(texture_resolution)
         if self.film:
-            skin = surface_mesh(body.skin, bsdf={"type": "skin", "diffuse": False})
+            coat = {"type": "skin", "diffuse": False, **self._alpha_map()}
+            skin = surface_mesh(body.skin, bsdf=coat)
             blank = {"type": "bitmap", "bitmap": mi.Bitmap(np.full((2, 2, 3), 0.5, np.float32))}
             integrator = {
                 "type": "skin_subsurface",
@@ -427,7 +435,8 @@ class FrameRenderer:
             depth = int(volumetric.max_depth)
             integrator = {"type": "volpathmis", "max_depth": depth, "rr_depth": depth}
         else:
-            skin = surface_mesh(body.skin, bsdf={**self._skin_bsdf(texture_resolution), **micro})
+            bsdf = {**self._skin_bsdf(texture_resolution), **self._alpha_map(), **micro}
+            skin = surface_mesh(body.skin, bsdf=bsdf)
             integrator = {"type": "path", "max_depth": 8}
         lo, hi = body.skin.vertices.min(0), body.skin.vertices.max(0)
         self.camera = camera or Camera()
@@ -501,6 +510,34 @@ class FrameRenderer:
         check_outside(position, self.body.skin)
         self.params["sensor.to_world"] = look_at(position, self.target)
 
+    def _alpha_map(self) -> dict:
+        """The coat's roughness texture (:data:`SKIN_ALPHA` everywhere; weathering pushes a
+        wet skin's)."""
+        mi = mitsuba()
+        R = self.texture_resolution
+        flat = mi.Bitmap(np.full((R, R, 1), SKIN_ALPHA, np.float32))
+        return {"alpha": SKIN_ALPHA, "alpha_map": {"type": "bitmap", "bitmap": flat, "raw": True}}
+
+    def _weathered(self, albedo: np.ndarray | None, weathering: dict):
+        """(albedo, roughness) of the skin under the frame's weathering atlas (resampled to the
+        texture resolution); ``albedo`` (R, R, 3) or None (spectral: the roughness only)."""
+        R = self.texture_resolution
+        channels = {name: _resample(np.asarray(v, float), R) for name, v in weathering.items()}
+        base = np.full((R, R, 3), 0.5) if albedo is None else albedo
+        out = skin_weathering(channels, base, SKIN_ALPHA)
+        return (None if albedo is None else out["albedo"]), out["roughness"]
+
+    def _set_roughness(self, roughness: np.ndarray | None) -> None:
+        mi = mitsuba()
+        R = self.texture_resolution
+        if roughness is None:
+            if not getattr(self, "_wet", False):
+                return
+            roughness = np.full((R, R), SKIN_ALPHA)
+        self._wet = roughness is not None
+        image = np.ascontiguousarray(roughness[..., None], dtype=np.float32)
+        self.params["skin.bsdf.alpha_map.data"] = mi.TensorXf(image)
+
     def _skin_bsdf(self, R: int) -> dict:
         """The ``skin`` BSDF dict with a blank albedo of R x R texels."""
         mi = mitsuba()
@@ -545,12 +582,16 @@ class FrameRenderer:
         }
         return surface_mesh(self.body.skin, bsdf=bsdf, interior=interior)
 
-    def _set_albedo(self, textures: dict) -> None:
+    def _set_albedo(self, textures: dict, weathering: dict | None = None) -> None:
         mi = mitsuba()
+        roughness = None
         if self.film:
             from decaysim.optics.appearance.medium import subsurface_radius
 
-            albedo = np.clip(self.appearance.albedo(textures), 0.0, 1.0).astype(np.float32)
+            albedo = np.clip(self.appearance.albedo(textures), 0.0, 1.0)
+            if weathering:
+                albedo, roughness = self._weathered(albedo, weathering)
+            albedo = np.clip(albedo, 0.0, 1.0).astype(np.float32)
             radius = subsurface_radius(self.appearance, textures).astype(np.float32)
             through = np.clip(self.appearance.transmittance(textures), 0.0, 1.0)
             self.params["integrator.transmittance.data"] = mi.TensorXf(through.astype(np.float32))
@@ -561,9 +602,15 @@ class FrameRenderer:
             for k in range(coefficients.shape[-1]):
                 image = np.ascontiguousarray(coefficients[..., k : k + 1], dtype=np.float32)
                 self.params[f"skin.bsdf.coefficient_{k}.data"] = mi.TensorXf(image)
+            if weathering:  # spectral variants: the wet gloss only, no deposit colours
+                roughness = self._weathered(None, weathering)[1]
         else:
-            albedo = np.clip(self.appearance.albedo(textures), 0.0, 1.0).astype(np.float32)
+            albedo = np.clip(self.appearance.albedo(textures), 0.0, 1.0)
+            if weathering:
+                albedo, roughness = self._weathered(albedo, weathering)
+            albedo = np.clip(albedo, 0.0, 1.0).astype(np.float32)
             self.params["skin.bsdf.albedo.data"] = mi.TensorXf(albedo)
+        self._set_roughness(roughness)
 
     def _set_medium(self, frame: Frame) -> None:
         mi = mitsuba()
@@ -580,7 +627,7 @@ class FrameRenderer:
         if self.volumetric is not None:
             self._set_medium(frame)
         else:
-            self._set_albedo(frame.textures)
+            self._set_albedo(frame.textures, frame.weathering)
         if frame.skin_positions is not None:
             positions = np.asarray(frame.skin_positions)
             if positions.shape != self.body.skin.vertices.shape or not np.isfinite(positions).all():
@@ -610,6 +657,17 @@ class FrameRenderer:
         channels = [raw[..., layout["beauty"]], raw[..., layout["aovs"]]]
         channels += [planar[..., None], ray[..., None], alpha[..., None]]
         return np.concatenate(channels, axis=-1).astype(np.float32)
+
+
+def _resample(image: np.ndarray, R: int) -> np.ndarray:
+    """A square (Ra, Ra) texture [any unit] at R x R texels (linear, texel centres aligned)."""
+    if image.ndim != 2 or image.shape[0] != image.shape[1]:
+        raise ValueError(f"weathering atlas channel of shape {image.shape}; expected (R, R)")
+    if image.shape[0] == R:
+        return image
+    from scipy.ndimage import zoom
+
+    return zoom(image, R / image.shape[0], order=1, mode="nearest", grid_mode=True)
 
 
 def frame_seed(seed: int, step: int) -> int:

@@ -45,38 +45,8 @@ def weathering_maps(
     """
     render = dict(render or {})
     R = atlas.resolution
+    albedo, deposit, w_base, wet = _blend(atlas.data, atlas.channels, render, base_colour)
     m = np.maximum(atlas.data, 0.0)
-    base_channel = render.get("base_channel")
-    wet_channel = render.get("wet_channel", "water" if "water" in atlas.channels else None)
-    colours = {**DEFAULT_COLOURS, **render.get("colours", {})}
-    deposit_channels = [
-        i
-        for i, c in enumerate(atlas.channels)
-        if c != base_channel and c != wet_channel and c in colours
-    ]
-    base = (
-        m[atlas.index(base_channel)]
-        if base_channel
-        else np.full((R, R), float(render.get("base_amount", 1.0)))
-    )
-    amount = m[deposit_channels].sum(0) if deposit_channels else np.zeros((R, R))
-    total = base + amount
-    w_base = np.where(total > 0, base / np.where(total > 0, total, 1.0), 1.0)
-    deposit = np.zeros((R, R, 3))
-    for i in deposit_channels:
-        deposit += m[i][..., None] * np.asarray(colours[atlas.channels[i]], float)
-    deposit /= np.where(amount > 0, amount, 1.0)[..., None]  # eq. 4.14 (normalised)
-    original = np.broadcast_to(
-        np.asarray(0.5 if base_colour is None else base_colour, float), (R, R, 3)
-    )
-    albedo = np.maximum(
-        w_base[..., None] * original + (1 - w_base[..., None]) * deposit, 0.0
-    )  # eq. 4.15
-    wet = np.zeros((R, R))
-    if wet_channel:
-        wet = np.clip(
-            m[atlas.index(wet_channel)] / float(render.get("wet_density", 0.05)), 0.0, 1.0
-        )
     height = np.zeros((R, R))
     for name, scale in render.get("height", {}).items():
         height += float(scale) * m[atlas.index(name)]
@@ -86,6 +56,97 @@ def weathering_maps(
         "coverage": atlas.padded(1.0 - w_base),
         "wetness": atlas.padded(wet),
         "normal": atlas.padded(_normal_map(atlas, height)),
+    }
+
+
+def _blend(data, channels, render: dict, base_colour):
+    """Eqs. 4.14-4.15 on (C, R, R) densities [kg/m^2] of ``channels``: (albedo (R, R, 3),
+    deposit colour (R, R, 3), base weight (R, R), wetness (R, R)), unpadded (see
+    :func:`weathering_maps` for the ``render`` keys)."""
+    channels = list(channels)
+    R = data.shape[-1]
+    m = np.maximum(np.asarray(data, float), 0.0)
+    base_channel = render.get("base_channel")
+    wet_channel = render.get("wet_channel", "water" if "water" in channels else None)
+    colours = {**DEFAULT_COLOURS, **render.get("colours", {})}
+    deposit_channels = [
+        i for i, c in enumerate(channels) if c != base_channel and c != wet_channel and c in colours
+    ]
+    base = (
+        m[channels.index(base_channel)]
+        if base_channel
+        else np.full((R, R), float(render.get("base_amount", 1.0)))
+    )
+    amount = m[deposit_channels].sum(0) if deposit_channels else np.zeros((R, R))
+    total = base + amount
+    w_base = np.where(total > 0, base / np.where(total > 0, total, 1.0), 1.0)
+    deposit = np.zeros((R, R, 3))
+    for i in deposit_channels:
+        deposit += m[i][..., None] * np.asarray(colours[channels[i]], float)
+    deposit /= np.where(amount > 0, amount, 1.0)[..., None]  # eq. 4.14 (normalised)
+    original = np.broadcast_to(
+        np.asarray(0.5 if base_colour is None else base_colour, float), (R, R, 3)
+    )
+    albedo = np.maximum(
+        w_base[..., None] * original + (1 - w_base[..., None]) * deposit, 0.0
+    )  # eq. 4.15
+    wet = np.zeros((R, R))
+    if wet_channel:
+        wet = np.clip(m[channels.index(wet_channel)] / float(render.get("wet_density", 0.05)), 0, 1)
+    return albedo, deposit, w_base, wet
+
+
+def wet_albedo(albedo: np.ndarray, wetness: np.ndarray) -> np.ndarray:
+    """Albedo [1], (R, R, 3), darkened by wetness [1], (R, R): ``a (1 - (1 - WET_DARKENING) w)``."""
+    return albedo * (1.0 - (1.0 - WET_DARKENING) * np.asarray(wetness)[..., None])
+
+
+SKIN_COVER_DENSITY = 0.01
+"""Areal density [kg/m^2] of a deposit that covers half of the skin (the ``base_amount`` of
+:func:`skin_weathering`): a film about 10 um thick at about 1000 kg/m^3, several scattering
+lengths of soil or moss, so that it hides what is below (Lekner & Dorf 1988 treat wet soils as
+optically thick at such depths)."""
+
+WET_ROUGHNESS = 0.08
+"""GGX roughness [1] of skin under a water film (a water surface is nearly smooth, alpha about
+0.02-0.1; the dry sebum coat has 0.2-0.5)."""
+
+
+def skin_weathering(
+    channels: dict[str, np.ndarray],
+    albedo: np.ndarray,
+    roughness: float,
+    render: dict | None = None,
+) -> dict[str, np.ndarray]:
+    """The weathering of a body's atlas on the skin's material (issue 13, texture inputs).
+
+    ``channels``: atlas channel -> (R, R) density [kg/m^2] (``water`` wets, deposit channels
+    with a colour in :data:`DEFAULT_COLOURS` or ``render["colours"]`` cover); ``albedo``: the
+    skin's base albedo, (R, R, 3) linear sRGB [1]; ``roughness``: the dry coat's GGX alpha [1].
+    ``render`` as in :func:`weathering_maps` (default ``base_amount`` :data:`SKIN_COVER_DENSITY`).
+    Returns ``albedo`` (eq. 4.15 over the skin, then darkened where wet, :func:`wet_albedo`),
+    ``roughness`` (R, R) (from the dry alpha to :data:`WET_ROUGHNESS` with the wetness),
+    ``coverage`` and ``wetness`` (R, R) [1].
+    """
+    render = {"base_amount": SKIN_COVER_DENSITY, **(render or {})}
+    names = list(channels)
+    albedo = np.asarray(albedo, float)
+    R = albedo.shape[0]
+    if names:
+        data = np.stack([np.asarray(channels[c], float) for c in names])
+        if data.shape[1:] != albedo.shape[:2]:
+            raise ValueError(
+                f"skin_weathering: atlas channels of shape {data.shape[1:]} and an albedo of "
+                f"{albedo.shape[:2]} texels; resample them to one resolution"
+            )
+    else:
+        data = np.zeros((0, R, R))
+    mixed, _, w_base, wet = _blend(data, names, render, albedo)
+    return {
+        "albedo": wet_albedo(mixed, wet),
+        "roughness": roughness + (WET_ROUGHNESS - roughness) * wet,
+        "coverage": 1.0 - w_base,
+        "wetness": wet,
     }
 
 
