@@ -1,0 +1,187 @@
+"""A body's own texture maps (issue 13, texture inputs): albedo, melanin and normal maps.
+
+A character may bring its artist's maps. They are read and checked here (:func:`load_map`):
+square images of the run's texture resolution, PNG (8/16 bit; the albedo sRGB-encoded, the
+others data) or EXR (linear float, channels ``R, G, B`` or ``Y``). Bad input is a ``ValueError``
+naming the file: not readable, not square or of another resolution, the wrong number of
+channels, values out of range, or a normal map whose decoded vectors are not unit
+(:data:`NORMAL_TOLERANCE`) or point into the surface.
+
+An albedo map is not used as a colour: :func:`invert_albedo` turns it into a base chromophore
+state per texel (epidermal ``melanosome_fraction`` and dermal ``blood_fraction``; the other
+parameters of :class:`~decaysim.optics.skin_optics.SkinState` from ``base``) whose preview
+albedo (:func:`~decaysim.optics.appearance.skin.albedo_rgb`, the adding-doubling model) is the
+map's colour, so that the simulation's chromophore changes act on it. The inversion is a table
+of the model over a log grid of the two chromophores (:data:`INVERSION_GRID` points each),
+interpolated bicubically in CIELAB, and Gauss-Newton steps on that interpolant from the nearest
+table node, clipped to the table's range; colours outside the model's gamut get the closest
+state and their residual in ``dE00``.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import numpy as np
+
+KINDS = {"albedo": 3, "melanin": 1, "normal": 3}
+"""Map kind -> channels."""
+NORMAL_TOLERANCE = 0.05
+"""Largest ``| |n| - 1 |`` [1] of a decoded normal (8-bit quantisation gives < 0.01)."""
+MELANIN_MAX = 0.5
+"""Largest melanosome volume fraction [1] (:data:`~decaysim.optics.skin_optics.SKIN_PARAMETERS`)."""
+INVERSION_GRID = 10
+"""Table points per chromophore of :func:`invert_albedo` [1]."""
+MELANIN_RANGE = (0.005, 0.45)  # melanosome fraction of the table, very fair to very dark [1]
+BLOOD_RANGE = (0.002, 0.2)  # dermal blood volume fraction of the table [1]
+
+
+def _read(path: Path) -> np.ndarray:
+    """(H, W, C) float image [1]: PNG/JPEG as read (0-1, not linearised), EXR as stored."""
+    if not path.is_file():
+        raise ValueError(f"{path}: texture map not found")
+    if path.suffix.lower() == ".exr":
+        from decaysim.io.files import read_exr
+
+        channels = read_exr(path)
+        for packed in ("RGB", "RGBA"):  # OpenEXR's Python API packs R, G, B into one
+            if packed in channels:
+                return np.asarray(channels[packed], float)[..., :3]
+        names = [n for n in ("R", "G", "B") if n in channels] or [
+            n for n in ("Y", "A") if n in channels
+        ][:1]
+        if not names:
+            raise ValueError(f"{path}: EXR without R, G, B or Y channels ({sorted(channels)})")
+        return np.stack([np.asarray(channels[n], float) for n in names], axis=-1)
+    from PIL import Image
+
+    try:
+        with Image.open(path) as image:
+            mode = image.mode
+            data = np.asarray(image)
+    except Exception as exc:  # noqa: BLE001 - PIL raises many kinds
+        raise ValueError(f"{path}: not a readable image ({exc})") from None
+    if data.dtype == np.uint8:
+        scale = 255.0
+    elif data.dtype in (np.uint16, np.int32) or mode.startswith("I"):
+        scale = 65535.0
+    else:
+        raise ValueError(f"{path}: unsupported pixel type {data.dtype} (mode {mode})")
+    data = np.atleast_3d(data.astype(float) / scale)
+    return data[..., :3] if data.shape[-1] == 4 else data  # alpha dropped
+
+
+def load_map(path, kind: str, resolution: int) -> np.ndarray:
+    """A checked texture map of ``kind`` (:data:`KINDS`) at ``resolution`` x ``resolution``.
+
+    Returns ``albedo``: (R, R, 3) linear sRGB [1] in [0, 1] (PNG decoded from sRGB);
+    ``melanin``: (R, R) melanosome volume fraction [1] in [0, 0.5] (PNG: the value over 255);
+    ``normal``: (R, R, 3) unit tangent-space normals [1] (OpenGL convention: x along +u, y
+    along +v, z out; data ``0.5 n + 0.5``). Raises ``ValueError`` naming the file.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"texture map kind {kind!r}; allowed: {', '.join(KINDS)}")
+    path = Path(path)
+    data = _read(path)
+    H, W, C = data.shape
+    if (H, W) != (resolution, resolution):
+        raise ValueError(
+            f"{path}: {kind} map of {W} x {H} pixels; the body's textures are "
+            f"{resolution} x {resolution}"
+        )
+    want = KINDS[kind]
+    if C == 3 and want == 1 and np.allclose(data[..., 0:1], data):
+        data, C = data[..., :1], 1  # a grey RGB image as one channel
+    if C != want:
+        raise ValueError(f"{path}: {kind} map with {C} channels; expected {want}")
+    if not np.all(np.isfinite(data)):
+        raise ValueError(f"{path}: {kind} map has non-finite values")
+    png = path.suffix.lower() != ".exr"
+    if kind == "albedo":
+        if png:
+            data = np.where(
+                data <= 0.04045, data / 12.92, ((data + 0.055) / 1.055) ** 2.4
+            )  # sRGB decoding (IEC 61966-2-1)
+        if data.min() < 0 or data.max() > 1:
+            raise ValueError(f"{path}: albedo values outside [0, 1]")
+        return data
+    if kind == "melanin":
+        data = data[..., 0]
+        if data.min() < 0 or data.max() > MELANIN_MAX:
+            raise ValueError(
+                f"{path}: melanin map values in [{data.min():.3g}, {data.max():.3g}]; "
+                f"allowed: melanosome fractions in [0, {MELANIN_MAX}]"
+            )
+        return data
+    normal = 2.0 * data - 1.0
+    length = np.linalg.norm(normal, axis=-1)
+    worst = float(np.max(np.abs(length - 1.0)))
+    if worst > NORMAL_TOLERANCE or normal[..., 2].min() <= 0:
+        raise ValueError(
+            f"{path}: not a tangent-space normal map (decoded |n| deviates from 1 by up to "
+            f"{worst:.3g}, allowed {NORMAL_TOLERANCE}; z must be > 0)"
+        )
+    return normal / length[..., None]
+
+
+@functools.lru_cache(maxsize=4)
+def _table(base=None):
+    """(log melanin grid, log blood grid, Lab (G, G, 3)) of the preview albedo."""
+    from decaysim.optics.appearance.skin import albedo_rgb
+    from decaysim.optics.colour import linear_srgb_to_lab
+    from decaysim.optics.skin_optics import SkinState
+
+    lm = np.linspace(*np.log(MELANIN_RANGE), INVERSION_GRID)
+    lb = np.linspace(*np.log(BLOOD_RANGE), INVERSION_GRID)
+    m, b = np.meshgrid(np.exp(lm), np.exp(lb), indexing="ij")
+    base = SkinState() if base is None else base
+    fields = {n: getattr(base, n) for n in base.__dataclass_fields__}
+    state = SkinState(**{**fields, "melanosome_fraction": m, "blood_fraction": b})
+    return lm, lb, linear_srgb_to_lab(np.clip(albedo_rgb(state), 1e-6, None))
+
+
+def invert_albedo(albedo: np.ndarray, base=None, steps: int = 8) -> dict[str, np.ndarray]:
+    """Base chromophores per texel whose model albedo is ``albedo`` (module docstring).
+
+    ``albedo``: (..., 3) linear sRGB [1]; ``base``: the
+    :class:`~decaysim.optics.skin_optics.SkinState` of the other parameters (scalar, default
+    :class:`SkinState`). Returns ``melanosome_fraction`` and ``blood_fraction`` [1] (...) and
+    ``dE00`` (...) of the table's colour at them against ``albedo``.
+    """
+    from scipy.interpolate import RegularGridInterpolator
+
+    from decaysim.optics.colour import delta_e00, linear_srgb_to_lab
+
+    albedo = np.asarray(albedo, float)
+    if albedo.shape[-1] != 3 or not np.all(np.isfinite(albedo)):
+        raise ValueError(f"invert_albedo: finite (..., 3) linear sRGB expected, {albedo.shape}")
+    lm, lb, lab = _table(base)
+    shape = albedo.shape[:-1]
+    target = linear_srgb_to_lab(np.clip(albedo, 1e-6, None)).reshape(-1, 3)
+    table = RegularGridInterpolator((lm, lb), lab, method="cubic")
+    flat = lab.reshape(-1, 3)
+    nearest = np.argmin(((target[:, None, :] - flat[None]) ** 2).sum(-1), axis=1)
+    x = np.stack(np.unravel_index(nearest, lab.shape[:2]), axis=1).astype(float)
+    x = np.stack([lm[x[:, 0].astype(int)], lb[x[:, 1].astype(int)]], axis=1)
+    lo, hi = np.array([lm[0], lb[0]]), np.array([lm[-1], lb[-1]])
+    h = 1e-4
+    for _ in range(steps):
+        f = table(x) - target
+        jac = np.stack(
+            [
+                (table(np.clip(x + h * e, lo, hi)) - table(np.clip(x - h * e, lo, hi)))
+                / (np.clip(x + h * e, lo, hi) - np.clip(x - h * e, lo, hi))[:, i : i + 1]
+                for i, e in enumerate(np.eye(2))
+            ],
+            axis=-1,
+        )  # (n, 3, 2)
+        jtj = np.einsum("nki,nkj->nij", jac, jac) + 1e-9 * np.eye(2)
+        step = np.linalg.solve(jtj, np.einsum("nki,nk->ni", jac, f)[..., None])[..., 0]
+        x = np.clip(x - step, lo, hi)
+    error = delta_e00(table(x), target)
+    return {
+        "melanosome_fraction": np.exp(x[:, 0]).reshape(shape),
+        "blood_fraction": np.exp(x[:, 1]).reshape(shape),
+        "dE00": error.reshape(shape),
+    }

@@ -1,0 +1,84 @@
+"""A body's own texture maps (issue 13, texture inputs): the albedo map's inversion to base
+chromophores round-trips through the skin model, and bad maps are errors naming the file."""
+
+import numpy as np
+import pytest
+
+from decaysim.io.files import write_exr
+from decaysim.optics.appearance.textures import NORMAL_TOLERANCE, invert_albedo, load_map
+
+
+def _png(path, data):
+    from PIL import Image
+
+    Image.fromarray(np.asarray(np.round(np.clip(data, 0, 1) * 255), np.uint8)).save(path)
+    return path
+
+
+def _exr(path, rgb):
+    write_exr(path, {c: rgb[..., i] for i, c in enumerate("RGB")})
+    return path
+
+
+def test_albedo_map_round_trips_through_the_inversion(tmp_path):
+    from decaysim.optics.appearance.skin import albedo_rgb
+    from decaysim.optics.colour import delta_e00, linear_srgb_to_lab
+    from decaysim.optics.skin_optics import SkinState
+
+    rng = np.random.default_rng(4)
+    melanin = np.exp(rng.uniform(np.log(0.01), np.log(0.3), (4, 4)))
+    blood = np.exp(rng.uniform(np.log(0.005), np.log(0.1), (4, 4)))
+    painted = albedo_rgb(SkinState(melanosome_fraction=melanin, blood_fraction=blood))
+    albedo = load_map(_exr(tmp_path / "albedo.exr", painted), "albedo", 4)
+    state = invert_albedo(albedo)
+    back = albedo_rgb(
+        SkinState(
+            melanosome_fraction=state["melanosome_fraction"], blood_fraction=state["blood_fraction"]
+        )
+    )
+    error = delta_e00(linear_srgb_to_lab(back), linear_srgb_to_lab(painted))
+    assert error.max() < 0.1  # well below a just noticeable difference (about 1)
+    assert state["dE00"].max() < 0.1
+    assert np.allclose(state["melanosome_fraction"], melanin, rtol=0.02)
+    assert np.allclose(state["blood_fraction"], blood, rtol=0.05)
+
+
+def test_png_albedo_is_decoded_from_srgb_and_normals_come_back_unit(tmp_path):
+    grey = np.full((8, 8, 3), 0.5)
+    albedo = load_map(_png(tmp_path / "a.png", grey), "albedo", 8)
+    assert np.allclose(albedo, ((128 / 255 + 0.055) / 1.055) ** 2.4)
+    tilt = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
+    normal = load_map(
+        _png(tmp_path / "n.png", np.broadcast_to(0.5 * tilt + 0.5, (8, 8, 3))), "normal", 8
+    )
+    assert np.allclose(np.linalg.norm(normal, axis=-1), 1.0)
+    assert np.allclose(normal, tilt, atol=0.01)
+    melanin = load_map(_exr(tmp_path / "m.exr", np.full((8, 8, 3), 0.1)), "melanin", 8)
+    assert melanin.shape == (8, 8) and np.allclose(melanin, 0.1)
+
+
+def test_bad_maps_are_errors_naming_the_file(tmp_path):
+    grey = np.full((8, 8, 3), 0.5)
+    with pytest.raises(ValueError, match="missing.png: texture map not found"):
+        load_map(tmp_path / "missing.png", "albedo", 8)
+    garbage = tmp_path / "garbage.png"
+    garbage.write_bytes(b"not an image")
+    with pytest.raises(ValueError, match="garbage.png: not a readable image"):
+        load_map(garbage, "albedo", 8)
+    with pytest.raises(ValueError, match=r"small.png: albedo map of 4 x 4 pixels.*8 x 8"):
+        load_map(_png(tmp_path / "small.png", grey[:4, :4]), "albedo", 8)
+    with pytest.raises(ValueError, match="one.exr: normal map with 1 channels"):
+        write_exr(tmp_path / "one.exr", {"Y": grey[..., 0]})
+        load_map(tmp_path / "one.exr", "normal", 8)
+    # a colour image, not a normal map: decodes to vectors far from unit length
+    with pytest.raises(
+        ValueError, match=f"colour.png: not a tangent-space normal map.*{NORMAL_TOLERANCE}"
+    ):
+        load_map(_png(tmp_path / "colour.png", grey), "normal", 8)
+    inward = np.broadcast_to([0.5, 0.5, 0.0], (8, 8, 3))  # unit (0, 0, -1): into the surface
+    with pytest.raises(ValueError, match="inward.exr: not a tangent-space normal map"):
+        load_map(_exr(tmp_path / "inward.exr", inward), "normal", 8)
+    with pytest.raises(ValueError, match=r"dark.exr: melanin map values .* \[0, 0.5\]"):
+        load_map(_exr(tmp_path / "dark.exr", np.full((8, 8, 3), 0.8)), "melanin", 8)
+    with pytest.raises(ValueError, match="kind 'height'"):
+        load_map(tmp_path / "a.png", "height", 8)
