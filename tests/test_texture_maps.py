@@ -82,3 +82,57 @@ def test_bad_maps_are_errors_naming_the_file(tmp_path):
         load_map(_exr(tmp_path / "dark.exr", np.full((8, 8, 3), 0.8)), "melanin", 8)
     with pytest.raises(ValueError, match="kind 'height'"):
         load_map(tmp_path / "a.png", "height", 8)
+
+
+def _lit_plane(mi, normal_map):
+    """A flat skin patch (normal +z) lit by a sun 45 deg from +x, seen from above; its
+    radiance [linear RGB]."""
+    import decaysim.mitsuba_plugins.skin_bsdf  # noqa: F401
+    from decaysim.render.scene import _with_normal_map
+
+    T = mi.ScalarTransform4f
+    bsdf = _with_normal_map({"type": "skin", "albedo": {"type": "rgb", "value": 0.5}}, normal_map)
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "integrator": {"type": "path", "max_depth": 2},
+            "sensor": {
+                "type": "orthographic",
+                "to_world": T()
+                .look_at(origin=[0, 0, 1], target=[0, 0, 0], up=[0, 1, 0])
+                .scale(0.1),
+                "film": {"type": "hdrfilm", "width": 8, "height": 8, "rfilter": {"type": "box"}},
+                "sampler": {"type": "independent", "sample_count": 16},
+            },
+            "skin": {"type": "rectangle", "to_world": T().scale(0.5), "bsdf": bsdf},
+            "sun": {"type": "directional", "direction": [-1.0, 0.0, -1.0]},
+        }
+    )
+    return float(np.asarray(mi.render(scene, seed=0))[..., :3].mean())
+
+
+def test_normal_map_tilts_the_shading_and_bad_arrays_are_refused(arm_body):
+    from decaysim.core.backend import mitsuba
+    from decaysim.render.scene import Frame, FrameRenderer
+
+    mi = mitsuba("llvm_ad_rgb")
+    c = np.cos(np.pi / 4)
+    toward = np.broadcast_to([c, 0.0, c], (4, 4, 3))  # tilted 45 deg toward +u, the sun
+    away = np.broadcast_to([-c, 0.0, c], (4, 4, 3))
+    flat, lit, shaded = _lit_plane(mi, None), _lit_plane(mi, toward), _lit_plane(mi, away)
+    # the base lobe's cosine: 1 facing the sun, cos 45 flat, 0 facing away (the coat adds some)
+    assert lit > 1.2 * flat and shaded < 0.5 * flat
+
+    class Grey:  # the preview renderer asks its appearance only for the albedo
+        def albedo(self, textures):
+            return np.full((8, 8, 3), 0.4)
+
+    renderer = FrameRenderer(
+        arm_body, Grey(), 8, (32, 24), 2, "overcast", quality="preview", normal_map=toward
+    )
+    image = renderer.render(Frame({}), seed=0)
+    assert np.isfinite(image).all() and image[..., 3].max() > 0
+    with pytest.raises(ValueError, match="not unit tangent-space normals"):
+        FrameRenderer(arm_body, Grey(), 8, quality="preview", normal_map=np.full((4, 4, 3), 0.5))
+    with pytest.raises(ValueError, match=r"normal_map of shape \(4, 3\)"):
+        FrameRenderer(arm_body, Grey(), 8, quality="preview", normal_map=np.ones((4, 3)))

@@ -372,6 +372,10 @@ class FrameRenderer:
             light crossing thin parts through ``flesh``); ``preview`` the surface BSDF alone.
         flesh: the :class:`~decaysim.optics.appearance.medium.Flesh` below the dermis (film
             quality; default its literature values).
+        normal_map: a body's own tangent-space normal map, (R, R, 3) unit normals in the
+            OpenGL convention (x along +u, y along +v, z out;
+            :func:`~decaysim.optics.appearance.textures.load_map`), or None: the skin's BSDF is
+            wrapped in Mitsuba's ``normalmap`` (the coat and, in preview, the base see it).
         micro_normal: the procedural micro-normal of the skin
             (:class:`~decaysim.optics.appearance.micro_normal.MicroNormal`, on by default; None
             or strength 0: the smooth normal), in the film integrator and the preview BSDF.
@@ -394,9 +398,11 @@ class FrameRenderer:
         gravity=None,
         flesh=None,
         micro_normal=DEFAULT_MICRO,
+        normal_map=None,
     ):
         mi = mitsuba()
         self.body, self.appearance = body, appearance
+        self._bsdf_key = "skin.bsdf" if normal_map is None else "skin.bsdf.nested_bsdf"
         micro = {}
         if micro_normal is not None and micro_normal.enabled:
             layout = body.render_layout
@@ -415,7 +421,7 @@ class FrameRenderer:
         self.texture_resolution = int(texture_resolution)
         if self.film:
             coat = {"type": "skin", "diffuse": False, **self._alpha_map()}
-            skin = surface_mesh(body.skin, bsdf=coat)
+            skin = surface_mesh(body.skin, bsdf=_with_normal_map(coat, normal_map))
             blank = {"type": "bitmap", "bitmap": mi.Bitmap(np.full((2, 2, 3), 0.5, np.float32))}
             integrator = {
                 "type": "skin_subsurface",
@@ -436,7 +442,7 @@ class FrameRenderer:
             integrator = {"type": "volpathmis", "max_depth": depth, "rr_depth": depth}
         else:
             bsdf = {**self._skin_bsdf(texture_resolution), **self._alpha_map(), **micro}
-            skin = surface_mesh(body.skin, bsdf=bsdf)
+            skin = surface_mesh(body.skin, bsdf=_with_normal_map(bsdf, normal_map))
             integrator = {"type": "path", "max_depth": 8}
         lo, hi = body.skin.vertices.min(0), body.skin.vertices.max(0)
         self.camera = camera or Camera()
@@ -536,7 +542,7 @@ class FrameRenderer:
             roughness = np.full((R, R), SKIN_ALPHA)
         self._wet = roughness is not None
         image = np.ascontiguousarray(roughness[..., None], dtype=np.float32)
-        self.params["skin.bsdf.alpha_map.data"] = mi.TensorXf(image)
+        self.params[f"{self._bsdf_key}.alpha_map.data"] = mi.TensorXf(image)
 
     def _skin_bsdf(self, R: int) -> dict:
         """The ``skin`` BSDF dict with a blank albedo of R x R texels."""
@@ -601,7 +607,7 @@ class FrameRenderer:
             coefficients = self.appearance.spectral_albedo(textures, self.basis)["coefficients"]
             for k in range(coefficients.shape[-1]):
                 image = np.ascontiguousarray(coefficients[..., k : k + 1], dtype=np.float32)
-                self.params[f"skin.bsdf.coefficient_{k}.data"] = mi.TensorXf(image)
+                self.params[f"{self._bsdf_key}.coefficient_{k}.data"] = mi.TensorXf(image)
             if weathering:  # spectral variants: the wet gloss only, no deposit colours
                 roughness = self._weathered(None, weathering)[1]
         else:
@@ -609,7 +615,7 @@ class FrameRenderer:
             if weathering:
                 albedo, roughness = self._weathered(albedo, weathering)
             albedo = np.clip(albedo, 0.0, 1.0).astype(np.float32)
-            self.params["skin.bsdf.albedo.data"] = mi.TensorXf(albedo)
+            self.params[f"{self._bsdf_key}.albedo.data"] = mi.TensorXf(albedo)
         self._set_roughness(roughness)
 
     def _set_medium(self, frame: Frame) -> None:
@@ -657,6 +663,26 @@ class FrameRenderer:
         channels = [raw[..., layout["beauty"]], raw[..., layout["aovs"]]]
         channels += [planar[..., None], ray[..., None], alpha[..., None]]
         return np.concatenate(channels, axis=-1).astype(np.float32)
+
+
+def _with_normal_map(bsdf: dict, normal_map) -> dict:
+    """``bsdf`` inside Mitsuba's ``normalmap`` of ``normal_map`` ((R, R, 3) unit normals, OpenGL
+    convention), or ``bsdf`` itself for None."""
+    if normal_map is None:
+        return bsdf
+    from decaysim.optics.appearance.textures import NORMAL_TOLERANCE
+
+    normal = np.asarray(normal_map, float)
+    if normal.ndim != 3 or normal.shape[0] != normal.shape[1] or normal.shape[2] != 3:
+        raise ValueError(f"normal_map of shape {normal.shape}; expected (R, R, 3)")
+    length = np.linalg.norm(normal, axis=-1)
+    if not np.all(np.abs(length - 1.0) <= NORMAL_TOLERANCE) or normal[..., 2].min() <= 0:
+        raise ValueError(
+            f"normal_map: not unit tangent-space normals (|n| - 1 within {NORMAL_TOLERANCE}, z > 0)"
+        )
+    # Mitsuba's normalmap frame: +u and down the rows for our (u, 1 - v) texture coordinates
+    data = 0.5 * (normal / length[..., None]) * np.array([1.0, -1.0, 1.0]) + 0.5
+    return {"type": "normalmap", "normalmap": _texture(mitsuba(), data), "bsdf": bsdf}
 
 
 def _resample(image: np.ndarray, R: int) -> np.ndarray:
