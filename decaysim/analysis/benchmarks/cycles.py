@@ -27,13 +27,16 @@ Mapping (Mitsuba -> Blender):
   direct light only); Cycles' ``max_bounces`` 0 is direct light only, so it is ``8 - 2`` for
   every bounce kind. Russian roulette, light tree and the rest: Cycles' defaults.
 
-Timing: Cycles keeps the synchronised scene and its BVH between renders
-(``use_persistent_data``); each shader is rendered once at 1 spp (scene sync, BVH build, shader
-setup), then the real render is timed (``bpy.ops.render.render`` alone, no file written), the
-two shaders alternating, the median of ``repeats``. The render runs in a child Python process
-(Blender writes its log to the standard output, where ``bench --json`` prints its object, and
-brings its own copies of TBB, Embree and Open Image Denoise), with the interpreter of
-``$DECAYSIM_BPY_PYTHON`` if set (a separate environment with Blender), else this one.
+Timing: each shader is rendered once at 1 spp (warm), then the real render is timed
+(``bpy.ops.render.render`` alone, no file written), the two shaders alternating, the median of
+``repeats``. Every render synchronises the scene and builds its BVH anew, the same for both
+shaders (with ``use_persistent_data`` Blender 5.0.1 kept the first render's sample count: 1, 64
+and 256 spp took the same 0.28 s); the 1-spp renders (``cycles_1spp_warm_s``) measure that
+fixed part, and ``cycles_sss_over_diffuse_sampling`` is the ratio with it taken off both.
+The render runs in a child Python process (Blender writes its log to the standard output,
+where ``bench --json`` prints its object, and brings its own copies of TBB, Embree and Open
+Image Denoise), with the interpreter of ``$DECAYSIM_BPY_PYTHON`` if set (a separate
+environment with Blender), else this one.
 """
 
 from __future__ import annotations
@@ -174,7 +177,8 @@ def bench_cycles(
     timeout_s: float = 1800.0,
 ) -> dict:
     """Cycles seconds per frame, diffuse and subsurface, of the benchmark's scene (module
-    docstring), or the keys null with ``cycles_skipped`` where ``bpy`` does not import.
+    docstring), or the keys null with ``cycles_skipped`` saying why: ``bpy`` does not import
+    (naming the extra), or the child process failed or ran past ``timeout_s`` [s].
 
     ``renderer``: the benchmark's :class:`~decaysim.render.scene.FrameRenderer`; ``textures``
     its frame's field textures; ``spp``, ``threads``: samples per pixel and CPU threads;
@@ -193,17 +197,21 @@ def bench_cycles(
             faces=np.asarray(renderer.body.skin.faces, np.int64),
         )
         (tmp / "spec.json").write_text(json.dumps(spec))
-        run = subprocess.run(
-            [python, "-m", "decaysim.analysis.benchmarks.cycles", str(tmp)],
-            capture_output=True,
-            text=True,
-            timeout=timeout_s,
-        )
+        try:  # a failed side render leaves the Mitsuba figures of the run, keys null
+            run = subprocess.run(
+                [python, "-m", "decaysim.analysis.benchmarks.cycles", str(tmp)],
+                capture_output=True,
+                text=True,
+                timeout=timeout_s,
+            )
+        except subprocess.TimeoutExpired:
+            return skipped(f"Cycles render (child {python}) ran past {timeout_s:.0f} s")
         result_file = tmp / "result.json"
         if not result_file.exists():
-            raise RuntimeError(
+            tail = run.stderr.strip().splitlines()[-3:]
+            return skipped(
                 f"Cycles render (child {python}) exited {run.returncode} without a result: "
-                f"{run.stderr[-2000:]}"
+                + " | ".join(tail)
             )
         result = json.loads(result_file.read_text())
         if skin_mask is not None and (tmp / "alpha.npy").exists():
@@ -226,6 +234,11 @@ def bench_cycles(
         ),
         "cycles_skipped": None,
     }
+    warm = {mode: float(np.median(v)) for mode, v in result["cycles_1spp_warm_s"].items()}
+    sampling = (result["cycles_sss_s_per_frame"] - warm["sss"]) / (
+        result["cycles_diffuse_s_per_frame"] - warm["diffuse"]
+    )
+    out["cycles_sss_over_diffuse_sampling"] = float(sampling)
     out.update({k: v for k, v in result.items() if k not in out})
     out["cycles_spec"] = {k: v for k, v in spec.items() if k not in ("camera", "lights")}
     out["cycles_lights"] = spec["lights"]
@@ -257,7 +270,7 @@ def _build_scene(bpy, spec: dict, vertices: np.ndarray, faces: np.ndarray):
     cycles.volume_bounces = 0
     scene.render.threads_mode = "FIXED"
     scene.render.threads = int(spec["threads"])
-    scene.render.use_persistent_data = True
+    scene.render.use_persistent_data = False  # module docstring
     scene.render.resolution_x, scene.render.resolution_y = spec["resolution"]
     scene.render.resolution_percentage = 100
     scene.render.film_transparent = True
