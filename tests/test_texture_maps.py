@@ -5,7 +5,11 @@ import numpy as np
 import pytest
 
 from decaysim.io.files import write_exr
-from decaysim.optics.appearance.textures import NORMAL_TOLERANCE, invert_albedo, load_map
+from decaysim.optics.appearance.textures import (
+    NORMAL_TOLERANCE,
+    MappedSkinAppearance,
+    load_map,
+)
 
 
 def _png(path, data):
@@ -20,27 +24,37 @@ def _exr(path, rgb):
     return path
 
 
-def test_albedo_map_round_trips_through_the_inversion(tmp_path):
-    from decaysim.optics.appearance.skin import albedo_rgb
+def test_albedo_map_round_trips_through_the_inversion_and_the_simulation_still_changes_it(
+    tmp_path,
+):
+    """A painted map (known melanin and blood per texel) -> EXR -> inversion -> the
+    appearance's albedo: within 0.5 dE00 of the map (limit: the interpolation between the
+    MELANIN_NODES tables), the chromophores recovered; livor and drying still change it."""
+    from decaysim.optics.appearance.skin import base_albedo, spectrum_to_rgb
     from decaysim.optics.colour import delta_e00, linear_srgb_to_lab
     from decaysim.optics.skin_optics import SkinState
 
+    wl = np.arange(380.0, 781.0, 20.0)  # a coarse spectral grid keeps the tables cheap
     rng = np.random.default_rng(4)
     melanin = np.exp(rng.uniform(np.log(0.01), np.log(0.3), (4, 4)))
     blood = np.exp(rng.uniform(np.log(0.005), np.log(0.1), (4, 4)))
-    painted = albedo_rgb(SkinState(melanosome_fraction=melanin, blood_fraction=blood))
+    state = SkinState(melanosome_fraction=melanin, blood_fraction=blood)
+    painted = spectrum_to_rgb(base_albedo(state, wl), wl)
     albedo = load_map(_exr(tmp_path / "albedo.exr", painted), "albedo", 4)
-    state = invert_albedo(albedo)
-    back = albedo_rgb(
-        SkinState(
-            melanosome_fraction=state["melanosome_fraction"], blood_fraction=state["blood_fraction"]
-        )
-    )
-    error = delta_e00(linear_srgb_to_lab(back), linear_srgb_to_lab(painted))
-    assert error.max() < 0.1  # well below a just noticeable difference (about 1)
-    assert state["dE00"].max() < 0.1
-    assert np.allclose(state["melanosome_fraction"], melanin, rtol=0.02)
-    assert np.allclose(state["blood_fraction"], blood, rtol=0.05)
+    appearance = MappedSkinAppearance.from_albedo(albedo, wavelengths=wl)
+    assert np.allclose(appearance.melanin, melanin, rtol=0.02)
+    assert np.allclose(appearance.blood, blood, rtol=0.05)
+
+    def de(rgb):
+        return delta_e00(linear_srgb_to_lab(rgb), linear_srgb_to_lab(painted))
+
+    assert de(appearance.albedo({})).max() < 0.5
+    rest = np.full((4, 4), appearance.mapping.rest_saturation)
+    assert de(appearance.albedo({"haemoglobin_saturation": rest})).max() < 0.5
+    pooled = appearance.albedo({"haemoglobin_saturation": np.full((4, 4), 0.95)})
+    dried = appearance.albedo({"moisture": np.full((4, 4), 0.3)})
+    assert de(pooled).min() > 1.0 and de(dried).min() > 1.0
+    assert np.all(pooled[..., 1] < painted[..., 1])  # more blood: less green
 
 
 def test_png_albedo_is_decoded_from_srgb_and_normals_come_back_unit(tmp_path):

@@ -126,9 +126,10 @@ def load_map(path, kind: str, resolution: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=4)
-def _table(base=None):
-    """(log melanin grid, log blood grid, Lab (G, G, 3)) of the preview albedo."""
-    from decaysim.optics.appearance.skin import albedo_rgb
+def _table(base=None, wavelengths=None):
+    """(log melanin grid, log blood grid, Lab (G, G, 3)) of the preview albedo (on
+    ``wavelengths`` [nm], a tuple; default the BSDF's grid)."""
+    from decaysim.optics.appearance.skin import base_albedo, spectrum_grid, spectrum_to_rgb
     from decaysim.optics.colour import linear_srgb_to_lab
     from decaysim.optics.skin_optics import SkinState
 
@@ -138,15 +139,21 @@ def _table(base=None):
     base = SkinState() if base is None else base
     fields = {n: getattr(base, n) for n in base.__dataclass_fields__}
     state = SkinState(**{**fields, "melanosome_fraction": m, "blood_fraction": b})
-    return lm, lb, linear_srgb_to_lab(np.clip(albedo_rgb(state), 1e-6, None))
+    wl = spectrum_grid() if wavelengths is None else np.asarray(wavelengths, float)
+    rgb = spectrum_to_rgb(base_albedo(state, wl), wl)
+    return lm, lb, linear_srgb_to_lab(np.clip(rgb, 1e-6, None))
 
 
-def invert_albedo(albedo: np.ndarray, base=None, steps: int = 8) -> dict[str, np.ndarray]:
+def invert_albedo(
+    albedo: np.ndarray, base=None, steps: int = 8, wavelengths=None
+) -> dict[str, np.ndarray]:
     """Base chromophores per texel whose model albedo is ``albedo`` (module docstring).
 
     ``albedo``: (..., 3) linear sRGB [1]; ``base``: the
     :class:`~decaysim.optics.skin_optics.SkinState` of the other parameters (scalar, default
-    :class:`SkinState`). Returns ``melanosome_fraction`` and ``blood_fraction`` [1] (...) and
+    :class:`SkinState`); ``wavelengths`` [nm]: the spectral grid of the model's colour
+    (default the BSDF's; a :class:`MappedSkinAppearance` passes its own). Returns
+    ``melanosome_fraction`` and ``blood_fraction`` [1] (...) and
     ``dE00`` (...) of the table's colour at them against ``albedo``.
     """
     from scipy.interpolate import RegularGridInterpolator
@@ -156,7 +163,7 @@ def invert_albedo(albedo: np.ndarray, base=None, steps: int = 8) -> dict[str, np
     albedo = np.asarray(albedo, float)
     if albedo.shape[-1] != 3 or not np.all(np.isfinite(albedo)):
         raise ValueError(f"invert_albedo: finite (..., 3) linear sRGB expected, {albedo.shape}")
-    lm, lb, lab = _table(base)
+    lm, lb, lab = _table(base, None if wavelengths is None else tuple(np.ravel(wavelengths)))
     shape = albedo.shape[:-1]
     target = linear_srgb_to_lab(np.clip(albedo, 1e-6, None)).reshape(-1, 3)
     table = RegularGridInterpolator((lm, lb), lab, method="cubic")
@@ -185,3 +192,141 @@ def invert_albedo(albedo: np.ndarray, base=None, steps: int = 8) -> dict[str, np
         "blood_fraction": np.exp(x[:, 1]).reshape(shape),
         "dE00": error.reshape(shape),
     }
+
+
+MELANIN_NODES = 6
+"""Base melanin values (log-spaced over a map's range) of :class:`MappedSkinAppearance`'s
+tables [1]."""
+
+
+class MappedSkinAppearance:
+    """A :class:`~decaysim.optics.appearance.skin.SkinAppearance` whose base state varies per
+    texel: a base ``melanosome_fraction`` and ``blood_fraction`` map (R, R) [1] (from
+    :func:`invert_albedo` of a body's albedo map, or a melanin map).
+
+    The simulated fields act on each texel's base as on the scalar one: livor's saturation maps
+    to blood by :class:`~decaysim.optics.appearance.skin.BloodMapping` from the texel's base
+    blood, drying thins the epidermis and concentrates its melanin from the texel's base
+    melanin. The albedo table of the scalar appearance holds one epidermis melanin; here one
+    table per :data:`MELANIN_NODES` base melanin (log-spaced over the map), interpolated
+    linearly in log melanin per texel. Field textures must have the maps' shape. Has the
+    methods the renderer uses (``states``, ``lookup``, ``spectra``, ``albedo``,
+    ``transmittance``, ``spectral_albedo``, ``state_space_basis``: the last for the middle
+    node's base only).
+    """
+
+    def __init__(self, melanin, blood, *, base=None, mapping=None, wavelengths=None, nodes=None):
+        from decaysim.optics.appearance.skin import (
+            DEFAULT_BASE_STATE,
+            BloodMapping,
+            SkinAppearance,
+        )
+
+        melanin, blood = np.asarray(melanin, float), np.asarray(blood, float)
+        if melanin.shape != blood.shape or melanin.ndim != 2:
+            raise ValueError(f"melanin {melanin.shape} and blood {blood.shape} maps: two (R, R)")
+        if melanin.min() <= 0 or melanin.max() > MELANIN_MAX:
+            raise ValueError(f"melanin map outside (0, {MELANIN_MAX}]")
+        mapping = BloodMapping() if mapping is None else mapping
+        if blood.min() < 0 or blood.max() > mapping.full_blood_fraction:
+            raise ValueError(
+                f"blood map outside [0, {mapping.full_blood_fraction}] (full_blood_fraction)"
+            )
+        base = DEFAULT_BASE_STATE if base is None else base
+        count = MELANIN_NODES if nodes is None else int(nodes)
+        lo, hi = melanin.min(), melanin.max()
+        self.nodes = np.geomspace(lo, hi, count) if hi > lo * (1 + 1e-6) else np.array([lo])
+        self.melanin, self.blood, self.mapping = melanin, blood, mapping
+        fields = {n: getattr(base, n) for n in base.__dataclass_fields__}
+        b0 = min(float(np.median(blood)), mapping.full_blood_fraction)
+        self.tables = [
+            SkinAppearance(
+                type(base)(**{**fields, "melanosome_fraction": float(m), "blood_fraction": b0}),
+                mapping,
+                wavelengths,
+            )
+            for m in self.nodes
+        ]
+        middle = self.tables[len(self.tables) // 2]
+        self.base, self.wavelengths, self.epidermis = (
+            middle.base,
+            middle.wavelengths,
+            middle.epidermis,
+        )
+        self.table, self.transmittance_table = middle.table, middle.transmittance_table
+
+    @classmethod
+    def from_albedo(cls, albedo, **kwargs):
+        """From an (R, R, 3) linear-sRGB albedo map (:func:`invert_albedo` on the appearance's
+        spectral grid)."""
+        state = invert_albedo(albedo, kwargs.get("base"), wavelengths=kwargs.get("wavelengths"))
+        return cls(state["melanosome_fraction"], state["blood_fraction"], **kwargs)
+
+    def states(self, textures: dict):
+        """Per-texel states as :meth:`SkinAppearance.states`, from each texel's base."""
+        from decaysim.optics.appearance.skin import FIELDS
+        from decaysim.optics.skin_optics import SKIN_PARAMETERS, SkinState
+
+        for name in FIELDS:
+            if name in textures and np.shape(textures[name]) != self.melanin.shape:
+                raise ValueError(
+                    f"field texture {name!r} of shape {np.shape(textures[name])}; the body's "
+                    f"maps are {self.melanin.shape}"
+                )
+        state = self.tables[0].states(textures)
+        shape = self.melanin.shape
+        fields = {n: np.broadcast_to(getattr(state, n), shape) for n in SKIN_PARAMETERS}
+        b0 = self.blood
+        if "haemoglobin_saturation" in textures:
+            s = np.clip(np.asarray(textures["haemoglobin_saturation"], float), 0.0, 1.0)
+            s0, full = self.mapping.rest_saturation, self.mapping.full_blood_fraction
+            fields["blood_fraction"] = np.where(
+                s <= s0, b0 * s / s0, b0 + (full - b0) * (s - s0) / (1.0 - s0)
+            )
+        else:
+            fields["blood_fraction"] = b0
+        ratio = fields["epidermis_thickness"] / self.base.epidermis_thickness
+        _, _, high, _ = SKIN_PARAMETERS["melanosome_fraction"]
+        fields["melanosome_fraction"] = np.minimum(self.melanin / ratio, high)
+        return SkinState(**fields)
+
+    def lookup(self, state, table=None):
+        """Base albedo (or, with ``table`` :attr:`transmittance_table`, transmittance) spectra
+        (state.shape + (W,)) interpolated over the melanin tables by the texel's base melanin
+        (its melanin times its epidermis' thickness ratio)."""
+        transmit = table is not None and table is self.transmittance_table
+        ratio = np.asarray(state.epidermis_thickness, float) / self.base.epidermis_thickness
+        base_m = np.asarray(state.melanosome_fraction, float) * ratio
+        out = [t.lookup(state, t.transmittance_table if transmit else t.table) for t in self.tables]
+        if len(out) == 1:
+            return out[0]
+        x = np.interp(base_m, self.nodes, np.arange(len(self.nodes)))
+        i = np.minimum(x.astype(int), len(self.nodes) - 2)
+        f = (x - i)[..., None]
+        stack = np.log(np.maximum(np.stack(out), 1e-12))  # melanin attenuates exponentially
+        pick = np.take_along_axis(stack, i[None, ..., None], axis=0)[0]
+        after = np.take_along_axis(stack, (i + 1)[None, ..., None], axis=0)[0]
+        return np.exp((1.0 - f) * pick + f * after)
+
+    def spectra(self, textures: dict) -> np.ndarray:
+        return self.lookup(self.states(textures))
+
+    def albedo(self, textures: dict) -> np.ndarray:
+        from decaysim.optics.appearance.skin import spectrum_to_rgb
+
+        return spectrum_to_rgb(self.spectra(textures), self.wavelengths)
+
+    def transmittance(self, textures: dict) -> np.ndarray:
+        from decaysim.optics.appearance.skin import spectrum_to_rgb
+
+        spectra = self.lookup(self.states(textures), self.transmittance_table)
+        return spectrum_to_rgb(spectra, self.wavelengths)
+
+    def spectral_albedo(self, textures: dict, basis: dict | None = None) -> dict:
+        from decaysim.optics.appearance.skin import SkinAppearance
+
+        return SkinAppearance.spectral_albedo(self, textures, basis)
+
+    def state_space_basis(self, size=None) -> dict:
+        middle = self.tables[len(self.tables) // 2]
+        return middle.state_space_basis() if size is None else middle.state_space_basis(size)
