@@ -150,3 +150,32 @@ def test_normal_map_tilts_the_shading_and_bad_arrays_are_refused(arm_body):
         FrameRenderer(arm_body, Grey(), 8, quality="preview", normal_map=np.full((4, 4, 3), 0.5))
     with pytest.raises(ValueError, match=r"normal_map of shape \(4, 3\)"):
         FrameRenderer(arm_body, Grey(), 8, quality="preview", normal_map=np.ones((4, 3)))
+
+
+def test_scenario_body_maps_reach_the_appearance(tmp_path):
+    from conftest import SHORT_SCENARIO
+
+    from decaysim.core.config import ConfigError
+    from decaysim.optics.appearance.skin import SkinAppearance
+    from decaysim.optics.appearance.textures import body_appearance
+    from decaysim.pipeline.scenario import Scenario
+
+    wl = np.arange(380.0, 781.0, 40.0)
+    _exr(tmp_path / "melanin.exr", np.full((4, 4, 3), 0.12))
+    tilt = np.array([0.2, 0.1, 1.0]) / np.linalg.norm([0.2, 0.1, 1.0])
+    _exr(tmp_path / "normal.exr", np.broadcast_to(0.5 * tilt + 0.5, (4, 4, 3)))
+    keys = 'preset = "test"\nmelanin_map = "melanin.exr"\nnormal_map = "normal.exr"'
+    path = tmp_path / "scene.toml"
+    path.write_text(SHORT_SCENARIO.replace('preset = "test"', keys))
+    body = Scenario.load(path).config["body"]
+    appearance, normal = body_appearance(body, tmp_path, 4, wavelengths=wl)
+    assert isinstance(appearance, MappedSkinAppearance)
+    assert np.allclose(appearance.states({}).melanosome_fraction, 0.12)
+    assert np.allclose(normal, tilt, atol=1e-6)
+    plain, none = body_appearance({}, tmp_path, 4, wavelengths=wl)
+    assert isinstance(plain, SkinAppearance) and none is None
+    with pytest.raises(ValueError, match=r"normal.exr: normal map of 4 x 4 pixels.*8 x 8"):
+        body_appearance(body, tmp_path, 8, wavelengths=wl)
+    path.write_text(SHORT_SCENARIO.replace('preset = "test"', 'albedo_map = "nope.png"'))
+    with pytest.raises(ConfigError, match=r"body.albedo_map = 'nope.png': no such file"):
+        Scenario.load(path)

@@ -52,7 +52,6 @@ def render_run(
     from tqdm import tqdm
 
     from decaysim.core.backend import mitsuba
-    from decaysim.optics.appearance.skin import SkinAppearance
     from decaysim.render.scene import FrameRenderer, frame_seed, write_frame
 
     mitsuba(variant)
@@ -60,9 +59,10 @@ def render_run(
     chosen = run.select(frames=frames, times_h=times_h)
     out = Path(out) if out else run.renders_path
     size = run.texture_size(chosen[0])
+    appearance, normal_map = run_appearance(run, size)
     renderer = FrameRenderer(
         run.body,
-        SkinAppearance(),
+        appearance,
         size,
         resolution,
         spp,
@@ -73,6 +73,7 @@ def render_run(
         camera=camera,
         envmap=envmap,
         gravity=run_gravity(run) if camera is not None and camera.view == "dependent" else None,
+        normal_map=normal_map,
     )
     if denoise:
         from decaysim.render.denoise import denoise as denoised
@@ -96,6 +97,22 @@ def render_run(
             path = stem if k is None else stem.parent / f"{stem.name}_turntable" / f"frame_{k:04d}"
             pngs.append(write_frame(image, path, clean)[1])
     return pngs
+
+
+def run_appearance(run: RunFolder, size: int):
+    """(appearance, normal map) of a run's body: its scenario's ``[body]`` texture maps
+    (:func:`~decaysim.optics.appearance.textures.body_appearance`, errors name the file), or
+    the default skin where the run's scenario cannot be read."""
+    from decaysim.optics.appearance.skin import SkinAppearance
+    from decaysim.optics.appearance.textures import body_appearance
+    from decaysim.pipeline.scenario import Scenario
+
+    path = run.manifest.get("scenario")
+    try:
+        config = Scenario.load(path).config
+    except (OSError, TypeError, ValueError):
+        return SkinAppearance(), None
+    return body_appearance(config["body"], Path(path).parent, size)
 
 
 def run_gravity(run: RunFolder) -> np.ndarray:

@@ -99,6 +99,9 @@ SCENARIO_SCHEMA = {
         "edge_length_m": Option(
             float, 0.0, low=0.0, high=1.0, doc="tet edge length [m], 0: preset"
         ),
+        "albedo_map": Option(str, "", doc="the skin's albedo map (PNG/EXR, the texture size)"),
+        "melanin_map": Option(str, "", doc="melanosome volume fraction map (EXR/PNG, [0, 0.5])"),
+        "normal_map": Option(str, "", doc="tangent-space normal map (OpenGL convention)"),
         "orientation_axis": Option(default=[1.0, 0.0, 0.0], doc="initial rotation axis", **VECTOR),
         "orientation_deg": Option(float, 0.0, low=-360.0, high=360.0, doc="initial rotation [deg]"),
     },
@@ -179,7 +182,9 @@ class Scenario:
         except ConfigError as exc:
             raise ConfigError(f"{path}: {exc}") from None
         body = config["body"]
-        for key in ("file", "skin", "flesh", *[f"bones[{i}]" for i in range(len(body["bones"]))]):
+        maps = ("albedo_map", "melanin_map", "normal_map")
+        bones = [f"bones[{i}]" for i in range(len(body["bones"]))]
+        for key in ("file", "skin", "flesh", *bones, *maps):
             value = body["bones"][int(key[6:-1])] if key.startswith("bones") else body[key]
             if value and not (path.parent / value).exists():
                 raise ConfigError(f"{path}: body.{key} = {value!r}: no such file")

@@ -330,3 +330,32 @@ class MappedSkinAppearance:
     def state_space_basis(self, size=None) -> dict:
         middle = self.tables[len(self.tables) // 2]
         return middle.state_space_basis() if size is None else middle.state_space_basis(size)
+
+
+def body_appearance(body: dict, root, resolution: int, wavelengths=None):
+    """(appearance, normal map) of a scenario's ``[body]`` block (``albedo_map``,
+    ``melanin_map``, ``normal_map``: paths relative to ``root``, the scenario's folder) at the
+    texture ``resolution``: a :class:`MappedSkinAppearance` where a map gives the base state
+    (the melanin map's melanin wins over the albedo map's, whose blood stays), else a plain
+    :class:`~decaysim.optics.appearance.skin.SkinAppearance`; the (R, R, 3) normal map or None.
+    Errors name the file."""
+    from decaysim.optics.appearance.skin import DEFAULT_BASE_STATE, SkinAppearance
+
+    root = Path(root)
+    normal = (
+        load_map(root / body["normal_map"], "normal", resolution)
+        if body.get("normal_map")
+        else None
+    )
+    melanin = blood = None
+    if body.get("albedo_map"):
+        albedo = load_map(root / body["albedo_map"], "albedo", resolution)
+        state = invert_albedo(albedo, wavelengths=wavelengths)
+        melanin, blood = state["melanosome_fraction"], state["blood_fraction"]
+    if body.get("melanin_map"):
+        melanin = np.maximum(load_map(root / body["melanin_map"], "melanin", resolution), 1e-4)
+        if blood is None:
+            blood = np.full(melanin.shape, float(DEFAULT_BASE_STATE.blood_fraction))
+    if melanin is None:
+        return SkinAppearance(wavelengths=wavelengths), normal
+    return MappedSkinAppearance(melanin, blood, wavelengths=wavelengths), normal
