@@ -5,11 +5,8 @@ import numpy as np
 import pytest
 
 from decaysim.io.files import write_exr
-from decaysim.optics.appearance.textures import (
-    NORMAL_TOLERANCE,
-    MappedSkinAppearance,
-    load_map,
-)
+from decaysim.io.texture_maps import load_map
+from decaysim.optics.appearance.textures import NORMAL_TOLERANCE, MappedSkinAppearance
 
 
 def _png(path, data):
@@ -156,8 +153,8 @@ def test_scenario_body_maps_reach_the_appearance(tmp_path):
     from conftest import SHORT_SCENARIO
 
     from decaysim.core.config import ConfigError
+    from decaysim.io.texture_maps import body_appearance
     from decaysim.optics.appearance.skin import SkinAppearance
-    from decaysim.optics.appearance.textures import body_appearance
     from decaysim.pipeline.scenario import Scenario
 
     wl = np.arange(380.0, 781.0, 40.0)

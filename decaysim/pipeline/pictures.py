@@ -101,10 +101,10 @@ def render_run(
 
 def run_appearance(run: RunFolder, size: int):
     """(appearance, normal map) of a run's body: its scenario's ``[body]`` texture maps
-    (:func:`~decaysim.optics.appearance.textures.body_appearance`, errors name the file), or
+    (:func:`~decaysim.io.texture_maps.body_appearance`, errors name the file), or
     the default skin where the run's scenario cannot be read."""
+    from decaysim.io.texture_maps import body_appearance
     from decaysim.optics.appearance.skin import SkinAppearance
-    from decaysim.optics.appearance.textures import body_appearance
     from decaysim.pipeline.scenario import Scenario
 
     path = run.manifest.get("scenario")

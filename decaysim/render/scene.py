@@ -374,7 +374,7 @@ class FrameRenderer:
             quality; default its literature values).
         normal_map: a body's own tangent-space normal map, (R, R, 3) unit normals in the
             OpenGL convention (x along +u, y along +v, z out;
-            :func:`~decaysim.optics.appearance.textures.load_map`), or None: the skin's BSDF is
+            :func:`~decaysim.io.texture_maps.load_map`), or None: the skin's BSDF is
             wrapped in Mitsuba's ``normalmap`` (the coat and, in preview, the base see it).
         micro_normal: the procedural micro-normal of the skin
             (:class:`~decaysim.optics.appearance.micro_normal.MicroNormal`, on by default; None
