@@ -378,7 +378,8 @@ class FrameRenderer:
             wrapped in Mitsuba's ``normalmap`` (the coat and, in preview, the base see it).
         micro_normal: the procedural micro-normal of the skin
             (:class:`~decaysim.optics.appearance.micro_normal.MicroNormal`, on by default; None
-            or strength 0: the smooth normal), in the film integrator and the preview BSDF.
+            or strength 0: the smooth normal), in the film integrator and the preview BSDF;
+            laid out in texture space, so a skin without UVs keeps the smooth normal.
     """
 
     def __init__(
@@ -404,7 +405,7 @@ class FrameRenderer:
         self.body, self.appearance = body, appearance
         self._bsdf_key = "skin.bsdf" if normal_map is None else "skin.bsdf.nested_bsdf"
         micro = {}
-        if micro_normal is not None and micro_normal.enabled:
+        if micro_normal is not None and micro_normal.enabled and body.skin.has_uv:
             layout = body.render_layout
             rest = body.skin.vertices[layout.to_sim]
             micro = micro_normal.plugin_args(uv_scale(rest, layout.faces, layout.uv))
