@@ -303,19 +303,16 @@ def test_large_textures_are_announced(tmp_path, capsys):
 
 
 def test_ctrl_c_says_how_to_resume(tmp_path):
-    # 1800 steps (about 4 s at the test preset) with few outputs: the interrupt, sent when the
-    # first checkpoint appears, lands inside the run even on a busy machine (the 180 steps of
-    # SHORT took 0.4 s once the asset came from the cache, and finished before it)
-    long = SHORT.replace("duration_h = 1.0", "duration_h = 10.0").replace(
-        "every_steps = 60", "every_steps = 600"
-    )
-    scene = write(tmp_path, long)
+    scene = write(tmp_path, SHORT)
     out = tmp_path / "out"
     process = subprocess.Popen(
         [sys.executable, "-m", "decaysim.cli", "run", str(scene), "--out", str(out)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
+        # Ctrl-C as in a terminal's foreground job: a shell starts background jobs (a CI script
+        # run with `&`) with SIGINT ignored, which Python and this child would inherit
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     deadline = time.time() + 120
     while (
@@ -328,9 +325,9 @@ def test_ctrl_c_says_how_to_resume(tmp_path):
     assert "interrupted; resume with `decaysim run" in err and "--resume`" in err
     assert "Traceback" not in err
     step = int(err.split("checkpoint at step ")[1].split(")")[0])
-    assert 0 < step < 1800
+    assert 0 < step < 180
     resumed = run_scenario(Scenario.load(scene), out, resume=True, show_progress=False)
-    assert resumed["completed_steps"] == 1800
+    assert resumed["completed_steps"] == 180
 
 
 def test_an_output_folder_that_cannot_be_written_is_refused_before_work(tmp_path):
