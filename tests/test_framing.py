@@ -47,3 +47,19 @@ def test_hand_points_find_the_flat_end_and_its_normal():
     found, normal = hand_points(np.vstack([arm, hand]))
     assert found[:, 0].min() > 0.45  # the flat end, not the round one
     assert abs(normal[2]) > 0.95 and normal[2] > 0
+
+
+def test_time_series_of_livor_then_drying_gets_a_log_time_axis(tmp_path):
+    """Hours of livor and months of drying on one axis: log time, ticks in min/h/d; a series
+    within two decades keeps the linear axis (both plots written)."""
+    import matplotlib.image
+
+    from decaysim.pipeline.pictures import _time_label, log_time_axis, plot_time_series
+
+    assert [_time_label(t) for t in (0.5, 6.0, 72.0, 8760.0)] == ["30 min", "6 h", "3 d", "1 y"]
+    t = np.concatenate([np.arange(0.0, 12.01, 0.5), [360.0, 720.0, 1440.0]])
+    assert log_time_axis(t) and not log_time_axis(t[:25]) and not log_time_axis([0.0, 5.0])
+    long = plot_time_series({"time_h": t, "water": 1 - t / 3000}, tmp_path / "long.png")
+    short = plot_time_series({"time_h": t[:25], "water": 1 - t[:25] / 30}, tmp_path / "short.png")
+    for path in (long, short):
+        assert matplotlib.image.imread(path).shape[0] > 100

@@ -341,24 +341,62 @@ def time_series(run_dir: str | Path) -> dict[str, np.ndarray]:
 
 
 def plot_time_series(series: dict[str, np.ndarray], path: str | Path) -> Path:
-    """One panel per quantity against simulated time."""
+    """One panel per quantity against simulated time. A series that spans more than two decades
+    of time (hours of livor, then months of drying) gets a logarithmic time axis labelled in
+    hours and days, so both stages are readable (samples at time 0 are left out there)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FixedLocator, NullFormatter
 
     keys = [k for k in series if k != "time_h"]
     if not keys:
         raise ValueError("no quantities to plot")
-    time = series["time_h"]
-    in_days = time[-1] > 48
+    time = np.asarray(series["time_h"], float)
+    positive = time[time > 0]
+    log = log_time_axis(time)
+    in_days = not log and time[-1] > 48
+    shown = time > 0 if log else np.ones(len(time), bool)
     fig, axes = plt.subplots(len(keys), 1, figsize=(6, 2.0 * len(keys)), sharex=True, squeeze=False)
     for ax, key in zip(axes[:, 0], keys):
-        ax.plot(time / 24 if in_days else time, series[key], marker=".")
+        x = time[shown] / 24 if in_days else time[shown]
+        ax.plot(x, np.asarray(series[key])[shown], marker=".")
         ax.set_ylabel(key.replace("_", " "), fontsize=8)
         ax.grid(alpha=0.3)
-    axes[-1, 0].set_xlabel("time after death [d]" if in_days else "time after death [h]")
+    bottom = axes[-1, 0]
+    if log:
+        bottom.set_xscale("log")
+        ticks = [t for t in TIME_TICKS_H if positive.min() / 2 <= t <= positive.max() * 2]
+        bottom.xaxis.set_major_locator(FixedLocator(ticks))
+        bottom.set_xticklabels([_time_label(t) for t in ticks])
+        bottom.xaxis.set_minor_formatter(NullFormatter())
+        bottom.set_xlabel("time after death (log scale)")
+    else:
+        bottom.set_xlabel("time after death [d]" if in_days else "time after death [h]")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return Path(path)
+
+
+def log_time_axis(time_h: np.ndarray) -> bool:
+    """Whether times ``time_h`` [h] span more than two decades (a log axis reads better)."""
+    positive = np.asarray(time_h, float)
+    positive = positive[positive > 0]
+    return bool(len(positive) > 1 and positive.max() > 100 * positive.min())
+
+
+TIME_TICKS_H = (0.1, 0.5, 1.0, 2.0, 6.0, 12.0, 24.0, 72.0, 240.0, 720.0, 2160.0, 8760.0)
+"""Tick positions [h] of a logarithmic time axis."""
+
+
+def _time_label(hours: float) -> str:
+    """'30 min', '6 h', '3 d', '1 y' for a tick at ``hours`` [h]."""
+    if hours < 1:
+        return f"{hours * 60:g} min"
+    if hours < 24:
+        return f"{hours:g} h"
+    if hours < 8760:
+        return f"{hours / 24:g} d"
+    return f"{hours / 8760:g} y"
