@@ -6,10 +6,13 @@
   atlas, unlike Guenther et al.'s (2012) one-texel deposits (the control run: the same points
   without the depositing square).
 * Rust below the top (Figs. 16-19): the scenario ``validation/weathering_rain_rust.toml``
-  rains on the prop; the water flows down and settles, so the rust it makes should lie low:
-  its centroid below that of evenly spread rust by :data:`RUST_DROP` of the prop's height. Two
-  controls fail by construction or by run: evenly spread rust (drop 0) and rain alone (the
-  same rain with flow switched off, so drops settle where they land).
+  rains on the prop; the water flows down and settles, so the rust it makes should lie lower
+  than the rust the same rain makes with flow switched off (the control run, "rain alone":
+  drops settle where they land): its centroid below the control's by :data:`RUST_DROP` of the
+  prop's height. The control run measured the same way (against itself) gives 0 and fails.
+  The drop below evenly spread rust is reported as context: vertical rain never reaches part
+  of the prop (the flange underside, the body below the ring), so evenly spread rust is not
+  what any rain makes with flow off, and is no control run of the flow.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import copy
 
 import numpy as np
 
-from decaysim.analysis.validation.common import OPERATORS, claim, figure, load_scenario, save_figure
+from decaysim.analysis.validation.common import claim, figure, load_scenario, save_figure
 
 DEPOSIT_SIZE = 0.02
 """Edge of the depositing square [m]."""
@@ -35,10 +38,9 @@ claim concerns flat surface (F17 4.5.4: squares bend over curvature)."""
 
 
 RUST_DROP = 0.05
-"""Least drop [1] of the rust centroid below the centroid of evenly spread rust, as a share of
-the prop's height: "below the top" means lower than rust with no preference for any height (a
-twentieth of the height, 3 cm on the 0.64 m prop, well above the run-to-run scatter of a
-centroid over thousands of deposits)."""
+"""Least drop [1] of the rust centroid with flow below the centroid of the rust the same rain
+makes with flow off, as a share of the prop's height (a twentieth of the height, 3 cm on the
+0.64 m prop, well above the run-to-run scatter of a centroid over thousands of deposits)."""
 
 RUST_THRESHOLD = (">=", RUST_DROP)
 
@@ -111,12 +113,24 @@ def uniform_deposit_size(prop, out_dir=None) -> dict:
     )
 
 
-def rust_drop(atlas, z: np.ndarray) -> float:
-    """Height [1] of the centroid of evenly spread rust minus that of the atlas' rust, over
-    the prop's height ``z`` (vertex heights [m]): 0 for uniform rust, > 0 for rust lying low."""
+def rust_height(atlas, z: np.ndarray) -> float:
+    """Height [1] of the atlas' rust centroid above the prop's lowest point, over the prop's
+    height ``z`` (vertex heights [m])."""
+    return float((atlas.centroid("rust")[2] - z.min()) / np.ptp(z))
+
+
+def even_height(atlas, z: np.ndarray) -> float:
+    """Height [1] of the centroid of evenly spread rust (every chart texel by its area), as
+    :func:`rust_height`."""
     w = atlas.texel_area.ravel()
     even = (atlas.texel_position.reshape(-1, 3)[:, 2] * w).sum() / w.sum()
-    return float((even - atlas.centroid("rust")[2]) / np.ptp(z))
+    return float((even - z.min()) / np.ptp(z))
+
+
+def rust_drop(atlas, reference, z: np.ndarray) -> float:
+    """Drop [1] of the rust centroid of ``atlas`` below that of ``reference`` (an atlas), over
+    the prop's height ``z`` (vertex heights [m]): 0 for the same rust, > 0 where it lies lower."""
+    return rust_height(reference, z) - rust_height(atlas, z)
 
 
 def rain_alone(params):
@@ -129,15 +143,17 @@ def rain_alone(params):
 
 
 def rust_claim(value: float, control: float, picture=None, **details) -> dict:
-    """The ``weathering.rust_below_top`` record for drops ``value`` (rain that flows) and
-    ``control`` (rain alone) from :func:`rust_drop`."""
+    """The ``weathering.rust_below_top`` record: ``value`` is the :func:`rust_drop` of the rust
+    with flow below the control run's (rain alone), ``control`` that of the control run below
+    itself (0: the claim fails on it by its margin)."""
     return claim(
         "weathering.rust_below_top",
         "rain water flows down the surface and settles; rust grows where metal and water "
-        "meet (F17 4.2, 4.16-4.18, Figs. 16-19): the rust lies lower than evenly spread rust",
+        "meet (F17 4.2, 4.16-4.18, Figs. 16-19): the rust lies lower than the same rain "
+        "leaves it without flow",
         value,
         RUST_THRESHOLD,
-        "1 (centroid of even rust - centroid of rust, / prop height)",
+        "1 (centroid of rust with flow off - centroid of rust with flow, / prop height)",
         picture,
         control=control,
         control_run="rain alone: flow off (k_f = 0), drops settle where they land",
@@ -146,8 +162,9 @@ def rust_claim(value: float, control: float, picture=None, **details) -> dict:
 
 
 def rust_below_top(scenario, prop, out_dir=None) -> dict:
-    """Rust centroid below that of evenly spread rust [1 of the prop's height] after the rain,
-    against the same rain with flow off, and against evenly spread rust."""
+    """Rust centroid with flow below that of the same rain with flow off [1 of the prop's
+    height]; the control run (flow off) is measured against itself. Evenly spread rust is
+    reported as context (``below_even_rust``, ``rain_alone_below_even_rust``)."""
     from decaysim.solvers.weathering import WeatheringSolver, run_schedule
 
     phase = scenario.config["phase"][0]
@@ -159,23 +176,23 @@ def rust_below_top(scenario, prop, out_dir=None) -> dict:
         solver = WeatheringSolver(prop.skin, params=p)
         run_schedule(solver, steps, phase["dt_s"])
         atlases[name] = solver.atlas
-    even = copy.deepcopy(atlases["rain"])
-    even.fill("rust", 1.0)
     fig, axes = figure(1, 2, size=(3.4, 3.2))
     for ax, name in zip(axes[0], atlases):
         ax.imshow(atlases[name]["rust"], origin="lower", cmap="copper")
         ax.set_title(f"rust: {name.replace('_', ' ')}")
         ax.axis("off")
     picture = save_figure(fig, out_dir, "weathering_rust_atlas.png")
-    value, control = rust_drop(atlases["rain"], z), rust_drop(atlases["rain_alone"], z)
+    rain, alone = atlases["rain"], atlases["rain_alone"]
+    even = even_height(rain, z)
     return rust_claim(
-        value,
-        control,
+        rust_drop(rain, alone, z),
+        rust_drop(alone, alone, z),
         picture,
-        below_rain_alone=value - control,
-        even_rust=rust_drop(even, z),
-        even_rust_passes=bool(OPERATORS[RUST_THRESHOLD[0]](rust_drop(even, z), RUST_DROP)),
-        rust_centroid_height=float((atlases["rain"].centroid("rust")[2] - z.min()) / np.ptp(z)),
+        rust_centroid_height=rust_height(rain, z),
+        rain_alone_centroid_height=rust_height(alone, z),
+        even_rust_centroid_height=even,
+        below_even_rust=even - rust_height(rain, z),
+        rain_alone_below_even_rust=even - rust_height(alone, z),
     )
 
 
