@@ -8,9 +8,9 @@ partial) holds:
   and, per output step, its entry ``{"step", "time_s" [s], "phase", "files"}``;
 * ``checkpoint.npz``: the state after the latest checkpointed step (``--resume``);
 * per output step ``step_NNNNNN`` (:func:`step_name`): ``.ply`` (skin positions [m] with the
-  per-vertex fields), ``_nodes.npz`` (time [s], derived node fields as ``derived/NAME``, state
-  arrays), ``.exr`` (UV textures, skins with UVs) and ``atlas_NNNNNN.exr`` (atlas material channels,
-  states that carry them);
+  per-vertex fields), ``_nodes.npz`` (stored uncompressed: time [s], derived node fields as
+  ``derived/NAME``, state arrays), ``.exr`` (UV textures, skins with UVs) and
+  ``atlas_NNNNNN.exr`` (atlas material channels, states that carry them);
 * ``renders/``: rendered frames ``step_NNNNNN.exr`` / ``.png`` and, from distributed renders,
   ``manifest.json``;
 * ``run.lock``: held (``flock``) by the process that writes the run, so a second writer refuses.
@@ -351,6 +351,9 @@ class RunFolder:
                 **{f"derived/{k}": v for k, v in node_fields.items()},
                 **state.arrays(),
             },
+            # Stored, not deflated: the float64 fields shrink by a fifth at most and zlib
+            # took 76 % of an output step's CPU time (0.9 s of the thesis arm's 1.2 s).
+            compressed=False,
         )
         files = [ply.name, nodes.name]
         if textures:

@@ -31,6 +31,23 @@ def _mask_at(mask: np.ndarray | None, resolution: int) -> np.ndarray:
     )
 
 
+def _texel_vessel(livor, resolution: int) -> np.ndarray:
+    """The vessel texture [1] of ``livor`` at the rest texel positions, shape (R, R) (1 outside
+    the charts); static, so computed once per solver, texture and resolution (its Perlin noise
+    took a quarter of an output step's CPU time on the thesis arm)."""
+    cache = livor.__dict__.setdefault("_texel_vessel", {})
+    texture, m = cache.get(resolution, (None, None))
+    if texture is not livor.vessel_texture:
+        op = livor.body.texture_operator(resolution)
+        pos = texel_positions(livor.body, resolution)
+        m = np.where(
+            op.padded, livor.vessel_texture(pos.reshape(-1, 3)).reshape(resolution, resolution), 1.0
+        )
+        m.flags.writeable = False
+        cache[resolution] = (livor.vessel_texture, m)
+    return m
+
+
 def livor_textures(livor, state, resolution: int) -> dict[str, np.ndarray]:
     """UV textures [1], shape (R, R), of a :class:`~decaysim.solvers.livor.LivorSolver` state:
     haemoglobin saturation (F17 5.15), oxygen saturation and the fixed share of the blood.
@@ -46,9 +63,8 @@ def livor_textures(livor, state, resolution: int) -> dict[str, np.ndarray]:
     mobile, fixed = livor.texel_blood(state)
     m = np.ones((resolution, resolution))
     if livor.vessel_texture is not None:
-        pos = texel_positions(body, resolution)
-        m = np.where(op.padded, livor.vessel_texture(pos.reshape(-1, 3)).reshape(m.shape), 1.0)
-        m += (1.0 - m) * livor.distension(state.time)  # capillaries distend (physical model)
+        m = _texel_vessel(livor, resolution)
+        m = m + (1.0 - m) * livor.distension(state.time)  # capillaries distend (physical model)
     free = 1.0 - _mask_at(livor.pressure_mask, resolution)
     saturation = m * (free * op.apply(to_skin @ mobile) + op.apply(to_skin @ fixed))
     fields = {name: to_skin @ value for name, value in livor.diagnostics(state).items()}
