@@ -150,6 +150,7 @@ def cmd_demo(args) -> int:
     from decaysim.pipeline.pictures import (
         contact_sheet,
         fill_camera,
+        fill_resolution,
         hand_closeup,
         plot_time_series,
         render_run,
@@ -178,14 +179,17 @@ def cmd_demo(args) -> int:
     # The arm lies palm up (turned 180 degrees about x): in its rest frame the dependent, lower
     # side faces +z. Look at it from the side and a little from that side to see the lividity;
     # film quality (light below the skin), denoised, the arm filling the frame.
-    resolution = (args.width, args.height)
+    # The frame takes the arm's shape (a long limb fills a wide frame, not a third of 4:3).
+    view = (0.25, -1.0, 0.6)
+    width, height = fill_resolution(body.skin.vertices, view, args.width)
+    resolution = (width, min(height, args.height))
     pngs = render_run(
         run.path,
         spp=args.spp,
         resolution=resolution,
         frames=[o["step"] for o in stages],
         out=out / "renders",
-        camera=fill_camera(body.skin.vertices, (0.25, -1.0, 0.6), resolution),
+        camera=fill_camera(body.skin.vertices, view, resolution),
         quality="film",
         denoise=True,
     )
@@ -1021,8 +1025,13 @@ def make_parser() -> argparse.ArgumentParser:
 
     demo = commands.add_parser("demo", help="livor mortis and mummification of the arm, rendered")
     demo.add_argument("--out", default="decaysim-output/demo", help="output folder")
-    demo.add_argument("--width", type=int, default=640)
-    demo.add_argument("--height", type=int, default=480)
+    demo.add_argument("--width", type=int, default=640, help="frame width [pixels]")
+    demo.add_argument(
+        "--height",
+        type=int,
+        default=480,
+        help="frame height [pixels]; the stage frames take the arm's aspect, at most this high",
+    )
     demo.add_argument("--spp", type=int, default=32)
     demo.add_argument(
         "--preset",

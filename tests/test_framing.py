@@ -30,6 +30,28 @@ def test_fill_camera_keeps_every_point_inside_and_fills_the_frame():
     assert extent >= 0.9  # the body fills it (the margin is 4 %)
 
 
+def test_fill_resolution_gives_a_long_limb_a_frame_it_fills_both_ways():
+    """An arm 2.5x longer than thick seen from the side: in a 4:3 frame it fills the width and
+    about half the height; in the fill_resolution frame it fills both (>= 0.85 of each)."""
+    from decaysim.pipeline.pictures import ASPECT_RANGE, fill_resolution
+
+    rng = np.random.default_rng(2)
+    points = rng.uniform(-1, 1, size=(4000, 3)) * [0.3, 0.03, 0.12]  # 600 x 240 mm seen from -y
+    direction = (0.0, -1.0, 0.0)
+    spans = {}
+    for resolution in ((640, 480), fill_resolution(points, direction, 640)):
+        x, y = _project(fill_camera(points, direction, resolution), points, resolution)
+        spans[resolution] = (np.abs(x).max(), np.abs(y).max())
+    (_, tall), ((width, height), wide) = spans.items()
+    assert width == 640 and height % 2 == 0 and 2.2 < width / height < 2.6
+    assert max(tall) <= 1.0 and tall[1] < 0.6
+    assert max(wide) <= 1.0 and min(wide) >= 0.85
+    # a ball keeps the squarest frame allowed, a needle the widest
+    ball = rng.normal(size=(500, 3))
+    assert fill_resolution(ball, direction, 200) == (200, 200)
+    assert fill_resolution(points * [10, 1, 1], direction, 300) == (300, 300 // ASPECT_RANGE[1])
+
+
 def test_hand_points_find_the_flat_end_and_its_normal():
     """A round 'arm' (radius 40 mm) ending in a flat 'hand' (100 x 20 mm across, normal z)."""
     rng = np.random.default_rng(1)

@@ -177,11 +177,7 @@ def fill_camera(points, direction, resolution, *, fov: float = 30.0, margin: flo
     from decaysim.render.camera import Camera
 
     points = np.asarray(points, float)
-    back = np.asarray(direction, float) / np.linalg.norm(direction)
-    up = np.array([0.0, 1.0, 0.0]) if abs(back[2]) > 0.99 else np.array([0.0, 0.0, 1.0])
-    right = np.cross(up, back)
-    right /= np.linalg.norm(right)
-    up = np.cross(back, right)
+    back, right, up = _view_axes(direction)
     centre = points.mean(0)
     x, y = (points - centre) @ right, (points - centre) @ up
     target = centre + right * 0.5 * (x.max() + x.min()) + up * 0.5 * (y.max() + y.min())
@@ -192,6 +188,36 @@ def fill_camera(points, direction, resolution, *, fov: float = 30.0, margin: flo
     distance = float(np.max(z + margin * np.maximum(x / tan_x, y / tan_y)))
     position = target + distance * back
     return Camera(position=tuple(position.tolist()), target=tuple(target.tolist()), fov=fov)
+
+
+def _view_axes(direction):
+    """(back, right, up) unit axes of a camera looking along ``-direction`` (z up; y up for
+    views straight from above or below)."""
+    back = np.asarray(direction, float) / np.linalg.norm(direction)
+    up = np.array([0.0, 1.0, 0.0]) if abs(back[2]) > 0.99 else np.array([0.0, 0.0, 1.0])
+    right = np.cross(up, back)
+    right /= np.linalg.norm(right)
+    return back, right, np.cross(back, right)
+
+
+ASPECT_RANGE = (1.0, 3.0)
+"""Widest range of frame aspects (width / height) :func:`fill_resolution` chooses from."""
+
+
+def fill_resolution(points, direction, width: int, *, margin: float = 1.04) -> tuple[int, int]:
+    """(width, height) [pixels] of a frame shaped like the ``points`` (n, 3) [m] seen along
+    ``-direction``: the aspect of their extent across the view (orthographic, times ``margin``
+    on the height), within :data:`ASPECT_RANGE`, the height even. A long limb seen from the
+    side fills such a frame instead of a third of a 4:3 one (:func:`fill_camera` then frames
+    it)."""
+    width = int(width)
+    if width < 2:
+        raise ValueError(f"width = {width} pixels: allowed: >= 2")
+    points = np.asarray(points, float)
+    _, right, up = _view_axes(direction)
+    x, y = np.ptp(points @ right), np.ptp(points @ up)
+    aspect = float(np.clip(x / max(margin * y, 1e-12), *ASPECT_RANGE))
+    return width, max(2, 2 * int(round(width / aspect / 2)))
 
 
 def hand_points(vertices, share: float = 0.22):
@@ -260,17 +286,20 @@ def _label(output: dict) -> str:
 def contact_sheet(
     pngs: list[Path], outputs: list[dict], path: str | Path, columns: int = 4
 ) -> Path:
-    """A grid of rendered frames labelled with their simulated time."""
+    """A grid of rendered frames labelled with their simulated time; the cells have the
+    frames' aspect (that of the first), so a wide frame fills its cell."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     rows = int(np.ceil(len(pngs) / columns))
+    first = plt.imread(pngs[0])
+    cell = 3.2 * first.shape[0] / first.shape[1] + 0.3  # the frames' aspect, a title line
     fig, axes = plt.subplots(
         rows,
         min(columns, len(pngs)),
-        figsize=(3.2 * min(columns, len(pngs)), 2.6 * rows),
+        figsize=(3.2 * min(columns, len(pngs)), cell * rows),
         squeeze=False,
     )
     for ax in axes.ravel():

@@ -65,7 +65,13 @@ def scene_lights(preset: str, bbox_min, bbox_max, *, envmap=None) -> dict:
 
 
 def studio_lights(bbox_min, bbox_max) -> dict:
-    """Key, fill and ambient light scaled to the scene size."""
+    """Key, fill, rim and ambient light scaled to the scene size.
+
+    The rim stands behind the body and high (59 deg above the horizon, at the key's distance):
+    at 32 deg (the earlier (-0.5, 1.5, 1.0)) it lay at the mirror direction of the usual views
+    (``default``, the demo's: 25-31 deg up from the front) about an upward-facing plane, so
+    the coat of the demo arm's flat back of the hand mirrored it into the camera as a lighter
+    rectangle (13 % above the forearm's luminance beside it; 4 % at this height)."""
     bbox_min, bbox_max = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
     centre = 0.5 * (bbox_min + bbox_max)
     size = float(np.linalg.norm(bbox_max - bbox_min))
@@ -84,7 +90,7 @@ def studio_lights(bbox_min, bbox_max) -> dict:
     return {
         "key": area((0.8, -1.2, 1.6), 14.0),
         "fill": area((-1.6, -1.0, 0.3), 4.0),
-        "rim": area((-0.5, 1.5, 1.0), 6.0),
+        "rim": area((-0.3, 0.9, 1.6), 6.0),
         "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": [0.05] * 3}},
     }
 
