@@ -345,6 +345,10 @@ class WeatheringSolver(Solver):
         stats.particles = len(g)
         self.tracer.set_reflectance(self._reflectance())
         wf = Wavefront.from_numpy(g, int(self.rng.integers(2**63)))
+        # deposits booked by the kernel wait for the end of the pass (one batch): nothing reads
+        # the atlas during the pass (no pick-up, reflectance independent of the atlas), except
+        # an on_step callback, for which they are recorded after every launch
+        booked = [] if on_step is None else None
         while True:
             t1 = time.perf_counter()
             wf = self.tracer.run(wf, 1 if on_step is not None else launch_steps(stats.launches))
@@ -354,7 +358,7 @@ class WeatheringSolver(Solver):
             escaped = self.tracer.take_escaped()
             self.ledger.escaped += escaped
             self.ledger.carried -= escaped
-            self._deposit_booked(wf, stats)
+            self._deposit_booked(wf, stats, booked)
             self._exchange_pending(wf, stats)
             if on_step is not None:
                 on_step(self, wf.numpy())
@@ -369,7 +373,10 @@ class WeatheringSolver(Solver):
         on_surface = g.state == FLOW
         settled = g.take(on_surface)
         t1 = time.perf_counter()
-        self._deposit(_contacts(settled), settled.s, np.zeros_like(settled.s))
+        events = [{**_contacts(settled), "give": settled.s}] + (booked or [])
+        give = np.concatenate([e.pop("give") for e in events])
+        contacts = {key: np.concatenate([e[key] for e in events]) for key in events[0]}
+        self._deposit(contacts, give, np.zeros_like(give))
         stats.seconds_deposit += time.perf_counter() - t1
         stats.deposits += len(settled)
         self._escape(g.s[~on_surface])
@@ -411,15 +418,18 @@ class WeatheringSolver(Solver):
         stats.deposits += len(g)
         stats.seconds_deposit += time.perf_counter() - t0
 
-    def _deposit_booked(self, wf: Wavefront, stats: PassStats) -> None:
-        """Record the deposits the tracing kernel booked in its last launch (no pick-up)."""
-        events = self.tracer.take_deposits(wf)
-        if events is None:
-            return
+    def _deposit_booked(self, wf: Wavefront, stats: PassStats, later: list | None) -> None:
+        """Record the deposits the tracing kernel booked in its last launch (no pick-up), or
+        append them to ``later`` (a list) to record in one batch."""
         t0 = time.perf_counter()
-        give = events.pop("give")
-        self._deposit(events, give, np.zeros_like(give))
-        stats.deposits += len(give)
+        events = self.tracer.take_deposits(wf)
+        if events is not None:
+            stats.deposits += len(events["give"])
+            if later is not None:
+                later.append(events)
+            else:
+                give = events.pop("give")
+                self._deposit(events, give, np.zeros_like(give))
         stats.seconds_deposit += time.perf_counter() - t0
 
     def _deposit(self, contacts: dict, give: np.ndarray, take: np.ndarray) -> np.ndarray:

@@ -11,10 +11,12 @@ never crosses a UV seam (4.3.2). The splat value comes from the scalar projectio
 
 The chart texels are listed in a uniform world grid (F17 3.3.1, here over texels instead of
 triangles, so the work per deposit depends on the texel size and not on the mesh resolution):
-each event walks the cells its square's box touches and tests the texels listed there. Two
-launches per batch (the number of listings per event, then the walk writing the texels inside
-at prefix-summed slots) and one over the texels found (splat weights), everything in double
-precision like the numpy atlas.
+each event walks the cells its square's box touches and tests the texels listed there. Three
+launches per batch: a loop over the rows of cells of each box keeps the listing range of every
+row that can meet the box and lists texels (one after the other per event); one flat loop per
+event over the texels of those ranges (the next range a lookup) writes those inside, with
+their splat weights, at prefix-summed slots; and the compaction of what was found. Everything
+in double precision like the numpy atlas.
 """
 
 from __future__ import annotations
@@ -129,9 +131,8 @@ class SquareRasteriser:
             _device(mi.UInt32, splat[order], np.uint32),
         )
         self._frame(ev)
-        bound = self._listings(ev)
-        dr.eval(bound)
-        count = bound.numpy().astype(np.int64)
+        rows = self._rows(ev)
+        count = rows[-1].numpy().astype(np.int64)
         total = int(count.sum())
         if total == 0:
             return none
@@ -139,7 +140,7 @@ class SquareRasteriser:
         listed = dr.empty(mi.UInt32, total)  # its position in the grid listing
         weight = dr.empty(mi.Float64, total)  # its splat value
         offset = _device(mi.UInt32, np.cumsum(count) - count, np.uint32)
-        self._walk(ev, offset, found, listed, weight)
+        self._walk(ev, rows, offset, found, listed, weight)
         dr.eval(found, listed, weight)
         hit = dr.compress(found != 0)
         if dr.width(hit) == 0:
@@ -215,23 +216,38 @@ class SquareRasteriser:
         j1 = dr.gather(mi.UInt32, self.cell_start, c0 + mi.UInt32(ix1 - ix0) + 1, valid)
         return j0, dr.select(valid, j1, j0)
 
-    def _listings(self, ev):
-        """Per event the number of texels listed in the cells of its box that it tests."""
+    def _rows(self, ev):
+        """One loop over the rows of each event's box: the listing ranges of the rows that
+        list texels, one after the other at slots ``event * stride + m``: (begin, end,
+        stride, rows listing texels per event, texels listed per event), evaluated."""
         mi, dr = _modules()
+        n = dr.width(ev.face)
+        stride = dr.opaque(mi.UInt32, max(int(dr.max(ev.rows).numpy()[0]), 1))
+        begin, end = dr.zeros(mi.UInt32, n * stride), dr.zeros(mi.UInt32, n * stride)
+        base = dr.arange(mi.UInt32, n) * stride
 
-        def step(ri, iy, iz, total):
+        def step(ri, iy, iz, m, total):
             j0, j1 = self._listing(ev, (ri, iy, iz))
-            return (*self._advance(ev, (ri, iy, iz)), total + (j1 - j0))
+            some = j1 > j0
+            dr.scatter(begin, j0, base + m, some)
+            dr.scatter(end, j1, base + m, some)
+            m = m + dr.select(some, mi.UInt32(1), mi.UInt32(0))
+            return (*self._advance(ev, (ri, iy, iz)), m, total + (j1 - j0))
 
-        state = (*self._start(ev), dr.zeros(mi.UInt32, dr.width(ev.face)))
-        return dr.while_loop(state, lambda ri, *rest: ri < ev.rows, step)[-1]
+        zero = dr.zeros(mi.UInt32, n)
+        state = (*self._start(ev), zero, zero)
+        *_, used, total = dr.while_loop(state, lambda ri, *rest: ri < ev.rows, step)
+        dr.eval(begin, end, used, total)
+        return begin, end, stride, used, total
 
-    def _walk(self, ev, offset, found, listed, weight) -> None:
-        """Walk every texel listed in each event's rows (one loop over rows and listings) and
-        mark those inside the square's box whose triangle faces it, at slots
-        ``offset + listing``."""
+    def _walk(self, ev, rows, offset, found, listed, weight) -> None:
+        """Walk every texel listed in each event's rows (:meth:`_rows`; one flat loop, the next
+        row's range a lookup) and mark those inside the square's box whose triangle faces it,
+        at slots ``offset + listing``."""
         mi, dr = _modules()
+        begin, end, stride, used, _ = rows
         tag = dr.arange(mi.UInt32, dr.width(ev.face)) + 1
+        base = (tag - 1) * stride
 
         def test(j, k):
             d = dr.gather(mi.Vector3d, self.position, j) - ev.x
@@ -244,25 +260,25 @@ class SquareRasteriser:
             u, w = (a + ev.half) / (2 * ev.half), (ev.half - b) / (2 * ev.half)
             dr.scatter(weight, self._splat(ev.splat, u, w, inside), slot, inside)
 
-        def settle(ri, iy, iz, j, j1, k):
-            """Move the cursor past exhausted rows (listing range used up)."""
-
-            def adv(ri, iy, iz, j, j1):
-                cursor = self._advance(ev, (ri, iy, iz))
-                return (*cursor, *self._listing(ev, cursor))
-
-            state = dr.while_loop(
-                (ri, iy, iz, j, j1), lambda ri, *r: (ri < ev.rows) & (r[2] >= r[3]), adv
-            )
-            return (*state, k)
-
-        def step(ri, iy, iz, j, j1, k):
+        def step(r, j, j1, k):
             test(j, k)
-            return settle(ri, iy, iz, j + 1, j1, k + 1)
+            j, k = j + 1, k + 1
+            next_row = j >= j1
+            r = dr.select(next_row, r + 1, r)
+            more = next_row & (r < used)
+            j = dr.select(next_row, dr.gather(mi.UInt32, begin, base + r, more), j)
+            j1 = dr.select(next_row, dr.gather(mi.UInt32, end, base + r, more), j1)
+            return r, j, j1, k
 
-        cursor = self._start(ev)
-        state = settle(*cursor, *self._listing(ev, cursor), dr.zeros(mi.UInt32, dr.width(ev.face)))
-        dr.while_loop(state, lambda ri, *rest: ri < ev.rows, step)
+        some = used > 0
+        zero = dr.zeros(mi.UInt32, dr.width(ev.face))
+        state = (
+            zero,
+            dr.gather(mi.UInt32, begin, base, some),
+            dr.gather(mi.UInt32, end, base, some),
+            zero,
+        )
+        dr.while_loop(state, lambda r, *rest: r < used, step)
 
     def _cell(self, p, axis):
         mi, dr = _modules()
