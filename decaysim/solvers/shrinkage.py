@@ -223,12 +223,25 @@ class _FleshKernels:
         self.corners = [uints(tets[:, k]) for k in range(4)]
         self.gradients = [_columns(gradients[:, k]) for k in range(4)]
         self.weights = [_columns(gradients[:, k] * volumes[:, None]) for k in range(4)]
+        # The per-node sums run in lanes ordered by the nodes' tet counts per corner, so the
+        # SIMD packets of the gather loops are about equally long (in mesh order they wait for
+        # the node with the most tets: 5 on average, up to 28); the sums and their order per
+        # node are unchanged, :meth:`forces` returns them in free-node order.
         row = np.full(n, -1)
         row[free] = np.arange(len(free))
-        self.incidences = [self._incidences(row[tets[:, k]], len(free)) for k in range(4)]
+        counts = [
+            np.bincount(row[tets[:, k]][row[tets[:, k]] >= 0], minlength=len(free))
+            for k in range(4)
+        ]
+        lanes = np.lexsort(counts[::-1])  # lane -> free row
+        self._lane_of_row = np.empty_like(lanes)
+        self._lane_of_row[lanes] = np.arange(len(lanes))
+        lane = np.full(n, -1)
+        lane[free] = self._lane_of_row
+        self.incidences = [self._incidences(lane[tets[:, k]], len(free)) for k in range(4)]
 
     def _incidences(self, rows: np.ndarray, n_rows: int):
-        """CSR (tets, start, end) of the tets by free row ``rows`` (m,) of one corner
+        """CSR (tets, start, end) of the tets by lane ``rows`` (m,) of one corner
         (-1: fixed)."""
         tets = np.flatnonzero(rows >= 0)
         order = tets[np.argsort(rows[tets], kind="stable")]
@@ -267,7 +280,7 @@ class _FleshKernels:
         for incidence, force in zip(self.incidences, corner):
             total = self._add_corner(total, incidence, force)
         dr.eval(total)
-        return _stack(total)
+        return _stack(total)[self._lane_of_row]
 
     def _add_corner(self, total: list, incidence, force: list) -> list:
         """``total`` plus, per free node, the ``force`` (3 components over the tets) of the tets in
