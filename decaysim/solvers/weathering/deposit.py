@@ -124,7 +124,8 @@ class Footprint:
     Attributes:
         event: (n,) event index of each (event, texel) pair.
         texel: (n,) flat atlas texel.
-        weight: (n,) splat value S in [0, 1] at the texel (eq. 4.13).
+        weight: (n,) splat value S in (0, 1] at the texel (eq. 4.13; texels where it is 0 are
+            left out).
         norm: (k,) per event sum of S * texel area [m^2]: the deposit's world-space footprint.
     """
 
@@ -196,7 +197,7 @@ class Depositor:
         norm = np.bincount(ev, weight * area[texel], minlength=k).astype(np.float64)  # int if empty
         empty = np.flatnonzero(norm <= 0)
         if len(empty):
-            keep = np.isin(ev, empty, invert=True)
+            keep = norm[ev] > 0
             ev = np.concatenate([ev[keep], empty])
             texel = np.concatenate([texel[keep], hit_texel[empty]])
             weight = np.concatenate([weight[keep], np.ones(len(empty))])

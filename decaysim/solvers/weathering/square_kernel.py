@@ -118,7 +118,8 @@ class SquareRasteriser:
     def pairs(self, x: np.ndarray, face: np.ndarray, size: np.ndarray, splat: np.ndarray):
         """(event, texel, weight) numpy arrays of the deposits at ``x`` (k, 3) [m] on ``face``
         with square edge ``size`` (k,) [m] and splat index ``splat`` (k,), grouped by event
-        (the events in the order of their grid cells)."""
+        (the events in the order of their grid cells); texels of the square where the splat is
+        0 are left out (they get and lose nothing)."""
         mi, dr = _modules()
         none = np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
         # events in grid-cell order: the lanes of a packet walk nearby cells (cache locality)
@@ -142,7 +143,7 @@ class SquareRasteriser:
         offset = _device(mi.UInt32, np.cumsum(count) - count, np.uint32)
         self._walk(ev, rows, offset, found, listed, weight)
         dr.eval(found, listed, weight)
-        hit = dr.compress(found != 0)
+        hit = dr.compress((found != 0) & (weight > 0))  # a texel of splat value 0 gets nothing
         if dr.width(hit) == 0:
             return none
         event = dr.gather(mi.UInt32, found, hit) - 1
