@@ -40,10 +40,10 @@ THRESHOLDS = {
     "mummification.skin_wrinkles": ">= 0.05",  # skin / volume surface area ratio rise
     "mummification.skin_folds": ">= 1.2",  # skin mean-curvature variance, end / start
     "mummification.bones_fixed": "< 1e-09",
-    "shading.darkens": "<= -3",  # L* of blood-deprived skin
+    "shading.darkens": "<= -3",  # L* of blood-deprived skin, end - start of drying
     "shading.browns": ">= 3",  # dE00 of hue and chroma from death, upper skin, L* held
-    "shading.fingers_first": "> 1",
-    "shading.pooled_darker": ">= 1",  # L*
+    "shading.fingers_first": ">= 1",  # dE00 fingers - forearm since drying began, 70 % water
+    "shading.pooled_darker": ">= 3",  # L*: rise of upper - dependent over the drying
     # weathering, F17 4.5 (Figs. 15-19)
     "weathering.uniform_deposit_size": "<= 0.05",  # CoV of the world area per deposit
     "weathering.rust_below_top": ">= 0.05",  # rust centroid below rain alone / prop height
@@ -55,8 +55,15 @@ KNOWN_FAILURES = {
     # issue 15: the blood-deprived skin holds no blood after livor, so only the drying
     # epidermis changes its hue and chroma (1.64 dE00 with L* held; drying off: 0.84)
     "shading.browns": 3.0,
+    # issue 15: the skin's surface reaches equilibrium moisture within the first 2-day step
+    # on the whole arm, so when 30 % of the water has gone (day 2) fingers and forearm have
+    # changed colour alike (9.03 vs 8.26 dE00: 0.76 more on the fingers; drying off: 0.02)
+    "shading.fingers_first": 1.0,
     # issue 15: the spare skin lifts off the shrunken volume instead of folding (curvature
-    # variance 0.98 of the undried skin's; drying off: 0.99)
+    # variance x area 0.99 of the undried skin's; drying off: 0.99): the surface's free water
+    # falls below slip_end on the whole arm within days, so the whole skin slips and hangs
+    # as a loose bag (median 9.6 mm off its tracking points); with slippage off it folds
+    # (1.62), with 15 % rest-length shrinkage and slippage it is taut instead (0.97)
     "mummification.skin_folds": 1.2,
 }
 
@@ -134,6 +141,41 @@ def test_mechanism_claims_fail_on_their_control_runs(claims):
     assert len(with_control) >= 14
     for c in with_control:
         assert c["control_passed"] is False, (c["name"], c["control"], c["control_run"])
+
+
+SHADING = ("shading.darkens", "shading.browns", "shading.fingers_first", "shading.pooled_darker")
+
+
+@pytest.mark.parametrize("name", SHADING)
+def test_shading_claims_fail_on_their_control_run(claims, name):
+    """Each shading claim is measured again on the sealed body (drying off, haemoglobin
+    degrading as in the run): that control fails the claim's own threshold, so a claim passes
+    only by what drying adds (livor alone makes the pooled skin darker, degradation alone
+    changes the colour)."""
+    from decaysim.analysis.validation.common import OPERATORS
+
+    c = claims[name]
+    assert c["control_run"] == "drying off (sealed body: mass_transfer = 0)"
+    op, limit = c["threshold"].split()
+    assert c["control_passed"] is False and not OPERATORS[op](c["control"], float(limit))
+
+
+def test_fold_measure_ignores_scale_and_sees_folds():
+    """skin_folds' measure: a uniformly shrunk ellipsoid keeps it (its curvature variance
+    alone rises as 1/scale^2), the same ellipsoid with ten folds of 1 % of its size round the
+    long axis raises it well past the claim's fifth."""
+    from conftest import ellipsoid
+
+    from decaysim.analysis.validation.mummification import FOLD_VARIANCE_RISE, fold_measure
+
+    mesh = ellipsoid((1.0, 0.6, 0.4), resolution=60)
+    x, f = mesh.vertices, mesh.faces
+    start = fold_measure(x, f)
+    assert fold_measure(0.7 * x, f) == pytest.approx(start, rel=1e-9)
+    u = x / np.linalg.norm(x, axis=1)[:, None]
+    lon, lat = np.arctan2(u[:, 1], u[:, 0]), np.arcsin(np.clip(u[:, 2], -1.0, 1.0))
+    folded = x * (1.0 + 0.01 * np.sin(10 * lon) * np.cos(lat))[:, None]
+    assert fold_measure(folded, f) > 2.0 * (1.0 + FOLD_VARIANCE_RISE) * start
 
 
 def test_invariants_are_reported_apart(report):

@@ -19,6 +19,7 @@ import dataclasses
 import numpy as np
 
 from decaysim.analysis.validation.common import (
+    JND_DE00,
     VISIBLE_DE00,
     claim,
     figure,
@@ -48,8 +49,9 @@ BROWN_HUE_DEG = (30.0, 90.0)
 """CIELAB hue angles [deg] of browns (e.g. sRGB brown #964B00: h_ab ~ 62 deg; red ~ 40 deg)."""
 
 FOLD_VARIANCE_RISE = 0.2
-"""Rise of the skin's mean-curvature variance over the undried state [1] that counts as folds
-(a fifth: the stated margin; F17 Figs. 55-56 show visible folds, no number)."""
+"""Rise of the skin's fold measure (:func:`fold_measure`: mean-curvature variance times area)
+over the undried state [1] that counts as folds (a fifth: the stated margin; F17 Figs. 55-56
+show visible folds, no number)."""
 
 
 class MummificationExperiment:
@@ -183,6 +185,16 @@ def curvature_variance(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", hn, igl.per_vertex_normals(vertices, faces)).var())
 
 
+def fold_measure(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """:func:`curvature_variance` [1/m^2] times the surface area [m^2]: a dimensionless
+    measure [1] that a uniform scaling leaves unchanged, so a skin that shrinks smoothly with
+    the volume (its curvature rising as 1/scale everywhere, its variance as 1/scale^2) does
+    not count as folding; folds raise it."""
+    import igl
+
+    return curvature_variance(vertices, faces) * 0.5 * float(igl.doublearea(vertices, faces).sum())
+
+
 def experiment(scenario_dir=None) -> MummificationExperiment:
     """The mummification validation experiment of ``validation/mummification.toml``, run."""
     return MummificationExperiment(load_scenario("mummification", scenario_dir)).run()
@@ -244,9 +256,9 @@ def volume_follows_moisture(exp: MummificationExperiment, out_dir=None) -> dict:
 def skin_wrinkles(exp: MummificationExperiment, out_dir=None) -> list[dict]:
     """Skin folds as the volume shrinks (Figs. 55-56), both relative to the undried state and
     each against the control run with drying off: the skin-to-volume area ratio rises (the
-    skin has area to spare) and the variance of the skin's mean curvature rises by
+    skin has area to spare) and the skin's :func:`fold_measure` rises by
     :data:`FOLD_VARIANCE_RISE` (the spare area goes into folds, not into a smooth skin lifted
-    off the volume)."""
+    off the volume or shrunk with it)."""
     records = exp.run().records
     control = exp.control().records
     ratios = np.array([exp.area_ratio(r) for r in records])
@@ -254,7 +266,7 @@ def skin_wrinkles(exp: MummificationExperiment, out_dir=None) -> list[dict]:
     faces = exp.body.skin.faces
 
     def fold_ratio(run):
-        start, end = (curvature_variance(r["skin"], faces) for r in (run[0], run[-1]))
+        start, end = (fold_measure(r["skin"], faces) for r in (run[0], run[-1]))
         return end / start, start, end
 
     folds, fold_start, fold_end = fold_ratio(records)
@@ -286,16 +298,16 @@ def skin_wrinkles(exp: MummificationExperiment, out_dir=None) -> list[dict]:
         claim(
             "mummification.skin_folds",
             "\"a more wrinkled look\" (F17 6.8.3, Figs. 55-56): the spare skin folds, the "
-            f"variance of its mean curvature rising by {FOLD_VARIANCE_RISE:.0%} from the "
-            "undried state",
+            "variance of its mean curvature times its area (unchanged by a uniform shrinkage) "
+            f"rising by {FOLD_VARIANCE_RISE:.0%} from the undried state",
             folds,
             (">=", 1.0 + FOLD_VARIANCE_RISE),
-            "1 (curvature variance, end / start)",
+            "1 (curvature variance x area, end / start)",
             picture,
             control=fold_ratio(control)[0],
             control_run=sealed,
-            start_per_m2=fold_start,
-            end_per_m2=fold_end,
+            start=fold_start,
+            end=fold_end,
         ),
     ]
 
@@ -319,24 +331,32 @@ def bones_fixed(exp: MummificationExperiment, out_dir=None) -> dict:
 
 
 def shading(exp: MummificationExperiment, out_dir=None) -> list[dict]:
-    """Figs. 58-60: blood-deprived skin browns and darkens, fingers first, pooled skin darker."""
-    first, partial, last = exp.run().records[0], exp.partial, exp.records[-1]
-    lab = exp.lab([first, partial, last])
+    """Figs. 58-60: blood-deprived skin browns and darkens, fingers first, pooled skin darker.
+
+    Every claim is a magnitude of change over the drying (from its start, the state at the
+    end of livor), measured again on the control run with drying off (the sealed body,
+    :meth:`MummificationExperiment.control`), which must fail it: haemoglobin degrades there
+    as in the run, so only what drying adds can pass."""
+    records = exp.run().records
+    k = next(i for i, r in enumerate(records) if r is exp.partial)
     control = exp.control()
-    sealed = control.lab([control.records[0], control.records[-1]])
-    upper, dependent = lab["upper"], lab["dependent"]
-    finger_change = float(delta_e00(lab["fingers"][1], lab["fingers"][0]))
-    forearm_change = float(delta_e00(lab["forearm"][1], lab["forearm"][0]))
+    lab = exp.lab([records[0], records[k], records[-1]])
+    sealed = control.lab([control.records[0], control.records[k], control.records[-1]])
+    upper = lab["upper"]
     picture = _plot_swatches(exp, out_dir)
+    off = "drying off (sealed body: mass_transfer = 0)"
+    finger_change, forearm_change = _region_change(lab, "fingers"), _region_change(lab, "forearm")
     return [
         claim(
             "shading.darkens",
             "areas \"dehydrated, and as such, are appearing drier and darker\" (F17 6.8.4, "
-            "Fig. 60b); blood-deprived (upper) skin",
-            float(upper[2, 0] - upper[0, 0]),
+            "Fig. 60b); blood-deprived (upper) skin, by a clearly visible step",
+            _darkening(lab),
             ("<=", -VISIBLE_DE00),
             "L* (end - start of drying)",
             picture,
+            control=_darkening(sealed),
+            control_run=off,
             start_L=float(upper[0, 0]),
             end_L=float(upper[2, 0]),
         ),
@@ -350,8 +370,8 @@ def shading(exp: MummificationExperiment, out_dir=None) -> list[dict]:
             (">=", VISIBLE_DE00),
             "dE00 (hue and chroma, upper skin, end vs start of drying)",
             picture,
-            control=browning(sealed["upper"][0], sealed["upper"][1]),
-            control_run="drying off (sealed body: mass_transfer = 0)",
+            control=browning(sealed["upper"][0], sealed["upper"][2]),
+            control_run=off,
             start_hue=float(hue_angle(upper[0])),
             end_hue=float(hue_angle(upper[2])),
             start_lab=[float(v) for v in upper[0]],
@@ -360,24 +380,50 @@ def shading(exp: MummificationExperiment, out_dir=None) -> list[dict]:
         claim(
             "shading.fingers_first",
             "\"In Figure 58b the arm has started to dehydrate, showing a brown colouration on the "
-            "fingers\" (F17 6.8.4)",
-            finger_change / max(forearm_change, 1e-12),
-            (">", 1.0),
-            "1 (dE00 fingers / dE00 forearm since drying began)",
+            "fingers\" (F17 6.8.4): when 30 % of the water has gone the fingers have changed "
+            "colour more than the forearm by at least a just noticeable difference",
+            finger_change - forearm_change,
+            (">=", JND_DE00),
+            "dE00 (fingers - forearm, change since drying began)",
             picture,
+            control=_region_change(sealed, "fingers") - _region_change(sealed, "forearm"),
+            control_run=off,
             fingers_dE00=finger_change,
             forearm_dE00=forearm_change,
+            day=float((records[k]["time_s"] - records[0]["time_s"]) / DAY),
         ),
         claim(
             "shading.pooled_darker",
             "\"The areas that are full of blood have turned a darker brown than the blood "
-            "deprived areas\" (F17 6.8.4, Figs. 58d, 59a)",
-            float(upper[2, 0] - dependent[2, 0]),
-            (">=", 1.0),
-            "L* (upper - dependent skin, end)",
+            "deprived areas\" (F17 6.8.4, Figs. 58d, 59a): drying darkens the pooled "
+            "(dependent) skin more than the blood-deprived skin, by a clearly visible step "
+            "(livor alone already makes it darker)",
+            _gap_rise(lab),
+            (">=", VISIBLE_DE00),
+            "L* (rise of upper - dependent over the drying)",
             picture,
+            control=_gap_rise(sealed),
+            control_run=off,
+            gap_start=float(upper[0, 0] - lab["dependent"][0, 0]),
+            gap_end=float(upper[2, 0] - lab["dependent"][2, 0]),
         ),
     ]
+
+
+def _darkening(lab: dict) -> float:
+    """L* change of the upper skin from the first to the last of the three records [1]."""
+    return float(lab["upper"][2, 0] - lab["upper"][0, 0])
+
+
+def _region_change(lab: dict, region: str) -> float:
+    """dE00 of ``region`` between the first and the second (partial) of the three records."""
+    return float(delta_e00(lab[region][1], lab[region][0]))
+
+
+def _gap_rise(lab: dict) -> float:
+    """Rise of the L* difference upper - dependent from the first to the last record [1]."""
+    upper, dependent = lab["upper"][:, 0], lab["dependent"][:, 0]
+    return float((upper[2] - dependent[2]) - (upper[0] - dependent[0]))
 
 
 def browning(start, end) -> float:
