@@ -201,4 +201,11 @@ def test_exchange_conserves_material(prop, atlas):
     picked = dep.exchange(fp, give, np.full((k, 1), 0.4))
     assert (atlas.data >= 0).all()
     assert atlas.totals()[0] == pytest.approx(before + give.sum() - picked.sum(), rel=1e-9)
-    assert (picked > 0).all()
+    # each event takes 0.4 S of the 0.01 kg/m^2 of each texel: 0.4 * 0.01 * norm, scaled down
+    # only where overlapping events together ask for more than all of a texel
+    asked = 0.4 * 0.01 * fp.norm
+    crowded = np.bincount(fp.texel, 0.4 * fp.weight, minlength=atlas.flat.shape[1]) > 1.0
+    alone = np.bincount(fp.event, crowded[fp.texel], minlength=k) == 0
+    assert alone.sum() >= k // 2
+    np.testing.assert_allclose(picked[alone, 0], asked[alone], rtol=1e-12)
+    assert (picked[:, 0] <= asked * (1 + 1e-12)).all() and (picked[~alone, 0] < asked[~alone]).all()

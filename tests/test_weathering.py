@@ -112,8 +112,21 @@ def test_material_conservation_and_probabilities_every_step(prop):
     assert stats.contacts > 500 and stats.deposits > 0 and len(checked) == stats.steps
     L = solver.ledger
     assert np.allclose(L.carried, 0.0, atol=1e-12)
-    solver.apply_rules(3600.0)
-    assert L.rules[2] < 0 and L.rules[1] > 0  # evaporation removed, rust made
+    # the rules over an hour against their closed form (RK4 truncation ~1e-8 at 8 substeps):
+    # water decays as exp(-lam_w t); rust grows at lam_r min(metal, water), i.e. lam_r water on
+    # every texel where metal stays above the water (metal - water falls to m0 - w0 (r (1 - e)
+    # + e), r = lam_r / lam_w, e = exp(-lam_w t)); elsewhere less
+    m, area = solver.atlas.flat.copy(), solver.atlas.texel_area.ravel()
+    covered = solver.atlas.texel_face.ravel() >= 0
+    lam_r, lam_w, t = 2e-4, 1e-4, 3600.0  # RAIN's rules [1/s]
+    e, r = np.exp(-lam_w * t), lam_r / lam_w
+    solver.apply_rules(t)
+    assert L.rules[2] == pytest.approx(-(m[2] * area).sum() * (1.0 - e), rel=1e-6)  # evaporated
+    made, expected = solver.atlas.flat[1] - m[1], r * m[2] * (1.0 - e)
+    water_below = covered & (m[0] - m[2] * (r * (1.0 - e) + e) > 0)
+    assert water_below.sum() > 0.99 * covered.sum() and (m[2, water_below] > 0).sum() > 100
+    np.testing.assert_allclose(made[water_below], expected[water_below], rtol=1e-6, atol=1e-15)
+    assert (made[covered] <= expected[covered] * (1 + 1e-6) + 1e-15).all()
     assert np.allclose(solver.atlas.totals(), L.initial + L.deposited + L.rules, rtol=1e-6)
     assert L.rules[0] + L.rules[1] == pytest.approx(0.0, abs=1e-9 * L.initial[0])  # metal -> rust
 
@@ -180,6 +193,8 @@ def test_water_flows_down_an_incline_and_settles_below_release():
     L = solver.ledger
     assert L.escaped[0] == pytest.approx(0.0, abs=1e-12)  # all of it landed and settled
     assert L.deposited[0] == pytest.approx(L.emitted[0], rel=1e-9)
+    assert solver.tracer.records_deposits  # deposits booked by the kernel, recorded in a batch
+    assert solver.atlas.totals()[0] == pytest.approx(L.deposited[0], rel=1e-9)
     landing_z = release[1] * np.tan(np.radians(30.0))
     centroid = solver.atlas.centroid("water")
     assert centroid[2] < landing_z - 0.01  # settled well below the landing
@@ -372,7 +387,11 @@ def test_solver_step_reads_and_writes_state_atlas():
     state = BodyState()
     solver.step(state, 60.0)
     assert set(state.atlas_material) == {"water", "moss"}
-    assert state.atlas_material["moss"].shape == (32, 32) and state.atlas_material["moss"].sum() > 0
+    moss, water = state.atlas_material["moss"], state.atlas_material["water"]
+    area = solver.atlas.texel_area
+    assert moss.shape == (32, 32) and (water * area).sum() > 0
+    # moss grows at 1e-3 / s times the water (constant over the step: no rule removes it)
+    assert (moss * area).sum() == pytest.approx(1e-3 * 60.0 * (water * area).sum(), rel=1e-9)
     state.atlas_material["water"][:] = 0.0  # the state is the source of truth
     deposited = solver.ledger.deposited[0]
     solver.step(state, 0.0)
