@@ -55,8 +55,9 @@ KNOWN_FAILURES = {
     # issue 15: the blood-deprived skin holds no blood after livor, so only the drying
     # epidermis changes its hue and chroma (1.64 dE00 with L* held; drying off: 0.84)
     "shading.browns": 3.0,
-    # issue 15: the skin's surface reaches equilibrium moisture within the first 2-day step
-    # on the whole arm, so when 30 % of the water has gone (day 2) fingers and forearm have
+    # issue 15: the skin's surface dries within the first 2-day step on the whole arm (to 0.13
+    # of its fresh moisture on the fingers, 0.21 on the forearm), where most of the colour
+    # change is done, so when 30 % of the water has gone (day 2) fingers and forearm have
     # changed colour alike (9.03 vs 8.26 dE00: 0.76 more on the fingers; drying off: 0.02)
     "shading.fingers_first": 1.0,
     # issue 15: the spare skin lifts off the shrunken volume instead of folding (curvature
