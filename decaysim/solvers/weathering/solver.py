@@ -343,7 +343,7 @@ class WeatheringSolver(Solver):
         stats = PassStats()
         g = self.emit() if particles is None else particles
         stats.particles = len(g)
-        self.tracer.set_reflectance(self._reflectance())
+        self._upload_reflectance()
         wf = Wavefront.from_numpy(g, int(self.rng.integers(2**63)))
         # deposits booked by the kernel wait for the end of the pass (one batch): nothing reads
         # the atlas during the pass (no pick-up, reflectance independent of the atlas), except
@@ -452,6 +452,18 @@ class WeatheringSolver(Solver):
             texels = np.unique(fp.texel)
             self.tracer.set_reflectance(self._reflectance(texels), texels)
         return picked
+
+    def _upload_reflectance(self) -> None:
+        """Give the tracer the reflectance texture at the start of a pass; without gains (the
+        texture does not depend on the atlas) only when :attr:`reflectance` changed since the
+        last upload."""
+        if self.params.delta_gain.any():
+            self.tracer.set_reflectance(self._reflectance())
+            return
+        last = self.__dict__.get("_uploaded")
+        if last is None or not np.array_equal(last, self.reflectance):
+            self.tracer.set_reflectance(self._reflectance())
+            self.__dict__["_uploaded"] = self.reflectance.copy()
 
     def _reflectance(self, texels: np.ndarray | None = None) -> np.ndarray:
         """(k, 3) Delta = clip(Delta_0 + sum_c gain_c m_c, 0, 1)
