@@ -146,7 +146,9 @@ def test_epidermis_dries_with_the_moisture(appearance):
     concentrates (the same melanin per area in a thinner layer); this reaches the albedo: a
     dried skin differs visibly from the control whose epidermis does not dry (water share 0),
     and lets more dermal colour through (higher chroma)."""
-    from decaysim.optics.appearance.skin import EpidermisDrying
+    import dataclasses
+
+    from decaysim.optics.appearance.skin import EpidermisDrying, base_albedo
     from decaysim.optics.colour import delta_e00
     from decaysim.solvers.moisture import TissueWater
 
@@ -161,11 +163,17 @@ def test_epidermis_dries_with_the_moisture(appearance):
     np.testing.assert_allclose(melanin, BASE.melanosome_fraction * BASE.epidermis_thickness)
     assert states.epidermis_thickness[0, 0] == BASE.epidermis_thickness  # fresh: the base
 
-    control = SkinAppearance(BASE, epidermis=EpidermisDrying(TissueWater(water_mass_fraction=0.0)))
-    dry = {"moisture": np.full((1, 1), 0.2)}
-    lab = reflectance_to_lab(appearance.spectra(dry), appearance.wavelengths)[0, 0]
-    lab_control = reflectance_to_lab(control.spectra(dry), control.wavelengths)[0, 0]
+    # The control: the same dried skin with an epidermis that does not dry (water share 0).
+    # Both by direct adding-doubling (the table's agreement with it, drying epidermis
+    # included, is test_table_agrees_with_direct_adding_doubling).
+    control = EpidermisDrying(TissueWater(water_mass_fraction=0.0))
+    wl = appearance.wavelengths
+    dried = appearance.states({"moisture": np.full((1, 1), 0.2)})
+    undried = dataclasses.replace(dried, **control.layer(BASE, np.full((1, 1), 0.2)))
+    lab = reflectance_to_lab(base_albedo(dried, wl), wl)[0, 0]
+    lab_control = reflectance_to_lab(base_albedo(undried, wl), wl)[0, 0]
     assert float(delta_e00(lab, lab_control)) > 1.0  # more than a just noticeable difference
     assert np.hypot(*lab[1:]) > np.hypot(*lab_control[1:])
-    fresh = {"moisture": np.ones((1, 1))}
-    np.testing.assert_allclose(appearance.spectra(fresh), control.spectra(fresh), atol=1e-12)
+    fresh = appearance.states({"moisture": np.ones((1, 1))})
+    for name, value in control.layer(BASE, np.ones((1, 1))).items():
+        np.testing.assert_array_equal(getattr(fresh, name), value)  # fresh: both the base
