@@ -131,3 +131,61 @@ def test_micro_normal_spreads_the_highlight_and_strength_zero_is_the_plain_rende
     # and conserve the coat's reflection of a uniform sky (lower half: the patch)
     sky_plain, sky_bumpy = render({}, sky=True)[24:], render(on, sky=True)[24:]
     assert sky_bumpy.mean() == pytest.approx(sky_plain.mean(), rel=0.05)
+
+
+def _pixel_means(micro, pitch, pixels=48, sub=8):
+    """g_u averaged over each pixel of a square grid of ``pitch`` [mm] (sub x sub samples)."""
+    i = np.arange(pixels)[:, None, None, None]
+    j = np.arange(pixels)[None, :, None, None]
+    a = ((np.arange(sub) + 0.5) / sub)[None, None, :, None]
+    b = ((np.arange(sub) + 0.5) / sub)[None, None, None, :]
+    return slopes(micro, (i + a) * pitch + 3.1, (j + b) * pitch + 7.7)[0].mean(axis=(2, 3))
+
+
+def test_footprint_filter_removes_the_aliased_relief_into_the_coat_roughness():
+    """At the demo's pixel width (0.8 mm on the arm) the unfiltered 0.2-0.4 mm relief still
+    varies from pixel to pixel after averaging each pixel (the crosshatch the frames showed);
+    filtered by that footprint nothing of it is left in the normal and all its slope variance
+    is in the coat's roughness. At 0.02 mm per pixel the detail stays. The variance the filter
+    reports as removed matches the sampled field's loss."""
+    import dataclasses
+
+    from decaysim.optics.appearance.micro_normal import slope_sigma
+
+    micro = MicroNormal(scale=0.4, strength=0.15)
+    sigma2 = slope_sigma(0.15) ** 2
+    assert micro.removed_variance() == 0.0 and micro.coat_alpha(0.3) == 0.3
+    aliased = _pixel_means(micro, 0.8).std()
+    assert aliased > 0.05 * np.sqrt(sigma2)
+    demo = dataclasses.replace(micro, footprint=0.8)
+    assert not demo.visible and len(demo.terms()[0]) == 0
+    assert demo.removed_variance() == pytest.approx(sigma2, rel=1e-6)
+    assert demo.coat_alpha(0.3) == pytest.approx(np.sqrt(0.09 + 2 * sigma2), rel=1e-6)
+    assert demo.coat_alpha(0.3) > 0.3 + 0.04
+    rng = np.random.default_rng(4)
+    u, v = rng.uniform(0.0, 500.0, (2, 200_000))
+    for footprint in (0.02, 0.15):
+        filtered = dataclasses.replace(micro, footprint=footprint)
+        g_u, g_v = slopes(filtered, u, v)
+        kept = 0.5 * (g_u.var() + g_v.var())
+        assert kept + filtered.removed_variance() == pytest.approx(sigma2, rel=0.05)
+    close = dataclasses.replace(micro, footprint=0.02)
+    assert close.visible and close.removed_variance() < 0.1 * sigma2
+    with pytest.raises(ValueError, match="footprint"):
+        MicroNormal(footprint=-1.0)
+
+
+def test_renderer_filters_the_micro_normal_by_its_pixel_width():
+    """pixel_footprint is the pixel width at the body's distance: 2 d tan(fov/2) / width."""
+    from decaysim.render.camera import framing_camera
+    from decaysim.render.scene import pixel_footprint
+
+    mitsuba("llvm_ad_rgb")
+    lo, hi = np.array([-0.3, -0.05, -0.05]), np.array([0.3, 0.05, 0.05])
+    sensor = framing_camera(lo, hi, resolution=(640, 240), spp=1)
+    origin = np.array(sensor["to_world"].matrix)[:3, 3]  # float32
+    distance = np.linalg.norm(origin)  # to the box centre, the only point given
+    expected = 1000.0 * distance * 2.0 * np.tan(np.radians(30.0) / 2.0) / 640
+    assert pixel_footprint(sensor, np.zeros((1, 3))) == pytest.approx(expected, rel=1e-6)
+    half = framing_camera(lo, hi, resolution=(1280, 480), spp=1)
+    assert pixel_footprint(half, np.zeros((1, 3))) == pytest.approx(expected / 2, rel=1e-6)

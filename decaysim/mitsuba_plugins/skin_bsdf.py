@@ -43,8 +43,9 @@ micro_seed     [-]          its pattern
 uv_scale       [1/unit]     UV units per scene unit of the rest skin (default 1)
 =============  ===========  ========================================================
 
-Micro-normal (:mod:`decaysim.optics.appearance.micro_normal`): with ``micro_strength`` > 0 both
-lobes are evaluated in the perturbed shading frame (:func:`micro_frame`; as Mitsuba's
+Micro-normal (:mod:`decaysim.optics.appearance.micro_normal`; ``micro_footprint`` [mm], the
+pixel width on the skin, filters its relief, default 0: unfiltered): with ``micro_strength`` > 0
+both lobes are evaluated in the perturbed shading frame (:func:`micro_frame`; as Mitsuba's
 ``normalmap``: directions below the geometric shading frame are 0), so that the coat's highlight
 on a geometrically flat part spreads over the fine lines and pores.
 
@@ -67,11 +68,12 @@ def micro_from_props(props):
         scale=float(props.get("micro_scale", 0.4)),
         strength=float(props.get("micro_strength", 0.0)),
         seed=int(props.get("micro_seed", 0)),
+        footprint=float(props.get("micro_footprint", 0.0)),
     )
     scale = float(props.get("uv_scale", 1.0))
     if not scale > 0:
         raise ValueError(f"uv_scale = {scale!r}: must be positive (UV units per scene unit)")
-    return (micro if micro.enabled else None), scale
+    return (micro if micro.visible else None), scale
 
 
 def micro_frame(si, micro, uv_scale, unit_mm=1000.0):

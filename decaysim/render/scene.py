@@ -12,6 +12,7 @@ top of the texture, matching :class:`decaysim.core.body.TextureOperator` and OBJ
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -379,7 +380,10 @@ class FrameRenderer:
         micro_normal: the procedural micro-normal of the skin
             (:class:`~decaysim.optics.appearance.micro_normal.MicroNormal`, on by default; None
             or strength 0: the smooth normal), in the film integrator and the preview BSDF;
-            laid out in texture space, so a skin without UVs keeps the smooth normal.
+            laid out in texture space, so a skin without UVs keeps the smooth normal. Its
+            relief is filtered by the camera's pixel width on the body (:func:`pixel_footprint`)
+            and what the filter removes widens the coat (``coat_alpha``); ``micro_normal`` then
+            holds the settings with that footprint.
     """
 
     def __init__(
@@ -404,11 +408,30 @@ class FrameRenderer:
         mi = mitsuba()
         self.body, self.appearance = body, appearance
         self._bsdf_key = "skin.bsdf" if normal_map is None else "skin.bsdf.nested_bsdf"
-        micro = {}
+        lo, hi = body.skin.vertices.min(0), body.skin.vertices.max(0)
+        self.camera = camera or Camera()
+        if camera is None:
+            self.origin, self.target = None, None
+            sensor = framing_camera(lo, hi, resolution=resolution, spp=spp, direction=view)
+        else:
+            self.origin, self.target = camera.origin_target(
+                lo, hi, resolution=resolution, gravity=gravity
+            )
+            check_outside(self.origin, body.skin)
+            sensor = camera.sensor(lo, hi, resolution=resolution, spp=spp, gravity=gravity)
+        sensor["film"]["pixel_format"] = "rgba"
+        self.sensor = sensor
+        micro, self.coat_alpha, self.micro_normal = {}, SKIN_ALPHA, None
         if micro_normal is not None and micro_normal.enabled and body.skin.has_uv:
             layout = body.render_layout
             rest = body.skin.vertices[layout.to_sim]
-            micro = micro_normal.plugin_args(uv_scale(rest, layout.faces, layout.uv))
+            micro_normal = dataclasses.replace(
+                micro_normal, footprint=pixel_footprint(sensor, body.skin.vertices)
+            )
+            self.micro_normal = micro_normal
+            self.coat_alpha = micro_normal.coat_alpha(SKIN_ALPHA)
+            if micro_normal.visible:
+                micro = micro_normal.plugin_args(uv_scale(rest, layout.faces, layout.uv))
         self.spectral = bool(mi.is_spectral)
         self.volumetric = volumetric
         if quality not in QUALITIES:
@@ -445,19 +468,6 @@ class FrameRenderer:
             bsdf = {**self._skin_bsdf(texture_resolution), **self._alpha_map(), **micro}
             skin = surface_mesh(body.skin, bsdf=_with_normal_map(bsdf, normal_map))
             integrator = {"type": "path", "max_depth": 8}
-        lo, hi = body.skin.vertices.min(0), body.skin.vertices.max(0)
-        self.camera = camera or Camera()
-        if camera is None:
-            self.origin, self.target = None, None
-            sensor = framing_camera(lo, hi, resolution=resolution, spp=spp, direction=view)
-        else:
-            self.origin, self.target = camera.origin_target(
-                lo, hi, resolution=resolution, gravity=gravity
-            )
-            check_outside(self.origin, body.skin)
-            sensor = camera.sensor(lo, hi, resolution=resolution, spp=spp, gravity=gravity)
-        sensor["film"]["pixel_format"] = "rgba"
-        self.sensor = sensor
         if self.film:  # the film integrator writes the same AOVs itself, alpha: its camera hits
             self._layout = {"beauty": [0, 1, 2], "aovs": [4, 5, 6, 7, 8, 9], "t": 10, "alpha": 3}
         else:
@@ -518,12 +528,13 @@ class FrameRenderer:
         self.params["sensor.to_world"] = look_at(position, self.target)
 
     def _alpha_map(self) -> dict:
-        """The coat's roughness texture (:data:`SKIN_ALPHA` everywhere; weathering pushes a
-        wet skin's)."""
+        """The coat's roughness texture (``coat_alpha`` everywhere: :data:`SKIN_ALPHA` with the
+        micro-normal's relief below the pixel; weathering pushes a wet skin's)."""
         mi = mitsuba()
         R = self.texture_resolution
-        flat = mi.Bitmap(np.full((R, R, 1), SKIN_ALPHA, np.float32))
-        return {"alpha": SKIN_ALPHA, "alpha_map": {"type": "bitmap", "bitmap": flat, "raw": True}}
+        alpha = self.coat_alpha
+        flat = mi.Bitmap(np.full((R, R, 1), alpha, np.float32))
+        return {"alpha": alpha, "alpha_map": {"type": "bitmap", "bitmap": flat, "raw": True}}
 
     def _weathered(self, albedo: np.ndarray | None, weathering: dict):
         """(albedo, roughness) of the skin under the frame's weathering atlas (resampled to the
@@ -531,7 +542,7 @@ class FrameRenderer:
         R = self.texture_resolution
         channels = {name: _resample(np.asarray(v, float), R) for name, v in weathering.items()}
         base = np.full((R, R, 3), 0.5) if albedo is None else albedo
-        out = skin_weathering(channels, base, SKIN_ALPHA)
+        out = skin_weathering(channels, base, self.coat_alpha)
         return (None if albedo is None else out["albedo"]), out["roughness"]
 
     def _set_roughness(self, roughness: np.ndarray | None) -> None:
@@ -540,7 +551,7 @@ class FrameRenderer:
         if roughness is None:
             if not getattr(self, "_wet", False):
                 return
-            roughness = np.full((R, R), SKIN_ALPHA)
+            roughness = np.full((R, R), self.coat_alpha)
         self._wet = roughness is not None
         image = np.ascontiguousarray(roughness[..., None], dtype=np.float32)
         self.params[f"{self._bsdf_key}.alpha_map.data"] = mi.TensorXf(image)
@@ -664,6 +675,17 @@ class FrameRenderer:
         channels = [raw[..., layout["beauty"]], raw[..., layout["aovs"]]]
         channels += [planar[..., None], ray[..., None], alpha[..., None]]
         return np.concatenate(channels, axis=-1).astype(np.float32)
+
+
+def pixel_footprint(sensor: dict, points) -> float:
+    """Width [mm] of a pixel of ``sensor`` (a :func:`~decaysim.render.camera.framing_camera` /
+    :meth:`~decaysim.render.camera.Camera.sensor` dict) on a surface facing it at the
+    median distance of ``points`` (n, 3) [m] from the camera: the micro-normal's filter width
+    (:class:`~decaysim.optics.appearance.micro_normal.MicroNormal`)."""
+    matrix = np.array(sensor["to_world"].matrix, float)
+    distance = float(np.median(np.linalg.norm(np.asarray(points, float) - matrix[:3, 3], axis=1)))
+    width = int(sensor["film"]["width"])
+    return 1000.0 * distance * 2.0 * np.tan(np.radians(float(sensor["fov"])) / 2.0) / width
 
 
 def _with_normal_map(bsdf: dict, normal_map) -> dict:

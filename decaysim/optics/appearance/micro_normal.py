@@ -21,6 +21,17 @@ the pattern moves with the skin as it deforms. ``uv_scale`` [UV units per metre 
 skin] is the atlas' texel density over the resolution (one density for every chart,
 :func:`decaysim.geometry.uv_atlas.build_atlas`).
 
+Filtering by the pixel footprint (issue 13: at the demo's 0.9 mm per pixel the 0.2-0.4 mm
+relief aliased into a regular crosshatch on the forearm, which the denoiser kept since the
+normal AOV carried it too): with a ``footprint`` [mm], the width of a pixel on the skin, each
+term's amplitude is multiplied by ``exp(-(k footprint / 2)^2 / 2)``, a Gaussian pixel filter
+of deviation ``footprint / 2`` (a term at the Nyquist wavelength ``2 footprint`` keeps 29 %,
+one at the footprint 0.7 %; terms below 1e-3 are dropped), and the slope variance so removed
+goes into the coat's roughness, ``alpha'^2 = alpha^2 + 2 sigma_removed^2`` (the per-component
+slope variance of a Beckmann lobe of roughness alpha is alpha^2 / 2; the roughness-from-normal-
+variance rule of Toksvig 2005 and LEAN mapping, Olano & Baker 2010): a relief below the pixel
+widens the highlight as it would on average instead of drawing a pattern (:meth:`coat_alpha`).
+
 :func:`slopes` evaluates ``g`` for numpy arrays and for Dr.Jit arrays alike (the preview BSDF
 :mod:`~decaysim.mitsuba_plugins.skin_bsdf` and the film integrator
 :mod:`~decaysim.mitsuba_plugins.subsurface` call it per shading point).
@@ -68,26 +79,49 @@ class MicroNormal:
 
     ``scale``: spacing of the fine lines [mm], in [0.05, 5] (pores at half of it);
     ``strength``: mean tilt of the shading normal [rad], in [0, 0.6] (0: off);
-    ``seed``: the pattern's directions, phases and jitter.
+    ``seed``: the pattern's directions, phases and jitter;
+    ``footprint``: width of a pixel on the skin [mm], >= 0 (0: unfiltered; module docstring).
     """
 
     scale: float = 0.4
     strength: float = 0.15
     seed: int = 0
+    footprint: float = 0.0
 
     def __post_init__(self):
         from decaysim.core.config import check_range
 
         check_range("micro_normal scale", self.scale, *SCALE_RANGE, "mm")
         check_range("micro_normal strength", self.strength, *STRENGTH_RANGE, "rad")
+        check_range("micro_normal footprint", self.footprint, 0.0, 1e6, "mm")
 
     @property
     def enabled(self) -> bool:
         return self.strength > 0
 
-    def terms(self):
+    @property
+    def visible(self) -> bool:
+        """Whether any term survives the footprint filter (else the normal stays smooth and
+        the relief is all in :meth:`coat_alpha`)."""
+        return self.enabled and len(self.terms()[0]) > 0
+
+    def removed_variance(self) -> float:
+        """Per-component slope variance [1] that the footprint filter removes (0 unfiltered)."""
+        if not self.enabled:
+            return 0.0
+        kept = self.terms(keep_all=True)[3]
+        return max(float(slope_sigma(self.strength) ** 2 - np.sum(kept**2) / 4.0), 0.0)
+
+    def coat_alpha(self, alpha: float) -> float:
+        """GGX roughness [1] of a coat of roughness ``alpha`` with the filtered-out relief:
+        ``sqrt(alpha^2 + 2 sigma_removed^2)``."""
+        return float(np.sqrt(alpha**2 + 2.0 * self.removed_variance()))
+
+    def terms(self, keep_all: bool = False):
         """(kx, ky, phase, amplitude): per term the wavevector [rad/mm], the phase [rad] and the
-        slope amplitude [1], so that ``g = -sum amplitude k/|k| sin(k . x + phase)``."""
+        slope amplitude [1], so that ``g = -sum amplitude k/|k| sin(k . x + phase)``; the
+        amplitudes filtered by the footprint, terms under 1e-3 of their own left out (unless
+        ``keep_all``)."""
         rng = np.random.default_rng(self.seed)
         sigma = slope_sigma(self.strength)
         out = []
@@ -100,8 +134,13 @@ class MicroNormal:
             phase = rng.uniform(0, 2 * np.pi, count)
             # per component variance: sum_k c^2 cos^2 / 2 = c^2 count / 4 = share sigma^2
             amplitude = np.full(count, sigma * math.sqrt(4.0 * share / count))
-            out.append((k * np.cos(angle), k * np.sin(angle), phase, amplitude))
-        return tuple(np.concatenate(parts) for parts in zip(*out))
+            kept = np.exp(-0.5 * (0.5 * k * self.footprint) ** 2)
+            out.append((k * np.cos(angle), k * np.sin(angle), phase, amplitude * kept, kept))
+        kx, ky, phase, amplitude, kept = (np.concatenate(parts) for parts in zip(*out))
+        if not keep_all:
+            keep = kept > 1e-3
+            kx, ky, phase, amplitude = kx[keep], ky[keep], phase[keep], amplitude[keep]
+        return kx, ky, phase, amplitude
 
     def plugin_args(self, uv_scale: float) -> dict:
         """Arguments of the ``skin`` BSDF / ``skin_subsurface`` integrator; ``uv_scale`` [UV units
@@ -110,6 +149,7 @@ class MicroNormal:
             "micro_scale": float(self.scale),
             "micro_strength": float(self.strength),
             "micro_seed": int(self.seed),
+            "micro_footprint": float(self.footprint),
             "uv_scale": float(uv_scale),
         }
 
