@@ -56,7 +56,11 @@ class SkinParams:
             range from equilibrium: with the default climate the fingers of the test arm
             within a week, the forearm within weeks; Papageorgopoulou et al. (2015, Table 1,
             F17 Table 6.1) saw the stratum corneum separate on day 11 and the epidermis from
-            day 14. F17 gives no threshold values.
+            day 14. F17 gives no threshold values. The surface reaches equilibrium
+            everywhere in the end, so the whole skin slips (99 % of the test arm's by day 60
+            of the validation scenario) and, held by nothing but gravity and collision, hangs
+            off the shrunken volume as a loose bag instead of folding (the
+            ``mummification.skin_folds`` known failure; with slippage off the same run folds).
         tissue: fresh-tissue water (``phi_0``), shared with the moisture solver.
         equilibrium_moisture: phi_e of the climate [1], the moisture solver's (a scenario
             copies it from its moisture table).
