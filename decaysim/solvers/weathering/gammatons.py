@@ -17,6 +17,7 @@ and tests read it.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,8 +46,12 @@ def launch_steps(launch: int) -> int:
 
 
 def _modules():
-    """(mitsuba, drjit) with the project's variant active."""
-    mi = mitsuba()
+    """(mitsuba, drjit) with the project's variant active: the active variant once one is set
+    (what :func:`decaysim.core.backend.mitsuba` returns then, without its checks: the kernels
+    call this hundreds of times per pass)."""
+    mi = sys.modules.get("mitsuba")
+    if mi is None or mi.variant() is None:
+        mi = mitsuba()
     import drjit as dr
 
     return mi, dr

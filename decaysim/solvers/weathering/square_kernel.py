@@ -23,18 +23,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from decaysim.core.backend import mitsuba
 from decaysim.solvers.jit_arrays import _aligned
+from decaysim.solvers.weathering.gammatons import _modules as _gammaton_modules
 
 MIN_FACING = 0.2
 """Triangles whose normal makes a cosine below this with the square's normal get no texels."""
 
 
 def _modules():
-    mi = mitsuba()
-    import drjit as dr
-
-    return mi, dr
+    """(mitsuba, drjit) as :func:`decaysim.solvers.weathering.gammatons._modules`."""
+    return _gammaton_modules()
 
 
 class TexelGrid:
