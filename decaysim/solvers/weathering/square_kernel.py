@@ -135,17 +135,18 @@ class SquareRasteriser:
         total = int(count.sum())
         if total == 0:
             return none
-        found = dr.zeros(mi.UInt32, total)  # event + 1 of a texel inside, 0 else
-        listed = dr.empty(mi.UInt32, total)  # its position in the grid listing
+        # (event + 1) << 32 | position in the grid listing of a texel inside, 0 else
+        found = dr.zeros(mi.UInt64, total)
         weight = dr.empty(mi.Float64, total)  # its splat value
         offset = _device(mi.UInt32, np.cumsum(count) - count, np.uint32)
-        self._walk(ev, rows, offset, found, listed, weight)
-        dr.eval(found, listed, weight)
+        self._walk(ev, rows, offset, found, weight)
+        dr.eval(found, weight)
         hit = dr.compress((found != 0) & (weight > 0))  # a texel of splat value 0 gets nothing
         if dr.width(hit) == 0:
             return none
-        event = dr.gather(mi.UInt32, found, hit) - 1
-        texel = dr.gather(mi.UInt32, self.texel_index, dr.gather(mi.UInt32, listed, hit))
+        found = dr.gather(mi.UInt64, found, hit)
+        event = mi.UInt32(found >> 32) - 1
+        texel = dr.gather(mi.UInt32, self.texel_index, mi.UInt32(found & 0xFFFFFFFF))
         weight = dr.gather(mi.Float64, weight, hit)
         dr.eval(event, texel, weight)
         return (
@@ -239,14 +240,15 @@ class SquareRasteriser:
         dr.eval(begin, end, used, total)
         return begin, end, stride, used, total
 
-    def _walk(self, ev, rows, offset, found, listed, weight) -> None:
+    def _walk(self, ev, rows, offset, found, weight) -> None:
         """Walk every texel listed in each event's rows (:meth:`_rows`; one flat loop, the next
         row's range a lookup) and mark those inside the square's box whose triangle faces it,
         at slots ``offset + listing``."""
         mi, dr = _modules()
         begin, end, stride, used, _ = rows
-        tag = dr.arange(mi.UInt32, dr.width(ev.face)) + 1
-        base = (tag - 1) * stride
+        lane = dr.arange(mi.UInt32, dr.width(ev.face))
+        base = lane * stride
+        tag = mi.UInt64(lane + 1) << 32
 
         def test(j, k):
             d = dr.gather(mi.Vector3d, self.position, j) - ev.x
@@ -254,8 +256,7 @@ class SquareRasteriser:
             a, b, h = dr.dot(d, ev.e), dr.dot(d, ev.v), dr.dot(d, ev.n)
             inside &= (dr.abs(a) <= ev.half) & (dr.abs(b) <= ev.half) & (dr.abs(h) <= ev.half)
             slot = offset + k
-            dr.scatter(found, tag, slot, inside)
-            dr.scatter(listed, j, slot, inside)
+            dr.scatter(found, tag | mi.UInt64(j), slot, inside)
             u, w = (a + ev.half) / (2 * ev.half), (ev.half - b) / (2 * ev.half)
             dr.scatter(weight, self._splat(ev.splat, u, w, inside), slot, inside)
 
