@@ -196,7 +196,7 @@ def cmd_demo(args) -> int:
     paths += pngs
     _log("rendering the backlit close-up of the hand")
     closeup = (max(32, 3 * args.width // 4), max(24, 3 * args.height // 4))
-    spp = max(4, args.spp // 2)
+    spp = max(8, 2 * args.spp)  # the light through the fingers converges slower than the rest
     paths.append(hand_closeup(run.path, out / "hand_backlit.png", resolution=closeup, spp=spp))
     paths.append(contact_sheet(pngs, stages, out / "contact_sheet.png", columns=3))
     paths.append(time_lapse(pngs, out / "time_lapse.gif"))

@@ -212,3 +212,40 @@ def test_param_values_and_toml_round_trip():
     for path in SCENES.glob("*.toml"):
         data = tomllib.loads(path.read_text())
         assert tomllib.loads(toml_text(data)) == data, path.name
+
+
+def test_hand_closeup_and_dask_renders_use_the_bodys_texture_maps(run_dir, monkeypatch):
+    """The backlit close-up and the dask workers build their renderer with the run's body
+    appearance and normal map (run_appearance: the scenario's [body] maps), not the default
+    skin."""
+    import decaysim.pipeline.pictures as pictures
+    import decaysim.render.scene as scene
+    from decaysim.pipeline import distributed
+
+    appearance, normal_map = object(), object()
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def renderer(body, skin, *args, **kwargs):
+        seen.append((skin, kwargs.get("normal_map")))
+        raise Stop
+
+    monkeypatch.setattr(pictures, "run_appearance", lambda run, size: (appearance, normal_map))
+    monkeypatch.setattr(scene, "FrameRenderer", renderer)
+    with pytest.raises(Stop):
+        pictures.hand_closeup(run_dir, run_dir / "hand.png", resolution=(8, 6), spp=1)
+    settings = {
+        "texture_size": 16,
+        "resolution": [8, 6],
+        "spp": 1,
+        "lights": "studio",
+        "view": [0.0, -1.0, 0.0],
+        "volumetric": None,
+        "quality": "preview",
+    }
+    monkeypatch.setattr(distributed, "_RENDERER", {})
+    with pytest.raises(Stop):
+        distributed._renderer(distributed.RunFolder.open(run_dir), settings)
+    assert seen == [(appearance, normal_map)] * 2

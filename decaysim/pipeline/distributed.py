@@ -112,16 +112,17 @@ _RENDERER: dict = {}  # worker process: (key, FrameRenderer) of the latest run a
 def _renderer(run: RunFolder, settings: dict):
     """The worker's loaded FrameRenderer for this run and these settings, and whether it was
     just loaded (one per process: consecutive frames of the same run reuse the scene)."""
-    from decaysim.optics.appearance.skin import SkinAppearance
+    from decaysim.pipeline.pictures import run_appearance
     from decaysim.render.scene import FrameRenderer, Volumetric
 
     key = (str(run.path), run.body_path.stat().st_mtime_ns, json.dumps(settings, sort_keys=True))
     if _RENDERER.get("key") == key:
         return _RENDERER["renderer"], False
     _RENDERER.clear()
+    appearance, normal_map = run_appearance(run, settings["texture_size"])
     renderer = FrameRenderer(
         run.body,
-        SkinAppearance(),
+        appearance,
         settings["texture_size"],
         tuple(settings["resolution"]),
         settings["spp"],
@@ -129,6 +130,7 @@ def _renderer(run: RunFolder, settings: dict):
         tuple(settings["view"]),
         Volumetric(**settings["volumetric"]) if settings["volumetric"] else None,
         quality=settings["quality"],
+        normal_map=normal_map,
     )
     _RENDERER.update(key=key, renderer=renderer)
     return renderer, True

@@ -247,10 +247,12 @@ def hand_closeup(
 ) -> Path:
     """A backlit close-up of the hand at the output step closest to ``time_h`` [h], film
     quality: seen from above its back (or palm) over a light table (``backlit`` light preset),
-    so that only the light that crossed the fingers and the web between them lights the skin
-    towards the camera. Returns the PNG path (an EXR with the AOVs beside it)."""
+    so that the light that crossed the fingers and the web between them glows towards the
+    camera, and the sky's fill shows the side facing it; exposed for the skin (the table, a
+    light source, is beyond white). The skin is the run's body's (its scenario's ``[body]``
+    texture maps, :func:`run_appearance`). Returns the PNG path (an EXR with the AOVs beside
+    it)."""
     from decaysim.core.backend import mitsuba
-    from decaysim.optics.appearance.skin import SkinAppearance
     from decaysim.render.scene import FrameRenderer, write_frame
 
     mitsuba("llvm_ad_rgb")
@@ -259,15 +261,18 @@ def hand_closeup(
     hand, normal = hand_points(run.body.skin.vertices)
     view = normal + np.array([0.15, -0.2, 0.0])  # a little oblique: the fingers' sides show
     camera = fill_camera(hand, view, resolution, fov=30.0, margin=1.08)
+    size = run.texture_size(output)
+    appearance, normal_map = run_appearance(run, size)
     renderer = FrameRenderer(
         run.body,
-        SkinAppearance(),
-        run.texture_size(output),
+        appearance,
+        size,
         resolution,
         spp,
         "backlit",
         quality="film",
         camera=camera,
+        normal_map=normal_map,
     )
     image = renderer.render(run.frame_inputs(output), seed=output["step"])
     clean = None

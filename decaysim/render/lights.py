@@ -95,11 +95,15 @@ def studio_lights(bbox_min, bbox_max) -> dict:
     }
 
 
-def backlit_lights(bbox_min, bbox_max, radiance: float = 100.0) -> dict:
+def backlit_lights(bbox_min, bbox_max, radiance: float = 300.0, fill: float = 0.5) -> dict:
     """A light table: a bright emitting rectangle below the body (facing +z, 1.5 times the
-    scene's diagonal wide) and a faint ambient sky, for views from above that show the light
-    crossing thin parts (fingers, ears). ``radiance`` [W/(m^2 sr)] of the table (the glow
-    through a finger is about 1e-3 of it)."""
+    scene's diagonal wide) and a uniform fill from the sky, for views from above that show the
+    light crossing thin parts (fingers, ears). ``radiance`` [W/(m^2 sr)] of the table: the glow
+    through a finger is about 1e-3 of it, so the frame is exposed for the skin (the glow near
+    mid-grey; the table, a light source, beyond white; at 100 the glow rendered 0.03, near
+    black); ``fill`` [W/(m^2 sr)] of the sky, so that the side facing the camera reads in
+    reflected light (about 0.15 at the skin's albedo) instead of a black silhouette (0.01 was
+    the earlier faint sky)."""
     bbox_min, bbox_max = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
     centre = 0.5 * (bbox_min + bbox_max)
     size = float(np.linalg.norm(bbox_max - bbox_min))
@@ -111,5 +115,5 @@ def backlit_lights(bbox_min, bbox_max, radiance: float = 100.0) -> dict:
             "to_world": mi.ScalarTransform4f().translate(below).scale([0.75 * size] * 3),
             "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [radiance] * 3}},
         },
-        "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": [0.01] * 3}},
+        "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": [float(fill)] * 3}},
     }
