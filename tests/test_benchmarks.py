@@ -13,6 +13,10 @@ def test_mummify_benchmark_runs_every_solver(arm_body):
     for key in ("moisture_step_ms", "volume_step_ms", "skin_step_ms"):
         assert math.isfinite(result[key]) and result[key] > 0, key
     assert result["moisture_cg_iterations"] >= 1
+    for count in {result["drjit_threads"], 1}:  # the thread side by side times every step
+        for name in ("volume", "skin", "moisture_after_skin"):
+            assert result[f"{name}_ms_threads_{count}"] > 0, (name, count)
+            assert result[f"{name}_cpu_ms_threads_{count}"] > 0, (name, count)
 
 
 def test_livor_benchmark_times_the_step_and_its_floor(arm_body):

@@ -3,9 +3,10 @@
 The cost of a step changes as the body dries (stiffer, slower diffusion; a shrunken, folded
 volume and a loose skin), so the benchmark times the coupled steps twice: on a fresh state
 (after ``warmup_days`` of drying) and on a late one (after ``late_days``). Side by side in the
-same run: the volume step with SuperLU instead of the default sparse Cholesky, and the moisture
-step right after a skin step with Dr.Jit's thread pool at its default size and at one thread
-(its idle pool threads compete with the numpy work on a machine with few cores); optionally
+same run: the volume step with SuperLU instead of the default sparse Cholesky, and the volume,
+skin and moisture steps (the moisture right after a skin step) with Dr.Jit's thread pool at its
+default size and at one thread (its idle pool threads compete with the numpy work on a machine
+with few cores); optionally
 Newton's XPBD cloth solver on the same skin mesh (:func:`newton_skin_step_ms`).
 """
 
@@ -82,8 +83,11 @@ def _coupled(solvers, state, steps: int, dt: float) -> dict:
 
 
 def _side_by_side(body, solvers, state, steps: int, dt: float) -> dict:
-    """SuperLU's volume step and the moisture step after a skin step at 1 and all Dr.Jit
-    threads, on copies of ``state``."""
+    """SuperLU's volume step, and the coupled volume, skin and moisture steps (wall and CPU
+    time) with Dr.Jit's pool at all and at 1 thread, on copies of ``state``. On a shared
+    machine with 2 cores, 1 thread measured faster in both (volume 182-196 vs 245-280 ms CPU,
+    skin 157-159 vs 191-229 ms on the 355-day thesis arm at load 8): the pool's threads spin
+    while the numpy parts run."""
     dr = drjit()
     moisture, shrinkage, skin = solvers
     superlu = ShrinkageSolver(
@@ -100,11 +104,16 @@ def _side_by_side(body, solvers, state, steps: int, dt: float) -> dict:
     for count in (threads, 1):
         dr.set_thread_count(count)
         copy = _copy(state)
-        after = []
+        rows = []
         for _ in range(steps):
-            skin.step(copy, dt)
-            after.append(_timed_ms(moisture.step, copy, dt))
-        out[f"moisture_after_skin_ms_threads_{count}"] = float(np.median(after))
+            row = []
+            for solver in (shrinkage, skin, moisture):  # the moisture right after a skin step
+                row.extend(_timed_both_ms(solver.step, copy, dt))
+            rows.append(row)
+        median = np.median(np.array(rows), axis=0)
+        for k, name in enumerate(("volume", "skin", "moisture_after_skin")):
+            out[f"{name}_ms_threads_{count}"] = float(median[2 * k])
+            out[f"{name}_cpu_ms_threads_{count}"] = float(median[2 * k + 1])
     dr.set_thread_count(threads)
     out["drjit_threads"] = int(threads)
     return out
