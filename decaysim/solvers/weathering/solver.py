@@ -199,8 +199,9 @@ class PassStats:
     #: (steps,) particles advanced at each wavefront step (sums to ``segments``)
     live_per_step: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
-    def retire(self, done: Wavefront) -> None:
-        """Count the segments and contacts of particles that are done."""
+    def retire(self, done) -> None:
+        """Count the segments and contacts of particles that are done (``done.steps`` and
+        ``done.contacts``: their ``mi.UInt32`` counters, e.g. a :class:`Wavefront`)."""
         steps = done.steps.numpy().astype(np.int64)
         contacts = done.contacts.numpy().astype(np.int64)
         per_step = np.bincount(steps, minlength=len(self.live_per_step) + 1)[::-1].cumsum()[::-1][
@@ -386,9 +387,17 @@ class WeatheringSolver(Solver):
 
     def _retire(self, wf: Wavefront, keep, stats: PassStats) -> Wavefront:
         """Count the particles outside ``keep`` (``mi.Bool``) as done; return the others."""
+        from types import SimpleNamespace
+
         import drjit as dr
 
-        stats.retire(wf.take(dr.compress(~keep)))
+        done = dr.compress(~keep)  # only their counters are needed, not the whole state
+        counters = (
+            dr.gather(type(wf.steps), wf.steps, done),
+            dr.gather(type(wf.contacts), wf.contacts, done),
+        )
+        dr.eval(counters)
+        stats.retire(SimpleNamespace(steps=counters[0], contacts=counters[1]))
         return wf.take(dr.compress(keep))
 
     def _exchange_pending(self, wf: Wavefront, stats: PassStats) -> None:
