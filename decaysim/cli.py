@@ -212,7 +212,13 @@ def cmd_demo(args) -> int:
 
 def cmd_render(args) -> int:
     from decaysim.io.run_folder import RunFolder
-    from decaysim.pipeline.pictures import contact_sheet, render_run, run_camera, time_lapse
+    from decaysim.pipeline.pictures import (
+        contact_sheet,
+        render_run,
+        run_camera,
+        run_micro_normal,
+        time_lapse,
+    )
     from decaysim.render.scene import Volumetric
 
     width, height = args.res
@@ -232,6 +238,11 @@ def cmd_render(args) -> int:
             "focus": args.focus,
             "turntable": args.turntable,
         },
+    )
+    strength = 0.0 if args.no_micro_normal else args.micro_normal_strength
+    micro_normal = run_micro_normal(
+        run,
+        {"micro_normal_scale_mm": args.micro_normal_scale, "micro_normal_strength_rad": strength},
     )
     local_only = {
         "--denoise": args.denoise,
@@ -257,6 +268,7 @@ def cmd_render(args) -> int:
             workers=args.workers,
             volumetric=volumetric,
             quality=quality,
+            micro_normal=micro_normal,
         )
         pngs = [run.path / f["png"] for f in manifest["frames"]]
     else:
@@ -274,6 +286,7 @@ def cmd_render(args) -> int:
             envmap=args.envmap,
             out=folder,
             seed=args.seed,
+            micro_normal=micro_normal,
         )
     outputs = run.select(frames=args.frames)
     if len(pngs) > 1 and len(pngs) == len(outputs):  # not for turntables
@@ -994,6 +1007,23 @@ def make_parser() -> argparse.ArgumentParser:
     )
     render.add_argument(
         "--envmap", help="HDRI environment map (EXR/HDR, equirectangular, z up) instead of --lights"
+    )
+    render.add_argument(
+        "--micro-normal-scale",
+        type=float,
+        metavar="MM",
+        help="spacing of the skin's fine lines [mm], 0.05-5 (pores at half; default: the "
+        "scenario's [render] micro_normal_scale_mm, 0.4)",
+    )
+    render.add_argument(
+        "--micro-normal-strength",
+        type=float,
+        metavar="RAD",
+        help="mean tilt of the skin's micro-normal [rad], 0-0.6 (default: the scenario's "
+        "[render] micro_normal_strength_rad, 0.15); relief below a pixel widens the coat",
+    )
+    render.add_argument(
+        "--no-micro-normal", action="store_true", help="the smooth skin normal (strength 0)"
     )
     render.add_argument(
         "--volumetric",

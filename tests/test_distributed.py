@@ -244,6 +244,7 @@ def test_hand_closeup_and_dask_renders_use_the_bodys_texture_maps(run_dir, monke
         "view": [0.0, -1.0, 0.0],
         "volumetric": None,
         "quality": "preview",
+        "micro_normal": {"scale": 0.4, "strength": 0.15, "seed": 0, "footprint": 0.0},
     }
     monkeypatch.setattr(distributed, "_RENDERER", {})
     with pytest.raises(Stop):

@@ -241,14 +241,18 @@ def test_render_cli_film_denoise_camera_and_bad_options(tmp_path, capsys):
     from decaysim.core.config import ConfigError
     from decaysim.io.files import read_exr
     from decaysim.io.run_folder import RunFolder
-    from decaysim.pipeline.pictures import run_camera, run_gravity
+    from decaysim.optics.appearance.micro_normal import MicroNormal
+    from decaysim.pipeline.pictures import run_camera, run_gravity, run_micro_normal
     from decaysim.pipeline.scenario import Scenario, run_scenario
     from decaysim.render.camera import Camera
 
     scene = tmp_path / "short.toml"
-    camera = '[camera]\nview = "dependent"\nfov_deg = 40.0\n'
+    camera = '[camera]\nview = "dependent"\nfov_deg = 40.0\n[render]\nmicro_normal_scale_mm = 0.8\n'
     scene.write_text(SHORT_SCENARIO + camera.replace("40.0", "0.0"))
     with pytest.raises(ConfigError, match="camera.fov_deg"):
+        Scenario.load(scene)
+    scene.write_text(SHORT_SCENARIO + camera.replace("scale_mm = 0.8", "strength_rad = 0.9"))
+    with pytest.raises(ConfigError, match="render.micro_normal_strength_rad"):
         Scenario.load(scene)
     scene.write_text(SHORT_SCENARIO + camera)
     run = tmp_path / "run"
@@ -257,8 +261,10 @@ def test_render_cli_film_denoise_camera_and_bad_options(tmp_path, capsys):
     assert run_camera(folder) == Camera(view="dependent", fov=40.0)
     assert np.allclose(run_gravity(folder), [0.0, 0.0, -9.81])  # no initial orientation
     assert run_camera(folder, {"view": "top"}).view == "top"
+    assert run_micro_normal(folder) == MicroNormal(scale=0.8, strength=0.15)  # [render]
+    assert not run_micro_normal(folder, {"micro_normal_strength_rad": 0.0}).enabled
     small = ["--spp", "2", "--res", "16x12", "--frames", "60"]
-    assert main(["render", str(run), *small, "--denoise"]) == 0
+    assert main(["render", str(run), *small, "--denoise", "--no-micro-normal"]) == 0
     image = read_exr(run / "renders" / "step_000060.exr")
     assert {"RGBA", "noisy", "albedo", "depth.Z"} <= set(image)  # layers grouped by OpenEXR
     assert image["noisy"].shape == image["RGBA"][..., :3].shape
@@ -272,6 +278,8 @@ def test_render_cli_film_denoise_camera_and_bad_options(tmp_path, capsys):
             (["--quality", "film", "--variant", "llvm_ad_spectral"], "film"),
             (["--fov", "180"], "fov"),
             (["--envmap", str(scene)], "--envmap"),
+            (["--micro-normal-scale", "9"], "--micro-normal-scale = 9.0 is outside"),
+            (["--micro-normal-strength", "-0.1"], "--micro-normal-strength = -0.1 is outside"),
         ):
             assert main(["render", str(run), *small, *options]) == 2, options
             assert message in capsys.readouterr().err

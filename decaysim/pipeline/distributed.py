@@ -112,6 +112,7 @@ _RENDERER: dict = {}  # worker process: (key, FrameRenderer) of the latest run a
 def _renderer(run: RunFolder, settings: dict):
     """The worker's loaded FrameRenderer for this run and these settings, and whether it was
     just loaded (one per process: consecutive frames of the same run reuse the scene)."""
+    from decaysim.optics.appearance.micro_normal import MicroNormal
     from decaysim.pipeline.pictures import run_appearance
     from decaysim.render.scene import FrameRenderer, Volumetric
 
@@ -131,6 +132,7 @@ def _renderer(run: RunFolder, settings: dict):
         Volumetric(**settings["volumetric"]) if settings["volumetric"] else None,
         quality=settings["quality"],
         normal_map=normal_map,
+        micro_normal=MicroNormal(**settings["micro_normal"]),
     )
     _RENDERER.update(key=key, renderer=renderer)
     return renderer, True
@@ -179,6 +181,7 @@ def render_distributed(
     view=(0.35, -1.0, 0.45),
     volumetric=None,
     quality: str = "film",
+    micro_normal=None,
 ) -> dict:
     """Render stored output steps of a run as dask tasks, as :func:`render_run` renders them.
 
@@ -190,7 +193,9 @@ def render_distributed(
             ``overcast``; variant: Mitsuba variant each worker selects; view: direction from the
             body to the camera, volumetric: :class:`~decaysim.render.Volumetric` settings or
             None, quality: ``film`` or ``preview`` (as in
-            :func:`decaysim.pipeline.pictures.render_run`).
+            :func:`decaysim.pipeline.pictures.render_run`); micro_normal: the skin's
+            :class:`~decaysim.optics.appearance.micro_normal.MicroNormal` (None: the run's
+            scenario's ``[render]`` settings).
         scheduler: ``tcp://host:port`` of a running cluster; None: a LocalCluster of
             ``workers`` single-threaded processes for this call.
         retries: how often a failed task (exception) is re-run, each independently of the
@@ -209,6 +214,8 @@ def render_distributed(
     address, whether it loaded the scene, and render-and-write time [s] (the scene load
     included where it loaded it).
     """
+    from decaysim.pipeline.pictures import run_micro_normal
+
     run = RunFolder.open(Path(run_dir).resolve())
     run_dir = run.path
     chosen = run.select(frames=frames)
@@ -223,6 +230,7 @@ def render_distributed(
         "volumetric": dataclasses.asdict(volumetric) if volumetric else None,
         "quality": quality,
         "texture_size": run.texture_size(chosen[0]),
+        "micro_normal": dataclasses.asdict(micro_normal or run_micro_normal(run)),
     }
     chunks = [chosen[i : i + chunk_size] for i in range(0, len(chosen), chunk_size)]
     started = time.perf_counter()

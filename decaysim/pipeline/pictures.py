@@ -29,6 +29,7 @@ def render_run(
     camera=None,
     envmap=None,
     seed: int = 0,
+    micro_normal=None,
 ) -> list[Path]:
     """Render stored steps of a run with the spectral skin model (scene loaded once).
 
@@ -47,7 +48,9 @@ def render_run(
     ``camera.turntable`` positions into ``step_NNNNNN_turntable/frame_KKKK``); ``envmap`` an HDRI
     file lighting the scene instead of ``lights``; ``seed`` the sampler seed of the frames
     (:func:`~decaysim.render.scene.frame_seed`: the same seed renders the same frames bit for
-    bit).
+    bit); ``micro_normal`` the skin's
+    :class:`~decaysim.optics.appearance.micro_normal.MicroNormal` (None: the run's scenario's
+    ``[render]`` settings, :func:`run_micro_normal`).
     """
     from tqdm import tqdm
 
@@ -74,6 +77,7 @@ def render_run(
         envmap=envmap,
         gravity=run_gravity(run) if camera is not None and camera.view == "dependent" else None,
         normal_map=normal_map,
+        micro_normal=run_micro_normal(run) if micro_normal is None else micro_normal,
     )
     if denoise:
         from decaysim.render.denoise import denoise as denoised
@@ -113,6 +117,38 @@ def run_appearance(run: RunFolder, size: int):
     except (OSError, TypeError, ValueError):
         return SkinAppearance(), None
     return body_appearance(config["body"], Path(path).parent, size)
+
+
+MICRO_OPTIONS = {  # [render] key of a scenario -> (MicroNormal field, render option)
+    "micro_normal_scale_mm": ("scale", "--micro-normal-scale"),
+    "micro_normal_strength_rad": ("strength", "--micro-normal-strength"),
+}
+
+
+def run_micro_normal(run: RunFolder, overrides: dict | None = None):
+    """The skin's :class:`~decaysim.optics.appearance.micro_normal.MicroNormal` of a run: its
+    scenario's ``[render]`` settings (the defaults where the scenario cannot be read) with
+    ``overrides`` on top (``[render]`` key -> value, None ignored; out of range: a
+    ``ValueError`` naming the ``render`` option and the allowed range)."""
+    from decaysim.core.config import check_range
+    from decaysim.optics.appearance.micro_normal import SCALE_RANGE, STRENGTH_RANGE, MicroNormal
+    from decaysim.pipeline.scenario import Scenario
+
+    try:
+        table = Scenario.load(run.manifest.get("scenario")).config.get("render", {})
+    except (OSError, TypeError, ValueError):
+        table = {}
+    ranges = {"scale": (*SCALE_RANGE, "mm"), "strength": (*STRENGTH_RANGE, "rad")}
+    fields = {}
+    for key, (name, option) in MICRO_OPTIONS.items():
+        value = (overrides or {}).get(key)
+        if value is not None:
+            check_range(option, value, *ranges[name])
+        elif key in table:
+            value = table[key]
+        if value is not None:
+            fields[name] = float(value)
+    return MicroNormal(**fields)
 
 
 def run_gravity(run: RunFolder) -> np.ndarray:

@@ -33,6 +33,8 @@ from decaysim.core.config import (
 )
 from decaysim.core.units import HOUR
 from decaysim.geometry.surface import UNITS, UP_AXES
+from decaysim.optics.appearance.micro_normal import SCALE_RANGE as MICRO_SCALE_RANGE
+from decaysim.optics.appearance.micro_normal import STRENGTH_RANGE as MICRO_STRENGTH_RANGE
 from decaysim.pipeline.timeline import Event, Phase, Timeline
 from decaysim.render.camera import DEPENDENT, VIEWS
 
@@ -41,6 +43,7 @@ LARGE_OUTPUT_BYTES = 256e6
 
 VECTOR = dict(kind=list, length=3)
 CAMERA_VIEWS = (*VIEWS, DEPENDENT)
+RENDER_ONLY = ("camera", "render")  # sections that do not enter the simulation (nor its hash)
 
 # Process name -> the solvers it steps, in order: (module, class, params class, params key).
 PROCESSES = {
@@ -132,6 +135,22 @@ SCENARIO_SCHEMA = {
         "aperture_m": Option(float, 0.0, low=0.0, high=1.0, doc="thin-lens aperture radius [m]"),
         "focus_m": Option(float, 0.0, low=0.0, high=1e4, doc="focus distance [m], 0: target's"),
         "turntable_frames": Option(int, 0, low=0, high=3600, doc="frames of one orbit, 0: none"),
+    },
+    "render": {
+        "micro_normal_scale_mm": Option(
+            float,
+            0.4,
+            low=MICRO_SCALE_RANGE[0],
+            high=MICRO_SCALE_RANGE[1],
+            doc="spacing of the skin's fine lines (micro-normal; pores at half) [mm]",
+        ),
+        "micro_normal_strength_rad": Option(
+            float,
+            0.15,
+            low=MICRO_STRENGTH_RANGE[0],
+            high=MICRO_STRENGTH_RANGE[1],
+            doc="mean tilt of the skin's micro-normal [rad], 0: off",
+        ),
     },
     "output": {
         "every_steps": Option(int, 30, low=1, high=10**9, doc="steps between outputs"),
@@ -248,7 +267,7 @@ class Scenario:
                     f"{path}: event[{i}].at_h = {event['at_h']}: after the last "
                     f"phase ends; allowed: [0, {total_h}] h"
                 )
-        simulated = {k: v for k, v in config.items() if k != "camera"}  # renders only
+        simulated = {k: v for k, v in config.items() if k not in RENDER_ONLY}
         scenario = cls(
             path,
             config,
