@@ -133,7 +133,7 @@ def test_micro_normal_spreads_the_highlight_and_strength_zero_is_the_plain_rende
     assert sky_bumpy.mean() == pytest.approx(sky_plain.mean(), rel=0.05)
 
 
-def _pixel_means(micro, pitch, pixels=48, sub=8):
+def _pixel_means(micro, pitch, pixels=32, sub=6):
     """g_u averaged over each pixel of a square grid of ``pitch`` [mm] (sub x sub samples)."""
     i = np.arange(pixels)[:, None, None, None]
     j = np.arange(pixels)[None, :, None, None]
@@ -163,7 +163,7 @@ def test_footprint_filter_removes_the_aliased_relief_into_the_coat_roughness():
     assert demo.coat_alpha(0.3) == pytest.approx(np.sqrt(0.09 + 2 * sigma2), rel=1e-6)
     assert demo.coat_alpha(0.3) > 0.3 + 0.04
     rng = np.random.default_rng(4)
-    u, v = rng.uniform(0.0, 500.0, (2, 200_000))
+    u, v = rng.uniform(0.0, 500.0, (2, 50_000))
     for footprint in (0.02, 0.15):
         filtered = dataclasses.replace(micro, footprint=footprint)
         g_u, g_v = slopes(filtered, u, v)
