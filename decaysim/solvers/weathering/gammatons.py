@@ -318,6 +318,9 @@ class GammatonTracer:
         #: first and wrap rays each (o, d, maxt) (wrap maxt 0: none cast): segment j of
         #: particle i at slot ``i * stride + j`` (the weathering benchmark's replay)
         self.segments = None
+        #: channels the particles of a pass may carry (:meth:`set_loaded`; default all): only
+        #: these give material in the kernel's deposits
+        self.loaded = set(range(len(params.channels)))
         self.records_deposits = not (
             (np.asarray(params.pickup_factor) > 0).any() or np.asarray(params.delta_gain).any()
         )
@@ -368,6 +371,11 @@ class GammatonTracer:
             dr.scatter(self.delta, values, mi.UInt32(texels.astype(np.uint32)))
         dr.eval(self.delta)
 
+    def set_loaded(self, loads: np.ndarray) -> None:
+        """The particles about to be traced carry ``loads`` (n, C) [kg]: channels none of them
+        carries (nothing is picked up where deposits are booked in the kernel) give nothing."""
+        self.loaded = set(np.flatnonzero((np.asarray(loads) > 0).any(0)).tolist())
+
     def take_escaped(self) -> np.ndarray:
         """(C,) material [kg] that escaped since the last call; resets the accumulator."""
         mi, dr = _modules()
@@ -392,7 +400,10 @@ class GammatonTracer:
                 valid=dr.zeros(mi.UInt32, cap),
                 face=dr.empty(mi.UInt32, cap),
                 bary=dr.empty(mi.Vector2f, cap),
-                give=[dr.empty(mi.Float64, cap) for _ in self.params.channels],
+                give=[
+                    dr.empty(mi.Float64, cap) if c in self.loaded else None
+                    for c in range(len(self.params.channels))
+                ],
                 start=wf.steps,
                 stride=stride,
                 lane=dr.arange(mi.UInt32, len(wf)),
@@ -436,11 +447,12 @@ class GammatonTracer:
         ev = self.__dict__.pop("_events", None)
         if ev is None:
             return None
-        dr.eval(ev.valid, ev.face, ev.bary, ev.give)
+        dr.eval(ev.valid, ev.face, ev.bary, [g for g in ev.give if g is not None])
         index = dr.compress(ev.valid != 0)
         if dr.width(index) == 0:
             return None
         lane = index // ev.stride
+        none = np.zeros(dr.width(index))  # a channel the particles do not carry
         b = np.asarray(dr.gather(mi.Vector2f, ev.bary, index).numpy(), np.float64)
         b = b.reshape(2, -1).T
         return {
@@ -448,7 +460,9 @@ class GammatonTracer:
             "bary": np.concatenate([1.0 - b.sum(1, keepdims=True), b], axis=1),
             "size": dr.gather(mi.Float64, wf.size, lane).numpy(),
             "splat": dr.gather(mi.UInt32, wf.splat, lane).numpy().astype(np.int64),
-            "give": np.stack([dr.gather(mi.Float64, g, index).numpy() for g in ev.give], 1),
+            "give": np.stack(
+                [none if g is None else dr.gather(mi.Float64, g, index).numpy() for g in ev.give], 1
+            ),
         }
 
     def _segment(self, w: Wavefront) -> Wavefront:
@@ -596,6 +610,9 @@ class GammatonTracer:
         dr.scatter(ev.bary, mi.Vector2f(pi.prim_uv), slot, moves)
         out = []
         for c, load in enumerate(s):
+            if ev.give[c] is None:  # carries nothing of this channel: gives nothing
+                out.append(load)
+                continue
             give = dr.select(settle, load, load * float(self.params.deposit_factor[c]))
             give = dr.select(moves, give, 0.0)
             dr.scatter(ev.give[c], give, slot, moves)

@@ -345,6 +345,7 @@ class WeatheringSolver(Solver):
         g = self.emit() if particles is None else particles
         stats.particles = len(g)
         self._upload_reflectance()
+        self.tracer.set_loaded(g.s)
         wf = Wavefront.from_numpy(g, int(self.rng.integers(2**63)))
         # deposits booked by the kernel wait for the end of the pass (one batch): nothing reads
         # the atlas during the pass (no pick-up, reflectance independent of the atlas), except
