@@ -222,8 +222,9 @@ class SquareRasteriser:
         stride, rows listing texels per event, texels listed per event), evaluated."""
         mi, dr = _modules()
         n = dr.width(ev.face)
-        stride = dr.opaque(mi.UInt32, max(int(dr.max(ev.rows).numpy()[0]), 1))
-        begin, end = dr.zeros(mi.UInt32, n * stride), dr.zeros(mi.UInt32, n * stride)
+        most = max(int(dr.max(ev.rows).numpy()[0]), 1)  # rows of the largest box
+        stride = dr.opaque(mi.UInt32, most)  # (opaque: one kernel whatever the boxes)
+        begin, end = dr.zeros(mi.UInt32, n * most), dr.zeros(mi.UInt32, n * most)
         base = dr.arange(mi.UInt32, n) * stride
 
         def step(ri, iy, iz, m, total):
