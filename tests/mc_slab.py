@@ -56,11 +56,15 @@ def slab_mc(
     edges_mm=None,
     seed=1,
     max_depth_mm=20.0,
+    zone_mm=None,
 ):
     """(R_total, T_total, R(r)) of the slab: diffuse reflectance and total transmittance [1]
     (the specular reflection of the entry excluded, unscattered light included in T) and, with
     ``edges_mm``, the radial reflectance [1/mm^2] in the annuli between those radii [mm].
-    Photons of a half space deeper than ``max_depth_mm`` are dropped."""
+    Photons of a half space deeper than ``max_depth_mm`` are dropped. With ``zone_mm``, a
+    photon that first reaches a distance ``k zone_mm`` from the entry point (k = 1, 2, ...)
+    survives a Russian roulette of probability 1/2 with its weight doubled (unbiased; it spends
+    fewer steps far from the annuli of a lateral profile)."""
     rng = np.random.default_rng(seed)
     n_below = n if n_below is None else n_below
     mu_t = (mu_a + mu_s) / 10.0  # [1/mm]
@@ -70,6 +74,7 @@ def slab_mc(
     d = np.tile([0.0, 0.0, 1.0], (photons, 1))
     w = np.full(photons, 1.0 - _fresnel(np.ones(1), 1.0, n)[0])
     radial = np.zeros(len(edges) - 1)
+    zone = np.zeros(photons, int)
     reflected = transmitted = 0.0
     while len(w):
         pos = pos + d * (-np.log(rng.random(len(w))) / mu_t)[:, None]
@@ -94,7 +99,12 @@ def slab_mc(
         d[inside] = _scatter(d[inside], g, rng)
         low = w < 1e-3
         w[low] = np.where(rng.random(low.sum()) < 0.1, 10.0 * w[low], 0.0)
+        if zone_mm is not None:
+            reached = (np.linalg.norm(pos, axis=1) / zone_mm).astype(int)
+            further = reached > zone
+            zone[further] = reached[further]
+            w[further] = np.where(rng.random(further.sum()) < 0.5, 2.0 * w[further], 0.0)
         alive = (w > 0) & (pos[:, 2] < max_depth_mm)
-        pos, d, w = pos[alive], d[alive], w[alive]
+        pos, d, w, zone = pos[alive], d[alive], w[alive], zone[alive]
     area = np.pi * (edges[1:] ** 2 - edges[:-1] ** 2)
     return reflected / photons, transmitted / photons, radial / area / photons

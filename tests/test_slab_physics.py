@@ -35,3 +35,59 @@ def test_monte_carlo_dermis_matches_adding_doubling():
     specular = ((TISSUE_INDEX - 1) / (TISSUE_INDEX + 1)) ** 2
     r, _, _ = slab_mc(mu_a, mu_s, g, np.inf, n=TISSUE_INDEX, photons=40_000)
     assert abs(r - (rt.r_collimated - specular)) <= 0.01, (r, rt.r_collimated - specular)
+
+
+# Annuli [mm] around the radii of the lateral-transport check (0.5, 1, 2, 4 mm).
+ANNULI_MM = np.array([[0.4, 0.6], [0.8, 1.2], [1.6, 2.4], [3.2, 4.8]])
+
+
+def _annulus_mean(profile, lo, hi):
+    """Mean of a radial function [1/mm^2] over the annulus lo < r < hi [mm]."""
+    r = np.linspace(lo, hi, 201)
+    return np.trapezoid(profile(r) * 2 * np.pi * r, r) / (np.pi * (hi**2 - lo**2))
+
+
+def test_film_profile_matches_monte_carlo_lateral_transport():
+    """A pencil beam on a thick pale dermis (650 nm coefficients, HG g = 0.85, n = 1.4 under
+    air, where the light spreads furthest): the film path's radial reflectance, the tabulated
+    profile (``profile_density``, derived by a white Monte Carlo in scripts/) times the
+    adding-doubling diffuse reflectance, agrees with the tests' own photon Monte Carlo
+    (tests/mc_slab.py, a different code and method) within 10 % in annuli around 0.5, 1, 2 and
+    4 mm. Christensen and Burley's profile (the previous method, ``d = l_d / s(A)``; the control)
+    misses by more than 10 % at one of them."""
+    from decaysim.optics.appearance.medium import burley_scaling, profile_density
+
+    dermis = skin_layers(SkinState(), np.array([650.0]))[1]
+    mu_a, mu_s = float(dermis.mu_a[0]), float(dermis.mu_s[0])
+    g = float(np.ravel(dermis.g)[0])
+    mu_sr = mu_s * (1 - g)
+    thick = Layer(np.array(mu_a), np.array(mu_s), np.array(g), np.array(20.0))
+    specular = ((TISSUE_INDEX - 1) / (TISSUE_INDEX + 1)) ** 2
+    total = float(layered_rt([thick], n_tissue=TISSUE_INDEX).r_collimated - specular)
+    _, _, radial = slab_mc(
+        mu_a,
+        mu_s,
+        g,
+        np.inf,
+        n=TISSUE_INDEX,
+        photons=60_000,
+        edges_mm=ANNULI_MM.ravel(),
+        seed=4,
+        zone_mm=2.0,
+    )
+    mc = radial[::2]  # the annuli (every other interval of the edges)
+    length = 10.0 / np.sqrt(3 * mu_a * (mu_a + mu_sr))  # [mm]
+    reduced = mu_sr / (mu_a + mu_sr)
+
+    def film(r):
+        return total * profile_density(r, length, reduced)
+
+    d = length / burley_scaling(total)
+
+    def burley(r):
+        return total * (np.exp(-r / d) + np.exp(-r / (3 * d))) / (8 * np.pi * d * r)
+
+    ratio = np.array([_annulus_mean(film, lo, hi) for lo, hi in ANNULI_MM]) / mc
+    control = np.array([_annulus_mean(burley, lo, hi) for lo, hi in ANNULI_MM]) / mc
+    assert np.all(np.abs(ratio - 1) <= 0.10), ratio
+    assert np.abs(control - 1).max() > 0.10, control

@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 
 from decaysim.core.backend import mitsuba
-from decaysim.optics.appearance.medium import burley_scaling
 from decaysim.optics.appearance.skin import base_albedo, subsurface_albedo
 from decaysim.optics.skin_optics import TISSUE_INDEX, SkinState, fresnel, skin_layers
 
@@ -17,12 +16,18 @@ STATES = {
 }
 
 
-def _radius_mm(state: SkinState) -> np.ndarray:
-    """Burley d [mm] at :data:`WAVELENGTHS` (the formula of ``subsurface_radius``, per line)."""
+def _profile_textures(mi, state: SkinState) -> dict:
+    """``diffusion_length`` [mm] and ``reduced_albedo`` [1] of the dermis at
+    :data:`WAVELENGTHS` (the quantities of ``subsurface_profile``, per line) as 1-texel
+    textures."""
     dermis = skin_layers(state, WAVELENGTHS)[1]
     mu_a, mu_sr = dermis.mu_a, dermis.mu_s * (1 - dermis.g)
-    total = base_albedo(state, WAVELENGTHS) * (1 - fresnel(1.0, 1.0, TISSUE_INDEX))
-    return 10.0 / np.sqrt(3 * mu_a * (mu_a + mu_sr)) / burley_scaling(total)
+    length = 10.0 / np.sqrt(3 * mu_a * (mu_a + mu_sr))
+    reduced = mu_sr / (mu_a + mu_sr)
+    return {
+        "diffusion_length": _texture(mi, length[None, None]),
+        "reduced_albedo": _texture(mi, reduced[None, None]),
+    }
 
 
 def _texture(mi, image, filter_type="bilinear"):
@@ -30,11 +35,12 @@ def _texture(mi, image, filter_type="bilinear"):
     return {"type": "bitmap", "bitmap": mi.Bitmap(image), "raw": True, "filter_type": filter_type}
 
 
-def _plane_scene(mi, albedo, radius, *, film, width=16, height=16, extent=0.005, spp=256):
+def _plane_scene(mi, albedo, profile, *, film, width=16, height=16, extent=0.005, spp=256):
     """A 0.4 m skin plane (normal +z) under a uniform white sky, orthographic view from above
-    over ``extent`` [m] (half width); ``albedo``/``radius`` are textures across the plane."""
+    over ``extent`` [m] (half width); ``albedo`` a texture across the plane, ``profile`` the
+    ``diffusion_length`` and ``reduced_albedo`` textures."""
     if film:
-        integrator = {"type": "skin_subsurface", "albedo": albedo, "radius": radius}
+        integrator = {"type": "skin_subsurface", "albedo": albedo, **profile}
         bsdf = {"type": "skin", "diffuse": False}
     else:
         integrator = {"type": "path", "max_depth": 8}
@@ -74,7 +80,7 @@ def test_film_slab_reflects_the_adding_doubling_albedo(name):
     reflectance at 650, 550 and 450 nm (one per channel) within 0.005."""
     mi = mitsuba("llvm_ad_rgb")
     state = STATES[name]
-    radius = {"type": "rgb", "value": [float(v) for v in _radius_mm(state)]}
+    radius = _profile_textures(mi, state)
     albedo = base_albedo(state, WAVELENGTHS)
     images = [
         np.asarray(
@@ -99,33 +105,35 @@ def _edge_width_mm(profile, mm_per_pixel):
     return float(((level > 0.1) & (level < 0.9)).sum() * mm_per_pixel)
 
 
-def _far_side_mass(s_mm, d_mm):
-    """Share of Burley's profile (shape ``d``) beyond a line at distance ``s`` [mm]: the tail of
-    its 1-D marginal ``(K0(x/d) + K0(x/(3d))) / (4 pi d)``, integrated numerically."""
-    from scipy import integrate, special
+def _far_side_mass(s_mm, length_mm, reduced_albedo):
+    """Share of the film path's profile (``profile_density``) beyond a line at distance ``s``
+    [mm]: ``int_s^inf 2 pi r P(r) arccos(s/r)/pi dr`` (the arc of each circle beyond the line),
+    by the trapezoid rule on a fine radius grid."""
+    from decaysim.optics.appearance.medium import profile_density
 
-    def marginal(x):
-        return (special.k0(x / d_mm) + special.k0(x / (3 * d_mm))) / (4 * np.pi * d_mm)
-
-    return np.array([integrate.quad(marginal, abs(s), np.inf)[0] for s in np.ravel(s_mm)])
+    s = np.abs(np.ravel(s_mm))[:, None]
+    r = np.linspace(1e-5, 30.0 * length_mm, 6000)[None, :]
+    ring = 2 * np.pi * r * profile_density(r, length_mm, reduced_albedo)
+    arc = np.where(r > s, np.arccos(np.minimum(s / r, 1.0)) / np.pi, 0.0)
+    return np.trapezoid(ring * arc, r, axis=1)
 
 
 def test_livor_edge_follows_the_profile_with_film_and_is_sharp_in_preview():
     """A step from pale to pooled blood across a flat patch under a uniform sky: the light from
     below the coat (render minus a black-base render) follows the BSSRDF's prediction
     ``(1 - F(1)) [a(x) (1 - Q) + a(other side) Q]`` (colour taken where the light entered, ``Q``
-    the exit point's profile mass across the edge, from its Bessel-function marginal) within
+    the exit point's profile mass across the edge, integrated over the arcs beyond it) within
     0.01 in every channel. Its 10-90 % width is at least 1 mm in red, where the light travels
     furthest; the preview BSDF (the control) misses the prediction and keeps the edge within two
     pixels. (Green stays narrower, ~0.4 mm: pooled blood absorbs green within 0.1 mm.)"""
     mi = mitsuba("llvm_ad_rgb")
-    from decaysim.optics.appearance.medium import subsurface_radius
+    from decaysim.optics.appearance.medium import subsurface_profile
     from decaysim.optics.appearance.skin import SkinAppearance
 
     appearance = SkinAppearance()
     textures = {"haemoglobin_saturation": np.array([[0.45, 1.0]])}  # pale | livor
     base = np.clip(appearance.albedo(textures), 0, 1)[0]  # (2, 3)
-    d = subsurface_radius(appearance, textures)[0]  # (2, 3) [mm]
+    profile = {k: v[0] for k, v in subsurface_profile(appearance, textures).items()}  # (2, 3)
     width, extent = 64, 0.002  # 4 mm across the edge at x = 0
     mm_per_pixel = 2 * extent * 1000 / width
     below = {}
@@ -135,7 +143,7 @@ def test_livor_edge_follows_the_profile_with_film_and_is_sharp_in_preview():
             scene = _plane_scene(
                 mi,
                 _texture(mi, albedo[None], "nearest"),
-                _texture(mi, d[None], "nearest"),
+                {k: _texture(mi, v[None], "nearest") for k, v in profile.items()},
                 film=film,
                 width=width,
                 height=16,
@@ -144,12 +152,18 @@ def test_livor_edge_follows_the_profile_with_film_and_is_sharp_in_preview():
             )
             images.append(np.asarray(mi.render(scene, seed=5))[..., :3].mean(0))
         below[film] = images[0] - images[1]  # (width, 3)
-    # Prediction per pixel (8 sub-samples across it), d of the side the camera point is on.
+    # Prediction per pixel (8 sub-samples across it), the profile of the side the camera
+    # point is on.
     x = ((np.arange(width * 8) + 0.5) / 8 - width / 2) * mm_per_pixel  # [mm]
     side = (x > 0).astype(int)
     F1 = fresnel(1.0, 1.0, TISSUE_INDEX)
     for c in range(3):
-        mass = np.where(side, _far_side_mass(x, d[1, c]), _far_side_mass(x, d[0, c]))
+        length, reduced = profile["diffusion_length"][:, c], profile["reduced_albedo"][:, c]
+        mass = np.where(
+            side,
+            _far_side_mass(x, length[1], reduced[1]),
+            _far_side_mass(x, length[0], reduced[0]),
+        )
         a, a_other = base[side, c], base[1 - side, c]
         predicted = ((1 - F1) * (a * (1 - mass) + a_other * mass)).reshape(width, 8).mean(1)
         error = np.abs(below[True][:, c] - predicted).max()
@@ -168,7 +182,7 @@ def _cylinder_scene(mi, film, spp=64):
     """A 15 mm skin cylinder (axis y) lit only from behind (a directional light towards the
     camera), seen orthographically from the front; pale base skin, the film path with the flesh
     below the dermis (:class:`~decaysim.optics.appearance.medium.Flesh`) or the preview BSDF."""
-    from decaysim.optics.appearance.medium import Flesh, subsurface_radius
+    from decaysim.optics.appearance.medium import Flesh, subsurface_profile
     from decaysim.optics.appearance.skin import SkinAppearance
 
     appearance = SkinAppearance()
@@ -183,7 +197,10 @@ def _cylinder_scene(mi, film, spp=64):
         integrator = {
             "type": "skin_subsurface",
             "albedo": rgb(albedo),
-            "radius": rgb(subsurface_radius(appearance, textures)),
+            **{
+                k: {"type": "bitmap", "bitmap": mi.Bitmap(v.astype(np.float32)), "raw": True}
+                for k, v in subsurface_profile(appearance, textures).items()
+            },
             "transmittance": rgb(np.clip(appearance.transmittance(textures), 0, 1)),
             "translucent": True,
             "flesh_absorption": mi.ScalarColor3f(*mu_a),
@@ -242,3 +259,26 @@ def test_flesh_parameters_are_range_checked():
         Flesh(blood_fraction=0.5)
     with pytest.raises(ValueError, match="max_thickness"):
         Flesh(max_thickness=0.1)
+
+
+def test_integrator_profile_is_the_tabulated_profile():
+    """The integrator's Dr.Jit profile evaluation equals ``profile_density`` (numpy, what the
+    slab and edge tests integrate) within 1e-4 relative, across radii, diffusion lengths and
+    reduced albedos inside and outside the table's range (clamped alike); it integrates to 1
+    over the plane within 0.5 %."""
+    mi = mitsuba("llvm_ad_rgb")
+    from decaysim.optics.appearance.medium import profile_density
+
+    integrator = mi.load_dict({"type": "skin_subsurface", "unit_mm": 1.0})
+    rng = np.random.default_rng(2)
+    r = rng.uniform(1e-3, 12.0, 4000)
+    length = rng.uniform(0.05, 3.0, 4000)
+    reduced = rng.uniform(0.05, 0.9999, 4000)
+    fu = integrator._u_index(mi.Float(reduced))
+    ours = np.asarray(integrator._profile(mi.Float(r), mi.Float(length), fu))
+    expected = profile_density(r, length, reduced)
+    assert np.allclose(ours, expected, rtol=1e-4, atol=1e-12 * expected.max())
+    grid = np.linspace(1e-6, 20.0, 200_001)
+    for a in (0.5, 0.9, 0.985):
+        mass = np.trapezoid(2 * np.pi * grid * profile_density(grid, 1.0, a), grid)
+        assert abs(mass - 1.0) <= 0.005, (a, mass)

@@ -13,11 +13,15 @@ the preview BSDF's base lobe (:mod:`~decaysim.mitsuba_plugins.skin_bsdf`) spread
 by a normalised radial profile ``P`` (integral over the plane = 1), so that on a flat,
 homogeneous skin the film path reflects exactly the preview's, i.e. the adding-doubling model's,
 diffuse albedo ``A`` (:func:`decaysim.optics.skin_optics.skin_rt`) and only moves it sideways.
-``P`` is the Christensen-Burley (2015) profile ``P(r) = (exp(-r/d) + exp(-r/(3 d))) / (8 pi d
-r)`` per colour channel, with the shape parameter ``d`` per texel from the chromophores
-(:func:`decaysim.optics.appearance.medium.subsurface_radius`: the dermis' diffuse mean free path
-over Burley's searchlight scaling ``s(A)``). ``a`` is the base albedo at the entry point
-``p_i``: the colour is spread by the profile over the entry points, so a step in the
+``P`` is the radial profile of a pencil beam on the dermis per colour channel, tabulated
+(:func:`decaysim.optics.appearance.medium.profile_table`, derived by
+``scripts/subsurface_profile_table.py`` from a white photon Monte Carlo of a half space, n = 1.4,
+HG g = 0.85) in the reduced albedo ``a'`` and the radius in diffusion lengths ``r / l``, with
+``l = 1/sqrt(3 mu_a (mu_a + mu_s'))`` and ``a'`` per texel from the chromophores
+(:func:`decaysim.optics.appearance.medium.subsurface_profile`). Against the tests' independent
+photon Monte Carlo of a thick dermis (tests/mc_slab.py) it is within 10 % at 0.5-4 mm, where
+Christensen and Burley's (2015) profile was 0.79-1.06 of it. ``a`` is the base albedo at the
+entry point ``p_i``: the colour is spread by the profile over the entry points, so a step in the
 chromophores (a livor edge) is blurred by the transport on both sides (a colour taken at the
 exit point, alone or in a geometric mean with the entry's, keeps a texel-sharp step there; the
 price is reciprocity, as in Cycles' and Arnold's BSSRDFs).
@@ -39,8 +43,10 @@ pencil-beam transmittance of a flesh slab of that thickness at the lateral offse
 Sampling (King, Kulla, Conty, Fajardo 2013, as in Cycles' and pbrt-v3's disk BSSRDFs): a colour
 channel (uniform), a projection axis (the shading normal with probability 7/8, each tangent
 1/16; King et al. use 1/2 and 1/4, which on the demo arm gave 1.8x the relMSE at 16 spp: most
-tangent probes miss a gently curved skin) and a radius from that channel's profile (a mixture
-of two exponentials: sampled exactly) give a point on a disk around ``p_o``; a probe ray
+tangent probes miss a gently curved skin) and a radius from Burley's profile ``(exp(-r/d) +
+exp(-r/(3 d))) / (8 pi d r)`` with that channel's ``d = l <x>/2.5`` (the table's mean radius
+``<x>`` in ``l``; a mixture of two exponentials, sampled exactly; the estimate divides the
+tabulated ``P`` by this density) give a point on a disk around ``p_o``; a probe ray
 along the axis, a chord of the sphere of radius ``R = 24 max_c d_c`` (the profile's mass
 beyond is below 3e-4), collects up to :data:`MAX_PROBE_HITS` skin hits and keeps one at random
 (weight: the number found). The entry point's density sums over the three axes and channels
@@ -56,7 +62,8 @@ coat instead. RGB variants only (``radius`` per linear-sRGB channel).
 Parameter       Unit       Meaning
 ==============  =========  ================================================================
 albedo          [1]        texture of the base albedo ``a`` (RGB; the preview BSDF's)
-radius          [mm]       texture of the Burley shape parameter ``d`` per channel (RGB)
+diffusion_len.  [mm]       ``diffusion_length``: texture of the dermis' ``l`` (RGB), default 1
+reduced_albedo  [1]        texture of the dermis' ``a'`` (RGB), default 0.99
 transmittance   [1]        texture of ``t``, epidermis+dermis into the flesh (RGB), default 0
 translucent     -          gather light through thin parts (default false)
 flesh_absorp.   [1/cm]     ``flesh_absorption``: the flesh's mu_a per channel (RGB)
@@ -112,11 +119,6 @@ def _radial_pdf(r, d):
     return (dr.exp(-r / d) + dr.exp(-r / (3.0 * d))) / (4.0 * d)
 
 
-def _profile(r, d):
-    """Burley's normalised profile ``P(r)`` [1/area] (integral over the plane = 1)."""
-    return _radial_pdf(r, d) / (dr.two_pi * r)
-
-
 def _slab_transmittance(rho, thickness, mu_a, mu_sr):
     """Diffusion pencil-beam transmittance [1/area] of a slab at lateral offset ``rho``.
 
@@ -148,7 +150,9 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
     def __init__(self, props):
         super().__init__(props)
         self.albedo = props.get_texture("albedo", 0.5)
-        self.radius = props.get_texture("radius", 1.0)
+        self.length = props.get_texture("diffusion_length", 1.0)
+        self.reduced = props.get_texture("reduced_albedo", 0.99)
+        self._load_profile()
         self.transmittance = props.get_texture("transmittance", 0.0)
         self.unit_mm = float(props.get("unit_mm", 1000.0))
         to_scene = self.unit_mm / 10.0  # [1/cm] -> [1/scene unit]
@@ -174,7 +178,8 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
 
     def traverse(self, callback):
         callback.put("albedo", self.albedo, mi.ParamFlags.NonDifferentiable)
-        callback.put("radius", self.radius, mi.ParamFlags.NonDifferentiable)
+        callback.put("diffusion_length", self.length, mi.ParamFlags.NonDifferentiable)
+        callback.put("reduced_albedo", self.reduced, mi.ParamFlags.NonDifferentiable)
         callback.put("transmittance", self.transmittance, mi.ParamFlags.NonDifferentiable)
 
     def aov_names(self):
@@ -189,9 +194,58 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
             )
         return mi.ShapePtr(shapes[0])
 
-    def _radius(self, si, active):
-        """Burley ``d`` per channel [scene units] at ``si``."""
-        return dr.maximum(self.radius.eval(si, active), 1e-4) / self.unit_mm
+    def _load_profile(self):
+        """The tabulated profile (:func:`decaysim.optics.appearance.medium.profile_table`) as
+        Dr.Jit arrays: log density (flat, U x X), mean radius per ``u`` node."""
+        from decaysim.optics.appearance.medium import profile_table
+
+        table = profile_table()
+        self.n_u, self.n_x = table["log_w"].shape
+        self.u0 = float(table["u"][0])
+        self.du = float(table["u"][1] - table["u"][0])
+        self.x_max = float(table["x"][-1])
+        self.log_w = mi.Float(table["log_w"].ravel())
+        self.mean_x = mi.Float(table["mean_x"])
+
+    def _u_index(self, reduced):
+        """Fractional node index of ``u = sqrt(1 - a')`` in the table (clamped)."""
+        u = dr.sqrt(dr.clip(1.0 - reduced, 0.0, 1.0))
+        fu = dr.clip((u - self.u0) / self.du, 0.0, self.n_u - 1.0)
+        return dr.select(dr.isfinite(fu), fu, 0.0)
+
+    def _profile_params(self, si, active):
+        """(diffusion length ``l`` [scene units], fractional ``u`` index, Burley ``d`` of the
+        sampling [scene units]) per channel at ``si``; ``d = l <x>(u) / 2.5`` gives Burley's
+        mixture the tabulated profile's mean radius."""
+        length = dr.maximum(self.length.eval(si, active), 1e-4) / self.unit_mm
+        fu = self._u_index(self.reduced.eval(si, active))
+        d = []
+        for c in range(3):
+            iu = mi.UInt32(dr.minimum(dr.floor(fu[c]), self.n_u - 2))
+            t = fu[c] - mi.Float(iu)
+            m0 = dr.gather(mi.Float, self.mean_x, iu, active)
+            m1 = dr.gather(mi.Float, self.mean_x, iu + 1, active)
+            d.append(length[c] * ((1.0 - t) * m0 + t * m1) / 2.5)
+        return length, fu, mi.Color3f(d[0], d[1], d[2])
+
+    def _profile(self, r, length, fu):
+        """Tabulated profile ``P(r)`` [1/area] (integral over the plane = 1) of one channel:
+        :func:`decaysim.optics.appearance.medium.profile_density` in Dr.Jit."""
+        x = r / length
+        iu = mi.UInt32(dr.minimum(dr.floor(fu), self.n_u - 2))
+        tu = fu - mi.Float(iu)
+        fx = (self.n_x - 1) * dr.sqrt(dr.clip(x / self.x_max, 0.0, 1.0))
+        fx = dr.select(dr.isfinite(fx), fx, 0.0)
+        ix = mi.UInt32(dr.minimum(dr.floor(fx), self.n_x - 2))
+        tx = fx - mi.Float(ix)
+        base = iu * self.n_x + ix
+        w00 = dr.gather(mi.Float, self.log_w, base)
+        w01 = dr.gather(mi.Float, self.log_w, base + 1)
+        w10 = dr.gather(mi.Float, self.log_w, base + self.n_x)
+        w11 = dr.gather(mi.Float, self.log_w, base + self.n_x + 1)
+        lw = (1.0 - tu) * ((1.0 - tx) * w00 + tx * w01) + tu * ((1.0 - tx) * w10 + tx * w11)
+        w = dr.select(x < self.x_max, dr.exp(lw), 0.0)
+        return w / (dr.two_pi * dr.maximum(x, 1e-9) * dr.square(length))
 
     def _far(self, d):
         """Probe sphere radius [scene units]: the profile's reach, or the thickest part light
@@ -232,9 +286,10 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
         return dr.select(apart, g, 0.0)
 
     @dr.syntax
-    def _probe(self, scene, sampler, skin, si, d, active):
+    def _probe(self, scene, sampler, skin, si, params, active):
         """Sample an entry point around ``si``: (entry interaction, reflection weight ``P /
         pdf`` and transmission weight ``G / pdf`` (spectra) times the hit count, found)."""
+        length, fu, d = params
         frame = si.sh_frame
         far = self._far(d)
         u_axis, u_channel = sampler.next_1d(active), sampler.next_1d(active)
@@ -274,7 +329,7 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
         found = count > 0
         pdf = self._entry_pdf(d, frame, si.p, chosen)
         dist = dr.maximum(dr.norm(chosen.p - si.p), 1e-6 * far)
-        profile = mi.Spectrum(_profile(dist, d[0]), _profile(dist, d[1]), _profile(dist, d[2]))
+        profile = mi.Spectrum(*(self._profile(dist, length[c], fu[c]) for c in range(3)))
         scale = dr.select(found & (pdf > 0), mi.Float(count) / pdf, 0.0)
         through = mi.Spectrum(0.0)
         if self.translucent:
@@ -346,8 +401,8 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
             L += dr.select(active_em, beta * mis * value * em_weight, 0.0)
 
             # Subsurface: an entry point, light sampling there.
-            d = self._radius(si, on_skin)
-            si_i, weight, through, found = self._probe(scene, sampler, skin, si, d, on_skin)
+            params = self._profile_params(si, on_skin)
+            si_i, weight, through, found = self._probe(scene, sampler, skin, si, params, on_skin)
             sss = on_skin & found
             a_i = self.albedo.eval(si_i, sss)
             spread = dr.maximum(a_i, 0.0) * weight

@@ -450,7 +450,8 @@ class FrameRenderer:
             integrator = {
                 "type": "skin_subsurface",
                 "albedo": {**blank, "raw": True},
-                "radius": {**blank, "raw": True},
+                "diffusion_length": {**blank, "raw": True},
+                "reduced_albedo": {**blank, "raw": True},
                 **self._flesh_args(flesh),
                 **micro,
                 "max_depth": 8,
@@ -604,17 +605,18 @@ class FrameRenderer:
         mi = mitsuba()
         roughness = None
         if self.film:
-            from decaysim.optics.appearance.medium import subsurface_radius
+            from decaysim.optics.appearance.medium import subsurface_profile
 
             albedo = np.clip(self.appearance.albedo(textures), 0.0, 1.0)
             if weathering:
                 albedo, roughness = self._weathered(albedo, weathering)
             albedo = np.clip(albedo, 0.0, 1.0).astype(np.float32)
-            radius = subsurface_radius(self.appearance, textures).astype(np.float32)
+            profile = subsurface_profile(self.appearance, textures)
             through = np.clip(self.appearance.transmittance(textures), 0.0, 1.0)
             self.params["integrator.transmittance.data"] = mi.TensorXf(through.astype(np.float32))
             self.params["integrator.albedo.data"] = mi.TensorXf(albedo)
-            self.params["integrator.radius.data"] = mi.TensorXf(radius)
+            for key, value in profile.items():
+                self.params[f"integrator.{key}.data"] = mi.TensorXf(value.astype(np.float32))
         elif self.spectral:
             coefficients = self.appearance.spectral_albedo(textures, self.basis)["coefficients"]
             for k in range(coefficients.shape[-1]):

@@ -1,8 +1,10 @@
 """Subsurface optics of the film path: per-texel profile radii, and the volumetric dermis.
 
-:func:`subsurface_radius` gives the film integrator
-(:mod:`decaysim.mitsuba_plugins.subsurface`) the width of its diffusion profile per texel from
-the same chromophore state the albedo comes from. The rest of the module builds the chromophore
+:func:`subsurface_profile` gives the film integrator
+(:mod:`decaysim.mitsuba_plugins.subsurface`) the parameters of its tabulated diffusion profile
+(:func:`profile_table`, :func:`profile_density`) per texel from the same chromophore state the
+albedo comes from; :func:`subsurface_radius` the Christensen-Burley width of the same skin for
+renderers with Burley's profile (exports, Cycles). The rest of the module builds the chromophore
 medium of ``render --volumetric`` from the tet-node fields (DESIGN 4):
 
 The film-quality alternative to the skin BSDF: ``decaysim render --volumetric`` puts a
@@ -19,6 +21,8 @@ envelope outside the tets) sees the boundary values rather than an empty dermis.
 from __future__ import annotations
 
 import dataclasses
+import functools
+from importlib import resources
 
 import numpy as np
 from scipy import ndimage
@@ -87,6 +91,91 @@ def subsurface_radius(appearance, textures: dict) -> np.ndarray:
         d = diffuse_mfp / burley_scaling(total)
         out[part] = ((total * d) @ response) / np.maximum(total @ response, 1e-12)
     return out.reshape(states.shape + (3,))
+
+
+PROFILE_FILE = "subsurface_profile.npz"
+"""Package data (``decaysim/data``) of the film path's radial profile, derived by
+``scripts/subsurface_profile_table.py`` (a white photon Monte Carlo of a dermis half space)."""
+
+
+@functools.lru_cache(maxsize=1)
+def profile_table() -> dict:
+    """The film path's tabulated radial diffusion profile (:data:`PROFILE_FILE`).
+
+    Keys: ``u`` (U,) nodes of ``sqrt(1 - a')`` [1] (``a'`` the reduced albedo ``mu_s' / (mu_a +
+    mu_s')``), ``x`` (X,) radii in diffusion lengths ``x = r sigma_tr`` [1] (quadratic grid,
+    ``x_i = x_max (i / (X - 1))^2``), ``log_w`` (U, X) the log of the normalised radial density
+    ``w(x)`` of a pencil beam's diffuse exitance (``integral w dx = 1``; ``P(r) = w(r/l) / (2 pi r
+    l)`` with ``l = 1/sigma_tr``), ``mean_x`` (U,) its mean radius in ``x``, ``total`` (U,) the
+    Monte Carlo's total diffuse reflectance of the light that entered (times ``1 - F(1)`` for
+    a beam from air), ``index`` and ``g`` of the tabulated medium (n = 1.4
+    under air, Henyey-Greenstein g = 0.85, the dermis of
+    :func:`~decaysim.optics.skin_optics.skin_layers`).
+    """
+    with resources.files("decaysim").joinpath("data", PROFILE_FILE).open("rb") as fh:
+        data = np.load(fh)
+        table = {k: np.asarray(data[k], float) for k in ("u", "x", "w", "total", "index", "g")}
+    w = np.maximum(table.pop("w"), 1e-30)
+    x = table["x"]
+    table["log_w"] = np.log(w)
+    table["mean_x"] = np.trapezoid(w * x, x, axis=1) / np.trapezoid(w, x, axis=1)
+    return table
+
+
+def profile_density(r_mm, diffusion_length_mm, reduced_albedo) -> np.ndarray:
+    """Normalised radial profile ``P(r)`` [1/mm^2] of the film path (integral over the plane =
+    1), as the integrator evaluates it: the tabulated density (:func:`profile_table`)
+    interpolated linearly in ``u = sqrt(1 - a')`` (clamped to the table's range) and in
+    ``sqrt(x)`` of the log density, zero beyond the table's last radius. Arguments broadcast:
+    ``r_mm`` [mm], ``diffusion_length_mm`` ``l = 1/sqrt(3 mu_a (mu_a + mu_s'))`` [mm],
+    ``reduced_albedo`` [1]."""
+    t = profile_table()
+    u_nodes, x_nodes, log_w = t["u"], t["x"], t["log_w"]
+    n_u, n_x = log_w.shape
+    r, length = np.asarray(r_mm, float), np.asarray(diffusion_length_mm, float)
+    u = np.sqrt(np.clip(1.0 - np.asarray(reduced_albedo, float), 0.0, 1.0))
+    x = r / length
+    fu = np.clip((u - u_nodes[0]) / (u_nodes[1] - u_nodes[0]), 0.0, n_u - 1.0)
+    iu = np.minimum(np.floor(fu).astype(int), n_u - 2)
+    tu = fu - iu
+    fx = (n_x - 1) * np.sqrt(np.clip(x / x_nodes[-1], 0.0, 1.0))
+    ix = np.minimum(np.floor(fx).astype(int), n_x - 2)
+    tx = fx - ix
+    lw = (1 - tu) * ((1 - tx) * log_w[iu, ix] + tx * log_w[iu, ix + 1]) + tu * (
+        (1 - tx) * log_w[iu + 1, ix] + tx * log_w[iu + 1, ix + 1]
+    )
+    w = np.where(x < x_nodes[-1], np.exp(lw), 0.0)
+    return w / (2.0 * np.pi * np.maximum(x, 1e-9) * length**2)
+
+
+def subsurface_profile(appearance, textures: dict) -> dict:
+    """Per-texel parameters of the film path's radial profile, per linear-sRGB channel:
+    ``diffusion_length`` [mm] ``l = 1/sqrt(3 mu_a (mu_a + mu_s'))`` and ``reduced_albedo`` [1]
+    ``a' = mu_s' / (mu_a + mu_s')`` of the dermis (:func:`~decaysim.optics.skin_optics.
+    skin_layers`), each (R, R, 3) for field textures (names of :data:`FIELDS`). A channel's
+    value is the mean over wavelengths weighted by the light the channel sees come back (the
+    texel's diffuse reflectance times the channel's response, as :func:`subsurface_radius`); the
+    profile's shape is the dermis' own (the epidermis, ~0.1 mm, scales the light, not its
+    spread)."""
+    states = appearance.states(textures)
+    wl = appearance.wavelengths
+    flat = SkinState(
+        **{n: np.broadcast_to(getattr(states, n), states.shape).ravel() for n in SKIN_PARAMETERS}
+    )
+    albedo = appearance.lookup(flat) * (1.0 - fresnel(1.0, 1.0, TISSUE_INDEX))
+    response = np.maximum(spectrum_to_rgb(np.eye(wl.size), wl), 0.0)  # (W, 3)
+    length, reduced = np.empty((flat.shape[0], 3)), np.empty((flat.shape[0], 3))
+    for start in range(0, flat.shape[0], CHUNK_TEXELS):
+        part = slice(start, start + CHUNK_TEXELS)
+        chunk = SkinState(**{n: getattr(flat, n)[part] for n in SKIN_PARAMETERS})
+        dermis = skin_layers(chunk, wl)[1]
+        mu_a, mu_sr = dermis.mu_a, dermis.mu_s * (1.0 - dermis.g)  # [1/cm]
+        weight = albedo[part]
+        norm = np.maximum(weight @ response, 1e-12)
+        length[part] = ((weight * 10.0 / np.sqrt(3.0 * mu_a * (mu_a + mu_sr))) @ response) / norm
+        reduced[part] = ((weight * mu_sr / (mu_a + mu_sr)) @ response) / norm
+    shape = states.shape + (3,)
+    return {"diffusion_length": length.reshape(shape), "reduced_albedo": reduced.reshape(shape)}
 
 
 FLESH_PARAMETERS = {
