@@ -1,8 +1,9 @@
 """Slab physics of the film path's references: adding-doubling (``skin_optics``) and the tests'
-own photon Monte Carlo (tests/mc_slab.py) against the standard slab, and against each other on
-the dermis the film path's profile widths come from."""
+own photon Monte Carlo (tests/mc_slab.py) against the standard slab, against each other on a
+thick dermis, and the film path's radial profile against the Monte Carlo on that dermis."""
 
 import numpy as np
+import pytest
 from mc_slab import slab_mc
 
 from decaysim.optics.skin_optics import TISSUE_INDEX, Layer, SkinState, layered_rt, skin_layers
@@ -23,48 +24,23 @@ def test_standard_slab_by_adding_doubling_and_monte_carlo():
     assert abs(t - STANDARD["T"]) <= 0.003, t
 
 
-def test_monte_carlo_dermis_matches_adding_doubling():
-    """A thick pale dermis (n = 1.4, its 550 nm coefficients, HG g = 0.85) reflects in the Monte
-    Carlo what adding-doubling gives (diffuse part, specular subtracted) within 0.01: the Monte
-    Carlo is a sound independent reference for the profile's lateral transport."""
-    dermis = skin_layers(SkinState(), np.array([550.0]))[1]
-    mu_a, mu_s = float(dermis.mu_a[0]), float(dermis.mu_s[0])
-    g = float(np.ravel(dermis.g)[0])
-    thick = Layer(np.array(mu_a), np.array(mu_s), np.array(g), np.array(20.0))
-    rt = layered_rt([thick], n_tissue=TISSUE_INDEX)
-    specular = ((TISSUE_INDEX - 1) / (TISSUE_INDEX + 1)) ** 2
-    r, _, _ = slab_mc(mu_a, mu_s, g, np.inf, n=TISSUE_INDEX, photons=40_000)
-    assert abs(r - (rt.r_collimated - specular)) <= 0.01, (r, rt.r_collimated - specular)
-
-
 # Annuli [mm] around the radii of the lateral-transport check (0.5, 1, 2, 4 mm).
 ANNULI_MM = np.array([[0.4, 0.6], [0.8, 1.2], [1.6, 2.4], [3.2, 4.8]])
 
 
-def _annulus_mean(profile, lo, hi):
-    """Mean of a radial function [1/mm^2] over the annulus lo < r < hi [mm]."""
-    r = np.linspace(lo, hi, 201)
-    return np.trapezoid(profile(r) * 2 * np.pi * r, r) / (np.pi * (hi**2 - lo**2))
-
-
-def test_film_profile_matches_monte_carlo_lateral_transport():
-    """A pencil beam on a thick pale dermis (650 nm coefficients, HG g = 0.85, n = 1.4 under
-    air, where the light spreads furthest): the film path's radial reflectance, the tabulated
-    profile (``profile_density``, derived by a white Monte Carlo in scripts/) times the
-    adding-doubling diffuse reflectance, agrees with the tests' own photon Monte Carlo
-    (tests/mc_slab.py, a different code and method) within 10 % in annuli around 0.5, 1, 2 and
-    4 mm. Christensen and Burley's profile (the previous method, ``d = l_d / s(A)``; the control)
-    misses by more than 10 % at one of them."""
-    from decaysim.optics.appearance.medium import burley_scaling, profile_density
-
+@pytest.fixture(scope="module")
+def dermis_650():
+    """A thick pale dermis (its 650 nm coefficients, HG g = 0.85, n = 1.4 under air), where the
+    light spreads furthest: coefficients, adding-doubling's diffuse reflectance (specular
+    subtracted) and one Monte Carlo run (total and the radial reflectance in :data:`ANNULI_MM`)
+    shared by the checks below."""
     dermis = skin_layers(SkinState(), np.array([650.0]))[1]
     mu_a, mu_s = float(dermis.mu_a[0]), float(dermis.mu_s[0])
     g = float(np.ravel(dermis.g)[0])
-    mu_sr = mu_s * (1 - g)
     thick = Layer(np.array(mu_a), np.array(mu_s), np.array(g), np.array(20.0))
     specular = ((TISSUE_INDEX - 1) / (TISSUE_INDEX + 1)) ** 2
     total = float(layered_rt([thick], n_tissue=TISSUE_INDEX).r_collimated - specular)
-    _, _, radial = slab_mc(
+    r, _, radial = slab_mc(
         mu_a,
         mu_s,
         g,
@@ -73,9 +49,36 @@ def test_film_profile_matches_monte_carlo_lateral_transport():
         photons=60_000,
         edges_mm=ANNULI_MM.ravel(),
         seed=4,
-        zone_mm=2.0,
+        zone_mm=1.5,
     )
-    mc = radial[::2]  # the annuli (every other interval of the edges)
+    return {"mu_a": mu_a, "mu_s": mu_s, "g": g, "ad": total, "mc": r, "radial": radial[::2]}
+
+
+def test_monte_carlo_dermis_matches_adding_doubling(dermis_650):
+    """The thick dermis reflects in the Monte Carlo what adding-doubling gives (diffuse part)
+    within 0.01: the Monte Carlo is a sound independent reference for the profile's lateral
+    transport."""
+    assert abs(dermis_650["mc"] - dermis_650["ad"]) <= 0.01, dermis_650
+
+
+def _annulus_mean(profile, lo, hi):
+    """Mean of a radial function [1/mm^2] over the annulus lo < r < hi [mm]."""
+    r = np.linspace(lo, hi, 201)
+    return np.trapezoid(profile(r) * 2 * np.pi * r, r) / (np.pi * (hi**2 - lo**2))
+
+
+def test_film_profile_matches_monte_carlo_lateral_transport(dermis_650):
+    """A pencil beam on the thick dermis: the film path's radial reflectance, the tabulated
+    profile (``profile_density``, derived by a white Monte Carlo in scripts/) times the
+    adding-doubling diffuse reflectance, agrees with the tests' own photon Monte Carlo
+    (tests/mc_slab.py, a different code and method) within 10 % in annuli around 0.5, 1, 2 and
+    4 mm. Christensen and Burley's profile (the previous method, ``d = l_d / s(A)``; the control)
+    misses by more than 10 % at one of them."""
+    from decaysim.optics.appearance.medium import burley_scaling, profile_density
+
+    mu_a, mu_s, g = dermis_650["mu_a"], dermis_650["mu_s"], dermis_650["g"]
+    total, mc = dermis_650["ad"], dermis_650["radial"]
+    mu_sr = mu_s * (1 - g)
     length = 10.0 / np.sqrt(3 * mu_a * (mu_a + mu_sr))  # [mm]
     reduced = mu_sr / (mu_a + mu_sr)
 
