@@ -85,3 +85,24 @@ def test_time_series_of_livor_then_drying_gets_a_log_time_axis(tmp_path):
     short = plot_time_series({"time_h": t[:25], "water": 1 - t[:25] / 30}, tmp_path / "short.png")
     for path in (long, short):
         assert matplotlib.image.imread(path).shape[0] > 100
+
+
+def test_highlight_shoulder_keeps_the_shadows_and_rolls_off_the_glow():
+    """Identity below the knee, continuous in value and slope there, increasing, below 1 for
+    any radiance (the backlit close-up's glow no longer clips flat); a bad knee is refused."""
+    import pytest
+
+    from decaysim.pipeline.pictures import highlight_shoulder
+
+    x = np.linspace(0.0, 50.0, 200001)
+    y = highlight_shoulder(x, knee=0.6).astype(float)
+    below = x <= 0.6
+    assert np.allclose(y[below], x[below], atol=1e-6)
+    assert np.all(np.diff(y) >= 0) and y.max() <= 1.0 and y[-1] > 0.999  # float32 at 50
+    assert highlight_shoulder(np.array([4.0]), knee=0.6)[0] < 1.0 - 1e-4
+    slope = np.diff(y) / np.diff(x)
+    at = np.searchsorted(x, 0.6)
+    assert abs(slope[at + 1] - slope[at - 2]) < 1e-3  # no kink at the knee
+    assert highlight_shoulder(np.array([2.0]), knee=0.6)[0] < 0.97  # rolled off, not clipped
+    with pytest.raises(ValueError, match="knee"):
+        highlight_shoulder(x, knee=1.0)

@@ -284,12 +284,12 @@ def hand_closeup(
     """A backlit close-up of the hand at the output step closest to ``time_h`` [h], film
     quality: seen from above its back (or palm) over a light table (``backlit`` light preset),
     so that the light that crossed the fingers and the web between them glows towards the
-    camera, and the sky's fill shows the side facing it; exposed for the skin (the table, a
-    light source, is beyond white). The skin is the run's body's (its scenario's ``[body]``
-    texture maps, :func:`run_appearance`). Returns the PNG path (an EXR with the AOVs beside
-    it)."""
+    camera, and the sky's fill shows the side facing it; the PNG with a soft shoulder on the
+    highlights (:func:`highlight_shoulder`; the table, a light source, is white). The skin is
+    the run's body's (its scenario's ``[body]`` texture maps, :func:`run_appearance`). Returns
+    the PNG path (an EXR with the rendered radiance and the AOVs beside it)."""
     from decaysim.core.backend import mitsuba
-    from decaysim.render.scene import FrameRenderer, write_frame
+    from decaysim.render.scene import FrameRenderer, write_frame, write_image
 
     mitsuba("llvm_ad_rgb")
     run = RunFolder.open(run_dir)
@@ -316,7 +316,24 @@ def hand_closeup(
         from decaysim.render.denoise import denoise as denoised
 
         clean = denoised(image)
-    return write_frame(image, Path(path).with_suffix(""), clean)[1]
+    png = write_frame(image, Path(path).with_suffix(""), clean)[1]
+    beauty = image[..., :3] if clean is None else clean
+    shown = np.concatenate([highlight_shoulder(beauty), image[..., -1:]], axis=-1)
+    return write_image(np.ascontiguousarray(shown), png)
+
+
+def highlight_shoulder(beauty: np.ndarray, knee: float = 0.6) -> np.ndarray:
+    """Linear values [1] with a soft shoulder above ``knee`` (in (0, 1)), per channel:
+    ``x`` below it, ``knee + (1 - knee)(1 - exp(-(x - knee)/(1 - knee)))`` above (continuous
+    in value and slope, approaching 1): what a film's shoulder does to a backlit hand, whose
+    glow spans a decade (median 0.7, 90th percentile 8 of the skin's brightest channel at the
+    demo's exposure, a third of it clipped in a plain sRGB PNG), while the fill-lit side
+    stays linear; the brightest glow turns orange to white instead of a flat clipped red."""
+    if not 0.0 < knee < 1.0:
+        raise ValueError(f"knee = {knee!r}: allowed: (0, 1)")
+    x = np.maximum(np.asarray(beauty, float), 0.0)
+    above = knee + (1.0 - knee) * -np.expm1(-(x - knee) / (1.0 - knee))
+    return np.where(x > knee, above, x).astype(np.float32)
 
 
 def _label(output: dict) -> str:

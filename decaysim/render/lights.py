@@ -95,7 +95,13 @@ def studio_lights(bbox_min, bbox_max) -> dict:
     }
 
 
-def backlit_lights(bbox_min, bbox_max, radiance: float = 300.0, fill: float = 0.5) -> dict:
+BACKLIT_RADIANCE = 300.0
+"""Radiance [W/(m^2 sr)] of the ``backlit`` preset's light table."""
+
+
+def backlit_lights(
+    bbox_min, bbox_max, radiance: float = BACKLIT_RADIANCE, fill: float = 0.5
+) -> dict:
     """A light table: a bright emitting rectangle below the body (facing +z, 1.5 times the
     scene's diagonal wide) and a uniform fill from the sky, for views from above that show the
     light crossing thin parts (fingers, ears). ``radiance`` [W/(m^2 sr)] of the table: the glow
