@@ -19,12 +19,15 @@ diffuse albedo ``A`` (:func:`decaysim.optics.skin_optics.skin_rt`) and only move
 HG g = 0.85) in the reduced albedo ``a'`` and the radius in diffusion lengths ``r / l``, with
 ``l = 1/sqrt(3 mu_a (mu_a + mu_s'))`` and ``a'`` per texel from the chromophores
 (:func:`decaysim.optics.appearance.medium.subsurface_profile`). Against the tests' independent
-photon Monte Carlo of a thick dermis (tests/mc_slab.py) it is within 10 % at 0.5-4 mm, where
-Christensen and Burley's (2015) profile was 0.79-1.06 of it. ``a`` is the base albedo at the
-entry point ``p_i``: the colour is spread by the profile over the entry points, so a step in the
-chromophores (a livor edge) is blurred by the transport on both sides (a colour taken at the
-exit point, alone or in a geometric mean with the entry's, keeps a texel-sharp step there; the
-price is reciprocity, as in Cycles' and Arnold's BSSRDFs).
+photon Monte Carlo of a thick dermis (tests/mc_slab.py) its ``A P(r)`` is 0.98-1.05 of the
+radial reflectance at 0.5-4 mm for the pale dermis at 650 nm (Christensen and Burley's 2015
+profile: 0.78-1.10), 0.97-1.09 for pooled and dried dermis at 650 nm; beyond about 5 diffusion
+lengths the table's tail is an extrapolation (pale, 550 nm, 4 mm = 10 l: 1.35, where ``R`` is
+1e-5 of its value at 0.5 mm). ``a`` is the base albedo at the entry point ``p_i``: the colour is
+spread by the profile over the entry points, so a step in the chromophores (a livor edge) is blurred
+by the transport on both sides (a colour taken at the exit point, alone or in a geometric mean with
+the entry's, keeps a texel-sharp step there; the price is reciprocity, as in Cycles' and Arnold's
+BSSRDFs).
 
 Thin parts (issue 13, translucency): below the dermis lies the flesh
 (:class:`decaysim.optics.appearance.medium.Flesh`, weakly absorbing subcutis). A probe hit on
