@@ -12,6 +12,7 @@ RANK = {
     "core.units": -1,
     "core.backend": -1,
     "io.atomic": -1,
+    "io.cache": -1,
     "geometry": 0,
     "assets": 1,
     "core": 2,

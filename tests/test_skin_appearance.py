@@ -177,3 +177,32 @@ def test_epidermis_dries_with_the_moisture(appearance):
     fresh = appearance.states({"moisture": np.ones((1, 1))})
     for name, value in control.layer(BASE, np.ones((1, 1))).items():
         np.testing.assert_array_equal(getattr(fresh, name), value)  # fresh: both the base
+
+
+def test_tables_are_cached_by_what_they_are_computed_from(appearance, tmp_path, monkeypatch):
+    """A second build loads the tables bitwise equal from the cache folder without computing
+    them; another base state gets its own entry; a truncated entry is computed again (on three
+    of the table's wavelengths, to keep the test cheap)."""
+    monkeypatch.setenv("DECAYSIM_CACHE_DIR", str(tmp_path))
+    wl = appearance.wavelengths[[14, 34, 54]]  # 450, 550, 650 nm
+    first = SkinAppearance(BASE, wavelengths=wl)
+    (entry,) = (tmp_path / "appearance").glob("*.npz")
+    np.testing.assert_allclose(first.table, appearance.table[[14, 34, 54]], rtol=1e-12)
+
+    def computed(self):
+        raise AssertionError("the tables were computed again")
+
+    with monkeypatch.context() as m:
+        m.setattr(SkinAppearance, "_tables", computed)
+        again = SkinAppearance(BASE, wavelengths=wl)
+    np.testing.assert_array_equal(again.table, first.table)
+    np.testing.assert_array_equal(again.transmittance_table, first.transmittance_table)
+
+    darker = SkinAppearance(SkinState(blood_fraction=0.02, melanosome_fraction=0.2), wavelengths=wl)
+    assert len(list((tmp_path / "appearance").glob("*.npz"))) == 2
+    np.testing.assert_array_equal(darker.table, darker._tables()["albedo"])
+    assert not np.allclose(darker.table, first.table)
+
+    entry.write_bytes(entry.read_bytes()[:100])
+    rebuilt = SkinAppearance(BASE, wavelengths=wl)
+    np.testing.assert_array_equal(rebuilt.table, first.table)

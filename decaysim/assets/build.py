@@ -23,11 +23,11 @@ import numpy as np
 from decaysim.assets.arm import arm_parts
 from decaysim.assets.head import head_parts
 from decaysim.assets.prop import prop_parts
-from decaysim.geometry.meshing import cache_dir
 from decaysim.geometry.sdf import Sdf, mesh_sdf, smooth_intersect, smooth_union
 from decaysim.geometry.surface import SurfaceMesh
 from decaysim.geometry.uv_atlas import build_atlas
 from decaysim.io.atomic import atomic_savez, open_npz
+from decaysim.io.cache import cache_root
 
 log = logging.getLogger(__name__)
 
@@ -148,7 +148,7 @@ def _cache_path(name: str, seed: int, skin_edge: float, bone_edge: float) -> Pat
     sources = [here / f"{m}.py" for m in _SOURCES] + [Path(sdf.__file__), Path(uv_atlas.__file__)]
     for source in sources:
         h.update(source.read_bytes())
-    return cache_dir().parent / "assets" / f"{name}-{h.hexdigest()[:24]}.npz"
+    return cache_root() / "assets" / f"{name}-{h.hexdigest()[:24]}.npz"
 
 
 def _load_meshes(path: Path, name: str, bone_names: list[str]):

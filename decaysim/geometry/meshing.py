@@ -19,7 +19,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import math
-import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +31,7 @@ from scipy.spatial import cKDTree
 from decaysim.geometry.surface import SurfaceMesh
 from decaysim.geometry.tets import tet_signed_volumes
 from decaysim.io.atomic import atomic_savez
+from decaysim.io.cache import cache_root
 
 MESHING_CACHE_VERSION = 1
 
@@ -380,9 +380,8 @@ def ftetwild_scale(diagonal: float) -> float:
 
 
 def cache_dir() -> Path:
-    """Folder of cached tet meshes: ``$DECAYSIM_CACHE_DIR`` or ``~/.cache/decaysim``."""
-    root = os.environ.get("DECAYSIM_CACHE_DIR") or os.path.join(Path.home(), ".cache", "decaysim")
-    return Path(root) / "tetmesh"
+    """Folder of cached tet meshes: ``tetmesh`` in the cache folder (:mod:`decaysim.io.cache`)."""
+    return cache_root() / "tetmesh"
 
 
 def _input_hash(volume: SurfaceMesh, bones: list[SurfaceMesh], params: MeshingParams) -> str:

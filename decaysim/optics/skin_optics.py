@@ -285,21 +285,17 @@ def packaging_factor(mu_a_blood, vessel_radius_mm) -> np.ndarray:
     return np.where(x > 1e-12, -np.expm1(-x) / np.where(x > 1e-12, x, 1.0), 1.0)
 
 
-def skin_layers(state: SkinState, wl) -> tuple[Layer, Layer]:
-    """Epidermis and dermis :class:`Layer` s, batch shape ``state.shape + wl.shape``, ``wl`` [nm].
+def _chromophores(state: SkinState, wl: np.ndarray) -> dict:
+    """The fields of ``state`` broadcast against the wavelengths ``wl`` [nm]."""
+    return {n: getattr(state, n)[(...,) + (None,) * wl.ndim] for n in SKIN_PARAMETERS}
 
-    Epidermis mu_a: Donner & Jensen (2006) melanin blend plus baseline plus beta-carotene;
-    dermis mu_a: whole blood (Prahl HbO2/Hb, Zijlstra MetHb/SHb) with vessel packaging, bilirubin,
-    baseline and water (Segelstein); mu_s' from Jacques (2013); mu_s = mu_s'/(1 - g).
-    """
+
+def dermis_absorption(state: SkinState, wl) -> np.ndarray:
+    """Dermal absorption coefficient mu_a [1/cm], shape ``state.shape + wl.shape``, ``wl`` [nm]:
+    whole blood (Prahl HbO2/Hb, Zijlstra MetHb/SHb) with vessel packaging, bilirubin, baseline
+    and water (Segelstein), the dry matter concentrated as the water goes."""
     wl = np.asarray(wl, dtype=float)
-    p = {n: getattr(state, n)[(...,) + (None,) * wl.ndim] for n in SKIN_PARAMETERS}
-    f_mel, rho = p["melanosome_fraction"], p["pheomelanin_fraction"]
-    mua_epi = (
-        f_mel * ((1 - rho) * spectra.eumelanin(wl) + rho * spectra.pheomelanin(wl))
-        + (1 - f_mel) * spectra.skin_baseline(wl)
-        + spectra.beta_carotene(wl, p["carotene"])
-    )
+    p = _chromophores(state, wl)
     met, sulf, sat = (
         p["methaemoglobin_fraction"],
         p["sulfhaemoglobin_fraction"],
@@ -315,9 +311,26 @@ def skin_layers(state: SkinState, wl) -> tuple[Layer, Layer]:
     conc = (1 - water) / (1 - REFERENCE_WATER_FRACTION)
     bf = p["blood_fraction"]
     packed_blood = bf * packaging_factor(blood, p["vessel_radius"]) * blood
-    mua_derm = conc * (
+    return conc * (
         packed_blood + spectra.bilirubin(wl, p["bilirubin"]) + (1 - bf) * spectra.skin_baseline(wl)
     ) + water * spectra.water(wl)
+
+
+def skin_layers(state: SkinState, wl) -> tuple[Layer, Layer]:
+    """Epidermis and dermis :class:`Layer` s, batch shape ``state.shape + wl.shape``, ``wl`` [nm].
+
+    Epidermis mu_a: Donner & Jensen (2006) melanin blend plus baseline plus beta-carotene;
+    dermis mu_a: :func:`dermis_absorption`; mu_s' from Jacques (2013); mu_s = mu_s'/(1 - g).
+    """
+    wl = np.asarray(wl, dtype=float)
+    p = _chromophores(state, wl)
+    f_mel, rho = p["melanosome_fraction"], p["pheomelanin_fraction"]
+    mua_epi = (
+        f_mel * ((1 - rho) * spectra.eumelanin(wl) + rho * spectra.pheomelanin(wl))
+        + (1 - f_mel) * spectra.skin_baseline(wl)
+        + spectra.beta_carotene(wl, p["carotene"])
+    )
+    mua_derm = dermis_absorption(state, wl)
     g = p["anisotropy"]
     scale = p["scattering_scale"] / (1 - g)
     mus_epi = scale * spectra.reduced_scattering(wl, *spectra.EPIDERMIS_SCATTERING)

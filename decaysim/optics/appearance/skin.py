@@ -38,15 +38,19 @@ resting saturation, ``full_blood_fraction`` at full capacity).
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 
+from decaysim.io.cache import cached_arrays, content_hash
+from decaysim.optics import skin_optics, spectra
 from decaysim.optics.skin_optics import (
     QUAD_POINTS,
     SKIN_PARAMETERS,
     TISSUE_INDEX,
     Layer,
     SkinState,
+    dermis_absorption,
     fresnel,
     layered_rt,
     reflectance_to_xyz,
@@ -244,6 +248,28 @@ class SkinAppearance:
         mapping.blood_fraction(0.0, float(base.blood_fraction))  # validates b_0 <= b_full
         self.log_mu = np.linspace(*np.log(TABLE_MU_A), TABLE_POINTS)
         self.epidermis_moisture = np.linspace(0.0, 1.0, EPIDERMIS_POINTS)
+        tables = cached_arrays("appearance", self._table_key(), self._tables)
+        self.table = tables["albedo"]
+        # self.table: (W, E, T) base albedo [1] per wavelength, epidermis and dermis node
+        self.transmittance_table = tables["transmittance"]
+        # (W, E, T) diffuse transmittance [1] of epidermis and dermis into the flesh below
+
+    def _table_key(self) -> str:
+        """Cache name of the tables: a hash of the base state, the epidermis drying, the grids
+        and the code and data of the skin model."""
+        key = (
+            [(n, float(getattr(self.base, n))) for n in SKIN_PARAMETERS],
+            dataclasses.asdict(self.epidermis),
+            (TABLE_MU_A, TABLE_POINTS, EPIDERMIS_POINTS, QUAD_POINTS, TISSUE_INDEX),
+        )
+        code = [Path(__file__), Path(skin_optics.__file__), Path(spectra.__file__)]
+        data = sorted(Path(spectra.__file__).resolve().parents[1].joinpath("data").glob("*.csv"))
+        return content_hash(key, sources=code + data, arrays=[self.wavelengths])
+
+    def _tables(self) -> dict[str, np.ndarray]:
+        """(W, E, T) base albedo and diffuse transmittance [1] of epidermis and dermis (module
+        docstring), by adding-doubling over the table's grid."""
+        base, epidermis = self.base, self.epidermis
         dried = SkinState(
             **{
                 **{n: getattr(base, n) for n in SKIN_PARAMETERS},
@@ -259,10 +285,10 @@ class SkinAppearance:
             Layer(mu_a, *(np.broadcast_to(v, shape) for v in dermis[1:])),
         ]
         rt = layered_rt(layers, n_tissue=TISSUE_INDEX, n_points=QUAD_POINTS)
-        self.table = np.moveaxis(base_from_total(rt.r_collimated), -1, 0)
-        # self.table: (W, E, T) base albedo [1] per wavelength, epidermis and dermis node
-        self.transmittance_table = np.moveaxis(rt.t_diffuse, -1, 0)
-        # (W, E, T) diffuse transmittance [1] of epidermis and dermis into the flesh below
+        return {
+            "albedo": np.moveaxis(base_from_total(rt.r_collimated), -1, 0),
+            "transmittance": np.moveaxis(rt.t_diffuse, -1, 0),
+        }
 
     def states(self, textures: dict) -> SkinState:
         """Per-texel :class:`SkinState` (shape of the textures) from field textures [1].
@@ -309,6 +335,7 @@ class SkinAppearance:
             **{n: np.broadcast_to(getattr(state, n), state.shape).ravel() for n in SKIN_PARAMETERS}
         )
         table = self.table if table is None else table
+        flat_table = np.ascontiguousarray(table).ravel()  # (W, E, T) in C order
         out = np.empty((flat.shape[0], self.wavelengths.size))
         step = self.log_mu[1] - self.log_mu[0]
         rows = np.arange(self.wavelengths.size)
@@ -316,7 +343,7 @@ class SkinAppearance:
             chunk = SkinState(
                 **{n: getattr(flat, n)[start : start + CHUNK_TEXELS] for n in SKIN_PARAMETERS}
             )
-            mu_a = skin_layers(chunk, self.wavelengths)[1].mu_a
+            mu_a = dermis_absorption(chunk, self.wavelengths)
             x = np.clip(
                 (np.log(np.maximum(mu_a, TABLE_MU_A[0])) - self.log_mu[0]) / step,
                 0.0,
@@ -329,15 +356,11 @@ class SkinAppearance:
             y = np.minimum(y, EPIDERMIS_POINTS - 1.0)[:, None]
             k = np.minimum(y.astype(int), EPIDERMIS_POINTS - 2)
             g = y - k
-            out[start : start + CHUNK_TEXELS] = sum(
-                weight * table[rows, k + dk, i + di]
-                for weight, dk, di in (
-                    ((1.0 - g) * (1.0 - f), 0, 0),
-                    ((1.0 - g) * f, 0, 1),
-                    (g * (1.0 - f), 1, 0),
-                    (g * f, 1, 1),
-                )
-            )
+            at = (rows * EPIDERMIS_POINTS + k) * TABLE_POINTS + i  # flat index of node (k, i)
+            below = (1.0 - f) * flat_table[at] + f * flat_table[at + 1]
+            up = at + TABLE_POINTS  # node (k + 1, i)
+            above = (1.0 - f) * flat_table[up] + f * flat_table[up + 1]
+            out[start : start + CHUNK_TEXELS] = (1.0 - g) * below + g * above
         return out.reshape(state.shape + (self.wavelengths.size,))
 
     def spectra(self, textures: dict) -> np.ndarray:
