@@ -30,12 +30,14 @@ core for the default 600 000 photons).
 from __future__ import annotations
 
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
 INDEX = 1.4
 G = 0.85
+SEED = 11
 U_NODES = np.linspace(0.1, 0.86, 39)  # sqrt(1 - reduced albedo) [1]
 X_NODES = 192
 X_MAX = 16.0  # [diffusion lengths]
@@ -132,12 +134,13 @@ def table(radii, events, photons):
 
 
 def main(photons=240_000):
-    cache = Path("/tmp/white_mc_events.npz")
+    key = f"{photons}-{SEED}-{MAX_EVENTS}-{MAX_DEPTH:g}-{G}-{INDEX}"
+    cache = Path(tempfile.gettempdir()) / f"white_mc_events-{key}.npz"  # the photons' exits
     if cache.exists():
         data = np.load(cache)
         radii, events, photons = data["radii"], data["events"], int(data["photons"])
     else:
-        radii, events, photons = white_mc(photons)
+        radii, events, photons = white_mc(photons, seed=SEED)
         np.savez(cache, radii=radii, events=events, photons=photons)
     x, w, totals = table(radii, events, photons)
     target = Path(__file__).resolve().parents[1] / "decaysim" / "data" / "subsurface_profile.npz"
