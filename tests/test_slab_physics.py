@@ -46,7 +46,7 @@ def dermis_650():
         g,
         np.inf,
         n=TISSUE_INDEX,
-        photons=60_000,
+        photons=40_000,
         edges_mm=ANNULI_MM.ravel(),
         seed=4,
         zone_mm=1.5,
