@@ -218,6 +218,23 @@ SKIN_PARAMETERS = {
 }
 
 
+def checked_parameters(owner, table: dict, what: str = "") -> dict[str, np.ndarray]:
+    """The fields of ``owner`` that ``table`` lists (name -> (default, low, high, unit)) as
+    float arrays, each inside its [low, high]; ValueError naming ``what``, the field, the first
+    value outside, its unit and the range."""
+    values = {}
+    for name, (_, low, high, unit) in table.items():
+        value = np.asarray(getattr(owner, name), dtype=float)
+        bad = ~((value >= low) & (value <= high))
+        if bad.any():
+            raise ValueError(
+                f"{what}{name}={float(value[bad].flat[0])!r} [{unit}] outside the valid "
+                f"range [{low}, {high}]"
+            )
+        values[name] = value
+    return values
+
+
 @dataclasses.dataclass(frozen=True)
 class SkinState:
     """Chromophore and structure parameters of a two-layer skin; each field an array or scalar.
@@ -251,14 +268,7 @@ class SkinState:
     anisotropy: np.ndarray = SKIN_PARAMETERS["anisotropy"][0]
 
     def __post_init__(self) -> None:
-        for name, (_, low, high, unit) in SKIN_PARAMETERS.items():
-            value = np.asarray(getattr(self, name), dtype=float)
-            bad = ~((value >= low) & (value <= high))
-            if bad.any():
-                raise ValueError(
-                    f"{name}={float(value[bad].flat[0])!r} [{unit}] outside the valid "
-                    f"range [{low}, {high}]"
-                )
+        for name, value in checked_parameters(self, SKIN_PARAMETERS).items():
             object.__setattr__(self, name, value)
         total = self.methaemoglobin_fraction + self.sulfhaemoglobin_fraction
         if (total > 1.0).any():

@@ -34,6 +34,7 @@ from decaysim.optics.skin_optics import (
     SKIN_PARAMETERS,
     TISSUE_INDEX,
     SkinState,
+    checked_parameters,
     fresnel,
     skin_layers,
 )
@@ -214,12 +215,7 @@ class Flesh:
     max_thickness: float = FLESH_PARAMETERS["max_thickness"][0]
 
     def __post_init__(self):
-        for name, (_, low, high, unit) in FLESH_PARAMETERS.items():
-            value = getattr(self, name)
-            if not low <= float(value) <= high:
-                raise ValueError(
-                    f"flesh {name}={value!r} [{unit}] outside the valid range [{low}, {high}]"
-                )
+        checked_parameters(self, FLESH_PARAMETERS, "flesh ")
 
     def coefficients(self, wl) -> tuple[np.ndarray, np.ndarray]:
         """(mu_a, mu_s') [1/cm] at ``wl`` [nm]."""
