@@ -152,8 +152,9 @@ def subsurface_radius_m(stage: Stage, appearance) -> np.ndarray:
     Renderers with a Christensen-Burley profile (Cycles, MaterialX ``standard_surface``
     conventions) take a mean-free-path "radius" ``r`` and set the profile width ``d = r /
     (1.85 - A + 7 |A - 0.8|^3)`` (Christensen & Burley 2015, eq. 5) from the colour ``A``; the
-    radius here is the one that gives the skin model's own ``d``
-    (:func:`decaysim.optics.appearance.medium.subsurface_radius`, the film render's) at the
+    radius here is the one that gives the Burley width fitted to the skin model's dermis
+    (:func:`decaysim.optics.appearance.medium.subsurface_radius`; the film render itself uses
+    the tabulated Monte Carlo profile, which Burley's shape approximates) at the
     step's albedo ``A`` (``appearance``: a :class:`~decaysim.optics.appearance.skin.
     SkinAppearance`), averaged over the texture (the base skin without textures).
     """
