@@ -202,6 +202,9 @@ def _cylinder_scene(mi, film, spp=64):
                 for k, v in subsurface_profile(appearance, textures).items()
             },
             "transmittance": rgb(np.clip(appearance.transmittance(textures), 0, 1)),
+            "underside_reflectance": rgb(
+                np.clip(appearance.underside_reflectance(textures), 0, 1)
+            ),
             "translucent": True,
             "flesh_absorption": mi.ScalarColor3f(*mu_a),
             "flesh_scattering": mi.ScalarColor3f(*mu_sr),
@@ -236,6 +239,52 @@ def _cylinder_scene(mi, film, spp=64):
     )
 
 
+def _color(mi, values):
+    return mi.Color3f(*(float(v) for v in np.ravel(values)))
+
+
+def _diametral_slab_radiance(mi) -> np.ndarray:
+    """Radiance [1/sr per unit irradiance] (RGB) along the normal through a flat skin | flesh |
+    skin slab 15 mm thick lit at normal incidence (the film path's model, the pale skin of
+    :func:`_cylinder_scene`): ``t^2 T M (1 - F(1))^2 / (pi n^2 (1 - F_avg)^2)``, ``T``, ``R`` the
+    flesh's 1-D diffusion slab, ``M`` the adding factor."""
+    from decaysim.mitsuba_plugins.subsurface import _slab_rt, adding_factor
+    from decaysim.optics.appearance.medium import Flesh
+    from decaysim.optics.appearance.skin import SkinAppearance
+    from decaysim.optics.skin_optics import fresnel_average
+
+    appearance = SkinAppearance()
+    textures = {"haemoglobin_saturation": np.array([[0.45]])}
+    t = np.clip(appearance.transmittance(textures), 0, 1).ravel()
+    r = _color(mi, np.clip(appearance.underside_reflectance(textures), 0, 1))
+    mu_a, mu_sr = (_color(mi, v / 10.0) for v in Flesh().rgb(appearance.wavelengths))
+    base = appearance.base
+    flesh = 15.0 - 2.0 * float(base.epidermis_thickness + base.dermis_thickness)  # [mm]
+    slab_r, slab_t = _slab_rt(mi.Float(flesh), mu_a, mu_sr)
+    m = np.ravel(adding_factor(r, r, slab_r, slab_t))
+    entry = (1.0 - fresnel(1.0, 1.0, TISSUE_INDEX)) / (1.0 - fresnel_average(TISSUE_INDEX))
+    return t**2 * np.ravel(slab_t) * m * entry**2 / (np.pi * TISSUE_INDEX**2)
+
+
+def test_slab_rt_is_the_plane_integral_of_the_kernel():
+    """The flesh's 1-D diffusion transmittance (``_slab_rt``) equals the plane integral of the
+    pencil-beam kernel (``_slab_transmittance``) within 2 % (the kernel's image series stops at
+    ``IMAGE_PAIRS``: 1.3 % short at 1 mm in red), for 1-10 mm; R + T <= 1."""
+    mi = mitsuba("llvm_ad_rgb")
+    from decaysim.mitsuba_plugins.subsurface import _slab_rt, _slab_transmittance
+    from decaysim.optics.appearance.medium import Flesh
+
+    mu_a, mu_sr = Flesh().coefficients(WAVELENGTHS)
+    mu_a, mu_sr = _color(mi, mu_a / 10.0), _color(mi, mu_sr / 10.0)  # [1/mm]
+    rho = np.geomspace(1e-4, 80.0, 40001)
+    for thickness in (1.0, 3.0, 10.0):
+        kernel = np.asarray(_slab_transmittance(mi.Float(rho), mi.Float(thickness), mu_a, mu_sr))
+        plane = np.trapezoid(2 * np.pi * rho * kernel, rho, axis=-1)
+        r, t = (np.ravel(v) for v in _slab_rt(mi.Float(thickness), mu_a, mu_sr))
+        assert np.allclose(t, plane, rtol=0.02), (thickness, t, plane)
+        assert np.all(r + t <= 1.0 + 1e-6), (r, t)
+
+
 def test_backlit_finger_glows_red_with_film_and_not_in_preview():
     """A 15 mm finger-like cylinder lit only from behind: on its front (the middle third, which
     no light reaches directly) the film path shows light that crossed the flesh, red over green
@@ -247,7 +296,9 @@ def test_backlit_finger_glows_red_with_film_and_not_in_preview():
         image = np.asarray(mi.render(_cylinder_scene(mi, film), seed=1))[..., :3]
         front[film] = image[:, 11:21].mean((0, 1))
     red, green, _ = front[True]
-    assert red > 1e-4, front[True]  # a visible glow: 1e-4 of the irradiance as radiance
+    # a glow of at least half the flat skin | flesh | skin slab of the full diameter (every
+    # chord of the cylinder is shorter)
+    assert red > 0.5 * _diametral_slab_radiance(mi)[0], front[True]
     assert red > 2 * green, front[True]
     assert np.all(front[False] == 0.0), front[False]
 
@@ -282,3 +333,99 @@ def test_integrator_profile_is_the_tabulated_profile():
     for a in (0.5, 0.9, 0.985):
         mass = np.trapezoid(2 * np.pi * grid * profile_density(grid, 1.0, a), grid)
         assert abs(mass - 1.0) <= 0.005, (a, mass)
+
+
+FLESH_G = 0.9  # HG anisotropy of the reference's flesh layer (soft tissue, Jacques 2013) [1]
+
+
+def _skin_sides(state: SkinState):
+    """Adding-doubling at :data:`WAVELENGTHS` of the two skin layers: the diffuse transmittance
+    from air into the flesh and the diffuse reflectance seen from the flesh (air above)."""
+    from decaysim.optics.skin_optics import layered_rt
+
+    epidermis, dermis = skin_layers(state, WAVELENGTHS)
+    into = layered_rt([epidermis, dermis], n_tissue=TISSUE_INDEX, n_below=TISSUE_INDEX)
+    under = layered_rt(
+        [dermis, epidermis], n_tissue=TISSUE_INDEX, n_above=TISSUE_INDEX, n_below=1.0
+    )
+    return into.t_diffuse, under.r_diffuse
+
+
+def _slab_transmission(mi, state: SkinState, flesh_mm: float, *, adding=True, spp=64):
+    """A skin | flesh | skin slab (a 0.4 m box, ``flesh_mm`` of flesh between two skins of the
+    state's epidermis + dermis) over a uniform area light (radiance 1, the lower hemisphere),
+    seen orthographically along the normal from above with the film path: the mean radiance
+    of its top, per channel (650, 550, 450 nm). ``adding`` False: the skin's underside
+    reflectance 0 (no interreflection, the control)."""
+    from decaysim.optics.appearance.medium import Flesh
+
+    def rgb(values):
+        return {"type": "rgb", "value": [float(v) for v in np.ravel(values)]}
+
+    into, under = _skin_sides(state)
+    mu_a, mu_sr = Flesh().coefficients(WAVELENGTHS)
+    skin_mm = float(state.epidermis_thickness + state.dermis_thickness)
+    half_m = (2 * skin_mm + flesh_mm) / 2000.0
+    integrator = {
+        "type": "skin_subsurface",
+        "albedo": rgb(np.zeros(3)),
+        **_profile_textures(mi, state),
+        "transmittance": rgb(into),
+        "underside_reflectance": rgb(under if adding else np.zeros(3)),
+        "translucent": True,
+        "flesh_absorption": mi.ScalarColor3f(*(float(v) for v in mu_a)),
+        "flesh_scattering": mi.ScalarColor3f(*(float(v) for v in mu_sr)),
+        "skin_depth": skin_mm,
+    }
+    scene = mi.load_dict(
+        {
+            "type": "scene",
+            "integrator": integrator,
+            "sensor": {
+                "type": "orthographic",
+                "to_world": mi.ScalarTransform4f()
+                .look_at(origin=[0, 0, 1], target=[0, 0, 0], up=[0, 1, 0])
+                .scale([0.005, 0.005, 1]),
+                "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}},
+                "sampler": {"type": "independent", "sample_count": spp},
+            },
+            "skin": {
+                "type": "cube",
+                "to_world": mi.ScalarTransform4f().scale([0.2, 0.2, half_m]),
+                "bsdf": {"type": "skin", "diffuse": False},
+            },
+            "light": {
+                "type": "rectangle",
+                "to_world": mi.ScalarTransform4f().translate([0, 0, -half_m - 0.01]).scale(10.0),
+                "emitter": {"type": "area", "radiance": rgb([1, 1, 1])},
+                "bsdf": {"type": "diffuse", "reflectance": rgb([0, 0, 0])},
+            },
+        }
+    )
+    return np.asarray(mi.render(scene, seed=5))[..., :3].mean((0, 1))
+
+
+@pytest.mark.parametrize("name", list(STATES))
+def test_film_slab_transmits_the_adding_doubling_stack(name):
+    """A thin part, skin | 1 mm flesh | skin in air, lit from below by a uniform sky: the film
+    path's radiance along the normal on top equals by reciprocity adding-doubling's total
+    transmittance of the five layers at normal incidence, at 650, 550 and 450 nm, within 10 %
+    in red (the diffuse part; the stack transmits 0.005-0.04 there) and 0.005 absolute in green
+    and blue (below 1e-4 there). Without the interreflection between the skins and the flesh
+    (underside reflectance 0, the control) red falls short by more than 30 %."""
+    from decaysim.optics.appearance.medium import Flesh
+    from decaysim.optics.skin_optics import Layer, layered_rt
+
+    mi = mitsuba("llvm_ad_rgb")
+    state = STATES[name]
+    mu_a, mu_sr = Flesh().coefficients(WAVELENGTHS)
+    flesh = Layer(mu_a, mu_sr / (1 - FLESH_G), np.full(3, FLESH_G), np.full(3, 1.0))
+    epidermis, dermis = skin_layers(state, WAVELENGTHS)
+    stack = layered_rt([epidermis, dermis, flesh, dermis, epidermis], n_below=1.0)
+    expected = stack.t_collimated
+    film = _slab_transmission(mi, state, 1.0)
+    assert abs(film[0] / expected[0] - 1) <= 0.10, (film, expected)
+    assert np.all(np.abs(film[1:] - expected[1:]) <= 0.005), (film, expected)
+    if name == "pale":
+        control = _slab_transmission(mi, state, 1.0, adding=False)
+        assert control[0] < 0.7 * expected[0], (control, expected)

@@ -34,13 +34,18 @@ Thin parts (issue 13, translucency): below the dermis lies the flesh
 the far side of a part (its normal facing away from ``n_o`` and below the tangent plane of
 ``p_o`` by a depth ``h``) adds the light that crossed it,
 
-    S_T = t(p_o) t(p_i) G(rho; h - 2 t_s) (1 - F(mu_o)) (1 - F(mu_i)) / (pi n^2 (1 - F_avg)^2),
+    S_T = t(p_o) t(p_i) G(rho; h - 2 t_s) M (1 - F(mu_o)) (1 - F(mu_i)) / (pi n^2 (1 - F_avg)^2),
 
 ``t`` the diffuse transmittance of epidermis and dermis into the flesh (adding-doubling,
 :meth:`~decaysim.optics.appearance.skin.SkinAppearance.transmittance`; ``1/n^2`` its reverse
 direction by reciprocity), ``t_s`` the depth of the two skin layers, ``G`` the diffusion
 pencil-beam transmittance of a flesh slab of that thickness at the lateral offset ``rho``
-(:func:`_slab_transmittance`). A flat or thick surface has no such hits within the probe reach
+(:func:`_slab_transmittance`), ``M`` the interreflection between the flesh and the two skins
+(:func:`adding_factor`: ``r`` the skin's diffuse reflectance seen from the flesh, adding-doubling,
+:meth:`~decaysim.optics.appearance.skin.SkinAppearance.underside_reflectance`, at both points;
+the flesh's 1-D diffusion ``R`` and ``T``, :func:`_slab_rt`). Without ``M`` a skin | flesh |
+skin slab transmitted 0.3-0.5 of adding-doubling of the five layers in red. A flat or thick
+surface has no such hits within the probe reach
 (``max_thickness``), so its reflectance is unchanged.
 
 Sampling (King, Kulla, Conty, Fajardo 2013, as in Cycles' and pbrt-v3's disk BSSRDFs): a colour
@@ -68,6 +73,8 @@ albedo          [1]        texture of the base albedo ``a`` (RGB; the preview BS
 diffusion_len.  [mm]       ``diffusion_length``: texture of the dermis' ``l`` (RGB), default 1
 reduced_albedo  [1]        texture of the dermis' ``a'`` (RGB), default 0.99
 transmittance   [1]        texture of ``t``, epidermis+dermis into the flesh (RGB), default 0
+underside_ref.  [1]        ``underside_reflectance``: texture of ``r``, the skin seen from
+                           the flesh (RGB), default 0
 translucent     -          gather light through thin parts (default false)
 flesh_absorp.   [1/cm]     ``flesh_absorption``: the flesh's mu_a per channel (RGB)
 flesh_scatt.    [1/cm]     ``flesh_scattering``: the flesh's mu_s' per channel (RGB)
@@ -147,6 +154,49 @@ def _slab_transmittance(rho, thickness, mu_a, mu_sr):
     return dr.maximum(out / (4.0 * dr.pi), 0.0)
 
 
+def _slab_rt(thickness, mu_a, mu_sr):
+    """1-D diffusion reflectance and transmittance [1] of the slab of :func:`_slab_transmittance`.
+
+    The same source depth ``z0`` and extrapolated boundaries ``z_e = 2 D``: with
+    ``mu = sqrt(mu_a / D)``, ``Lambda = L + 2 z_e`` and ``u0 = z0 + z_e`` the flux of a unit
+    plane source through the near and the far side is ``R = cosh(mu z_e) sinh(mu (Lambda - u0))
+    / sinh(mu Lambda)`` and ``T = cosh(mu z_e) sinh(mu u0) / sinh(mu Lambda)`` (``T`` is the plane
+    integral of :func:`_slab_transmittance`). Arguments as there; returns two
+    :class:`mi.Color3f`.
+    """
+    D = 1.0 / (3.0 * (mu_a + mu_sr))
+    mu = dr.maximum(dr.sqrt(mu_a / D), 1e-6 / thickness)
+    z0 = dr.minimum(1.0 / mu_sr, 0.5 * thickness)
+    ze = 2.0 * D
+    span = thickness + 2.0 * ze
+    denominator = 1.0 - dr.exp(-2.0 * mu * span)
+
+    def ratio(x):  # sinh(mu x) / sinh(mu span), by decaying exponentials (no overflow)
+        return (dr.exp(mu * (x - span)) - dr.exp(-mu * (x + span))) / denominator
+
+    cosh_e = 0.5 * (dr.exp(mu * ze) + dr.exp(-mu * ze))
+    return cosh_e * ratio(span - z0 - ze), cosh_e * ratio(z0 + ze)
+
+
+def adding_factor(r_o, r_i, reflectance, transmittance):
+    """Interreflection factor [1] of light crossing skin | flesh | skin (van de Hulst's adding).
+
+    ``r_o``, ``r_i``: diffuse reflectance of the two skins seen from the flesh (adding-doubling,
+    :meth:`~decaysim.optics.appearance.skin.SkinAppearance.underside_reflectance`);
+    ``reflectance``, ``transmittance``: the flesh slab's (:func:`_slab_rt`). The flux crossing
+    the three layers is ``t_i T t_o M`` with ``M = 1 / ((1 - r_i R)(1 - r_o R) - r_i r_o T^2)``
+    (the geometric series of the light bouncing between the skins and the flesh; scalar
+    diffuse fluxes).
+    """
+    return dr.rcp(
+        dr.maximum(
+            (1.0 - r_i * reflectance) * (1.0 - r_o * reflectance)
+            - r_i * r_o * dr.square(transmittance),
+            1e-3,
+        )
+    )
+
+
 class SubsurfaceIntegrator(mi.SamplingIntegrator):
     """Path tracer with a Christensen-Burley BSSRDF on the skin shape (module docstring)."""
 
@@ -157,13 +207,14 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
         self.reduced = props.get_texture("reduced_albedo", 0.99)
         self._load_profile()
         self.transmittance = props.get_texture("transmittance", 0.0)
+        self.underside = props.get_texture("underside_reflectance", 0.0)
         self.unit_mm = float(props.get("unit_mm", 1000.0))
-        to_scene = self.unit_mm / 10.0  # [1/cm] -> [1/scene unit]
+        to_scene = self.unit_mm / 10.0  # [1/cm] -> [1/scene unit]: x scene unit [cm]
         self.flesh_mu_a = (
-            mi.Color3f(props.get("flesh_absorption", mi.ScalarColor3f(1.0))) / to_scene
+            mi.Color3f(props.get("flesh_absorption", mi.ScalarColor3f(1.0))) * to_scene
         )
         self.flesh_mu_sr = (
-            mi.Color3f(props.get("flesh_scattering", mi.ScalarColor3f(15.0))) / to_scene
+            mi.Color3f(props.get("flesh_scattering", mi.ScalarColor3f(15.0))) * to_scene
         )
         self.skin_depth = float(props.get("skin_depth", 1.6)) / self.unit_mm
         self.max_thickness = float(props.get("max_thickness", 30.0)) / self.unit_mm
@@ -184,6 +235,7 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
         callback.put("diffusion_length", self.length, mi.ParamFlags.NonDifferentiable)
         callback.put("reduced_albedo", self.reduced, mi.ParamFlags.NonDifferentiable)
         callback.put("transmittance", self.transmittance, mi.ParamFlags.NonDifferentiable)
+        callback.put("underside_reflectance", self.underside, mi.ParamFlags.NonDifferentiable)
 
     def aov_names(self):
         return ["albedo.R", "albedo.G", "albedo.B", "normal.X", "normal.Y", "normal.Z", "depth.Z"]
@@ -275,10 +327,12 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
             pdf += dr.select(r < far, prob * radial / (dr.two_pi * r) * cos, 0.0)
         return pdf
 
-    def _through(self, si, si_i):
+    def _through(self, si, si_i, active=True):
         """Light crossing the flesh from ``si_i`` to ``si`` [1/area]: the slab transmittance of
         :func:`_slab_transmittance` over the depth of ``si_i`` below ``si``'s tangent plane,
-        less the two skins (``skin_depth``); 0 unless the two normals face apart."""
+        less the two skins (``skin_depth``), times the interreflection between the flesh and
+        the two skins (:func:`adding_factor`, the skins' ``underside_reflectance`` at both
+        points); 0 unless the two normals face apart."""
         delta = si_i.p - si.p
         n_o = si.sh_frame.n
         depth = -dr.dot(delta, n_o)
@@ -286,7 +340,11 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
         flesh = dr.maximum(depth - 2.0 * self.skin_depth, MIN_FLESH_MM / self.unit_mm)
         apart = (dr.dot(si_i.sh_frame.n, n_o) < 0.0) & (depth > 0.0)
         g = _slab_transmittance(rho, flesh, self.flesh_mu_a, self.flesh_mu_sr)
-        return dr.select(apart, g, 0.0)
+        slab_r, slab_t = _slab_rt(flesh, self.flesh_mu_a, self.flesh_mu_sr)
+        active = active & apart
+        r_o = dr.clip(self.underside.eval(si, active), 0.0, 1.0)
+        r_i = dr.clip(self.underside.eval(si_i, active), 0.0, 1.0)
+        return dr.select(active, g * adding_factor(r_o, r_i, slab_r, slab_t), 0.0)
 
     @dr.syntax
     def _probe(self, scene, sampler, skin, si, params, active):
@@ -336,7 +394,7 @@ class SubsurfaceIntegrator(mi.SamplingIntegrator):
         scale = dr.select(found & (pdf > 0), mi.Float(count) / pdf, 0.0)
         through = mi.Spectrum(0.0)
         if self.translucent:
-            through = self._through(si, chosen) * scale
+            through = self._through(si, chosen, found) * scale
         return chosen, profile * scale, through, found
 
     def _fresnel_in(self, cos):

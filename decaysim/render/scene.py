@@ -500,7 +500,8 @@ class FrameRenderer:
 
     def _flesh_args(self, flesh) -> dict:
         """``skin_subsurface`` arguments of the light through thin parts: the skin layers'
-        transmittance texture (blank, pushed per frame), the flesh's coefficients per channel
+        transmittance and underside reflectance textures (blank, pushed per frame), the flesh's
+        coefficients per channel
         (:class:`~decaysim.optics.appearance.medium.Flesh`, default literature values) and the
         two skin layers' depth [mm] of the base state."""
         from decaysim.optics.appearance.medium import Flesh
@@ -512,6 +513,7 @@ class FrameRenderer:
         blank = mi.Bitmap(np.zeros((2, 2, 3), np.float32))
         return {
             "transmittance": {"type": "bitmap", "bitmap": blank, "raw": True},
+            "underside_reflectance": {"type": "bitmap", "bitmap": blank, "raw": True},
             "translucent": True,
             "flesh_absorption": mi.ScalarColor3f(*(float(v) for v in mu_a)),
             "flesh_scattering": mi.ScalarColor3f(*(float(v) for v in mu_sr)),
@@ -614,6 +616,10 @@ class FrameRenderer:
             profile = subsurface_profile(self.appearance, textures)
             through = np.clip(self.appearance.transmittance(textures), 0.0, 1.0)
             self.params["integrator.transmittance.data"] = mi.TensorXf(through.astype(np.float32))
+            under = np.clip(self.appearance.underside_reflectance(textures), 0.0, 1.0)
+            self.params["integrator.underside_reflectance.data"] = mi.TensorXf(
+                under.astype(np.float32)
+            )
             self.params["integrator.albedo.data"] = mi.TensorXf(albedo)
             for key, value in profile.items():
                 self.params[f"integrator.{key}.data"] = mi.TensorXf(value.astype(np.float32))

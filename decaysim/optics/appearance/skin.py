@@ -253,6 +253,8 @@ class SkinAppearance:
         # self.table: (W, E, T) base albedo [1] per wavelength, epidermis and dermis node
         self.transmittance_table = tables["transmittance"]
         # (W, E, T) diffuse transmittance [1] of epidermis and dermis into the flesh below
+        self.underside_table = tables["underside_reflectance"]
+        # (W, E, T) diffuse reflectance [1] of dermis and epidermis seen from the flesh below
 
     def _table_key(self) -> str:
         """Cache name of the tables: a hash of the base state, the epidermis drying, the grids
@@ -268,7 +270,8 @@ class SkinAppearance:
 
     def _tables(self) -> dict[str, np.ndarray]:
         """(W, E, T) base albedo and diffuse transmittance [1] of epidermis and dermis (module
-        docstring), by adding-doubling over the table's grid."""
+        docstring), and their diffuse reflectance seen from the flesh (light from an
+        index-matched medium below, air above), by adding-doubling over the table's grid."""
         base, epidermis = self.base, self.epidermis
         dried = SkinState(
             **{
@@ -285,9 +288,17 @@ class SkinAppearance:
             Layer(mu_a, *(np.broadcast_to(v, shape) for v in dermis[1:])),
         ]
         rt = layered_rt(layers, n_tissue=TISSUE_INDEX, n_points=QUAD_POINTS)
+        under = layered_rt(  # upside down: the flesh (matched) above, air below
+            layers[::-1],
+            n_tissue=TISSUE_INDEX,
+            n_above=TISSUE_INDEX,
+            n_below=1.0,
+            n_points=QUAD_POINTS,
+        )
         return {
             "albedo": np.moveaxis(base_from_total(rt.r_collimated), -1, 0),
             "transmittance": np.moveaxis(rt.t_diffuse, -1, 0),
+            "underside_reflectance": np.moveaxis(under.r_diffuse, -1, 0),
         }
 
     def states(self, textures: dict) -> SkinState:
@@ -376,6 +387,14 @@ class SkinAppearance:
         flesh below (adding-doubling, diffuse incidence from air, matched flesh) of field
         textures (the film path's light through thin parts)."""
         spectra = self.lookup(self.states(textures), self.transmittance_table)
+        return spectrum_to_rgb(spectra, self.wavelengths)
+
+    def underside_reflectance(self, textures: dict) -> np.ndarray:
+        """(R, R, 3) linear-sRGB diffuse reflectance [1] of dermis and epidermis seen from the
+        flesh below (adding-doubling, diffuse incidence from an index-matched medium, air
+        above) of field textures: the film path's interreflection between the skin and the
+        flesh in thin parts (:func:`~decaysim.mitsuba_plugins.subsurface.adding_factor`)."""
+        spectra = self.lookup(self.states(textures), self.underside_table)
         return spectrum_to_rgb(spectra, self.wavelengths)
 
     def spectral_albedo(self, textures: dict, basis: dict | None = None) -> dict:

@@ -163,6 +163,7 @@ class MappedSkinAppearance:
             middle.epidermis,
         )
         self.table, self.transmittance_table = middle.table, middle.transmittance_table
+        self.underside_table = middle.underside_table
 
     @classmethod
     def from_albedo(cls, albedo, **kwargs):
@@ -200,13 +201,15 @@ class MappedSkinAppearance:
         return SkinState(**fields)
 
     def lookup(self, state, table=None):
-        """Base albedo (or, with ``table`` :attr:`transmittance_table`, transmittance) spectra
-        (state.shape + (W,)) interpolated over the melanin tables by the texel's base melanin
-        (its melanin times its epidermis' thickness ratio)."""
-        transmit = table is not None and table is self.transmittance_table
+        """Base albedo (or, with ``table`` :attr:`transmittance_table` or
+        :attr:`underside_table`, that quantity's) spectra (state.shape + (W,)) interpolated over
+        the melanin tables by the texel's base melanin (its melanin times its epidermis'
+        thickness ratio)."""
+        names = ("transmittance_table", "underside_table")
+        name = next((n for n in names if table is not None and table is getattr(self, n)), "table")
         ratio = np.asarray(state.epidermis_thickness, float) / self.base.epidermis_thickness
         base_m = np.asarray(state.melanosome_fraction, float) * ratio
-        out = [t.lookup(state, t.transmittance_table if transmit else t.table) for t in self.tables]
+        out = [t.lookup(state, getattr(t, name)) for t in self.tables]
         if len(out) == 1:
             return out[0]
         x = np.interp(base_m, self.nodes, np.arange(len(self.nodes)))
@@ -229,6 +232,12 @@ class MappedSkinAppearance:
         from decaysim.optics.appearance.skin import spectrum_to_rgb
 
         spectra = self.lookup(self.states(textures), self.transmittance_table)
+        return spectrum_to_rgb(spectra, self.wavelengths)
+
+    def underside_reflectance(self, textures: dict) -> np.ndarray:
+        from decaysim.optics.appearance.skin import spectrum_to_rgb
+
+        spectra = self.lookup(self.states(textures), self.underside_table)
         return spectrum_to_rgb(spectra, self.wavelengths)
 
     def spectral_albedo(self, textures: dict, basis: dict | None = None) -> dict:
