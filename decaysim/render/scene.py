@@ -501,9 +501,8 @@ class FrameRenderer:
     def _flesh_args(self, flesh) -> dict:
         """``skin_subsurface`` arguments of the light through thin parts: the skin layers'
         transmittance and underside reflectance textures (blank, pushed per frame), the flesh's
-        coefficients per channel
-        (:class:`~decaysim.optics.appearance.medium.Flesh`, default literature values) and the
-        two skin layers' depth [mm] of the base state."""
+        coefficients per channel (:class:`~decaysim.optics.appearance.medium.Flesh`, default
+        literature values) and the two skin layers' depth [mm] of the base state."""
         from decaysim.optics.appearance.medium import Flesh
 
         mi = mitsuba()
