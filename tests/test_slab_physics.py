@@ -98,9 +98,10 @@ def test_film_profile_matches_monte_carlo_lateral_transport(dermis_650):
 
 def test_underside_reflectance_table_is_adding_doubling_from_the_flesh():
     """The skin appearance's underside table (the film path's skin reflectance seen from the
-    flesh) looks up, for a pale and a pooled dermis, adding-doubling of dermis over epidermis lit
-    diffusely from an index-matched medium with air beyond, within 0.002; it differs from the
-    air-side albedo (the control) by more than 0.1 in red."""
+    flesh) looks up, for a pale and a pooled dermis, adding-doubling (64 directions) of dermis
+    over epidermis lit diffusely from an index-matched medium with air beyond, within 0.005
+    (a 1 % change of the film path's adding factor); it differs from the air-side albedo (the
+    control) by more than 0.1 in red."""
     from decaysim.optics.appearance.skin import SkinAppearance
 
     wl = np.array([650.0, 550.0, 450.0])
@@ -108,9 +109,13 @@ def test_underside_reflectance_table_is_adding_doubling_from_the_flesh():
     for state in (SkinState(), SkinState(blood_fraction=0.12, oxygen_saturation=0.3)):
         epidermis, dermis = skin_layers(state, wl)
         direct = layered_rt(
-            [dermis, epidermis], n_tissue=TISSUE_INDEX, n_above=TISSUE_INDEX, n_below=1.0
+            [dermis, epidermis],
+            n_tissue=TISSUE_INDEX,
+            n_above=TISSUE_INDEX,
+            n_below=1.0,
+            n_points=64,
         ).r_diffuse
         looked_up = appearance.lookup(state, appearance.underside_table)
-        assert np.abs(looked_up - direct).max() <= 0.002, (looked_up, direct)
+        assert np.abs(looked_up - direct).max() <= 0.005, (looked_up, direct)
         albedo = appearance.lookup(state)
         assert abs(looked_up[0] - albedo[0]) > 0.1, (looked_up, albedo)

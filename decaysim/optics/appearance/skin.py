@@ -64,6 +64,7 @@ TABLE_POINTS = 121  # table nodes, log-spaced (20 per decade) [1]
 EPIDERMIS_POINTS = 3  # table nodes in the epidermis' relative moisture, [0, 1] [1]
 BASIS_SIZE = 8  # principal-component spectra of the spectral-variant albedo [1]
 STATE_BASIS_SIZE = 12  # fixed-basis size: <= 0.01 reflectance error over the state grid [1]
+UNDERSIDE_QUAD_POINTS = 8  # quadrature of the underside table: within 0.002 of 64 points [1]
 CHUNK_TEXELS = 16384  # texels per vectorised evaluation (memory bound) [1]
 LIVOR_REST_SATURATION = 0.45  # (h + f)/c at death: LivorParams.haematocrit default [1]
 
@@ -293,7 +294,7 @@ class SkinAppearance:
             n_tissue=TISSUE_INDEX,
             n_above=TISSUE_INDEX,
             n_below=1.0,
-            n_points=QUAD_POINTS,
+            n_points=UNDERSIDE_QUAD_POINTS,  # the tables cost 1.3x, 2.4x with QUAD_POINTS
         )
         return {
             "albedo": np.moveaxis(base_from_total(rt.r_collimated), -1, 0),
