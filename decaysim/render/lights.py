@@ -95,21 +95,22 @@ def studio_lights(bbox_min, bbox_max) -> dict:
     }
 
 
-BACKLIT_RADIANCE = 300.0
+BACKLIT_RADIANCE = 6000.0
 """Radiance [W/(m^2 sr)] of the ``backlit`` preset's light table."""
 
 
 def backlit_lights(
-    bbox_min, bbox_max, radiance: float = BACKLIT_RADIANCE, fill: float = 0.5
+    bbox_min, bbox_max, radiance: float = BACKLIT_RADIANCE, fill: float = 0.3
 ) -> dict:
     """A light table: a bright emitting rectangle below the body (facing +z, 1.5 times the
     scene's diagonal wide) and a uniform fill from the sky, for views from above that show the
-    light crossing thin parts (fingers, ears). ``radiance`` [W/(m^2 sr)] of the table: the glow
-    through a finger is about 1e-3 of it, so the frame is exposed for the skin (the glow near
-    mid-grey; the table, a light source, beyond white; at 100 the glow rendered 0.03, near
-    black); ``fill`` [W/(m^2 sr)] of the sky, so that the side facing the camera reads in
-    reflected light (about 0.15 at the skin's albedo) instead of a black silhouette (0.01 was
-    the earlier faint sky)."""
+    light crossing thin parts (fingers, ears). ``radiance`` [W/(m^2 sr)] of the table: the film
+    path lets about 1e-4 of it through a 15 mm finger in red (skin | flesh | skin, checked
+    against adding-doubling), so the frame is exposed for the glow (about 0.6 at 6000; at 300
+    it rendered near black once the flesh had its real absorption) and the table, a light
+    source, lies far beyond white; ``fill`` [W/(m^2 sr)] of the sky, so that the side facing
+    the camera reads in reflected light (about 0.1 at the skin's albedo) instead of a black
+    silhouette."""
     bbox_min, bbox_max = np.asarray(bbox_min, float), np.asarray(bbox_max, float)
     centre = 0.5 * (bbox_min + bbox_max)
     size = float(np.linalg.norm(bbox_max - bbox_min))
