@@ -6,8 +6,11 @@ import pytest
 from decaysim.core.body import BodyState
 from decaysim.core.units import DAY
 from decaysim.geometry.tets import tet_signed_volumes
+from decaysim.solvers.jit_arrays import floats
 from decaysim.solvers.moisture import MoistureSolver
 from decaysim.solvers.shrinkage import (
+    DEGENERATE_VOLUME,
+    UPRIGHT_VOLUME,
     ShrinkageParams,
     ShrinkageSolver,
     determinant,
@@ -23,23 +26,25 @@ def arm_run(arm_body):
     shrinkage.initialise(state)
     diagonal = np.linalg.norm(np.ptp(arm_body.tet_nodes, axis=0))
     bone = arm_body.node_is_bone
-    worst_bone, worst_det, iterations = 0.0, np.inf, set()
+    worst_bone, worst_det, worst_ratio, stats = 0.0, np.inf, np.inf, []
     for _ in range(30):
         moisture.step(state, 2 * DAY)
         shrinkage.step(state, 2 * DAY)
-        iterations.add(shrinkage.last_stats["iterations"])
+        stats.append(shrinkage.last_stats)
         worst_bone = max(
             worst_bone, np.abs(state.node_position[bone] - arm_body.tet_nodes[bone]).max()
         )
-        worst_det = min(
-            worst_det, determinant(shrinkage.deformation_gradients(state.node_position)).min()
-        )
+        det = determinant(shrinkage.deformation_gradients(state.node_position))
+        worst_det = min(worst_det, det.min())
+        worst_ratio = min(worst_ratio, (det / shrinkage.target_volume_ratio(state)).min())
     return dict(
         state=state,
+        moisture=moisture,
         shrinkage=shrinkage,
         worst_bone=worst_bone / diagonal,
         worst_det=worst_det,
-        iterations=iterations,
+        worst_ratio=worst_ratio,
+        stats=stats,
     )
 
 
@@ -54,9 +59,73 @@ def test_no_tet_inverts(arm_run, arm_body):
 
 def test_slivers_need_no_untangling_iterations(arm_run):
     """Nearly degenerate tets take their rotated rest shape as volume target
-    (DEGENERATE_VOLUME), so no step of the drying arm needs the extra iterations of an inverted
-    tet (with uniform scaling down to det F = 0, two of these 30 steps did)."""
-    assert arm_run["iterations"] == {ShrinkageParams().iterations}
+    (DEGENERATE_VOLUME, blended up to UPRIGHT_VOLUME), so no step of the drying arm ends with an
+    inverted tet or needs the extra iterations of one (with uniform scaling down to det F = 0,
+    two of these 30 steps did), and no tet comes near degenerate."""
+    assert all(s["untangle_iterations"] == 0 and not s["inverted"] for s in arm_run["stats"])
+    assert arm_run["worst_ratio"] > DEGENERATE_VOLUME, arm_run["worst_ratio"]
+
+
+def test_a_step_stops_on_the_criterion_within_the_cap(arm_run, arm_body):
+    """With room for it (and Anderson acceleration: the plain iteration does not converge
+    within 300 iterations here), a step of the drying arm stops on the convergence criterion
+    before the cap, reports the iterations it took, and its last residual is within the
+    tolerance; at the default cap of 4 it stops there and says it did not converge."""
+    moist = arm_run["state"]
+    start = BodyState.from_arrays(
+        {"time": moist.time, **{k: v.copy() for k, v in moist.arrays().items()}}
+    )
+    arm_run["moisture"].step(start, 2 * DAY)  # the next step of the drying arm
+    stats = {}
+    for cap in (4, 300):
+        params = ShrinkageParams(iterations=cap, anderson_depth=5 if cap > 4 else 0)
+        solver = ShrinkageSolver(arm_body, params=params)
+        state = BodyState.from_arrays(
+            {"time": start.time, **{k: v.copy() for k, v in start.arrays().items()}}
+        )
+        solver.step(state, DAY)
+        stats[cap] = solver.last_stats
+    tolerance = ShrinkageParams().tolerance * solver.edge_length
+    assert stats[4]["iterations"] == 4 and not stats[4]["converged"], stats[4]
+    assert stats[300]["converged"] and 4 < stats[300]["iterations"] < 300, stats[300]
+    assert stats[300]["max_update_m"] <= stats[300]["error_estimate_m"] <= tolerance
+    assert stats[4]["error_estimate_m"] > tolerance
+
+
+def test_volume_target_is_continuous_across_the_degenerate_threshold(arm_run):
+    """The volume target blends continuously from the rotated rest shape (at and below
+    DEGENERATE_VOLUME) to the uniform scaling (at and above UPRIGHT_VOLUME): no jump across
+    either threshold, against the hard switch it replaced (a jump of order 1)."""
+    solver = arm_run["shrinkage"]
+    rng = np.random.default_rng(3)
+    R, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    R *= np.sign(np.linalg.det(R))
+    S_v, eps = 0.4, 1e-7
+    ratios = np.array(
+        [DEGENERATE_VOLUME - eps, DEGENERATE_VOLUME + eps, UPRIGHT_VOLUME - eps]
+        + [UPRIGHT_VOLUME + eps, 0.1, 0.45, 0.9]
+    )
+    # F = R diag(a, b, b) with det F = ratio S_v: stretched along one axis, squeezed across
+    b = 0.8 * S_v ** (1 / 3)
+    F = np.einsum("ij,kjl->kil", R, np.array([np.diag([r * S_v / b**2, b, b]) for r in ratios]))
+    Rs = np.broadcast_to(R, F.shape)
+    P = solver.targets(
+        [floats(F[:, i, j]) for i in range(3) for j in range(3)],
+        [floats(Rs[:, i, j]) for i in range(3) for j in range(3)],
+        floats(np.full(len(F), S_v)),
+        floats(np.full(len(F), np.cbrt(S_v))),
+    )
+    P = np.stack([np.asarray(c) for c in P], axis=1).reshape(-1, 3, 3)
+    w_v = solver.params.volume_weight
+    shape = np.cbrt(S_v) * Rs
+    uniform = F * np.cbrt(1.0 / ratios)[:, None, None]
+    assert np.abs(P[0] - P[1]).max() < 1e-5 and np.abs(P[2] - P[3]).max() < 1e-5
+    hard_jump = np.abs(w_v * (uniform[1] - shape[1]) / (1 + w_v)).max()
+    assert hard_jump > 0.1  # the hard switch's jump at DEGENERATE_VOLUME
+    assert np.abs(P[4] - shape[4]).max() < 1e-12  # degenerate: the rest shape alone
+    assert np.abs(P[6] - (shape[6] + w_v * uniform[6]) / (1 + w_v)).max() < 1e-12
+    between = (shape[5] + w_v * uniform[5]) / (1 + w_v), shape[5]
+    assert 0.0 < np.abs(P[5] - between[1]).max() < np.abs(between[0] - between[1]).max()
 
 
 def test_volume_follows_moisture_loss(arm_run):
@@ -84,6 +153,10 @@ def test_params_are_validated():
         ShrinkageParams(volume_weight=-1.0)
     with pytest.raises(ValueError, match="iterations"):
         ShrinkageParams(iterations=0)
+    with pytest.raises(ValueError, match="tolerance"):
+        ShrinkageParams(tolerance=0.0)
+    with pytest.raises(ValueError, match="anderson_depth"):
+        ShrinkageParams(anderson_depth=-1)
     with pytest.raises(ValueError, match="linear_solver = 'lu'; allowed: cholespy, superlu"):
         ShrinkageParams(linear_solver="lu")
 
@@ -93,7 +166,8 @@ def test_cholesky_and_superlu_steps_agree(arm_run, arm_body):
     moist = arm_run["state"]
     positions = {}
     for name in ("cholespy", "superlu"):
-        solver = ShrinkageSolver(arm_body, params=ShrinkageParams(linear_solver=name))
+        params = ShrinkageParams(linear_solver=name, iterations=4, anderson_depth=0)
+        solver = ShrinkageSolver(arm_body, params=params)  # 4 plain iterations: same count
         state = BodyState(
             node_moisture=moist.node_moisture.copy(), tet_rotation=moist.tet_rotation.copy()
         )

@@ -40,16 +40,36 @@ from decaysim.solvers.jit_arrays import floats, uints
 from decaysim.solvers.moisture import TetLaplacianAssembly, TissueWater, averaging_operator
 
 UNTANGLE_ITERATIONS = 32
-"""Extra local-global iterations a step may take while some tet is inverted [1]."""
+"""Extra local-global iterations a step may take past :attr:`ShrinkageParams.iterations` while
+it has not converged and some tet is inverted [1]."""
 
 DEGENERATE_VOLUME = 0.3
-"""Volume ratio ``det F / S_v`` [1] below which a tet's volume target is its rotated, shrunk rest
-shape ``s R`` instead of ``F`` scaled uniformly to the target volume. The uniform scaling
-``F (S_v / det F)^(1/3)`` is far from the nearest matrix of that volume when ``F`` is nearly
-singular (it blows up the healthy directions too), and the targets of slivers then jump
-between that and ``s R`` as they flip: on the 300-day thesis arm a few slivers flipped in and
-out every step, so most steps ran all :data:`UNTANGLE_ITERATIONS` (measured 4-36 iterations
-per step; with this threshold 4, the same volume error)."""
+"""Volume ratio ``det F / S_v`` [1] at and below which a tet's volume target is its rotated,
+shrunk rest shape ``s R`` instead of ``F`` scaled uniformly to the target volume. The uniform
+scaling ``F (S_v / det F)^(1/3)`` is far from the nearest matrix of that volume when ``F`` is
+nearly singular (it blows up the healthy directions too): with it down to det F = 0 a few
+slivers of the 300-day thesis arm flipped in and out every step (4-36 iterations per step)."""
+
+UPRIGHT_VOLUME = 0.6
+"""Volume ratio ``det F / S_v`` [1] at and above which the volume target is the uniform scaling
+alone. Between :data:`DEGENERATE_VOLUME` and this the target blends the two with a smoothstep
+weight (:func:`volume_blend`), so it is continuous (and C1 in the ratio) across the threshold
+(a hard switch there is a jump of order 1 in the target, which the local-global iteration can
+cycle on). With it, the nodes still moving after 100 iterations on the 300-day thesis arm lie
+in healthy tets (det F / S_v 0.9-1.0) 4 cm from the bones: slow contraction, not a cycle."""
+
+
+def volume_blend(ratio):
+    """Weight [1] of the uniform scaling in the volume target for volume ratios ``det F / S_v``
+    (numpy or Dr.Jit): 0 at and below :data:`DEGENERATE_VOLUME`, 1 at and above
+    :data:`UPRIGHT_VOLUME`, ``3 t^2 - 2 t^3`` of the position ``t`` in between."""
+    t = (ratio - DEGENERATE_VOLUME) * (1.0 / (UPRIGHT_VOLUME - DEGENERATE_VOLUME))
+    if isinstance(t, np.ndarray | float):
+        t = np.clip(t, 0.0, 1.0)
+    else:
+        dr = drjit()
+        t = dr.clip(t, 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
 
 
 @dataclass(frozen=True)
@@ -59,7 +79,28 @@ class ShrinkageParams:
     Attributes:
         tissue: the fresh-tissue water and shrinkage law, the same as the moisture solver's.
         volume_weight: w_v, weight of the target-volume term against the shape term [1].
-        iterations: local-global iterations per step (warm-started from the last step).
+        iterations: the most local-global iterations of a step (warm-started from the last
+            step) before it stops unconverged. The default 4 keeps the cost of the lagged
+            relaxation this solver ran before it had a criterion: the iteration contracts
+            slowly (the shape term weighs 1 / (1 + w_v) against the volume term, which leaves
+            the deviatoric shape free), so converging costs far more. Measured on the thesis
+            arm (same run, load 3-5): after 10 days the 4-iteration state lies 0.38-0.42 mean
+            edge lengths from the equilibrium (a 300-400 iteration Anderson-accelerated solve);
+            200 plain iterations still move nodes by 1e-3 edge lengths per iteration.
+        tolerance: a step has converged when the estimated distance of the nodes from the
+            fixed point (the largest node residual of the last iteration and the measured
+            contraction rate, :func:`_remaining_error`) is below this fraction of the mean
+            flesh tet edge length [1] (1e-3: 5 um on the 5 mm edges of the thesis arm). The
+            estimate sees only the contraction of the last :data:`RATE_WINDOW` iterations:
+            on the thesis arm the true distance was 3-30 times larger (the slowest modes
+            contract more slowly than the window shows).
+        anderson_depth: iterates that Anderson acceleration mixes (Walker and Ni 2011, type
+            II; Peng et al. 2018 for projective dynamics), restarted where the residual
+            grows; 0 turns it off. Depth 5 on the 10-day thesis arm: a cold step converged by
+            the estimate in 53 iterations, the following steps in 3-4, 0.023-0.026 edge
+            lengths from the equilibrium (plain: cap of 100 reached, 0.09-0.22); it is not
+            robust: from the 300-day state 400 iterations did not converge, and on the test
+            arm one run stagnated at a residual of 1e-2 edge lengths.
         linear_solver: the factorisation of the global step: ``"cholespy"`` (sparse Cholesky,
             measured 2.9x faster per solve on the test arm) or ``"superlu"`` (scipy).
     """
@@ -67,11 +108,15 @@ class ShrinkageParams:
     tissue: TissueWater = field(default_factory=TissueWater)
     volume_weight: float = 100.0
     iterations: int = 4
+    tolerance: float = 1e-3
+    anderson_depth: int = 0
     linear_solver: str = "cholespy"
 
     RANGES: ClassVar[dict] = {
         "volume_weight": (0.0, 1e4, "1", True),
-        "iterations": (1, 100, "iterations", True),
+        "iterations": (1, 1000, "iterations", True),
+        "tolerance": (0.0, 1.0, "1", False),
+        "anderson_depth": (0, 20, "iterates", True),
     }
 
     def __post_init__(self):
@@ -198,6 +243,59 @@ def rotation_update(F: np.ndarray, R: np.ndarray, iterations: int = 1) -> np.nda
         r = _rotate(f, r)
         dr.eval(r)
     return _stack(r).reshape(-1, 3, 3)
+
+
+class _Anderson:
+    """Anderson acceleration (type II, Walker and Ni 2011) of a fixed-point map ``x -> G(x)``:
+    the next iterate is the combination of the last ``depth`` images whose residuals
+    ``G(x) - x`` have the smallest least-squares norm; the history restarts where the residual
+    grows (the iteration then takes the plain image)."""
+
+    def __init__(self, depth: int):
+        self.depth, self.dG, self.dF, self.last = depth, [], [], None
+
+    def mix(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """Next iterate from iterate ``x`` and its image ``g`` (same shapes)."""
+        f = (g - x).ravel()
+        norm = float(np.sqrt(f @ f))
+        if self.last is not None:
+            g_last, f_last, norm_last = self.last
+            if norm > norm_last:
+                self.dG, self.dF = [], []
+            else:
+                self.dG.append(g.ravel() - g_last)
+                self.dF.append(f - f_last)
+                self.dG, self.dF = self.dG[-self.depth :], self.dF[-self.depth :]
+        self.last = (g.ravel().copy(), f, norm)
+        if not self.dF:
+            return g
+        D = np.stack(self.dF, axis=1)
+        gamma = np.linalg.lstsq(D, f, rcond=None)[0]
+        return (g.ravel() - np.stack(self.dG, axis=1) @ gamma).reshape(g.shape)
+
+
+RATE_WINDOW = 10
+"""Iterations over which :func:`_remaining_error` measures the contraction rate [1]."""
+
+
+def _remaining_error(residuals: list) -> float:
+    """Estimated distance [m] of the last iterate from the fixed point, from the largest node
+    residuals ``residuals`` [m] (``|G(x) - x|``: the move of one plain local-global iteration)
+    of the iterations so far: ``r / (1 - q)`` for a contraction with the rate
+    ``q = (r_k / max(r_(k-w), ..., r_(k-1)))^(1/w)`` over the last ``w`` <= :data:`RATE_WINDOW`
+    iterations (the error bound of a contraction; the maximum, as the accelerated residuals
+    do not fall monotonically). The local-global iteration of this solver contracts slowly
+    (q about 0.99 plain on the thesis arm), so a residual alone understates the error up to
+    100 times. Infinite until the residuals shrink."""
+    r = residuals[-1]
+    if r == 0.0:
+        return 0.0
+    w = min(RATE_WINDOW, len(residuals) - 1)
+    start = max(residuals[-1 - w : -1], default=0.0)
+    if start <= r:
+        return np.inf
+    q = (r / start) ** (1.0 / w)
+    return r / (1.0 - q)
 
 
 class _FleshKernels:
@@ -334,6 +432,12 @@ class ShrinkageSolver(Solver):
         self._kernels = _FleshKernels(self.tets, self.gradients, self.volumes, self.free, n)
         self.tet_mean = averaging_operator(self.tets, n)
         self.flesh_tets = np.flatnonzero(~body.tet_is_bone)
+        corners = body.tet_nodes[self.tets]  # (m, 4, 3)
+        pairs = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
+        self.edge_length = float(
+            np.mean([np.linalg.norm(corners[:, a] - corners[:, b], axis=1) for a, b in pairs])
+        )
+        """Mean edge length of the flesh tets at rest [m], the scale of the tolerance."""
 
     def initialise(self, state) -> None:
         """Undeformed volume (unless a previous phase moved it) and identity tet rotations."""
@@ -353,52 +457,78 @@ class ShrinkageSolver(Solver):
         return self.params.tissue.volume_ratio(self.tet_mean @ state.node_moisture)
 
     def targets(self, F: list, R: list, ratio, scale) -> list:
-        """Per-tet projection targets ``P = (s R + w_v P_v(F)) / (1 + w_v)`` [1] (lazy, 9 row-major
+        """Per-tet projection targets ``P = (s R + w_v V) / (1 + w_v)`` [1] (lazy, 9 row-major
         Dr.Jit components) for deformation gradients ``F``, rotations ``R``, target volume
-        ratios ``ratio`` = S_v and ``scale`` = s = S_v^(1/3); the volume target of an inverted or
-        nearly degenerate tet (``det F < DEGENERATE_VOLUME S_v``) is its rotated rest shape too."""
+        ratios ``ratio`` = S_v and ``scale`` = s = S_v^(1/3). The volume target
+        ``V = b F (S_v / det F)^(1/3) + (1 - b) s R`` blends the uniform scaling to the target
+        volume with the rotated rest shape by ``b = volume_blend(det F / S_v)``: the rest shape
+        alone for inverted and nearly degenerate tets, continuous in ``F`` everywhere."""
         dr = drjit()
         w_v = self.params.volume_weight
         det = _det(F)
-        upright = det > DEGENERATE_VOLUME * ratio
-        shrink = dr.cbrt(ratio / dr.maximum(det, 1e-300))
+        blend = volume_blend(det / ratio)
+        shrink = blend * dr.cbrt(ratio / dr.maximum(det, 1e-300))
         shape = [scale * r for r in R]
-        volume = [dr.select(upright, f * shrink, s) for f, s in zip(F, shape)]
+        volume = [f * shrink + (1.0 - blend) * s for f, s in zip(F, shape)]
         return [(s + w_v * v) / (1.0 + w_v) for s, v in zip(shape, volume)]
 
     def step(self, state, dt: float) -> None:
-        """Move ``state.node_position`` towards the equilibrium for the current moisture.
+        """Move ``state.node_position`` to the equilibrium for the current moisture.
 
         Each local-global iteration is one Dr.Jit kernel over the tets (F, its rotation and
-        the targets), one per node (the right-hand side) and one linear solve;
-        :attr:`last_stats` ``iterations`` counts them (more while a tet is inverted).
+        the targets), one per node (the right-hand side) and one linear solve, optionally
+        Anderson-accelerated (:attr:`ShrinkageParams.anderson_depth`). The step stops when the
+        estimated distance from the fixed point (:func:`_remaining_error`) is below
+        :attr:`ShrinkageParams.tolerance` times the mean edge length :attr:`edge_length` [m],
+        or after :attr:`ShrinkageParams.iterations`, plus up to :data:`UNTANGLE_ITERATIONS`
+        while a tet is inverted. :attr:`last_stats`: ``iterations`` taken, ``converged``,
+        ``max_update_m`` (the last plain iteration's largest node move, the residual [m]),
+        ``error_estimate_m`` [m], ``untangle_iterations`` (those past the cap for an inverted
+        tet) and ``inverted`` (a tet inverted at the end).
         The equilibrium does not depend on the process step ``dt`` [s].
         """
         self.require(state, "node_moisture", "tet_rotation")
-        dr, k = drjit(), self._kernels
+        dr, k, p = drjit(), self._kernels, self.params
         x = (self.body.tet_nodes if state.node_position is None else state.node_position).copy()
         ratio = self.target_volume_ratio(state)
         ratio, scale = floats(ratio), floats(np.cbrt(ratio))
         fixed_load = self._L_fb @ x[self.fixed]
         rotations = _columns(state.tet_rotation[self.flesh_tets].reshape(-1, 9))
         positions = _columns(x)
-        iteration, limit = 0, int(self.params.iterations)
-        while iteration < limit:
+        tolerance = p.tolerance * self.edge_length
+        cap, iteration, update = int(p.iterations), 0, np.inf
+        inverted, self._update_history = False, []
+        anderson = _Anderson(int(p.anderson_depth))
+        while True:
             iteration += 1
             F = k.gradient(positions)
             rotations = _rotate(F, rotations)
             corner = k.corner_forces(self.targets(F, rotations, ratio, scale))
             dr.eval(rotations, corner)
             rhs = k.forces(corner) - fixed_load
-            x[self.free] = self._factor.solve(rhs + self._anchor * x[self.free])
+            current = x[self.free]
+            new = self._factor.solve(rhs + self._anchor * current)
+            residual = new - current  # G(x) - x of the plain local-global map G
+            update = float(np.sqrt(np.max(np.einsum("ij,ij->i", residual, residual))))
+            if p.anderson_depth > 0:
+                new = anderson.mix(current, new)
+            self._update_history.append(update)
+            error = _remaining_error(self._update_history)
+            x[self.free] = new
             positions = _columns(x)
-            if (
-                iteration == limit
-                and limit < self.params.iterations + UNTANGLE_ITERATIONS
-                and k.inverted(positions)
-            ):
-                limit += 1  # an inverted tet: iterate on (its target is its rotated rest shape)
-        self.__dict__["_last_stats"] = {"iterations": iteration}
+            if error > tolerance and iteration < cap:
+                continue
+            inverted = k.inverted(positions)
+            if error <= tolerance or not inverted or iteration >= cap + UNTANGLE_ITERATIONS:
+                break
+        self.__dict__["_last_stats"] = {
+            "iterations": iteration,
+            "converged": bool(error <= tolerance),
+            "max_update_m": update,
+            "error_estimate_m": error,
+            "untangle_iterations": max(0, iteration - cap),
+            "inverted": bool(inverted),
+        }
         state.node_position = x
         state.tet_rotation = state.tet_rotation.copy()
         state.tet_rotation[self.flesh_tets] = _stack(rotations).reshape(-1, 3, 3)
