@@ -35,6 +35,18 @@ def _texture(mi, image, filter_type="bilinear"):
     return {"type": "bitmap", "bitmap": mi.Bitmap(image), "raw": True, "filter_type": filter_type}
 
 
+def _top_view(mi, extent, width, height, spp):
+    """An orthographic sensor looking down -z over ``extent`` [m] (half width), box filter."""
+    return {
+        "type": "orthographic",
+        "to_world": mi.ScalarTransform4f()
+        .look_at(origin=[0, 0, 1], target=[0, 0, 0], up=[0, 1, 0])
+        .scale([extent, extent * height / width, 1]),
+        "film": {"type": "hdrfilm", "width": width, "height": height, "rfilter": {"type": "box"}},
+        "sampler": {"type": "independent", "sample_count": spp},
+    }
+
+
 def _plane_scene(mi, albedo, profile, *, film, width=16, height=16, extent=0.005, spp=256):
     """A 0.4 m skin plane (normal +z) under a uniform white sky, orthographic view from above
     over ``extent`` [m] (half width); ``albedo`` a texture across the plane, ``profile`` the
@@ -45,24 +57,11 @@ def _plane_scene(mi, albedo, profile, *, film, width=16, height=16, extent=0.005
     else:
         integrator = {"type": "path", "max_depth": 8}
         bsdf = {"type": "skin", "albedo": albedo}
-    aspect = height / width
     return mi.load_dict(
         {
             "type": "scene",
             "integrator": integrator,
-            "sensor": {
-                "type": "orthographic",
-                "to_world": mi.ScalarTransform4f()
-                .look_at(origin=[0, 0, 1], target=[0, 0, 0], up=[0, 1, 0])
-                .scale([extent, extent * aspect, 1]),
-                "film": {
-                    "type": "hdrfilm",
-                    "width": width,
-                    "height": height,
-                    "rfilter": {"type": "box"},
-                },
-                "sampler": {"type": "independent", "sample_count": spp},
-            },
+            "sensor": _top_view(mi, extent, width, height, spp),
             "skin": {
                 "type": "rectangle",
                 "to_world": mi.ScalarTransform4f().scale(0.2),
@@ -381,14 +380,7 @@ def _slab_transmission(mi, state: SkinState, flesh_mm: float, *, adding=True, sp
         {
             "type": "scene",
             "integrator": integrator,
-            "sensor": {
-                "type": "orthographic",
-                "to_world": mi.ScalarTransform4f()
-                .look_at(origin=[0, 0, 1], target=[0, 0, 0], up=[0, 1, 0])
-                .scale([0.005, 0.005, 1]),
-                "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}},
-                "sampler": {"type": "independent", "sample_count": spp},
-            },
+            "sensor": _top_view(mi, 0.005, 16, 16, spp),
             "skin": {
                 "type": "cube",
                 "to_world": mi.ScalarTransform4f().scale([0.2, 0.2, half_m]),
