@@ -9,6 +9,7 @@ errors print one line, no traceback. Every command takes -v/-q (logging) and --t
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
@@ -548,19 +549,28 @@ def cmd_weather(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    """``decaysim bench``; with ``--json`` a benchmark that cannot run still prints one JSON
-    object, ``{"benchmark", "error", "error_type"}``, before :func:`main` reports the error with
-    its exit code (2 bad input, 1 runtime)."""
+    """``decaysim bench``; with ``--json`` standard output carries exactly one JSON object
+    (what libraries print while a benchmark runs, e.g. Warp's initialisation and module loads
+    for Newton, goes to standard error), and a benchmark that cannot run still prints one,
+    ``{"benchmark", "error", "error_type"}``, before :func:`main` reports the error with its
+    exit code (2 bad input, 1 runtime)."""
+    if not args.json:
+        result = _run_bench(args)
+        print("\n".join(f"{k}: {v}" for k, v in result.items()))
+        return 0
     try:
-        return _run_bench(args)
+        with contextlib.redirect_stdout(sys.stderr):
+            result = _run_bench(args)
     except Exception as exc:
-        if args.json:
-            error = {"error": str(exc), "error_type": type(exc).__name__}
-            print(json.dumps({"benchmark": args.what, **error}), flush=True)
+        error = {"error": str(exc), "error_type": type(exc).__name__}
+        print(json.dumps({"benchmark": args.what, **error}), flush=True)
         raise
+    print(json.dumps(result), flush=True)
+    return 0
 
 
-def _run_bench(args) -> int:
+def _run_bench(args) -> dict:
+    """The result of the benchmark ``args.what`` (a flat dict)."""
     from decaysim.core.body import LayeredBody
 
     if args.what in ("weathering", "skin-bsdf", "meshing"):
@@ -570,26 +580,19 @@ def _run_bench(args) -> int:
             from decaysim.analysis.benchmarks.meshing import bench_meshing as bench
         else:
             from decaysim.analysis.benchmarks.skin_bsdf import bench_skin_bsdf as bench
-        result = bench()
-        print(
-            json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items())
-        )
-        return 0
+        return bench()
     body = LayeredBody.load(args.body) if args.body else _build_body(args)
     if args.what == "livor":
         from decaysim.analysis.benchmarks.livor import bench_livor
 
-        result = bench_livor(body)
-    elif args.what == "render":
+        return bench_livor(body)
+    if args.what == "render":
         from decaysim.analysis.benchmarks.render import bench_render
 
-        result = bench_render(body)
-    else:
-        from decaysim.analysis.benchmarks.mummify import bench_mummify
+        return bench_render(body)
+    from decaysim.analysis.benchmarks.mummify import bench_mummify
 
-        result = bench_mummify(body, newton=True)  # newton_skin_step_ms: None without newton
-    print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
-    return 0
+    return bench_mummify(body, newton=True)  # newton_skin_step_ms: None without newton
 
 
 def _add_body_source(parser: argparse.ArgumentParser, with_user_meshes: bool) -> None:

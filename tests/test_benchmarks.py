@@ -49,7 +49,8 @@ def test_weathering_benchmark_replays_the_passes_own_segments():
 
 def test_bench_json_reports_a_benchmark_that_cannot_run(tmp_path, capsys, monkeypatch):
     """--json stays one machine-readable object on stdout, with a non-zero exit code: 2 for bad
-    input (a missing body file), 1 for a failure while running."""
+    input (a missing body file), 1 for a failure while running; what a benchmark's libraries
+    print while it runs goes to stderr."""
     import json
 
     import decaysim.analysis.benchmarks.weathering as weathering
@@ -72,6 +73,16 @@ def test_bench_json_reports_a_benchmark_that_cannot_run(tmp_path, capsys, monkey
         "error": "Embree failed",
         "error_type": "RuntimeError",
     }
+
+    def chatty(**_):  # as Warp prints its initialisation when Newton is imported
+        print("Warp 1.20.1 initialized:")
+        return {"deposits_per_s": 1.0}
+
+    monkeypatch.setattr(weathering, "bench_weathering", chatty)
+    assert main(["bench", "weathering", "--json"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out) == {"deposits_per_s": 1.0}
+    assert "Warp 1.20.1 initialized:" in captured.err
 
 
 def test_cycles_keys_are_null_naming_the_extra_without_bpy(arm_body, tmp_path, monkeypatch):
