@@ -221,7 +221,37 @@ FIELDS = (
 DEFAULT_BASE_STATE = SkinState()
 
 
-class SkinAppearance:
+class TabulatedAppearance:
+    """The colours the renderer reads from an appearance that tabulates the skin model (per
+    texel, from field textures). A subclass gives ``states(textures)``, ``lookup(state,
+    table=None)``, ``wavelengths`` [nm] and the ``transmittance_table`` and ``underside_table``
+    it looks up on the albedo table's nodes."""
+
+    def spectra(self, textures: dict) -> np.ndarray:
+        """Base albedo spectra [1] (R, R, W) of field textures (see :meth:`states`)."""
+        return self.lookup(self.states(textures))
+
+    def albedo(self, textures: dict) -> np.ndarray:
+        """(R, R, 3) linear-sRGB base albedo [1] of field textures (RGB variants)."""
+        return spectrum_to_rgb(self.spectra(textures), self.wavelengths)
+
+    def transmittance(self, textures: dict) -> np.ndarray:
+        """(R, R, 3) linear-sRGB diffuse transmittance [1] of epidermis and dermis into the
+        flesh below (adding-doubling, diffuse incidence from air, matched flesh) of field
+        textures (the film path's light through thin parts)."""
+        spectra = self.lookup(self.states(textures), self.transmittance_table)
+        return spectrum_to_rgb(spectra, self.wavelengths)
+
+    def underside_reflectance(self, textures: dict) -> np.ndarray:
+        """(R, R, 3) linear-sRGB diffuse reflectance [1] of dermis and epidermis seen from the
+        flesh below (adding-doubling, diffuse incidence from an index-matched medium, air
+        above) of field textures: the film path's interreflection between the skin and the
+        flesh in thin parts (:func:`~decaysim.mitsuba_plugins.subsurface.adding_factor`)."""
+        spectra = self.lookup(self.states(textures), self.underside_table)
+        return spectrum_to_rgb(spectra, self.wavelengths)
+
+
+class SkinAppearance(TabulatedAppearance):
     """Base-albedo textures of a skin whose dermal chromophores vary per texel (module docstring).
 
     Args:
@@ -374,29 +404,6 @@ class SkinAppearance:
             above = (1.0 - f) * flat_table[up] + f * flat_table[up + 1]
             out[start : start + CHUNK_TEXELS] = (1.0 - g) * below + g * above
         return out.reshape(state.shape + (self.wavelengths.size,))
-
-    def spectra(self, textures: dict) -> np.ndarray:
-        """Base albedo spectra [1] (R, R, W) of field textures (see :meth:`states`)."""
-        return self.lookup(self.states(textures))
-
-    def albedo(self, textures: dict) -> np.ndarray:
-        """(R, R, 3) linear-sRGB base albedo [1] of field textures (RGB variants)."""
-        return spectrum_to_rgb(self.spectra(textures), self.wavelengths)
-
-    def transmittance(self, textures: dict) -> np.ndarray:
-        """(R, R, 3) linear-sRGB diffuse transmittance [1] of epidermis and dermis into the
-        flesh below (adding-doubling, diffuse incidence from air, matched flesh) of field
-        textures (the film path's light through thin parts)."""
-        spectra = self.lookup(self.states(textures), self.transmittance_table)
-        return spectrum_to_rgb(spectra, self.wavelengths)
-
-    def underside_reflectance(self, textures: dict) -> np.ndarray:
-        """(R, R, 3) linear-sRGB diffuse reflectance [1] of dermis and epidermis seen from the
-        flesh below (adding-doubling, diffuse incidence from an index-matched medium, air
-        above) of field textures: the film path's interreflection between the skin and the
-        flesh in thin parts (:func:`~decaysim.mitsuba_plugins.subsurface.adding_factor`)."""
-        spectra = self.lookup(self.states(textures), self.underside_table)
-        return spectrum_to_rgb(spectra, self.wavelengths)
 
     def spectral_albedo(self, textures: dict, basis: dict | None = None) -> dict:
         """BSDF albedo arguments for spectral variants: mean + principal-component spectra.

@@ -22,6 +22,8 @@ import functools
 
 import numpy as np
 
+from decaysim.optics.appearance.skin import TabulatedAppearance
+
 KINDS = {"albedo": 3, "melanin": 1, "normal": 3}
 """Map kind -> channels."""
 NORMAL_TOLERANCE = 0.05
@@ -108,7 +110,7 @@ MELANIN_NODES = 6
 tables [1]."""
 
 
-class MappedSkinAppearance:
+class MappedSkinAppearance(TabulatedAppearance):
     """A :class:`~decaysim.optics.appearance.skin.SkinAppearance` whose base state varies per
     texel: a base ``melanosome_fraction`` and ``blood_fraction`` map (R, R) [1] (from
     :func:`invert_albedo` of a body's albedo map, or a melanin map).
@@ -219,26 +221,6 @@ class MappedSkinAppearance:
         pick = np.take_along_axis(stack, i[None, ..., None], axis=0)[0]
         after = np.take_along_axis(stack, (i + 1)[None, ..., None], axis=0)[0]
         return np.exp((1.0 - f) * pick + f * after)
-
-    def spectra(self, textures: dict) -> np.ndarray:
-        return self.lookup(self.states(textures))
-
-    def albedo(self, textures: dict) -> np.ndarray:
-        from decaysim.optics.appearance.skin import spectrum_to_rgb
-
-        return spectrum_to_rgb(self.spectra(textures), self.wavelengths)
-
-    def transmittance(self, textures: dict) -> np.ndarray:
-        from decaysim.optics.appearance.skin import spectrum_to_rgb
-
-        spectra = self.lookup(self.states(textures), self.transmittance_table)
-        return spectrum_to_rgb(spectra, self.wavelengths)
-
-    def underside_reflectance(self, textures: dict) -> np.ndarray:
-        from decaysim.optics.appearance.skin import spectrum_to_rgb
-
-        spectra = self.lookup(self.states(textures), self.underside_table)
-        return spectrum_to_rgb(spectra, self.wavelengths)
 
     def spectral_albedo(self, textures: dict, basis: dict | None = None) -> dict:
         from decaysim.optics.appearance.skin import SkinAppearance
